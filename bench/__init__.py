@@ -1,0 +1,1 @@
+"""lipstream benchmarks: speech corpus with known phoneme timing, ground truth, metrics."""

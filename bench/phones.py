@@ -1,0 +1,145 @@
+"""Phone-label normaliser: any label set used by the corpus -> one small `PhoneClass` record.
+
+Tables live in `bench/data/phones.json` (inventory + per-scheme aliases); this module only
+looks labels up and applies two context rules that no table can express:
+
+- Julius `q` (sokuon, geminate closure) takes the class of the *following* consonant: before
+  p/b/m it is a bilabial closure (the lips close for the whole geminate; SOURCES.md measured
+  -44 dB throughout `q` before `p`), before k/t/s it is that consonant's closure/frication.
+- Japanese moraic nasal `N` (Julius, espeak) assimilates in place: before p/b/m it is [m]
+  (bilabial), otherwise uvular/velar [ɴ].
+
+Schemes: "arpabet" (CMUdict/MFA, stress digits), "ipa" (MFA English IPA set, hand IPA
+labels), "sampa", "julius", "pinyin" (initials/finals with tone digits), and espeak-ng
+mnemonics per language: "espeak-en", "espeak-cmn", "espeak-ja", "espeak-ms".
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+TABLE_PATH = Path(__file__).resolve().parent / "data" / "phones.json"
+
+VISEMES: tuple[str, ...] = (
+    "closed", "strongly_spread", "spread", "tightly_spread", "neutral",
+    "strongly_rounded", "rounded", "tightly_rounded", "silent",
+)
+SCHEMES: tuple[str, ...] = (
+    "arpabet", "ipa", "sampa", "julius", "pinyin",
+    "espeak-en", "espeak-cmn", "espeak-ja", "espeak-ms",
+)
+_GEMINATE = "GEMINATE"
+_MORAIC_NASALS = {"ɴ"}
+
+
+class UnknownPhoneError(KeyError):
+    pass
+
+
+@dataclass(frozen=True)
+class PhoneClass:
+    """Normalised phone. `openness` is NaN for noise (`spn`): no truth, excluded by metrics."""
+
+    label: str
+    scheme: str
+    canonical: str
+    kind: str  # vowel | bilabial | labiodental | consonant | silence | noise
+    openness: float
+    viseme: str | None  # one of VISEMES, None for noise
+    is_open_vowel: bool
+
+    @property
+    def is_silence(self) -> bool:
+        return self.kind == "silence"
+
+    @property
+    def is_noise(self) -> bool:
+        return self.kind == "noise"
+
+    @property
+    def is_bilabial(self) -> bool:
+        return self.kind == "bilabial"
+
+    @property
+    def is_vowel(self) -> bool:
+        return self.kind == "vowel"
+
+
+@cache
+def _table() -> dict[str, Any]:
+    with TABLE_PATH.open(encoding="utf-8") as fh:
+        data: dict[str, Any] = json.load(fh)
+    for key, (_kind, _open, viseme) in data["inventory"].items():
+        if viseme is not None and viseme not in VISEMES:
+            raise ValueError(f"phones.json: viseme={viseme!r} of {key!r} not in {VISEMES}")
+    return data
+
+
+def canonical(label: str, scheme: str) -> str:
+    """Map `label` of `scheme` to its inventory key; raise UnknownPhoneError if unmapped."""
+    data = _table()
+    if scheme not in data["schemes"]:
+        raise ValueError(f"scheme={scheme!r} not in {sorted(data['schemes'])}")
+    aliases: dict[str, str] = data["schemes"][scheme]
+    inventory: dict[str, Any] = data["inventory"]
+    text = label.strip()
+    candidates = [text]
+    pattern = data["strip"].get(scheme)
+    if pattern:
+        candidates.append(re.sub(pattern, "", text))
+    for cand in candidates:
+        if cand in aliases:
+            return aliases[cand]
+        if cand in inventory and not scheme.startswith("espeak"):
+            return cand
+    raise UnknownPhoneError(f"label={label!r} unknown in scheme={scheme!r}")
+
+
+def _make(label: str, scheme: str, key: str) -> PhoneClass:
+    data = _table()
+    kind, openness, viseme = data["inventory"][key]
+    value = math.nan if openness is None else float(openness)
+    open_vowel = kind == "vowel" and value >= float(data["open_vowel_min_openness"])
+    return PhoneClass(label, scheme, key, kind, value, viseme, open_vowel)
+
+
+def normalise(label: str, scheme: str) -> PhoneClass:
+    """Context-free normalisation (a Julius `q` alone is treated as a velar closure)."""
+    key = canonical(label, scheme)
+    if key == _GEMINATE:
+        key = "k"
+    return _make(label, scheme, key)
+
+
+def normalise_sequence(labels: Sequence[str], scheme: str) -> list[PhoneClass]:
+    """Normalise a phone sequence, resolving geminate `q` and moraic `N` from the next phone.
+
+    Silence between them and the next phone breaks the context (q before a pause -> glottal
+    closure ʔ; N before a pause -> ɴ).
+    """
+    keys = [canonical(lab, scheme) for lab in labels]
+    out: list[PhoneClass] = []
+    for i, (lab, key) in enumerate(zip(labels, keys, strict=True)):
+        nxt = keys[i + 1] if i + 1 < len(keys) else "sil"
+        resolved = key
+        if key == _GEMINATE:
+            resolved = nxt if nxt not in ("sil", "spn", _GEMINATE) and not _is_vowel(nxt) else "ʔ"
+        elif key in _MORAIC_NASALS and _kind(nxt) == "bilabial":
+            resolved = "m"
+        out.append(_make(lab, scheme, resolved))
+    return out
+
+
+def _kind(key: str) -> str:
+    return str(_table()["inventory"][key][0])
+
+
+def _is_vowel(key: str) -> bool:
+    return _kind(key) == "vowel"
