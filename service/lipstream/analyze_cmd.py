@@ -1,0 +1,72 @@
+"""``lipstream analyze AUDIO.wav``: the file path of the engine, and a contract.
+
+Writes the analyze JSON (see :meth:`AnalysisResult.to_json`) to stdout or ``-o``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from lipstream.core.analyze import analyze_samples
+from lipstream.core.errors import InvalidInput
+from lipstream.core.params import ALLOWED_FPS
+from lipstream.wavfile import read_wav
+
+
+def register(sub: Any) -> None:
+    a = sub.add_parser("analyze", help="analyse a WAV file and write mouth states as JSON")
+    a.add_argument("audio", help="WAV file (mono or stereo, PCM or float)")
+    a.add_argument("-o", "--output", help="output file (default: stdout)")
+    a.add_argument("--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS}")
+    a.add_argument("--lookahead-ms", type=float, default=None, help="streaming look-ahead in ms")
+    a.add_argument("--gender", default="auto", choices=["auto", "male", "female"])
+    mode = a.add_mutually_exclusive_group()
+    mode.add_argument("--offline", action="store_true", help="our filter, unbounded look-ahead")
+    mode.add_argument("--reference", action="store_true", help="the paper's filter as printed")
+    a.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="tuning parameter, e.g. --set tau1=0.02 --set smoothing=9 (repeatable)",
+    )
+    a.set_defaults(func=run)
+
+
+def parse_setting(text: str) -> tuple[str, Any]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise InvalidInput(f"--set {text!r}: expected NAME=VALUE")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
+def run(args: argparse.Namespace) -> int:
+    filt = "offline" if args.offline else "reference" if args.reference else "streaming"
+    try:
+        tuning = dict(parse_setting(s) for s in args.set)
+        samples, rate = read_wav(args.audio)
+        result = analyze_samples(
+            samples,
+            rate,
+            fps=args.fps,
+            gender=args.gender,
+            filter=filt,
+            lookahead_ms=args.lookahead_ms,
+            **tuning,
+        )
+    except InvalidInput as exc:
+        print(f"lipstream analyze: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result.to_json(), separators=(",", ":"))
+    if args.output:
+        with open(args.output, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+    else:
+        sys.stdout.write(text + "\n")
+    return 0

@@ -1,0 +1,43 @@
+"""The ``lipstream`` command.
+
+Sub-commands register themselves here; each one's work lives in the module named
+next to it, so this file stays a thin argument parser:
+
+* ``analyze``   — :mod:`lipstream.analyze_cmd` (file → JSON / export formats)
+* ``serve``, ``stream``, ``subscribe``, ``healthcheck`` — :mod:`lipstream.server.commands`
+
+Exit codes: 0 success, 2 bad input or usage (one clear line on stderr), 1 other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lipstream", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    from lipstream import analyze_cmd
+
+    analyze_cmd.register(sub)
+    try:
+        from lipstream.server import commands as server_commands
+    except ImportError:  # the server package is optional at import time
+        server_commands = None  # type: ignore[assignment]
+    if server_commands is not None:
+        server_commands.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    code: int = args.func(args)
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

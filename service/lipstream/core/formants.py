@@ -1,0 +1,176 @@
+"""Per-frame acoustic analysis: pre-emphasis, Hamming window, LPC, F1/F2, power.
+
+All functions take a batch of windows, shape ``(m, win + 1)`` (column 0 is the
+sample before the window, for the pre-emphasis), and return arrays of length ``m``.
+Each row is analysed on its own, so results do not depend on how frames are
+batched (chunk invariance).
+
+LPC at an internal rate (departure D1): rather than resample the signal, the
+autocorrelation is taken from the power spectrum of the windowed frame truncated at
+``cutoff`` (Makhoul's selective linear prediction).  That is the autocorrelation of
+the frame band-limited to ``cutoff`` and sampled at ``2 · cutoff``, exact for any
+input rate, and frame-local (no resampler state to carry between chunks).  The
+order for 10 kHz is 12 (two poles per kHz plus two); bench/formants.py compares
+orders and cut-offs against Praat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import numpy.typing as npt
+
+from lipstream.core.params import PRE_EMPHASIS
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Formant candidates: poles with a frequency in this range and a bandwidth below
+#: MAX_BANDWIDTH_HZ (wider poles shape the spectral tilt, not a resonance).
+MIN_FORMANT_HZ = 150.0
+MAX_BANDWIDTH_HZ = 600.0
+#: Pitch search range for gender=auto and voicing (Hz).
+F0_MIN, F0_MAX = 60.0, 400.0
+#: Band edges (Hz) of the spectral cues used by the closure detector and visemes.
+LOW_BAND_HZ = 400.0
+HIGH_BAND_HZ = 3000.0
+
+
+@dataclass(frozen=True, slots=True)
+class FrameFeatures:
+    """Features of ``m`` analysis frames (100 Hz).  All arrays have shape ``(m,)``.
+
+    f1, f2: first two formants in Hz (NaN where fewer than two resonances).
+    power: mean square of the frame in int16 units (the paper's "power"), ≥ 0.
+    low_ratio: energy below 400 Hz / energy below the LPC cut-off (0..1).
+    high_ratio: energy above 3 kHz / total energy up to Nyquist (0..1).
+    f0: pitch in Hz (NaN where unvoiced); voicing: normalised autocorrelation peak.
+    """
+
+    f1: FloatArray
+    f2: FloatArray
+    power: FloatArray
+    low_ratio: FloatArray
+    high_ratio: FloatArray
+    f0: FloatArray
+    voicing: FloatArray
+
+    @staticmethod
+    def concat(parts: list[FrameFeatures]) -> FrameFeatures:
+        names = FrameFeatures.__slots__
+        return FrameFeatures(*(np.concatenate([getattr(p, n) for p in parts]) for n in names))
+
+    def __len__(self) -> int:
+        return int(self.f1.shape[0])
+
+
+@lru_cache(maxsize=32)
+def _plan(win: int, sample_rate: int, cutoff: float, order: int) -> tuple[FloatArray, int, int, FloatArray]:
+    """Hamming window, FFT size, number of kept bins, and the LPC lag window."""
+    window = np.hamming(win)
+    nfft = 1 << int(np.ceil(np.log2(2 * win)))
+    kept = int(np.floor(cutoff / sample_rate * nfft))
+    internal_rate = 2.0 * kept * sample_rate / nfft
+    # Gaussian lag window (60 Hz) against pitch-harmonic bias in high voices, and a
+    # -40 dB white-noise floor (1 + 1e-4 on r[0]) so Levinson stays stable.
+    lags = np.arange(order + 1)
+    lagwin = np.exp(-0.5 * (2 * np.pi * 60.0 * lags / internal_rate) ** 2)
+    lagwin[0] *= 1.0 + 1e-4
+    return window, nfft, kept, lagwin
+
+
+def internal_rate(sample_rate: int, win: int, cutoff: float, order: int) -> float:
+    """The rate (Hz) at which LPC sees the band-limited frame."""
+    _, nfft, kept, _ = _plan(win, sample_rate, cutoff, order)
+    return 2.0 * kept * sample_rate / nfft
+
+
+def levinson(r: FloatArray, order: int) -> FloatArray:
+    """Levinson–Durbin on autocorrelations ``r`` ``(m, order+1)`` → ``a`` ``(m, order+1)``.
+
+    ``a[:, 0] == 1``; the predictor is ``A(z) = sum a_k z^-k``.  Rows with r[0] == 0
+    give ``a = [1, 0, ...]``.
+    """
+    m = r.shape[0]
+    a = np.zeros((m, order + 1))
+    a[:, 0] = 1.0
+    err = r[:, 0].copy()
+    ok = err > 0
+    err[~ok] = 1.0
+    for i in range(1, order + 1):
+        acc = r[:, i] + np.einsum("mk,mk->m", a[:, 1:i], r[:, i - 1 : 0 : -1]) if i > 1 else r[:, 1].copy()
+        k = -acc / err
+        k[~ok] = 0.0
+        k = np.clip(k, -0.9999, 0.9999)
+        prev = a[:, 1:i].copy()
+        a[:, 1:i] = prev + k[:, None] * prev[:, ::-1]
+        a[:, i] = k
+        err = err * (1.0 - k * k)
+    return a
+
+
+def formants_from_lpc(a: FloatArray, rate: float) -> tuple[FloatArray, FloatArray]:
+    """F1, F2 (Hz) from LPC polynomials ``a`` ``(m, p+1)`` by polynomial roots."""
+    m, p1 = a.shape
+    p = p1 - 1
+    comp = np.zeros((m, p, p))
+    comp[:, 0, :] = -a[:, 1:]
+    if p > 1:
+        comp[:, np.arange(1, p), np.arange(p - 1)] = 1.0
+    roots = np.linalg.eigvals(comp)
+    ang = np.angle(roots)
+    freq = ang * rate / (2 * np.pi)
+    mag = np.abs(roots)
+    bw = -np.log(np.maximum(mag, 1e-12)) * rate / np.pi
+    ok = (ang > 0) & (freq >= MIN_FORMANT_HZ) & (freq <= rate / 2 - 50.0) & (bw <= MAX_BANDWIDTH_HZ)
+    f = np.where(ok, freq, np.inf)
+    f.sort(axis=1)
+    f1 = f[:, 0]
+    f2 = f[:, 1] if p > 1 else np.full(m, np.inf)
+    f1 = np.where(np.isfinite(f1) & np.isfinite(f2), f1, np.nan)
+    f2 = np.where(np.isfinite(f2), f2, np.nan)
+    return f1, f2
+
+
+def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
+    """Features of each window row; see :class:`FrameFeatures`."""
+    m = windows.shape[0]
+    win = windows.shape[1] - 1
+    if m == 0:
+        e = np.zeros(0)
+        return FrameFeatures(e, e, e, e, e, e, e)
+    window, nfft, kept, lagwin = _plan(win, sample_rate, cutoff, order)
+    raw = windows[:, 1:]
+    power = np.mean(raw * raw, axis=1) * (32768.0**2)
+    # §3.1: pre-emphasis 1 − 0.97 z⁻¹, then a 32 ms Hamming window.
+    x = (raw - PRE_EMPHASIS * windows[:, :-1]) * window
+    spec = np.fft.rfft(x, nfft, axis=1)
+    pw = spec.real**2 + spec.imag**2
+    # Band-limited autocorrelation at the internal rate 2·kept·sr/nfft.
+    r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, : order + 1] * lagwin
+    a = levinson(r, order)
+    rate = 2.0 * kept * sample_rate / nfft
+    f1, f2 = formants_from_lpc(a, rate)
+
+    # Spectral cues from the un-emphasised spectrum.
+    spec0 = np.fft.rfft(raw * window, nfft, axis=1)
+    p0 = spec0.real**2 + spec0.imag**2
+    binhz = sample_rate / nfft
+    lo = int(LOW_BAND_HZ / binhz)
+    hi = int(HIGH_BAND_HZ / binhz)
+    tot_cut = p0[:, 1 : kept + 1].sum(axis=1) + 1e-20
+    low_ratio = p0[:, 1 : lo + 1].sum(axis=1) / tot_cut
+    tot_all = p0[:, 1:].sum(axis=1) + 1e-20
+    high_ratio = p0[:, hi:].sum(axis=1) / tot_all if hi < p0.shape[1] else np.zeros(m)
+
+    # Pitch from the normalised autocorrelation of the windowed frame.
+    ac = np.fft.irfft(p0, nfft, axis=1)
+    lag_lo = max(2, int(sample_rate / F0_MAX))
+    lag_hi = min(win - 1, int(sample_rate / F0_MIN))
+    norm = np.maximum(ac[:, :1], 1e-20)
+    seg = ac[:, lag_lo : lag_hi + 1] / norm
+    best = np.argmax(seg, axis=1)
+    voicing = seg[np.arange(m), best]
+    f0 = np.where(voicing > 0.45, sample_rate / (best + lag_lo), np.nan)
+    return FrameFeatures(f1, f2, power, low_ratio, high_ratio, f0, voicing)

@@ -1,0 +1,184 @@
+"""Every constant of the method in one place, with where it comes from.
+
+Paper = seed paper 000, Furukawa et al., *Voice Animator*, ACE 2017.  §3.1 gives the
+lip-height estimate, §3.2 the limited-animation filter.  Constants that lipstream
+changes are listed as *departures* (``D1`` ...) with the benchmark figure that
+justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any, Literal
+
+from lipstream.core.errors import InvalidInput
+
+#: Input sample rates accepted everywhere (issue 2).
+ALLOWED_RATES: tuple[int, ...] = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
+#: Output frame rates: film/anime 24, PAL video 25, NTSC/web 30, games 60 (and friends).
+ALLOWED_FPS: tuple[int, ...] = (12, 15, 24, 25, 30, 48, 50, 60)
+GENDERS: tuple[str, ...] = ("auto", "male", "female")
+FILTERS: tuple[str, ...] = ("streaming", "offline", "reference")
+POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
+
+Gender = Literal["auto", "male", "female"]
+FilterName = Literal["streaming", "offline", "reference"]
+
+# --- §3.1, lip motion estimation --------------------------------------------------
+PRE_EMPHASIS = 0.97  # §3.1: "pre-emphasized by 1 − 0.97 z⁻¹"
+WINDOW_S = 0.032  # §3.1: "32 [ms] of hamming window"
+HOP_S = 0.010  # §3.1: "shifting it by 10 [ms]"
+ANALYSIS_RATE_HZ = 100  # 1 / HOP_S: the ELT is computed at 100 Hz before downsampling
+#: §3.1: centre formants (centerF1, centerF2) by gender.
+CENTRE_FORMANTS: dict[str, tuple[float, float]] = {
+    "male": (500.0, 1450.0),
+    "female": (500.0, 1600.0),
+}
+ROTATION_DEG = 25.0  # §3.1: axes "rotated ... counterclockwise by 25 degrees"
+HEIGHT_SCALE = 0.5  # §3.1, Eq. 1: lip height = 0.5 + height scale · logF1′
+CONSONANT_ALPHA = 0.5  # §3.1: consonant height = α · previous vowel height, α = 0.5
+VOICELESS_S = 0.2  # Table 1: low power for ≥ 0.2 s ⇒ voiceless
+VOICELESS_DECAY = 0.5  # §3.1: decay 0.5 per frame (instead of Ishi et al.'s 0.9)
+PAPER_SMOOTHING = 9  # §3.1: "a 9-frame sized smoothing filter" (at 100 Hz)
+#: §4: "The threshold mentioned ... was 10^4" — mean square of int16 amplitude.
+PAPER_POWER_THRESHOLD = 1.0e4
+
+# --- §3.2, animation filtering ------------------------------------------------------
+TAU1 = 0.01  # Eq. 3
+TAU2 = 0.02  # Eq. 4
+PAPER_FPS = 24  # the frame-counted constants below are given at 24 fps
+DISK_FRAMES = 5  # §3.2: Poisson disk "of five frames"
+DILATION_FRAMES = 2  # §3.2: "the size of the dilation window is 2 frames"
+EMPH_LONG = 9  # Table 2: 9 ≤ l
+EMPH_MID = 6  # Table 2: 6 ≤ l < 9
+EMPH_INSERT = 3  # Table 2: "inserting three frames"
+POISSON_SEED = 0  # the reference filter's sampling is seeded, hence deterministic
+
+
+def scale_frames(n_at_24: int, fps: int) -> int:
+    """A frame count given at the paper's 24 fps, at ``fps`` (at least 1).
+
+    The disk size, hold lengths and insert lengths of §3.2 are durations in frames
+    at 24 fps; at 60 fps a 5-frame disk becomes round(5 · 60/24) = 12 frames.
+    The 2-frame dilation window is *not* scaled: it means "this frame and the
+    next", the afterimage of one drawing.
+    """
+    return max(1, round(n_at_24 * fps / PAPER_FPS))
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Analysis settings of one stream.  Build with :func:`make_params` to validate.
+
+    Defaults are lipstream's; ``Params.paper()`` gives the paper's §3.1 as printed.
+    """
+
+    sample_rate: int = 16000
+    fps: int = 24
+    gender: str = "auto"
+    filter: str = "streaming"
+    #: Look-ahead of the streaming filter in ms; ``None`` = the default (see bench).
+    lookahead_ms: float | None = None
+
+    # analysis (D1: LPC on a band-limited spectrum at an internal rate; bench/formants)
+    lpc_cutoff_hz: float = 5000.0
+    lpc_order: int = 12
+    # power classification (D2: adaptive to the noise floor; paper: fixed 1e4)
+    power: str = "adaptive"
+    power_threshold: float = PAPER_POWER_THRESHOLD
+    # §3.1 constants
+    alpha: float = CONSONANT_ALPHA
+    decay: float = VOICELESS_DECAY
+    smoothing: int = 5  # D3: 5-frame smoothing (paper 9) keeps 40–80 ms closures
+    # §3.2 constants
+    tau1: float = TAU1
+    tau2: float = TAU2
+    # departures of lipstream's filter (each switchable)
+    closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
+    valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
+    min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
+    causal_emphasis: bool = True  # D6: Table 2 emphasis by hold length so far
+
+    @property
+    def lookahead_frames(self) -> int:
+        """L, the streaming filter's look-ahead in output frames."""
+        ms = DEFAULT_LOOKAHEAD_MS if self.lookahead_ms is None else self.lookahead_ms
+        return max(0, math.floor(ms * self.fps / 1000.0 + 1e-9))
+
+    def with_(self, **changes: Any) -> Params:
+        return make_params(**{**self.as_dict(), **changes})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def paper(cls, **changes: Any) -> Params:
+        """§3.1 as printed: fixed power threshold, 9-frame smoothing, reference filter."""
+        base = dict(
+            power="fixed",
+            smoothing=PAPER_SMOOTHING,
+            filter="reference",
+            closure_detect=False,
+            valley_keys=False,
+            causal_emphasis=False,
+        )
+        base.update(changes)
+        return make_params(**base)
+
+
+#: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
+#: curve in bench/RESULTS.md ("Streaming vs offline").
+DEFAULT_LOOKAHEAD_MS = 42.0
+
+
+def make_params(**kw: Any) -> Params:
+    """Validated :class:`Params`; raises :class:`InvalidInput` naming the bad value."""
+    known = {f.name for f in fields(Params)}
+    unknown = sorted(set(kw) - known)
+    if unknown:
+        raise InvalidInput(f"unknown setting(s) {unknown!r}; known: {sorted(known)!r}")
+    p = replace(Params(), **kw)
+    _check(p)
+    if p.lpc_cutoff_hz > p.sample_rate / 2:
+        # 8 kHz telephony: analyse up to the Nyquist frequency.
+        p = replace(p, lpc_cutoff_hz=float(p.sample_rate / 2))
+    return p
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check(p: Params) -> None:
+    if not _is_int(p.sample_rate) or p.sample_rate not in ALLOWED_RATES:
+        raise InvalidInput(f"sample_rate={p.sample_rate!r} not in {ALLOWED_RATES}")
+    if not _is_int(p.fps) or p.fps not in ALLOWED_FPS:
+        raise InvalidInput(f"fps={p.fps!r} not in {ALLOWED_FPS}")
+    if p.gender not in GENDERS:
+        raise InvalidInput(f"gender={p.gender!r} not in {GENDERS}")
+    if p.filter not in FILTERS:
+        raise InvalidInput(f"filter={p.filter!r} not in {FILTERS}")
+    if p.power not in POWER_MODES:
+        raise InvalidInput(f"power={p.power!r} not in {POWER_MODES}")
+    if p.lookahead_ms is not None and (not _finite(p.lookahead_ms) or not 0 <= p.lookahead_ms <= 1000):
+        raise InvalidInput(f"lookahead_ms={p.lookahead_ms!r} must be a number in 0..1000")
+    if not _finite(p.lpc_cutoff_hz) or not 2000 <= p.lpc_cutoff_hz <= 8000:
+        raise InvalidInput(f"lpc_cutoff_hz={p.lpc_cutoff_hz!r} must be in 2000..8000")
+    if not _is_int(p.lpc_order) or not 4 <= p.lpc_order <= 40:
+        raise InvalidInput(f"lpc_order={p.lpc_order!r} must be an integer in 4..40")
+    if not _finite(p.power_threshold) or p.power_threshold <= 0:
+        raise InvalidInput(f"power_threshold={p.power_threshold!r} must be > 0")
+    for name in ("alpha", "decay", "tau1", "tau2", "min_valley_depth"):
+        v = getattr(p, name)
+        if not _finite(v) or not 0 <= v <= 1:
+            raise InvalidInput(f"{name}={v!r} must be a number in 0..1")
+    if not _is_int(p.smoothing) or p.smoothing < 1 or p.smoothing > 15 or p.smoothing % 2 == 0:
+        raise InvalidInput(f"smoothing={p.smoothing!r} must be an odd integer in 1..15")
+    for name in ("closure_detect", "valley_keys", "causal_emphasis"):
+        if not isinstance(getattr(p, name), bool):
+            raise InvalidInput(f"{name}={getattr(p, name)!r} must be true or false")

@@ -1,0 +1,190 @@
+"""The sans-I/O session: configuration in, ``push(audio)`` → frames, ``flush()``.
+
+Theory of operation
+-------------------
+A session owns every piece of per-stream state, stage by stage::
+
+    push(bytes) ─► pcm.decode ─► Framer (window buffer) ─► formants.analyse
+        ─► LipHeightTracker (noise floor, last vowel, run length, gender votes)
+        ─► EltStage (smoothing + decimation queue) ─► LimitedFilter (look-ahead queue)
+        ─► Frame(index, sample, time, key, lip_height)
+
+Chunk sizes never matter: each stage emits exactly what its input determines, so
+the same audio split any way gives the same frames.  ``filter="offline"`` and
+``"reference"`` hold everything until :meth:`Session.flush`.
+
+States: ``READY`` (no audio yet) → ``STREAMING`` → ``FLUSHED``.  Bad audio raises
+:class:`InvalidInput` *before* any state changes, so the session can carry on;
+pushing after flush raises :class:`SessionClosed` (a caller bug).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from lipstream.core import formants, lipheight, reference
+from lipstream.core.errors import InvalidInput, LipstreamError
+from lipstream.core.formants import FrameFeatures
+from lipstream.core.frames import Frame
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
+from lipstream.core.streaming import LimitedFilter
+
+
+class SessionClosed(LipstreamError):
+    """push() or flush() after flush(): a bug in the caller."""
+
+
+class State(enum.Enum):
+    READY = "ready"
+    STREAMING = "streaming"
+    FLUSHED = "flushed"
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """What a client chooses at the start of a stream.  Validated on construction.
+
+    ``tuning`` holds any further :class:`~lipstream.core.params.Params` fields
+    (``tau1``, ``alpha``, ``smoothing``, ...), e.g. from the director console.
+    """
+
+    sample_rate: int = 16000
+    encoding: str = "s16le"
+    fps: int = 24
+    lookahead_ms: float | None = None
+    gender: str = "auto"
+    filter: str = "streaming"
+    tuning: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.encoding not in ENCODINGS:
+            raise InvalidInput(f"encoding={self.encoding!r} not in {ENCODINGS}")
+        object.__setattr__(self, "_params", self._make_params())
+
+    def _make_params(self) -> Params:
+        base: dict[str, Any] = {}
+        if self.filter == "reference":
+            base = Params.paper().as_dict()
+        for k in ("sample_rate", "fps", "lookahead_ms", "gender", "filter"):
+            if k in self.tuning:
+                raise InvalidInput(f"tuning may not set {k!r}; it is a field of its own")
+        return make_params(
+            **{
+                **base,
+                "sample_rate": self.sample_rate,
+                "fps": self.fps,
+                "lookahead_ms": self.lookahead_ms,
+                "gender": self.gender,
+                "filter": self.filter,
+                **self.tuning,
+            }
+        )
+
+    @property
+    def params(self) -> Params:
+        p: Params = self.__dict__["_params"]
+        return p
+
+
+def output_frames(n_samples: int, sample_rate: int, fps: int) -> int:
+    """One output frame per 1/fps of audio: ``ceil(n · fps / sr)``."""
+    return -(-n_samples * fps // sample_rate)
+
+
+def frame_sample(i: int, sample_rate: int, fps: int) -> int:
+    return (i * sample_rate) // fps
+
+
+class Session:
+    """One audio stream's analysis.  Not thread-safe; one per connection."""
+
+    def __init__(self, config: SessionConfig) -> None:
+        self.config = config
+        p = self.params = config.params
+        self.state = State.READY
+        self.framer = Framer(p.sample_rate)
+        self.tracker = lipheight.LipHeightTracker(p)
+        self.elt = lipheight.EltStage(p)
+        self.offline = p.filter in ("offline", "reference")
+        self.filter = LimitedFilter(p, None if p.filter == "offline" else p.lookahead_frames)
+        self._held: list[FrameFeatures] = []  # reference filter: whole utterance
+        self.frames_out = 0
+
+    # ------------------------------------------------------------- latency
+    @property
+    def latency_samples(self) -> int | None:
+        """Worst-case audio (samples) needed after a frame's instant before it is
+        emitted: window half + smoothing/cue reach + look-ahead.  None if offline."""
+        if self.offline:
+            return None
+        p = self.params
+        win, half = self.framer.win, self.framer.half
+        worst = 0
+        for i in range(p.fps * 4):  # the pattern of floor(100 i / fps) repeats within
+            j = lipheight.decimate_index(i + self.filter.L, p.fps) + self.elt.reach  # type: ignore[operator]
+            need = frame_centre(j, p.sample_rate) - half + win
+            worst = max(worst, need - frame_sample(i, p.sample_rate, p.fps))
+        return worst
+
+    @property
+    def latency_ms(self) -> float | None:
+        s = self.latency_samples
+        return None if s is None else 1000.0 * s / self.params.sample_rate
+
+    # ------------------------------------------------------------- stream
+    def push(self, data: bytes | bytearray | memoryview | npt.NDArray[np.generic]) -> list[Frame]:
+        """Feed audio (PCM bytes in the session's encoding, or a 1-D array)."""
+        if self.state is State.FLUSHED:
+            raise SessionClosed("push() after flush()")
+        x = decode(data, self.config.encoding)  # may raise InvalidInput: nothing changed yet
+        self.state = State.STREAMING
+        return self._feed(self.framer.push(x), final=False)
+
+    def flush(self) -> list[Frame]:
+        """End of stream: every remaining frame.  The session is then closed."""
+        if self.state is State.FLUSHED:
+            raise SessionClosed("flush() called twice")
+        frames = self._feed(self.framer.flush(), final=True)
+        self.state = State.FLUSHED
+        return frames
+
+    def _feed(self, windows: npt.NDArray[np.float64], final: bool) -> list[Frame]:
+        p = self.params
+        feats = formants.analyse(windows, p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        n_out = output_frames(self.framer.total, p.sample_rate, p.fps) if final else None
+        if p.filter == "reference":
+            self._held.append(feats)
+            return self._reference(n_out) if final else []
+        h, cl, si, per = self.tracker.push(feats)
+        decided = []
+        for ef in self.elt.push(h, cl, si, per, feats, final_total=n_out):
+            decided.extend(self.filter.push(ef))
+        if final:
+            decided.extend(self.filter.flush())
+        return [self._frame(ef.index, key, lip, ef) for ef, key, lip in decided]
+
+    def _frame(self, i: int, key: int, lip: float, ef: lipheight.EltFrame | None) -> Frame:
+        p = self.params
+        self.frames_out += 1
+        return Frame(
+            index=i,
+            sample=frame_sample(i, p.sample_rate, p.fps),
+            time=i / p.fps,
+            key=int(key),
+            lip_height=float(lip) if math.isfinite(lip) else 0.0,
+        )
+
+    def _reference(self, n_out: int | None) -> list[Frame]:
+        p = self.params
+        assert n_out is not None
+        feats = FrameFeatures.concat(self._held) if self._held else formants.analyse(np.zeros((0, 2)), p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        elt = lipheight.paper_elt(feats, p, n_out)
+        keys = reference.reference_filter(elt, p.fps, p.tau1, p.tau2)
+        return [self._frame(i, int(keys[i]), float(elt[i]), None) for i in range(n_out)]

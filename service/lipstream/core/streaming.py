@@ -1,0 +1,251 @@
+"""lipstream's limited-animation filter: the paper's §3.2, causal, with fixes.
+
+Theory of operation
+-------------------
+Frames arrive one at a time (:class:`~lipstream.core.lipheight.EltFrame`, at fps).
+Frame ``t`` is decided when frame ``t + L`` has arrived (``L`` = look-ahead in frames)
+or at :meth:`LimitedFilter.flush`; it is emitted once and never revised.  The
+offline form is the same code with ``L = ∞`` (everything decided at flush), so the
+streaming form converges to it as ``L`` grows, by construction.
+
+What is kept from the paper: peak-wise thresholds (Eq. 3–5) over segments between
+cut points, key frames at the local maxima of the ELT plus samples that keep key
+frames at most a disk apart, the afterimage interpolation (2-frame dilation, then
+erosion of blanks with 1 between 0 and 2) and emphasis of long holds (Table 2).
+
+Where the paper needs the future, the causal rule used here:
+
+* normalisation to 0..1: running min/max over every frame seen so far (``t + L``),
+  started from a prior range (``PRIOR_LO``, ``PRIOR_HI``) so the first syllable is
+  not blown up;
+* segment min/max: over the part of the segment seen so far;
+* sampling: rule-based, a key frame whenever ``disk`` frames passed without one
+  (deterministic, no random disk needed);
+* a blank run whose tail key is not yet visible holds its head value (``V1``);
+* emphasis (D6): a hold is broken when it *reaches* the paper's minimum length
+  (6 frames at 24 fps) — a 1 inside a hold of 2, a 0 inside a hold of 1 —
+  instead of at its middle, which would need the hold's end.
+
+Departures that fix the closures (METHOD-NOTES; figures in bench/RESULTS.md):
+
+* D4 closure/silence frames from the acoustic detector are key frames of value 0;
+* D5 ELT valleys (the paper's cut points) are key frames too; a valley at least
+  ``min_valley_depth`` below the preceding peak is closed (0), a shallower one keeps
+  Eq. 5's value; closed keys are protected: dilation never overwrites them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from lipstream.core.lipheight import EltFrame
+from lipstream.core.params import DISK_FRAMES, EMPH_MID, Params, scale_frames
+
+PRIOR_LO = 0.0
+PRIOR_HI = 0.55
+HISTORY_S = 2.0  # how far back a segment's min/max is looked for
+
+
+@dataclass(slots=True)
+class _Key:
+    value: int  # tentative value (final for closed keys)
+    protected: bool
+
+
+class LimitedFilter:
+    """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline)."""
+
+    def __init__(self, p: Params, lookahead: int | None) -> None:
+        self.p = p
+        self.L = lookahead
+        self.disk = scale_frames(DISK_FRAMES, p.fps)
+        self.emph = scale_frames(EMPH_MID, p.fps)
+        self.history = max(self.disk * 2, round(HISTORY_S * p.fps))
+        self.frames: list[EltFrame] = []  # frames[k - base]
+        self.base = 0
+        self.lo = PRIOR_LO
+        self.hi = PRIOR_HI
+        self.next_t = 0
+        self.out: list[int] = []  # recent outputs, out[k - out_base]
+        self.out_base = 0
+        self.cuts: list[int] = [0]  # cut points seen (frame indices)
+        self.keyflag: dict[int, bool] = {}  # finalised key status of frames
+        self.last_key = -(10**9)
+
+    # -------------------------------------------------------------- helpers
+    def _e(self, k: int) -> float:
+        return self.frames[k - self.base].height
+
+    def _n(self) -> int:
+        return self.base + len(self.frames)
+
+    def _is_cut(self, k: int) -> bool:
+        if k == 0:
+            return True
+        if k <= self.base or k + 1 >= self._n():
+            return False
+        e0, e1, e2 = self._e(k - 1), self._e(k), self._e(k + 1)
+        return e2 - e1 > 0 and e1 - e0 <= 0
+
+    def _is_peak(self, k: int) -> bool:
+        if k <= self.base or k + 1 >= self._n():
+            return False
+        e0, e1, e2 = self._e(k - 1), self._e(k), self._e(k + 1)
+        return e1 > e0 and e1 >= e2
+
+    def _closed_cue(self, k: int) -> bool:
+        f = self.frames[k - self.base]
+        return self.p.closure_detect and (f.closure or f.silence)
+
+    def _finalise(self, k: int) -> None:
+        """Key status of frame k (needs frame k + 1, or the end of the stream)."""
+        if k in self.keyflag:
+            return
+        if self._is_cut(k) and k > 0:
+            self.cuts.append(k)
+        key = self._is_peak(k) or self._closed_cue(k)
+        if self.p.valley_keys and k > 0 and self._is_cut(k):
+            key = True
+        if not key and k - self.last_key >= self.disk:
+            key = True  # rule-based sampling: never more than a disk without a key
+        self.keyflag[k] = key
+        if key:
+            self.last_key = k
+
+    def _segment(self, k: int) -> tuple[int, int]:
+        """[start, end) of k's segment, as far as it is visible."""
+        start = 0
+        for c in reversed(self.cuts):
+            if c <= k:
+                start = c
+                break
+        end = self._n()
+        for c in self.cuts:
+            if c > k:
+                end = c
+                break
+        return max(start, self.base), end
+
+    def _quantise(self, k: int) -> int:
+        """Eq. 3–5 on frame k with the thresholds of its (visible) segment."""
+        a, b = self._segment(k)
+        hs = [self._e(i) for i in range(a, b)]
+        lo, hi = min(hs), max(hs)
+        span = max(self.hi - self.lo, 1e-9)
+        t1 = lo + self.p.tau1 * span  # Eq. 3 (τ in normalised units)
+        t2 = (hi - lo) / 2 + lo + self.p.tau2 * span  # Eq. 4
+        e = self._e(k)
+        return 0 if e <= t1 else (1 if e <= t2 else 2)  # Eq. 5
+
+    def _key(self, k: int) -> _Key:
+        if self._closed_cue(k):
+            return _Key(0, True)
+        if self.p.valley_keys and k > 0 and self._is_cut(k):
+            # depth below the preceding peak, in normalised units
+            a = max(self.base, k - self.history)
+            prev_max = max(self._e(i) for i in range(a, k + 1))
+            depth = (prev_max - self._e(k)) / max(self.hi - self.lo, 1e-9)
+            if depth >= self.p.min_valley_depth:
+                return _Key(0, True)
+            return _Key(max(1, self._quantise(k)), False)
+        return _Key(self._quantise(k), False)
+
+    def _dilated(self, k: int) -> int | None:
+        """Value of frame k after the 2-frame dilation, or None if still blank."""
+        kk = self.keyflag.get(k, False)
+        nk = self.keyflag.get(k + 1, False) and k + 1 < self._n()
+        if kk:
+            key = self._key(k)
+            if nk and not key.protected:
+                return max(key.value, self._key(k + 1).value)
+            return key.value
+        if nk:
+            return self._key(k + 1).value
+        return None
+
+    def _decide(self, t: int) -> int:
+        d = self._dilated(t)
+        if d is None:
+            # Blank run: from after the previous non-blank frame to before the next.
+            a = t
+            while a - 1 >= self.out_base and a - 1 >= self.base and self._dilated(a - 1) is None:
+                a -= 1
+            v1 = self.out[a - 1 - self.out_base] if a - 1 >= self.out_base else None
+            b = t
+            n = self._n()
+            while b < n and self._dilated(b) is None and b in self.keyflag:
+                b += 1
+            v2 = self._dilated(b) if b < n and b in self.keyflag else None
+            if v2 is None:
+                d = v1 if v1 is not None else 0  # tail not visible yet: hold
+            elif v1 is None:
+                d = v2
+            else:
+                length = b - a
+                half = length // 2
+                pos = t - a
+                d = v1 if pos < half else v2
+                if {v1, v2} == {0, 2} and (
+                    (length % 2 and pos == half) or (length % 2 == 0 and length >= 2 and pos in (half - 1, half))
+                ):
+                    d = 1
+        if self.p.causal_emphasis and d in (1, 2):
+            run = self.emph - 1
+            recent = self.out[-run:] if run > 0 else []
+            if len(recent) == run and all(v == d for v in recent):
+                protected = self.keyflag.get(t, False) and self._key(t).protected
+                if not protected:
+                    d = 1 if d == 2 else 0  # Table 2 (b)/(e), at the hold's 6th frame
+        return d
+
+    # -------------------------------------------------------------- stream API
+    def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
+        """Add one ELT frame; return the frames decided now as (frame, key, lip 0..1)."""
+        self.frames.append(f)
+        if math.isfinite(f.height):
+            self.lo = min(self.lo, f.height)
+            self.hi = max(self.hi, f.height)
+        n = self._n()
+        if n >= 2:
+            self._finalise(n - 2)
+        out = []
+        if self.L is not None:
+            while self.next_t + self.L < n:
+                out.append(self._emit())
+        self._trim()
+        return out
+
+    def flush(self) -> list[tuple[EltFrame, int, float]]:
+        n = self._n()
+        for k in range(max(0, n - 2), n):
+            self._finalise(k)
+        out = []
+        while self.next_t < n:
+            out.append(self._emit())
+        return out
+
+    def _emit(self) -> tuple[EltFrame, int, float]:
+        t = self.next_t
+        key = self._decide(t)
+        self.out.append(key)
+        self.next_t += 1
+        f = self.frames[t - self.base]
+        lip = min(1.0, max(0.0, (f.height - self.lo) / max(self.hi - self.lo, 1e-9)))
+        return f, key, lip
+
+    def _trim(self) -> None:
+        if self.L is None:
+            return
+        keep = self.next_t - self.history
+        if keep > self.base:
+            drop = keep - self.base
+            del self.frames[:drop]
+            self.base = keep
+            for k in [k for k in self.keyflag if k < keep - 1]:
+                del self.keyflag[k]
+            self.cuts = [c for c in self.cuts if c >= keep] or [self.cuts[-1]]
+        ok = self.next_t - self.history
+        if ok > self.out_base:
+            del self.out[: ok - self.out_base]
+            self.out_base = ok
