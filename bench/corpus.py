@@ -83,9 +83,7 @@ def read_wav(path: Path) -> tuple[npt.NDArray[np.float64], int]:
     return out, int(rate)
 
 
-def make_phones(
-    intervals: Iterable[tuple[float, float, str]], scheme: str
-) -> tuple[Phone, ...]:
+def make_phones(intervals: Iterable[tuple[float, float, str]], scheme: str) -> tuple[Phone, ...]:
     """(start_s, end_s, label) triples -> Phones with normalised classes (context-aware)."""
     items = [(float(a), float(b), str(lab)) for a, b, lab in intervals if float(b) > float(a)]
     classes = normalise_sequence([lab for _, _, lab in items], scheme)
@@ -135,11 +133,19 @@ SENTENCES: dict[str, tuple[str, ...]] = {
 }
 ESPEAK_VOICE: dict[str, str] = {"en": "en-us", "cmn": "cmn-latn-pinyin", "ja": "ja", "ms": "ms"}
 ESPEAK_SCHEME: dict[str, str] = {
-    "en": "espeak-en", "cmn": "espeak-cmn", "ja": "espeak-ja", "ms": "espeak-ms",
+    "en": "espeak-en",
+    "cmn": "espeak-cmn",
+    "ja": "espeak-ja",
+    "ms": "espeak-ms",
 }
 # espeak-ng variants (espeak-ng-data/voices/!v): m* male, f* female
 VARIANTS: dict[str, str] = {
-    "m1": "male", "m3": "male", "m7": "male", "f2": "female", "f3": "female", "f4": "female",
+    "m1": "male",
+    "m3": "male",
+    "m7": "male",
+    "f2": "female",
+    "f3": "female",
+    "f4": "female",
 }
 
 
@@ -159,8 +165,10 @@ def synthetic_specs() -> list[tuple[str, str, str, str, int]]:
 
 
 def _spec_hash(lang: str, variant: str, text: str) -> str:
-    key = json.dumps([GENERATOR_VERSION, LEAD_SILENCE_S, COMMA_BREAK, ESPEAK_VOICE[lang],
-                      variant, text], ensure_ascii=False)
+    key = json.dumps(
+        [GENERATOR_VERSION, LEAD_SILENCE_S, COMMA_BREAK, ESPEAK_VOICE[lang], variant, text],
+        ensure_ascii=False,
+    )
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
@@ -194,14 +202,23 @@ def synthesize_utterance(
                 phones.append((pos / sr, end / sr, name))
         wavfile.write(wav_path, sr, samples)
         meta = {
-            "id": utt_id, "hash": digest, "language": lang, "voice": voice,
-            "gender": VARIANTS[variant], "text": text, "sample_rate": sr,
+            "id": utt_id,
+            "hash": digest,
+            "language": lang,
+            "voice": voice,
+            "gender": VARIANTS[variant],
+            "text": text,
+            "sample_rate": sr,
             "phones": [[round(a, 6), round(b, 6), lab] for a, b, lab in phones],
         }
         json_path.write_text(json.dumps(meta, ensure_ascii=False, indent=0), encoding="utf-8")
     return Utterance(
-        id=utt_id, wav=wav_path, language=lang, gender=str(meta["gender"]),
-        voice=str(meta["voice"]), source="synthetic",
+        id=utt_id,
+        wav=wav_path,
+        language=lang,
+        gender=str(meta["gender"]),
+        voice=str(meta["voice"]),
+        source="synthetic",
         phones=make_phones(((a, b, lab) for a, b, lab in meta["phones"]), ESPEAK_SCHEME[lang]),
         text=text,
     )
@@ -305,8 +322,14 @@ def read_pocketsphinx_json(path: Path) -> list[tuple[float, float, str]]:
 
 
 def _nat(
-    uid: str, wav: Path, lang: str, gender: str, voice: str,
-    intervals: list[tuple[float, float, str]], scheme: str, text: str = "",
+    uid: str,
+    wav: Path,
+    lang: str,
+    gender: str,
+    voice: str,
+    intervals: list[tuple[float, float, str]],
+    scheme: str,
+    text: str = "",
 ) -> Utterance:
     return Utterance(uid, wav, lang, gender, voice, "natural", make_phones(intervals, scheme), text)
 
@@ -321,33 +344,87 @@ def load_natural(root: Path | None = None) -> list[Utterance]:
     for js in sorted(d.glob("*.phone.json")):
         stem = js.name.removesuffix(".phone.json")
         txt = d / f"{stem}.txt"
-        utts.append(_nat(f"nat-psphinx-{stem[-4:]}", d / f"{stem}.wav", "en", "unknown",
-                         "librivox-sns01", read_pocketsphinx_json(js), "arpabet",
-                         txt.read_text(encoding="utf-8").strip() if txt.exists() else ""))
+        utts.append(
+            _nat(
+                f"nat-psphinx-{stem[-4:]}",
+                d / f"{stem}.wav",
+                "en",
+                "unknown",
+                "librivox-sns01",
+                read_pocketsphinx_json(js),
+                "arpabet",
+                txt.read_text(encoding="utf-8").strip() if txt.exists() else "",
+            )
+        )
     d = base / "charsiu_aishell3"
     for tg in sorted(d.glob("*.TextGrid")):
         # AISHELL-3 speaker genders are in its spk-info.txt, not shipped here: unknown.
-        utts.append(_nat(f"nat-charsiu-{tg.stem}", d / f"{tg.stem}_16k.wav", "cmn", "unknown",
-                         f"aishell3-{tg.stem[:7]}", read_textgrid(tg)["phones"], "pinyin"))
+        utts.append(
+            _nat(
+                f"nat-charsiu-{tg.stem}",
+                d / f"{tg.stem}_16k.wav",
+                "cmn",
+                "unknown",
+                f"aishell3-{tg.stem[:7]}",
+                read_textgrid(tg)["phones"],
+                "pinyin",
+            )
+        )
     d = base / "praatio_bobby"
-    utts.append(_nat("nat-praatio-bobby", d / "bobby.wav", "en", "male", "praatio-bobby",
-                     read_textgrid(d / "bobby_phones.TextGrid")["phone"], "arpabet",
-                     "Bobby ripped the ledger"))
+    utts.append(
+        _nat(
+            "nat-praatio-bobby",
+            d / "bobby.wav",
+            "en",
+            "male",
+            "praatio-bobby",
+            read_textgrid(d / "bobby_phones.TextGrid")["phone"],
+            "arpabet",
+            "Bobby ripped the ledger",
+        )
+    )
     d = base / "mfa_tests"
     for stem in ("acoustic_corpus", "cold_corpus", "cold_corpus3", "mfa_michael"):
         # "michael" and "sickmichael" are the same voice (with a cold): one hold-out voice
         scheme = "ipa" if stem == "mfa_michael" else "arpabet"
         lab = d / f"{stem}.lab"
-        utts.append(_nat(f"nat-mfa-{stem}", d / f"{stem}.wav", "en", "male", "mfa-michael",
-                         read_textgrid(d / f"{stem}.TextGrid")["phones"], scheme,
-                         lab.read_text(encoding="utf-8").strip() if lab.exists() else ""))
+        utts.append(
+            _nat(
+                f"nat-mfa-{stem}",
+                d / f"{stem}.wav",
+                "en",
+                "male",
+                "mfa-michael",
+                read_textgrid(d / f"{stem}.TextGrid")["phones"],
+                scheme,
+                lab.read_text(encoding="utf-8").strip() if lab.exists() else "",
+            )
+        )
     d = base / "praatio_examples"
-    utts.append(_nat("nat-praatio-mary", d / "mary_16k.wav", "en", "male", "praatio-mary",
-                     read_textgrid(d / "mary.TextGrid")["phone"], "ipa",
-                     "mary rolled the barrel"))
-    utts.append(_nat("nat-praatio-damon", d / "damon_set_test.wav", "en", "unknown",
-                     "praatio-damon", read_textgrid(d / "damon_set_test.TextGrid")["phons"],
-                     "sampa", "damon fried the omelet"))
+    utts.append(
+        _nat(
+            "nat-praatio-mary",
+            d / "mary_16k.wav",
+            "en",
+            "male",
+            "praatio-mary",
+            read_textgrid(d / "mary.TextGrid")["phone"],
+            "ipa",
+            "mary rolled the barrel",
+        )
+    )
+    utts.append(
+        _nat(
+            "nat-praatio-damon",
+            d / "damon_set_test.wav",
+            "en",
+            "unknown",
+            "praatio-damon",
+            read_textgrid(d / "damon_set_test.TextGrid")["phons"],
+            "sampa",
+            "damon fried the omelet",
+        )
+    )
     d = base / "object_teaching_ja"
     texts: dict[str, str] = {}
     ulist = d / "utterance_list.txt"
@@ -361,8 +438,18 @@ def load_natural(root: Path | None = None) -> list[Utterance]:
         return tuple(int(x) for x in p.stem.split("_"))
 
     for lab in sorted(d.glob("*.lab"), key=_key):
-        utts.append(_nat(f"nat-objteach-{lab.stem}", d / f"{lab.stem}_16k.wav", "ja", "unknown",
-                         "objteach-ja", read_julius_lab(lab), "julius", texts.get(lab.stem, "")))
+        utts.append(
+            _nat(
+                f"nat-objteach-{lab.stem}",
+                d / f"{lab.stem}_16k.wav",
+                "ja",
+                "unknown",
+                "objteach-ja",
+                read_julius_lab(lab),
+                "julius",
+                texts.get(lab.stem, ""),
+            )
+        )
     for u in utts:
         if not u.wav.exists():
             raise FileNotFoundError(f"{u.id}: missing audio {u.wav}")

@@ -87,15 +87,27 @@ class _Engine:
         except OSError as exc:  # pragma: no cover - depends on the machine
             raise EspeakError(f"cannot load {LIBRARY_NAME!r}: {exc}") from exc
         self._lib.espeak_Initialize.restype = ctypes.c_int
-        self._lib.espeak_Initialize.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.c_char_p,
-                                                ctypes.c_int)
+        self._lib.espeak_Initialize.argtypes = (
+            ctypes.c_int,
+            ctypes.c_int,
+            ctypes.c_char_p,
+            ctypes.c_int,
+        )
         self._lib.espeak_SetVoiceByName.argtypes = (ctypes.c_char_p,)
         self._lib.espeak_Synth.argtypes = (
-            ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint, ctypes.c_int, ctypes.c_uint,
-            ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p,
+            ctypes.c_void_p,
+            ctypes.c_size_t,
+            ctypes.c_uint,
+            ctypes.c_int,
+            ctypes.c_uint,
+            ctypes.c_uint,
+            ctypes.c_void_p,
+            ctypes.c_void_p,
         )
         rate = self._lib.espeak_Initialize(
-            AUDIO_OUTPUT_SYNCHRONOUS, 0, None,
+            AUDIO_OUTPUT_SYNCHRONOUS,
+            0,
+            None,
             ESPEAK_INITIALIZE_PHONEME_EVENTS | ESPEAK_INITIALIZE_DONT_EXIT,
         )
         if rate <= 0:
@@ -107,8 +119,9 @@ class _Engine:
         self._callback = _SynthCallback(self._on_synth)  # keep a reference
         self._lib.espeak_SetSynthCallback(self._callback)
 
-    def _on_synth(self, wav: ctypes._Pointer[ctypes.c_short], n: int,
-                  events: ctypes._Pointer[_Event]) -> int:
+    def _on_synth(
+        self, wav: ctypes._Pointer[ctypes.c_short], n: int, events: ctypes._Pointer[_Event]
+    ) -> int:
         if n > 0 and wav:
             self._chunks.append(np.ctypeslib.as_array(wav, shape=(n,)).astype(np.int16))
         i = 0
@@ -130,8 +143,7 @@ class _Engine:
             err = self._lib.espeak_Synth(data, len(data), 0, POS_CHARACTER, 0, flags, None, None)
             if err != 0:
                 raise EspeakError(f"espeak_Synth failed with {err} for text={text!r}")
-            samples = (np.concatenate(self._chunks) if self._chunks
-                       else np.zeros(0, dtype=np.int16))
+            samples = np.concatenate(self._chunks) if self._chunks else np.zeros(0, dtype=np.int16)
             return Synthesis(samples, self.sample_rate, tuple(self._events))
 
 

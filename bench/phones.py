@@ -28,12 +28,26 @@ from typing import Any
 TABLE_PATH = Path(__file__).resolve().parent / "data" / "phones.json"
 
 VISEMES: tuple[str, ...] = (
-    "closed", "strongly_spread", "spread", "tightly_spread", "neutral",
-    "strongly_rounded", "rounded", "tightly_rounded", "silent",
+    "closed",
+    "strongly_spread",
+    "spread",
+    "tightly_spread",
+    "neutral",
+    "strongly_rounded",
+    "rounded",
+    "tightly_rounded",
+    "silent",
 )
 SCHEMES: tuple[str, ...] = (
-    "arpabet", "ipa", "sampa", "julius", "pinyin",
-    "espeak-en", "espeak-cmn", "espeak-ja", "espeak-ms",
+    "arpabet",
+    "ipa",
+    "sampa",
+    "julius",
+    "pinyin",
+    "espeak-en",
+    "espeak-cmn",
+    "espeak-ja",
+    "espeak-ms",
 )
 _GEMINATE = "GEMINATE"
 _MORAIC_NASALS = {"ɴ"}
