@@ -32,6 +32,7 @@ MIN_FORMANT_HZ = 150.0
 MAX_BANDWIDTH_HZ = 600.0
 #: Pitch search range for gender=auto and voicing (Hz).
 F0_MIN, F0_MAX = 60.0, 400.0
+VOICING_MIN = 0.3
 #: Band edges (Hz) of the spectral cues used by the closure detector and visemes.
 LOW_BAND_HZ = 400.0
 HIGH_BAND_HZ = 3000.0
@@ -164,13 +165,19 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     tot_all = p0[:, 1:].sum(axis=1) + 1e-20
     high_ratio = p0[:, hi:].sum(axis=1) / tot_all if hi < p0.shape[1] else np.zeros(m)
 
-    # Pitch from the normalised autocorrelation of the windowed frame.
-    ac = np.fft.irfft(p0, nfft, axis=1)
-    lag_lo = max(2, int(sample_rate / F0_MAX))
-    lag_hi = min(win - 1, int(sample_rate / F0_MIN))
+    # Pitch from the autocorrelation of the LPC residual (the band-limited spectrum
+    # whitened by |A|²), so formant ringing does not pass for a pitch period.
+    inv = np.fft.rfft(a, 2 * kept, axis=1)
+    res = pw[:, : kept + 1] * (inv.real**2 + inv.imag**2)
+    ac = np.fft.irfft(res, 2 * kept, axis=1)
+    lag_lo = max(2, int(rate / F0_MAX))
+    lag_hi = min(kept - 2, int(rate / F0_MIN))
     norm = np.maximum(ac[:, :1], 1e-20)
-    seg = ac[:, lag_lo : lag_hi + 1] / norm
-    best = np.argmax(seg, axis=1)
-    voicing = seg[np.arange(m), best]
-    f0 = np.where(voicing > 0.45, sample_rate / (best + lag_lo), np.nan)
+    seg = ac[:, lag_lo - 1 : lag_hi + 2] / norm
+    # Only interior local maxima count: the edge of the range is no pitch period.
+    peaks = (seg[:, 1:-1] > seg[:, :-2]) & (seg[:, 1:-1] >= seg[:, 2:])
+    cand = np.where(peaks, seg[:, 1:-1], -np.inf)
+    best = np.argmax(cand, axis=1)
+    voicing = np.maximum(cand[np.arange(m), best], 0.0)
+    f0 = np.where(voicing > VOICING_MIN, rate / (best + lag_lo), np.nan)
     return FrameFeatures(f1, f2, power, low_ratio, high_ratio, f0, voicing)

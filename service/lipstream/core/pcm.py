@@ -57,7 +57,7 @@ def _check_finite(x: FloatArray) -> None:
     bad = ~np.isfinite(x)
     if bad.any():
         i = int(np.argmax(bad))
-        raise InvalidInput(f"audio sample {i} of the chunk is {x[i]!r}; samples must be finite")
+        raise InvalidInput(f"audio sample {i} of the chunk is {float(x[i])!r}; samples must be finite")
 
 
 def window_length(sample_rate: int) -> int:

@@ -199,8 +199,10 @@ class Started:
     """Server → client, JSON: the session is open; its settings and latency (§Started)."""
 
     session: str
-    latency_ms: float
-    latency_samples: int
+    #: Algorithmic latency: audio needed after a frame's instant before it is sent.
+    #: ``None`` for the offline filters, which send every frame after ``end``.
+    latency_ms: float | None
+    latency_samples: int | None
     sample_rate: int
     encoding: str
     fps: int
@@ -383,6 +385,7 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
         "num?": v is None
         or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)),
         "str?": v is None or isinstance(v, str),
+        "int?": v is None or (isinstance(v, int) and not isinstance(v, bool)),
         "strs": isinstance(v, list) and all(isinstance(x, str) for x in v),
     }[kind]
     if not ok:
@@ -392,6 +395,7 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
             "num": "a finite number",
             "num?": "a finite number or null",
             "str?": "a string or null",
+            "int?": "an integer or null",
             "strs": "a list of strings",
         }[kind]
         raise ProtocolError(ErrorCode.MALFORMED, f"{key}={echo(v)} must be {want}")
@@ -554,8 +558,8 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
         la = _get(obj, "lookahead_ms", "num?", None, what=w)
         return Started(
             session=_get(obj, "session", "str", what=w),
-            latency_ms=float(_get(obj, "latency_ms", "num", what=w)),
-            latency_samples=_get(obj, "latency_samples", "int", what=w),
+            latency_ms=_opt_float(_get(obj, "latency_ms", "num?", what=w)),
+            latency_samples=_get(obj, "latency_samples", "int?", what=w),
             sample_rate=_get(obj, "sample_rate", "int", what=w),
             encoding=_get(obj, "encoding", "str", what=w),
             fps=_get(obj, "fps", "int", what=w),
@@ -592,6 +596,10 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
     raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} is not a server message")
 
 
+def _opt_float(v: float | None) -> float | None:
+    return None if v is None else float(v)
+
+
 # --- the publisher state machine --------------------------------------------------------
 
 
@@ -599,10 +607,10 @@ class SessionLike(Protocol):
     """What :class:`PublishProtocol` needs of :class:`lipstream.core.session.Session`."""
 
     @property
-    def latency_ms(self) -> float: ...
+    def latency_ms(self) -> float | None: ...
 
     @property
-    def latency_samples(self) -> int: ...
+    def latency_samples(self) -> int | None: ...
 
     def push(self, pcm: bytes) -> list[Frame]: ...
 
@@ -737,8 +745,8 @@ class PublishProtocol:
             return [
                 Started(
                     session=self.session_id,
-                    latency_ms=float(session.latency_ms),
-                    latency_samples=int(session.latency_samples),
+                    latency_ms=_opt_float(session.latency_ms),
+                    latency_samples=session.latency_samples,
                     sample_rate=msg.sample_rate,
                     encoding=msg.encoding,
                     fps=msg.fps,

@@ -1,0 +1,48 @@
+"""Shared fixtures: real speech for the tests (espeak-ng, and one natural file)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lipstream.wavfile import read_wav
+
+DATA = Path(__file__).parent / "data"
+
+SENTENCES = {
+    "en": "Bob made a map of the bay. Please, pass me the paper plates.",
+    "en2": "My mother bought a bag of apples, and a pumpkin pie.",
+}
+
+
+def espeak_wav(tmp: Path, text: str, voice: str = "en-us") -> Path:
+    """Synthesise ``text`` with espeak-ng; fails (never skips) if it is missing."""
+    exe = shutil.which("espeak-ng")
+    assert exe, "espeak-ng is required by the tests (apt-get install espeak-ng)"
+    out = tmp / f"{abs(hash((text, voice)))}.wav"
+    subprocess.run([exe, "-v", voice, "-w", str(out), text], check=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def speech_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return espeak_wav(tmp_path_factory.mktemp("speech"), SENTENCES["en"])
+
+
+@pytest.fixture(scope="session")
+def speech(speech_path: Path) -> tuple[np.ndarray, int]:
+    return read_wav(speech_path)
+
+
+@pytest.fixture(scope="session")
+def female_speech(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, int]:
+    return read_wav(espeak_wav(tmp_path_factory.mktemp("f"), SENTENCES["en2"], "en-us+f3"))
+
+
+@pytest.fixture(scope="session")
+def natural_speech() -> tuple[np.ndarray, int]:
+    return read_wav(DATA / "mfa_michael.wav")
