@@ -23,12 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     from lipstream import analyze_cmd
 
     analyze_cmd.register(sub)
-    try:
-        from lipstream.server import commands as server_commands
-    except ImportError:  # the server package is optional at import time
-        server_commands = None  # type: ignore[assignment]
-    if server_commands is not None:
-        server_commands.register(sub)
+    from lipstream.server import commands as server_commands
+
+    server_commands.register(sub)
     return parser
 
 

@@ -406,7 +406,8 @@ def _check_fields(d: Mapping[str, Any], allowed: Sequence[str], what: str) -> No
     unknown = sorted(k for k in d if k not in allowed)
     if unknown:
         raise ProtocolError(
-            ErrorCode.MALFORMED, f"unknown field(s) {echo(unknown)} in {what}; allowed: {list(allowed)}"
+            ErrorCode.MALFORMED,
+            f"unknown field(s) {echo(unknown)} in {what}; allowed: {list(allowed)}",
         )
 
 
@@ -457,7 +458,9 @@ def _start_from(d: Mapping[str, Any]) -> Start:
 _CLIENT_TYPES: Final = ("start", "end")
 
 
-def decode_client(data: bytes | bytearray | memoryview | str, limits: Limits = Limits()) -> ClientMessage:
+def decode_client(
+    data: bytes | bytearray | memoryview | str, limits: Limits = Limits()
+) -> ClientMessage:
     """One client WebSocket message → a message, or raise :class:`ProtocolError`.
 
     Binary messages are :class:`Audio` (their samples are checked by the state machine,
@@ -465,14 +468,19 @@ def decode_client(data: bytes | bytearray | memoryview | str, limits: Limits = L
     """
     if isinstance(data, str):
         # Size in UTF-8 bytes, bounded before we parse anything.
-        if len(data) > limits.max_control_bytes or len(data.encode("utf-8", "surrogatepass")) > limits.max_control_bytes:
+        if (
+            len(data) > limits.max_control_bytes
+            or len(data.encode("utf-8", "surrogatepass")) > limits.max_control_bytes
+        ):
             raise ProtocolError(
                 ErrorCode.TOO_BIG,
                 f"text message over max_control_bytes={limits.max_control_bytes}",
             )
         obj = _json_loads(data)
         if not isinstance(obj, dict):
-            raise ProtocolError(ErrorCode.MALFORMED, f"message must be a JSON object, got {echo(obj)}")
+            raise ProtocolError(
+                ErrorCode.MALFORMED, f"message must be a JSON object, got {echo(obj)}"
+            )
         t = obj.get("type")
         if not isinstance(t, str):
             raise ProtocolError(ErrorCode.MALFORMED, f"type={echo(t)} must be a string")
@@ -505,7 +513,8 @@ def check_audio(data: bytes, encoding: str) -> int:
         if bad.any():
             i = int(np.argmax(bad))
             raise ProtocolError(
-                ErrorCode.BAD_AUDIO, f"audio sample {i} of the message is {float(x[i])!r}; samples must be finite"
+                ErrorCode.BAD_AUDIO,
+                f"audio sample {i} of the message is {float(x[i])!r}; samples must be finite",
             )
     return len(data) // width
 
@@ -514,11 +523,12 @@ def _load_any(data: bytes | bytearray | memoryview | str) -> Any:
     if isinstance(data, str):
         return _json_loads(data)
     try:
-        return msgpack.unpackb(
-            bytes(data), raw=False, strict_map_key=True, max_buffer_size=1 << 22
-        )
+        # Size is bounded by the transport (websockets max_size) before we get here.
+        return msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises many types for garbage; all mean "malformed"
-        raise ProtocolError(ErrorCode.MALFORMED, f"not valid msgpack ({type(exc).__name__})") from None
+        raise ProtocolError(
+            ErrorCode.MALFORMED, f"not valid msgpack ({type(exc).__name__})"
+        ) from None
 
 
 def decode_server(data: bytes | bytearray | memoryview | str) -> ServerMessage:
@@ -554,7 +564,9 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
     if t == "started":
         v = _get(obj, "v", "int", what=w)
         if v not in SUPPORTED_VERSIONS:
-            raise ProtocolError(ErrorCode.UNSUPPORTED_VERSION, f"v={echo(v)} not in {SUPPORTED_VERSIONS}")
+            raise ProtocolError(
+                ErrorCode.UNSUPPORTED_VERSION, f"v={echo(v)} not in {SUPPORTED_VERSIONS}"
+            )
         la = _get(obj, "lookahead_ms", "num?", None, what=w)
         return Started(
             session=_get(obj, "session", "str", what=w),

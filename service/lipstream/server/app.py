@@ -1,0 +1,561 @@
+"""The lipstream server: WebSocket publish/subscribe streams plus HTTP routes on one port.
+
+Theory of operation
+-------------------
+One :class:`App` per process. ``start()`` opens the broker and the websockets server;
+``shutdown()`` drains it. Every connection goes through ``_process_request`` first
+(plain HTTP routes, auth, route parsing) and, if it is a WebSocket upgrade to
+``/v1/publish`` or ``/v1/subscribe``, on to ``_handler``.
+
+A publisher's protocol state lives in a sans-I/O
+:class:`~lipstream.core.protocol.PublishProtocol`; the handler here only moves
+messages between the socket, that object and the broker, and applies what needs a
+clock: the idle timeout and the real-time gate (live audio may not run ahead of the
+wall clock by more than ``limits.realtime_burst_s`` at ``limits.realtime_ratio`` ×
+real time; beyond that the handler stops reading, so TCP pushes back on the client).
+
+Server states (``ServerState``)::
+
+    STARTING --start()--> SERVING --shutdown()--> DRAINING --> STOPPED
+
+Shutdown (SIGTERM): stop accepting; tell every publisher to flush its session's last
+frames, send ``ended`` and close with 1001; then let subscribers send what is queued
+and close with 1001; whatever is still open at ``server.drain_timeout_s`` is aborted.
+
+Errors: client mistakes become an ``error`` message plus a close code (see
+``PROTOCOL.md`` §Errors). Our own bugs are logged with a traceback, counted as
+``internal`` and the client gets only ``{"code": "internal"}`` and 1011.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import enum
+import logging
+import re
+import secrets
+import socket
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from typing import Any, Final
+from urllib.parse import parse_qs, urlsplit
+
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from lipstream.config import Config
+from lipstream.core.errors import InvalidInput
+from lipstream.core.protocol import (
+    FORMATS,
+    Ended,
+    EndReason,
+    Error,
+    ErrorCode,
+    Mouth,
+    PublishProtocol,
+    ServerMessage,
+    SessionFactory,
+    Started,
+    State,
+    Subscribed,
+    close_code,
+    default_session_factory,
+    encode,
+    encode_json,
+)
+from lipstream.server import auth, http
+from lipstream.server.broker import Broker, make_broker
+from lipstream.server.metrics import Metrics
+from lipstream.server.rooms import Hub
+
+log = logging.getLogger("lipstream.server")
+
+PUBLISH_PATH: Final = "/v1/publish"
+SUBSCRIBE_PATH: Final = "/v1/subscribe"
+#: Room names: short, and safe as Redis channel suffixes and in logs.
+ROOM_RE: Final = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
+
+
+class ServerState(enum.Enum):
+    STARTING = "starting"
+    SERVING = "serving"
+    DRAINING = "draining"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True, slots=True)
+class Route:
+    """A WebSocket route, parsed from the request path."""
+
+    role: auth.Role
+    room: str | None
+    format: str
+    token: str | None
+
+
+def parse_route(path: str, authorization: str | None) -> Route | tuple[int, str, str]:
+    """Request path → :class:`Route`, or (HTTP status, code, message) when it is wrong."""
+    url = urlsplit(path)
+    allowed: tuple[str, ...]
+    if url.path == PUBLISH_PATH:
+        role = auth.Role.PUBLISH
+        allowed = ("room", "token")
+    elif url.path == SUBSCRIBE_PATH:
+        role = auth.Role.SUBSCRIBE
+        allowed = ("room", "token", "format")
+    else:
+        return 404, "not_found", f"no WebSocket endpoint at {url.path[:80]!r}"
+    try:
+        qs = parse_qs(url.query, keep_blank_values=True, max_num_fields=10)
+    except ValueError:
+        return 400, "malformed", "too many query parameters"
+    unknown = sorted(set(qs) - set(allowed))
+    if unknown:
+        return 400, "malformed", f"unknown query parameter(s) {unknown!r}; allowed: {list(allowed)}"
+    room = qs.get("room", [None])[-1]
+    if room is not None and not ROOM_RE.fullmatch(room):
+        return 400, "malformed", f"room={room[:80]!r} must match {ROOM_RE.pattern}"
+    if role is auth.Role.SUBSCRIBE and room is None:
+        return 400, "malformed", "subscribe needs ?room="
+    fmt = qs.get("format", ["msgpack"])[-1]
+    if fmt not in FORMATS:
+        return 400, "bad_settings", f"format={fmt[:40]!r} not in {FORMATS}"
+    token = qs.get("token", [None])[-1]
+    if token is None and authorization and authorization.lower().startswith("bearer "):
+        token = authorization[7:].strip()
+    return Route(role, room, fmt, token)
+
+
+class RealtimeGate:
+    """How long to pause reading so that live audio stays near real time.
+
+    A token bucket in audio seconds: by wall time ``t`` since the session started the
+    client may have sent ``burst_s + ratio · t`` seconds of audio. Pure: ``now`` is
+    passed in.
+    """
+
+    def __init__(self, ratio: float, burst_s: float) -> None:
+        self.ratio = ratio
+        self.burst_s = burst_s
+        self._t0: float | None = None
+
+    def delay(self, audio_s: float, now: float) -> float:
+        if self._t0 is None:
+            self._t0 = now
+        ahead = audio_s - (self.burst_s + self.ratio * (now - self._t0))
+        return ahead / self.ratio if ahead > 0 else 0.0
+
+
+class App:
+    """One server process. Build, ``await start()``, ``await shutdown()``.
+
+    Args:
+        config: the whole service configuration.
+        registry: where metrics go (a fresh one per App in tests).
+        session_factory: builds engine sessions (tests may wrap it).
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        registry: CollectorRegistry | None = None,
+        *,
+        session_factory: SessionFactory = default_session_factory,
+    ) -> None:
+        self.config = config
+        self.registry = registry if registry is not None else CollectorRegistry()
+        self.metrics = Metrics.create(self.registry)
+        self.hub = Hub()
+        self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
+        self.session_factory = session_factory
+        self.state = ServerState.STARTING
+        self._server: Server | None = None
+        self._drain = asyncio.Event()
+        self._close_subscribers = asyncio.Event()
+        self._sessions_total = 0
+        self._sessions_by_addr: collections.Counter[str] = collections.Counter()
+        self._publishers: set[asyncio.Task[Any]] = set()
+        self._analyze_slots = asyncio.Semaphore(config.limits.max_analyze_concurrent)
+        self.port = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self, *, sock: socket.socket | None = None) -> None:
+        """Open the broker and start listening (``config.server.host/port`` or ``sock``)."""
+        assert self.state is ServerState.STARTING, f"start() in state {self.state}"
+        s, lim = self.config.server, self.config.limits
+        await self.broker.start()
+        # websockets' own hard limit sits above ours so that an oversize message still
+        # gets an in-band ``too_big`` error from the protocol (PROTOCOL.md §Limits).
+        hard_max = 4 * max(lim.max_audio_bytes, lim.max_control_bytes)
+        kwargs: dict[str, Any] = {}
+        if sock is not None:
+            kwargs["sock"] = sock
+        else:
+            kwargs.update(host=s.host, port=s.port, reuse_port=s.workers > 1)
+        self._server = await serve(
+            self._handler,
+            process_request=self._process_request,
+            create_connection=http.connection_class(hard_max, lim.max_analyze_bytes),
+            compression=None,  # PCM barely compresses; mouth states are tiny
+            max_size=hard_max,
+            max_queue=lim.ws_max_queue,
+            write_limit=lim.ws_write_limit,
+            open_timeout=s.http_timeout_s,
+            ping_interval=20,
+            ping_timeout=20,
+            close_timeout=5,
+            server_header="lipstream",
+            **kwargs,
+        )
+        self.port = self._server.sockets[0].getsockname()[1]
+        self.state = ServerState.SERVING
+
+    async def shutdown(self) -> None:
+        """Drain and stop (idempotent): see the module docstring."""
+        if self.state in (ServerState.DRAINING, ServerState.STOPPED) or self._server is None:
+            return
+        self.state = ServerState.DRAINING
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.server.drain_timeout_s
+        log.info("shutting down: draining %d publisher session(s)", len(self._publishers))
+        self._server.close(close_connections=False)  # stop accepting
+        self._drain.set()
+        if self._publishers:
+            await asyncio.wait(set(self._publishers), timeout=max(0.0, deadline - loop.time()))
+        self._close_subscribers.set()
+        try:
+            await asyncio.wait_for(self._server.wait_closed(), max(0.01, deadline - loop.time()))
+        except TimeoutError:
+            log.warning(
+                "drain timeout: aborting %d connection(s)", len(self._server.all_connections)
+            )
+            for conn in list(self._server.all_connections):
+                conn.transport.abort()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+        await self.broker.close()
+        self.state = ServerState.STOPPED
+        log.info("stopped")
+
+    # ------------------------------------------------------------------ HTTP
+
+    async def _process_request(self, conn: ServerConnection, request: Request) -> Response | None:
+        try:
+            return await self._route_http(conn, request)
+        except Exception:
+            log.error("HTTP handler failed", exc_info=True)
+            self.metrics.protocol_errors.labels(reason=ErrorCode.INTERNAL.value).inc()
+            return http.error_response(conn, 500, "internal", "internal error")
+
+    async def _route_http(self, conn: ServerConnection, request: Request) -> Response | None:
+        url = urlsplit(request.path)
+        method = request.method
+        if url.path in (PUBLISH_PATH, SUBSCRIBE_PATH):
+            if method != "GET":
+                return http.error_response(
+                    conn, 405, "malformed", f"use GET (a WebSocket upgrade), not {method}"
+                )
+            return self._check_ws(conn, request)
+        if url.path == "/v1/analyze":
+            if method != "POST":
+                return http.error_response(
+                    conn, 405, "malformed", f"use POST with a WAV body, not {method}"
+                )
+            return await self._analyze(conn, request, url.query)
+        if method not in ("GET", "HEAD"):
+            return http.error_response(conn, 405, "malformed", f"method {method[:20]} not allowed")
+        if url.path == "/healthz":
+            return http.response(conn, 200, "ok\n")
+        if url.path == "/readyz":
+            ready = self.state is ServerState.SERVING
+            body = {"ready": ready, "state": self.state.value, "broker": self.broker.status()}
+            # A broker outage does not fail readiness: local sessions still work, and
+            # failing every replica at once on a Redis blip would take the service down.
+            return http.json_response(conn, 200 if ready else 503, body)
+        if url.path == "/metrics":
+            return http.response(
+                conn, 200, generate_latest(self.registry), CONTENT_TYPE_LATEST.split(";")[0]
+            )
+        root = self.config.static_path()
+        if root is not None:
+            found = await http.read_static(root, url.path)
+            if found is not None:
+                return http.response(conn, 200, found[0], found[1])
+        return http.error_response(conn, 404, "not_found", f"nothing at {url.path[:80]!r}")
+
+    def _check_ws(self, conn: ServerConnection, request: Request) -> Response | None:
+        """Auth and route checks before the WebSocket handshake; None lets it proceed."""
+        if self.state is not ServerState.SERVING:
+            return http.error_response(conn, 503, "capacity", "server is shutting down")
+        route = parse_route(request.path, request.headers.get("Authorization"))
+        if not isinstance(route, Route):
+            status, code, message = route
+            self.metrics.protocol_errors.labels(reason=code).inc()
+            return http.error_response(conn, status, code, message)
+        refusal = auth.check(
+            self.config.auth,
+            origin=request.headers.get("Origin"),
+            token=route.token,
+            room=route.room,
+            role=route.role,
+        )
+        if refusal is not None:
+            self.metrics.protocol_errors.labels(reason=refusal.code).inc()
+            return http.error_response(conn, refusal.status, refusal.code, refusal.message)
+        return None
+
+    async def _analyze(self, conn: ServerConnection, request: Request, query: str) -> Response:
+        def done(status: int) -> None:
+            self.metrics.analyze_requests.labels(status=str(status)).inc()
+
+        body = getattr(request, "body", b"")
+        if getattr(request, "body_too_large", False):
+            done(413)
+            return http.error_response(
+                conn,
+                413,
+                "too_big",
+                f"body over max_analyze_bytes={self.config.limits.max_analyze_bytes}",
+            )
+        try:
+            q = http.parse_analyze_query(query)
+        except InvalidInput as exc:
+            done(400)
+            return http.error_response(conn, 400, "bad_settings", str(exc))
+        if not body:
+            done(400)
+            return http.error_response(conn, 400, "bad_audio", "empty body; POST a WAV file")
+        if self._analyze_slots.locked():
+            done(503)
+            return http.error_response(
+                conn, 503, "capacity", "too many analyses running; retry later"
+            )
+        async with self._analyze_slots:
+            try:
+                ctype, data, seconds = await asyncio.to_thread(http.run_analysis, body, q)
+            except InvalidInput as exc:
+                done(400)
+                return http.error_response(conn, 400, "bad_settings", str(exc))
+        self.metrics.audio_seconds.labels(source="analyze").inc(seconds)
+        done(200)
+        return http.response(conn, 200, data, ctype)
+
+    # ------------------------------------------------------------------ WebSockets
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        assert ws.request is not None
+        route = parse_route(ws.request.path, ws.request.headers.get("Authorization"))
+        assert isinstance(route, Route), "checked in process_request"
+        addr = str(ws.remote_address[0]) if ws.remote_address else "?"
+        lim = self.config.limits
+        if (
+            self._sessions_total >= lim.max_sessions
+            or self._sessions_by_addr[addr] >= lim.max_sessions_per_client
+        ):
+            which = "server" if self._sessions_total >= lim.max_sessions else "client address"
+            await self._send_error(
+                ws, Error(ErrorCode.CAPACITY, f"session limit of this {which} reached")
+            )
+            return
+        self._sessions_total += 1
+        self._sessions_by_addr[addr] += 1
+        try:
+            if route.role is auth.Role.PUBLISH:
+                task = asyncio.current_task()
+                assert task is not None
+                self._publishers.add(task)
+                try:
+                    await self._publish(ws, route)
+                finally:
+                    self._publishers.discard(task)
+            else:
+                await self._subscribe(ws, route)
+        except ConnectionClosed:
+            pass
+        except Exception:
+            log.error("connection handler failed", exc_info=True)
+            # Don't include exception details, which may be security-sensitive.
+            await self._send_error(ws, Error(ErrorCode.INTERNAL, "internal error"))
+        finally:
+            self._sessions_total -= 1
+            self._sessions_by_addr[addr] -= 1
+            if self._sessions_by_addr[addr] <= 0:
+                del self._sessions_by_addr[addr]
+
+    async def _send_error(self, ws: ServerConnection, err: Error) -> None:
+        self.metrics.protocol_errors.labels(reason=err.code.value).inc()
+        with contextlib.suppress(ConnectionClosed):
+            await ws.send(encode_json(err))
+            await ws.close(close_code(err), err.code.value)
+
+    async def _recv(self, ws: ServerConnection, timeout: float) -> str | bytes | EndReason | None:
+        """Next message; ``None`` on idle timeout; an EndReason on close or drain."""
+        recv = asyncio.ensure_future(ws.recv())
+        drain = asyncio.ensure_future(self._drain.wait())
+        try:
+            done, _ = await asyncio.wait(
+                {recv, drain}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
+            )
+        finally:
+            drain.cancel()
+            if not recv.done():
+                recv.cancel()  # websockets: cancelling recv() loses no data
+        if recv in done:
+            exc = recv.exception()
+            if isinstance(exc, ConnectionClosed):
+                return EndReason.DISCONNECT
+            if exc is not None:
+                raise exc
+            data: str | bytes = recv.result()
+            return data
+        if drain in done:
+            return EndReason.SHUTDOWN
+        return None
+
+    async def _publish(self, ws: ServerConnection, route: Route) -> None:
+        lim = self.config.limits
+        sid = secrets.token_hex(8)
+        proto = PublishProtocol(
+            sid, lim.protocol_limits(), room=route.room, session_factory=self.session_factory
+        )
+        gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
+        client_open = True
+        self.metrics.sessions_active.inc()
+        log.debug("session %s open (room=%s)", sid, route.room)
+        try:
+            while True:
+                got = await self._recv(ws, lim.idle_timeout_s)
+                if got is EndReason.DISCONNECT:
+                    client_open = False
+                    if proto.state is State.STREAMING:
+                        # Subscribers still get the flushed tail and an ``ended``.
+                        self._relay(route.room, proto.finish(EndReason.DISCONNECT))
+                    return
+                if got is None:
+                    out: list[ServerMessage] = [
+                        proto.fail(
+                            ErrorCode.IDLE_TIMEOUT,
+                            f"nothing received for idle_timeout_s={lim.idle_timeout_s}",
+                        )
+                    ]
+                elif got is EndReason.SHUTDOWN:
+                    out = proto.finish(EndReason.SHUTDOWN)
+                else:
+                    assert isinstance(got, (str, bytes))
+                    t0 = time.perf_counter()
+                    before = proto.samples
+                    out = proto.receive(got)
+                    if isinstance(got, bytes) and proto.start is not None:
+                        self.metrics.chunk_seconds.observe(time.perf_counter() - t0)
+                        self.metrics.audio_seconds.labels(source="live").inc(
+                            (proto.samples - before) / proto.start.sample_rate
+                        )
+                await self._emit(ws, proto, route.room, out)
+                if proto.state in (State.ENDED, State.FAILED):
+                    last = out[-1] if out else None
+                    code = 1001 if last is None or got is EndReason.SHUTDOWN else close_code(last)
+                    await ws.close(code)
+                    return
+                if proto.start is not None:
+                    wait = gate.delay(proto.samples / proto.start.sample_rate, time.monotonic())
+                    if wait > 0:
+                        self.metrics.throttled_seconds.inc(wait)
+                        with contextlib.suppress(TimeoutError):
+                            # Woken early by shutdown, which then flushes.
+                            await asyncio.wait_for(self._drain.wait(), wait)
+        except ConnectionClosed:
+            client_open = False
+            if proto.state is State.STREAMING:
+                self._relay(route.room, proto.finish(EndReason.DISCONNECT))
+        finally:
+            self.metrics.sessions_active.dec()
+            log.debug("session %s closed (%s, open=%s)", sid, proto.state.value, client_open)
+
+    def _relay(self, room: str | None, out: list[ServerMessage]) -> None:
+        """Room messages of a publisher: everything but errors."""
+        if room is None:
+            return
+        for m in out:
+            if isinstance(m, Started | Mouth | Ended):
+                self.broker.publish(room, m)
+
+    async def _emit(
+        self,
+        ws: ServerConnection,
+        proto: PublishProtocol,
+        room: str | None,
+        out: list[ServerMessage],
+    ) -> None:
+        fmt = proto.start.format if proto.start is not None else "json"
+        self._relay(room, out)
+        frames = 0
+        for m in out:
+            if isinstance(m, Error):
+                self.metrics.protocol_errors.labels(reason=m.code.value).inc()
+                log.info("session %s: %s: %s", proto.session_id, m.code.value, m.message)
+            elif isinstance(m, Mouth):
+                frames += 1
+            await ws.send(encode(m, fmt))
+        if frames:
+            self.metrics.frames_sent.labels(role="publish").inc(frames)
+
+    async def _subscribe(self, ws: ServerConnection, route: Route) -> None:
+        assert route.room is not None
+        sub = self.hub.subscribe(
+            route.room, self.config.limits.subscriber_queue, self.metrics.dropped_frames.inc
+        )
+        self.metrics.subscribers_active.inc()
+        reader = asyncio.ensure_future(ws.recv())
+        closing = asyncio.ensure_future(self._close_subscribers.wait())
+        try:
+            await ws.send(encode_json(Subscribed(route.room, route.format)))
+            while True:
+                get = asyncio.ensure_future(sub.get())
+                done, _ = await asyncio.wait(
+                    {get, reader, closing}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if get in done:
+                    await self._send_sub(ws, get.result(), route.format)
+                    continue
+                get.cancel()
+                if reader in done:
+                    if isinstance(reader.exception(), ConnectionClosed):
+                        return
+                    await self._send_error(
+                        ws, Error(ErrorCode.BAD_STATE, "subscribers send nothing")
+                    )
+                    return
+                # Shutdown: send what is queued (publishers have flushed), then go.
+                while (m := sub.get_nowait()) is not None:
+                    await self._send_sub(ws, m, route.format)
+                await ws.close(1001)
+                return
+        finally:
+            reader.cancel()
+            closing.cancel()
+            self.hub.unsubscribe(sub)
+            self.metrics.subscribers_active.dec()
+
+    async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
+        await ws.send(encode(m, fmt))
+        if isinstance(m, Mouth):
+            self.metrics.frames_sent.labels(role="subscribe").inc()
+
+
+@contextlib.asynccontextmanager
+async def running(
+    config: Config, registry: CollectorRegistry | None = None, **kw: Any
+) -> AsyncIterator[App]:
+    """An :class:`App` serving for the ``async with`` block, shut down after (tests, embedding)."""
+    app = App(config, registry, **kw)
+    await app.start()
+    try:
+        yield app
+    finally:
+        await app.shutdown()

@@ -1,0 +1,109 @@
+"""Rooms: fan-out of a publisher's messages to any number of subscribers, in this process.
+
+A slow or stuck subscriber must never delay the publisher or the other subscribers
+(websockets ``docs/topics/broadcast.rst``). So delivery never awaits: each subscriber
+has a bounded queue; when it is full the *oldest* message is dropped (late mouth
+states are worthless; the newest are what an avatar should show), the drop is counted,
+and the subscriber's sender tells it in-band with a ``dropped`` message placed exactly
+where the gap is. Only the subscriber's own sender task awaits its socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import deque
+from collections.abc import Callable
+
+from lipstream.core.protocol import Dropped, ServerMessage
+
+
+class Subscription:
+    """One subscriber's bounded queue. ``put`` never blocks; ``get`` waits for a message."""
+
+    def __init__(
+        self, room: str, maxlen: int, on_drop: Callable[[int], None] = lambda n: None
+    ) -> None:
+        assert maxlen >= 1, "queue length must be >= 1"
+        self.room = room
+        self.maxlen = maxlen
+        self._queue: deque[ServerMessage] = deque()
+        self._ready = asyncio.Event()
+        self._on_drop = on_drop
+        self._pending_drops = 0
+        #: drops over the whole subscription
+        self.dropped_total = 0
+        self.closed = False
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def put(self, message: ServerMessage) -> None:
+        """Queue ``message``; if full, drop the oldest one first (and count it)."""
+        if self.closed:
+            return
+        if len(self._queue) >= self.maxlen:
+            self._queue.popleft()
+            self._pending_drops += 1
+            self.dropped_total += 1
+            self._on_drop(1)
+        self._queue.append(message)
+        self._ready.set()
+
+    def get_nowait(self) -> ServerMessage | None:
+        """The next message to send: a ``Dropped`` notice first if messages were lost."""
+        if self._pending_drops:
+            n, self._pending_drops = self._pending_drops, 0
+            return Dropped(n, self.dropped_total)
+        if self._queue:
+            return self._queue.popleft()
+        self._ready.clear()
+        return None
+
+    async def get(self) -> ServerMessage:
+        """Wait for the next message (cancel-safe: nothing is lost on cancellation)."""
+        while True:
+            m = self.get_nowait()
+            if m is not None:
+                return m
+            await self._ready.wait()
+
+    def close(self) -> None:
+        self.closed = True
+        self._queue.clear()
+
+
+class Hub:
+    """Rooms of this process: room name → its local subscriptions."""
+
+    def __init__(self) -> None:
+        self._rooms: dict[str, set[Subscription]] = {}
+
+    def subscribe(
+        self, room: str, maxlen: int, on_drop: Callable[[int], None] = lambda n: None
+    ) -> Subscription:
+        sub = Subscription(room, maxlen, on_drop)
+        self._rooms.setdefault(room, set()).add(sub)
+        return sub
+
+    def unsubscribe(self, sub: Subscription) -> None:
+        sub.close()
+        subs = self._rooms.get(sub.room)
+        if subs is not None:
+            subs.discard(sub)
+            if not subs:
+                del self._rooms[sub.room]
+
+    def deliver(self, room: str, message: ServerMessage) -> int:
+        """Put ``message`` on every local subscriber's queue of ``room``; never blocks."""
+        subs = self._rooms.get(room)
+        if not subs:
+            return 0
+        for s in subs:
+            s.put(message)
+        return len(subs)
+
+    def rooms(self) -> int:
+        return len(self._rooms)
+
+    def subscribers(self) -> int:
+        return sum(len(s) for s in self._rooms.values())

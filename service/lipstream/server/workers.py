@@ -1,0 +1,94 @@
+"""``--workers N``: N server processes sharing one port (SO_REUSEPORT), one supervisor.
+
+The kernel spreads new connections over the workers; rooms span them only through a
+shared broker (``--broker redis://...``), so with the in-memory broker a subscriber
+sees only publishers of its own worker (a warning says so). Each worker drains on its
+own; the supervisor forwards SIGTERM/SIGINT, waits ``drain_timeout_s`` plus a margin,
+then kills what is left. If a worker dies unexpectedly the supervisor stops the rest and
+exits 1, so the orchestrator restarts the whole unit (no half-alive services).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing as mp
+import signal
+import socket
+import sys
+import time
+from types import FrameType
+
+from lipstream.config import Config
+
+log = logging.getLogger("lipstream.workers")
+
+#: Extra time after drain_timeout_s before workers are killed.
+KILL_MARGIN_S = 5.0
+
+
+def _worker(cfg: Config, index: int) -> None:
+    from lipstream.server.commands import serve_process
+
+    logging.basicConfig(
+        level=cfg.server.log_level.upper(),
+        format=f"%(asctime)s %(levelname)s %(name)s[w{index}]: %(message)s",
+    )
+    sys.exit(serve_process(cfg, worker=index))
+
+
+def reserve_port(host: str, port: int) -> tuple[socket.socket, int]:
+    """Bind (not listen) a SO_REUSEPORT socket: pins the port (a free one if 0) for workers."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    s = socket.socket(family, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    s.bind((host, port))
+    return s, s.getsockname()[1]
+
+
+def supervise(cfg: Config) -> int:
+    n = cfg.server.workers
+    if cfg.broker.kind == "memory":
+        log.warning("--workers %d with the in-memory broker: rooms do not span workers", n)
+    # A bound, non-listening socket takes no connections but keeps the port ours.
+    holder, port = reserve_port(cfg.server.host, cfg.server.port)
+    cfg = dataclasses.replace(cfg, server=dataclasses.replace(cfg.server, port=port))
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_worker, args=(cfg, i), name=f"lipstream-w{i}") for i in range(n)]
+    stopping = False
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    for p in procs:
+        p.start()
+    print(
+        f"lipstream: supervisor of {n} workers on {cfg.server.host}:{port}",
+        file=sys.stderr,
+        flush=True,
+    )
+    code = 0
+    try:
+        while not stopping:
+            dead = [p for p in procs if not p.is_alive()]
+            if dead:
+                log.error("worker %s exited with %s; stopping", dead[0].name, dead[0].exitcode)
+                code = 1
+                break
+            time.sleep(0.2)
+    finally:
+        for p in procs:
+            if p.is_alive() and p.pid is not None:
+                p.terminate()  # SIGTERM: each worker drains
+        deadline = time.monotonic() + cfg.server.drain_timeout_s + KILL_MARGIN_S
+        for p in procs:
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():
+                log.error("worker %s did not stop in time; killing", p.name)
+                p.kill()
+                p.join()
+        holder.close()
+    return code
