@@ -546,10 +546,8 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
     t = obj.get("type")
     w = str(t)
     if t == "mouth":
-        fields = {k: v for k, v in obj.items() if k not in ("type", "session", *_MOUTH_CLOCK)}
-        for k in fields:
-            if k not in OUTPUTS:
-                raise ProtocolError(ErrorCode.MALFORMED, f"unknown mouth field {echo(k)}")
+        # Unknown fields are ignored: servers may add fields within a version.
+        fields = {k: v for k, v in obj.items() if k in OUTPUTS}
         if "key" in fields:
             _get(fields, "key", "int", what=w)
         if "lip_height" in fields:

@@ -1,0 +1,317 @@
+"""The wire protocol: golden examples, codecs, a fuzzed decoder, the publisher state machine."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from lipstream.core.analyze import analyze_samples
+from lipstream.core.protocol import (
+    Audio,
+    End,
+    Ended,
+    Error,
+    ErrorCode,
+    InvalidState,
+    Limits,
+    Mouth,
+    ProtocolError,
+    PublishProtocol,
+    Start,
+    Started,
+    State,
+    decode_client,
+    decode_server,
+    encode,
+    encode_json,
+    encode_msgpack,
+)
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "protocol" / "examples"
+
+
+def speechlike(sr: int = 16000, seconds: float = 1.0) -> np.ndarray:
+    t = np.arange(int(sr * seconds)) / sr
+    gate = (np.sin(2 * np.pi * 2.5 * t) > 0).astype(np.float64)
+    x = 0.4 * gate * (np.sin(2 * np.pi * 180 * t) + 0.5 * np.sin(2 * np.pi * 700 * t))
+    return (x * 20000).astype(np.int16)
+
+
+# --- golden examples ---------------------------------------------------------------------
+
+
+def test_there_are_examples_of_every_message() -> None:
+    names = {p.stem for p in EXAMPLES.glob("*.json")}
+    for t in ("start", "end"):
+        assert f"c2s-{t}" in names
+    for t in ("started", "mouth", "dropped", "ended", "error", "subscribed"):
+        assert f"s2c-{t}" in names
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("c2s-*.json")), ids=lambda p: p.stem)
+def test_client_examples_decode(path: Path) -> None:
+    text = path.read_text()
+    msg = decode_client(text)
+    assert isinstance(msg, Start | End)
+    # Re-encoding gives an object that decodes to the same message.
+    assert decode_client(encode_json(msg)) == msg
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("s2c-*.json")), ids=lambda p: p.stem)
+def test_server_examples_decode_in_both_formats(path: Path) -> None:
+    text = path.read_text()
+    msg = decode_server(text)
+    assert msg.to_dict() == json.loads(text)  # nothing lost, nothing invented
+    assert decode_server(encode_msgpack(msg)) == msg
+    assert decode_server(encode_json(msg)) == msg
+
+
+# --- codecs ------------------------------------------------------------------------------
+
+
+def test_mouth_is_msgpack_by_default_control_is_always_json() -> None:
+    m = Mouth("s", 3, 2000, 0.125, {"key": 1, "lip_height": 0.5})
+    assert isinstance(encode(m, "msgpack"), bytes)
+    assert isinstance(encode(m, "json"), str)
+    e = Ended("s", 1, 2, "end")
+    assert isinstance(encode(e, "msgpack"), str)
+    assert msgpack.unpackb(encode(m, "msgpack")) == json.loads(encode(m, "json"))
+
+
+def test_mouth_frame_dict_is_the_analyze_frame() -> None:
+    res = analyze_samples(speechlike(), 16000)
+    for f in res.frames[:10]:
+        m = Mouth.from_frame("s", f, ("key", "lip_height"))
+        assert m.frame_dict() == f.to_dict()
+        assert decode_server(encode_msgpack(m)) == m
+
+
+def test_outputs_filter_fields() -> None:
+    res = analyze_samples(speechlike(), 16000)
+    m = Mouth.from_frame("s", res.frames[0], ("key",))
+    assert set(m.to_dict()) == {"type", "session", "frame", "sample", "time", "key"}
+
+
+@pytest.mark.parametrize(
+    ("data", "code", "needle"),
+    [
+        ("{", ErrorCode.MALFORMED, "not valid JSON"),
+        ("[1,2]", ErrorCode.MALFORMED, "JSON object"),
+        ('{"type": 5}', ErrorCode.MALFORMED, "type=5"),
+        ('{"type": "hello"}', ErrorCode.UNKNOWN_TYPE, "'hello'"),
+        ('{"type": "start", "sample_rate": 16000}', ErrorCode.MALFORMED, "'v'"),
+        ('{"type": "start", "v": 2, "sample_rate": 16000}', ErrorCode.UNSUPPORTED_VERSION, "v=2"),
+        ('{"type": "start", "v": 1, "sample_rate": "x"}', ErrorCode.MALFORMED, "sample_rate='x'"),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "lookahead_ms": NaN}',
+            ErrorCode.MALFORMED,
+            "NaN",
+        ),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "lookahead_ms": 1e999}',
+            ErrorCode.MALFORMED,
+            "lookahead_ms",
+        ),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "encoding": "mp3"}',
+            ErrorCode.BAD_SETTINGS,
+            "'mp3'",
+        ),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "format": "xml"}',
+            ErrorCode.BAD_SETTINGS,
+            "'xml'",
+        ),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "outputs": ["nose"]}',
+            ErrorCode.BAD_SETTINGS,
+            "'nose'",
+        ),
+        (
+            '{"type": "start", "v": 1, "sample_rate": 16000, "sample_rte": 1}',
+            ErrorCode.MALFORMED,
+            "sample_rte",
+        ),
+        ('{"type": "end", "x": 1}', ErrorCode.MALFORMED, "'x'"),
+        ("x" * 5000, ErrorCode.TOO_BIG, "max_control_bytes"),
+        (b"\0" * (2 << 20), ErrorCode.TOO_BIG, "max_audio_bytes"),
+    ],
+)
+def test_decoder_errors_name_the_bad_value(data: str | bytes, code: ErrorCode, needle: str) -> None:
+    with pytest.raises(ProtocolError) as ei:
+        decode_client(data)
+    assert ei.value.code is code
+    assert needle in ei.value.message
+
+
+def test_error_messages_do_not_echo_megabytes() -> None:
+    with pytest.raises(ProtocolError) as ei:
+        decode_client(json.dumps({"type": "z" * 3000}))
+    assert len(ei.value.message) < 200
+
+
+# --- fuzzing -------------------------------------------------------------------------------
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
+    lambda kids: (
+        st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=10), kids, max_size=4)
+    ),
+    max_leaves=12,
+)
+start_fields = st.fixed_dictionaries(
+    {"type": st.just("start")},
+    optional={
+        "v": st.one_of(st.just(1), json_values),
+        "sample_rate": st.one_of(st.sampled_from([8000, 16000, 11025, 0, -1]), json_values),
+        "encoding": st.one_of(st.sampled_from(["s16le", "f32le", "x"]), json_values),
+        "fps": st.one_of(st.sampled_from([24, 60, 7]), json_values),
+        "lookahead_ms": st.one_of(st.none(), st.floats(), json_values),
+        "gender": json_values,
+        "outputs": st.one_of(st.lists(st.sampled_from(["key", "lip_height", "zzz"])), json_values),
+        "format": st.one_of(st.sampled_from(["json", "msgpack"]), json_values),
+    },
+)
+
+
+def _total(fn: Any, data: Any) -> None:
+    try:
+        fn(data)
+    except ProtocolError as exc:
+        assert exc.message and isinstance(exc.code, ErrorCode)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.one_of(st.binary(max_size=64), st.text(max_size=64)))
+def test_decode_client_is_total_on_garbage(data: bytes | str) -> None:
+    _total(decode_client, data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(json_values, start_fields))
+def test_decode_client_is_total_on_json(obj: Any) -> None:
+    _total(decode_client, json.dumps(obj))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(max_size=64), st.text(max_size=64), json_values.map(json.dumps)))
+def test_decode_server_is_total(data: bytes | str) -> None:
+    _total(decode_server, data)
+
+
+@settings(max_examples=200, deadline=None)
+@given(json_values)
+def test_decode_server_is_total_on_msgpack(obj: Any) -> None:
+    try:
+        data = msgpack.packb(obj)
+    except OverflowError:  # ints beyond 64 bits cannot be msgpack at all
+        assume(False)
+    _total(decode_server, data)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.binary(max_size=40), st.text(max_size=40), start_fields.map(json.dumps)),
+        max_size=6,
+    )
+)
+def test_publish_protocol_never_raises_on_client_input(messages: list[bytes | str]) -> None:
+    p = PublishProtocol("s")
+    for m in messages:
+        if p.state in (State.ENDED, State.FAILED):
+            break
+        out = p.receive(m)
+        if p.state is State.FAILED:
+            assert isinstance(out[-1], Error)
+
+
+# --- the publisher state machine -------------------------------------------------------------
+
+START = json.dumps({"type": "start", "v": 1, "sample_rate": 16000})
+
+
+def test_publish_happy_path_matches_analyze() -> None:
+    x = speechlike()
+    p = PublishProtocol("abc", room="r")
+    started = p.receive(START)
+    assert isinstance(started[0], Started) and started[0].latency_samples and started[0].room == "r"
+    out = []
+    pcm = x.astype("<i2").tobytes()
+    for off in range(0, len(pcm), 1234):  # even chunk sizes: whole samples
+        out += p.receive(pcm[off : off + 1234])
+    out += p.receive('{"type":"end"}')
+    assert p.state is State.ENDED
+    assert isinstance(out[-1], Ended) and out[-1].samples == len(x)
+    frames = [m.frame_dict() for m in out if isinstance(m, Mouth)]
+    assert frames == analyze_samples(x, 16000).to_json()["frames"]
+    assert out[-1].frames == len(frames)
+
+
+@pytest.mark.parametrize(
+    ("first", "then", "code"),
+    [
+        (None, b"\0\0", ErrorCode.BAD_STATE),
+        (None, '{"type":"end"}', ErrorCode.BAD_STATE),
+        (START, START, ErrorCode.BAD_STATE),
+        (START, b"\0\0\0", ErrorCode.BAD_AUDIO),
+        (
+            json.dumps({"type": "start", "v": 1, "sample_rate": 16000, "encoding": "f32le"}),
+            b"\0" * 6,
+            ErrorCode.BAD_AUDIO,
+        ),
+        (
+            json.dumps({"type": "start", "v": 1, "sample_rate": 16000, "encoding": "f32le"}),
+            np.array([0.1, math.nan], "<f4").tobytes(),
+            ErrorCode.BAD_AUDIO,
+        ),
+        (None, json.dumps({"type": "start", "v": 1, "sample_rate": 11025}), ErrorCode.BAD_SETTINGS),
+        (
+            None,
+            json.dumps({"type": "start", "v": 1, "sample_rate": 16000, "fps": 7}),
+            ErrorCode.BAD_SETTINGS,
+        ),
+    ],
+)
+def test_publish_errors_are_sticky_states(
+    first: str | None, then: str | bytes, code: ErrorCode
+) -> None:
+    p = PublishProtocol("s")
+    if first is not None:
+        p.receive(first)
+    out = p.receive(then)
+    assert isinstance(out[-1], Error) and out[-1].code is code
+    assert p.state is State.FAILED
+    with pytest.raises(InvalidState):
+        p.receive(START)
+
+
+def test_session_length_limit() -> None:
+    p = PublishProtocol("s", Limits(max_session_s=0.1))
+    p.receive(START)
+    assert p.receive(b"\0\0" * 1000) is not None and p.state is State.STREAMING
+    out = p.receive(b"\0\0" * 1000)
+    assert isinstance(out[-1], Error) and out[-1].code is ErrorCode.SESSION_TOO_LONG
+
+
+def test_finish_flushes_and_finish_before_start_is_silent() -> None:
+    p = PublishProtocol("s")
+    assert p.finish() == [] and p.state is State.ENDED
+    p = PublishProtocol("s")
+    p.receive(START)
+    p.receive(speechlike().tobytes())
+    out = p.finish()
+    assert isinstance(out[-1], Ended) and out[-1].reason == "end"
+    assert any(isinstance(m, Mouth) for m in out)
+
+
+def test_audio_message_is_audio() -> None:
+    assert decode_client(b"\1\2") == Audio(b"\1\2")
