@@ -110,11 +110,17 @@ class BodyServerProtocol(ServerProtocol):
 def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
     """A ServerConnection subclass whose protocol reads POST bodies up to ``max_body``."""
 
+    class Protocol(BodyServerProtocol):
+        pass
+
+    # A class attribute: the parser starts (and reads it) inside __init__.
+    Protocol.max_body = max_body
+
     class Connection(ServerConnection):
         def __init__(self, protocol: ServerProtocol, *args: Any, **kwargs: Any) -> None:
-            p = BodyServerProtocol(max_size=max_message, logger=protocol.logger)
-            p.max_body = max_body
-            super().__init__(p, *args, **kwargs)
+            super().__init__(
+                Protocol(max_size=max_message, logger=protocol.logger), *args, **kwargs
+            )
 
     return Connection
 
