@@ -36,6 +36,7 @@ VOICING_MIN = 0.3
 #: Band edges (Hz) of the spectral cues used by the closure detector and visemes.
 LOW_BAND_HZ = 400.0
 HIGH_BAND_HZ = 3000.0
+BAND_LO_HZ = 250.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +45,8 @@ class FrameFeatures:
 
     f1, f2: first two formants in Hz (NaN where fewer than two resonances).
     power: mean square of the frame in int16 units (the paper's "power"), ≥ 0.
+    band_power: the same, counting only 250 Hz .. the LPC cut-off (speech band), so
+        rumble, hum and DC below 250 Hz do not pass for voice (D2).
     low_ratio: energy below 400 Hz / energy below the LPC cut-off (0..1).
     high_ratio: energy above 3 kHz / total energy up to Nyquist (0..1).
     f0: pitch in Hz (NaN where unvoiced); voicing: normalised autocorrelation peak.
@@ -52,6 +55,7 @@ class FrameFeatures:
     f1: FloatArray
     f2: FloatArray
     power: FloatArray
+    band_power: FloatArray
     low_ratio: FloatArray
     high_ratio: FloatArray
     f0: FloatArray
@@ -140,7 +144,7 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     win = windows.shape[1] - 1
     if m == 0:
         e = np.zeros(0)
-        return FrameFeatures(e, e, e, e, e, e, e)
+        return FrameFeatures(e, e, e, e, e, e, e, e)
     window, nfft, kept, lagwin = _plan(win, sample_rate, cutoff, order)
     raw = windows[:, 1:]
     power = np.mean(raw * raw, axis=1) * (32768.0**2)
@@ -162,6 +166,8 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     hi = int(HIGH_BAND_HZ / binhz)
     tot_cut = p0[:, 1 : kept + 1].sum(axis=1) + 1e-20
     low_ratio = p0[:, 1 : lo + 1].sum(axis=1) / tot_cut
+    band_lo = int(np.ceil(BAND_LO_HZ / binhz))
+    band_power = 2.0 * p0[:, band_lo : kept + 1].sum(axis=1) / (nfft * float(np.sum(window**2))) * 32768.0**2
     tot_all = p0[:, 1:].sum(axis=1) + 1e-20
     high_ratio = p0[:, hi:].sum(axis=1) / tot_all if hi < p0.shape[1] else np.zeros(m)
 
@@ -180,4 +186,4 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     best = np.argmax(cand, axis=1)
     voicing = np.maximum(cand[np.arange(m), best], 0.0)
     f0 = np.where(voicing > VOICING_MIN, rate / (best + lag_lo), np.nan)
-    return FrameFeatures(f1, f2, power, low_ratio, high_ratio, f0, voicing)
+    return FrameFeatures(f1, f2, power, band_power, low_ratio, high_ratio, f0, voicing)

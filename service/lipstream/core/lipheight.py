@@ -60,6 +60,10 @@ CLOSURE_DIP_DB = 8.0  # below the recent vowel peak
 CLOSURE_LOW_RATIO = 0.80  # share of energy below 400 Hz (voice bar / nasal murmur)
 CLOSURE_MAX_F1 = 400.0
 RECENT_PEAK_FRAMES = 25  # 250 ms of history for "the neighbouring vowel"
+# Ishi et al.'s "restrictions to distinguish between vowels and consonants" (§3.1):
+# a loud frame counts as a vowel only if its formants lie in the vowel space.
+VOWEL_F1_HZ = (200.0, 1200.0)
+VOWEL_F2_HZ = (550.0, 3200.0)
 
 
 class Period(enum.IntEnum):
@@ -82,6 +86,14 @@ def height_from_formants(f1: FloatArray, f2: FloatArray, gender: str) -> FloatAr
     d1 = np.log(f1) - math.log(c1)
     d2 = np.log(f2) - math.log(c2)
     return 0.5 + HEIGHT_SCALE * (_SIN * d2 + _COS * d1)
+
+
+def vowel_like(f1: FloatArray, f2: FloatArray) -> npt.NDArray[np.bool_]:
+    """Formants inside the vowel space (NaN → False)."""
+    with np.errstate(invalid="ignore"):
+        return (
+            (f1 >= VOWEL_F1_HZ[0]) & (f1 <= VOWEL_F1_HZ[1]) & (f2 >= VOWEL_F2_HZ[0]) & (f2 <= VOWEL_F2_HZ[1])
+        )
 
 
 def power_db(power: FloatArray) -> FloatArray:
@@ -110,7 +122,7 @@ def paper_periods(power: FloatArray, threshold: float) -> npt.NDArray[np.int64]:
 
 def raw_heights(f: FrameFeatures, periods: npt.NDArray[np.int64], gender: str, alpha: float, decay: float) -> FloatArray:
     """Per-frame lip height before normalisation (§3.1), for known periods."""
-    hv = height_from_formants(f.f1, f.f2, gender)
+    hv = np.where(vowel_like(f.f1, f.f2), height_from_formants(f.f1, f.f2, gender), np.nan)
     out = np.zeros(len(periods))
     last_vowel = 0.0
     prev = 0.0
@@ -206,7 +218,7 @@ class LipHeightTracker:
     def classify(self, f: FrameFeatures) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
         """Periods (Table 1, causal), closure flags (D4) and silence flags."""
         m = len(f)
-        db = power_db(f.power)
+        db = power_db(f.band_power)
         per = np.zeros(m, dtype=np.int64)
         closure = np.zeros(m, dtype=bool)
         silence = np.zeros(m, dtype=bool)
@@ -254,8 +266,9 @@ class LipHeightTracker:
             v = f.f0[np.isfinite(f.f0) & (per == Period.VOWEL)]
             self._votes_f += int(np.sum(v >= GENDER_F0_SPLIT_HZ))
             self._votes_m += int(np.sum(v < GENDER_F0_SPLIT_HZ))
-        hv_m = height_from_formants(f.f1, f.f2, "male")
-        hv_f = height_from_formants(f.f1, f.f2, "female")
+        ok = vowel_like(f.f1, f.f2)
+        hv_m = np.where(ok, height_from_formants(f.f1, f.f2, "male"), np.nan)
+        hv_f = np.where(ok, height_from_formants(f.f1, f.f2, "female"), np.nan)
         out = np.zeros(len(f))
         for j in range(len(f)):
             hv = hv_f[j] if self.gender == "female" else hv_m[j]
@@ -360,7 +373,7 @@ class EltStage:
             period=int(self._per[k]),
             f1=float(f.f1[k]),
             f2=float(f.f2[k]),
-            power_db=float(power_db(f.power[k : k + 1])[0]),
+            power_db=float(power_db(f.band_power[k : k + 1])[0]),
             low_ratio=float(f.low_ratio[k]),
             high_ratio=float(f.high_ratio[k]),
         )

@@ -98,6 +98,7 @@ class Params:
     closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
     valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
+    valley_close_below: float = 1.0  # D5: only valleys below this (0..1) close
     causal_emphasis: bool = True  # D6: Table 2 emphasis by hold length so far
 
     @property
@@ -173,7 +174,7 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"lpc_order={p.lpc_order!r} must be an integer in 4..40")
     if not _finite(p.power_threshold) or p.power_threshold <= 0:
         raise InvalidInput(f"power_threshold={p.power_threshold!r} must be > 0")
-    for name in ("alpha", "decay", "tau1", "tau2", "min_valley_depth"):
+    for name in ("alpha", "decay", "tau1", "tau2", "min_valley_depth", "valley_close_below"):
         v = getattr(p, name)
         if not _finite(v) or not 0 <= v <= 1:
             raise InvalidInput(f"{name}={v!r} must be a number in 0..1")

@@ -44,7 +44,8 @@ from lipstream.core.params import DISK_FRAMES, EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
-HISTORY_S = 2.0  # how far back a segment's min/max is looked for
+HISTORY_S = 2.0
+BLANK_RULE = "min"
 
 
 @dataclass(slots=True)
@@ -146,7 +147,8 @@ class LimitedFilter:
             a = max(self.base, k - self.history)
             prev_max = max(self._e(i) for i in range(a, k + 1))
             depth = (prev_max - self._e(k)) / max(self.hi - self.lo, 1e-9)
-            if depth >= self.p.min_valley_depth:
+            level = (self._e(k) - self.lo) / max(self.hi - self.lo, 1e-9)
+            if depth >= self.p.min_valley_depth and level <= self.p.valley_close_below:
                 return _Key(0, True)
             return _Key(max(1, self._quantise(k)), False)
         return _Key(self._quantise(k), False)
@@ -178,7 +180,10 @@ class LimitedFilter:
                 b += 1
             v2 = self._dilated(b) if b < n and b in self.keyflag else None
             if v2 is None:
-                d = v1 if v1 is not None else 0  # tail not visible yet: hold
+                # Tail not visible yet: the frame's own Eq. 5 value, never above the
+                # head (an afterimage does not reopen a closing mouth).
+                q = self._quantise(t)
+                d = q if v1 is None else (min(v1, q) if BLANK_RULE == "min" else v1 if BLANK_RULE == "hold" else q)
             elif v1 is None:
                 d = v2
             else:
