@@ -37,6 +37,27 @@ VOICING_MIN = 0.3
 LOW_BAND_HZ = 400.0
 HIGH_BAND_HZ = 3000.0
 BAND_LO_HZ = 250.0
+N_BANDS = 18
+BANDS_HZ = (100.0, 7600.0)
+
+
+@lru_cache(maxsize=32)
+def _mel_matrix(nfft: int, sample_rate: int) -> FloatArray:
+    """Triangular mel filters, shape ``(nfft // 2 + 1, N_BANDS)``."""
+
+    def mel(f: FloatArray | float) -> FloatArray:
+        return np.asarray(2595.0 * np.log10(1.0 + np.asarray(f) / 700.0))
+
+    edges_mel = np.linspace(mel(BANDS_HZ[0]), mel(BANDS_HZ[1]), N_BANDS + 2)
+    edges = 700.0 * (10 ** (edges_mel / 2595.0) - 1.0)
+    freqs = np.arange(nfft // 2 + 1) * sample_rate / nfft
+    m = np.zeros((freqs.size, N_BANDS))
+    for b in range(N_BANDS):
+        lo, c, hi = edges[b], edges[b + 1], edges[b + 2]
+        up = (freqs - lo) / (c - lo)
+        down = (hi - freqs) / (hi - c)
+        m[:, b] = np.clip(np.minimum(up, down), 0.0, None)
+    return m
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +71,9 @@ class FrameFeatures:
     low_ratio: energy below 400 Hz / energy below the LPC cut-off (0..1).
     high_ratio: energy above 3 kHz / total energy up to Nyquist (0..1).
     f0: pitch in Hz (NaN where unvoiced); voicing: normalised autocorrelation peak.
+    bands: ``(m, N_BANDS)`` log10 energies (int16² units, +1) of mel-spaced bands from
+        100 Hz to 7.6 kHz (bands above the Nyquist frequency are 0): the spectral
+        shape for consonant cues and visemes.
     """
 
     f1: FloatArray
@@ -60,6 +84,7 @@ class FrameFeatures:
     high_ratio: FloatArray
     f0: FloatArray
     voicing: FloatArray
+    bands: FloatArray
 
     @staticmethod
     def concat(parts: list[FrameFeatures]) -> FrameFeatures:
@@ -144,7 +169,7 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     win = windows.shape[1] - 1
     if m == 0:
         e = np.zeros(0)
-        return FrameFeatures(e, e, e, e, e, e, e, e)
+        return FrameFeatures(e, e, e, e, e, e, e, e, np.zeros((0, N_BANDS)))
     window, nfft, kept, lagwin = _plan(win, sample_rate, cutoff, order)
     raw = windows[:, 1:]
     power = np.mean(raw * raw, axis=1) * (32768.0**2)
@@ -186,4 +211,6 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     best = np.argmax(cand, axis=1)
     voicing = np.maximum(cand[np.arange(m), best], 0.0)
     f0 = np.where(voicing > VOICING_MIN, rate / (best + lag_lo), np.nan)
-    return FrameFeatures(f1, f2, power, band_power, low_ratio, high_ratio, f0, voicing)
+    scale = 2.0 / (nfft * float(np.sum(window**2))) * 32768.0**2
+    bands = np.log10(p0 @ _mel_matrix(nfft, sample_rate) * scale + 1.0)
+    return FrameFeatures(f1, f2, power, band_power, low_ratio, high_ratio, f0, voicing, bands)

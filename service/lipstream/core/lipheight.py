@@ -184,12 +184,24 @@ def adaptive_periods_offline(f: FrameFeatures) -> npt.NDArray[np.int64]:
     """The paper's Table 1 with the adaptive threshold of D2 (used with --reference
     --power adaptive, to separate the effect of the threshold from the filter)."""
     t = LipHeightTracker(Params())
-    per, _, _ = t.classify(f)
+    per, _, _, _, _ = t.classify(f)
     low = per != Period.VOWEL
     return paper_periods(np.where(low, 0.0, 1.0), 0.5)
 
 
 # ------------------------------------------------------------------------ causal
+@dataclass(frozen=True, slots=True)
+class TrackOut:
+    """What :meth:`LipHeightTracker.push` gives per 100 Hz frame (arrays of length m)."""
+
+    height: FloatArray
+    closure: npt.NDArray[np.bool_]
+    silence: npt.NDArray[np.bool_]
+    period: npt.NDArray[np.int64]
+    level_db: FloatArray
+    floor_db: FloatArray
+
+
 class LipHeightTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
 
@@ -215,13 +227,18 @@ class LipHeightTracker:
             return self.p.gender
         return "female" if self._votes_f > self._votes_m else "male"
 
-    def classify(self, f: FrameFeatures) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """Periods (Table 1, causal), closure flags (D4) and silence flags."""
+    def classify(
+        self, f: FrameFeatures
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray]:
+        """Periods (Table 1, causal), closure flags (D4), silence flags, and the
+        speech level and noise floor (dB) at each frame."""
         m = len(f)
         db = power_db(f.band_power)
         per = np.zeros(m, dtype=np.int64)
         closure = np.zeros(m, dtype=bool)
         silence = np.zeros(m, dtype=bool)
+        levels = np.zeros(m)
+        floors = np.zeros(m)
         hist = np.concatenate([self._hist_db, db])
         nh = self._hist_db.size
         for j in range(m):
@@ -229,6 +246,8 @@ class LipHeightTracker:
             lo = max(0, nh + j + 1 - FLOOR_WINDOW)
             floor = float(hist[lo : nh + j + 1].min())
             self._level = max(x, self._level - LEVEL_DECAY_DB)
+            levels[j] = self._level
+            floors[j] = floor
             if self.p.power == "fixed":
                 is_low = f.power[j] < self.p.power_threshold
                 at_floor = False
@@ -257,11 +276,11 @@ class LipHeightTracker:
             else:
                 self._recent_vowel_db = self._recent_vowel_db[1:] if self._recent_vowel_db.size >= RECENT_PEAK_FRAMES else self._recent_vowel_db
         self._hist_db = hist[-FLOOR_WINDOW:]
-        return per, closure, silence
+        return per, closure, silence, levels, floors
 
-    def push(self, f: FrameFeatures) -> tuple[FloatArray, npt.NDArray[np.bool_], npt.NDArray[np.bool_], npt.NDArray[np.int64]]:
-        """Raw heights, closure flags, silence flags and periods of these frames."""
-        per, closure, silence = self.classify(f)
+    def push(self, f: FrameFeatures) -> TrackOut:
+        """Raw heights, closure/silence flags, periods, level and floor of these frames."""
+        per, closure, silence, levels, floors = self.classify(f)
         if self.p.gender == "auto":
             v = f.f0[np.isfinite(f.f0) & (per == Period.VOWEL)]
             self._votes_f += int(np.sum(v >= GENDER_F0_SPLIT_HZ))
@@ -281,7 +300,7 @@ class LipHeightTracker:
                 h = self.p.alpha * self._last_vowel
             out[j] = h
             self._prev = h
-        return out, closure, silence, per
+        return TrackOut(out, closure, silence, per, levels, floors)
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,6 +317,11 @@ class EltFrame:
     power_db: float
     low_ratio: float
     high_ratio: float
+    f0: float = math.nan
+    voicing: float = 0.0
+    level_db: float = 0.0  # speech-level tracker (dB) at this frame, for relative power
+    floor_db: float = 0.0  # noise floor (dB) at this frame
+    bands: tuple[float, ...] = ()  # formants.FrameFeatures.bands of the frame
 
 
 class EltStage:
@@ -320,26 +344,22 @@ class EltStage:
         self._cl: npt.NDArray[np.bool_] = np.zeros(0, dtype=bool)
         self._si: npt.NDArray[np.bool_] = np.zeros(0, dtype=bool)
         self._per: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        self._lev: FloatArray = np.zeros(0)
+        self._flo: FloatArray = np.zeros(0)
         self._feat: FrameFeatures | None = None
         self._n = 0  # 100 Hz frames received
 
-    def push(
-        self,
-        h: FloatArray,
-        closure: npt.NDArray[np.bool_],
-        silence: npt.NDArray[np.bool_],
-        per: npt.NDArray[np.int64],
-        f: FrameFeatures,
-        final_total: int | None = None,
-    ) -> list[EltFrame]:
+    def push(self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
-        self._h = np.concatenate([self._h, h])
-        self._cl = np.concatenate([self._cl, closure])
-        self._si = np.concatenate([self._si, silence])
-        self._per = np.concatenate([self._per, per])
+        self._h = np.concatenate([self._h, tr.height])
+        self._cl = np.concatenate([self._cl, tr.closure])
+        self._si = np.concatenate([self._si, tr.silence])
+        self._per = np.concatenate([self._per, tr.period])
+        self._lev = np.concatenate([self._lev, tr.level_db])
+        self._flo = np.concatenate([self._flo, tr.floor_db])
         self._feat = f if self._feat is None else FrameFeatures.concat([self._feat, f])
-        self._n += len(h)
+        self._n += len(tr.height)
         out: list[EltFrame] = []
         while True:
             i = self.next_out
@@ -376,6 +396,11 @@ class EltStage:
             power_db=float(power_db(f.band_power[k : k + 1])[0]),
             low_ratio=float(f.low_ratio[k]),
             high_ratio=float(f.high_ratio[k]),
+            f0=float(f.f0[k]),
+            voicing=float(f.voicing[k]),
+            level_db=float(self._lev[k]),
+            floor_db=float(self._flo[k]),
+            bands=tuple(float(v) for v in f.bands[k]),
         )
 
     def _trim(self) -> None:
@@ -387,6 +412,8 @@ class EltStage:
             self._cl = self._cl[drop:]
             self._si = self._si[drop:]
             self._per = self._per[drop:]
+            self._lev = self._lev[drop:]
+            self._flo = self._flo[drop:]
             assert self._feat is not None
             ff = self._feat
             self._feat = FrameFeatures(*(getattr(ff, n)[drop:] for n in FrameFeatures.__slots__))

@@ -162,9 +162,9 @@ class Session:
         if p.filter == "reference":
             self._held.append(feats)
             return self._reference(n_out) if final else []
-        h, cl, si, per = self.tracker.push(feats)
+        tr = self.tracker.push(feats)
         decided = []
-        for ef in self.elt.push(h, cl, si, per, feats, final_total=n_out):
+        for ef in self.elt.push(tr, feats, final_total=n_out):
             decided.extend(self.filter.push(ef))
         if final:
             decided.extend(self.filter.flush())
