@@ -164,12 +164,6 @@ def _validate(c: Config) -> None:
             "must be > 0",
         )
     need(lim.realtime_ratio >= 1.0, "limits.realtime_ratio", lim.realtime_ratio, "must be >= 1")
-    need(
-        lim.max_sessions_per_client <= lim.max_sessions,
-        "limits.max_sessions_per_client",
-        lim.max_sessions_per_client,
-        f"must be <= limits.max_sessions={lim.max_sessions}",
-    )
     try:
         lim.protocol_limits()
     except ValueError as exc:
@@ -226,7 +220,7 @@ def _coerce(group: str, name: str, typ: Any, raw: Any, source: str) -> Any:
         if typ == tuple[str, ...]:
             if text:
                 return tuple(x.strip() for x in raw.split(",") if x.strip())
-            if isinstance(raw, list) and all(isinstance(x, str) for x in raw):
+            if isinstance(raw, list | tuple) and all(isinstance(x, str) for x in raw):
                 return tuple(raw)
             raise ValueError
     except ValueError:
