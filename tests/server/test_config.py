@@ -60,7 +60,7 @@ def test_secret_is_never_shown() -> None:
 def test_bad_file(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     f.write_text("[server\n")
-    with pytest.raises(ConfigError, match="c.toml"):
+    with pytest.raises(ConfigError, match=r"c\.toml"):
         load(file=f, env={})
     with pytest.raises(ConfigError, match="no_such"):
         load(file=tmp_path / "no_such.toml", env={})

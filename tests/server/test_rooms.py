@@ -1,4 +1,4 @@
-"""Rooms: any number of subscribers; a slow subscriber never delays anyone; drops reported in-band."""
+"""Rooms: any number of subscribers; a slow one never delays anyone; drops reported in-band."""
 
 from __future__ import annotations
 

@@ -40,6 +40,8 @@ log = logging.getLogger("lipstream.broker")
 OUTGOING_QUEUE = 4096
 #: Most messages sent in one Redis pipeline.
 BATCH = 256
+#: How long start() waits for the first Redis connection.
+STARTUP_WAIT_S = 2.0
 
 
 class Broker(Protocol):
@@ -113,6 +115,12 @@ class RedisBroker:
             asyncio.create_task(self._listen(), name="redis-listen"),
             asyncio.create_task(self._send(), name="redis-send"),
         ]
+        # Give Redis a moment so rooms span processes from the first connection on; if
+        # it is not there, serve anyway (local rooms work) and keep reconnecting.
+        try:
+            await asyncio.wait_for(self._connected.wait(), STARTUP_WAIT_S)
+        except TimeoutError:
+            log.warning("redis broker not reachable at %s; starting without it", self._safe_url())
 
     async def close(self) -> None:
         for t in self._tasks:

@@ -1,0 +1,244 @@
+"""The Redis broker against a real redis-server: rooms across processes, outages, reconnects.
+
+The tests start ``redis-server`` themselves (Debian package ``redis-server``) on a free
+port with a temporary directory, and fail (not skip) if it is missing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
+
+import pytest
+from srvutil import WAIT, make_config, speechlike, ws_url
+from test_shutdown import start_server
+
+from lipstream import client
+from lipstream.core.protocol import Ended, Mouth, Started
+from lipstream.server.app import App, running
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class RedisServer:
+    def __init__(self, tmp: Path) -> None:
+        exe = shutil.which("redis-server")
+        if exe is None:
+            pytest.fail(
+                "redis-server is not installed (Debian package redis-server); these tests need it"
+            )
+        self.exe, self.dir, self.port = exe, tmp, free_port()
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(
+            [
+                self.exe,
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--dir",
+                str(self.dir),
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+            ],
+            stdout=subprocess.DEVNULL,
+        )
+        for _ in range(200):  # wait for PONG (bounded)
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as s:
+                    s.sendall(b"PING\r\n")
+                    if s.recv(16).startswith(b"+PONG"):
+                        return
+            except OSError:
+                pass
+            subprocess.run(["sleep", "0.05"], check=True)
+        pytest.fail("redis-server did not start")
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait()
+
+
+@pytest.fixture
+def redis_server(tmp_path: Path) -> Iterator[RedisServer]:
+    r = RedisServer(tmp_path)
+    r.start()
+    try:
+        yield r
+    finally:
+        if r.proc is not None and r.proc.poll() is None:
+            r.kill()
+
+
+async def until(cond: Callable[[], bool], what: str) -> None:
+    async with asyncio.timeout(WAIT):
+        while not cond():
+            await asyncio.sleep(0.02)
+
+
+async def room_roundtrip(
+    pub_app: App, sub_app: App, room: str, seconds: float = 0.5
+) -> tuple[list[object], list[Mouth]]:
+    """Subscribe on one app, publish on the other; (what the subscriber got, publisher frames)."""
+    got: list[object] = []
+
+    async def sub() -> None:
+        async for m in client.subscribe(ws_url(sub_app), room, format="json"):
+            got.append(m)
+            if isinstance(m, Ended):
+                return
+
+    t = asyncio.create_task(sub())
+    await until(lambda: sub_app.hub.subscribers() >= 1, "subscribed")
+    r = await client.stream_samples(ws_url(pub_app), speechlike(seconds=seconds), 16000, room=room)
+    try:
+        async with asyncio.timeout(5.0):
+            await t
+    except TimeoutError:
+        t.cancel()
+    return got, r.frames
+
+
+async def cross_ok(a: App, b: App) -> None:
+    """Wait until a message published on ``a`` reaches ``b`` (subscriptions are async)."""
+    for i in range(20):
+        got, _ = await room_roundtrip(a, b, f"probe{i}", seconds=0.1)
+        if any(isinstance(m, Ended) for m in got):
+            return
+    raise AssertionError("broker never delivered across apps")
+
+
+@pytest.fixture
+async def two_apps(redis_server: RedisServer) -> AsyncIterator[tuple[App, App, RedisServer]]:
+    cfg = make_config(broker={"url": redis_server.url, "reconnect_max_s": 0.2})
+    async with running(cfg) as a, running(cfg) as b:
+        await until(lambda: a.broker.status() == "ok" and b.broker.status() == "ok", "connected")
+        yield a, b, redis_server
+
+
+async def test_rooms_span_processes(two_apps: tuple[App, App, RedisServer]) -> None:
+    a, b, _ = two_apps
+    await cross_ok(a, b)
+    got, frames = await room_roundtrip(a, b, "stage")
+    assert isinstance(got[0], Started)
+    assert [m for m in got if isinstance(m, Mouth)] == frames
+    assert isinstance(got[-1], Ended)
+
+
+async def test_redis_outage_local_sessions_carry_on_and_broker_reconnects(
+    two_apps: tuple[App, App, RedisServer],
+) -> None:
+    a, b, redis = two_apps
+    await cross_ok(a, b)
+    redis.kill()
+    await until(lambda: a.broker.status() == "down" and b.broker.status() == "down", "outage seen")
+    # Local publishing and local rooms still work.
+    got, frames = await room_roundtrip(a, a, "local", seconds=1.0)
+    assert [m for m in got if isinstance(m, Mouth)] == frames and len(frames) == 24
+    errors = sum(
+        a.registry.get_sample_value("lipstream_broker_errors_total", {"op": op}) or 0
+        for op in ("subscribe", "connect", "publish")
+    )
+    assert errors >= 1
+    status, body = await asyncio.to_thread(_get, a.port, "/readyz")
+    assert status == 200 and json.loads(body)["broker"] == "down"
+    # Redis comes back on the same port: the brokers reconnect on their own.
+    redis.start()
+    await until(lambda: a.broker.status() == "ok" and b.broker.status() == "ok", "reconnected")
+    await cross_ok(a, b)
+    got, frames = await room_roundtrip(a, b, "after")
+    assert [m for m in got if isinstance(m, Mouth)] == frames
+
+
+def _get(port: int, path: str) -> tuple[int, bytes]:
+    import urllib.request
+
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=WAIT) as r:
+        return r.status, r.read()
+
+
+async def test_workers_share_the_port_and_rooms(redis_server: RedisServer) -> None:
+    p = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "lipstream.cli",
+        "serve",
+        "--port",
+        "0",
+        "--workers",
+        "2",
+        "--broker",
+        redis_server.url,
+        "--log-level",
+        "warning",
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert p.stderr is not None
+    try:
+        port, ready = 0, 0
+        async with asyncio.timeout(WAIT):
+            while ready < 2:
+                line = (await p.stderr.readline()).decode()
+                assert line, "supervisor exited"
+                if m := re.search(r"supervisor of 2 workers on [^:]+:(\d+)", line):
+                    port = int(m.group(1))
+                if "listening on" in line:
+                    ready += 1
+        url = f"ws://127.0.0.1:{port}"
+        # Several subscribers: the kernel spreads them (and the publisher) over both workers.
+        outs: list[list[object]] = [[] for _ in range(4)]
+
+        async def sub(out: list[object]) -> None:
+            async for m in client.subscribe(url, "w", format="json"):
+                out.append(m)
+                if isinstance(m, Ended):
+                    return
+
+        tasks = [asyncio.create_task(sub(o)) for o in outs]
+        await asyncio.sleep(0.5)  # let the subscriptions open (a settle, not an assertion)
+        r = await client.stream_samples(url, speechlike(seconds=0.5), 16000, room="w")
+        async with asyncio.timeout(WAIT):
+            await asyncio.gather(*tasks)
+        frames = r.frames
+        for o in outs:
+            assert [m for m in o if isinstance(m, Mouth)] == frames
+        p.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(p.wait(), WAIT) == 0
+    finally:
+        if p.returncode is None:
+            p.kill()
+            await p.wait()
+
+
+async def test_single_process_serve_with_redis_flag(redis_server: RedisServer) -> None:
+    p, port = await start_server("--broker", redis_server.url, "--log-level", "warning")
+    try:
+        status, _ = await asyncio.to_thread(_get, port, "/readyz")
+        assert status == 200
+        p.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(p.wait(), WAIT) == 0
+    finally:
+        if p.returncode is None:
+            p.kill()
+            await p.wait()
