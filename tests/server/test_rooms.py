@@ -154,3 +154,30 @@ async def test_publisher_disconnect_ends_the_room_session(app: App) -> None:
     assert got[-1]["reason"] == "disconnect"
     assert [d["frame"] for d in got if d["type"] == "mouth"] == list(range(12))
     await sub.close()
+
+
+async def test_subscribe_cli_prints_json_lines(app: App) -> None:
+    import sys
+
+    p = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "lipstream.cli",
+        "subscribe",
+        "--url",
+        ws_url(app),
+        "--room",
+        "cli",
+        "--count",
+        "5",
+        stdout=asyncio.subprocess.PIPE,
+    )
+    async with asyncio.timeout(WAIT):
+        while app.hub.subscribers() < 1:
+            await asyncio.sleep(0.01)
+    r = await client.stream_samples(ws_url(app), speechlike(seconds=0.5), 16000, room="cli")
+    out, _ = await asyncio.wait_for(p.communicate(), WAIT)
+    assert p.returncode == 0
+    lines = [json.loads(x) for x in out.decode().splitlines()]
+    mouths = [d for d in lines if d["type"] == "mouth"]
+    assert len(mouths) == 5 and mouths[0]["frame"] == r.frames[0].frame
