@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     from lipstream.server import commands as server_commands
 
     server_commands.register(sub)
+    from lipstream import vmc
+
+    vmc.register(sub)
     return parser
 
 
