@@ -1,0 +1,58 @@
+# syntax=docker/dockerfile:1
+#
+# The lipstream service image.
+#
+#   docker build -t lipstream:0.1.0 .
+#   docker run --rm -p 8765:8765 lipstream:0.1.0
+#   docker run --rm -p 8765:8765 -e LIPSTREAM_BROKER_URL=redis://redis:6379/0 lipstream:0.1.0
+#
+# Configuration is by environment only: LIPSTREAM_<GROUP>_<FIELD>, read by
+# service/lipstream/config.py (an unknown LIPSTREAM_ name is an error, so a typo fails
+# at start instead of being ignored). Arguments after the image name replace CMD, e.g.
+# `docker run lipstream:0.1.0 serve --workers 2`.
+#
+# tests/deploy/test_manifests.py parses this file and runs its ENTRYPOINT + CMD and its
+# HEALTHCHECK command directly on the test machine (Docker itself cannot run there).
+
+ARG PYTHON_VERSION=3.11
+
+# --- build: a virtualenv with lipstream and its dependencies ------------------------
+FROM python:${PYTHON_VERSION}-slim-bookworm AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/lipstream
+WORKDIR /src
+# Only what the wheel needs (pyproject names README.md as the long description).
+COPY pyproject.toml README.md ./
+COPY service/ service/
+# numpy and scipy install as manylinux wheels, so no compiler is needed even here.
+RUN /opt/lipstream/bin/pip install . \
+ && /opt/lipstream/bin/python -c "import lipstream.server.app"
+
+# --- runtime: the interpreter, the virtualenv, a non-root user; no pip cache, no sources
+FROM python:${PYTHON_VERSION}-slim-bookworm AS runtime
+RUN groupadd --system --gid 10001 lipstream \
+ && useradd --system --uid 10001 --gid 10001 --no-create-home \
+        --home-dir /nonexistent --shell /usr/sbin/nologin lipstream
+COPY --from=build /opt/lipstream /opt/lipstream
+ENV PATH=/opt/lipstream/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    LIPSTREAM_SERVER_HOST=0.0.0.0 \
+    LIPSTREAM_SERVER_PORT=8765 \
+    LIPSTREAM_SERVER_DRAIN_TIMEOUT_S=10 \
+    LIPSTREAM_SERVER_LOG_LEVEL=info
+# Numeric, so Kubernetes' runAsNonRoot can check it without reading /etc/passwd.
+USER 10001:10001
+WORKDIR /tmp
+EXPOSE 8765
+# The server drains on SIGTERM (flushes every session's last frames, closes with 1001).
+# The orchestrator's grace period must exceed LIPSTREAM_SERVER_DRAIN_TIMEOUT_S.
+STOPSIGNAL SIGTERM
+# Shell form on purpose: the port comes from the container's environment. The
+# healthcheck is a separate process, not PID 1, so the shell costs nothing there.
+HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
+    CMD lipstream healthcheck --url "http://127.0.0.1:${LIPSTREAM_SERVER_PORT}/healthz" --timeout 3
+# Exec form: the server is PID 1 and receives SIGTERM itself (no shell in between).
+ENTRYPOINT ["lipstream"]
+CMD ["serve"]
