@@ -1,17 +1,24 @@
 """``lipstream analyze AUDIO.wav``: the file path of the engine, and a contract.
 
-Writes the analyze JSON (see :meth:`AnalysisResult.to_json`) to stdout or ``-o``.
+Writes the analyze JSON (see :meth:`AnalysisResult.to_json`), with the standard-set
+fields of :mod:`lipstream.core.sets` in every frame, to stdout or ``-o``; or, with
+``--format``, one of the exports of :mod:`lipstream.core.export` (the same
+:func:`~lipstream.core.export.render` the HTTP endpoint uses).  ``--outputs`` picks
+the frame fields of the ``json`` and ``csv`` formats.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Any
 
+from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
+from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
 from lipstream.core.params import ALLOWED_FPS
 from lipstream.wavfile import read_wav
 
@@ -33,6 +40,25 @@ def register(sub: Any) -> None:
         metavar="NAME=VALUE",
         help="tuning parameter, e.g. --set tau1=0.02 --set smoothing=9 (repeatable)",
     )
+    a.add_argument(
+        "--format",
+        default=DEFAULT_FORMAT,
+        choices=FORMATS,
+        help="output format: the analyze JSON, Rhubarb TSV/JSON/XML, Moho .dat, "
+        "After Effects .jsx or CSV (default: %(default)s)",
+    )
+    a.add_argument(
+        "--outputs",
+        default=",".join(sets.OUTPUTS),
+        metavar="NAME,...",
+        help=f"frame fields of json and csv, from {','.join(sets.OUTPUTS)} (default: all)",
+    )
+    a.add_argument(
+        "--preston-blair",
+        action="store_true",
+        help="moho only: Preston Blair shape names (MBP, etc, E, AI, O, U, FV, L, rest), "
+        "as Rhubarb's --datUsePrestonBlair; OpenToonz needs them",
+    )
     a.set_defaults(func=run)
 
 
@@ -50,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     filt = "offline" if args.offline else "reference" if args.reference else "streaming"
     try:
         tuning = dict(parse_setting(s) for s in args.set)
+        outputs = sets.parse_outputs(args.outputs.split(","))
         samples, rate = read_wav(args.audio)
         result = analyze_samples(
             samples,
@@ -60,13 +87,20 @@ def run(args: argparse.Namespace) -> int:
             lookahead_ms=args.lookahead_ms,
             **tuning,
         )
+        text, _ = render(
+            result.to_json(),
+            args.format,
+            os.path.abspath(args.audio),  # Rhubarb's soundFile is the absolute path
+            outputs=outputs,
+            preston_blair=args.preston_blair,
+        )
     except InvalidInput as exc:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(result.to_json(), separators=(",", ":"))
     if args.output:
-        with open(args.output, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+        # newline="": the text's own line ends (CRLF in CSV) go to the file unchanged
+        with open(args.output, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
     else:
-        sys.stdout.write(text + "\n")
+        sys.stdout.write(text)
     return 0

@@ -1,0 +1,329 @@
+"""Standard mouth-shape sets, derived per frame from (viseme class, key image, lip height).
+
+Theory of operation
+-------------------
+A frame's mouth is known to the core as a lip-shape class (one of :data:`VISEMES`,
+seed paper 001 Fig. 17, or ``None`` when no classifier ran), the key image (0 closed,
+1 partly open, 2 open) and the continuous lip height (0..1).  Avatars and animation
+tools want the same mouth in their own vocabularies; :func:`frame_fields` gives them
+all, as JSON fields to add to a frame of the ``lipstream analyze`` JSON:
+
+==============  ====================================================================
+output          field and meaning
+==============  ====================================================================
+``viseme``      ``"viseme"``: the class itself, or ``null`` when none is known
+``oculus``      ``"oculus"``: the 15 Oculus/OpenXR viseme weights, summing to 1
+``rhubarb``     ``"rhubarb"``: a Rhubarb / Preston Blair shape, ``"A"`` .. ``"H"``, ``"X"``
+``arkit``       ``"arkit"``: ARKit mouth blendshape weights 0..1 (:data:`ARKIT_BLENDSHAPES`)
+``mouth_form``  ``"mouth_form"``: −1 rounded … +1 spread (Live2D ``ParamMouthForm``)
+``live2d``      ``"live2d"``: ``{"ParamMouthOpenY": lip height, "ParamMouthForm": form}``
+``key``,        already fields of every frame (:meth:`Frame.to_dict`); listed here so
+``lip_height``  that ``--outputs`` can select or drop them
+==============  ====================================================================
+
+The mapping tables are data: ``lipstream/data/sets_{oculus,rhubarb,arkit,live2d}.json``,
+one row per class plus ``unclassified``.  Continuous sets are blended by the frame's
+*openness* ``o`` (:func:`openness`), so a spoken vowel fades between its nearly closed
+and its open profile (``aa`` against ``sil`` for the neutral class); the discrete
+Rhubarb shape is looked up by key image, and a key-2 frame whose lip height reaches
+``wide_lip_height`` may take the class's wide shape (C → D).
+
+Without a viseme class (``viseme=None``: the classifier is not wired, or the
+reference filter) every set uses the ``unclassified`` row, which knows only how open
+the mouth is: Oculus blends ``sil`` into an ``aa``-dominated open vowel, Rhubarb shows
+X / B / C (D when wide) for keys 0 / 1 / 2, ARKit opens the jaw, and the mouth form is
+neutral (0).  A lip closure (p, b, m) and a pause cannot be told apart then: both are
+``sil`` / ``X``.
+
+Everything here is pure and deterministic; the tables are read once and validated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Any, Final
+
+from lipstream.core.errors import InvalidInput, LipstreamError
+
+#: The eight lip-shape classes of seed paper 001 (Fig. 17, columns A–H) and ``silent``.
+VISEMES: Final[tuple[str, ...]] = (
+    "closed",
+    "strongly_spread",
+    "spread",
+    "tightly_spread",
+    "neutral",
+    "strongly_rounded",
+    "rounded",
+    "tightly_rounded",
+    "silent",
+)
+#: Table row used when no class is known.
+UNCLASSIFIED: Final = "unclassified"
+#: Names ``--outputs`` accepts, in the order fields appear in a frame.
+OUTPUTS: Final[tuple[str, ...]] = (
+    "key",
+    "lip_height",
+    "viseme",
+    "oculus",
+    "rhubarb",
+    "arkit",
+    "mouth_form",
+    "live2d",
+)
+DEFAULT_OUTPUTS: Final[frozenset[str]] = frozenset(OUTPUTS)
+#: Outputs that are fields of :meth:`Frame.to_dict` already (not added by this module).
+FRAME_OUTPUTS: Final[frozenset[str]] = frozenset({"key", "lip_height"})
+KEYS: Final[tuple[int, ...]] = (0, 1, 2)
+OCULUS_VISEMES: Final[tuple[str, ...]] = (
+    "sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou",
+)  # fmt: skip
+RHUBARB_SHAPES: Final[tuple[str, ...]] = ("A", "B", "C", "D", "E", "F", "G", "H", "X")
+#: Openness = KEY_BLEND · key/2 + (1 − KEY_BLEND) · lip_height: the key image (the
+#: drawing the filter chose) and the continuous height count equally.
+KEY_BLEND: Final = 0.5
+#: Decimals of every weight in the JSON (the lip height has 4 too, Frame.to_dict).
+WEIGHT_DECIMALS: Final = 4
+#: Tolerance when checking that a table profile sums to 1.
+PROFILE_SUM_TOL: Final = 1e-6
+DATA_FILES: Final[Mapping[str, str]] = {
+    "oculus": "sets_oculus.json",
+    "rhubarb": "sets_rhubarb.json",
+    "arkit": "sets_arkit.json",
+    "live2d": "sets_live2d.json",
+}
+ROWS: Final[tuple[str, ...]] = (*VISEMES, UNCLASSIFIED)
+
+
+@dataclass(frozen=True, slots=True)
+class Tables:
+    """The validated mapping tables (one entry per row of :data:`ROWS`)."""
+
+    #: row → (low profile, high profile), each a full weight vector in OCULUS_VISEMES order.
+    oculus: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]]
+    #: row → shape for key 0, 1, 2.
+    rhubarb_by_key: Mapping[str, tuple[str, str, str]]
+    #: row → shape replacing the key-2 shape when lip_height ≥ wide_lip_height.
+    rhubarb_wide: Mapping[str, str]
+    wide_lip_height: float
+    #: Rhubarb letter → Preston Blair name (Rhubarb's ``--datUsePrestonBlair``).
+    preston_blair: Mapping[str, str]
+    #: ARKit blendshape names, in output order.
+    arkit_names: tuple[str, ...]
+    #: row → (base, gain) per name of arkit_names.
+    arkit: Mapping[str, tuple[tuple[float, float], ...]]
+    live2d_open: str
+    live2d_form: str
+    #: row → mouth form, −1 .. +1.
+    form: Mapping[str, float]
+
+
+def _load(name: str) -> Any:
+    text = resources.files("lipstream").joinpath("data", name).read_text(encoding="utf-8")
+    return json.loads(text)
+
+
+def _bad(name: str, what: str) -> LipstreamError:
+    return LipstreamError(f"lipstream/data/{name}: {what}")
+
+
+def _rows(name: str, classes: Mapping[str, Any]) -> None:
+    missing = [r for r in ROWS if r not in classes]
+    extra = [r for r in classes if r not in ROWS]
+    if missing or extra:
+        raise _bad(name, f"rows missing {missing}, unknown {extra}")
+
+
+def _profile(name: str, row: str, prof: Mapping[str, float]) -> tuple[float, ...]:
+    unknown = [v for v in prof if v not in OCULUS_VISEMES]
+    if unknown:
+        raise _bad(name, f"{row}: unknown visemes {unknown}")
+    vec = tuple(float(prof.get(v, 0.0)) for v in OCULUS_VISEMES)
+    if min(vec) < 0 or abs(sum(vec) - 1.0) > PROFILE_SUM_TOL:
+        raise _bad(name, f"{row}: weights must be ≥ 0 and sum to 1, got {dict(prof)}")
+    return vec
+
+
+@cache
+def tables() -> Tables:
+    """Read and validate the four data files (once); a bad table is our bug and raises."""
+    f = DATA_FILES["oculus"]
+    oc = _load(f)
+    if tuple(oc["visemes"]) != OCULUS_VISEMES:
+        raise _bad(f, f"visemes {oc['visemes']} != {OCULUS_VISEMES}")
+    _rows(f, oc["classes"])
+    oculus = {
+        r: (_profile(f, r, c["low"]), _profile(f, r, c["high"])) for r, c in oc["classes"].items()
+    }
+
+    f = DATA_FILES["rhubarb"]
+    rh = _load(f)
+    _rows(f, rh["classes"])
+    by_key: dict[str, tuple[str, str, str]] = {}
+    wide: dict[str, str] = {}
+    for r, c in rh["classes"].items():
+        shapes = list(c["key"]) + ([c["wide"]] if "wide" in c else [])
+        if len(c["key"]) != len(KEYS) or any(s not in RHUBARB_SHAPES for s in shapes):
+            raise _bad(f, f"{r}: need one shape of {RHUBARB_SHAPES} per key, got {c}")
+        by_key[r] = (c["key"][0], c["key"][1], c["key"][2])
+        if "wide" in c:
+            wide[r] = c["wide"]
+    pb = dict(rh["preston_blair"]["names"])
+    if sorted(pb) != sorted(RHUBARB_SHAPES):
+        raise _bad(f, f"preston_blair names must cover {RHUBARB_SHAPES}")
+
+    f = DATA_FILES["arkit"]
+    ar = _load(f)
+    names = tuple(ar["blendshapes"])
+    symmetric = set(ar["symmetric"])
+    _rows(f, ar["classes"])
+    arkit: dict[str, tuple[tuple[float, float], ...]] = {}
+    for r, c in ar["classes"].items():
+        entries: dict[str, tuple[float, float]] = {}
+        for k, (base, gain) in c.items():
+            targets = [k + "Left", k + "Right"] if k in symmetric else [k]
+            if any(t not in names for t in targets):
+                raise _bad(f, f"{r}: unknown blendshape {k!r}")
+            for t in targets:
+                entries[t] = (float(base), float(gain))
+        arkit[r] = tuple(entries.get(n, (0.0, 0.0)) for n in names)
+
+    f = DATA_FILES["live2d"]
+    l2 = _load(f)
+    _rows(f, l2["classes"])
+    form = {r: float(v) for r, v in l2["classes"].items()}
+    if any(not -1.0 <= v <= 1.0 for v in form.values()):
+        raise _bad(f, f"mouth forms must be in [-1, 1], got {form}")
+
+    return Tables(
+        oculus=oculus,
+        rhubarb_by_key=by_key,
+        rhubarb_wide=wide,
+        wide_lip_height=float(rh["wide_lip_height"]),
+        preston_blair=pb,
+        arkit_names=names,
+        arkit=arkit,
+        live2d_open=str(l2["open_parameter"]),
+        live2d_form=str(l2["form_parameter"]),
+        form=form,
+    )
+
+
+def parse_outputs(names: Iterable[str]) -> frozenset[str]:
+    """Validate output names (e.g. from ``--outputs key,oculus``); unknown → InvalidInput."""
+    chosen = frozenset(n.strip() for n in names if n.strip())
+    unknown = sorted(chosen - DEFAULT_OUTPUTS)
+    if unknown:
+        raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
+    return chosen
+
+
+def _check(viseme: str | None, key: int, lip_height: float) -> tuple[str, float]:
+    """The table row and the lip height clipped to [0, 1]; bad values → InvalidInput."""
+    if viseme is not None and viseme not in VISEMES:
+        raise InvalidInput(f"viseme={viseme!r} not in {VISEMES}")
+    if isinstance(key, bool) or key not in KEYS:
+        raise InvalidInput(f"key={key!r} not in {KEYS}")
+    h = float(lip_height)
+    if not math.isfinite(h):
+        raise InvalidInput(f"lip_height={lip_height!r} is not finite")
+    return (viseme if viseme is not None else UNCLASSIFIED), min(1.0, max(0.0, h))
+
+
+def openness(key: int, lip_height: float) -> float:
+    """How open the mouth is, 0..1: the key image and the lip height blended (:data:`KEY_BLEND`)."""
+    return KEY_BLEND * key / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * lip_height
+
+
+def _round_to_one(weights: list[float]) -> list[float]:
+    """Round to WEIGHT_DECIMALS and move the rounding residue onto the largest weight."""
+    r = [round(w, WEIGHT_DECIMALS) for w in weights]
+    top = max(range(len(r)), key=lambda i: r[i])
+    r[top] = round(r[top] + (1.0 - sum(r)), WEIGHT_DECIMALS)
+    return r
+
+
+def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+    """The 15 Oculus/OpenXR viseme weights (all names, in OCULUS_VISEMES order; sum 1)."""
+    row, h = _check(viseme, key, lip_height)
+    o = openness(key, h)
+    low, high = tables().oculus[row]
+    w = _round_to_one([(1.0 - o) * a + o * b for a, b in zip(low, high, strict=True)])
+    return dict(zip(OCULUS_VISEMES, w, strict=True))
+
+
+def rhubarb_shape(viseme: str | None, key: int, lip_height: float) -> str:
+    """The Rhubarb / Preston Blair mouth shape letter, ``"A"`` .. ``"H"`` or ``"X"``."""
+    row, h = _check(viseme, key, lip_height)
+    t = tables()
+    if key == KEYS[-1] and h >= t.wide_lip_height and row in t.rhubarb_wide:
+        return t.rhubarb_wide[row]
+    return t.rhubarb_by_key[row][key]
+
+
+def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+    """ARKit mouth blendshape weights 0..1, every name of the table, mouthClose ≤ jawOpen."""
+    row, h = _check(viseme, key, lip_height)
+    o = openness(key, h)
+    t = tables()
+    w = {
+        n: min(1.0, max(0.0, base + gain * o))
+        for n, (base, gain) in zip(t.arkit_names, t.arkit[row], strict=True)
+    }
+    if "mouthClose" in w and "jawOpen" in w:
+        w["mouthClose"] = min(w["mouthClose"], w["jawOpen"])
+    return {n: round(v, WEIGHT_DECIMALS) for n, v in w.items()}
+
+
+def mouth_form(viseme: str | None, key: int = 0, lip_height: float = 0.0) -> float:
+    """−1 (most rounded) … +1 (most spread), Live2D ``ParamMouthForm``; 0 unclassified."""
+    row, _ = _check(viseme, key, lip_height)
+    return tables().form[row]
+
+
+def frame_fields(
+    viseme: str | None, key: int, lip_height: float, outputs: frozenset[str]
+) -> dict[str, Any]:
+    """The JSON fields to add to one frame for the requested ``outputs``.
+
+    Args:
+        viseme: the frame's class (one of :data:`VISEMES`) or ``None`` if unknown.
+        key: the key image, 0 / 1 / 2.
+        lip_height: 0..1 (clipped; must be finite).
+        outputs: a subset of :data:`OUTPUTS`; ``key`` and ``lip_height`` add nothing
+            (they are frame fields already).
+
+    Returns:
+        ``{"viseme": ..., "oculus": {...}, "rhubarb": "A", "arkit": {...},
+        "mouth_form": f, "live2d": {...}}``, restricted to ``outputs``, in that order.
+        The caller merges it into the frame dict.
+
+    Raises:
+        InvalidInput: an unknown output, viseme or key, or a non-finite lip height.
+    """
+    unknown = sorted(outputs - DEFAULT_OUTPUTS)
+    if unknown:
+        raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
+    _, h = _check(viseme, key, lip_height)
+    out: dict[str, Any] = {}
+    if "viseme" in outputs:
+        out["viseme"] = viseme
+    if "oculus" in outputs:
+        out["oculus"] = oculus_weights(viseme, key, h)
+    if "rhubarb" in outputs:
+        out["rhubarb"] = rhubarb_shape(viseme, key, h)
+    if "arkit" in outputs:
+        out["arkit"] = arkit_weights(viseme, key, h)
+    if "mouth_form" in outputs:
+        out["mouth_form"] = mouth_form(viseme, key, h)
+    if "live2d" in outputs:
+        t = tables()
+        out["live2d"] = {
+            t.live2d_open: round(h, WEIGHT_DECIMALS),
+            t.live2d_form: mouth_form(viseme, key, h),
+        }
+    return out
