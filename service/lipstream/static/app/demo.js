@@ -1,0 +1,245 @@
+// Avatar demo (/): the microphone drives a character's mouth; a room view shows another
+// speaker's. State for tests and curious users is on window.lipstreamDemo.
+import {
+  KEYS,
+  LipstreamClient,
+  LipstreamSubscriber,
+  MouthScheduler,
+  VISEMES,
+  visemeFromKey,
+  visemeOf,
+} from "/js/lipstream/lipstream.js";
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+
+const state = {
+  frames: [], // every mouth frame received by the publisher (with audioTime)
+  watchFrames: [], // every mouth frame received by the room view
+  started: null,
+  status: "idle",
+  observedMs: null,
+  visemesSeen: false,
+};
+window.lipstreamDemo = state;
+
+// --- drawings ----------------------------------------------------------------------------
+
+const DEFAULT_KEYS = KEYS.map((_, k) => `/img/mouth/key-${k}.svg`);
+let keyImages = [...DEFAULT_KEYS];
+const visemeImage = (name) => `/img/mouth/${name}.svg`;
+
+function showChips() {
+  const chips = $("chips");
+  chips.replaceChildren();
+  const all = [...keyImages.map((src, k) => [src, `key ${k}: ${KEYS[k]}`, `k${k}`]), ...VISEMES.map((v) => [visemeImage(v), v, v])];
+  for (const [src, title, id] of all) {
+    const img = new Image();
+    img.src = src;
+    img.title = title;
+    img.dataset.id = id;
+    chips.append(img);
+  }
+}
+
+function highlightChip(id) {
+  for (const img of $("chips").children) img.classList.toggle("on", img.dataset.id === id);
+}
+
+function setKeyImages(files) {
+  const pngs = [...files].filter((f) => f.type === "image/png" || f.name.toLowerCase().endsWith(".png"));
+  pngs.sort((a, b) => a.name.localeCompare(b.name));
+  pngs.slice(0, 3).forEach((f, k) => {
+    keyImages[k] = URL.createObjectURL(f);
+  });
+  showChips();
+  draw($("mouth"), lastFrame);
+}
+
+$("png-drop").addEventListener("dragover", (e) => {
+  e.preventDefault();
+  $("png-drop").classList.add("over");
+});
+$("png-drop").addEventListener("dragleave", () => $("png-drop").classList.remove("over"));
+$("png-drop").addEventListener("drop", (e) => {
+  e.preventDefault();
+  $("png-drop").classList.remove("over");
+  setKeyImages(e.dataTransfer.files);
+});
+for (const k of [0, 1, 2]) {
+  $(`png-${k}`).addEventListener("change", (e) => {
+    const f = e.target.files[0];
+    if (!f) return;
+    keyImages[k] = URL.createObjectURL(f);
+    showChips();
+  });
+}
+$("png-reset").addEventListener("click", () => {
+  keyImages = [...DEFAULT_KEYS];
+  showChips();
+});
+
+/** Draw one frame's mouth into `img` in the chosen style. */
+function draw(img, frame) {
+  const style = $("style").value;
+  const key = frame ? frame.key ?? 0 : 0;
+  let src;
+  let id;
+  if (style === "viseme") {
+    const v = visemeOf(frame);
+    const name = v ?? visemeFromKey(frame);
+    $("viseme-note").textContent = v || !frame ? "" : "frames carry no viseme yet: shapes derived from the key image";
+    src = visemeImage(name);
+    id = name;
+    img.dataset.viseme = name;
+  } else {
+    src = keyImages[key];
+    id = `k${key}`;
+  }
+  if (img.getAttribute("src") !== src) img.setAttribute("src", src);
+  img.dataset.key = String(key);
+  return id;
+}
+
+// --- publisher ---------------------------------------------------------------------------
+
+let client = null;
+let lastFrame = null;
+const scheduler = new MouthScheduler();
+
+function kv(table, obj) {
+  table.replaceChildren();
+  for (const [k, v] of Object.entries(obj)) {
+    const tr = table.insertRow();
+    tr.insertCell().textContent = k;
+    tr.insertCell().textContent = Array.isArray(v) ? v.join(", ") : String(v);
+  }
+}
+
+function showLatency() {
+  const a = state.started?.latency_ms;
+  const parts = [a == null ? "–" : `${a.toFixed(1)} ms`];
+  if (state.observedMs != null) parts.push(`observed ${state.observedMs.toFixed(0)} ms`);
+  $("latency").textContent = parts.join(" · ");
+}
+
+async function startMic() {
+  $("mic-start").disabled = true;
+  const monitor = $("monitor").checked;
+  client = new LipstreamClient({
+    room: $("room").value.trim() || undefined,
+    playbackDelay: true,
+    onStatus: (s) => {
+      state.status = s;
+      $("status").textContent = s;
+    },
+    onStarted: (m) => {
+      state.started = m;
+      const { type, v, ...settings } = m;
+      kv($("settings"), settings);
+      showLatency();
+    },
+    onMouth: (m, t) => {
+      const now = client.ctx.currentTime;
+      const observed = (now - t.audioTime) * 1000;
+      state.observedMs = state.observedMs == null ? observed : 0.9 * state.observedMs + 0.1 * observed;
+      state.frames.push({ ...m, audioTime: t.audioTime });
+      if (visemeOf(m)) state.visemesSeen = true;
+      if (monitor) scheduler.push(m, t.playTime);
+      else scheduler.push(m, -Infinity);
+    },
+    onError: (e) => {
+      $("status").textContent = `error ${e.code}: ${e.message}`;
+    },
+  });
+  try {
+    const stream = await client.startMicrophone();
+    if (monitor) client.ctx.createMediaStreamSource(stream).connect(client.output);
+    $("mic-stop").disabled = false;
+  } catch (err) {
+    $("status").textContent = `microphone: ${err.message}`;
+    $("mic-start").disabled = false;
+  }
+}
+
+$("mic-start").addEventListener("click", startMic);
+$("mic-stop").addEventListener("click", () => {
+  client?.stop();
+  $("mic-stop").disabled = true;
+  $("mic-start").disabled = false;
+});
+$("style").addEventListener("change", () => {
+  draw($("mouth"), lastFrame);
+  draw($("watch-mouth"), watchFrame);
+});
+
+// --- room view -----------------------------------------------------------------------------
+
+let subscriber = null;
+let watchFrame = null;
+
+function startWatch() {
+  const room = $("watch-room").value.trim();
+  if (!room) return;
+  subscriber?.close();
+  subscriber = new LipstreamSubscriber({
+    room,
+    onStatus: (s) => {
+      $("watch-status").textContent = s;
+      state.watchStatus = s;
+    },
+    onStarted: (m) => {
+      $("watch-status").textContent = `watching room ${room}: session ${m.session}, latency ${m.latency_ms} ms`;
+    },
+    onMouth: (m) => {
+      watchFrame = m;
+      state.watchFrames.push(m);
+    },
+    onEnded: () => {
+      watchFrame = null;
+    },
+  });
+  $("watch-start").disabled = true;
+  $("watch-stop").disabled = false;
+}
+
+$("watch-start").addEventListener("click", startWatch);
+$("watch-stop").addEventListener("click", () => {
+  subscriber?.close();
+  subscriber = null;
+  $("watch-start").disabled = false;
+  $("watch-stop").disabled = true;
+});
+
+// --- render loop ---------------------------------------------------------------------------
+
+function frameInfo(f) {
+  if (!f) return { frame: "–" };
+  const o = { frame: f.frame, time: `${f.time.toFixed(3)} s`, key: `${f.key} (${KEYS[f.key]})`, lip_height: f.lip_height };
+  o.viseme = visemeOf(f) ?? "(not in frames)";
+  return o;
+}
+
+let shown = -1;
+function tick() {
+  if (client?.ctx) {
+    const f = scheduler.current(client.ctx.currentTime);
+    if (f && f !== lastFrame) {
+      lastFrame = f;
+      highlightChip(draw($("mouth"), f));
+    }
+    if (lastFrame && lastFrame.frame !== shown) {
+      shown = lastFrame.frame;
+      kv($("frame"), frameInfo(lastFrame));
+      showLatency();
+    }
+  }
+  draw($("watch-mouth"), watchFrame);
+  requestAnimationFrame(tick);
+}
+
+showChips();
+if (params.get("room")) $("room").value = $("watch-room").value = params.get("room");
+if (params.get("style")) $("style").value = params.get("style");
+if (params.has("watch")) startWatch();
+requestAnimationFrame(tick);
