@@ -217,8 +217,19 @@ def redis_server(tmp: Path) -> tuple[subprocess.Popen[bytes], int]:
         pytest.fail("redis-server is not installed (Debian package redis-server); needed here")
     port = free_port()
     proc = subprocess.Popen(
-        [exe, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(tmp)]
-        + ["--save", "", "--appendonly", "no"],
+        [
+            exe,
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--dir",
+            str(tmp),
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+        ],
         stdout=subprocess.DEVNULL,
     )
     deadline = time.monotonic() + WAIT

@@ -35,7 +35,6 @@ import pytest
 import yaml
 from deployutil import (
     DEPLOY,
-    K8S,
     ROOT,
     WAIT,
     Server,
@@ -86,8 +85,14 @@ def seconds(duration: str) -> float:
 
 def check_compose(path: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec"]
-        + [str(path)],
+        [
+            sys.executable,
+            "-m",
+            "check_jsonschema",
+            "--builtin-schema",
+            "vendor.compose-spec",
+            str(path),
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -368,9 +373,7 @@ def test_grafana_provisioning_matches_the_dashboard_and_compose() -> None:
         for t in p["targets"]:
             assert t["datasource"]["uid"] == ds["uid"]
     (provider,) = load_yaml(GRAFANA / "provisioning/dashboards/lipstream.yaml")["providers"]
-    mounts = {
-        v.split(":")[0]: v.split(":")[1] for v in compose()["services"]["grafana"]["volumes"]
-    }
+    mounts = {v.split(":")[0]: v.split(":")[1] for v in compose()["services"]["grafana"]["volumes"]}
     assert mounts["./grafana/dashboards"] == provider["options"]["path"]
     assert mounts["./grafana/provisioning"] == "/etc/grafana/provisioning"
     assert (COMPOSE.parent / "grafana/dashboards/lipstream.json").resolve() == DASHBOARD.resolve()
