@@ -1,0 +1,424 @@
+// lipstream wire protocol v1 messages (PROTOCOL.md at the repository root).
+// Client → server: StartMessage, EndMessage (JSON text) and raw PCM (binary).
+// Server → client: Started, Mouth, Dropped, Ended, ErrorMessage, Subscribed (JSON text;
+// this client always asks for "format":"json", so mouth messages are JSON text too).
+// Parsing ignores fields it does not know (servers may add fields within a version)
+// and throws ProtocolException naming any required field that is missing or mistyped.
+using System;
+using System.Collections.Generic;
+using System.Globalization;
+
+namespace Lipstream
+{
+    /// <summary>A server message broke the protocol; Message names the bad field or value.</summary>
+    public sealed class ProtocolException : Exception
+    {
+        public ProtocolException(string message) : base(message) { }
+    }
+
+    public static class Protocol
+    {
+        public const int Version = 1;
+        public static readonly int[] SampleRates = { 8000, 16000, 22050, 24000, 32000, 44100, 48000 };
+        public static readonly int[] FrameRates = { 12, 15, 24, 25, 30, 48, 50, 60 };
+    }
+
+    /// <summary>Client → server <c>start</c> (§Start). Null optional fields are left to the server.</summary>
+    public sealed class StartMessage
+    {
+        public int SampleRate = 16000;
+        /// <summary>"s16le" or "f32le".</summary>
+        public string Encoding = "s16le";
+        public int Fps = 24;
+        /// <summary>Streaming look-ahead in ms; null = the engine default.</summary>
+        public double? LookaheadMs;
+        /// <summary>"auto", "male", "female"; null = server default ("auto").</summary>
+        public string Gender;
+        /// <summary>"streaming", "offline", "reference"; null = server default ("streaming").</summary>
+        public string Filter;
+        /// <summary>Per-frame outputs; null = all the server has.</summary>
+        public string[] Outputs;
+        /// <summary>Mouth message format. This client parses only "json".</summary>
+        public string Format = "json";
+
+        public Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "start";
+            d["v"] = Protocol.Version;
+            d["sample_rate"] = SampleRate;
+            d["encoding"] = Encoding;
+            d["fps"] = Fps;
+            d["lookahead_ms"] = LookaheadMs.HasValue ? (object)LookaheadMs.Value : null;
+            if (Gender != null) d["gender"] = Gender;
+            if (Filter != null) d["filter"] = Filter;
+            if (Outputs != null) d["outputs"] = new List<string>(Outputs);
+            d["format"] = Format;
+            return d;
+        }
+
+        public string ToJson() { return Json.Serialize(ToDictionary()); }
+    }
+
+    /// <summary>Client → server <c>end</c>: no more audio (§End).</summary>
+    public static class EndMessage
+    {
+        public static string ToJson() { return "{\"type\":\"end\"}"; }
+    }
+
+    /// <summary>Any server → client message; <see cref="Parse"/> returns the typed subclass.</summary>
+    public abstract class ServerMessage
+    {
+        /// <summary>The decoded JSON object, with any fields this client does not know.</summary>
+        public Dictionary<string, object> Raw;
+
+        public abstract string Type { get; }
+
+        /// <summary>The message's fields as this client understood them (for logs and tests).</summary>
+        public abstract Dictionary<string, object> ToDictionary();
+
+        public string ToJson() { return Json.Serialize(ToDictionary()); }
+
+        public static ServerMessage Parse(string text)
+        {
+            object o;
+            try { o = Json.Parse(text); }
+            catch (JsonException e) { throw new ProtocolException(e.Message); }
+            var d = o as Dictionary<string, object>;
+            if (d == null) throw new ProtocolException("server message must be a JSON object");
+            return FromDictionary(d);
+        }
+
+        public static ServerMessage FromDictionary(Dictionary<string, object> d)
+        {
+            string t = F.Str(d, "type");
+            ServerMessage m;
+            switch (t)
+            {
+                case "mouth": m = Mouth.From(d); break;
+                case "started": m = Started.From(d); break;
+                case "dropped": m = new Dropped { Count = F.Int(d, "count"), Total = F.Int(d, "total") }; break;
+                case "ended":
+                    m = new Ended
+                    {
+                        Session = F.Str(d, "session"),
+                        Frames = F.Int(d, "frames"),
+                        Samples = F.Long(d, "samples"),
+                        Reason = d.ContainsKey("reason") ? F.Str(d, "reason") : "end",
+                    };
+                    break;
+                case "error": m = new ErrorMessage { Code = F.Str(d, "code"), Message = F.Str(d, "message") }; break;
+                case "subscribed":
+                    m = new Subscribed { V = F.Int(d, "v"), Room = F.Str(d, "room"), Format = F.Str(d, "format") };
+                    break;
+                default: throw new ProtocolException("unknown message type '" + t + "'");
+            }
+            m.Raw = d;
+            return m;
+        }
+    }
+
+    /// <summary>One frame of mouth state (§Mouth), stamped with the audio position it describes.</summary>
+    public sealed class Mouth : ServerMessage
+    {
+        public string Session;
+        /// <summary>Frame number from the start of the stream at the session's fps.</summary>
+        public int FrameIndex;
+        /// <summary>Audio sample position (at the publisher's sample rate) this frame describes.</summary>
+        public long Sample;
+        /// <summary>Audio time in seconds: frame / fps.</summary>
+        public double Time;
+        /// <summary>Key image: 0 closed, 1 partly open, 2 open (null if not requested).</summary>
+        public int? Key;
+        /// <summary>Lip height 0 (closed) .. 1 (widest) (null if not requested).</summary>
+        public double? LipHeight;
+        /// <summary>Viseme class name, once the engine sends it; else null.</summary>
+        public string Viseme;
+        /// <summary>Oculus/OpenXR 15 viseme weights (sil, PP, ..., ou), once the engine sends them.</summary>
+        public Dictionary<string, double> Oculus;
+        /// <summary>ARKit mouth blendshape weights (jawOpen, ...), once the engine sends them.</summary>
+        public Dictionary<string, double> Arkit;
+
+        public override string Type { get { return "mouth"; } }
+
+        internal static Mouth From(Dictionary<string, object> d)
+        {
+            var m = new Mouth
+            {
+                Session = F.Str(d, "session"),
+                FrameIndex = F.Int(d, "frame"),
+                Sample = F.Long(d, "sample"),
+                Time = F.Num(d, "time"),
+            };
+            if (d.ContainsKey("key")) m.Key = F.Int(d, "key");
+            if (d.ContainsKey("lip_height")) m.LipHeight = F.Num(d, "lip_height");
+            if (d.ContainsKey("viseme") && d["viseme"] is string) m.Viseme = (string)d["viseme"];
+            m.Oculus = F.Weights(d, "oculus");
+            m.Arkit = F.Weights(d, "arkit");
+            return m;
+        }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "mouth";
+            d["session"] = Session;
+            d["frame"] = FrameIndex;
+            d["time"] = Time;
+            d["sample"] = Sample;
+            if (Key.HasValue) d["key"] = Key.Value;
+            if (LipHeight.HasValue) d["lip_height"] = LipHeight.Value;
+            if (Viseme != null) d["viseme"] = Viseme;
+            if (Oculus != null) d["oculus"] = Oculus;
+            if (Arkit != null) d["arkit"] = Arkit;
+            return d;
+        }
+    }
+
+    /// <summary>The session is open (§Started): settings echoed, plus session id, latency, room.</summary>
+    public sealed class Started : ServerMessage
+    {
+        public int V;
+        public string Session;
+        /// <summary>Algorithmic latency; null for the offline filters.</summary>
+        public double? LatencyMs;
+        public long? LatencySamples;
+        public int SampleRate;
+        public string Encoding;
+        public int Fps;
+        public double? LookaheadMs;
+        public string Gender;
+        public string Filter;
+        public List<string> Outputs;
+        public string Format;
+        public string Room;
+
+        public override string Type { get { return "started"; } }
+
+        internal static Started From(Dictionary<string, object> d)
+        {
+            var s = new Started
+            {
+                V = F.Int(d, "v"),
+                Session = F.Str(d, "session"),
+                LatencyMs = F.OptNum(d, "latency_ms"),
+                LatencySamples = F.OptLong(d, "latency_samples"),
+                SampleRate = F.Int(d, "sample_rate"),
+                Encoding = F.Str(d, "encoding"),
+                Fps = F.Int(d, "fps"),
+                LookaheadMs = F.OptNum(d, "lookahead_ms"),
+                Gender = F.Str(d, "gender"),
+                Filter = F.Str(d, "filter"),
+                Outputs = F.Strs(d, "outputs"),
+                Format = F.Str(d, "format"),
+                Room = d.ContainsKey("room") ? F.OptStr(d, "room") : null,
+            };
+            if (s.V != Protocol.Version)
+                throw new ProtocolException("started v=" + s.V + " is not " + Protocol.Version);
+            return s;
+        }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "started";
+            d["v"] = V;
+            d["session"] = Session;
+            d["latency_ms"] = LatencyMs.HasValue ? (object)LatencyMs.Value : null;
+            d["latency_samples"] = LatencySamples.HasValue ? (object)LatencySamples.Value : null;
+            d["sample_rate"] = SampleRate;
+            d["encoding"] = Encoding;
+            d["fps"] = Fps;
+            d["lookahead_ms"] = LookaheadMs.HasValue ? (object)LookaheadMs.Value : null;
+            d["gender"] = Gender;
+            d["filter"] = Filter;
+            d["outputs"] = Outputs;
+            d["format"] = Format;
+            d["room"] = Room;
+            return d;
+        }
+    }
+
+    /// <summary>A slow subscriber lost Count mouth messages just before the next one (§Subscribe).</summary>
+    public sealed class Dropped : ServerMessage
+    {
+        public int Count;
+        public int Total;
+        public override string Type { get { return "dropped"; } }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "dropped";
+            d["count"] = Count;
+            d["total"] = Total;
+            return d;
+        }
+    }
+
+    /// <summary>The session is over (§Ended); Reason is "end", "shutdown" or "disconnect".</summary>
+    public sealed class Ended : ServerMessage
+    {
+        public string Session;
+        public int Frames;
+        public long Samples;
+        public string Reason;
+        public override string Type { get { return "ended"; } }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "ended";
+            d["session"] = Session;
+            d["frames"] = Frames;
+            d["samples"] = Samples;
+            d["reason"] = Reason;
+            return d;
+        }
+    }
+
+    /// <summary>The last message before the server closes (§Errors). Code is from PROTOCOL.md.</summary>
+    public sealed class ErrorMessage : ServerMessage
+    {
+        public string Code;
+        public string Message;
+        public override string Type { get { return "error"; } }
+
+        /// <summary>Errors that the same request would get again: do not reconnect.</summary>
+        public bool IsFatal
+        {
+            get
+            {
+                switch (Code)
+                {
+                    case "capacity": case "idle_timeout": case "internal": return false;
+                    default: return true;
+                }
+            }
+        }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "error";
+            d["code"] = Code;
+            d["message"] = Message;
+            return d;
+        }
+    }
+
+    /// <summary>The subscription is open (§Subscribe).</summary>
+    public sealed class Subscribed : ServerMessage
+    {
+        public int V;
+        public string Room;
+        public string Format;
+        public override string Type { get { return "subscribed"; } }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "subscribed";
+            d["v"] = V;
+            d["room"] = Room;
+            d["format"] = Format;
+            return d;
+        }
+    }
+
+    /// <summary>Typed field access with errors that name the field.</summary>
+    static class F
+    {
+        static object Get(Dictionary<string, object> d, string k)
+        {
+            object v;
+            if (!d.TryGetValue(k, out v)) throw new ProtocolException("message needs field '" + k + "'");
+            return v;
+        }
+
+        static ProtocolException Bad(string k, object v, string want)
+        {
+            string shown = v == null ? "null" : Json.Serialize(v);
+            if (shown.Length > 60) shown = shown.Substring(0, 57) + "...";
+            return new ProtocolException(k + "=" + shown + " must be " + want);
+        }
+
+        public static string Str(Dictionary<string, object> d, string k)
+        {
+            var s = Get(d, k) as string;
+            if (s == null) throw Bad(k, d[k], "a string");
+            return s;
+        }
+
+        public static string OptStr(Dictionary<string, object> d, string k)
+        {
+            object v = Get(d, k);
+            if (v == null) return null;
+            var s = v as string;
+            if (s == null) throw Bad(k, v, "a string or null");
+            return s;
+        }
+
+        public static long Long(Dictionary<string, object> d, string k)
+        {
+            object v = Get(d, k);
+            if (!(v is long)) throw Bad(k, v, "an integer");
+            return (long)v;
+        }
+
+        public static int Int(Dictionary<string, object> d, string k)
+        {
+            long l = Long(d, k);
+            if (l < int.MinValue || l > int.MaxValue) throw Bad(k, l, "a 32-bit integer");
+            return (int)l;
+        }
+
+        public static long? OptLong(Dictionary<string, object> d, string k)
+        {
+            return Get(d, k) == null ? (long?)null : Long(d, k);
+        }
+
+        public static double Num(Dictionary<string, object> d, string k)
+        {
+            object v = Get(d, k);
+            if (v is long) return (long)v;
+            if (v is double) return (double)v;
+            throw Bad(k, v, "a number");
+        }
+
+        public static double? OptNum(Dictionary<string, object> d, string k)
+        {
+            return Get(d, k) == null ? (double?)null : Num(d, k);
+        }
+
+        public static List<string> Strs(Dictionary<string, object> d, string k)
+        {
+            var a = Get(d, k) as List<object>;
+            if (a == null) throw Bad(k, d[k], "a list of strings");
+            var r = new List<string>();
+            foreach (object x in a)
+            {
+                var s = x as string;
+                if (s == null) throw Bad(k, d[k], "a list of strings");
+                r.Add(s);
+            }
+            return r;
+        }
+
+        /// <summary>An optional {name: weight} object; null when absent or not an object.</summary>
+        public static Dictionary<string, double> Weights(Dictionary<string, object> d, string k)
+        {
+            object v;
+            if (!d.TryGetValue(k, out v)) return null;
+            var o = v as Dictionary<string, object>;
+            if (o == null) return null;
+            var r = new Dictionary<string, double>();
+            foreach (var e in o)
+            {
+                if (e.Value is long) r[e.Key] = (long)e.Value;
+                else if (e.Value is double) r[e.Key] = (double)e.Value;
+            }
+            return r;
+        }
+    }
+}
