@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from dockerfile_parse import DockerfileParser
@@ -244,3 +245,11 @@ def redis_server(tmp: Path) -> tuple[subprocess.Popen[bytes], int]:
         time.sleep(0.05)
     proc.kill()
     pytest.fail("redis-server did not answer PING")
+
+
+def tone(seconds: float, sr: int = 16000) -> bytes:
+    """A gated two-partial voiced signal, int16 little-endian."""
+    t = np.arange(int(sr * seconds)) / sr
+    gate = np.sin(2 * np.pi * 3.0 * t) > -0.2
+    x = gate * (0.4 * np.sin(2 * np.pi * 150 * t) + 0.3 * np.sin(2 * np.pi * 650 * t))
+    return (x * 20000).astype("<i2").tobytes()

@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import kubernetes_validate
-import numpy as np
 import pytest
 import yaml
 from deployutil import (
@@ -47,6 +46,7 @@ from deployutil import (
     k8s_object,
     load_yaml,
     resolve,
+    tone,
 )
 from prometheus_client import CollectorRegistry
 from websockets.exceptions import ConnectionClosed
@@ -492,14 +492,6 @@ def test_healthcheck_fails_when_nothing_listens() -> None:
     r = run_healthcheck(free_port())
     assert r.returncode == 1, r.stdout + r.stderr
     assert "unhealthy" in r.stderr
-
-
-def tone(seconds: float, sr: int = 16000) -> bytes:
-    """A gated two-partial voiced signal, int16 little-endian."""
-    t = np.arange(int(sr * seconds)) / sr
-    gate = np.sin(2 * np.pi * 3.0 * t) > -0.2
-    x = gate * (0.4 * np.sin(2 * np.pi * 150 * t) + 0.3 * np.sin(2 * np.pi * 650 * t))
-    return (x * 20000).astype("<i2").tobytes()
 
 
 def test_entrypoint_drains_a_live_session_on_sigterm_and_exits_0(tmp_path: Path) -> None:

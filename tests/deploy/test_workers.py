@@ -23,8 +23,7 @@ import signal
 import sys
 from pathlib import Path
 
-from deployutil import WAIT, Server, base_env, redis_server
-from test_manifests import tone
+from deployutil import WAIT, Server, base_env, redis_server, tone
 from websockets.sync.client import ClientConnection, connect
 
 from lipstream.server.workers import KILL_MARGIN_S
