@@ -54,6 +54,8 @@ def cues(tl: Timeline) -> list[tuple[int, int, str]]:
     for s, v in starts:
         if not merged or merged[-1][1] != v:
             merged.append((s, v))
+    if not merged:
+        return []
     bounds = [s for s, _ in merged[1:]] + [end]
     return [(s, e, v) for (s, v), e in zip(merged, bounds, strict=True)]
 

@@ -1,0 +1,161 @@
+"""Standard sets: every class, key and lip height gives valid weights and shapes."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+
+from lipstream.core import sets
+from lipstream.core.errors import InvalidInput, LipstreamError
+
+HEIGHTS = (0.0, 0.1, 0.25, 0.5, 0.74, 0.75, 0.9, 1.0)
+CLASSES = (*sets.VISEMES, None)
+GRID = list(itertools.product(CLASSES, sets.KEYS, HEIGHTS))
+
+
+@pytest.mark.parametrize(("viseme", "key", "h"), GRID)
+def test_every_set_is_valid_everywhere(viseme: str | None, key: int, h: float) -> None:
+    f = sets.frame_fields(viseme, key, h, sets.DEFAULT_OUTPUTS)
+    assert f["viseme"] == viseme
+    oc = f["oculus"]
+    assert tuple(oc) == sets.OCULUS_VISEMES
+    assert all(w >= 0 for w in oc.values())
+    assert math.isclose(sum(oc.values()), 1.0, abs_tol=1e-9)
+    assert f["rhubarb"] in sets.RHUBARB_SHAPES
+    ar = f["arkit"]
+    assert tuple(ar) == sets.tables().arkit_names
+    assert all(0.0 <= w <= 1.0 for w in ar.values())
+    assert ar["mouthClose"] <= ar["jawOpen"]
+    assert -1.0 <= f["mouth_form"] <= 1.0
+    assert f["live2d"] == {"ParamMouthOpenY": h, "ParamMouthForm": f["mouth_form"]}
+
+
+def test_tables_cover_every_class_and_the_required_names() -> None:
+    t = sets.tables()
+    for table in (t.oculus, t.rhubarb_by_key, t.arkit, t.form):
+        assert set(table) == {*sets.VISEMES, sets.UNCLASSIFIED}
+    required = {
+        "jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthStretchLeft",
+        "mouthStretchRight", "mouthSmileLeft", "mouthSmileRight",
+    }  # fmt: skip
+    assert required <= set(t.arkit_names)
+    assert len(sets.OCULUS_VISEMES) == 15
+
+
+@pytest.mark.parametrize("viseme", [None, "neutral", "strongly_spread"])
+@pytest.mark.parametrize("key", sets.KEYS)
+def test_openness_trades_sil_for_aa(viseme: str | None, key: int) -> None:
+    ws = [sets.oculus_weights(viseme, key, h) for h in HEIGHTS]
+    aa = [w["aa"] for w in ws]
+    sil = [w["sil"] for w in ws]
+    assert aa == sorted(aa) and aa[-1] > aa[0]
+    assert sil == sorted(sil, reverse=True) and sil[-1] < sil[0]
+    jaw = [sets.arkit_weights(viseme, key, h)["jawOpen"] for h in HEIGHTS]
+    assert jaw == sorted(jaw) and jaw[-1] > jaw[0]
+
+
+def test_the_key_image_opens_the_mouth_too() -> None:
+    for viseme in (None, "neutral", "rounded"):
+        jaw = [sets.arkit_weights(viseme, k, 0.5)["jawOpen"] for k in sets.KEYS]
+        assert jaw == sorted(jaw) and jaw[0] < jaw[-1]
+
+
+def _top(d: dict[str, float]) -> str:
+    return max(d, key=lambda k: d[k])
+
+
+@pytest.mark.parametrize("key", sets.KEYS)
+@pytest.mark.parametrize("h", HEIGHTS)
+def test_classes_land_on_their_lip_shapes(key: int, h: float) -> None:
+    assert _top(sets.oculus_weights("closed", key, h)) == "PP"
+    assert sets.rhubarb_shape("closed", key, h) == "A"
+    assert sets.oculus_weights("silent", key, h)["sil"] == 1.0
+    assert sets.rhubarb_shape("silent", key, h) == "X"
+    assert set(sets.arkit_weights("silent", key, h).values()) == {0.0}
+    assert _top(sets.oculus_weights("tightly_spread", key, h)) == "FF"
+    assert sets.rhubarb_shape("tightly_spread", key, h) == "G"
+    assert _top(sets.oculus_weights("tightly_rounded", key, h)) == "ou"
+    assert sets.rhubarb_shape("tightly_rounded", key, h) == "F"
+    rounded = sets.arkit_weights("tightly_rounded", key, h)
+    spread = sets.arkit_weights("spread", key, h)
+    assert rounded["mouthPucker"] > spread["mouthPucker"]
+    assert spread["mouthSmileLeft"] > rounded["mouthSmileLeft"]
+    assert spread["mouthStretchRight"] > rounded["mouthStretchRight"]
+
+
+def test_mouth_form_runs_from_rounded_to_spread() -> None:
+    f = {v: sets.mouth_form(v) for v in sets.VISEMES}
+    assert f["tightly_rounded"] == -1.0 and f["strongly_spread"] == 1.0
+    assert f["tightly_rounded"] < f["rounded"] < f["neutral"] < f["spread"]
+    assert f["strongly_rounded"] < 0 < f["tightly_spread"]
+    assert sets.mouth_form(None) == 0.0
+
+
+def test_without_a_class_the_key_image_decides() -> None:
+    t = sets.tables()
+    wide = t.wide_lip_height
+    assert sets.rhubarb_shape(None, 0, 1.0) == "X"
+    assert sets.rhubarb_shape(None, 1, 0.5) == "B"
+    assert sets.rhubarb_shape(None, 2, wide - 0.01) == "C"
+    assert sets.rhubarb_shape(None, 2, wide) == "D"
+    assert sets.rhubarb_shape(None, 1, 1.0) == "B"  # wide only for the open key image
+    assert sets.oculus_weights(None, 0, 0.0)["sil"] == 1.0
+
+
+def test_outputs_choose_the_fields() -> None:
+    assert sets.frame_fields("rounded", 2, 0.5, frozenset()) == {}
+    assert sets.frame_fields("rounded", 2, 0.5, frozenset({"key", "lip_height"})) == {}
+    got = sets.frame_fields("rounded", 2, 0.5, frozenset({"rhubarb", "viseme"}))
+    assert list(got) == ["viseme", "rhubarb"]
+    everything = sets.frame_fields("rounded", 2, 0.5, sets.DEFAULT_OUTPUTS)
+    assert list(everything) == [o for o in sets.OUTPUTS if o not in sets.FRAME_OUTPUTS]
+
+
+def test_lip_height_is_clipped() -> None:
+    assert sets.frame_fields(None, 2, 1.7, sets.DEFAULT_OUTPUTS) == sets.frame_fields(
+        None, 2, 1.0, sets.DEFAULT_OUTPUTS
+    )
+    assert sets.oculus_weights("neutral", 0, -0.3) == sets.oculus_weights("neutral", 0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("round", 1, 0.5, sets.DEFAULT_OUTPUTS), "viseme='round'"),
+        (("rounded", 3, 0.5, sets.DEFAULT_OUTPUTS), "key=3"),
+        (("rounded", True, 0.5, sets.DEFAULT_OUTPUTS), "key=True"),
+        (("rounded", 1, math.nan, sets.DEFAULT_OUTPUTS), "lip_height=nan"),
+        (("rounded", 1, 0.5, frozenset({"oculus", "visemes"})), "visemes"),
+    ],
+)
+def test_bad_values_are_named(args: tuple[object, ...], needle: str) -> None:
+    with pytest.raises(InvalidInput, match=needle.replace("(", r"\(")):
+        sets.frame_fields(*args)  # type: ignore[arg-type]
+
+
+def test_parse_outputs() -> None:
+    assert sets.parse_outputs(["key", " oculus ", ""]) == {"key", "oculus"}
+    with pytest.raises(InvalidInput, match="jaw"):
+        sets.parse_outputs(["jaw"])
+
+
+def test_a_broken_table_is_our_bug(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = sets._load
+
+    def broken(name: str) -> object:
+        data = real(name)
+        if name == sets.DATA_FILES["oculus"]:
+            data["classes"]["neutral"]["high"] = {"aa": 0.5}  # sums to 0.5
+        return data
+
+    sets.tables.cache_clear()
+    monkeypatch.setattr(sets, "_load", broken)
+    try:
+        with pytest.raises(LipstreamError, match=r"sets_oculus\.json: neutral"):
+            sets.tables()
+    finally:
+        monkeypatch.undo()
+        sets.tables.cache_clear()
+    assert sets.tables().oculus  # the real tables load again
