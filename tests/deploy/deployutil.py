@@ -130,7 +130,7 @@ def load_yaml(path: Path) -> Any:
 
 
 def k8s_docs() -> list[tuple[Path, dict[str, Any]]]:
-    out = []
+    out: list[tuple[Path, dict[str, Any]]] = []
     for path in sorted(K8S.glob("*.yaml")):
         with path.open() as fh:
             out.extend((path, d) for d in yaml.safe_load_all(fh) if d is not None)

@@ -94,7 +94,7 @@ def publish(ws: ClientConnection, audio: bytes) -> tuple[str, list[dict[str, obj
     assert started["type"] == "started", started
     ws.send(audio)
     ws.send(json.dumps({"type": "end"}))
-    frames = []
+    frames: list[dict[str, object]] = []
     for _ in range(10_000):  # bounded
         m = json.loads(ws.recv(timeout=WAIT))
         if m["type"] == "ended":
