@@ -137,6 +137,9 @@ namespace Lipstream
             }
         }
 
+        /// <summary>The oldest queued state without removing it; null if empty.</summary>
+        public Mouth Peek() { lock (gate) return q.Count > 0 ? q.Peek() : null; }
+
         public void Clear() { lock (gate) q.Clear(); }
     }
 
