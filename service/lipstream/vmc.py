@@ -20,6 +20,26 @@ The weights come from the frame's ``oculus`` visemes when the server sends them
 ``key / 2``), all on ``A``. When a session ends, or the bridge stops, the mouth is
 closed (all five 0 + Apply) so the avatar is not left mid-word.
 
+Guide
+-----
+Install: ``pip install lipstream`` (python-osc is a dependency). Then:
+
+1. In the avatar app, turn on its VMC protocol receiver (VSeeFace, VMagicMirror and
+   Warudo all have one; the default port is 39539). Let it take the mouth blendshapes
+   from VMC, and turn off the app's own audio lip sync, so the two do not fight. The
+   menu names differ between apps and versions. This bridge was tested against a
+   python-osc receiver only, not against these apps.
+2. Run ``lipstream vmc --url ws://HOST:8765 --room stage-1`` (``--to HOST:PORT`` if the
+   app is elsewhere, ``--vrm 1`` for VRM 1.0 names, ``--token`` with auth on).
+3. Publish speech into the room, e.g. ``lipstream stream talk.wav --room stage-1
+   --realtime``, or from a browser, Unity or Godot publisher.
+
+The bridge logs to stderr: "subscribed to room 'stage-1'", then retries with backoff
+(0.5 s doubling to 10 s) whenever the service is unreachable or the connection drops.
+It exits on Ctrl-C/SIGTERM, or after ``--count`` states, and closes the mouth on the way
+out. ``--delay-ms`` holds every frame back, to match audio that reaches the viewers
+later (for example through a call app). ``--no-pace`` sends each frame on arrival.
+
 Theory of operation: :func:`vowel_weights` and :func:`vmc_messages` are pure (frame
 dict → OSC messages). :class:`Pacer` decides when each frame is due: the first frame
 of a session anchors its audio clock to the wall clock on arrival, and each later
@@ -294,6 +314,7 @@ def run_vmc(args: argparse.Namespace) -> int:
         return 2
     send = Sender(host, port)
     err(f"room {args.room!r} at {args.url} -> VMC {host}:{port}")
+
     async def main() -> int:
         # SIGTERM/SIGINT cancel the bridge, whose `finally` closes the avatar's mouth.
         task = asyncio.current_task()
