@@ -1,0 +1,304 @@
+"""Viseme benchmark: 8 lip-shape classes (+ silent) of seed paper 001 per frame, vs phone timing.
+
+    python -m bench.visemes [--subset synthetic|natural|all] [--lookahead MS] [--fps 24]
+                            [--model PATH] [--no-key-rules] [--out bench/out/visemes.json]
+
+Runs the real engine (PCM → formants → LipHeightTracker → EltStage → LimitedFilter, as
+`Session._feed` does) with `lipstream.core.visemes.VisemeStage` beside the filter, and
+scores each frame's class against the viseme of the phone at the frame's time
+(bench/data/phones.json, Fig. 17 of the paper).  Reports, per source × language × gender:
+accuracy on speech frames (truth not silent), accuracy on all frames, per-class recall and
+the confusion matrix.  The packaged model is trained (bench/train_visemes.py) on espeak-ng
+voices and sentences that this corpus does not contain, so every figure here is on
+held-out voices (and held-out texts); the natural recordings are never trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
+from bench.metrics import _phone_index  # the same phone-at-time rule as viseme_confusion
+
+try:
+    from lipstream.core import formants, lipheight
+except ImportError:  # running from a checkout without the package installed
+    sys.path.insert(0, str(REPO_ROOT / "service"))
+    from lipstream.core import formants, lipheight
+from lipstream.core.lipheight import EltFrame
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import Framer
+from lipstream.core.session import output_frames
+from lipstream.core.streaming import LimitedFilter
+from lipstream.core.visemes import CLASSES, KEY_RULES, VisemeModel, VisemeStage
+
+SPEECH_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c != "silent")
+GOAL_ACCURACY = 0.60  # issue 4: 8-class frame accuracy on held-out voices, speech frames
+GOAL_MIN_RECALL = 0.35  # issue 4: no class below this recall
+
+
+@dataclass(frozen=True)
+class EngineFrame:
+    """One decided frame: the ELT frame, key image, lip height (0..1), viseme label."""
+
+    ef: EltFrame
+    key: int
+    lip: float
+    viseme: str
+
+
+StageFactory = Callable[[Params, int | None], VisemeStage]
+
+
+def run_engine(
+    samples: npt.NDArray[np.float64],
+    sr: int,
+    *,
+    fps: int = 24,
+    gender: str = "auto",
+    lookahead_ms: float | None = None,
+    offline: bool = False,
+    make_stage: StageFactory | None = None,
+    chunk: int | None = None,
+) -> list[EngineFrame]:
+    """The streaming engine of `Session._feed` with a VisemeStage beside the filter.
+
+    `samples` are floats in [-1, 1); `chunk` (samples) feeds the audio in pieces (None: at
+    once).  The stage observes every ELT frame before the filter sees it and labels each
+    frame the filter decides, immediately (so observe runs at most the look-ahead ahead).
+    """
+    p = make_params(sample_rate=sr, fps=fps, gender=gender, lookahead_ms=lookahead_ms)
+    framer = Framer(sr)
+    tracker = lipheight.LipHeightTracker(p)
+    elt = lipheight.EltStage(p)
+    lookahead = None if offline else p.lookahead_frames
+    filt = LimitedFilter(p, lookahead)
+    stage = (make_stage or VisemeStage)(p, lookahead)
+    out: list[EngineFrame] = []
+
+    def feed(windows: npt.NDArray[np.float64], final: bool) -> None:
+        feats = formants.analyse(windows, sr, p.lpc_cutoff_hz, p.lpc_order)
+        n_out = output_frames(framer.total, sr, fps) if final else None
+        tr = tracker.push(feats)
+        decided = []
+        for ef in elt.push(tr, feats, final_total=n_out):
+            stage.observe(ef)
+            for d_ef, key, lip in filt.push(ef):
+                out.append(EngineFrame(d_ef, key, lip, stage.label(d_ef, key, lip)))
+        if final:
+            decided.extend(filt.flush())
+        for d_ef, key, lip in decided:
+            out.append(EngineFrame(d_ef, key, lip, stage.label(d_ef, key, lip)))
+
+    x = np.asarray(samples, dtype=np.float64)
+    step = x.size if chunk is None else max(1, chunk)
+    for i in range(0, x.size, max(1, step)):
+        feed(framer.push(x[i : i + step]), final=False)
+    feed(framer.flush(), final=True)
+    return out
+
+
+def truth_labels(utt: Utterance, n: int, fps: int) -> list[str | None]:
+    """Viseme of the phone at each frame time i/fps (silent outside phones, None = noise)."""
+    t = np.arange(n) / fps
+    idx = _phone_index(utt.phones, t)
+    out: list[str | None] = []
+    for i in idx:
+        out.append("silent" if i < 0 else utt.phones[int(i)].cls.viseme)
+    return out
+
+
+# ------------------------------------------------------------------------ scoring
+Confusion = dict[str, dict[str, int]]
+
+
+def add_confusion(conf: Confusion, truth: Sequence[str | None], pred: Sequence[str]) -> None:
+    for a, b in zip(truth, pred, strict=True):
+        if a is None:
+            continue
+        row = conf.setdefault(a, {})
+        row[b] = row.get(b, 0) + 1
+
+
+def summarise(conf: Confusion) -> dict[str, Any]:
+    """Speech-frame accuracy, all-frame accuracy, per-class recall, frame counts."""
+    speech_n = sum(sum(conf.get(c, {}).values()) for c in SPEECH_CLASSES)
+    speech_ok = sum(conf.get(c, {}).get(c, 0) for c in SPEECH_CLASSES)
+    all_n = sum(sum(r.values()) for r in conf.values())
+    all_ok = sum(r.get(c, 0) for c, r in conf.items())
+    recall: dict[str, float | None] = {}
+    support: dict[str, int] = {}
+    for c in CLASSES:
+        n = sum(conf.get(c, {}).values())
+        support[c] = n
+        recall[c] = conf.get(c, {}).get(c, 0) / n if n else None
+    speech_recalls = [r for c, r in recall.items() if c in SPEECH_CLASSES and r is not None]
+    return {
+        "speech_accuracy": speech_ok / speech_n if speech_n else None,
+        "all_accuracy": all_ok / all_n if all_n else None,
+        "min_recall": min(speech_recalls) if speech_recalls else None,
+        "balanced_accuracy": float(np.mean(speech_recalls)) if speech_recalls else None,
+        "speech_frames": speech_n,
+        "frames": all_n,
+        "recall": recall,
+        "support": support,
+    }
+
+
+def matrix(conf: Confusion) -> list[list[int]]:
+    return [[int(conf.get(a, {}).get(b, 0)) for b in CLASSES] for a in CLASSES]
+
+
+def group_keys(u: Utterance) -> list[tuple[str, str, str]]:
+    return [
+        (u.source, u.language, u.gender),
+        (u.source, u.language, "*"),
+        (u.source, "*", u.gender),
+        (u.source, "*", "*"),
+        ("*", "*", "*"),
+    ]
+
+
+def evaluate(
+    utts: Sequence[Utterance],
+    *,
+    fps: int = 24,
+    lookahead_ms: float | None = None,
+    make_stage: StageFactory | None = None,
+) -> dict[tuple[str, str, str], Confusion]:
+    """Confusions per group (see :func:`group_keys`) over `utts`."""
+    groups: dict[tuple[str, str, str], Confusion] = {}
+    for u in utts:
+        samples, sr = u.read()
+        frames = run_engine(samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make_stage)
+        frames = [f for f in frames if f.ef.index / fps < u.duration]
+        truth = truth_labels(u, len(frames), fps)
+        pred = [f.viseme for f in frames]
+        for g in group_keys(u):
+            add_confusion(groups.setdefault(g, {}), truth, pred)
+    return groups
+
+
+# ------------------------------------------------------------------------ printing
+ABBR = {
+    "closed": "clo",
+    "strongly_spread": "sSp",
+    "spread": "spr",
+    "tightly_spread": "tSp",
+    "neutral": "neu",
+    "strongly_rounded": "sRo",
+    "rounded": "rou",
+    "tightly_rounded": "tRo",
+    "silent": "sil",
+}
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}"
+
+
+def table_rows(groups: dict[tuple[str, str, str], Confusion]) -> list[str]:
+    """Markdown rows: group, frames, speech acc, all acc, balanced, min recall, recalls."""
+    head = (
+        "| source | lang | gender | speech frames | speech acc % | all acc % | bal. acc % |"
+        " min recall % | " + " | ".join(ABBR[c] for c in CLASSES) + " |"
+    )
+    rows = [head, "|" + "---|" * (8 + len(CLASSES))]
+    order = sorted(groups, key=lambda g: (g[0] == "*", g[0], g[1] == "*", g[1], g[2] == "*", g[2]))
+    for g in order:
+        s = summarise(groups[g])
+        rec = " | ".join(_pct(s["recall"][c]) for c in CLASSES)
+        rows.append(
+            f"| {g[0]} | {g[1]} | {g[2]} | {s['speech_frames']} | {_pct(s['speech_accuracy'])} |"
+            f" {_pct(s['all_accuracy'])} | {_pct(s['balanced_accuracy'])} |"
+            f" {_pct(s['min_recall'])} | {rec} |"
+        )
+    return rows
+
+
+def confusion_rows(conf: Confusion) -> list[str]:
+    """Markdown confusion matrix, rows = truth, columns = predicted, with row recall."""
+    rows = ["| truth \\ pred | " + " | ".join(ABBR[c] for c in CLASSES) + " | recall % |"]
+    rows.append("|" + "---|" * (len(CLASSES) + 2))
+    for a, r in zip(CLASSES, matrix(conf), strict=True):
+        n = sum(r)
+        rec = _pct(r[CLASSES.index(a)] / n) if n else "-"
+        rows.append(f"| {ABBR[a]} | " + " | ".join(str(v) for v in r) + f" | {rec} |")
+    return rows
+
+
+def stage_factory(model: VisemeModel | None, key_rules: bool) -> StageFactory:
+    rules = KEY_RULES if key_rules else {k: False for k in KEY_RULES}
+
+    def make(p: Params, lookahead: int | None) -> VisemeStage:
+        return VisemeStage(p, lookahead, model=model, rules=rules)
+
+    return make
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--subset", choices=SUBSETS, default="all")
+    ap.add_argument("--lookahead", type=float, default=None, help="look-ahead ms (core default)")
+    ap.add_argument("--fps", type=int, default=24)
+    ap.add_argument("--language", default=None, help="only this language (en, cmn, ja, ms)")
+    ap.add_argument("--model", type=Path, default=None, help="model JSON (default: packaged)")
+    ap.add_argument("--no-key-rules", action="store_true", help="ignore the key image")
+    ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "visemes.json")
+    args = ap.parse_args(argv)
+
+    model = None
+    if args.model is not None:
+        model = VisemeModel.from_json(json.loads(args.model.read_text(encoding="utf-8")))
+    utts = load_corpus(args.subset)
+    if args.language:
+        utts = [u for u in utts if u.language == args.language]
+    t0 = time.perf_counter()
+    groups = evaluate(
+        utts,
+        fps=args.fps,
+        lookahead_ms=args.lookahead,
+        make_stage=stage_factory(model, not args.no_key_rules),
+    )
+    print(f"[{len(utts)} utterances in {time.perf_counter() - t0:.1f} s]", file=sys.stderr)
+    print("\n".join(table_rows(groups)))
+    for g in sorted(k for k in groups if k[1] == "*" and k[2] == "*"):
+        print(f"\nconfusion {g[0]} (rows truth, columns predicted)")
+        print("\n".join(confusion_rows(groups[g])))
+    overall = summarise(groups[("*", "*", "*")])
+    syn = groups.get(("synthetic", "*", "*"))
+    if syn is not None:
+        s = summarise(syn)
+        ok = (s["speech_accuracy"] or 0) >= GOAL_ACCURACY and (s["min_recall"] or 0) >= GOAL_MIN_RECALL
+        print(
+            f"\nsynthetic held-out: speech acc {_pct(s['speech_accuracy'])} % (goal ≥ 60),"
+            f" min recall {_pct(s['min_recall'])} % (goal ≥ 35): {'met' if ok else 'NOT met'}"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "fps": args.fps,
+        "subset": args.subset,
+        "lookahead_ms": args.lookahead,
+        "model": str(args.model) if args.model else "packaged",
+        "key_rules": not args.no_key_rules,
+        "classes": list(CLASSES),
+        "groups": {"/".join(g): {**summarise(c), "confusion": matrix(c)} for g, c in groups.items()},
+        "overall": overall,
+    }
+    args.out.write_text(json.dumps(payload, indent=1))
+    print(f"written {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,383 @@
+"""The eight lip-shape classes of Loh & Shaharuddin (seed paper 001, Fig. 17), from audio.
+
+Theory of operation
+-------------------
+Each output frame gets one of :data:`CLASSES`: the paper's eight shapes plus ``silent``.
+There is no recogniser and no per-language model.  Every ELT frame
+(:class:`~lipstream.core.lipheight.EltFrame`) is turned into a short vector of cues the
+core already computes (:func:`frame_cues`):
+
+* power relative to the speech level and to the noise floor (dB / 20);
+* log F1 and log F2, raw and relative to the speaker's running vowel means
+  (:class:`SpeakerNorm`, an average over vowel frames that forgets in ~4 s), so a
+  female /u/ and a male /u/ look alike;
+* pitch (log, relative to the speaker's running mean), voicing, low/high band ratios;
+* the frame's closure / silence flags and Table 1 period;
+* the 18 mel band energies as a spectral *shape* (dB below the loudest band), which
+  separates s/z (energy above 4 kHz), ʃ/ʒ (2–4 kHz) and f/v (weak and flat).
+
+The cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (offsets at 24 fps,
+scaled to the stream's fps) are stacked with the key image and lip height of frame
+``t`` and classified by a tiny MLP (one hidden layer, weights in
+``lipstream/data/viseme_model.json``, trained by ``bench/train_visemes.py`` on espeak-ng
+speech of voices the benchmark does not use).
+
+Look-ahead and chunk invariance: label(t) uses only frames with index ≤ t + R, where
+R = min(look-ahead, the model's largest future offset); the speaker averages are
+advanced lazily, in index order, to exactly t + R.  So the label of frame t depends
+on frames 0 .. t + R alone, however far :meth:`VisemeStage.observe` has run ahead.
+At the end of the stream missing future frames are replaced by the last one.
+
+Consistency with the key image (:data:`KEY_RULES`): a frame the filter closed because
+of an acoustic closure or silence (key 0 with the frame's ``closure``/``silence`` flag)
+is ``closed`` or ``silent`` (whichever the model finds likelier); a ``closed`` guess on
+a frame the filter shows open (key 2) takes the model's best open class instead.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from lipstream.core.formants import N_BANDS
+from lipstream.core.lipheight import EltFrame, Period
+from lipstream.core.params import PAPER_FPS, Params
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Fig. 17 of seed paper 001, columns A–H, then ``silent``.  The output vocabulary.
+CLASSES: tuple[str, ...] = (
+    "closed",
+    "strongly_spread",
+    "spread",
+    "tightly_spread",
+    "neutral",
+    "strongly_rounded",
+    "rounded",
+    "tightly_rounded",
+    "silent",
+)
+CLOSED = "closed"
+SILENT = "silent"
+#: Classes whose mouth is visibly open (a key-2 frame is never shown ``closed``).
+OPEN_CLASSES: frozenset[str] = frozenset(CLASSES) - {CLOSED, SILENT}
+
+#: Context of the classifier: offsets (output frames at 24 fps) around frame t.
+#: The last (largest) offset is the future the model wants; it is cut to the look-ahead.
+CONTEXT_24: tuple[int, ...] = (-3, -2, -1, 0, 1)
+
+# Cue scaling (all cues are brought to roughly unit range before standardisation).
+DB_SCALE = 20.0  # dB per unit
+REL_LEVEL_MIN_DB = -60.0  # power below the speech level, clipped
+OVER_FLOOR_MAX_DB = 80.0  # power above the noise floor, clipped
+BAND_SHAPE_MIN = -6.0  # log10 units (60 dB) below the loudest band, clipped
+BAND_SHAPE_SCALE = 3.0
+BAND_REL_MAX = 4.0  # log10 units (40 dB) from the speaker's mean spectrum, clipped
+#: Reference formants / pitch (Hz) for the raw log cues (paper 000 §3.1 male centre).
+REF_F1_HZ, REF_F2_HZ, REF_F0_HZ = 500.0, 1450.0, 150.0
+
+# Speaker normalisation: running means over vowel frames, with a prior worth
+# SPEAKER_PRIOR_FRAMES frames, forgetting with a memory of SPEAKER_MEMORY_FRAMES.
+SPEAKER_PRIOR_FRAMES = 20.0
+SPEAKER_MEMORY_FRAMES = 100.0  # ~4 s of vowels at 24 fps
+
+#: Key-image consistency switches (measured in bench/RESULTS.md "## Visemes").
+KEY_RULES: dict[str, bool] = {"closure_key0": True, "open_key2": True}
+
+MODEL_PACKAGE = "lipstream"
+MODEL_RESOURCE = ("data", "viseme_model.json")
+MODEL_VERSION = 2
+
+#: Names of the per-frame cues, in :func:`frame_cues` order.
+CUE_NAMES: tuple[str, ...] = (
+    "rel_level",
+    "over_floor",
+    "has_formants",
+    "lf1",
+    "lf2",
+    "lf1_norm",
+    "lf2_norm",
+    "low_ratio",
+    "high_ratio",
+    "voicing",
+    "has_f0",
+    "lf0_norm",
+    "closure",
+    "silence",
+    "vowel",
+    "consonant",
+    "voiceless",
+    "band_top",
+    *(f"band{b:02d}" for b in range(N_BANDS)),
+    *(f"band{b:02d}_norm" for b in range(N_BANDS)),
+)
+N_CUES = len(CUE_NAMES)
+#: Extra inputs of the decided frame t only.
+EXTRA_NAMES: tuple[str, ...] = ("key0", "key1", "key2", "lip")
+
+
+@dataclass(slots=True)
+class SpeakerNorm:
+    """Running means (natural log) of F1, F2 and F0 over the speaker's vowel frames."""
+
+    lf1: float = math.log(REF_F1_HZ)
+    lf2: float = math.log(REF_F2_HZ)
+    lf0: float = math.log(REF_F0_HZ)
+    n_formant: float = SPEAKER_PRIOR_FRAMES
+    n_pitch: float = SPEAKER_PRIOR_FRAMES
+    #: running mean of the band vector over speech frames (channel / voice colour),
+    #: ``(N_BANDS,)`` log10 units; empty until the first speech frame.
+    bands: FloatArray = field(default_factory=lambda: np.zeros(0))
+    n_bands: float = 0.0
+
+    def update(self, ef: EltFrame) -> None:
+        """Fold in frame ``ef`` if it is a vowel frame (Table 1) with formants/pitch."""
+        if ef.silence:
+            return
+        if ef.bands and ef.period != Period.VOICELESS:
+            b = np.asarray(ef.bands, dtype=np.float64)
+            if self.bands.size != b.size:
+                self.bands, self.n_bands = b.copy(), 1.0
+            else:
+                self.n_bands = min(self.n_bands + 1.0, SPEAKER_MEMORY_FRAMES)
+                self.bands = self.bands + (b - self.bands) / self.n_bands
+        if ef.period != Period.VOWEL:
+            return
+        if math.isfinite(ef.f1) and math.isfinite(ef.f2) and ef.f1 > 0 and ef.f2 > 0:
+            self.n_formant = min(self.n_formant + 1.0, SPEAKER_MEMORY_FRAMES)
+            w = 1.0 / self.n_formant
+            self.lf1 += w * (math.log(ef.f1) - self.lf1)
+            self.lf2 += w * (math.log(ef.f2) - self.lf2)
+        if math.isfinite(ef.f0) and ef.f0 > 0:
+            self.n_pitch = min(self.n_pitch + 1.0, SPEAKER_MEMORY_FRAMES)
+            self.lf0 += (math.log(ef.f0) - self.lf0) / self.n_pitch
+
+
+def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
+    """The cue vector of one ELT frame, shape ``(N_CUES,)``, float64, order :data:`CUE_NAMES`.
+
+    ``norm`` is the speaker state *at* this frame (already updated with it).
+    """
+    v = np.zeros(N_CUES)
+    v[0] = min(0.0, max(REL_LEVEL_MIN_DB, ef.power_db - ef.level_db)) / DB_SCALE
+    v[1] = min(OVER_FLOOR_MAX_DB, max(0.0, ef.power_db - ef.floor_db)) / DB_SCALE
+    if math.isfinite(ef.f1) and math.isfinite(ef.f2) and ef.f1 > 0 and ef.f2 > 0:
+        l1, l2 = math.log(ef.f1), math.log(ef.f2)
+        v[2] = 1.0
+        v[3] = l1 - math.log(REF_F1_HZ)
+        v[4] = l2 - math.log(REF_F2_HZ)
+        v[5] = l1 - norm.lf1
+        v[6] = l2 - norm.lf2
+    v[7] = ef.low_ratio if math.isfinite(ef.low_ratio) else 0.0
+    v[8] = ef.high_ratio if math.isfinite(ef.high_ratio) else 0.0
+    v[9] = ef.voicing if math.isfinite(ef.voicing) else 0.0
+    if math.isfinite(ef.f0) and ef.f0 > 0:
+        v[10] = 1.0
+        v[11] = math.log(ef.f0) - norm.lf0
+    v[12] = float(ef.closure)
+    v[13] = float(ef.silence)
+    v[14] = float(ef.period == Period.VOWEL)
+    v[15] = float(ef.period == Period.CONSONANT)
+    v[16] = float(ef.period == Period.VOICELESS)
+    if ef.bands:
+        b = np.asarray(ef.bands, dtype=np.float64)
+        top = float(b.max())
+        v[17] = (10.0 * top - ef.level_db) / DB_SCALE
+        n = min(b.size, N_BANDS)
+        v[18 : 18 + n] = np.clip(b[:n] - top, BAND_SHAPE_MIN, 0.0) / BAND_SHAPE_SCALE
+        if norm.bands.size == b.size:
+            rel = b[:n] - norm.bands[:n]
+            v[18 + N_BANDS : 18 + N_BANDS + n] = np.clip(rel, -BAND_REL_MAX, BAND_REL_MAX) / BAND_SHAPE_SCALE
+    return v
+
+
+def context_offsets(fps: int) -> tuple[int, ...]:
+    """:data:`CONTEXT_24` at ``fps`` (durations kept), duplicates removed, sorted."""
+    return tuple(sorted({round(o * fps / PAPER_FPS) for o in CONTEXT_24}))
+
+
+def model_input(
+    cues: Mapping[int, FloatArray], t: int, offsets: Sequence[int], reach: int, key: int, lip: float
+) -> FloatArray:
+    """Stack the cues of frames ``t + o`` (clamped to ``[min(cues), t + reach]`` and to
+    the frames present) with the key (one-hot) and lip height of ``t``.
+
+    Returns shape ``(len(offsets) · N_CUES + 4,)``.
+    """
+    lo = min(cues)
+    hi = min(t + reach, max(cues))
+    parts = [cues[min(max(t + o, lo), hi)] for o in offsets]
+    extra = np.zeros(len(EXTRA_NAMES))
+    extra[min(2, max(0, int(key)))] = 1.0
+    extra[3] = lip if math.isfinite(lip) else 0.0
+    return np.concatenate([*parts, extra])
+
+
+# ------------------------------------------------------------------------ the model
+@dataclass(frozen=True)
+class VisemeModel:
+    """Standardise → dense(tanh) → dense → softmax over :data:`CLASSES`.
+
+    ``mean``/``scale``: ``(d,)``; ``w1``: ``(d, h)``; ``b1``: ``(h,)``; ``w2``: ``(h, 9)``;
+    ``b2``: ``(9,)``; ``log_prior``: ``(9,)`` added to the logits (0 = as trained).
+    """
+
+    mean: FloatArray
+    scale: FloatArray
+    w1: FloatArray
+    b1: FloatArray
+    w2: FloatArray
+    b2: FloatArray
+    log_prior: FloatArray
+    context_24: tuple[int, ...] = CONTEXT_24
+
+    def logits(self, x: FloatArray) -> FloatArray:
+        """Class scores for inputs ``x`` of shape ``(n, d)`` → ``(n, 9)``."""
+        z = (x - self.mean) / self.scale
+        h = np.tanh(z @ self.w1 + self.b1)
+        out: FloatArray = h @ self.w2 + self.b2 + self.log_prior
+        return out
+
+    # --- JSON form: int8-quantised weight matrices, base64 ----------------------
+    def to_json(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        def q(a: FloatArray) -> dict[str, Any]:
+            s = float(np.abs(a).max()) / 127.0 or 1.0
+            data = np.clip(np.rint(a / s), -127, 127).astype(np.int8)
+            return {"shape": list(a.shape), "scale": s, "int8": base64.b64encode(data.tobytes()).decode()}
+
+        def r(a: FloatArray) -> list[float]:
+            return [float(f"{x:.5g}") for x in np.asarray(a).ravel()]
+
+        return {
+            "version": MODEL_VERSION,
+            "classes": list(CLASSES),
+            "cues": list(CUE_NAMES),
+            "extra": list(EXTRA_NAMES),
+            "context_24": list(self.context_24),
+            "mean": r(self.mean),
+            "scale": r(self.scale),
+            "w1": q(self.w1),
+            "b1": r(self.b1),
+            "w2": q(self.w2),
+            "b2": r(self.b2),
+            "log_prior": r(self.log_prior),
+            "meta": dict(meta or {}),
+        }
+
+    @staticmethod
+    def from_json(d: Mapping[str, Any]) -> VisemeModel:
+        """Inverse of :meth:`to_json`; checks version, classes and cue names."""
+        if d.get("version") != MODEL_VERSION:
+            raise ValueError(f"viseme model version={d.get('version')!r}, expected {MODEL_VERSION}")
+        if tuple(d["classes"]) != CLASSES or tuple(d["cues"]) != CUE_NAMES:
+            raise ValueError("viseme model was trained for other classes or cues")
+
+        def dq(m: Mapping[str, Any]) -> FloatArray:
+            raw = np.frombuffer(base64.b64decode(m["int8"]), dtype=np.int8).astype(np.float64)
+            return raw.reshape(tuple(m["shape"])) * float(m["scale"])
+
+        def a(x: Sequence[float]) -> FloatArray:
+            return np.asarray(x, dtype=np.float64)
+
+        return VisemeModel(
+            mean=a(d["mean"]),
+            scale=a(d["scale"]),
+            w1=dq(d["w1"]),
+            b1=a(d["b1"]),
+            w2=dq(d["w2"]),
+            b2=a(d["b2"]),
+            log_prior=a(d["log_prior"]),
+            context_24=tuple(int(o) for o in d["context_24"]),
+        )
+
+
+@cache
+def default_model() -> VisemeModel:
+    """The packaged model (``lipstream/data/viseme_model.json``), loaded once."""
+    res = resources.files(MODEL_PACKAGE).joinpath(*MODEL_RESOURCE)
+    return VisemeModel.from_json(json.loads(res.read_text(encoding="utf-8")))
+
+
+def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[str, bool]) -> str:
+    """The class for one frame from its scores ``(9,)``, consistent with the key image."""
+    order = np.argsort(-scores)
+    best = CLASSES[int(order[0])]
+    if rules.get("closure_key0", False) and key == 0 and (ef.closure or ef.silence):
+        ic, isl = CLASSES.index(CLOSED), CLASSES.index(SILENT)
+        return CLOSED if scores[ic] >= scores[isl] else SILENT
+    if rules.get("open_key2", False) and key == 2 and best not in OPEN_CLASSES:
+        return next(CLASSES[int(i)] for i in order if CLASSES[int(i)] in OPEN_CLASSES)
+    return best
+
+
+# ------------------------------------------------------------------------ streaming
+class VisemeStage:
+    """Per-frame viseme class, streaming, with the key images' look-ahead.
+
+    ``observe(ef)`` for every ELT frame in order; ``label(ef, key, lip)`` once per
+    decided frame in order.  State: the cue vectors of frames ``t - P .. t + R`` (and of
+    any frames observed beyond, until labelled), and one :class:`SpeakerNorm`; ``P`` and
+    ``R`` are the model's past and future context at this fps, so the state is bounded
+    by the context plus however far ``observe`` runs ahead of ``label``.
+    """
+
+    def __init__(
+        self,
+        p: Params,
+        lookahead: int | None,
+        model: VisemeModel | None = None,
+        rules: Mapping[str, bool] | None = None,
+    ) -> None:
+        self.model = model if model is not None else default_model()
+        self.rules = dict(KEY_RULES if rules is None else rules)
+        self.offsets = tuple(sorted({round(o * p.fps / PAPER_FPS) for o in self.model.context_24}))
+        future = max(0, self.offsets[-1])
+        #: R: how many frames past t a label may read (≤ the look-ahead).
+        self.reach = future if lookahead is None else min(future, max(0, lookahead))
+        self.past = max(0, -self.offsets[0])
+        self._frames: dict[int, EltFrame] = {}  # observed, cues not yet computed
+        self._cues: dict[int, FloatArray] = {}  # index → cue vector
+        self._norm = SpeakerNorm()
+        self._next_cue = 0  # next frame index whose cues (and speaker update) are due
+
+    @property
+    def held(self) -> int:
+        """Frames currently held (for tests of bounded state)."""
+        return len(self._frames) + len(self._cues)
+
+    def observe(self, ef: EltFrame) -> None:
+        """Record one ELT frame (frames must come in index order, from 0)."""
+        self._frames[ef.index] = ef
+
+    def _advance(self, upto: int) -> None:
+        """Compute cues (and advance the speaker means) through frame ``upto``."""
+        while self._next_cue <= upto and self._next_cue in self._frames:
+            ef = self._frames.pop(self._next_cue)
+            self._norm.update(ef)
+            self._cues[ef.index] = frame_cues(ef, self._norm)
+            self._next_cue += 1
+
+    def scores(self, ef: EltFrame, key: int, lip: float) -> FloatArray:
+        """Class scores ``(9,)`` of decided frame ``ef`` (uses frames ≤ index + reach)."""
+        t = ef.index
+        if t not in self._frames and t not in self._cues:
+            self.observe(ef)
+        self._advance(t + self.reach)
+        x = model_input(self._cues, t, self.offsets, self.reach, key, lip)
+        out: FloatArray = self.model.logits(x[None, :])[0]
+        for k in [k for k in self._cues if k < t + 1 - self.past]:
+            del self._cues[k]
+        return out
+
+    def label(self, ef: EltFrame, key: int, lip: float) -> str:
+        """The class name of decided frame ``ef`` (one of :data:`CLASSES`)."""
+        return apply_key_rules(self.scores(ef, key, lip), ef, key, self.rules)

@@ -1,0 +1,249 @@
+"""Viseme classes (seed paper 001, Fig. 17): known answers, key consistency, bounded state,
+look-ahead-only use, chunk invariance, and the packaged model file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from importlib import resources
+
+import numpy as np
+import pytest
+from scipy.signal import butter, lfilter
+
+from lipstream.core import formants, lipheight
+from lipstream.core.lipheight import EltFrame
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import Framer
+from lipstream.core.session import output_frames
+from lipstream.core.streaming import LimitedFilter
+from lipstream.core.visemes import (
+    CLASSES,
+    CLOSED,
+    CUE_NAMES,
+    OPEN_CLASSES,
+    SILENT,
+    VisemeModel,
+    VisemeStage,
+    apply_key_rules,
+    default_model,
+    frame_cues,
+    SpeakerNorm,
+)
+
+SR = 16000
+SPREAD_CLASSES = {"strongly_spread", "spread", "tightly_spread"}
+ROUND_CLASSES = {"strongly_rounded", "rounded", "tightly_rounded"}
+
+
+def engine(
+    x: np.ndarray, sr: int, chunk: int | None = None, lookahead_ms: float | None = None, offline: bool = False
+) -> tuple[list[tuple[EltFrame, int, float, str]], list[int]]:
+    """Run the core stages with a VisemeStage as Session does; also record its held size."""
+    p = make_params(sample_rate=sr, lookahead_ms=lookahead_ms)
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
+    la = None if offline else p.lookahead_frames
+    filt, stage = LimitedFilter(p, la), VisemeStage(p, la)
+    out: list[tuple[EltFrame, int, float, str]] = []
+    held: list[int] = []
+
+    def feed(w: np.ndarray, final: bool) -> None:
+        feats = formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
+        n_out = output_frames(framer.total, sr, p.fps) if final else None
+        for ef in elt.push(tracker.push(feats), feats, final_total=n_out):
+            stage.observe(ef)
+            for d in filt.push(ef):
+                out.append((*d, stage.label(*d)))
+                held.append(stage.held)
+        if final:
+            for d in filt.flush():
+                out.append((*d, stage.label(*d)))
+
+    step = x.size if chunk is None else chunk
+    for i in range(0, x.size, step):
+        feed(framer.push(x[i : i + step]), False)
+    feed(framer.flush(), True)
+    return out, held
+
+
+def vowel(f1: float, f2: float, dur: float, f0: float = 120.0, sr: int = SR) -> np.ndarray:
+    """A glottal pulse train through two resonators (F1, F2) and a weak F3 at 2.8 kHz."""
+    n = int(dur * sr)
+    src = np.zeros(n)
+    src[:: int(sr / f0)] = 1.0
+    y = src
+    for f, bw in ((f1, 80.0), (f2, 100.0), (2800.0, 150.0)):
+        r = np.exp(-np.pi * bw / sr)
+        a = [1.0, -2 * r * np.cos(2 * np.pi * f / sr), r * r]
+        y = lfilter([1.0 - r], a, y)
+    return 0.3 * y / np.max(np.abs(y))
+
+
+def noise(lo: float, hi: float, dur: float, level: float, seed: int = 0) -> np.ndarray:
+    b, a = butter(4, [lo / (SR / 2), min(hi / (SR / 2), 0.99)], btype="band")
+    x = lfilter(b, a, np.random.default_rng(seed).normal(size=int(dur * SR)))
+    return level * x / np.max(np.abs(x))
+
+
+def gap(dur: float) -> np.ndarray:
+    return np.zeros(int(dur * SR))
+
+
+def labels_between(out: list[tuple[EltFrame, int, float, str]], t0: float, t1: float) -> list[str]:
+    return [lab for ef, _, _, lab in out if t0 <= ef.index / 24 < t1]
+
+
+# ------------------------------------------------------------------------ model file
+def test_packaged_model_is_small_and_matches_cues() -> None:
+    res = resources.files("lipstream").joinpath("data", "viseme_model.json")
+    raw = res.read_text(encoding="utf-8")
+    assert len(raw.encode()) < 40_000
+    d = json.loads(raw)
+    assert tuple(d["classes"]) == CLASSES and tuple(d["cues"]) == CUE_NAMES
+    m = default_model()
+    assert m.w1.shape[0] == m.mean.shape[0] == len(m.context_24) * len(CUE_NAMES) + 4
+    assert m.w2.shape[1] == len(CLASSES)
+
+
+def test_model_json_round_trip() -> None:
+    m = default_model()
+    again = VisemeModel.from_json(json.loads(json.dumps(m.to_json())))
+    x = np.random.default_rng(1).normal(size=(5, m.mean.size)) * m.scale + m.mean
+    np.testing.assert_allclose(again.logits(x), m.logits(x), atol=1e-6)
+    with pytest.raises(ValueError, match="version"):
+        VisemeModel.from_json({**m.to_json(), "version": -1})
+
+
+# ------------------------------------------------------------------------ known answers
+def test_digital_silence_is_silent() -> None:
+    out, _ = engine(gap(1.0), SR)
+    assert out and {lab for *_, lab in out} == {SILENT}
+
+
+def test_labels_are_classes_and_cover_every_frame(speech: tuple[np.ndarray, int]) -> None:
+    x, sr = speech
+    out, _ = engine(x, sr)
+    assert [ef.index for ef, *_ in out] == list(range(output_frames(x.size, sr, 24)))
+    labs = {lab for *_, lab in out}
+    assert labs <= set(CLASSES)
+    assert len(labs - {SILENT}) >= 4  # real speech uses several shapes
+
+
+def test_open_vowel_a_is_an_open_spread_or_neutral_shape() -> None:
+    x = np.concatenate([gap(0.4), vowel(750, 1250, 0.5), gap(0.4)])
+    out, _ = engine(x, SR)
+    mid = labels_between(out, 0.55, 0.8)
+    assert mid and all(lab in OPEN_CLASSES for lab in mid)
+
+
+def test_i_is_spread_and_u_is_rounded() -> None:
+    x = np.concatenate([gap(0.4), vowel(280, 2300, 0.5), gap(0.3), vowel(300, 750, 0.5), gap(0.4)])
+    out, _ = engine(x, SR)
+    i_labs = labels_between(out, 0.5, 0.85)
+    u_labs = labels_between(out, 1.3, 1.65)
+    assert sum(lab in SPREAD_CLASSES for lab in i_labs) > len(i_labs) / 2, i_labs
+    assert sum(lab in ROUND_CLASSES for lab in u_labs) > len(u_labs) / 2, u_labs
+
+
+# ------------------------------------------------------------------------ key consistency
+def _frame(**kw: object) -> EltFrame:
+    base = dict(index=0, height=0.0, closure=False, silence=False, period=0, f1=500.0, f2=1500.0,
+                power_db=60.0, low_ratio=0.3, high_ratio=0.1)
+    base.update(kw)
+    return EltFrame(**base)  # type: ignore[arg-type]
+
+
+def test_key_rules() -> None:
+    scores = np.zeros(len(CLASSES))
+    scores[CLASSES.index("spread")] = 5.0
+    scores[CLASSES.index(SILENT)] = 1.0
+    rules = {"closure_key0": True, "open_key2": True}
+    # key 0 from a closure: closed or silent, whichever scores higher
+    assert apply_key_rules(scores, _frame(closure=True), 0, rules) == SILENT
+    scores[CLASSES.index(CLOSED)] = 2.0
+    assert apply_key_rules(scores, _frame(closure=True), 0, rules) == CLOSED
+    # key 0 without a closure flag (a valley): the model decides
+    assert apply_key_rules(scores, _frame(), 0, rules) == "spread"
+    # key 2: never closed or silent
+    scores[CLASSES.index(CLOSED)] = 9.0
+    assert apply_key_rules(scores, _frame(), 2, rules) == "spread"
+    assert apply_key_rules(scores, _frame(), 2, {}) == CLOSED
+
+
+def test_engine_labels_agree_with_keys(speech: tuple[np.ndarray, int]) -> None:
+    x, sr = speech
+    out, _ = engine(x, sr)
+    for ef, key, _, lab in out:
+        if key == 0 and (ef.closure or ef.silence):
+            assert lab in (CLOSED, SILENT)
+        if key == 2:
+            assert lab in OPEN_CLASSES
+
+
+# ------------------------------------------------------------------------ streaming
+def test_chunk_invariance(speech: tuple[np.ndarray, int]) -> None:
+    x, sr = speech
+    whole, _ = engine(x, sr)
+    for chunk in (1000, 161, 4097):
+        part, _ = engine(x, sr, chunk=chunk)
+        assert [(ef.index, lab) for ef, _, _, lab in part] == [(ef.index, lab) for ef, _, _, lab in whole]
+
+
+def test_bounded_state(speech: tuple[np.ndarray, int]) -> None:
+    x, sr = speech
+    long = np.concatenate([x] * 4)
+    _, held = engine(long, sr, chunk=320)
+    stage = VisemeStage(Params(), Params().lookahead_frames)
+    assert held and max(held) <= stage.past + stage.reach + 2
+
+
+def _elt_frames(x: np.ndarray, sr: int) -> list[EltFrame]:
+    p = make_params(sample_rate=sr)
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
+    feats = formants.analyse(np.concatenate([framer.push(x), framer.flush()]), sr, p.lpc_cutoff_hz, p.lpc_order)
+    return elt.push(tracker.push(feats), feats, final_total=output_frames(x.size, sr, p.fps))
+
+
+@pytest.mark.parametrize("lookahead", [0, 1, 3])
+def test_only_lookahead_frames_are_used(speech: tuple[np.ndarray, int], lookahead: int) -> None:
+    """label(t) is the same whatever frames after t + lookahead hold, even when observe()
+    has already seen them (the stage must not peek)."""
+    x, sr = speech
+    frames = _elt_frames(x, sr)
+    cut = len(frames) // 2
+    rng = np.random.default_rng(3)
+    other = [
+        dataclasses.replace(f, f1=float(rng.uniform(200, 900)), f2=float(rng.uniform(700, 2500)),
+                            power_db=f.power_db + 20.0, closure=not f.closure,
+                            bands=tuple(float(v) for v in rng.uniform(0, 8, len(f.bands))))
+        for f in frames[cut:]
+    ]
+    p = Params()
+    a, b = VisemeStage(p, lookahead), VisemeStage(p, lookahead)
+    for f in frames:
+        a.observe(f)
+    for f in frames[:cut] + other:
+        b.observe(f)
+    for f in frames[: cut - lookahead]:
+        assert a.label(f, 1, 0.5) == b.label(f, 1, 0.5)
+
+
+def test_offline_equals_streaming_beyond_model_reach(speech: tuple[np.ndarray, int]) -> None:
+    """With the same keys, labels only depend on frames up to t + reach, so any look-ahead
+    at least the model's reach (or None) gives the same labels."""
+    x, sr = speech
+    frames = _elt_frames(x, sr)
+    p = Params()
+    ref = VisemeStage(p, None)
+    far = VisemeStage(p, 10)
+    assert far.reach == ref.reach
+    for f in frames:
+        ref.observe(f)
+        far.observe(f)
+    assert [ref.label(f, 1, 0.5) for f in frames] == [far.label(f, 1, 0.5) for f in frames]
+
+
+def test_cues_are_finite_for_odd_frames() -> None:
+    odd = _frame(f1=float("nan"), f2=float("nan"), f0=float("nan"), bands=(), period=2, silence=True)
+    v = frame_cues(odd, SpeakerNorm())
+    assert v.shape == (len(CUE_NAMES),) and np.all(np.isfinite(v))
