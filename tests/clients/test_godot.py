@@ -78,7 +78,8 @@ def test_start_message_has_the_golden_fields_and_the_server_accepts_it() -> None
     literal = literal.replace("_publish_rate()", "16000").replace(": fps,", ": 24,")
     literal = re.sub(r"\bnull\b", "None", literal)
     msg = ast.literal_eval(literal)
-    assert set(msg) == set(golden("c2s-start.json")["c2s-start.json"])
+    # Every field of the full golden start but "outputs" (left out: the server sends all).
+    assert set(msg) == set(golden("c2s-start.json")["c2s-start.json"]) - {"outputs"}
     start = decode_client(json.dumps(msg))
     assert isinstance(start, Start) and start.format == "json" and start.encoding == "s16le"
 

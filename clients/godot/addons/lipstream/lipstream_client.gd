@@ -111,7 +111,8 @@ func push_samples(samples: PackedFloat32Array) -> void:
 		_ws.send(to_s16le(out))
 
 
-## The `start` message this client sends (PROTOCOL.md §Start).
+## The `start` message this client sends (PROTOCOL.md §Start). "outputs" is left out,
+## so the server sends every per-frame field it has (oculus, arkit, ... once it has them).
 func start_message() -> Dictionary:
 	return {
 		"type": "start",
@@ -122,7 +123,6 @@ func start_message() -> Dictionary:
 		"lookahead_ms": null,
 		"gender": "auto",
 		"filter": "streaming",
-		"outputs": ["key", "lip_height", "viseme", "weights"],
 		"format": "json",
 	}
 
