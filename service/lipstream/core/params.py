@@ -100,6 +100,10 @@ class Params:
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
     valley_close_below: float = 1.0  # D5: only valleys below this (0..1) close
     causal_emphasis: bool = True  # D6: Table 2 emphasis by hold length so far
+    quantiser: str = "eq5"  # D7: "level" = Eq. 5 capped by absolute levels; "eq5"
+    part_level: float = 0.25  # D7: normalised height from which the mouth is partly open
+    open_level: float = 0.5  # D7: normalised height from which it is open
+    close_valley_depth: float = 0.25  # D7: a valley this deep below its peak closes
 
     @property
     def lookahead_frames(self) -> int:
@@ -174,7 +178,19 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"lpc_order={p.lpc_order!r} must be an integer in 4..40")
     if not _finite(p.power_threshold) or p.power_threshold <= 0:
         raise InvalidInput(f"power_threshold={p.power_threshold!r} must be > 0")
-    for name in ("alpha", "decay", "tau1", "tau2", "min_valley_depth", "valley_close_below"):
+    if p.quantiser not in ("level", "eq5"):
+        raise InvalidInput(f"quantiser={p.quantiser!r} not in ('level', 'eq5')")
+    for name in (
+        "alpha",
+        "decay",
+        "tau1",
+        "tau2",
+        "min_valley_depth",
+        "valley_close_below",
+        "part_level",
+        "open_level",
+        "close_valley_depth",
+    ):
         v = getattr(p, name)
         if not _finite(v) or not 0 <= v <= 1:
             raise InvalidInput(f"{name}={v!r} must be a number in 0..1")

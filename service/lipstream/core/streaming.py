@@ -139,19 +139,52 @@ class LimitedFilter:
         e = self._e(k)
         return 0 if e <= t1 else (1 if e <= t2 else 2)  # Eq. 5
 
+    def _norm(self, k: int) -> float:
+        return (self._e(k) - self.lo) / max(self.hi - self.lo, 1e-9)
+
+    def _level(self, k: int) -> int:
+        """D7: the absolute opening of frame k: its normalised height against
+        ``part_level`` and ``open_level`` (Eq. 2's idea with the running range)."""
+        n = self._norm(k)
+        return 0 if n < self.p.part_level else (1 if n < self.p.open_level else 2)
+
+    def _value(self, k: int) -> int:
+        """The value a frame would take on its own: Eq. 5, or (D7) Eq. 5's
+        per-peak thresholds capped by the absolute level."""
+        q = self._quantise(k)
+        if self.p.quantiser == "eq5":
+            return q
+        return min(q, self._level(k)) if q < 2 else self._level(k)
+
+    def _prev_peak(self, k: int) -> int | None:
+        for i in range(k - 1, max(self.base, k - self.history), -1):
+            if self.keyflag.get(i, False) and self._is_peak(i):
+                return i
+        return None
+
     def _key(self, k: int) -> _Key:
         if self._closed_cue(k):
             return _Key(0, True)
+        if self._is_peak(k):
+            v = self._value(k)
+            if self.p.quantiser == "level" and self._norm(k) >= self.p.part_level:
+                v = max(1, v)  # one opening per peak
+            return _Key(v, False)
         if self.p.valley_keys and k > 0 and self._is_cut(k):
-            # depth below the preceding peak, in normalised units
-            a = max(self.base, k - self.history)
-            prev_max = max(self._e(i) for i in range(a, k + 1))
-            depth = (prev_max - self._e(k)) / max(self.hi - self.lo, 1e-9)
-            level = (self._e(k) - self.lo) / max(self.hi - self.lo, 1e-9)
-            if depth >= self.p.min_valley_depth and level <= self.p.valley_close_below:
-                return _Key(0, True)
-            return _Key(max(1, self._quantise(k)), False)
-        return _Key(self._quantise(k), False)
+            pk = self._prev_peak(k)
+            depth = 0.0 if pk is None else (self._e(pk) - self._e(k)) / max(self.hi - self.lo, 1e-9)
+            if self.p.quantiser == "eq5":
+                if depth >= self.p.min_valley_depth and self._norm(k) <= self.p.valley_close_below:
+                    return _Key(0, True)
+                return _Key(max(1, self._quantise(k)), False)
+            if depth >= self.p.close_valley_depth:
+                return _Key(0, True)  # a deep valley closes, whatever its level
+            v = self._level(k)
+            if pk is not None and depth >= self.p.min_valley_depth:
+                # one closing per peak: a real valley is below the peak before it
+                v = min(v, max(0, self._key(pk).value - 1))
+            return _Key(v, v == 0)
+        return _Key(self._value(k), False)
 
     def _dilated(self, k: int) -> int | None:
         """Value of frame k after the 2-frame dilation, or None if still blank."""
@@ -182,7 +215,7 @@ class LimitedFilter:
             if v2 is None:
                 # Tail not visible yet: the frame's own Eq. 5 value, never above the
                 # head (an afterimage does not reopen a closing mouth).
-                q = self._quantise(t)
+                q = self._value(t)
                 d = q if v1 is None else (min(v1, q) if BLANK_RULE == "min" else v1 if BLANK_RULE == "hold" else q)
             elif v1 is None:
                 d = v2
