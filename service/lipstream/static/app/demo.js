@@ -148,10 +148,18 @@ async function startMic() {
       if (monitor) scheduler.push(m, t.playTime);
       else scheduler.push(m, -Infinity);
     },
+    // ?record=1 keeps the audio sent in the first session (tests compare it with the frames).
+    onAudio: params.has("record")
+      ? (samples, _sample, sess) => {
+          state.sentSession ??= sess;
+          if (sess === state.sentSession) (state.sent ??= []).push(samples.slice());
+        }
+      : undefined,
     onError: (e) => {
       $("status").textContent = `error ${e.code}: ${e.message}`;
     },
   });
+  state.client = client;
   try {
     const stream = await client.startMicrophone();
     if (monitor) client.ctx.createMediaStreamSource(stream).connect(client.output);

@@ -122,7 +122,10 @@ function makeClient(source) {
     ...settings(),
     // A file is played back delayed by the latency; live speech is shown as it comes.
     playbackDelay: source === "file",
-    onStatus: status,
+    onStatus: (s) => status(s === "closed" && state.lastEnded ? `done: ${state.lastEnded.frames} frames` : s),
+    onEnded: (m) => {
+      state.lastEnded = m;
+    },
     onStarted: (m) => {
       state.started = m;
       state.sessions++;
@@ -220,6 +223,8 @@ $("play").addEventListener("click", async () => {
   if (!fileBuf) return;
   stopAll();
   state.source = "file";
+  state.lastEnded = null;
+  state.fileEnded = null;
   client = makeClient("file");
   $("play").disabled = true;
   $("stop").disabled = false;

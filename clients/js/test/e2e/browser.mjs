@@ -1,0 +1,68 @@
+// Shared by the browser tests: launch Debian's Chromium (never a downloaded browser) with a
+// WAV file as its microphone. The scripts here are driven by tests/e2e/ (pytest), which
+// starts `lipstream serve`, makes the WAV and checks the results they write.
+import { mkdtempSync, mkdirSync, writeFileSync } from "node:fs";
+import { tmpdir } from "node:os";
+import { join } from "node:path";
+
+/** Parsed `--name value` arguments; null when run without them (e.g. by `node --test test/`). */
+export function args() {
+  const a = process.argv.slice(2);
+  if (!a.length) return null;
+  const out = {};
+  for (let i = 0; i < a.length; i += 2) out[a[i].replace(/^--/, "")] = a[i + 1];
+  return out;
+}
+
+export async function launch(wav, executablePath = "/usr/bin/chromium") {
+  let chromium;
+  try {
+    ({ chromium } = await import("playwright-core"));
+  } catch {
+    throw new Error("playwright-core is not installed: run npm ci --prefix clients/js");
+  }
+  const userDataDir = mkdtempSync(join(tmpdir(), "lipstream-chromium-"));
+  return chromium.launchPersistentContext(userDataDir, {
+    executablePath,
+    headless: true,
+    acceptDownloads: true,
+    viewport: { width: 1280, height: 1000 },
+    args: [
+      "--headless",
+      "--no-sandbox",
+      "--disable-gpu",
+      "--disable-quic",
+      "--no-first-run",
+      "--disable-background-networking",
+      "--disable-component-update",
+      "--disable-sync",
+      "--use-fake-ui-for-media-stream",
+      "--use-fake-device-for-media-stream",
+      // %noloop: play the file once, then silence (the trailing-silence check needs it).
+      `--use-file-for-fake-audio-capture=${wav}%noloop`,
+      "--autoplay-policy=no-user-gesture-required",
+    ],
+  });
+}
+
+/** Log page errors and console errors; they are collected into the results. */
+export function watchPage(page, name, log) {
+  page.on("pageerror", (e) => log.push(`${name} pageerror: ${e.message}`));
+  page.on("console", (m) => {
+    if (m.type() === "error") log.push(`${name} console: ${m.text()}`);
+  });
+}
+
+/** Poll `fn` in the page until it returns truthy (a hang guard bounds it, not a timing check). */
+export async function until(page, fn, arg, what, timeoutMs = 45000) {
+  try {
+    await page.waitForFunction(fn, arg, { timeout: timeoutMs, polling: 100 });
+  } catch (err) {
+    throw new Error(`gave up waiting for ${what}: ${err.message.split("\n")[0]}`);
+  }
+}
+
+export function writeResults(dir, name, obj) {
+  mkdirSync(dir, { recursive: true });
+  writeFileSync(join(dir, name), JSON.stringify(obj, null, 1));
+}

@@ -1,0 +1,352 @@
+"""The browser client, the avatar demo and the director console in a real browser.
+
+A real ``lipstream serve`` on a free loopback port; Debian's Chromium driven by Playwright
+(``playwright-core`` from npm, ``clients/js/node_modules``; no browser download) with a WAV
+file as its fake microphone. The node scripts in ``clients/js/test/e2e/`` drive the pages
+and write what they saw; the assertions are here. Screenshots go to ``artifacts/e2e/``.
+
+Needs: ``apt-get install -y chromium espeak-ng nodejs`` and ``npm ci --prefix clients/js``.
+A missing piece fails the test (never skips).
+
+Tolerance of "the page's frames match the server's analysis". The fake microphone goes
+through Chromium's audio path (file → 48 kHz capture → our worklet → our resampler to the
+session's 16 kHz → s16le), and the page's stream starts at an unknown, not frame-aligned
+offset into the file (10 ms here). Three checks, from exact to loose:
+
+1. exact: the frames the page received equal the server's analysis of the PCM the page
+   sent (saved by the page with ``?record=1``): the client's framing, clock and decoding;
+2. tight: against the same file, resampled to 16 kHz (scipy) and shifted by the capture
+   offset (found by cross-correlating the sent audio with it): lip-height correlation
+   ≥ 0.999 and key agreement ≥ 0.95 over the speech span (measured: 0.9999998 and 1.0):
+   what the browser's audio path and our resampler change;
+3. loose: against the file exactly as given (48 kHz, not shifted), frames matched at the
+   best lag: correlation ≥ 0.85 and key agreement ≥ 0.70 (measured: 0.91–0.92 and
+   0.81–0.90). The engine itself differs that much between 16 and 48 kHz input of the same
+   speech and between framings 10 ms apart, so this bound is about the engine, not the client;
+
+and every frame of the leading and trailing silence is closed.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.io import wavfile
+from scipy.signal import resample_poly
+
+
+ROOT = Path(__file__).resolve().parents[2]
+JS = ROOT / "clients" / "js"
+E2E = JS / "test" / "e2e"
+ARTIFACTS = ROOT / "artifacts" / "e2e"
+CHROMIUM = "/usr/bin/chromium"
+
+SENTENCE = "Bob made a map of the bay. Please, pass me the paper plates."
+RATE = 48000  # the fake microphone's file; Chromium captures at 48 kHz
+LEAD_S = 1.5  # silence before the speech
+TAIL_S = 3.0  # silence after it
+#: (min lip-height correlation, min key agreement) vs the 16 kHz and the 48 kHz analysis.
+TOL_16K = (0.999, 0.95)
+TOL_48K = (0.85, 0.70)
+#: Hang guard for one node script (not a timing assertion).
+SCRIPT_TIMEOUT_S = 180
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def node() -> str:
+    exe = shutil.which("node")
+    assert exe, "node is required by the browser tests (apt-get install nodejs)"
+    return exe
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[str]:
+    """A real ``lipstream serve`` on a free loopback port; yields its http:// base URL."""
+    port = free_port()
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    log = (ARTIFACTS / "serve.log").open("wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lipstream.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            assert proc.poll() is None, "lipstream serve exited; see artifacts/e2e/serve.log"
+            try:
+                with urllib.request.urlopen(f"{base}/healthz", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, "lipstream serve did not answer /healthz"
+            time.sleep(0.1)
+        yield base
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def mic_wav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
+    """espeak-ng speech at 48 kHz with silence padding: (path, duration in s)."""
+    tmp = tmp_path_factory.mktemp("mic")
+    espeak = shutil.which("espeak-ng")
+    assert espeak, "espeak-ng is required by the browser tests (apt-get install espeak-ng)"
+    subprocess.run([espeak, "-v", "en-us", "-w", str(tmp / "s.wav"), SENTENCE], check=True, timeout=60)
+    sr, x = wavfile.read(tmp / "s.wav")
+    y = resample_poly(x.astype(np.float64), RATE // 150, sr // 150) if sr != RATE else x
+    y = np.clip(np.round(y), -32768, 32767).astype(np.int16)
+    z = np.concatenate([np.zeros(int(LEAD_S * RATE), np.int16), y, np.zeros(int(TAIL_S * RATE), np.int16)])
+    path = tmp / "speech-48k.wav"
+    wavfile.write(path, RATE, z)
+    return path, z.size / RATE
+
+
+def analyze(base: str, wav: Path, **query: Any) -> bytes:
+    qs = "&".join(f"{k}={v}" for k, v in query.items())
+    req = urllib.request.Request(f"{base}/v1/analyze?{qs}", data=wav.read_bytes(), method="POST")
+    with urllib.request.urlopen(req, timeout=60) as r:
+        return bytes(r.read())
+
+
+def run_script(name: str, **kw: Any) -> dict[str, Any]:
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} missing: apt-get install -y chromium"
+    assert (JS / "node_modules" / "playwright-core").is_dir(), "run: npm ci --prefix clients/js"
+    out = ARTIFACTS / "results"
+    cmd = [node(), str(E2E / name), "--out", str(out), "--artifacts", str(ARTIFACTS)]
+    for k, v in kw.items():
+        cmd += [f"--{k}", str(v)]
+    proc = subprocess.run(cmd, cwd=JS, capture_output=True, text=True, timeout=SCRIPT_TIMEOUT_S)
+    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout}\n{proc.stderr}"
+    result: dict[str, Any] = json.loads((out / name.replace(".mjs", ".json")).read_text())
+    return result
+
+
+def sample_lag(got: np.ndarray, ref: np.ndarray, max_lag: int) -> int:
+    """Sample offset d with got[i] ≈ ref[i + d] (|d| ≤ max_lag), by FFT cross-correlation."""
+    n = 1 << int(np.ceil(np.log2(got.size + ref.size)))
+    c = np.fft.irfft(np.fft.rfft(ref, n) * np.conj(np.fft.rfft(got, n)), n)
+    lags = np.r_[np.arange(0, max_lag + 1), np.arange(-max_lag, 0)]
+    return int(lags[np.argmax(c[lags])])
+
+
+def best_lag(page: np.ndarray, ref: np.ndarray, max_lag: int) -> tuple[int, float]:
+    """Lag L (page[i] ≈ ref[i - L]) maximising the correlation, and that correlation."""
+    best = (0, -2.0)
+    for lag in range(-max_lag, max_lag + 1):
+        i0 = max(0, lag)
+        i1 = min(page.size, ref.size + lag)
+        if i1 - i0 < 24:
+            continue
+        a, b = page[i0:i1], ref[i0 - lag : i1 - lag]
+        if a.std() == 0 or b.std() == 0:
+            continue
+        c = float(np.corrcoef(a, b)[0, 1])
+        if c > best[1]:
+            best = (lag, c)
+    return best
+
+
+# --- unit tests of the JS client (node's test runner) -------------------------------------
+
+
+def test_js_unit_tests() -> None:
+    files = sorted(str(p) for p in (JS / "test").glob("*.test.mjs"))
+    assert files, "no JS unit tests found"
+    proc = subprocess.run([node(), "--test", *files], cwd=JS, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "# fail 0" in proc.stdout
+
+
+def test_static_files_served(server: str) -> None:
+    for path, ctype in [
+        ("/", "text/html"),
+        ("/director", "text/html"),
+        ("/js/lipstream/lipstream.js", "text/javascript"),
+        ("/js/lipstream/capture-worklet.js", "text/javascript"),
+        ("/img/mouth/key-2.svg", "image/svg+xml"),
+    ]:
+        with urllib.request.urlopen(server + path, timeout=10) as r:
+            assert r.status == 200
+            assert r.headers["Content-Type"].startswith(ctype), (path, r.headers["Content-Type"])
+
+
+# --- the avatar demo ----------------------------------------------------------------------
+
+
+def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -> None:
+    wav, duration = mic_wav
+    res = run_script("demo.mjs", base=server, wav=wav, duration=duration)
+    assert not [e for e in res["log"] if "pageerror" in e], res["log"]
+    ref = json.loads(analyze(server, wav))
+    first = res["before"]
+    frames = [f for f in res["frames"] if f["session"] == first]
+    assert res["started"]["sample_rate"] == 16000 and res["started"]["format"] == "json"
+    assert res["started"]["latency_ms"] == pytest.approx(ref["latency_ms"], abs=0.1)
+    assert f"{res['started']['latency_ms']:.1f} ms" in res["latencyText"]
+    assert "streaming" in res["settingsText"]
+
+    # Frames arrive in order, each once, with audio times on the session's clock.
+    idx = [f["frame"] for f in frames]
+    assert idx == list(range(len(idx)))
+    assert all(f["sample"] == (f["frame"] * 16000) // 24 for f in frames)
+    t = np.array([f["audioTime"] for f in frames])
+    samples = np.array([f["sample"] for f in frames])
+    assert np.allclose(t - t[0], (samples - samples[0]) / 16000, atol=1e-6)
+
+    # 1. Exact: the frames the page got are the server's analysis of the audio it sent.
+    sent_wav = ARTIFACTS / "results" / "demo-sent.wav"
+    sent = json.loads(analyze(server, sent_wav))["frames"]
+    n = min(len(sent), len(frames)) - 2  # the connection was dropped at the end
+    assert n > 24 * (duration + 1)
+    assert [(f["key"], f["lip_height"], f["sample"]) for f in frames[:n]] == [
+        (f["key"], f["lip_height"], f["sample"]) for f in sent[:n]
+    ]
+
+    # 2. Within tolerance: the same file analysed by the server (tolerance: module doc).
+    x48 = wavfile.read(wav)[1].astype(np.float64)
+    x16 = resample_poly(x48, 1, 3)
+    got = wavfile.read(sent_wav)[1].astype(np.float64)
+    d = sample_lag(got, x16, max_lag=16000)  # got[i] ≈ x16[i + d]
+    shifted = x16[d:] if d >= 0 else np.concatenate([np.zeros(-d), x16])
+    wav16 = wav.with_name("speech-16k-aligned.wav")
+    wavfile.write(wav16, 16000, np.clip(np.round(shifted), -32768, 32767).astype(np.int16))
+    page_lip = np.array([f["lip_height"] for f in frames])
+    page_key = np.array([f["key"] for f in frames])
+    report: dict[str, Any] = {"capture_offset_samples_16k": d}
+    for name, ref_json, (min_corr, min_agree) in [
+        ("16k", json.loads(analyze(server, wav16)), TOL_16K),
+        ("48k", ref, TOL_48K),
+    ]:
+        ref_lip = np.array([f["lip_height"] for f in ref_json["frames"]])
+        ref_key = np.array([f["key"] for f in ref_json["frames"]])
+        lag, _ = best_lag(page_lip, ref_lip, max_lag=48)
+        speech = np.flatnonzero(ref_key > 0)
+        s0, s1 = int(speech[0]), int(speech[-1]) + 1
+        span = np.arange(s0, s1)
+        assert span[-1] + lag < page_key.size, "the page did not receive the whole file"
+        agree = float(np.mean(page_key[span + lag] == ref_key[span]))
+        corr = float(np.corrcoef(page_lip[span + lag], ref_lip[span])[0, 1])
+        report[name] = {"lag_frames": lag, "corr": corr, "key_agreement": agree}
+        (ARTIFACTS / "results" / "demo-agreement.json").write_text(json.dumps(report))
+        assert corr >= min_corr, f"{name}: lip-height correlation {corr:.4f} at lag {lag}"
+        assert agree >= min_agree, f"{name}: key agreement {agree:.3f} at lag {lag}"
+
+    # Closed in silence: the page's frames of the leading and trailing padding.
+    lead = page_key[max(0, lag) : s0 + lag - 6]
+    tail = page_key[s1 + lag + 6 :]
+    assert lead.size >= 12 and tail.size >= 48, (lead.size, tail.size)
+    assert not lead.any() and not tail.any(), (lead, tail)
+
+    # The DOM mouth moved while speech played and is closed in the silence after it.
+    t_speech = ((s0 + lag) / 24, (s1 + lag) / 24)
+    in_speech = {d["key"] for d in res["dom"] if t_speech[0] <= d["time"] <= t_speech[1]}
+    assert {1, 2} & in_speech and 0 in in_speech, in_speech
+    after = [d["key"] for d in res["dom"] if d["time"] > t_speech[1] + 0.5]
+    assert after and not any(after), after
+
+    # The room view in the second tab saw the same frames.
+    watched = {f["frame"]: f for f in res["watchFrames"] if f["session"] == first}
+    assert len(watched) >= 0.9 * len(frames)
+    for f in frames:
+        if f["frame"] in watched:
+            w = watched[f["frame"]]
+            assert (w["key"], w["lip_height"], w["sample"]) == (f["key"], f["lip_height"], f["sample"])
+    assert any(w["key"] > 0 for w in watched.values())
+
+    # A dropped connection: the client reconnected and streamed on in a new session.
+    assert res["reconnects"] >= 1
+    assert any(f["session"] != first for f in res["frames"])
+
+
+# --- the director console -----------------------------------------------------------------
+
+FORMAT_ERROR = "not in ("  # the server's refusal of a format it does not write yet
+
+
+def check_export(fmt: str, data: bytes) -> None:
+    """Parse one export; raise if it does not parse as its format."""
+    text = data.decode("utf-8")
+    assert text.strip(), f"{fmt}: empty"
+    if fmt == "json":
+        d = json.loads(text)
+        assert d["frames"] and {"frame", "key", "lip_height"} <= set(d["frames"][0])
+    elif fmt == "rhubarb-json":
+        d = json.loads(text)
+        assert d["mouthCues"], d
+    elif fmt == "rhubarb-tsv":
+        rows = [line.split("\t") for line in text.splitlines() if line.strip()]
+        assert rows and all(len(r) >= 2 for r in rows)
+        [float(r[0]) for r in rows]
+    elif fmt == "rhubarb-xml":
+        assert ET.fromstring(text) is not None
+    elif fmt == "csv":
+        rows = list(csv.reader(io.StringIO(text)))
+        assert len(rows) >= 2 and all(len(r) == len(rows[0]) for r in rows)
+    elif fmt == "moho":
+        assert text.splitlines()[0].startswith("MohoSwitch")
+    elif fmt == "aejsx":
+        assert text.count("{") == text.count("}")
+    else:
+        raise AssertionError(f"unknown format {fmt}")
+
+
+def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
+    wav, _ = mic_wav
+    res = run_script("director.mjs", base=server, wav=wav)
+    assert not [e for e in res["log"] if "pageerror" in e], res["log"]
+
+    # It plotted: lip-height line, waveform and open-key blocks are on the canvas.
+    plot = res["plot"]
+    assert plot["lip"] > 200 and plot["wave"] > 200 and plot["keyOpen"] > 20, plot
+
+    # Settings were applied to the running stream: each change restarted the session.
+    assert res["started"]["gender"] == "female" and res["started"]["fps"] == 30
+    assert res["restarts"] >= 3 and res["sessions"] >= 3
+    by_session: dict[str, list[dict[str, Any]]] = {}
+    for f in res["frames"]:
+        by_session.setdefault(f["session"], []).append(f)
+    assert any(fs[0]["dur"] == pytest.approx(1 / 30) and len(fs) > 10 for fs in by_session.values())
+    # τ1/τ2/α/smoothing: protocol v1 has no `tuning` in start; the page says so when refused.
+    if res["tuningSupported"] is False:
+        assert "not in protocol v1" in res["tuningNote"]
+    assert res["fileEnded"]["type"] == "ended"
+
+    # Exports: json is always there and must match the server's analysis with the settings.
+    by_fmt = {e["format"]: e for e in res["exports"]}
+    assert set(by_fmt) == {"json", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho", "aejsx", "csv"}
+    exported = json.loads(Path(by_fmt["json"]["path"]).read_bytes())
+    assert exported == json.loads(analyze(server, wav, format="json", fps=30, gender="female"))
+    for fmt, e in by_fmt.items():
+        if e["status"] == 200:
+            check_export(fmt, Path(e["path"]).read_bytes())
+        else:
+            # Formats still being added on the server side are refused by name (400).
+            assert e["status"] == 400 and FORMAT_ERROR in e["error"] and fmt in e["error"], e
