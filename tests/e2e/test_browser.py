@@ -48,7 +48,6 @@ import pytest
 from scipy.io import wavfile
 from scipy.signal import resample_poly
 
-
 ROOT = Path(__file__).resolve().parents[2]
 JS = ROOT / "clients" / "js"
 E2E = JS / "test" / "e2e"
@@ -85,7 +84,16 @@ def server() -> Iterator[str]:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     log = (ARTIFACTS / "serve.log").open("wb")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "lipstream.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        [
+            sys.executable,
+            "-m",
+            "lipstream.cli",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
         stdout=log,
         stderr=subprocess.STDOUT,
     )
@@ -119,11 +127,15 @@ def mic_wav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
     tmp = tmp_path_factory.mktemp("mic")
     espeak = shutil.which("espeak-ng")
     assert espeak, "espeak-ng is required by the browser tests (apt-get install espeak-ng)"
-    subprocess.run([espeak, "-v", "en-us", "-w", str(tmp / "s.wav"), SENTENCE], check=True, timeout=60)
+    subprocess.run(
+        [espeak, "-v", "en-us", "-w", str(tmp / "s.wav"), SENTENCE], check=True, timeout=60
+    )
     sr, x = wavfile.read(tmp / "s.wav")
     y = resample_poly(x.astype(np.float64), RATE // 150, sr // 150) if sr != RATE else x
     y = np.clip(np.round(y), -32768, 32767).astype(np.int16)
-    z = np.concatenate([np.zeros(int(LEAD_S * RATE), np.int16), y, np.zeros(int(TAIL_S * RATE), np.int16)])
+    z = np.concatenate(
+        [np.zeros(int(LEAD_S * RATE), np.int16), y, np.zeros(int(TAIL_S * RATE), np.int16)]
+    )
     path = tmp / "speech-48k.wav"
     wavfile.write(path, RATE, z)
     return path, z.size / RATE
@@ -180,7 +192,9 @@ def best_lag(page: np.ndarray, ref: np.ndarray, max_lag: int) -> tuple[int, floa
 def test_js_unit_tests() -> None:
     files = sorted(str(p) for p in (JS / "test").glob("*.test.mjs"))
     assert files, "no JS unit tests found"
-    proc = subprocess.run([node(), "--test", *files], cwd=JS, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [node(), "--test", *files], cwd=JS, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "# fail 0" in proc.stdout
 
@@ -278,7 +292,11 @@ def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -
     for f in frames:
         if f["frame"] in watched:
             w = watched[f["frame"]]
-            assert (w["key"], w["lip_height"], w["sample"]) == (f["key"], f["lip_height"], f["sample"])
+            assert (w["key"], w["lip_height"], w["sample"]) == (
+                f["key"],
+                f["lip_height"],
+                f["sample"],
+            )
     assert any(w["key"] > 0 for w in watched.values())
 
     # A dropped connection: the client reconnected and streamed on in a new session.
@@ -341,7 +359,15 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
 
     # Exports: json is always there and must match the server's analysis with the settings.
     by_fmt = {e["format"]: e for e in res["exports"]}
-    assert set(by_fmt) == {"json", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho", "aejsx", "csv"}
+    assert set(by_fmt) == {
+        "json",
+        "rhubarb-tsv",
+        "rhubarb-json",
+        "rhubarb-xml",
+        "moho",
+        "aejsx",
+        "csv",
+    }
     exported = json.loads(Path(by_fmt["json"]["path"]).read_bytes())
     assert exported == json.loads(analyze(server, wav, format="json", fps=30, gender="female"))
     for fmt, e in by_fmt.items():
