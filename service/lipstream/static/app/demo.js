@@ -88,7 +88,9 @@ function draw(img, frame) {
   if (style === "viseme") {
     const v = visemeOf(frame);
     const name = v ?? visemeFromKey(frame);
-    $("viseme-note").textContent = v || !frame ? "" : "frames carry no viseme yet: shapes derived from the key image";
+    if (img.id === "mouth" && frame) {
+      $("viseme-note").textContent = v ? "" : "frames carry no viseme yet: shapes derived from the key image";
+    }
     src = visemeImage(name);
     id = name;
     img.dataset.viseme = name;
