@@ -54,7 +54,6 @@ from bench.visemes import (
     summarise,
     truth_labels,
 )
-from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import Params
 from lipstream.core.visemes import (
     CLASSES,
@@ -73,7 +72,8 @@ TRAIN_DIR = CACHE_DIR / "train_visemes"
 FEATURE_VERSION = 2
 
 #: espeak-ng variants used for training only (the benchmark uses m1 m3 m7 f2 f3 f4);
-#: genders from the variant files' `gender` lines (robert: by its pitch 65–115 Hz).
+#: genders from the variant files' `gender` lines, else by their pitch lines (robert, paul,
+#: iven, Mike: 65–120 Hz; adam, klatt, klatt3: espeak's default male pitch).
 TRAIN_VARIANTS: dict[str, str] = {
     "m2": "male",
     "m4": "male",
@@ -88,6 +88,16 @@ TRAIN_VARIANTS: dict[str, str] = {
     "linda": "female",
     "aunty": "female",
     "steph": "female",
+    "Alicia": "female",
+    "anika": "female",
+    "grandma": "female",
+    "belinda": "female",
+    "adam": "male",
+    "paul": "male",
+    "iven": "male",
+    "Mike": "male",
+    "klatt": "male",
+    "klatt3": "male",
 }
 #: Training sentences, disjoint from bench/corpus.py SENTENCES, rich in f/v, ʃ/ʒ, w/u, r.
 TRAIN_SENTENCES: dict[str, tuple[str, ...]] = {
@@ -236,7 +246,10 @@ def _known_labels(
             out.append((float(a), float(b), cand))
             break
         else:
-            print(f"train_visemes: label {lab!r} unknown in {scheme}; utterance left out", file=sys.stderr)
+            print(
+                f"train_visemes: label {lab!r} unknown in {scheme}; utterance left out",
+                file=sys.stderr,
+            )
             return None
     return out
 
@@ -269,7 +282,9 @@ class Features:
     source: list[str]
 
 
-def extract(utts: Sequence[Utterance], fps: int = 24, lookahead_ms: float | None = None) -> Features:
+def extract(
+    utts: Sequence[Utterance], fps: int = 24, lookahead_ms: float | None = None
+) -> Features:
     """Model inputs and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)
     xs, ys, keys, cls_, sils = [], [], [], [], []
@@ -286,7 +301,9 @@ def extract(utts: Sequence[Utterance], fps: int = 24, lookahead_ms: float | None
                 return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
 
             samples, sr = u.read()
-            frames: list[EngineFrame] = run_engine(samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make)
+            frames: list[EngineFrame] = run_engine(
+                samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make
+            )
             n = sum(1 for f in frames if f.ef.index / fps < u.duration)
             truth = truth_labels(u, n, fps)
             x = np.array(rec.inputs[:n])
@@ -305,8 +322,15 @@ def extract(utts: Sequence[Utterance], fps: int = 24, lookahead_ms: float | None
         gender += [u.gender] * len(y)
         source += [u.source] * len(y)
     return Features(
-        np.concatenate(xs), np.concatenate(ys), np.concatenate(keys), np.concatenate(cls_),
-        np.concatenate(sils), uid, lang, gender, source,
+        np.concatenate(xs),
+        np.concatenate(ys),
+        np.concatenate(keys),
+        np.concatenate(cls_),
+        np.concatenate(sils),
+        uid,
+        lang,
+        gender,
+        source,
     )
 
 
@@ -392,7 +416,9 @@ class _FlagFrame:
     silence: bool
 
 
-def confusion(f: Features, pred: Sequence[str], mask: npt.NDArray[np.bool_] | None = None) -> dict[str, dict[str, int]]:
+def confusion(
+    f: Features, pred: Sequence[str], mask: npt.NDArray[np.bool_] | None = None
+) -> dict[str, dict[str, int]]:
     conf: dict[str, dict[str, int]] = {}
     for i, (t, p) in enumerate(zip(f.y, pred, strict=True)):
         if t < 0 or (mask is not None and not mask[i]):
@@ -405,9 +431,13 @@ def confusion(f: Features, pred: Sequence[str], mask: npt.NDArray[np.bool_] | No
 def report(name: str, conf: dict[str, dict[str, int]]) -> str:
     s = summarise(conf)
     rec = " ".join(f"{ABBR[c]}={100 * (s['recall'][c] or 0):.0f}" for c in SPEECH_CLASSES)
+
+    def pct(k: str) -> float:
+        return 100.0 * float(s[k] or 0.0)
+
     return (
-        f"{name:28s} speech {100 * (s['speech_accuracy'] or 0):5.1f}  all {100 * (s['all_accuracy'] or 0):5.1f}"
-        f"  bal {100 * (s['balanced_accuracy'] or 0):5.1f}  min {100 * (s['min_recall'] or 0):4.0f}  {rec}"
+        f"{name:28s} speech {pct('speech_accuracy'):5.1f}  all {pct('all_accuracy'):5.1f}"
+        f"  bal {pct('balanced_accuracy'):5.1f}  min {pct('min_recall'):4.0f}  {rec}"
     )
 
 
@@ -455,7 +485,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "train_frames": int((trn.y >= 0).sum()),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(model.to_json(meta), separators=(",", ":")) + "\n", encoding="utf-8")
+    args.out.write_text(
+        json.dumps(model.to_json(meta), separators=(",", ":")) + "\n", encoding="utf-8"
+    )
     print(f"written {args.out} ({args.out.stat().st_size} bytes)", file=sys.stderr)
     return 0
 

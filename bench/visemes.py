@@ -279,7 +279,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     syn = groups.get(("synthetic", "*", "*"))
     if syn is not None:
         s = summarise(syn)
-        ok = (s["speech_accuracy"] or 0) >= GOAL_ACCURACY and (s["min_recall"] or 0) >= GOAL_MIN_RECALL
+        ok = (s["speech_accuracy"] or 0) >= GOAL_ACCURACY and (
+            s["min_recall"] or 0
+        ) >= GOAL_MIN_RECALL
         print(
             f"\nsynthetic held-out: speech acc {_pct(s['speech_accuracy'])} % (goal ≥ 60),"
             f" min recall {_pct(s['min_recall'])} % (goal ≥ 35): {'met' if ok else 'NOT met'}"
@@ -292,7 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "model": str(args.model) if args.model else "packaged",
         "key_rules": not args.no_key_rules,
         "classes": list(CLASSES),
-        "groups": {"/".join(g): {**summarise(c), "confusion": matrix(c)} for g, c in groups.items()},
+        "groups": {
+            "/".join(g): {**summarise(c), "confusion": matrix(c)} for g, c in groups.items()
+        },
         "overall": overall,
     }
     args.out.write_text(json.dumps(payload, indent=1))

@@ -23,12 +23,12 @@ from lipstream.core.visemes import (
     CUE_NAMES,
     OPEN_CLASSES,
     SILENT,
+    SpeakerNorm,
     VisemeModel,
     VisemeStage,
     apply_key_rules,
     default_model,
     frame_cues,
-    SpeakerNorm,
 )
 
 SR = 16000
@@ -37,7 +37,11 @@ ROUND_CLASSES = {"strongly_rounded", "rounded", "tightly_rounded"}
 
 
 def engine(
-    x: np.ndarray, sr: int, chunk: int | None = None, lookahead_ms: float | None = None, offline: bool = False
+    x: np.ndarray,
+    sr: int,
+    chunk: int | None = None,
+    lookahead_ms: float | None = None,
+    offline: bool = False,
 ) -> tuple[list[tuple[EltFrame, int, float, str]], list[int]]:
     """Run the core stages with a VisemeStage as Session does; also record its held size."""
     p = make_params(sample_rate=sr, lookahead_ms=lookahead_ms)
@@ -147,8 +151,18 @@ def test_i_is_spread_and_u_is_rounded() -> None:
 
 # ------------------------------------------------------------------------ key consistency
 def _frame(**kw: object) -> EltFrame:
-    base = dict(index=0, height=0.0, closure=False, silence=False, period=0, f1=500.0, f2=1500.0,
-                power_db=60.0, low_ratio=0.3, high_ratio=0.1)
+    base = dict(
+        index=0,
+        height=0.0,
+        closure=False,
+        silence=False,
+        period=0,
+        f1=500.0,
+        f2=1500.0,
+        power_db=60.0,
+        low_ratio=0.3,
+        high_ratio=0.1,
+    )
     base.update(kw)
     return EltFrame(**base)  # type: ignore[arg-type]
 
@@ -157,13 +171,16 @@ def test_key_rules() -> None:
     scores = np.zeros(len(CLASSES))
     scores[CLASSES.index("spread")] = 5.0
     scores[CLASSES.index(SILENT)] = 1.0
-    rules = {"closure_key0": True, "open_key2": True}
+    rules = {"closure_key0": True, "silence_key0": True, "open_key2": True}
     # key 0 from a closure: closed or silent, whichever scores higher
     assert apply_key_rules(scores, _frame(closure=True), 0, rules) == SILENT
     scores[CLASSES.index(CLOSED)] = 2.0
     assert apply_key_rules(scores, _frame(closure=True), 0, rules) == CLOSED
     # key 0 without a closure flag (a valley): the model decides
     assert apply_key_rules(scores, _frame(), 0, rules) == "spread"
+    # silence flag alone is enough for the silence rule
+    assert apply_key_rules(scores, _frame(silence=True), 0, {"silence_key0": True}) == CLOSED
+    assert apply_key_rules(scores, _frame(closure=True), 0, {"silence_key0": True}) == "spread"
     # key 2: never closed or silent
     scores[CLASSES.index(CLOSED)] = 9.0
     assert apply_key_rules(scores, _frame(), 2, rules) == "spread"
@@ -174,7 +191,7 @@ def test_engine_labels_agree_with_keys(speech: tuple[np.ndarray, int]) -> None:
     x, sr = speech
     out, _ = engine(x, sr)
     for ef, key, _, lab in out:
-        if key == 0 and (ef.closure or ef.silence):
+        if key == 0 and ef.silence:
             assert lab in (CLOSED, SILENT)
         if key == 2:
             assert lab in OPEN_CLASSES
@@ -186,7 +203,9 @@ def test_chunk_invariance(speech: tuple[np.ndarray, int]) -> None:
     whole, _ = engine(x, sr)
     for chunk in (1000, 161, 4097):
         part, _ = engine(x, sr, chunk=chunk)
-        assert [(ef.index, lab) for ef, _, _, lab in part] == [(ef.index, lab) for ef, _, _, lab in whole]
+        assert [(ef.index, lab) for ef, _, _, lab in part] == [
+            (ef.index, lab) for ef, _, _, lab in whole
+        ]
 
 
 def test_bounded_state(speech: tuple[np.ndarray, int]) -> None:
@@ -200,7 +219,9 @@ def test_bounded_state(speech: tuple[np.ndarray, int]) -> None:
 def _elt_frames(x: np.ndarray, sr: int) -> list[EltFrame]:
     p = make_params(sample_rate=sr)
     framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
-    feats = formants.analyse(np.concatenate([framer.push(x), framer.flush()]), sr, p.lpc_cutoff_hz, p.lpc_order)
+    feats = formants.analyse(
+        np.concatenate([framer.push(x), framer.flush()]), sr, p.lpc_cutoff_hz, p.lpc_order
+    )
     return elt.push(tracker.push(feats), feats, final_total=output_frames(x.size, sr, p.fps))
 
 
@@ -213,9 +234,14 @@ def test_only_lookahead_frames_are_used(speech: tuple[np.ndarray, int], lookahea
     cut = len(frames) // 2
     rng = np.random.default_rng(3)
     other = [
-        dataclasses.replace(f, f1=float(rng.uniform(200, 900)), f2=float(rng.uniform(700, 2500)),
-                            power_db=f.power_db + 20.0, closure=not f.closure,
-                            bands=tuple(float(v) for v in rng.uniform(0, 8, len(f.bands))))
+        dataclasses.replace(
+            f,
+            f1=float(rng.uniform(200, 900)),
+            f2=float(rng.uniform(700, 2500)),
+            power_db=f.power_db + 20.0,
+            closure=not f.closure,
+            bands=tuple(float(v) for v in rng.uniform(0, 8, len(f.bands))),
+        )
         for f in frames[cut:]
     ]
     p = Params()
@@ -244,6 +270,8 @@ def test_offline_equals_streaming_beyond_model_reach(speech: tuple[np.ndarray, i
 
 
 def test_cues_are_finite_for_odd_frames() -> None:
-    odd = _frame(f1=float("nan"), f2=float("nan"), f0=float("nan"), bands=(), period=2, silence=True)
+    odd = _frame(
+        f1=float("nan"), f2=float("nan"), f0=float("nan"), bands=(), period=2, silence=True
+    )
     v = frame_cues(odd, SpeakerNorm())
     assert v.shape == (len(CUE_NAMES),) and np.all(np.isfinite(v))

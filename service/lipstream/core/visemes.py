@@ -29,9 +29,11 @@ on frames 0 .. t + R alone, however far :meth:`VisemeStage.observe` has run ahea
 At the end of the stream missing future frames are replaced by the last one.
 
 Consistency with the key image (:data:`KEY_RULES`): a frame the filter closed because
-of an acoustic closure or silence (key 0 with the frame's ``closure``/``silence`` flag)
-is ``closed`` or ``silent`` (whichever the model finds likelier); a ``closed`` guess on
-a frame the filter shows open (key 2) takes the model's best open class instead.
+the voice is at the noise floor (key 0 with the frame's ``silence`` flag) is ``closed`` or
+``silent`` (whichever the model finds likelier); a ``closed``/``silent`` guess on a frame
+the filter shows open (key 2) takes the model's best open class instead.  The same rule
+for the D4 ``closure`` flag exists (``closure_key0``) but is off by default: see
+:data:`KEY_RULES` and bench/RESULTS.md "## Visemes".
 """
 
 from __future__ import annotations
@@ -91,7 +93,10 @@ SPEAKER_PRIOR_FRAMES = 20.0
 SPEAKER_MEMORY_FRAMES = 100.0  # ~4 s of vowels at 24 fps
 
 #: Key-image consistency switches (measured in bench/RESULTS.md "## Visemes").
-KEY_RULES: dict[str, bool] = {"closure_key0": True, "open_key2": True}
+#: ``closure_key0`` (key 0 with the D4 closure flag → closed/silent) is off: that flag is set
+#: on about half of all frames (n, l, t, k closures and dips too), and forcing it cost 12
+#: points of held-out accuracy; ``silence_key0`` and ``open_key2`` cost nothing.
+KEY_RULES: dict[str, bool] = {"closure_key0": False, "silence_key0": True, "open_key2": True}
 
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "viseme_model.json")
@@ -196,7 +201,9 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
         v[18 : 18 + n] = np.clip(b[:n] - top, BAND_SHAPE_MIN, 0.0) / BAND_SHAPE_SCALE
         if norm.bands.size == b.size:
             rel = b[:n] - norm.bands[:n]
-            v[18 + N_BANDS : 18 + N_BANDS + n] = np.clip(rel, -BAND_REL_MAX, BAND_REL_MAX) / BAND_SHAPE_SCALE
+            v[18 + N_BANDS : 18 + N_BANDS + n] = (
+                np.clip(rel, -BAND_REL_MAX, BAND_REL_MAX) / BAND_SHAPE_SCALE
+            )
     return v
 
 
@@ -252,7 +259,11 @@ class VisemeModel:
         def q(a: FloatArray) -> dict[str, Any]:
             s = float(np.abs(a).max()) / 127.0 or 1.0
             data = np.clip(np.rint(a / s), -127, 127).astype(np.int8)
-            return {"shape": list(a.shape), "scale": s, "int8": base64.b64encode(data.tobytes()).decode()}
+            return {
+                "shape": list(a.shape),
+                "scale": s,
+                "int8": base64.b64encode(data.tobytes()).decode(),
+            }
 
         def r(a: FloatArray) -> list[float]:
             return [float(f"{x:.5g}") for x in np.asarray(a).ravel()]
@@ -311,7 +322,12 @@ def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[s
     """The class for one frame from its scores ``(9,)``, consistent with the key image."""
     order = np.argsort(-scores)
     best = CLASSES[int(order[0])]
-    if rules.get("closure_key0", False) and key == 0 and (ef.closure or ef.silence):
+    flagged = ef.silence or (ef.closure and rules.get("closure_key0", False))
+    if (
+        key == 0
+        and flagged
+        and (rules.get("closure_key0", False) or rules.get("silence_key0", False))
+    ):
         ic, isl = CLASSES.index(CLOSED), CLASSES.index(SILENT)
         return CLOSED if scores[ic] >= scores[isl] else SILENT
     if rules.get("open_key2", False) and key == 2 and best not in OPEN_CLASSES:
