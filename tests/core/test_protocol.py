@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.protocol import (
+    OUTPUTS,
     Audio,
     End,
     Ended,
@@ -89,8 +90,10 @@ def test_mouth_is_msgpack_by_default_control_is_always_json() -> None:
 def test_mouth_frame_dict_is_the_analyze_frame() -> None:
     res = analyze_samples(speechlike(), 16000)
     for f in res.frames[:10]:
-        m = Mouth.from_frame("s", f, ("key", "lip_height"))
+        m = Mouth.from_frame("s", f, OUTPUTS)
         assert m.frame_dict() == f.to_dict()
+        only = Mouth.from_frame("s", f, ("key", "lip_height"))
+        assert set(only.frame_dict()) == {"frame", "time", "sample", "key", "lip_height"}
         assert decode_server(encode_msgpack(m)) == m
 
 

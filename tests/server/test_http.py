@@ -57,7 +57,7 @@ async def test_analyze_matches_the_cli_byte_for_byte(app: App, tmp_path: Path) -
     )
     assert await asyncio.wait_for(p.wait(), WAIT) == 0
     status, body, _ = await ahttp(app, "/v1/analyze", method="POST", body=wav.read_bytes())
-    assert status == 200 and body + b"\n" == out.read_bytes()
+    assert status == 200 and body == out.read_bytes()
 
 
 async def test_analyze_refusals_name_the_bad_value(app: App) -> None:

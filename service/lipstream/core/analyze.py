@@ -47,9 +47,13 @@ def analyze_samples(
     gender: str = "auto",
     filter: str = "streaming",
     lookahead_ms: float | None = None,
+    outputs: frozenset[str] | None = None,
     **tuning: Any,
 ) -> AnalysisResult:
-    """Analyse a whole mono signal (int16, or float in [-1, 1])."""
+    """Analyse a whole mono signal (int16, or float in [-1, 1]).
+
+    ``outputs``: per-frame fields beyond key and lip height (default: all of
+    :data:`lipstream.core.sets.OUTPUTS`)."""
     cfg = SessionConfig(
         sample_rate=sample_rate,
         encoding="f32le",
@@ -58,6 +62,7 @@ def analyze_samples(
         gender=gender,
         filter=filter,
         tuning=tuning,
+        **({} if outputs is None else {"outputs": outputs}),
     )
     s = Session(cfg)
     x = np.asarray(samples)

@@ -41,6 +41,7 @@ from typing import Any, Final, Protocol, TypeAlias
 import msgpack
 import numpy as np
 
+from lipstream.core import sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.frames import Frame
 
@@ -53,7 +54,7 @@ SAMPLE_WIDTH: Final[Mapping[str, int]] = {"s16le": 2, "f32le": 4}
 #: Encodings of mouth-state messages (§Formats). Control messages are always JSON text.
 FORMATS: Final[tuple[str, ...]] = ("msgpack", "json")
 #: Per-frame outputs a client may ask for; ``frame``, ``sample``, ``time`` are always sent.
-OUTPUTS: Final[tuple[str, ...]] = ("key", "lip_height", "viseme", "weights")
+OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
 DEFAULT_OUTPUTS: Final[tuple[str, ...]] = OUTPUTS
 #: Longest repr of a client value quoted back in an error message.
 MAX_ECHO: Final = 60

@@ -28,13 +28,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core import formants, lipheight, reference
+from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.frames import Frame
 from lipstream.core.params import Params, make_params
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
+from lipstream.core.visemes import VisemeStage
 
 
 class SessionClosed(LipstreamError):
@@ -53,6 +54,8 @@ class SessionConfig:
 
     ``tuning`` holds any further :class:`~lipstream.core.params.Params` fields
     (``tau1``, ``alpha``, ``smoothing``, ...), e.g. from the director console.
+    ``outputs`` picks the per-frame fields beyond ``key`` and ``lip_height``
+    (:data:`lipstream.core.sets.OUTPUTS`: viseme, oculus, rhubarb, arkit, ...).
     """
 
     sample_rate: int = 16000
@@ -62,10 +65,12 @@ class SessionConfig:
     gender: str = "auto"
     filter: str = "streaming"
     tuning: dict[str, Any] = field(default_factory=dict)
+    outputs: frozenset[str] = sets.DEFAULT_OUTPUTS
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:
             raise InvalidInput(f"encoding={self.encoding!r} not in {ENCODINGS}")
+        object.__setattr__(self, "outputs", sets.parse_outputs(self.outputs))
         object.__setattr__(self, "_params", self._make_params())
 
     def _make_params(self) -> Params:
@@ -113,7 +118,10 @@ class Session:
         self.tracker = lipheight.LipHeightTracker(p)
         self.elt = lipheight.EltStage(p)
         self.offline = p.filter in ("offline", "reference")
-        self.filter = LimitedFilter(p, None if p.filter == "offline" else p.lookahead_frames)
+        lookahead = None if p.filter == "offline" else p.lookahead_frames
+        self.filter = LimitedFilter(p, lookahead)
+        # Visemes see no further ahead than the key images (same look-ahead).
+        self.visemes = VisemeStage(p, lookahead) if "viseme" in self._derived() else None
         self._held: list[FrameFeatures] = []  # reference filter: whole utterance
         self.frames_out = 0
 
@@ -163,22 +171,39 @@ class Session:
             self._held.append(feats)
             return self._reference(n_out) if final else []
         tr = self.tracker.push(feats)
-        decided = []
+        out: list[Frame] = []
+        # Label each frame as soon as it is decided, so the viseme stage holds only
+        # its look-ahead, not a whole push's worth of frames.
         for ef in self.elt.push(tr, feats, final_total=n_out):
-            decided.extend(self.filter.push(ef))
+            if self.visemes is not None:
+                self.visemes.observe(ef)
+            out.extend(self._frame(d.index, key, lip, d) for d, key, lip in self.filter.push(ef))
         if final:
-            decided.extend(self.filter.flush())
-        return [self._frame(ef.index, key, lip, ef) for ef, key, lip in decided]
+            out.extend(self._frame(d.index, key, lip, d) for d, key, lip in self.filter.flush())
+        return out
+
+    def _derived(self) -> frozenset[str]:
+        """Outputs computed here beyond key and lip height (viseme and the sets)."""
+        return self.config.outputs - sets.FRAME_OUTPUTS
 
     def _frame(self, i: int, key: int, lip: float, ef: lipheight.EltFrame | None) -> Frame:
         p = self.params
         self.frames_out += 1
+        # Rounded here (as in the JSON), so fields derived from it match any re-derivation.
+        lip = round(float(lip), 4) if math.isfinite(lip) else 0.0
+        derived = self._derived()
+        extra: dict[str, Any] = {}
+        if derived:
+            # The viseme needs the ELT cues; the paper's offline reference has none.
+            viseme = self.visemes.label(ef, int(key), lip) if self.visemes and ef else None
+            extra = sets.frame_fields(viseme, int(key), lip, derived)
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),
             time=i / p.fps,
             key=int(key),
-            lip_height=float(lip) if math.isfinite(lip) else 0.0,
+            lip_height=lip,
+            extra=extra,
         )
 
     def _reference(self, n_out: int | None) -> list[Frame]:

@@ -34,6 +34,7 @@ from websockets.http11 import Request, Response, parse_headers, parse_line
 from websockets.protocol import State as WsState
 from websockets.server import ServerProtocol
 
+from lipstream.core import export
 from lipstream.core.analyze import AnalysisResult, analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.wavfile import read_wav
@@ -159,12 +160,18 @@ def error_response(conn: ServerConnection, status: int, code: str, message: str)
 Exporter = Callable[[AnalysisResult], tuple[str, bytes]]
 
 
-def _json_export(result: AnalysisResult) -> tuple[str, bytes]:
-    return "application/json", json.dumps(result.to_json(), separators=(",", ":")).encode()
+def _exporter(fmt: str) -> Exporter:
+    """A writer for one of :data:`lipstream.core.export.FORMATS` (the CLI's ``--format``)."""
+
+    def write(result: AnalysisResult) -> tuple[str, bytes]:
+        text, media_type = export.render(result.to_json(), fmt, None)
+        return media_type, text.encode("utf-8")
+
+    return write
 
 
 #: ``?format=`` name → writer. Add export formats with :func:`register_format`.
-EXPORTERS: dict[str, Exporter] = {"json": _json_export}
+EXPORTERS: dict[str, Exporter] = {fmt: _exporter(fmt) for fmt in export.FORMATS}
 
 
 def register_format(name: str, exporter: Exporter) -> None:
