@@ -104,6 +104,8 @@ class Params:
     part_level: float = 0.25  # D7: normalised height from which the mouth is partly open
     open_level: float = 0.5  # D7: normalised height from which it is open
     close_valley_depth: float = 0.25  # D7: a valley this deep below its peak closes
+    disk: int = DISK_FRAMES  # key-frame spacing at 24 fps (§3.2's disk)
+    horizon: int = 1  # D9: frames past t that dilation/erosion may use (0 = unbounded)
 
     @property
     def lookahead_frames(self) -> int:
@@ -196,6 +198,10 @@ def _check(p: Params) -> None:
             raise InvalidInput(f"{name}={v!r} must be a number in 0..1")
     if not _is_int(p.smoothing) or p.smoothing < 1 or p.smoothing > 15 or p.smoothing % 2 == 0:
         raise InvalidInput(f"smoothing={p.smoothing!r} must be an odd integer in 1..15")
+    if not _is_int(p.horizon) or not 0 <= p.horizon <= 12:
+        raise InvalidInput(f"horizon={p.horizon!r} must be an integer in 0..12")
+    if not _is_int(p.disk) or not 1 <= p.disk <= 12:
+        raise InvalidInput(f"disk={p.disk!r} must be an integer in 1..12")
     for name in ("closure_detect", "valley_keys", "causal_emphasis"):
         if not isinstance(getattr(p, name), bool):
             raise InvalidInput(f"{name}={getattr(p, name)!r} must be true or false")

@@ -121,7 +121,9 @@ class Session:
         lookahead = None if p.filter == "offline" else p.lookahead_frames
         self.filter = LimitedFilter(p, lookahead)
         # Visemes see no further ahead than the key images (same look-ahead).
-        self.visemes = VisemeStage(p, lookahead) if "viseme" in self._derived() else None
+        # (the standard sets are derived from the viseme class, so any derived output
+        # needs the classifier, whether or not "viseme" itself is sent)
+        self.visemes = VisemeStage(p, lookahead) if self._derived() else None
         self._held: list[FrameFeatures] = []  # reference filter: whole utterance
         self.frames_out = 0
 

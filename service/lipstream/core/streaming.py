@@ -40,12 +40,13 @@ import math
 from dataclasses import dataclass
 
 from lipstream.core.lipheight import EltFrame
-from lipstream.core.params import DISK_FRAMES, EMPH_MID, Params, scale_frames
+from lipstream.core.params import EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
 HISTORY_S = 2.0
 BLANK_RULE = "min"
+BLANK_CAP = True
 
 
 @dataclass(slots=True)
@@ -60,7 +61,7 @@ class LimitedFilter:
     def __init__(self, p: Params, lookahead: int | None) -> None:
         self.p = p
         self.L = lookahead
-        self.disk = scale_frames(DISK_FRAMES, p.fps)
+        self.disk = scale_frames(p.disk, p.fps)
         self.emph = scale_frames(EMPH_MID, p.fps)
         self.history = max(self.disk * 2, round(HISTORY_S * p.fps))
         self.frames: list[EltFrame] = []  # frames[k - base]
@@ -73,6 +74,7 @@ class LimitedFilter:
         self.cuts: list[int] = [0]  # cut points seen (frame indices)
         self.keyflag: dict[int, bool] = {}  # finalised key status of frames
         self.last_key = -(10**9)
+        self._limit = 0  # decision horizon of the frame being decided
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -186,10 +188,14 @@ class LimitedFilter:
             return _Key(v, v == 0)
         return _Key(self._value(k), False)
 
+    def _known_key(self, k: int) -> bool:
+        """Whether frame k is a key frame, as far as the decision horizon allows."""
+        return k < self._limit and self.keyflag.get(k, False)
+
     def _dilated(self, k: int) -> int | None:
         """Value of frame k after the 2-frame dilation, or None if still blank."""
-        kk = self.keyflag.get(k, False)
-        nk = self.keyflag.get(k + 1, False) and k + 1 < self._n()
+        kk = self._known_key(k)
+        nk = self._known_key(k + 1) and k + 1 < self._n()
         if kk:
             key = self._key(k)
             if nk and not key.protected:
@@ -200,6 +206,9 @@ class LimitedFilter:
         return None
 
     def _decide(self, t: int) -> int:
+        # D9: dilation and erosion look at most `horizon` frames past t, so that the
+        # offline form takes the same decisions as the default 1-frame look-ahead.
+        self._limit = self._n() if self.p.horizon == 0 else t + self.p.horizon
         d = self._dilated(t)
         if d is None:
             # Blank run: from after the previous non-blank frame to before the next.
@@ -209,6 +218,7 @@ class LimitedFilter:
             v1 = self.out[a - 1 - self.out_base] if a - 1 >= self.out_base else None
             b = t
             n = self._n()
+            n = min(n, self._limit)
             while b < n and self._dilated(b) is None and b in self.keyflag:
                 b += 1
             v2 = self._dilated(b) if b < n and b in self.keyflag else None
@@ -228,6 +238,8 @@ class LimitedFilter:
                     (length % 2 and pos == half) or (length % 2 == 0 and length >= 2 and pos in (half - 1, half))
                 ):
                     d = 1
+                if BLANK_CAP:
+                    d = min(d, self._value(t))  # a blank is never more open than itself
         if self.p.causal_emphasis and d in (1, 2):
             run = self.emph - 1
             recent = self.out[-run:] if run > 0 else []

@@ -84,18 +84,25 @@ def enrich(result: Mapping[str, Any], outputs: Iterable[str] = sets.OUTPUTS) -> 
 
     Each frame keeps ``frame``, ``time``, ``sample`` and whatever else it has, except
     that ``key``, ``lip_height`` and ``viseme`` are kept only if in ``outputs``; the
-    set fields are recomputed from the frame's ``viseme`` (``None`` if absent),
-    ``key`` and ``lip_height``, so enriching twice changes nothing.  The input is
+    set fields the frame lacks are derived from its ``viseme`` (``None`` if absent),
+    ``key`` and ``lip_height``; fields it has are kept, so enriching twice changes
+    nothing.  The input is
     not modified.
     """
     chosen = sets.parse_outputs(outputs)
-    dropped = (sets.FRAME_OUTPUTS | {"viseme"}) - chosen
+    dropped = frozenset(sets.OUTPUTS) - chosen
     frames = []
     for f in result.get("frames", []):
         if "key" not in f or "lip_height" not in f:
             raise InvalidInput(f"frame {f.get('frame')!r} has no key or lip_height to derive from")
-        d = {k: v for k, v in f.items() if k not in dropped}
-        d.update(sets.frame_fields(f.get("viseme"), f["key"], f["lip_height"], chosen))
+        # Fields the engine already computed stay as they are (it derived them from
+        # its own viseme label, which may not be in the frame); missing ones are
+        # derived here from what the frame has.
+        missing = frozenset(o for o in chosen - sets.FRAME_OUTPUTS if o not in f)
+        d = dict(f)
+        if missing:
+            d.update(sets.frame_fields(f.get("viseme"), f["key"], f["lip_height"], missing))
+        d = {k: v for k, v in d.items() if k not in dropped}
         frames.append(d)
     out = dict(result)
     out["frames"] = frames
