@@ -94,7 +94,24 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "numpy": np.__version__,
         "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
+        "code": code_state(),
     }
+
+
+def code_state() -> str:
+    """HEAD and any uncommitted changes under service/ (others may be editing the core)."""
+    try:
+        git = ["git", "-C", str(REPO_ROOT)]
+        head = subprocess.run(
+            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        )
+        dirty = subprocess.run(
+            [*git, "diff", "--name-only", "HEAD", "--", "service"], capture_output=True, text=True
+        )
+    except OSError:
+        return "?"
+    files = dirty.stdout.split()
+    return head.stdout.strip() + (f" + uncommitted {', '.join(files)}" if files else "")
 
 
 def long_audio(seconds: float) -> npt.NDArray[np.int16]:
@@ -372,7 +389,8 @@ def markdown(res: dict[str, Any]) -> str:
     m = res["machine"]
     out = [
         f"Machine: {m['nproc']} cores, {m['cpu']}, Python {m['python']}, numpy {m['numpy']}, "
-        f"OPENBLAS_CORETYPE={m['OPENBLAS_CORETYPE'] or '(unset)'}.  Audio: {res['audio_s']:.1f} s "
+        f"OPENBLAS_CORETYPE={m['OPENBLAS_CORETYPE'] or '(unset)'}; code {m.get('code', '?')}.  "
+        f"Audio: {res['audio_s']:.1f} s "
         "of 16 kHz natural speech (bench/out/cost_long.wav).",
         "",
         f"### CPU per second of audio (process_time, median of {res['repeats']})",
