@@ -1,0 +1,532 @@
+"""Load test: N real WebSocket publishers against one ``lipstream serve`` on one core.
+
+    python -m bench.load [--clients 10 25 50 100 200 400 800] [--chunk-ms 100 20]
+                         [--seconds 25] [--warmup 4] [--generators 4] [--no-stop]
+                         [--out bench/out/load.json]
+
+For every chunk size, N is ramped in the order given; the ramp stops at the first N that
+fails (unless ``--no-stop``).  Each step is a fresh server:
+
+1. ``lipstream serve`` on a free 127.0.0.1 port, its own process pinned to the first CPU
+   of this process's affinity set (``os.sched_setaffinity`` before exec), with
+   ``limits.max_sessions`` / ``max_sessions_per_client`` raised to N + 16 by environment
+   (every client is 127.0.0.1).  One warm-up session of 1 s, then the idle RSS baseline.
+2. ``--generators`` load-generator processes (``python -m bench.load --_generator``),
+   pinned to the remaining CPUs, each running its share of the N clients as asyncio
+   websockets connections.  All connect and get ``started`` first; then, from a common
+   ``time.monotonic()`` instant t0 (CLOCK_MONOTONIC is system-wide), client i of N sends
+   chunk k at t0 + (i/N + k)·chunk_ms: real-time pace, clients spread evenly over one
+   chunk interval.  Audio: the 26.7 s natural recording ``nat-mfa-acoustic_corpus``
+   (bench/corpus.py, 16 kHz s16le) looped, each generator starting at a different offset.
+   After ``--seconds`` of audio: ``end``, wait for ``ended``.
+3. The steady-state window is [t0 + warmup, t0 + seconds − 0.5].  At both ends the parent
+   reads the server's ``/proc/<pid>/stat`` (utime + stime) and ``/metrics``:
+   * CPU per session = ΔCPU / Δ``lipstream_audio_seconds_total{source="live"}``, i.e. ms
+     of server CPU per second of audio of one session (all of the server process:
+     sockets, websockets framing, protocol and DSP).  Core use = ΔCPU / Δwall.
+   * server p50/p99 from the ``lipstream_chunk_processing_seconds`` histogram deltas
+     (Prometheus-style linear interpolation inside a bucket; buckets …5, 10, 25, 50 ms).
+     That histogram times only ``PublishProtocol.receive`` (decode + engine push +
+     message building) after the server has read the message: not the wait in the
+     server's receive queue, nor the send.  So the clients also measure
+   * client p50/p99: for every chunk sent in the window that decides ≥ 1 frame, the time
+     from just before ``ws.send(chunk)`` to the arrival of the last ``mouth`` message
+     that chunk decides.  Which frames a chunk decides is known exactly: the engine is
+     deterministic, so each generator runs the same core Session (the server's
+     ``default_session_factory``) over the same chunks beforehand and records how many
+     frames each push returns.  This includes queueing in the server, both loopback
+     hops and the generator's own event-loop delay (see ``send lag``).
+   * send lag: how late the generator sent chunks versus their schedule (p99): a
+     generator that cannot keep up, or TCP back-pressure from a server that cannot.
+   * drops: ``lipstream_dropped_frames_total`` (subscriber queues; publishers never drop
+     by design, so also) frames received vs the frames the engine decides for the audio
+     sent (``missing``), and errors (connect failures, ``error`` messages, no ``ended``).
+   * memory per session: (peak server VmRSS during the window − idle baseline) / N.
+4. A step passes if client p99 ≤ 20 ms, server p99 ≤ 20 ms, send-lag p99 ≤ 20 ms, no
+   drops, nothing missing and no errors.
+
+Everything is bounded: steps, clients, seconds, connect and end timeouts; the server and
+the generators are killed (by pid) when a step ends, also on error or Ctrl-C.
+Offline speed (``lipstream analyze``, ``POST /v1/analyze``) is ``bench/cost.py``'s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.corpus import REPO_ROOT, load_corpus
+from bench.cost import QUIET, free_port, lipstream_cmd, machine, proc_cpu
+
+SR = 16000
+WAV_ID = "nat-mfa-acoustic_corpus"
+OUT_DIR = REPO_ROOT / "bench" / "out"
+LIMIT_MS = 20.0
+HIST = "lipstream_chunk_processing_seconds"
+
+
+# --- audio and the exact chunk → frames map --------------------------------------------
+
+
+def corpus_pcm() -> np.ndarray:
+    """The looped recording as int16 (16 kHz mono)."""
+    utts = {u.id: u for u in load_corpus("natural")}
+    x, sr = utts[WAV_ID].read()
+    if sr != SR:
+        raise RuntimeError(f"{WAV_ID}: sample_rate={sr!r}, want {SR}")
+    return np.clip(np.round(x * 32768.0), -32768, 32767).astype("<i2")
+
+
+def stream_chunks(seconds: float, chunk_ms: int, offset_s: float) -> list[bytes]:
+    """``seconds`` of the looped recording from ``offset_s``, cut in ``chunk_ms`` messages."""
+    x = corpus_pcm()
+    n = round(seconds * SR)
+    start = int(offset_s * SR) % x.size
+    idx = (start + np.arange(n)) % x.size
+    pcm = x[idx].tobytes()
+    step = SR * chunk_ms // 1000 * 2
+    return [pcm[i : i + step] for i in range(0, len(pcm), step)]
+
+
+def frames_per_chunk(chunks: Sequence[bytes]) -> tuple[list[int], int]:
+    """How many frames the server's engine decides on each push, and on the final flush."""
+    from lipstream.core.protocol import Start, default_session_factory
+
+    s = default_session_factory(Start(sample_rate=SR))
+    counts = [len(s.push(c)) for c in chunks]
+    return counts, len(s.flush())
+
+
+# --- load generator (a child process) ---------------------------------------------------
+
+
+async def _client(
+    ws: Any, i: int, spec: dict[str, Any], chunks: list[bytes], counts: list[int], t0: float
+) -> dict[str, Any]:
+    """Client ``i`` of N on an open, started connection: stream, ``end``, wait for ``ended``."""
+    dt = spec["chunk_ms"] / 1000.0
+    start = t0 + (i / spec["n_total"]) * dt
+    w0, w1 = t0 + spec["warmup"], t0 + spec["seconds"] - 0.5
+    last_of: dict[int, int] = {}  # frame number → the chunk whose last decided frame it is
+    f = 0
+    for k, c in enumerate(counts):
+        f += c
+        if c:
+            last_of[f - 1] = k
+    sent_at = [0.0] * len(chunks)
+    lat: list[float] = []
+    lag: list[float] = []
+    out: dict[str, Any] = {"lat": lat, "lag": lag, "frames": 0, "ended": False, "error": None}
+
+    async def receiver() -> None:
+        n = 0
+        async for msg in ws:
+            if isinstance(msg, bytes):  # a msgpack mouth message; order is guaranteed
+                now = time.monotonic()
+                k = last_of.get(n)
+                if k is not None and sent_at[k] and w0 <= sent_at[k] <= w1:
+                    lat.append(round((now - sent_at[k]) * 1000.0, 3))
+                n += 1
+                out["frames"] = n
+            else:
+                m = json.loads(msg)
+                if m.get("type") == "ended":
+                    out["ended"] = True
+                elif m.get("type") == "error":
+                    out["error"] = f"{m.get('code')}: {m.get('message')}"
+
+    rx = asyncio.ensure_future(receiver())
+    try:
+        for k, c in enumerate(chunks):
+            due = start + k * dt
+            now = time.monotonic()
+            if due > now:
+                await asyncio.sleep(due - now)
+            now = time.monotonic()
+            sent_at[k] = now
+            if w0 <= now <= w1:
+                lag.append(round((now - due) * 1000.0, 3))
+            await ws.send(c)
+        await ws.send(json.dumps({"type": "end"}))
+        await asyncio.wait_for(rx, spec["end_timeout"])
+    except Exception as e:  # reported per client, never silently
+        out["error"] = out["error"] or f"{type(e).__name__}: {e}"
+    finally:
+        rx.cancel()
+        with contextlib.suppress(Exception):
+            await ws.close()
+    return out
+
+
+async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
+    from websockets.asyncio.client import connect
+
+    chunks = stream_chunks(spec["seconds"], spec["chunk_ms"], spec["offset_s"])
+    counts, flush = frames_per_chunk(chunks)
+    start_msg = json.dumps({"type": "start", "v": 1, "sample_rate": SR})
+    sem = asyncio.Semaphore(32)
+    errors: list[str] = []
+
+    async def open_one() -> Any:
+        async with sem:
+            ws = await connect(spec["url"], compression=None, open_timeout=20, max_size=1 << 20)
+            await ws.send(start_msg)
+            reply = json.loads(await asyncio.wait_for(ws.recv(), 20))
+            if reply.get("type") != "started":
+                raise RuntimeError(f"start refused: {reply}")
+            return ws
+
+    opened = await asyncio.gather(*(open_one() for _ in spec["clients"]), return_exceptions=True)
+    conns = [c for c in opened if not isinstance(c, BaseException)]
+    errors += [f"connect: {type(c).__name__}: {c}" for c in opened if isinstance(c, BaseException)]
+    print("READY", flush=True)
+    line = await asyncio.get_running_loop().run_in_executor(None, sys.stdin.readline)
+    t0 = float(line.split()[1])
+    ids = list(spec["clients"])[: len(conns)]
+    res = await asyncio.gather(
+        *(_client(ws, i, spec, chunks, counts, t0) for ws, i in zip(conns, ids, strict=True))
+    )
+    expected = sum(counts) + flush
+    lat = [x for r in res for x in r["lat"]]
+    lag = [x for r in res for x in r["lag"]]
+    errors += [r["error"] for r in res if r["error"]]
+    errors += ["no ended" for r in res if not r["ended"] and not r["error"]]
+    return {
+        "clients": len(spec["clients"]),
+        "frames": sum(r["frames"] for r in res),
+        "expected": expected * len(spec["clients"]),
+        "lat_ms": lat,
+        "lag_ms": lag,
+        "errors": errors,
+    }
+
+
+def generator_main() -> int:
+    spec = json.loads(sys.stdin.readline())
+    if spec.get("cpus"):
+        os.sched_setaffinity(0, set(spec["cpus"]))
+    res = asyncio.run(_generator(spec))
+    print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+# --- the server and its metrics ---------------------------------------------------------
+
+
+def scrape(base: str) -> dict[str, float]:
+    """``/metrics`` → {'name{labels}': value}."""
+    with urllib.request.urlopen(base + "/metrics", timeout=10) as r:
+        text = r.read().decode()
+    out: dict[str, float] = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            key, _, val = line.rpartition(" ")
+            out[key] = float(val)
+    return out
+
+
+def metric(m: dict[str, float], prefix: str) -> float:
+    """Sum of every sample whose key starts with ``prefix`` (all label values)."""
+    return sum(v for k, v in m.items() if k.startswith(prefix))
+
+
+def buckets(m: dict[str, float]) -> list[tuple[float, float]]:
+    out = []
+    for k, v in m.items():
+        if k.startswith(HIST + "_bucket{"):
+            le = k.split('le="', 1)[1].split('"', 1)[0]
+            out.append((float(le), v))
+    return sorted(out)
+
+
+def hist_quantile(b0: list[tuple[float, float]], b1: list[tuple[float, float]], q: float) -> float:
+    """Quantile of the observations between two scrapes (cumulative buckets), in seconds.
+
+    Linear inside the bucket, as Prometheus's histogram_quantile; +Inf → the last bound.
+    """
+    d = [(le, c1 - c0) for (le, c1), (_, c0) in zip(b1, b0, strict=True)]
+    total = d[-1][1]
+    if total <= 0:
+        return float("nan")
+    rank = q * total
+    lo, below = 0.0, 0.0
+    for le, cum in d:
+        if cum >= rank:
+            if le == float("inf"):
+                return lo
+            return lo + (le - lo) * (rank - below) / max(cum - below, 1e-12)
+        lo, below = le, cum
+    return lo
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def _kill(p: subprocess.Popen[Any]) -> None:
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        p.wait(5)
+
+
+def cores() -> tuple[list[int], list[int]]:
+    """(server CPUs, generator CPUs): the first allowed CPU, and the rest (or the same)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[:1], (cpus[1:] or cpus[:1])
+
+
+async def _warm(url: str) -> None:
+    from websockets.asyncio.client import connect
+
+    async with connect(url, compression=None) as ws:
+        await ws.send(json.dumps({"type": "start", "v": 1, "sample_rate": SR}))
+        await ws.recv()
+        for c in stream_chunks(1.0, 100, 0.0):
+            await ws.send(c)
+        await ws.send(json.dumps({"type": "end"}))
+        async for _ in ws:
+            pass
+
+
+def q(xs: Sequence[float], p: float) -> float:
+    if not xs:
+        return float("nan")
+    return float(np.percentile(np.asarray(xs), p))
+
+
+def run_step(
+    n: int, chunk_ms: int, seconds: float, warmup: float, generators: int
+) -> dict[str, Any]:
+    srv_cpus, gen_cpus = cores()
+    port = free_port()
+    base, url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/v1/publish"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LIPSTREAM_")}
+    env["LIPSTREAM_LIMITS_MAX_SESSIONS"] = str(max(256, n + 16))
+    env["LIPSTREAM_LIMITS_MAX_SESSIONS_PER_CLIENT"] = str(max(32, n + 16))
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")])
+    procs: list[subprocess.Popen[Any]] = []
+    log = tempfile.TemporaryFile()  # noqa: SIM115 - the server stderr, closed in finally
+    try:
+        srv = subprocess.Popen(
+            [*lipstream_cmd(), "serve", "--host", "127.0.0.1", "--port", str(port), *QUIET],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+            start_new_session=True,
+            preexec_fn=lambda: os.sched_setaffinity(0, set(srv_cpus)),
+        )
+        procs.append(srv)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with urllib.request.urlopen(base + "/healthz", timeout=1) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                if time.monotonic() > deadline or srv.poll() is not None:
+                    log.seek(0)
+                    tail = log.read()[-2000:].decode(errors="replace")
+                    raise RuntimeError(f"lipstream serve did not come up:\n{tail}") from None
+                time.sleep(0.1)
+        asyncio.run(_warm(url))
+        rss0 = rss_kib(srv.pid)
+
+        g = max(1, min(generators, n))
+        for j in range(g):
+            spec = {
+                "url": url,
+                "clients": list(range(j, n, g)),
+                "n_total": n,
+                "chunk_ms": chunk_ms,
+                "seconds": seconds,
+                "warmup": warmup,
+                "offset_s": 5.3 * j,
+                "end_timeout": 30.0,
+                "cpus": gen_cpus,
+            }
+            p = subprocess.Popen(
+                [sys.executable, "-m", "bench.load", "--_generator"],
+                cwd=REPO_ROOT,
+                env=env,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )
+            procs.append(p)
+            assert p.stdin is not None
+            p.stdin.write(json.dumps(spec) + "\n")
+            p.stdin.flush()
+        gens = procs[1:]
+        for p in gens:
+            assert p.stdout is not None
+            line = p.stdout.readline()  # bounded: connect timeouts are 20 s
+            if not line.startswith("READY"):
+                raise RuntimeError(f"generator {p.pid} failed before READY: {line!r}")
+        t0 = time.monotonic() + 0.5
+        for p in gens:
+            assert p.stdin is not None
+            p.stdin.write(f"GO {t0!r}\n")
+            p.stdin.flush()
+        load0 = os.getloadavg()[0]
+
+        def sleep_until(t: float) -> None:
+            time.sleep(max(0.0, t - time.monotonic()))
+
+        sleep_until(t0 + warmup)
+        m0, c0, w0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
+        g0 = sum(proc_cpu(p.pid) for p in gens)
+        peak = rss_kib(srv.pid)
+        while time.monotonic() < t0 + seconds - 0.5:
+            time.sleep(0.25)
+            peak = max(peak, rss_kib(srv.pid))
+        m1, c1, w1 = scrape(base), proc_cpu(srv.pid), time.monotonic()
+        g1 = sum(proc_cpu(p.pid) for p in gens)
+
+        results = []
+        for p in gens:
+            out, _ = p.communicate(timeout=seconds + 60)
+            lines = [x for x in out.splitlines() if x.startswith("RESULT ")]
+            if not lines:
+                raise RuntimeError(f"generator {p.pid} exited {p.returncode} without a result")
+            results.append(json.loads(lines[-1][len("RESULT ") :]))
+        m2 = scrape(base)
+    finally:
+        for p in reversed(procs):
+            _kill(p)
+        log.close()
+
+    audio = metric(m1, 'lipstream_audio_seconds_total{source="live"}') - metric(
+        m0, 'lipstream_audio_seconds_total{source="live"}'
+    )
+    lat = [x for r in results for x in r["lat_ms"]]
+    lag = [x for r in results for x in r["lag_ms"]]
+    errors = [e for r in results for e in r["errors"]]
+    frames = sum(r["frames"] for r in results)
+    expected = sum(r["expected"] for r in results)
+    b0, b1 = buckets(m0), buckets(m1)
+    row: dict[str, Any] = {
+        "clients": n,
+        "chunk_ms": chunk_ms,
+        "seconds": seconds,
+        "window_s": w1 - w0,
+        "server_core_use": (c1 - c0) / (w1 - w0),
+        "cpu_ms_per_audio_s": 1000.0 * (c1 - c0) / audio if audio > 0 else float("nan"),
+        "generator_core_use": (g1 - g0) / (w1 - w0),
+        "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
+        "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
+        "chunks_in_window": buckets(m1)[-1][1] - buckets(m0)[-1][1] if b1 else 0,
+        "client_p50_ms": q(lat, 50),
+        "client_p99_ms": q(lat, 99),
+        "client_max_ms": max(lat) if lat else float("nan"),
+        "latency_samples": len(lat),
+        "send_lag_p99_ms": q(lag, 99),
+        "dropped": metric(m2, "lipstream_dropped_frames_total"),
+        "protocol_errors": metric(m2, "lipstream_protocol_errors_total"),
+        "frames_received": frames,
+        "frames_expected": expected,
+        "missing": expected - frames,
+        "errors": len(errors),
+        "error_examples": sorted(set(errors))[:5],
+        "rss_mib_idle": rss0 / 1024.0,
+        "rss_kib_per_session": (peak - rss0) / n,
+        "load_avg_1m_at_start": load0,
+        "load_avg_1m_at_end": os.getloadavg()[0],
+    }
+    row["pass"] = bool(
+        row["client_p99_ms"] <= LIMIT_MS
+        and row["server_p99_ms"] <= LIMIT_MS
+        and row["send_lag_p99_ms"] <= LIMIT_MS
+        and row["dropped"] == 0
+        and row["missing"] == 0
+        and row["errors"] == 0
+    )
+    return row
+
+
+# --- report -----------------------------------------------------------------------------
+
+
+def markdown(rows: Sequence[dict[str, Any]]) -> str:
+    head = (
+        "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
+        "(histogram, DSP) | client p50 / p99 / max ms (send → frames) | send lag p99 ms "
+        "| dropped / missing / errors | RSS KiB / session | load 1m | pass |"
+    )
+    out = [head, "|" + " --- |" * 11]
+    for r in rows:
+        out.append(
+            f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
+            f"| {r['cpu_ms_per_audio_s']:.2f} "
+            f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
+            f"| {r['client_p50_ms']:.2f} / {r['client_p99_ms']:.2f} / {r['client_max_ms']:.1f} "
+            f"| {r['send_lag_p99_ms']:.2f} "
+            f"| {r['dropped']:.0f} / {r['missing']} / {r['errors']} "
+            f"| {r['rss_kib_per_session']:.0f} "
+            f"| {r['load_avg_1m_at_start']:.2f} "
+            f"| {'yes' if r['pass'] else '**no**'} |"
+        )
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--_generator"]:
+        return generator_main()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--clients", type=int, nargs="+", default=[10, 25, 50, 100, 200, 400, 800])
+    ap.add_argument("--chunk-ms", type=int, nargs="+", default=[100, 20], choices=[20, 100])
+    ap.add_argument("--seconds", type=float, default=25.0, help="audio per client per step")
+    ap.add_argument("--warmup", type=float, default=4.0, help="seconds before the window")
+    ap.add_argument("--generators", type=int, default=4, help="load-generator processes")
+    ap.add_argument("--no-stop", action="store_true", help="run every N even after a failure")
+    ap.add_argument("--out", type=Path, default=OUT_DIR / "load.json")
+    args = ap.parse_args(argv)
+    if args.seconds < args.warmup + 1.5:
+        ap.error(f"--seconds={args.seconds} must be >= --warmup + 1.5")
+    if max(args.clients) > 2000:
+        ap.error("--clients above 2000: bounded on purpose")
+    srv_cpus, gen_cpus = cores()
+    res: dict[str, Any] = {
+        "machine": machine(),
+        "server_cpus": srv_cpus,
+        "generator_cpus": gen_cpus,
+        "command": "python -m bench.load " + " ".join(argv),
+        "rows": [],
+    }
+    os.sched_setaffinity(0, set(gen_cpus))  # keep this process off the server's core
+    for chunk_ms in args.chunk_ms:
+        for n in args.clients:
+            row = run_step(n, chunk_ms, args.seconds, args.warmup, args.generators)
+            res["rows"].append(row)
+            print(markdown([row]).splitlines()[-1], flush=True)
+            if not row["pass"] and not args.no_stop:
+                break
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=1), encoding="utf-8")
+    print()
+    print(markdown(res["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
