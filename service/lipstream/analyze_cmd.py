@@ -10,7 +10,6 @@ the frame fields of the ``json`` and ``csv`` formats.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import Any
@@ -19,7 +18,8 @@ from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
-from lipstream.core.params import ALLOWED_FPS
+from lipstream.core.params import ALLOWED_FPS, FILTERS
+from lipstream.core.protocol import parse_tuning_value
 from lipstream.wavfile import read_wav
 
 
@@ -33,6 +33,14 @@ def register(sub: Any) -> None:
     mode = a.add_mutually_exclusive_group()
     mode.add_argument("--offline", action="store_true", help="our filter, unbounded look-ahead")
     mode.add_argument("--reference", action="store_true", help="the paper's filter as printed")
+    # The spelling of `lipstream stream` and of /v1/analyze?filter=; --offline and
+    # --reference stay (a contract). Exclusive with them, so they cannot disagree.
+    mode.add_argument(
+        "--filter",
+        choices=FILTERS,
+        default=None,
+        help="streaming (default), offline (= --offline) or reference (= --reference)",
+    )
     a.add_argument(
         "--set",
         action="append",
@@ -63,17 +71,23 @@ def register(sub: Any) -> None:
 
 
 def parse_setting(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` → (name, value); values parse as in ``/v1/analyze`` query parameters."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise InvalidInput(f"--set {text!r}: expected NAME=VALUE")
-    try:
-        return name, json.loads(value)
-    except json.JSONDecodeError:
-        return name, value
+    return name, parse_tuning_value(value)
 
 
 def run(args: argparse.Namespace) -> int:
-    filt = "offline" if args.offline else "reference" if args.reference else "streaming"
+    filt = (
+        args.filter
+        if args.filter is not None
+        else "offline"
+        if args.offline
+        else "reference"
+        if args.reference
+        else "streaming"
+    )
     try:
         tuning = dict(parse_setting(s) for s in args.set)
         outputs = sets.parse_outputs(args.outputs.split(","))
@@ -85,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
             gender=args.gender,
             filter=filt,
             lookahead_ms=args.lookahead_ms,
+            outputs=outputs,
             **tuning,
         )
         text, _ = render(

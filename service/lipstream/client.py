@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from lipstream.core.protocol import (
     ServerMessage,
     Start,
     Started,
+    TuningValue,
     decode_server,
     encode_json,
 )
@@ -103,6 +104,7 @@ class StreamResult:
             lookahead_ms=self.start.lookahead_ms,
             gender=self.start.gender,
             filter=self.start.filter,
+            tuning=dict(self.start.tuning),
         ).params
         doc = AnalysisResult([], params, self.started.latency_ms, self.n_samples).to_json()
         doc["frames"] = [m.frame_dict() for m in self.frames]
@@ -135,6 +137,7 @@ async def stream_samples(
     lookahead_ms: float | None = None,
     outputs: Sequence[str] = DEFAULT_OUTPUTS,
     format: str = "msgpack",
+    tuning: Mapping[str, TuningValue] | None = None,
     chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
     realtime: bool = False,
     room: str | None = None,
@@ -146,7 +149,9 @@ async def stream_samples(
     Sends and receives concurrently (a client that only reads at the end would stall
     the server's sends and thus its own). With ``realtime`` the chunks are paced at
     the audio's own rate, like a microphone. Raises :class:`ClientError` on an
-    ``error`` message or an unexpected close.
+    ``error`` message or an unexpected close. ``tuning`` is sent as ``start.tuning``
+    (engine settings such as ``{"tau1": 0.03}``; the server echoes the effective ones in
+    ``started.tuning``).
     """
     if chunk_samples < 1:
         raise ValueError(f"chunk_samples={chunk_samples!r} must be >= 1")
@@ -160,6 +165,7 @@ async def stream_samples(
         filter=filter,
         outputs=tuple(outputs),
         format=format,
+        tuning=dict(tuning or {}),
     )
     width = 2 if start.encoding == "s16le" else 4
     step = chunk_samples * width

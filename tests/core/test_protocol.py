@@ -15,7 +15,9 @@ from hypothesis import strategies as st
 
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.protocol import (
+    MAX_TUNING_KEYS,
     OUTPUTS,
+    TUNING_FIELDS,
     Audio,
     End,
     Ended,
@@ -34,6 +36,7 @@ from lipstream.core.protocol import (
     encode,
     encode_json,
     encode_msgpack,
+    parse_tuning_value,
 )
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "protocol" / "examples"
@@ -318,3 +321,74 @@ def test_finish_flushes_and_finish_before_start_is_silent() -> None:
 
 def test_audio_message_is_audio() -> None:
     assert decode_client(b"\1\2") == Audio(b"\1\2")
+
+
+# --- tuning and worker (additive fields of v1) ---------------------------------------------
+
+
+def test_start_without_tuning_is_the_old_message() -> None:
+    start = decode_client(EXAMPLES.joinpath("c2s-start.json").read_text())
+    assert isinstance(start, Start) and start.tuning == {}
+    assert "tuning" not in start.to_dict()  # old servers refuse unknown fields
+
+
+def test_start_tuning_reaches_the_session_and_is_echoed() -> None:
+    text = EXAMPLES.joinpath("c2s-start-tuning.json").read_text()
+    p = PublishProtocol("s", worker=3)
+    (started,) = p.receive(text)
+    assert isinstance(started, Started) and started.worker == 3
+    assert started.tuning is not None and set(started.tuning) == set(TUNING_FIELDS)
+    sent = json.loads(text)["tuning"]
+    assert {k: started.tuning[k] for k in sent} == sent
+    res = analyze_samples(speechlike(), 16000, **sent)
+    frames = p.receive(speechlike().tobytes()) + p.finish()
+    assert [m.frame_dict() for m in frames if isinstance(m, Mouth)] == [
+        f.to_dict() for f in res.frames
+    ]
+
+
+@pytest.mark.parametrize(
+    ("tuning", "code", "needle"),
+    [
+        ("[1]", ErrorCode.MALFORMED, "tuning=[1]"),
+        ('{"tau9": 1}', ErrorCode.BAD_SETTINGS, "'tau9'"),
+        ('{"sample_rate": 8000}', ErrorCode.BAD_SETTINGS, "'sample_rate'"),
+        ('{"alpha": null}', ErrorCode.BAD_SETTINGS, "alpha=None"),
+        ('{"alpha": {"x": 1}}', ErrorCode.BAD_SETTINGS, "alpha={'x': 1}"),
+        ('{"alpha": 1.5}', ErrorCode.BAD_SETTINGS, "alpha=1.5"),
+        ('{"valley_keys": 1}', ErrorCode.BAD_SETTINGS, "valley_keys=1"),
+        (
+            json.dumps({f"k{i}": 1 for i in range(MAX_TUNING_KEYS + 1)}),
+            ErrorCode.BAD_SETTINGS,
+            "at most",
+        ),
+    ],
+)
+def test_bad_tuning_is_refused_naming_it(tuning: str, code: ErrorCode, needle: str) -> None:
+    (err,) = PublishProtocol("s").receive(
+        '{"type":"start","v":1,"sample_rate":16000,"tuning":' + tuning + "}"
+    )
+    assert isinstance(err, Error) and err.code is code and needle in err.message, err
+
+
+def test_tuning_values_from_text() -> None:
+    assert [parse_tuning_value(t) for t in ("0.03", "9", "true", "false", "eq5", "NaN", "[1]")] == [
+        0.03,
+        9,
+        True,
+        False,
+        "eq5",
+        "NaN",
+        "[1]",
+    ]
+
+
+def test_clients_ignore_unknown_tuning_names_and_missing_fields() -> None:
+    d = json.loads(EXAMPLES.joinpath("s2c-started.json").read_text())
+    d["tuning"]["a_future_setting"] = 2
+    m = decode_server(json.dumps(d))
+    assert isinstance(m, Started) and m.tuning is not None and m.tuning["a_future_setting"] == 2
+    del d["tuning"], d["worker"]  # a server from before these fields
+    old = decode_server(json.dumps(d))
+    assert isinstance(old, Started) and old.tuning is None and old.worker is None
+    assert old.to_dict() == d

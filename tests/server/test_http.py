@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -17,7 +18,13 @@ from lipstream.server.app import App, running
 async def test_health_ready_metrics(app: App) -> None:
     assert (await ahttp(app, "/healthz"))[:2] == (200, b"ok\n")
     status, body, _ = await ahttp(app, "/readyz")
-    assert status == 200 and json.loads(body) == {"ready": True, "state": "serving", "broker": "ok"}
+    assert status == 200 and json.loads(body) == {
+        "ready": True,
+        "state": "serving",
+        "broker": "ok",
+        "worker": 0,  # one process: worker 0
+        "pid": os.getpid(),  # the App runs in this test's process
+    }
     await client.stream_samples(ws_url(app), speechlike(seconds=0.5), 16000)
     status, body, headers = await ahttp(app, "/metrics")
     assert status == 200 and headers["Content-Type"].startswith("text/plain")

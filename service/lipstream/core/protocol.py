@@ -35,7 +35,7 @@ import enum
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Final, Protocol, TypeAlias
 
 import msgpack
@@ -44,6 +44,7 @@ import numpy as np
 from lipstream.core import sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.frames import Frame
+from lipstream.core.params import Params
 
 #: Protocol version spoken by this module (``v`` in ``start`` and ``started``).
 PROTOCOL_VERSION: Final = 1
@@ -58,6 +59,19 @@ OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
 DEFAULT_OUTPUTS: Final[tuple[str, ...]] = OUTPUTS
 #: Longest repr of a client value quoted back in an error message.
 MAX_ECHO: Final = 60
+#: Fields of :class:`~lipstream.core.params.Params` that are top-level ``start`` fields,
+#: hence not tuning.
+_TOP_LEVEL_PARAMS: Final = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
+#: Names ``start.tuning`` (and ``POST /v1/analyze`` query parameters) may set: every
+#: :class:`Params` field but the top-level ones, taken from Params itself so that a new
+#: engine setting is tunable without a protocol change (§Start, ``tuning``).
+TUNING_FIELDS: Final[tuple[str, ...]] = tuple(
+    f.name for f in fields(Params) if f.name not in _TOP_LEVEL_PARAMS
+)
+#: Most keys one ``tuning`` object may hold (there are fewer tunable fields than this).
+MAX_TUNING_KEYS: Final = 32
+#: A tuning value: a JSON scalar (the engine checks the type and range of each).
+TuningValue: TypeAlias = bool | int | float | str
 
 
 class ErrorCode(enum.Enum):
@@ -160,10 +174,12 @@ class Start:
     filter: str = "streaming"
     outputs: tuple[str, ...] = DEFAULT_OUTPUTS
     format: str = "msgpack"
+    #: Further engine settings (names from :data:`TUNING_FIELDS`), checked by the engine.
+    tuning: Mapping[str, TuningValue] = field(default_factory=dict)
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "type": "start",
             "v": self.v,
             "sample_rate": self.sample_rate,
@@ -175,6 +191,10 @@ class Start:
             "outputs": list(self.outputs),
             "format": self.format,
         }
+        # Only when set, so that a client without tuning speaks to any v1 server.
+        if self.tuning:
+            d["tuning"] = dict(self.tuning)
+        return d
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,10 +233,15 @@ class Started:
     outputs: tuple[str, ...]
     format: str
     room: str | None = None
+    #: The engine settings in effect: every :data:`TUNING_FIELDS` value, defaults included
+    #: (``None``: not sent, as by servers before this field was added).
+    tuning: Mapping[str, TuningValue] | None = None
+    #: Index of the server process serving this connection (``None``: not sent).
+    worker: int | None = None
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "type": "started",
             "v": self.v,
             "session": self.session,
@@ -232,6 +257,11 @@ class Started:
             "format": self.format,
             "room": self.room,
         }
+        if self.tuning is not None:
+            d["tuning"] = dict(self.tuning)
+        if self.worker is not None:
+            d["worker"] = self.worker
+        return d
 
 
 @dataclass(frozen=True, slots=True)
@@ -321,10 +351,20 @@ class Subscribed:
 
     room: str
     format: str
+    #: Index of the server process serving this subscription (``None``: not sent).
+    worker: int | None = None
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return {"type": "subscribed", "v": self.v, "room": self.room, "format": self.format}
+        d: dict[str, Any] = {
+            "type": "subscribed",
+            "v": self.v,
+            "room": self.room,
+            "format": self.format,
+        }
+        if self.worker is not None:
+            d["worker"] = self.worker
+        return d
 
 
 ServerMessage: TypeAlias = Started | Mouth | Dropped | Ended | Error | Subscribed
@@ -429,7 +469,60 @@ _START_FIELDS: Final = (
     "filter",
     "outputs",
     "format",
+    "tuning",
 )
+
+
+def _scalar(v: object) -> bool:
+    """A JSON scalar a tuning value may be: bool, int, finite float or string (not null)."""
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return isinstance(v, (bool, int, str))
+
+
+def check_tuning(obj: object, *, what: str = "start") -> dict[str, TuningValue]:
+    """``tuning`` of a ``start`` → a dict; ProtocolError naming the bad key or value.
+
+    Checks the shape here (an object of at most :data:`MAX_TUNING_KEYS` known names with
+    scalar values); the engine checks each value's type and range when the session is
+    built (``bad_settings`` too). Also used for the query parameters of ``/v1/analyze``.
+    """
+    if not isinstance(obj, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, f"tuning={echo(obj)} must be an object")
+    if len(obj) > MAX_TUNING_KEYS:
+        raise ProtocolError(
+            ErrorCode.BAD_SETTINGS,
+            f"tuning has {len(obj)} keys; at most MAX_TUNING_KEYS={MAX_TUNING_KEYS}",
+        )
+    for k, v in obj.items():
+        if k in _TOP_LEVEL_PARAMS:
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS, f"tuning may not set {k!r}; it is a field of {what}"
+            )
+        if k not in TUNING_FIELDS:
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS,
+                f"unknown tuning setting {echo(k)}; known: {list(TUNING_FIELDS)}",
+            )
+        if not _scalar(v):
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS,
+                f"tuning.{k}={echo(v)} must be a number, a string or true/false",
+            )
+    return dict(obj)
+
+
+def parse_tuning_value(text: str) -> TuningValue:
+    """Text of a tuning value (a query parameter, ``--set NAME=VALUE``) → its value.
+
+    JSON scalars (``0.03``, ``9``, ``true``) become numbers and booleans; anything else
+    stays the string it is (``eq5``), and the engine names it if it is wrong.
+    """
+    try:
+        v = json.loads(text, parse_constant=lambda name: name)
+    except (ValueError, RecursionError):
+        return text
+    return v if _scalar(v) else text
 
 
 def _start_from(d: Mapping[str, Any]) -> Start:
@@ -452,6 +545,7 @@ def _start_from(d: Mapping[str, Any]) -> Start:
         filter=_get(d, "filter", "str", "streaming", what="start"),
         outputs=outputs,
         format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", FORMATS),
+        tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
         v=v,
     )
 
@@ -580,6 +674,8 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             outputs=tuple(_get(obj, "outputs", "strs", what=w)),
             format=_get(obj, "format", "str", what=w),
             room=_get(obj, "room", "str?", None, what=w),
+            tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
+            worker=_get(obj, "worker", "int?", None, what=w),
             v=v,
         )
     if t == "dropped":
@@ -602,9 +698,20 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
         return Subscribed(
             room=_get(obj, "room", "str", what=w),
             format=_get(obj, "format", "str", what=w),
+            worker=_get(obj, "worker", "int?", None, what=w),
             v=_get(obj, "v", "int", PROTOCOL_VERSION, what=w),
         )
     raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} is not a server message")
+
+
+def _tuning_echo(obj: object) -> dict[str, TuningValue]:
+    """``started.tuning``: an object of scalars. Names are not checked against
+    :data:`TUNING_FIELDS`: a newer server may have settings this client does not know."""
+    if not isinstance(obj, dict) or not all(_scalar(v) for v in obj.values()):
+        raise ProtocolError(
+            ErrorCode.MALFORMED, f"started tuning={echo(obj)} must be an object of scalars"
+        )
+    return dict(obj)
 
 
 def _opt_float(v: float | None) -> float | None:
@@ -622,6 +729,9 @@ class SessionLike(Protocol):
 
     @property
     def latency_samples(self) -> int | None: ...
+
+    @property
+    def params(self) -> Params: ...
 
     def push(self, pcm: bytes) -> list[Frame]: ...
 
@@ -642,8 +752,15 @@ def default_session_factory(start: Start) -> SessionLike:
         lookahead_ms=start.lookahead_ms,
         gender=start.gender,
         filter=start.filter,
+        tuning=dict(start.tuning),
     )
     return Session(cfg)
+
+
+def effective_tuning(params: Params) -> dict[str, TuningValue]:
+    """Every :data:`TUNING_FIELDS` value of ``params``, as echoed in ``started``."""
+    out: dict[str, TuningValue] = {k: getattr(params, k) for k in TUNING_FIELDS}
+    return out
 
 
 class State(enum.Enum):
@@ -660,6 +777,7 @@ class PublishProtocol:
         session_id: id the server chose for this session (echoed in every message).
         limits: per-connection bounds.
         room: room the publisher streams into, if any (echoed in ``started``).
+        worker: index of the server process (echoed in ``started``), if known.
         session_factory: builds the engine session from a validated ``start``.
 
     After each :meth:`receive` the caller sends the returned messages in order; if the
@@ -672,11 +790,13 @@ class PublishProtocol:
         limits: Limits = Limits(),
         *,
         room: str | None = None,
+        worker: int | None = None,
         session_factory: SessionFactory = default_session_factory,
     ) -> None:
         self.session_id = session_id
         self.limits = limits
         self.room = room
+        self.worker = worker
         self._factory = session_factory
         self._state = State.AWAIT_START
         self._session: SessionLike | None = None
@@ -767,6 +887,8 @@ class PublishProtocol:
                     outputs=msg.outputs,
                     format=msg.format,
                     room=self.room,
+                    tuning=effective_tuning(session.params),
+                    worker=self.worker,
                 )
             ]
         if isinstance(msg, End):

@@ -34,6 +34,7 @@ import collections
 import contextlib
 import enum
 import logging
+import os
 import re
 import secrets
 import socket
@@ -158,6 +159,8 @@ class App:
         config: the whole service configuration.
         registry: where metrics go (a fresh one per App in tests).
         session_factory: builds engine sessions (tests may wrap it).
+        worker: this process's index among ``--workers N`` (0 when it runs alone); sent
+            as ``worker`` in ``/readyz``, ``started`` and ``subscribed``.
     """
 
     def __init__(
@@ -166,8 +169,10 @@ class App:
         registry: CollectorRegistry | None = None,
         *,
         session_factory: SessionFactory = default_session_factory,
+        worker: int = 0,
     ) -> None:
         self.config = config
+        self.worker = worker
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = Metrics.create(self.registry)
         self.hub = Hub()
@@ -274,7 +279,13 @@ class App:
             return http.response(conn, 200, "ok\n")
         if url.path == "/readyz":
             ready = self.state is ServerState.SERVING
-            body = {"ready": ready, "state": self.state.value, "broker": self.broker.status()}
+            body = {
+                "ready": ready,
+                "state": self.state.value,
+                "broker": self.broker.status(),
+                "worker": self.worker,
+                "pid": os.getpid(),
+            }
             # A broker outage does not fail readiness: local sessions still work, and
             # failing every replica at once on a Redis blip would take the service down.
             return http.json_response(conn, 200 if ready else 503, body)
@@ -422,7 +433,11 @@ class App:
         lim = self.config.limits
         sid = secrets.token_hex(8)
         proto = PublishProtocol(
-            sid, lim.protocol_limits(), room=route.room, session_factory=self.session_factory
+            sid,
+            lim.protocol_limits(),
+            room=route.room,
+            worker=self.worker,
+            session_factory=self.session_factory,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
         client_open = True
@@ -514,7 +529,7 @@ class App:
         reader = asyncio.ensure_future(ws.recv())
         closing = asyncio.ensure_future(self._close_subscribers.wait())
         try:
-            await ws.send(encode_json(Subscribed(route.room, route.format)))
+            await ws.send(encode_json(Subscribed(route.room, route.format, worker=self.worker)))
             while True:
                 get = asyncio.ensure_future(sub.get())
                 done, _ = await asyncio.wait(

@@ -70,6 +70,14 @@ def _analysis_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gender", default="auto", choices=GENDERS)
     p.add_argument("--lookahead-ms", type=float, default=None)
     p.add_argument("--filter", default="streaming", choices=FILTERS)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="tuning parameter sent as start.tuning, e.g. --set tau1=0.02 --set smoothing=9 "
+        "(repeatable; as lipstream analyze --set)",
+    )
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -122,7 +130,7 @@ def serve_process(cfg: config_mod.Config, worker: int | None = None) -> int:
 async def _serve(cfg: config_mod.Config, worker: int | None) -> None:
     from lipstream.server.app import App
 
-    app = App(cfg)
+    app = App(cfg, worker=0 if worker is None else worker)
     await app.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -149,9 +157,11 @@ def run_stream(args: argparse.Namespace) -> int:
 
     if args.chunk_ms <= 0:
         return _fail(f"--chunk-ms={args.chunk_ms!r} must be > 0")
+    from lipstream.analyze_cmd import parse_setting
     from lipstream.wavfile import read_wav
 
     try:
+        tuning = dict(parse_setting(s) for s in args.set)
         samples, sr = read_wav(args.audio)
     except InvalidInput as exc:
         return _fail(str(exc))
@@ -165,6 +175,7 @@ def run_stream(args: argparse.Namespace) -> int:
                 gender=args.gender,
                 filter=args.filter,
                 lookahead_ms=args.lookahead_ms,
+                tuning=tuning,
                 chunk_samples=max(1, round(args.chunk_ms * sr / 1000)),
                 realtime=args.realtime,
                 room=args.room,

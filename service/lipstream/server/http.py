@@ -34,9 +34,16 @@ from websockets.http11 import Request, Response, parse_headers, parse_line
 from websockets.protocol import State as WsState
 from websockets.server import ServerProtocol
 
-from lipstream.core import export
+from lipstream.core import export, sets
 from lipstream.core.analyze import AnalysisResult, analyze_samples
 from lipstream.core.errors import InvalidInput
+from lipstream.core.protocol import (
+    TUNING_FIELDS,
+    ProtocolError,
+    TuningValue,
+    check_tuning,
+    parse_tuning_value,
+)
 from lipstream.wavfile import read_wav
 
 # --- a request parser that reads bodies -------------------------------------------------
@@ -156,15 +163,16 @@ def error_response(conn: ServerConnection, status: int, code: str, message: str)
 
 # --- /v1/analyze ------------------------------------------------------------------------
 
-#: A format writer: the analysis → (content type, body). Export formats plug in here.
-Exporter = Callable[[AnalysisResult], tuple[str, bytes]]
+#: A format writer: (the analysis, the frame fields asked for) → (content type, body).
+#: Export formats plug in here.
+Exporter = Callable[[AnalysisResult, frozenset[str]], tuple[str, bytes]]
 
 
 def _exporter(fmt: str) -> Exporter:
     """A writer for one of :data:`lipstream.core.export.FORMATS` (the CLI's ``--format``)."""
 
-    def write(result: AnalysisResult) -> tuple[str, bytes]:
-        text, media_type = export.render(result.to_json(), fmt, None)
+    def write(result: AnalysisResult, outputs: frozenset[str]) -> tuple[str, bytes]:
+        text, media_type = export.render(result.to_json(), fmt, None, outputs=outputs)
         return media_type, text.encode("utf-8")
 
     return write
@@ -179,7 +187,9 @@ def register_format(name: str, exporter: Exporter) -> None:
     EXPORTERS[name] = exporter
 
 
-_ANALYZE_PARAMS: Final = ("fps", "gender", "lookahead_ms", "filter", "format")
+_ANALYZE_PARAMS: Final = ("fps", "gender", "lookahead_ms", "filter", "format", "outputs")
+#: Every query parameter /v1/analyze knows: its own and the tuning names of ``start``.
+_ANALYZE_KNOWN: Final = _ANALYZE_PARAMS + TUNING_FIELDS
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -189,21 +199,27 @@ class AnalyzeQuery:
     lookahead_ms: float | None = None
     filter: str = "streaming"
     format: str = "json"
+    #: Frame fields of the ``json`` and ``csv`` formats (``?outputs=key,viseme``).
+    outputs: frozenset[str] = sets.DEFAULT_OUTPUTS
+    #: Engine settings, as ``start.tuning`` (``?tau1=0.03&smoothing=9``).
+    tuning: Mapping[str, TuningValue] = dataclasses.field(default_factory=dict)
 
 
 def parse_analyze_query(query: str) -> AnalyzeQuery:
-    """Query string → settings; InvalidInput naming the bad parameter or value."""
+    """Query string → settings; InvalidInput naming the bad parameter or value.
+
+    Tuning values are parsed as ``--set`` values are (numbers, ``true``/``false``, else
+    strings); the engine checks their ranges when the analysis runs.
+    """
     try:
         qs: Mapping[str, list[str]] = parse_qs(
-            query, keep_blank_values=True, strict_parsing=False, max_num_fields=20
+            query, keep_blank_values=True, strict_parsing=False, max_num_fields=len(_ANALYZE_KNOWN)
         )
     except ValueError:
         raise InvalidInput("too many query parameters") from None
-    unknown = sorted(set(qs) - set(_ANALYZE_PARAMS))
+    unknown = sorted(set(qs) - set(_ANALYZE_KNOWN))
     if unknown:
-        raise InvalidInput(
-            f"unknown query parameter(s) {unknown!r}; known: {list(_ANALYZE_PARAMS)}"
-        )
+        raise InvalidInput(f"unknown query parameter(s) {unknown!r}; known: {list(_ANALYZE_KNOWN)}")
     one: dict[str, str] = {}
     for k, vs in qs.items():
         if len(vs) != 1:
@@ -222,11 +238,21 @@ def parse_analyze_query(query: str) -> AnalyzeQuery:
             raise InvalidInput(
                 f"lookahead_ms={one['lookahead_ms'][:40]!r} is not a number"
             ) from None
+    if "outputs" in one:
+        q = dataclasses.replace(q, outputs=sets.parse_outputs(one["outputs"].split(",")))
+    try:
+        tuning = check_tuning(
+            {k: parse_tuning_value(v) for k, v in one.items() if k in TUNING_FIELDS},
+            what="the query",
+        )
+    except ProtocolError as exc:
+        raise InvalidInput(exc.message) from None
     q = dataclasses.replace(
         q,
         gender=one.get("gender", q.gender),
         filter=one.get("filter", q.filter),
         format=one.get("format", q.format),
+        tuning=tuning,
     )
     if q.format not in EXPORTERS:
         raise InvalidInput(f"format={q.format[:40]!r} not in {tuple(sorted(EXPORTERS))}")
@@ -236,10 +262,17 @@ def parse_analyze_query(query: str) -> AnalyzeQuery:
 def run_analysis(body: bytes, q: AnalyzeQuery) -> tuple[str, bytes, float]:
     """CPU work of /v1/analyze (runs in a thread): (content type, body, audio seconds)."""
     samples, sr = read_wav(body)
+    tuning: dict[str, Any] = dict(q.tuning)  # names checked: none is an argument's own
     result = analyze_samples(
-        samples, sr, fps=q.fps, gender=q.gender, filter=q.filter, lookahead_ms=q.lookahead_ms
+        samples,
+        sr,
+        fps=q.fps,
+        gender=q.gender,
+        filter=q.filter,
+        lookahead_ms=q.lookahead_ms,
+        **tuning,
     )
-    ctype, data = EXPORTERS[q.format](result)
+    ctype, data = EXPORTERS[q.format](result, q.outputs)
     return ctype, data, samples.size / sr
 
 
