@@ -59,6 +59,12 @@ static class CoreTest
         Line("sent", "c2s-start.json", full.ToDictionary());
         var minimal = new StartMessage { SampleRate = 48000, Encoding = "f32le", Fps = 60, LookaheadMs = 50 };
         Line("sent", "c2s-start-minimal-json.json", minimal.ToDictionary());
+        var tuned = new StartMessage
+        {
+            SampleRate = 16000,
+            Tuning = new Dictionary<string, object> { { "tau1", 0.03 }, { "tau2", 0.04 }, { "alpha", 0.4 }, { "smoothing", 9 } },
+        };
+        Line("sent", "c2s-start-tuning.json", tuned.ToDictionary());
         Line("sent", "c2s-end.json", Json.Parse(EndMessage.ToJson()));
         return 0;
     }

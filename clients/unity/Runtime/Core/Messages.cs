@@ -40,6 +40,9 @@ namespace Lipstream
         public string[] Outputs;
         /// <summary>Mouth message format. This client parses only "json".</summary>
         public string Format = "json";
+        /// <summary>Engine settings by name (tau1, smoothing, ...; PROTOCOL.md §Tuning):
+        /// numbers, bools or strings. Null or empty = the defaults (and no "tuning" field).</summary>
+        public Dictionary<string, object> Tuning;
 
         public Dictionary<string, object> ToDictionary()
         {
@@ -54,6 +57,8 @@ namespace Lipstream
             if (Filter != null) d["filter"] = Filter;
             if (Outputs != null) d["outputs"] = new List<string>(Outputs);
             d["format"] = Format;
+            // Only when set: servers from before start.tuning refuse unknown fields.
+            if (Tuning != null && Tuning.Count > 0) d["tuning"] = new Dictionary<string, object>(Tuning);
             return d;
         }
 
@@ -109,7 +114,11 @@ namespace Lipstream
                     break;
                 case "error": m = new ErrorMessage { Code = F.Str(d, "code"), Message = F.Str(d, "message") }; break;
                 case "subscribed":
-                    m = new Subscribed { V = F.Int(d, "v"), Room = F.Str(d, "room"), Format = F.Str(d, "format") };
+                    m = new Subscribed
+                    {
+                        V = F.Int(d, "v"), Room = F.Str(d, "room"), Format = F.Str(d, "format"),
+                        Worker = d.ContainsKey("worker") ? F.OptInt(d, "worker") : null,
+                    };
                     break;
                 default: throw new ProtocolException("unknown message type '" + t + "'");
             }
@@ -192,6 +201,10 @@ namespace Lipstream
         public List<string> Outputs;
         public string Format;
         public string Room;
+        /// <summary>Every engine setting in effect (names may be new to this client); null if not sent.</summary>
+        public Dictionary<string, object> Tuning;
+        /// <summary>Index of the server process serving the publisher; null if not sent.</summary>
+        public int? Worker;
 
         public override string Type { get { return "started"; } }
 
@@ -212,6 +225,8 @@ namespace Lipstream
                 Outputs = F.Strs(d, "outputs"),
                 Format = F.Str(d, "format"),
                 Room = d.ContainsKey("room") ? F.OptStr(d, "room") : null,
+                Tuning = d.ContainsKey("tuning") ? F.Dict(d, "tuning") : null,
+                Worker = d.ContainsKey("worker") ? F.OptInt(d, "worker") : null,
             };
             if (s.V != Protocol.Version)
                 throw new ProtocolException("started v=" + s.V + " is not " + Protocol.Version);
@@ -235,6 +250,8 @@ namespace Lipstream
             d["outputs"] = Outputs;
             d["format"] = Format;
             d["room"] = Room;
+            if (Tuning != null) d["tuning"] = Tuning;
+            if (Worker.HasValue) d["worker"] = Worker.Value;
             return d;
         }
     }
@@ -313,6 +330,8 @@ namespace Lipstream
         public int V;
         public string Room;
         public string Format;
+        /// <summary>Index of the server process serving this subscription; null if not sent.</summary>
+        public int? Worker;
         public override string Type { get { return "subscribed"; } }
 
         public override Dictionary<string, object> ToDictionary()
@@ -322,6 +341,7 @@ namespace Lipstream
             d["v"] = V;
             d["room"] = Room;
             d["format"] = Format;
+            if (Worker.HasValue) d["worker"] = Worker.Value;
             return d;
         }
     }
@@ -376,6 +396,22 @@ namespace Lipstream
         public static long? OptLong(Dictionary<string, object> d, string k)
         {
             return Get(d, k) == null ? (long?)null : Long(d, k);
+        }
+
+        public static int? OptInt(Dictionary<string, object> d, string k)
+        {
+            return Get(d, k) == null ? (int?)null : Int(d, k);
+        }
+
+        /// <summary>An object of JSON scalars (numbers, bools, strings), as <c>started.tuning</c>.</summary>
+        public static Dictionary<string, object> Dict(Dictionary<string, object> d, string k)
+        {
+            var o = Get(d, k) as Dictionary<string, object>;
+            if (o == null) throw Bad(k, d[k], "an object");
+            foreach (var e in o)
+                if (!(e.Value is long || e.Value is double || e.Value is bool || e.Value is string))
+                    throw Bad(k + "." + e.Key, e.Value, "a number, a string or true/false");
+            return new Dictionary<string, object>(o);
         }
 
         public static double Num(Dictionary<string, object> d, string k)
