@@ -1,6 +1,6 @@
 """Load test: N real WebSocket publishers against one ``lipstream serve`` on one core.
 
-    python -m bench.load [--clients 10 25 50 100 200 400 800] [--chunk-ms 100 20]
+    python -m bench.load [--clients 5 10 15 20 25 30 40 50 70 100 ... 1000] [--chunk-ms 100 20]
                          [--seconds 25] [--warmup 4] [--generators 4] [--no-stop]
                          [--out bench/out/load.json]
 
@@ -42,6 +42,9 @@ fails (unless ``--no-stop``).  Each step is a fresh server:
      by design, so also) frames received vs the frames the engine decides for the audio
      sent (``missing``), and errors (connect failures, ``error`` messages, no ``ended``).
    * memory per session: (peak server VmRSS during the window − idle baseline) / N.
+   * server waiting for CPU: the share of the window the server's threads were runnable
+     but not running (``/proc/<pid>/task/*/schedstat``), i.e. how much other processes on
+     its core (other people's jobs on a shared machine) took from it.
 4. A step passes if client p99 ≤ 20 ms, server p99 ≤ 20 ms, send-lag p99 ≤ 20 ms, no
    drops, nothing missing and no errors.
 
@@ -76,6 +79,7 @@ SR = 16000
 WAV_ID = "nat-mfa-acoustic_corpus"
 OUT_DIR = REPO_ROOT / "bench" / "out"
 LIMIT_MS = 20.0
+RAMP = (5, 10, 15, 20, 25, 30, 40, 50, 70, 100, 140, 200, 400, 1000)
 HIST = "lipstream_chunk_processing_seconds"
 
 
@@ -280,6 +284,15 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+def runq_wait_s(pid: int) -> float:
+    """Time all threads of ``pid`` spent runnable but waiting for a CPU (schedstat field 2)."""
+    total = 0
+    for t in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            total += int((t / "schedstat").read_text().split()[1])
+    return total / 1e9
+
+
 def _kill(p: subprocess.Popen[Any]) -> None:
     if p.poll() is None:
         with contextlib.suppress(ProcessLookupError):
@@ -394,12 +407,14 @@ def run_step(
 
         sleep_until(t0 + warmup)
         m0, c0, w0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
+        r0 = runq_wait_s(srv.pid)
         g0 = sum(proc_cpu(p.pid) for p in gens)
         peak = rss_kib(srv.pid)
         while time.monotonic() < t0 + seconds - 0.5:
             time.sleep(0.25)
             peak = max(peak, rss_kib(srv.pid))
         m1, c1, w1 = scrape(base), proc_cpu(srv.pid), time.monotonic()
+        r1 = runq_wait_s(srv.pid)
         g1 = sum(proc_cpu(p.pid) for p in gens)
 
         results = []
@@ -431,6 +446,7 @@ def run_step(
         "window_s": w1 - w0,
         "server_core_use": (c1 - c0) / (w1 - w0),
         "cpu_ms_per_audio_s": 1000.0 * (c1 - c0) / audio if audio > 0 else float("nan"),
+        "server_runq_wait": (r1 - r0) / (w1 - w0),
         "generator_core_use": (g1 - g0) / (w1 - w0),
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
@@ -470,9 +486,10 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     head = (
         "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
         "(histogram, DSP) | client p50 / p99 / max ms (send → frames) | send lag p99 ms "
-        "| dropped / missing / errors | RSS KiB / session | load 1m | pass |"
+        "| dropped / missing / errors | RSS KiB / session | server waiting for CPU "
+        "| load 1m | pass |"
     )
-    out = [head, "|" + " --- |" * 11]
+    out = [head, "|" + " --- |" * 12]
     for r in rows:
         out.append(
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
@@ -482,6 +499,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
             f"| {r['send_lag_p99_ms']:.2f} "
             f"| {r['dropped']:.0f} / {r['missing']} / {r['errors']} "
             f"| {r['rss_kib_per_session']:.0f} "
+            f"| {100 * r.get('server_runq_wait', float('nan')):.0f} % "
             f"| {r['load_avg_1m_at_start']:.2f} "
             f"| {'yes' if r['pass'] else '**no**'} |"
         )
@@ -493,7 +511,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["--_generator"]:
         return generator_main()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--clients", type=int, nargs="+", default=[10, 25, 50, 100, 200, 400, 800])
+    ap.add_argument("--clients", type=int, nargs="+", default=list(RAMP))
     ap.add_argument("--chunk-ms", type=int, nargs="+", default=[100, 20], choices=[20, 100])
     ap.add_argument("--seconds", type=float, default=25.0, help="audio per client per step")
     ap.add_argument("--warmup", type=float, default=4.0, help="seconds before the window")
