@@ -24,9 +24,11 @@ from bench import metrics
 from bench.baselines import energy_flap
 from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 
-CORE_FILTERS = ("reference", "offline", "streaming")
+CORE_FILTERS = ("reference", "eq2", "offline", "streaming")
 BENCH_FILTERS = ("flap",)
-DEFAULT_FILTERS = "reference,offline,streaming,flap"
+#: --known-gender: tell the engine each voice's gender instead of gender=auto.
+KNOWN_GENDER = False
+DEFAULT_FILTERS = "reference,eq2,offline,streaming,flap"
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     # (summary key, header, format)
@@ -58,7 +60,7 @@ def run_filter(
     if name == "flap":
         return energy_flap(samples, sr, fps)
     analyze = _import_core()
-    gender = utt.gender if utt.gender in ("male", "female") else "auto"
+    gender = utt.gender if KNOWN_GENDER and utt.gender in ("male", "female") else "auto"
     kwargs: dict[str, Any] = dict(fps=fps, gender=gender, filter=name, **tuning)
     if name == "streaming":
         kwargs["lookahead_ms"] = lookahead_ms
@@ -114,7 +116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="extra core tuning override, e.g. --tune smoothing=5 (repeatable)",
     )
     ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "accuracy.json")
+    ap.add_argument("--known-gender", action="store_true", help="pass each voice's gender")
     args = ap.parse_args(argv)
+    global KNOWN_GENDER
+    KNOWN_GENDER = args.known_gender
 
     filters = [f.strip() for f in args.filters.split(",") if f.strip()]
     for f in filters:

@@ -56,7 +56,10 @@ def run(subset: str, fps: int) -> dict[str, Any]:
     utts = load_corpus(subset)
     audio = [u.read() for u in utts]
     offline = [
-        [f.key for f in analyze_samples(x, sr, fps=fps, filter="offline", outputs=frozenset()).frames]
+        [
+            f.key
+            for f in analyze_samples(x, sr, fps=fps, filter="offline", outputs=frozenset()).frames
+        ]
         for x, sr in audio
     ]
     rows = []
@@ -97,12 +100,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     res = run(args.subset, args.fps)
     print(f"{res['utterances']} utterances, {args.subset}, {args.fps} fps")
     print("  L  look-ahead  latency  agree   lag  close%  sil%  r_key  r_lip")
+
+    def num(v: float | None, scale: float = 1.0, fmt: str = "6.3f") -> str:
+        return "     -" if v is None else format(scale * v, fmt)
+
     for r in res["rows"]:
         print(
             f"{r['L']:3d} {r['lookahead_ms']:8.1f}ms {r['latency_ms']:6.1f}ms "
             f"{100 * r['agreement']:5.1f}% {r['lag_ms']:+5.0f}ms "
-            f"{100 * r['closure_recall']:6.1f} {100 * r['silence_closed']:5.1f} "
-            f"{r['r_key']:6.3f} {r['r_lip']:6.3f}"
+            f"{num(r['closure_recall'], 100, '6.1f')} {num(r['silence_closed'], 100, '5.1f')} "
+            f"{num(r['r_key'])} {num(r['r_lip'])}"
         )
     with open(args.out, "w", encoding="utf-8") as fh:
         json.dump(res, fh, indent=1)

@@ -7,7 +7,16 @@ from pathlib import Path
 
 import lipstream.core
 
-FORBIDDEN = {"asyncio", "websockets", "prometheus_client", "redis", "socket", "os", "threading", "jwt"}
+FORBIDDEN = {
+    "asyncio",
+    "websockets",
+    "prometheus_client",
+    "redis",
+    "socket",
+    "os",
+    "threading",
+    "jwt",
+}
 
 
 def test_core_imports_are_pure() -> None:

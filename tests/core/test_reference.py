@@ -23,7 +23,14 @@ def test_segment_thresholds_eq3_eq4() -> None:
 
 
 def test_constant_thresholds_eq2() -> None:
-    assert list(ref.constant_quantise(np.array([0.0, 0.33, 0.34, 0.66, 0.67, 1.0]))) == [0, 0, 1, 1, 2, 2]
+    assert list(ref.constant_quantise(np.array([0.0, 0.33, 0.34, 0.66, 0.67, 1.0]))) == [
+        0,
+        0,
+        1,
+        1,
+        2,
+        2,
+    ]
 
 
 def test_poisson_keys_respect_disk_and_keep_maxima() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -121,7 +123,7 @@ def test_speech_moves_the_mouth(speech: tuple[np.ndarray, int]) -> None:
     x, sr = speech
     ks = [f.key for f in analyze_samples(x, sr).frames]
     assert ks.count(2) > 5 and ks.count(0) > 5
-    changes = sum(a != b for a, b in zip(ks, ks[1:], strict=False))
+    changes = sum(a != b for a, b in itertools.pairwise(ks))
     assert changes > 10
 
 

@@ -96,7 +96,9 @@ class FrameFeatures:
 
 
 @lru_cache(maxsize=32)
-def _plan(win: int, sample_rate: int, cutoff: float, order: int) -> tuple[FloatArray, int, int, FloatArray]:
+def _plan(
+    win: int, sample_rate: int, cutoff: float, order: int
+) -> tuple[FloatArray, int, int, FloatArray]:
     """Hamming window, FFT size, number of kept bins, and the LPC lag window."""
     window = np.hamming(win)
     nfft = 1 << int(np.ceil(np.log2(2 * win)))
@@ -129,7 +131,11 @@ def levinson(r: FloatArray, order: int) -> FloatArray:
     ok = err > 0
     err[~ok] = 1.0
     for i in range(1, order + 1):
-        acc = r[:, i] + np.einsum("mk,mk->m", a[:, 1:i], r[:, i - 1 : 0 : -1]) if i > 1 else r[:, 1].copy()
+        acc = (
+            r[:, i] + np.einsum("mk,mk->m", a[:, 1:i], r[:, i - 1 : 0 : -1])
+            if i > 1
+            else r[:, 1].copy()
+        )
         k = -acc / err
         k[~ok] = 0.0
         k = np.clip(k, -0.9999, 0.9999)
@@ -192,7 +198,9 @@ def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) ->
     tot_cut = p0[:, 1 : kept + 1].sum(axis=1) + 1e-20
     low_ratio = p0[:, 1 : lo + 1].sum(axis=1) / tot_cut
     band_lo = int(np.ceil(BAND_LO_HZ / binhz))
-    band_power = 2.0 * p0[:, band_lo : kept + 1].sum(axis=1) / (nfft * float(np.sum(window**2))) * 32768.0**2
+    band_power = (
+        2.0 * p0[:, band_lo : kept + 1].sum(axis=1) / (nfft * float(np.sum(window**2))) * 32768.0**2
+    )
     tot_all = p0[:, 1:].sum(axis=1) + 1e-20
     high_ratio = p0[:, hi:].sum(axis=1) / tot_all if hi < p0.shape[1] else np.zeros(m)
 

@@ -92,7 +92,10 @@ def vowel_like(f1: FloatArray, f2: FloatArray) -> npt.NDArray[np.bool_]:
     """Formants inside the vowel space (NaN → False)."""
     with np.errstate(invalid="ignore"):
         return (
-            (f1 >= VOWEL_F1_HZ[0]) & (f1 <= VOWEL_F1_HZ[1]) & (f2 >= VOWEL_F2_HZ[0]) & (f2 <= VOWEL_F2_HZ[1])
+            (f1 >= VOWEL_F1_HZ[0])
+            & (f1 <= VOWEL_F1_HZ[1])
+            & (f2 >= VOWEL_F2_HZ[0])
+            & (f2 <= VOWEL_F2_HZ[1])
         )
 
 
@@ -120,7 +123,9 @@ def paper_periods(power: FloatArray, threshold: float) -> npt.NDArray[np.int64]:
     return out
 
 
-def raw_heights(f: FrameFeatures, periods: npt.NDArray[np.int64], gender: str, alpha: float, decay: float) -> FloatArray:
+def raw_heights(
+    f: FrameFeatures, periods: npt.NDArray[np.int64], gender: str, alpha: float, decay: float
+) -> FloatArray:
     """Per-frame lip height before normalisation (§3.1), for known periods."""
     hv = np.where(vowel_like(f.f1, f.f2), height_from_formants(f.f1, f.f2, gender), np.nan)
     out = np.zeros(len(periods))
@@ -154,7 +159,8 @@ def smooth_centered(h: FloatArray, size: int) -> FloatArray:
     idx = np.arange(n)
     lo = np.maximum(0, idx - half)
     hi = np.minimum(n, idx + half + 1)
-    return (c[hi] - c[lo]) / (hi - lo)
+    out: FloatArray = (c[hi] - c[lo]) / (hi - lo)
+    return out
 
 
 def decide_gender(f0: FloatArray) -> str:
@@ -229,7 +235,9 @@ class LipHeightTracker:
 
     def classify(
         self, f: FrameFeatures
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray]:
+    ) -> tuple[
+        npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray
+    ]:
         """Periods (Table 1, causal), closure flags (D4), silence flags, and the
         speech level and noise floor (dB) at each frame."""
         m = len(f)
@@ -254,7 +262,9 @@ class LipHeightTracker:
             else:
                 thr = max(floor + VOWEL_OVER_FLOOR_DB, self._level - VOWEL_UNDER_LEVEL_DB)
                 is_low = x < thr
-                at_floor = x < floor + SILENCE_OVER_FLOOR_DB or x < self._level - SILENCE_UNDER_LEVEL_DB
+                at_floor = (
+                    x < floor + SILENCE_OVER_FLOOR_DB or x < self._level - SILENCE_UNDER_LEVEL_DB
+                )
             self._low_run = self._low_run + 1 if is_low else 0
             if is_low and (at_floor or self._low_run >= VOICELESS_FRAMES):
                 per[j] = Period.VOICELESS
@@ -272,9 +282,15 @@ class LipHeightTracker:
                 )
                 closure[j] = at_floor or (dip and murmur)
             if per[j] == Period.VOWEL:
-                self._recent_vowel_db = np.concatenate([self._recent_vowel_db, [x]])[-RECENT_PEAK_FRAMES:]
+                self._recent_vowel_db = np.concatenate([self._recent_vowel_db, [x]])[
+                    -RECENT_PEAK_FRAMES:
+                ]
             else:
-                self._recent_vowel_db = self._recent_vowel_db[1:] if self._recent_vowel_db.size >= RECENT_PEAK_FRAMES else self._recent_vowel_db
+                self._recent_vowel_db = (
+                    self._recent_vowel_db[1:]
+                    if self._recent_vowel_db.size >= RECENT_PEAK_FRAMES
+                    else self._recent_vowel_db
+                )
         self._hist_db = hist[-FLOOR_WINDOW:]
         return per, closure, silence, levels, floors
 
@@ -349,7 +365,9 @@ class EltStage:
         self._feat: FrameFeatures | None = None
         self._n = 0  # 100 Hz frames received
 
-    def push(self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None) -> list[EltFrame]:
+    def push(
+        self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None
+    ) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
         self._h = np.concatenate([self._h, tr.height])

@@ -19,7 +19,9 @@ ALLOWED_RATES: tuple[int, ...] = (8000, 16000, 22050, 24000, 32000, 44100, 48000
 #: Output frame rates: film/anime 24, PAL video 25, NTSC/web 30, games 60 (and friends).
 ALLOWED_FPS: tuple[int, ...] = (12, 15, 24, 25, 30, 48, 50, 60)
 GENDERS: tuple[str, ...] = ("auto", "male", "female")
-FILTERS: tuple[str, ...] = ("streaming", "offline", "reference")
+#: ``eq2`` is the paper's foil (§3.2, Eq. 2: constant thresholds 1/3, 2/3 on the ELT of
+#: §3.1 as printed), kept to measure what the adaptive filter buys.
+FILTERS: tuple[str, ...] = ("streaming", "offline", "reference", "eq2")
 POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
 
 Gender = Literal["auto", "male", "female"]
@@ -172,7 +174,9 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"filter={p.filter!r} not in {FILTERS}")
     if p.power not in POWER_MODES:
         raise InvalidInput(f"power={p.power!r} not in {POWER_MODES}")
-    if p.lookahead_ms is not None and (not _finite(p.lookahead_ms) or not 0 <= p.lookahead_ms <= 1000):
+    if p.lookahead_ms is not None and (
+        not _finite(p.lookahead_ms) or not 0 <= p.lookahead_ms <= 1000
+    ):
         raise InvalidInput(f"lookahead_ms={p.lookahead_ms!r} must be a number in 0..1000")
     if not _finite(p.lpc_cutoff_hz) or not 2000 <= p.lpc_cutoff_hz <= 8000:
         raise InvalidInput(f"lpc_cutoff_hz={p.lpc_cutoff_hz!r} must be in 2000..8000")

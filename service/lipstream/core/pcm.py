@@ -21,7 +21,9 @@ ENCODINGS: tuple[str, ...] = ("s16le", "f32le")
 FloatArray = npt.NDArray[np.float64]
 
 
-def decode(data: bytes | bytearray | memoryview | npt.NDArray[np.generic], encoding: str) -> FloatArray:
+def decode(
+    data: bytes | bytearray | memoryview | npt.NDArray[np.generic], encoding: str
+) -> FloatArray:
     """Little-endian PCM bytes (or a 1-D array) → float64 samples in [-1, 1].
 
     Raises InvalidInput for a byte count that is not a whole number of samples,
@@ -57,7 +59,9 @@ def _check_finite(x: FloatArray) -> None:
     bad = ~np.isfinite(x)
     if bad.any():
         i = int(np.argmax(bad))
-        raise InvalidInput(f"audio sample {i} of the chunk is {float(x[i])!r}; samples must be finite")
+        raise InvalidInput(
+            f"audio sample {i} of the chunk is {float(x[i])!r}; samples must be finite"
+        )
 
 
 def window_length(sample_rate: int) -> int:
@@ -100,7 +104,10 @@ class Framer:
     def flush(self) -> FloatArray:
         """Windows for the remaining frames centred on samples < total (zero padded)."""
         last = self.frames_for(self.total)
-        ends = [frame_centre(j, self.sample_rate) - self.half + self.win for j in range(self.next_frame, last)]
+        ends = [
+            frame_centre(j, self.sample_rate) - self.half + self.win
+            for j in range(self.next_frame, last)
+        ]
         if not ends:
             return np.zeros((0, self.win + 1))
         pad = max(ends) - self.total

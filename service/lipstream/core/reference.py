@@ -24,6 +24,8 @@ ones scaled from 24 fps.  Ambiguities of the text and how they are read here:
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import numpy.typing as npt
 
@@ -58,7 +60,7 @@ def segment_thresholds(elt: FloatArray, tau1: float, tau2: float) -> tuple[Float
     t1 = np.zeros(n)
     t2 = np.zeros(n)
     cuts = [*cut_points(elt), n]
-    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+    for a, b in itertools.pairwise(cuts):
         if b <= a:
             continue
         lo = float(elt[a:b].min())
@@ -132,7 +134,9 @@ def fill_run(out: IntArray, a: int, b: int, v1: int | None, v2: int | None) -> N
         out[a:b] = 0
         return
     if v1 is None or v2 is None:
-        out[a:b] = v2 if v1 is None else v1
+        only = v2 if v1 is None else v1
+        assert only is not None
+        out[a:b] = only
         return
     length = b - a
     half = length // 2
@@ -176,7 +180,9 @@ def emphasise(v: IntArray, fps: int) -> IntArray:
     return out
 
 
-def reference_filter(elt: FloatArray, fps: int, tau1: float, tau2: float, keys_only: bool = True) -> IntArray:
+def reference_filter(
+    elt: FloatArray, fps: int, tau1: float, tau2: float, keys_only: bool = True
+) -> IntArray:
     """The whole of §3.2 on an ELT (0..1) → key images 0/1/2, one per frame.
 
     With ``keys_only=False`` the thresholds of Eq. 5 are applied on every frame and

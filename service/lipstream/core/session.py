@@ -75,7 +75,7 @@ class SessionConfig:
 
     def _make_params(self) -> Params:
         base: dict[str, Any] = {}
-        if self.filter == "reference":
+        if self.filter in ("reference", "eq2"):
             base = Params.paper().as_dict()
         for k in ("sample_rate", "fps", "lookahead_ms", "gender", "filter"):
             if k in self.tuning:
@@ -117,7 +117,7 @@ class Session:
         self.framer = Framer(p.sample_rate)
         self.tracker = lipheight.LipHeightTracker(p)
         self.elt = lipheight.EltStage(p)
-        self.offline = p.filter in ("offline", "reference")
+        self.offline = p.filter in ("offline", "reference", "eq2")
         lookahead = None if p.filter == "offline" else p.lookahead_frames
         self.filter = LimitedFilter(p, lookahead)
         # Visemes see no further ahead than the key images (same look-ahead).
@@ -169,7 +169,7 @@ class Session:
         p = self.params
         feats = formants.analyse(windows, p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
         n_out = output_frames(self.framer.total, p.sample_rate, p.fps) if final else None
-        if p.filter == "reference":
+        if p.filter in ("reference", "eq2"):
             self._held.append(feats)
             return self._reference(n_out) if final else []
         tr = self.tracker.push(feats)
@@ -211,7 +211,14 @@ class Session:
     def _reference(self, n_out: int | None) -> list[Frame]:
         p = self.params
         assert n_out is not None
-        feats = FrameFeatures.concat(self._held) if self._held else formants.analyse(np.zeros((0, 2)), p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        feats = (
+            FrameFeatures.concat(self._held)
+            if self._held
+            else formants.analyse(np.zeros((0, 2)), p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        )
         elt = lipheight.paper_elt(feats, p, n_out)
-        keys = reference.reference_filter(elt, p.fps, p.tau1, p.tau2)
+        if p.filter == "eq2":
+            keys = reference.constant_quantise(elt)
+        else:
+            keys = reference.reference_filter(elt, p.fps, p.tau1, p.tau2)
         return [self._frame(i, int(keys[i]), float(elt[i]), None) for i in range(n_out)]

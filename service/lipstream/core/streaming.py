@@ -226,7 +226,11 @@ class LimitedFilter:
                 # Tail not visible yet: the frame's own Eq. 5 value, never above the
                 # head (an afterimage does not reopen a closing mouth).
                 q = self._value(t)
-                d = q if v1 is None else (min(v1, q) if BLANK_RULE == "min" else v1 if BLANK_RULE == "hold" else q)
+                d = (
+                    q
+                    if v1 is None
+                    else (min(v1, q) if BLANK_RULE == "min" else v1 if BLANK_RULE == "hold" else q)
+                )
             elif v1 is None:
                 d = v2
             else:
@@ -235,7 +239,8 @@ class LimitedFilter:
                 pos = t - a
                 d = v1 if pos < half else v2
                 if {v1, v2} == {0, 2} and (
-                    (length % 2 and pos == half) or (length % 2 == 0 and length >= 2 and pos in (half - 1, half))
+                    (length % 2 and pos == half)
+                    or (length % 2 == 0 and length >= 2 and pos in (half - 1, half))
                 ):
                     d = 1
                 if BLANK_CAP:
