@@ -1,7 +1,7 @@
 """Load test: N real WebSocket publishers against one ``lipstream serve`` on one core.
 
     python -m bench.load [--clients 5 10 15 20 25 30 40 50 70 100 ... 1000] [--chunk-ms 100 20]
-                         [--seconds 25] [--warmup 4] [--generators 4] [--no-stop]
+                         [--seconds 25] [--warmup 4] [--generators 4] [--nice 0] [--no-stop]
                          [--out bench/out/load.json]
 
 For every chunk size, N is ramped in the order given; the ramp stops at the first N that
@@ -44,7 +44,8 @@ fails (unless ``--no-stop``).  Each step is a fresh server:
    * memory per session: (peak server VmRSS during the window − idle baseline) / N.
    * server waiting for CPU: the share of the window the server's threads were runnable
      but not running (``/proc/<pid>/task/*/schedstat``), i.e. how much other processes on
-     its core (other people's jobs on a shared machine) took from it.
+     its core (other people's jobs on a shared machine) took from it.  ``--nice -10``
+     (root) gives the server and the generators priority over such jobs.
 4. A step passes if client p99 ≤ 20 ms, server p99 ≤ 20 ms, send-lag p99 ≤ 20 ms, no
    drops, nothing missing and no errors.
 
@@ -223,6 +224,8 @@ def generator_main() -> int:
     spec = json.loads(sys.stdin.readline())
     if spec.get("cpus"):
         os.sched_setaffinity(0, set(spec["cpus"]))
+    if spec.get("nice"):
+        os.nice(spec["nice"])
     res = asyncio.run(_generator(spec))
     print("RESULT " + json.dumps(res), flush=True)
     return 0
@@ -327,7 +330,7 @@ def q(xs: Sequence[float], p: float) -> float:
 
 
 def run_step(
-    n: int, chunk_ms: int, seconds: float, warmup: float, generators: int
+    n: int, chunk_ms: int, seconds: float, warmup: float, generators: int, nice: int = 0
 ) -> dict[str, Any]:
     srv_cpus, gen_cpus = cores()
     port = free_port()
@@ -345,7 +348,7 @@ def run_step(
             stdout=subprocess.DEVNULL,
             stderr=log,
             start_new_session=True,
-            preexec_fn=lambda: os.sched_setaffinity(0, set(srv_cpus)),
+            preexec_fn=lambda: (os.sched_setaffinity(0, set(srv_cpus)), os.nice(nice)),
         )
         procs.append(srv)
         deadline = time.monotonic() + 30
@@ -375,6 +378,7 @@ def run_step(
                 "offset_s": 5.3 * j,
                 "end_timeout": 30.0,
                 "cpus": gen_cpus,
+                "nice": nice,
             }
             p = subprocess.Popen(
                 [sys.executable, "-m", "bench.load", "--_generator"],
@@ -516,6 +520,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=25.0, help="audio per client per step")
     ap.add_argument("--warmup", type=float, default=4.0, help="seconds before the window")
     ap.add_argument("--generators", type=int, default=4, help="load-generator processes")
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="nice increment of server and generators (< 0 needs root): on a shared machine, "
+        "-10 keeps other jobs from preempting the measured processes",
+    )
     ap.add_argument("--no-stop", action="store_true", help="run every N even after a failure")
     ap.add_argument("--out", type=Path, default=OUT_DIR / "load.json")
     args = ap.parse_args(argv)
@@ -529,12 +540,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "server_cpus": srv_cpus,
         "generator_cpus": gen_cpus,
         "command": "python -m bench.load " + " ".join(argv),
+        "nice": args.nice,
         "rows": [],
     }
     os.sched_setaffinity(0, set(gen_cpus))  # keep this process off the server's core
     for chunk_ms in args.chunk_ms:
         for n in args.clients:
-            row = run_step(n, chunk_ms, args.seconds, args.warmup, args.generators)
+            row = run_step(n, chunk_ms, args.seconds, args.warmup, args.generators, args.nice)
             res["rows"].append(row)
             print(markdown([row]).splitlines()[-1], flush=True)
             if not row["pass"] and not args.no_stop:
