@@ -119,9 +119,10 @@ def test_low_noise_is_closed() -> None:
     assert sum(f.key == 0 for f in frames) / len(frames) > 0.95
 
 
-def test_speech_moves_the_mouth(speech: tuple[np.ndarray, int]) -> None:
+@pytest.mark.parametrize("lookahead_ms", [None, 0, 125])
+def test_speech_moves_the_mouth(speech: tuple[np.ndarray, int], lookahead_ms: float | None) -> None:
     x, sr = speech
-    ks = [f.key for f in analyze_samples(x, sr).frames]
+    ks = [f.key for f in analyze_samples(x, sr, lookahead_ms=lookahead_ms).frames]
     assert ks.count(2) > 5 and ks.count(0) > 5
     changes = sum(a != b for a, b in itertools.pairwise(ks))
     assert changes > 10

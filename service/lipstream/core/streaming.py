@@ -45,8 +45,6 @@ from lipstream.core.params import EMPH_MID, Params, scale_frames
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
 HISTORY_S = 2.0
-BLANK_RULE = "min"
-BLANK_CAP = True
 
 
 @dataclass(slots=True)
@@ -224,13 +222,12 @@ class LimitedFilter:
             v2 = self._dilated(b) if b < n and b in self.keyflag else None
             if v2 is None:
                 # Tail not visible yet: the frame's own Eq. 5 value, never above the
-                # head (an afterimage does not reopen a closing mouth).
+                # head (an afterimage does not reopen a closing mouth).  With no
+                # look-ahead at all no key frame is known when a frame is decided,
+                # so a rising ELT opens the mouth as it comes (degraded L = 0 mode).
                 q = self._value(t)
-                d = (
-                    q
-                    if v1 is None
-                    else (min(v1, q) if BLANK_RULE == "min" else v1 if BLANK_RULE == "hold" else q)
-                )
+                rising = self.L == 0 and t > self.base and self._e(t) > self._e(t - 1)
+                d = q if v1 is None or rising else min(v1, q)
             elif v1 is None:
                 d = v2
             else:
@@ -243,8 +240,6 @@ class LimitedFilter:
                     or (length % 2 == 0 and length >= 2 and pos in (half - 1, half))
                 ):
                     d = 1
-                if BLANK_CAP:
-                    d = min(d, self._value(t))  # a blank is never more open than itself
         if self.p.causal_emphasis and d in (1, 2):
             run = self.emph - 1
             recent = self.out[-run:] if run > 0 else []
