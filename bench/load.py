@@ -330,9 +330,16 @@ def q(xs: Sequence[float], p: float) -> float:
 
 
 def run_step(
-    n: int, chunk_ms: int, seconds: float, warmup: float, generators: int, nice: int = 0
+    n: int,
+    chunk_ms: int,
+    seconds: float,
+    warmup: float,
+    generators: int,
+    nice: int = 0,
+    cpus: tuple[list[int], list[int]] | None = None,
 ) -> dict[str, Any]:
-    srv_cpus, gen_cpus = cores()
+    """One load step; ``cpus`` = (server CPUs, generator CPUs), default :func:`cores`."""
+    srv_cpus, gen_cpus = cpus or cores()
     port = free_port()
     base, url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/v1/publish"
     env = {k: v for k, v in os.environ.items() if not k.startswith("LIPSTREAM_")}
@@ -365,6 +372,11 @@ def run_step(
                 time.sleep(0.1)
         asyncio.run(_warm(url))
         rss0 = rss_kib(srv.pid)
+        allowed = [
+            line.split(":", 1)[1].strip()
+            for line in Path(f"/proc/{srv.pid}/status").read_text().splitlines()
+            if line.startswith("Cpus_allowed_list:")
+        ]
 
         g = max(1, min(generators, n))
         for j in range(g):
@@ -469,6 +481,9 @@ def run_step(
         "error_examples": sorted(set(errors))[:5],
         "rss_mib_idle": rss0 / 1024.0,
         "rss_kib_per_session": (peak - rss0) / n,
+        "server_cpus": srv_cpus,
+        "server_cpus_allowed": allowed[0] if allowed else "?",
+        "generator_cpus": gen_cpus,
         "load_avg_1m_at_start": load0,
         "load_avg_1m_at_end": os.getloadavg()[0],
     }
@@ -546,7 +561,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.sched_setaffinity(0, set(gen_cpus))  # keep this process off the server's core
     for chunk_ms in args.chunk_ms:
         for n in args.clients:
-            row = run_step(n, chunk_ms, args.seconds, args.warmup, args.generators, args.nice)
+            row = run_step(
+                n,
+                chunk_ms,
+                args.seconds,
+                args.warmup,
+                args.generators,
+                args.nice,
+                (srv_cpus, gen_cpus),
+            )
             res["rows"].append(row)
             print(markdown([row]).splitlines()[-1], flush=True)
             if not row["pass"] and not args.no_stop:
