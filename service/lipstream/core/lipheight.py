@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -337,7 +337,9 @@ class EltFrame:
     voicing: float = 0.0
     level_db: float = 0.0  # speech-level tracker (dB) at this frame, for relative power
     floor_db: float = 0.0  # noise floor (dB) at this frame
-    bands: tuple[float, ...] = ()  # formants.FrameFeatures.bands of the frame
+    #: formants.FrameFeatures.bands of the frame, float32 ``(N_BANDS,)`` (compact:
+    #: the filter and viseme stage hold a second of these frames per session)
+    bands: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
 
 
 class EltStage:
@@ -418,7 +420,7 @@ class EltStage:
             voicing=float(f.voicing[k]),
             level_db=float(self._lev[k]),
             floor_db=float(self._flo[k]),
-            bands=tuple(float(v) for v in f.bands[k]),
+            bands=f.bands[k].astype(np.float32),
         )
 
     def _trim(self) -> None:

@@ -44,7 +44,7 @@ from lipstream.core.params import EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
-HISTORY_S = 2.0
+HISTORY_S = 1.0  # seconds: how far back a segment's min/max is looked for
 
 
 @dataclass(slots=True)

@@ -148,7 +148,7 @@ class SpeakerNorm:
         """Fold in frame ``ef`` if it is a vowel frame (Table 1) with formants/pitch."""
         if ef.silence:
             return
-        if ef.bands and ef.period != Period.VOICELESS:
+        if len(ef.bands) and ef.period != Period.VOICELESS:
             b = np.asarray(ef.bands, dtype=np.float64)
             if self.bands.size != b.size:
                 self.bands, self.n_bands = b.copy(), 1.0
@@ -193,7 +193,7 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
     v[14] = float(ef.period == Period.VOWEL)
     v[15] = float(ef.period == Period.CONSONANT)
     v[16] = float(ef.period == Period.VOICELESS)
-    if ef.bands:
+    if len(ef.bands):
         b = np.asarray(ef.bands, dtype=np.float64)
         top = float(b.max())
         v[17] = (10.0 * top - ef.level_db) / DB_SCALE
