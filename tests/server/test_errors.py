@@ -147,7 +147,9 @@ async def test_session_length_limit() -> None:
 
 
 async def test_faster_than_realtime_is_throttled_not_lost() -> None:
-    cfg = make_config(limits={"realtime_ratio": 20.0, "realtime_burst_s": 0.5})
+    # ratio 2: the client sends as fast as it can, far above twice real time even on a
+    # loaded machine, so the throttle must engage (no timing is asserted).
+    cfg = make_config(limits={"realtime_ratio": 2.0, "realtime_burst_s": 0.2})
     async with running(cfg) as app:
         x = speechlike(seconds=4.0)
         r = await client.stream_samples(ws_url(app), x, 16000, chunk_samples=1600)
