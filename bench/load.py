@@ -42,6 +42,9 @@ fails (unless ``--no-stop``).  Each step is a fresh server:
      by design, so also) frames received vs the frames the engine decides for the audio
      sent (``missing``), and errors (connect failures, ``error`` messages, no ``ended``).
    * memory per session: (peak server VmRSS during the window − idle baseline) / N.
+   * probe late: a trivial process on the server's CPU, same priority, sleeping 5 ms in a
+     loop through the window: p99 / max of how late it woke (what the machine took).
+   * chunks > 20 ms: the share of client latencies over the limit.
    * server waiting for CPU: the share of the window the server's threads were runnable
      but not running (``/proc/<pid>/task/*/schedstat``), i.e. how much other processes on
      its core (other people's jobs on a shared machine) took from it.  ``--nice -10``
@@ -228,6 +231,25 @@ def generator_main() -> int:
         os.nice(spec["nice"])
     res = asyncio.run(_generator(spec))
     print("RESULT " + json.dumps(res), flush=True)
+    return 0
+
+
+def probe_main() -> int:
+    """Sleep 5 ms in a loop on the server's CPUs; print how late the wake-ups were (ms).
+
+    A trivial process with the server's CPU set and priority: its lateness is what the
+    machine (other jobs, the hypervisor) took from that core, whatever the server does.
+    """
+    cpus, nice, seconds = json.loads(sys.stdin.readline())
+    os.sched_setaffinity(0, set(cpus))
+    if nice:
+        os.nice(nice)
+    late: list[float] = []
+    end = time.monotonic() + seconds
+    while (t := time.monotonic()) < end:
+        time.sleep(0.005)
+        late.append((time.monotonic() - t - 0.005) * 1000.0)
+    print("RESULT " + json.dumps({"p99": q(late, 99), "max": max(late, default=0.0)}), flush=True)
     return 0
 
 
@@ -422,6 +444,19 @@ def run_step(
             time.sleep(max(0.0, t - time.monotonic()))
 
         sleep_until(t0 + warmup)
+        probe = subprocess.Popen(
+            [sys.executable, "-m", "bench.load", "--_probe"],
+            cwd=REPO_ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        procs.append(probe)
+        assert probe.stdin is not None
+        probe.stdin.write(json.dumps([srv_cpus, nice, seconds - warmup - 1.0]) + "\n")
+        probe.stdin.flush()
         m0, c0, w0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
         r0 = runq_wait_s(srv.pid)
         g0 = sum(proc_cpu(p.pid) for p in gens)
@@ -433,6 +468,8 @@ def run_step(
         r1 = runq_wait_s(srv.pid)
         g1 = sum(proc_cpu(p.pid) for p in gens)
 
+        pout, _ = probe.communicate(timeout=30)
+        probed = json.loads(pout.split("RESULT ", 1)[1]) if "RESULT " in pout else {}
         results = []
         for p in gens:
             out, _ = p.communicate(timeout=seconds + 60)
@@ -463,6 +500,9 @@ def run_step(
         "server_core_use": (c1 - c0) / (w1 - w0),
         "cpu_ms_per_audio_s": 1000.0 * (c1 - c0) / audio if audio > 0 else float("nan"),
         "server_runq_wait": (r1 - r0) / (w1 - w0),
+        "probe_late_p99_ms": probed.get("p99", float("nan")),
+        "probe_late_max_ms": probed.get("max", float("nan")),
+        "client_over_20ms": sum(x > LIMIT_MS for x in lat) / len(lat) if lat else float("nan"),
         "generator_core_use": (g1 - g0) / (w1 - w0),
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
@@ -505,10 +545,10 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     head = (
         "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
         "(histogram, DSP) | client p50 / p99 / max ms (send → frames) | send lag p99 ms "
-        "| dropped / missing / errors | RSS KiB / session | server waiting for CPU "
-        "| load 1m | pass |"
+        "| chunks > 20 ms | dropped / missing / errors | RSS KiB / session "
+        "| server waiting for CPU | probe late p99 / max ms | load 1m | pass |"
     )
-    out = [head, "|" + " --- |" * 12]
+    out = [head, "|" + " --- |" * 14]
     for r in rows:
         out.append(
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
@@ -516,9 +556,12 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
             f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
             f"| {r['client_p50_ms']:.2f} / {r['client_p99_ms']:.2f} / {r['client_max_ms']:.1f} "
             f"| {r['send_lag_p99_ms']:.2f} "
+            f"| {100 * r.get('client_over_20ms', float('nan')):.1f} % "
             f"| {r['dropped']:.0f} / {r['missing']} / {r['errors']} "
             f"| {r['rss_kib_per_session']:.0f} "
             f"| {100 * r.get('server_runq_wait', float('nan')):.0f} % "
+            f"| {r.get('probe_late_p99_ms', float('nan')):.1f} / "
+            f"{r.get('probe_late_max_ms', float('nan')):.0f} "
             f"| {r['load_avg_1m_at_start']:.2f} "
             f"| {'yes' if r['pass'] else '**no**'} |"
         )
@@ -529,6 +572,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--_generator"]:
         return generator_main()
+    if argv[:1] == ["--_probe"]:
+        return probe_main()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--clients", type=int, nargs="+", default=list(RAMP))
     ap.add_argument("--chunk-ms", type=int, nargs="+", default=[100, 20], choices=[20, 100])
