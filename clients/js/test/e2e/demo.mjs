@@ -7,7 +7,7 @@
 // runs, the speaker's mouth image is sampled from the DOM with the latest frame's time.
 // Writes DIR/demo.json (frames received, DOM samples, watcher frames) and screenshots.
 // Assertions are made by the pytest side, against the server's own analysis.
-import { writeFileSync } from "node:fs";
+import { mkdirSync, writeFileSync } from "node:fs";
 import { join } from "node:path";
 
 import { encodeWav } from "../../src/resample.js";
@@ -81,6 +81,7 @@ try {
   });
   // The audio the page sent in its first session, as a 16 kHz WAV for the server to analyse.
   const sent = await page.evaluate(() => window.lipstreamDemo.sent.flatMap((c) => Array.from(c)));
+  mkdirSync(a.out, { recursive: true }); // a fresh clone has no artifacts/ yet
   writeFileSync(join(a.out, "demo-sent.wav"), Buffer.from(encodeWav(Float32Array.from(sent), 16000)));
   const watch = await watcher.evaluate(() => ({ frames: window.lipstreamDemo.watchFrames }));
   writeResults(a.out, "demo.json", { ...demo, dom, watchFrames: watch.frames, before, log });
