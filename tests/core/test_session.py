@@ -169,3 +169,11 @@ def test_frame_rates(speech: tuple[np.ndarray, int], fps: int) -> None:
     frames = analyze_samples(x, sr, fps=fps).frames
     assert len(frames) == -(-x.size * fps // sr)
     assert frames[10].time == pytest.approx(10 / fps)
+
+
+def test_gender_auto_does_not_depend_on_chunks(female_speech: tuple[np.ndarray, int]) -> None:
+    """gender=auto decides per frame from the pitch votes so far, not per push."""
+    x, sr = female_speech
+    whole = run_chunks(x, sr, None, gender="auto")
+    assert keys(run_chunks(x, sr, [517, 3001, 64], gender="auto")) == keys(whole)
+    assert keys(whole) != keys(run_chunks(x, sr, None, gender="male"))

@@ -220,7 +220,7 @@ class LipHeightTracker:
         self.p = p
         self._hist_db: FloatArray = np.zeros(0)
         self._level = -math.inf
-        self._recent_vowel_db: FloatArray = np.zeros(0)
+        self._recent_vowel_db: list[float] = []  # dB of recent vowel frames (≤ 25)
         self._low_run = 0
         self._last_vowel = 0.0
         self._prev = 0.0
@@ -246,18 +246,26 @@ class LipHeightTracker:
         closure = np.zeros(m, dtype=bool)
         silence = np.zeros(m, dtype=bool)
         levels = np.zeros(m)
-        floors = np.zeros(m)
         hist = np.concatenate([self._hist_db, db])
         nh = self._hist_db.size
+        if m == 0:
+            return per, closure, silence, levels, np.zeros(0)
+        # Noise floor: the minimum of the last FLOOR_WINDOW frames, for every frame.
+        padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), hist])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
+        floors = windows[nh : nh + m].min(axis=1)
+        # The rest is a recursion over frames; plain floats are faster than numpy scalars.
+        db_l, floor_l = db.tolist(), floors.tolist()
+        power_l, lr_l, f1_l = f.power.tolist(), f.low_ratio.tolist(), f.f1.tolist()
+        fixed = self.p.power == "fixed"
+        recent = self._recent_vowel_db
         for j in range(m):
-            x = float(db[j])
-            lo = max(0, nh + j + 1 - FLOOR_WINDOW)
-            floor = float(hist[lo : nh + j + 1].min())
+            x = db_l[j]
+            floor = floor_l[j]
             self._level = max(x, self._level - LEVEL_DECAY_DB)
             levels[j] = self._level
-            floors[j] = floor
-            if self.p.power == "fixed":
-                is_low = f.power[j] < self.p.power_threshold
+            if fixed:
+                is_low = power_l[j] < self.p.power_threshold
                 at_floor = False
             else:
                 thr = max(floor + VOWEL_OVER_FLOOR_DB, self._level - VOWEL_UNDER_LEVEL_DB)
@@ -274,46 +282,53 @@ class LipHeightTracker:
                 per[j] = Period.VOWEL
             silence[j] = at_floor
             if self.p.closure_detect:
-                rv = self._recent_vowel_db
-                peak = float(rv.max()) if rv.size else x
+                peak = max(recent) if recent else x
                 dip = x < peak - CLOSURE_DIP_DB
-                murmur = f.low_ratio[j] >= CLOSURE_LOW_RATIO and (
-                    not math.isfinite(f.f1[j]) or f.f1[j] <= CLOSURE_MAX_F1
+                f1 = f1_l[j]
+                murmur = lr_l[j] >= CLOSURE_LOW_RATIO and (
+                    not math.isfinite(f1) or f1 <= CLOSURE_MAX_F1
                 )
                 closure[j] = at_floor or (dip and murmur)
-            if per[j] == Period.VOWEL:
-                self._recent_vowel_db = np.concatenate([self._recent_vowel_db, [x]])[
-                    -RECENT_PEAK_FRAMES:
-                ]
-            else:
-                self._recent_vowel_db = (
-                    self._recent_vowel_db[1:]
-                    if self._recent_vowel_db.size >= RECENT_PEAK_FRAMES
-                    else self._recent_vowel_db
-                )
+            if not is_low:
+                recent.append(x)
+                if len(recent) > RECENT_PEAK_FRAMES:
+                    del recent[0]
+            elif len(recent) >= RECENT_PEAK_FRAMES:
+                del recent[0]
         self._hist_db = hist[-FLOOR_WINDOW:]
         return per, closure, silence, levels, floors
 
     def push(self, f: FrameFeatures) -> TrackOut:
         """Raw heights, closure/silence flags, periods, level and floor of these frames."""
         per, closure, silence, levels, floors = self.classify(f)
+        m = len(f)
+        # gender=auto: each frame uses the pitch votes up to and including itself, so
+        # the decision does not depend on how the audio was split into chunks.
         if self.p.gender == "auto":
-            v = f.f0[np.isfinite(f.f0) & (per == Period.VOWEL)]
-            self._votes_f += int(np.sum(v >= GENDER_F0_SPLIT_HZ))
-            self._votes_m += int(np.sum(v < GENDER_F0_SPLIT_HZ))
+            voiced = np.isfinite(f.f0) & (per == Period.VOWEL)
+            with np.errstate(invalid="ignore"):
+                vf = np.cumsum(voiced & (f.f0 >= GENDER_F0_SPLIT_HZ)) + self._votes_f
+                vm = np.cumsum(voiced & (f.f0 < GENDER_F0_SPLIT_HZ)) + self._votes_m
+            female = (vf > vm).tolist()
+            if m:
+                self._votes_f, self._votes_m = int(vf[-1]), int(vm[-1])
+        else:
+            female = [self.p.gender == "female"] * m
         ok = vowel_like(f.f1, f.f2)
-        hv_m = np.where(ok, height_from_formants(f.f1, f.f2, "male"), np.nan)
-        hv_f = np.where(ok, height_from_formants(f.f1, f.f2, "female"), np.nan)
-        out = np.zeros(len(f))
-        for j in range(len(f)):
-            hv = hv_f[j] if self.gender == "female" else hv_m[j]
-            if per[j] == Period.VOWEL and math.isfinite(hv):
-                h = float(hv)
+        hv_m = np.where(ok, height_from_formants(f.f1, f.f2, "male"), np.nan).tolist()
+        hv_f = np.where(ok, height_from_formants(f.f1, f.f2, "female"), np.nan).tolist()
+        per_l = per.tolist()
+        out = np.zeros(m)
+        alpha, decay = self.p.alpha, self.p.decay
+        for j in range(m):
+            hv = hv_f[j] if female[j] else hv_m[j]
+            if per_l[j] == Period.VOWEL and math.isfinite(hv):
+                h = hv
                 self._last_vowel = h
-            elif per[j] == Period.VOICELESS:
-                h = self.p.decay * self._prev
+            elif per_l[j] == Period.VOICELESS:
+                h = decay * self._prev
             else:
-                h = self.p.alpha * self._last_vowel
+                h = alpha * self._last_vowel
             out[j] = h
             self._prev = h
         return TrackOut(out, closure, silence, per, levels, floors)
