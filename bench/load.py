@@ -62,6 +62,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import os
 import signal
@@ -159,7 +160,7 @@ async def _client(
 
     rx = asyncio.ensure_future(receiver())
     try:
-        for k, c in enumerate(chunks):
+        for k, chunk in enumerate(chunks):
             due = start + k * dt
             now = time.monotonic()
             if due > now:
@@ -168,7 +169,7 @@ async def _client(
             sent_at[k] = now
             if w0 <= now <= w1:
                 lag.append(round((now - due) * 1000.0, 3))
-            await ws.send(c)
+            await ws.send(chunk)
         await ws.send(json.dumps({"type": "end"}))
         await asyncio.wait_for(rx, spec["end_timeout"])
     except Exception as e:  # reported per client, never silently
@@ -309,6 +310,13 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+def _pin(cpus: Sequence[int], nice: int) -> None:
+    """In a child before exec: CPU set and nice increment."""
+    os.sched_setaffinity(0, set(cpus))
+    if nice:
+        os.nice(nice)
+
+
 def runq_wait_s(pid: int) -> float:
     """Time all threads of ``pid`` spent runnable but waiting for a CPU (schedstat field 2)."""
     total = 0
@@ -377,7 +385,7 @@ def run_step(
             stdout=subprocess.DEVNULL,
             stderr=log,
             start_new_session=True,
-            preexec_fn=lambda: (os.sched_setaffinity(0, set(srv_cpus)), os.nice(nice)),
+            preexec_fn=functools.partial(_pin, srv_cpus, nice),
         )
         procs.append(srv)
         deadline = time.monotonic() + 30
