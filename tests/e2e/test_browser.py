@@ -336,8 +336,15 @@ def check_export(fmt: str, data: bytes) -> None:
         raise AssertionError(f"unknown format {fmt}")
 
 
+#: The director test plays the speech this many times over, so that the file is still
+#: playing through all of its setting changes however slowly the machine runs.
+DIRECTOR_REPEATS = 3
+
+
 def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
-    wav, _ = mic_wav
+    rate, x = wavfile.read(mic_wav[0])
+    wav = mic_wav[0].with_name("speech-48k-x3.wav")
+    wavfile.write(wav, rate, np.tile(x, DIRECTOR_REPEATS))
     res = run_script("director.mjs", base=server, wav=wav)
     assert not [e for e in res["log"] if "pageerror" in e], res["log"]
 
@@ -347,14 +354,27 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
 
     # Settings were applied to the running stream: each change restarted the session.
     assert res["started"]["gender"] == "female" and res["started"]["fps"] == 30
-    assert res["restarts"] >= 3 and res["sessions"] >= 3
+    assert res["restarts"] >= 5 and res["sessions"] >= 5
     by_session: dict[str, list[dict[str, Any]]] = {}
     for f in res["frames"]:
         by_session.setdefault(f["session"], []).append(f)
     assert any(fs[0]["dur"] == pytest.approx(1 / 30) and len(fs) > 10 for fs in by_session.values())
-    # τ1/τ2/α/smoothing: protocol v1 has no `tuning` in start; the page says so when refused.
-    if res["tuningSupported"] is False:
-        assert "not in protocol v1" in res["tuningNote"]
+    # τ1 and smoothing went to the server in start.tuning; each session echoed them.
+    assert res["tuningSupported"] is True
+    log = res["startedLog"]
+    before, tau, smooth, after_refusal = log
+    # The first session ran on the engine's defaults (which the controls then showed).
+    assert before["tuning"]["tau1"] != 0.03 and before["tuning"]["smoothing"] != 9
+    assert tau["tuning"]["tau1"] == 0.03
+    assert tau["tuning"]["smoothing"] == before["tuning"]["smoothing"]
+    assert smooth["tuning"]["tau1"] == 0.03 and smooth["tuning"]["smoothing"] == 9
+    assert len({before["session"], tau["session"], smooth["session"]}) == 3
+    # Wider smoothing reaches further ahead: the session's announced latency grew with it.
+    assert smooth["latency_samples"] > tau["latency_samples"]
+    assert sum(f["session"] == smooth["session"] for f in res["frames"]) > 10
+    # smoothing=4 (even) was refused with the value named, and the page went back to 9.
+    assert "smoothing=4" in res["tuningError"] and after_refusal["tuning"]["smoothing"] == 9
+    assert res["controls"]["tau1"] == "0.03" and res["controls"]["smoothing"] == "9"
     assert res["fileEnded"]["type"] == "ended"
 
     # Exports: json is always there and must match the server's analysis with the settings.
@@ -369,7 +389,18 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
         "csv",
     }
     exported = json.loads(Path(by_fmt["json"]["path"]).read_bytes())
-    assert exported == json.loads(analyze(server, wav, format="json", fps=30, gender="female"))
+    settings = {"format": "json", "fps": 30, "gender": "female"}
+    # All four controls go with the export: τ1 and smoothing as set, τ2 and α as echoed.
+    t = smooth["tuning"]
+    tuned = json.loads(
+        analyze(server, wav, **settings, tau1=0.03, tau2=t["tau2"], alpha=t["alpha"], smoothing=9)
+    )
+    assert exported == tuned
+    # The settings change this file's frames: the export is not the untuned analysis.
+    untuned = json.loads(analyze(server, wav, **settings))
+    assert [f["lip_height"] for f in tuned["frames"]] != [
+        f["lip_height"] for f in untuned["frames"]
+    ]
     for fmt, e in by_fmt.items():
         if e["status"] == 200:
             check_export(fmt, Path(e["path"]).read_bytes())

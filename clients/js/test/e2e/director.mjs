@@ -2,9 +2,10 @@
 //
 //   node director.mjs --base http://127.0.0.1:PORT --wav speech.wav --out DIR --artifacts DIR
 //
-// Loads the WAV, plays it (streamed, played back delayed), changes gender, fps and τ1 while
-// it plays, checks the plot has drawn, waits for the end, then clicks every export button
-// and saves what downloads. Writes DIR/director.json; pytest parses the files and asserts.
+// Loads the WAV, plays it (streamed, played back delayed), changes gender, fps, τ1 and
+// smoothing while it plays (recording each session's `started`), checks the plot has drawn,
+// waits for the end, then clicks every export button and saves what downloads. Writes
+// DIR/director.json; pytest parses the files and asserts.
 import { join } from "node:path";
 
 import { args, launch, until, watchPage, writeResults } from "./browser.mjs";
@@ -15,6 +16,16 @@ if (!a) {
   process.exit(0);
 }
 const log = [];
+
+/** Set a control and fire its change event in one step inside the page, so that no
+ * `started` (which shows the session's settings in the controls) can land in between. */
+async function setControl(page, id, value) {
+  await page.evaluate(([i, v]) => {
+    const el = document.getElementById(i);
+    el.value = v;
+    el.dispatchEvent(new Event("change"));
+  }, [id, value]);
+}
 const ctx = await launch(a.wav);
 try {
   const page = await ctx.newPage();
@@ -32,10 +43,22 @@ try {
   await until(page, () => window.lipstreamDirector.started.fps === 30, null, "a session with fps=30");
   const fps30Start = await page.evaluate(() => window.lipstreamDirector.frames.length);
   await until(page, (n) => window.lipstreamDirector.frames.length > n + 10, fps30Start, "frames at 30 fps");
-  await page.fill("#tau1", "0.03");
-  await page.dispatchEvent("#tau1", "change");
-  await until(page, () => window.lipstreamDirector.tuningSupported !== null, null, "the server's answer to start.tuning");
-  await until(page, () => window.lipstreamDirector.status === "streaming", null, "streaming again after the tuning change");
+  const startedLog = [await page.evaluate(() => window.lipstreamDirector.started)];
+  // τ1, then smoothing: each restarts the session with start.tuning, echoed in started.tuning.
+  await setControl(page, "tau1", "0.03");
+  await until(page, () => window.lipstreamDirector.started.tuning?.tau1 === 0.03, null, "a session with tuning.tau1=0.03");
+  startedLog.push(await page.evaluate(() => window.lipstreamDirector.started));
+  // (The file plays in real time, so the steps do not wait longer than they must.)
+  await setControl(page, "smoothing", "9");
+  await until(page, () => window.lipstreamDirector.started.tuning?.smoothing === 9, null, "a session with tuning.smoothing=9");
+  startedLog.push(await page.evaluate(() => window.lipstreamDirector.started));
+  const n = await page.evaluate(() => window.lipstreamDirector.frames.length);
+  await until(page, (k) => window.lipstreamDirector.frames.length > k + 10, n, "frames with smoothing=9");
+  // A value the engine refuses: the page shows the refusal and goes back to the last accepted values.
+  await setControl(page, "smoothing", "4");
+  await until(page, () => !!window.lipstreamDirector.tuningError, null, "the refusal of smoothing=4");
+  await until(page, () => window.lipstreamDirector.status === "streaming" && document.getElementById("smoothing").value === "9", null, "streaming again with smoothing=9");
+  startedLog.push(await page.evaluate(() => window.lipstreamDirector.started));
 
   // The plot has drawn: count lip-height-coloured pixels in the canvas.
   const plot = await page.evaluate(() => {
@@ -82,12 +105,14 @@ try {
       sessions: s.sessions,
       restarts: s.restarts,
       tuningSupported: s.tuningSupported,
+      tuningError: s.tuningError ?? null,
+      controls: Object.fromEntries(["tau1", "tau2", "alpha", "smoothing"].map((k) => [k, document.getElementById(k).value])),
       fileEnded: s.fileEnded,
       frames: s.frames.map((f) => ({ t: f.t, dur: f.dur, key: f.key, lip: f.lip, session: f.raw.session })),
       tuningNote: document.getElementById("tuning-note").textContent,
     };
   });
-  writeResults(a.out, "director.json", { ...d, plot, exports, log });
+  writeResults(a.out, "director.json", { ...d, startedLog, plot, exports, log });
 } finally {
   await ctx.close();
 }

@@ -22,7 +22,9 @@ const KEY_COLOURS = ["#5b6c8f", "#e0a458", "#c2413b"];
 const VISEME_COLOURS = Object.fromEntries(
   VISEMES.map((v, i) => [v, `hsl(${(i * 360) / VISEMES.length} 45% ${v === "silent" ? 88 : 62}%)`]),
 );
-const TUNING_DEFAULTS = { tau1: 0.01, tau2: 0.02, alpha: 0.5, smoothing: 5 };
+// The engine settings these controls set (`start.tuning`, PROTOCOL.md §Tuning). The page's
+// values are placeholders: the first `started` echoes the engine's defaults into them.
+const TUNING_KEYS = ["tau1", "tau2", "alpha", "smoothing"];
 
 const state = {
   frames: [], // {t, dur, key, lip, viseme, thresholds, raw}
@@ -30,7 +32,8 @@ const state = {
   started: null,
   sessions: 0,
   restarts: 0,
-  tuningSupported: null, // null = not tried yet
+  tuningSupported: null, // null = not known yet; true once a `started` echoes `tuning`
+  tuningEdited: false, // the user changed a tuning control (then the page sends them all)
   exports: [],
   status: "idle",
   source: null, // "mic" | "file"
@@ -51,14 +54,21 @@ function status(text) {
 
 // --- settings --------------------------------------------------------------------------------
 
+/** The tuning controls as `start.tuning`; undefined until the user changed one (then
+ * all four are sent, so the session's settings are exactly what the controls show). */
 function tuning() {
+  if (!state.tuningEdited || state.tuningSupported === false) return undefined;
   const t = {};
-  for (const k of Object.keys(TUNING_DEFAULTS)) {
-    const el = $(k);
-    const v = Number(el.value);
-    if (!el.disabled && Number.isFinite(v) && v !== TUNING_DEFAULTS[k]) t[k] = v;
+  for (const k of TUNING_KEYS) {
+    const v = Number($(k).value);
+    if ($(k).value !== "" && Number.isFinite(v)) t[k] = v;
   }
-  return Object.keys(t).length && state.tuningSupported !== false ? t : undefined;
+  return Object.keys(t).length ? t : undefined;
+}
+
+/** Show the session's effective tuning (`started.tuning`) in the controls. */
+function showTuning(t) {
+  for (const k of TUNING_KEYS) if (t && k in t) $(k).value = String(t[k]);
 }
 
 function settings() {
@@ -72,16 +82,20 @@ function settings() {
   };
 }
 
-function onSettingsChange() {
+function onSettingsChange(e) {
+  if (TUNING_KEYS.includes(e?.target?.id)) state.tuningEdited = true;
   const s = settings();
-  if (client && client.session) {
+  if (!client) return;
+  if (client.session) {
     state.restarts++;
     $("restarts").textContent = `(${state.restarts} restart${state.restarts === 1 ? "" : "s"})`;
-    client.restart(s);
   }
+  // Also between sessions (the client waiting to reconnect): the next session then
+  // starts with these settings instead of the old ones.
+  client.restart(s);
 }
 
-for (const id of ["gender", "fps", "lookahead", "lookahead-default", ...Object.keys(TUNING_DEFAULTS)]) {
+for (const id of ["gender", "fps", "lookahead", "lookahead-default", ...TUNING_KEYS]) {
   $(id).addEventListener("change", onSettingsChange);
 }
 $("lookahead").addEventListener("input", () => {
@@ -89,12 +103,13 @@ $("lookahead").addEventListener("input", () => {
   settings();
 });
 
+// An older server (before start.tuning) refuses the field: disable those controls.
 function tuningRefused() {
   state.tuningSupported = false;
-  for (const k of Object.keys(TUNING_DEFAULTS)) $(k).disabled = true;
+  for (const k of TUNING_KEYS) $(k).disabled = true;
   $("tuning-note").textContent =
-    "This server's protocol takes gender, fps and look-ahead at start; τ1, τ2, α and smoothing are not in protocol v1 " +
-    "(start.tuning was refused), so those four are disabled. Other changes restart the session with the new settings.";
+    "This server does not take start.tuning (it refused the field), so τ1, τ2, α and smoothing are disabled. " +
+    "Other changes restart the session with the new settings.";
 }
 
 // --- streaming -------------------------------------------------------------------------------
@@ -127,9 +142,16 @@ function makeClient(source) {
       state.lastEnded = m;
     },
     onStarted: (m) => {
+      // A session already replaced by a restart may still announce itself: its settings
+      // are not the current ones (and must not overwrite the controls).
+      if (c.session && c.session.id !== m.session) return;
       state.started = m;
       state.sessions++;
-      if (m.tuning) state.tuningSupported = true;
+      if (m.tuning) {
+        state.tuningSupported = true;
+        state.goodTuning = m.tuning; // the last settings the server accepted
+        showTuning(m.tuning);
+      }
       const { type, v, ...rest } = m;
       kv($("settings"), rest);
       $("latency").textContent = m.latency_ms == null ? "offline" : `${m.latency_ms.toFixed(1)} ms`;
@@ -163,6 +185,15 @@ function makeClient(source) {
       if (e.code === "malformed" && /tuning/.test(e.message)) {
         tuningRefused();
         setTimeout(() => client.restart({ tuning: undefined }), 0);
+        return;
+      }
+      if (e.code === "bad_settings" && state.goodTuning && TUNING_KEYS.some((k) => e.message.includes(k))) {
+        // A value the engine refuses (the message names it): say so, go back to the last
+        // accepted values and carry on.
+        state.tuningError = e.message;
+        $("tuning-note").textContent = `refused: ${e.message}; back to the last accepted values`;
+        showTuning(state.goodTuning);
+        setTimeout(() => client?.restart(settings()), 0);
         return;
       }
       status(`error ${e.code}: ${e.message}`);
@@ -265,6 +296,8 @@ async function exportAs(format, ext) {
   const s = settings();
   const q = new URLSearchParams({ format, fps: String(s.fps), gender: s.gender });
   if (s.lookaheadMs != null) q.set("lookahead_ms", String(s.lookaheadMs));
+  // The same engine settings as the session (PROTOCOL.md §HTTP: tuning names as parameters).
+  for (const [k, v] of Object.entries(s.tuning ?? {})) q.set(k, String(v));
   const entry = { format, status: null };
   state.exports.push(entry);
   try {
