@@ -21,8 +21,10 @@ offset into the file (10 ms here). Three checks, from exact to loose:
    what the browser's audio path and our resampler change;
 3. loose: against the file exactly as given (48 kHz, not shifted), frames matched at the
    best lag: correlation ≥ 0.80 and key agreement ≥ 0.70 (measured over runs: 0.84–0.92
-   and 0.81–0.90; the capture starts at a random point, so the framing differs each run). The engine itself differs that much between 16 and 48 kHz input of the same
-   speech and between framings 10 ms apart, so this bound is about the engine, not the client;
+   and 0.81–0.90; the capture starts at a random point, so the framing differs each
+   run). The engine itself differs that much between 16 and 48 kHz input of the same
+   speech and between framings 10 ms apart, so this bound is about the engine, not the
+   client;
 
 and every frame of the leading and trailing silence is closed.
 """
