@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -138,6 +139,11 @@ async def _serve(cfg: config_mod.Config, worker: int | None) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     who = "" if worker is None else f" (worker {worker})"
+    # Everything allocated so far (modules, numpy, tables, the app) lives as long as the
+    # process: move it out of the collector's reach, so a full collection, which would
+    # land inside some chunk's processing, walks only the sessions' own objects.
+    gc.collect()
+    gc.freeze()
     # Tests and scripts read this line to learn the port when --port 0.
     print(
         f"lipstream: listening on http://{cfg.server.host}:{app.port}{who} "
