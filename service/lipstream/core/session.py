@@ -153,9 +153,28 @@ class Session:
         """Feed audio (PCM bytes in the session's encoding, or a 1-D array)."""
         if self.state is State.FLUSHED:
             raise SessionClosed("push() after flush()")
+        return self.features_in(self.frame_audio(data))
+
+    # The two halves of push(), for callers that analyse many sessions' windows in one
+    # batch (lipstream.core.batch): frame_audio() → formants.analyse → features_in().
+    def frame_audio(
+        self, data: bytes | bytearray | memoryview | npt.NDArray[np.generic]
+    ) -> npt.NDArray[np.float64]:
+        """Decode and frame a chunk: the analysis windows that became complete."""
+        if self.state is State.FLUSHED:
+            raise SessionClosed("push() after flush()")
         x = decode(data, self.config.encoding)  # may raise InvalidInput: nothing changed yet
         self.state = State.STREAMING
-        return self._feed(self.framer.push(x), final=False)
+        return self.framer.push(x)
+
+    def analysis_key(self) -> tuple[int, int, float, int]:
+        """Sessions with equal keys can share one ``formants.analyse`` call."""
+        p = self.params
+        return (p.sample_rate, self.framer.win, p.lpc_cutoff_hz, p.lpc_order)
+
+    def features_in(self, windows_or_feats: npt.NDArray[np.float64] | FrameFeatures) -> list[Frame]:
+        """Feed the windows of :meth:`frame_audio` (or their features) downstream."""
+        return self._feed(windows_or_feats, final=False)
 
     def flush(self) -> list[Frame]:
         """End of stream: every remaining frame.  The session is then closed."""
@@ -165,9 +184,13 @@ class Session:
         self.state = State.FLUSHED
         return frames
 
-    def _feed(self, windows: npt.NDArray[np.float64], final: bool) -> list[Frame]:
+    def _feed(self, windows: npt.NDArray[np.float64] | FrameFeatures, final: bool) -> list[Frame]:
         p = self.params
-        feats = formants.analyse(windows, p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        feats = (
+            windows
+            if isinstance(windows, FrameFeatures)
+            else formants.analyse(windows, p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
+        )
         n_out = output_frames(self.framer.total, p.sample_rate, p.fps) if final else None
         if p.filter in ("reference", "eq2"):
             self._held.append(feats)
