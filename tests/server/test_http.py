@@ -143,3 +143,21 @@ async def test_healthcheck_command(app: App) -> None:
     assert await run(f"http://127.0.0.1:{app.port}/healthz") == 0
     assert await run(f"http://127.0.0.1:{app.port}/nothing") == 1
     assert await run("http://127.0.0.1:9/healthz") == 1
+
+
+async def test_chunked_body_gets_411_not_silence(app: App) -> None:
+    """A body in a transfer coding is refused with a reason, not dropped silently."""
+    r, w = await asyncio.open_connection("127.0.0.1", app.port)
+    w.write(
+        b"POST /v1/analyze HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+        b"4\r\nRIFF\r\n0\r\n\r\n"
+    )
+    await w.drain()
+    raw = await asyncio.wait_for(r.read(), WAIT)
+    w.close()
+    head, _, body = raw.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 411")
+    err = json.loads(body)["error"]
+    assert err["code"] == "length_required" and "Content-Length" in err["message"]
+    status, _, _ = await ahttp(app, "/healthz")  # the server carries on
+    assert status == 200

@@ -58,6 +58,21 @@ class HttpRequest(Request):
     body_too_large: bool = False
 
 
+class LengthRequired(ValueError):
+    """A request body in a transfer coding (chunked): answered 411, not parsed."""
+
+
+def error_body_response(proto: ServerProtocol, status: http.HTTPStatus, message: str) -> Response:
+    """A JSON ``{"error": ...}`` response built on the sans-I/O protocol (no connection yet)."""
+    body = json.dumps({"error": {"code": "length_required", "message": message}}).encode()
+    resp = proto.reject(status, "")
+    for name in ("Content-Type", "Content-Length"):
+        del resp.headers[name]
+    resp.headers["Content-Type"] = "application/json"
+    resp.headers["Content-Length"] = str(len(body))
+    return dataclasses.replace(resp, body=body)
+
+
 def parse_request(
     read_line: Callable[[int, type[Exception]], Generator[None, None, bytes | bytearray]],
     read_exact: Callable[[int], Generator[None, None, bytes | bytearray]],
@@ -72,7 +87,7 @@ def parse_request(
     path = raw_path.decode("ascii")
     headers = yield from parse_headers(read_line)
     if "Transfer-Encoding" in headers:
-        raise NotImplementedError("transfer codings aren't supported")
+        raise LengthRequired("Transfer-Encoding is not supported: send Content-Length")
     lengths = set(headers.get_all("Content-Length"))
     if len(lengths) > 1:
         raise ValueError("conflicting Content-Length headers")
@@ -102,6 +117,14 @@ class BodyServerProtocol(ServerProtocol):
                     self.reader.read_exact,
                     self.max_body,
                 )
+            except LengthRequired as exc:
+                # A well-formed request we do not serve: say so, then close.
+                self.send_response(
+                    error_body_response(self, http.HTTPStatus.LENGTH_REQUIRED, str(exc))
+                )
+                self.parser = self.discard()
+                next(self.parser)
+                yield
             except Exception as exc:
                 # As websockets does: no response to garbage, just close.
                 self.handshake_exc = InvalidMessage("did not receive a valid HTTP request")
