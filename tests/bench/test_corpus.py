@@ -61,8 +61,10 @@ def test_textgrid_short_and_long(tmp_path: Path) -> None:
 
 
 def test_natural_corpus_loads() -> None:
-    if not corpus.natural_dir().is_dir():
-        pytest.skip("natural data not available")
+    assert corpus.natural_dir().is_dir(), (
+        f"natural recordings missing at {corpus.natural_dir()} "
+        "(shared/ beside the repo, or set LIPSTREAM_NATURAL_DATA)"
+    )
     utts = corpus.load_natural()
     assert len(utts) == 84
     for u in utts:
@@ -70,8 +72,8 @@ def test_natural_corpus_loads() -> None:
         assert u.language in corpus.LANGUAGES
 
 
-@pytest.mark.skipif(ctypes.util.find_library("espeak-ng") is None, reason="no libespeak-ng")
 def test_synthesis_one_sentence(tmp_path: Path) -> None:
+    assert ctypes.util.find_library("espeak-ng"), "libespeak-ng missing: apt-get install espeak-ng"
     u = corpus.synthesize_utterance("t", "en", "m3", "Bob, pump it.", tmp_path)
     samples, sr = u.read()
     assert sr == 22050
