@@ -118,12 +118,14 @@ class Session:
         self.tracker = lipheight.LipHeightTracker(p)
         self.elt = lipheight.EltStage(p)
         self.offline = p.filter in ("offline", "reference", "eq2")
+        #: Outputs computed here beyond key and lip height (viseme and the sets).
+        self._derived = config.outputs - sets.FRAME_OUTPUTS
         lookahead = None if p.filter == "offline" else p.lookahead_frames
         self.filter = LimitedFilter(p, lookahead)
         # Visemes see no further ahead than the key images (same look-ahead).
         # (the standard sets are derived from the viseme class, so any derived output
         # needs the classifier, whether or not "viseme" itself is sent)
-        self.visemes = VisemeStage(p, lookahead) if self._derived() else None
+        self.visemes = VisemeStage(p, lookahead) if self._derived else None
         self._held: list[FrameFeatures] = []  # reference filter: whole utterance
         self.frames_out = 0
 
@@ -207,16 +209,12 @@ class Session:
             out.extend(self._frame(d.index, key, lip, d) for d, key, lip in self.filter.flush())
         return out
 
-    def _derived(self) -> frozenset[str]:
-        """Outputs computed here beyond key and lip height (viseme and the sets)."""
-        return self.config.outputs - sets.FRAME_OUTPUTS
-
     def _frame(self, i: int, key: int, lip: float, ef: lipheight.EltFrame | None) -> Frame:
         p = self.params
         self.frames_out += 1
         # Rounded here (as in the JSON), so fields derived from it match any re-derivation.
         lip = round(float(lip), 4) if math.isfinite(lip) else 0.0
-        derived = self._derived()
+        derived = self._derived
         extra: dict[str, Any] = {}
         if derived:
             # The viseme needs the ELT cues; the paper's offline reference has none.
