@@ -359,6 +359,24 @@ def q(xs: Sequence[float], p: float) -> float:
     return float(np.percentile(np.asarray(xs), p))
 
 
+def spawn_helper(mode: str, payload: Any, env: dict[str, str]) -> subprocess.Popen[str]:
+    """Start ``python -m bench.load <mode>`` (a generator or the probe) and send it its
+    JSON job on stdin; the caller reads its stdout and kills it at the end."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "bench.load", mode],
+        cwd=REPO_ROOT,
+        env=env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    assert p.stdin is not None
+    p.stdin.write(json.dumps(payload) + "\n")
+    p.stdin.flush()
+    return p
+
+
 def run_step(
     n: int,
     chunk_ms: int,
@@ -422,19 +440,7 @@ def run_step(
                 "cpus": gen_cpus,
                 "nice": nice,
             }
-            p = subprocess.Popen(
-                [sys.executable, "-m", "bench.load", "--_generator"],
-                cwd=REPO_ROOT,
-                env=env,
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                text=True,
-                start_new_session=True,
-            )
-            procs.append(p)
-            assert p.stdin is not None
-            p.stdin.write(json.dumps(spec) + "\n")
-            p.stdin.flush()
+            procs.append(spawn_helper("--_generator", spec, env))
         gens = procs[1:]
         for p in gens:
             assert p.stdout is not None
@@ -452,19 +458,8 @@ def run_step(
             time.sleep(max(0.0, t - time.monotonic()))
 
         sleep_until(t0 + warmup)
-        probe = subprocess.Popen(
-            [sys.executable, "-m", "bench.load", "--_probe"],
-            cwd=REPO_ROOT,
-            env=env,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
+        probe = spawn_helper("--_probe", [srv_cpus, nice, seconds - warmup - 1.0], env)
         procs.append(probe)
-        assert probe.stdin is not None
-        probe.stdin.write(json.dumps([srv_cpus, nice, seconds - warmup - 1.0]) + "\n")
-        probe.stdin.flush()
         m0, c0, w0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
         r0 = runq_wait_s(srv.pid)
         g0 = sum(proc_cpu(p.pid) for p in gens)
