@@ -79,6 +79,19 @@ def test_parses_every_golden_server_message_and_sends_the_golden_client_ones(
         assert sent[name] == json.loads((EXAMPLES / name).read_text()), name
 
 
+def test_started_and_subscribed_expose_tuning_and_worker(core_exe: Path) -> None:
+    """The v1 additions (started.tuning, started.worker, subscribed.worker) are typed fields."""
+    lines = run(core_exe, "golden", str(EXAMPLES))
+    typed = {x["name"]: x["value"] for x in lines if x["kind"] == "typed"}
+    for name in ("s2c-started.json", "s2c-started-offline.json", "s2c-subscribed.json"):
+        want = json.loads((EXAMPLES / name).read_text())
+        assert isinstance(want["worker"], int), name  # the golden file carries the field
+        assert typed[name]["worker"] == want["worker"], name
+        if want["type"] == "started":
+            assert want["tuning"] and typed[name]["tuning"] == want["tuning"], name
+    assert typed["s2c-started.json"]["tuning"]["smoothing"] == 5
+
+
 def test_core_units(core_exe: Path) -> None:
     lines = run(core_exe, "units")
     assert sum(x["kind"] == "ok" for x in lines) >= 20

@@ -49,6 +49,17 @@ static class CoreTest
             ServerMessage m = ServerMessage.Parse(File.ReadAllText(f));
             Line("parsed", Path.GetFileName(f), m.ToDictionary());
             Line("type", Path.GetFileName(f), m.GetType().Name);
+            // The v1 additions, read from the typed properties (not from Raw).
+            var typed = new Dictionary<string, object>();
+            var st = m as Started;
+            if (st != null)
+            {
+                typed["worker"] = st.Worker.HasValue ? (object)st.Worker.Value : null;
+                typed["tuning"] = st.Tuning;
+            }
+            var sub = m as Subscribed;
+            if (sub != null) typed["worker"] = sub.Worker.HasValue ? (object)sub.Worker.Value : null;
+            if (typed.Count > 0) Line("typed", Path.GetFileName(f), typed);
         }
         // The start messages of the golden files, built with the C# API.
         var full = new StartMessage
