@@ -55,6 +55,9 @@ class ServerConfig:
     # Static files: served at / from this directory (default: the package's static/, if any)
     static_dir: str | None = None
     log_level: str = "info"
+    #: one analysis step per event-loop iteration for every session with audio waiting
+    #: (lipstream.server.batching); false: each message analysed on its own
+    batch_analysis: bool = True
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,9 @@ sessions that share an analysis plan (rate, window, cut-off, LPC order) can go t
 one call — one set of FFTs, one Levinson recursion, one batched eigenvalue solve —
 and each session gets exactly the features it would have computed alone (tested:
 ``tests/core/test_batch.py``).  A server collects the chunks that arrived in one tick
-and calls :func:`push_many` once.
+and calls :func:`push_many` once (or, with its own I/O between the halves,
+``Session.frame_audio`` → :func:`analyse_many` → ``Session.features_in``, as the server
+does: ``lipstream.server.batching``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,36 @@ from lipstream.core.session import Session
 Chunk = bytes | bytearray | memoryview | npt.NDArray[np.generic]
 
 
+AnalysisKey = tuple[int, int, float, int]
+
+
+def analyse_many(
+    items: Sequence[tuple[AnalysisKey, npt.NDArray[np.float64]]],
+) -> list[FrameFeatures]:
+    """The features of each ``(Session.analysis_key(), windows)`` pair, in order.
+
+    Windows with equal keys go through one :func:`formants.analyse` call; each pair gets
+    exactly the rows it would have got alone.
+    """
+    results: list[FrameFeatures | None] = [None] * len(items)
+    groups: dict[AnalysisKey, list[int]] = {}
+    for i, (key, _) in enumerate(items):
+        groups.setdefault(key, []).append(i)
+    for (rate, _win, cutoff, order), members in groups.items():
+        stacked = (
+            items[members[0]][1]
+            if len(members) == 1
+            else np.concatenate([items[i][1] for i in members])
+        )
+        feats = formants.analyse(stacked, rate, cutoff, order)
+        start = 0
+        for i in members:
+            n = items[i][1].shape[0]
+            results[i] = feats.rows(start, start + n)
+            start += n
+    return [r for r in results if r is not None]
+
+
 def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | LipstreamError]:
     """``session.push(chunk)`` for every pair, with the analysis batched.
 
@@ -32,23 +64,15 @@ def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | Lips
     should appear at most once per call.
     """
     results: list[list[Frame] | LipstreamError] = [[] for _ in items]
-    groups: dict[tuple[int, int, float, int], list[tuple[int, npt.NDArray[np.float64]]]] = {}
+    staged: list[tuple[int, tuple[AnalysisKey, npt.NDArray[np.float64]]]] = []
     for i, (session, chunk) in enumerate(items):
         try:
             windows = session.frame_audio(chunk)
         except LipstreamError as exc:
             results[i] = exc
             continue
-        groups.setdefault(session.analysis_key(), []).append((i, windows))
-    for (rate, _win, cutoff, order), members in groups.items():
-        stacked = np.concatenate([w for _, w in members]) if members else np.zeros((0, 0))
-        feats = formants.analyse(stacked, rate, cutoff, order)
-        start = 0
-        for i, w in members:
-            n = w.shape[0]
-            part = FrameFeatures(
-                *(getattr(feats, f)[start : start + n] for f in FrameFeatures.__slots__)
-            )
-            start += n
-            results[i] = items[i][0].features_in(part)
+        staged.append((i, (session.analysis_key(), windows)))
+    feats = analyse_many([kw for _, kw in staged])
+    for (i, _), f in zip(staged, feats, strict=True):
+        results[i] = items[i][0].features_in(f)
     return results

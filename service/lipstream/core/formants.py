@@ -94,6 +94,10 @@ class FrameFeatures:
     def __len__(self) -> int:
         return int(self.f1.shape[0])
 
+    def rows(self, start: int, stop: int) -> FrameFeatures:
+        """Frames ``start:stop`` (views, no copy)."""
+        return FrameFeatures(*(getattr(self, n)[start:stop] for n in FrameFeatures.__slots__))
+
 
 @lru_cache(maxsize=32)
 def _plan(
@@ -169,8 +173,30 @@ def formants_from_lpc(a: FloatArray, rate: float) -> tuple[FloatArray, FloatArra
     return f1, f2
 
 
+#: Rows analysed per block: the working set of a block ((rows, nfft) spectra) stays in
+#: the CPU cache; 1000 rows at once run at half the speed per row (bench/batch_cost.py).
+BLOCK_ROWS = 64
+
+
 def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
-    """Features of each window row; see :class:`FrameFeatures`."""
+    """Features of each window row; see :class:`FrameFeatures`.
+
+    Rows are independent, so any batch (one session's push, or every session's windows
+    of a server tick) gives each row the same features; it is worked in blocks of
+    :data:`BLOCK_ROWS` rows.
+    """
+    m = windows.shape[0]
+    if m > BLOCK_ROWS:
+        return FrameFeatures.concat(
+            [
+                _analyse(windows[i : i + BLOCK_ROWS], sample_rate, cutoff, order)
+                for i in range(0, m, BLOCK_ROWS)
+            ]
+        )
+    return _analyse(windows, sample_rate, cutoff, order)
+
+
+def _analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
     m = windows.shape[0]
     win = windows.shape[1] - 1
     if m == 0:

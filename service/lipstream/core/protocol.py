@@ -36,13 +36,15 @@ import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, Final, Protocol, TypeAlias
+from typing import Any, Final, Protocol, TypeAlias, runtime_checkable
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 
 from lipstream.core import sets
 from lipstream.core.errors import InvalidInput, LipstreamError
+from lipstream.core.formants import FrameFeatures
 from lipstream.core.frames import Frame
 from lipstream.core.params import Params
 
@@ -738,6 +740,27 @@ class SessionLike(Protocol):
     def flush(self) -> list[Frame]: ...
 
 
+@runtime_checkable
+class BatchableSession(SessionLike, Protocol):
+    """A session whose analysis can join other sessions' (:meth:`PublishProtocol.stage`)."""
+
+    def frame_audio(self, data: bytes) -> npt.NDArray[np.float64]: ...
+
+    def analysis_key(self) -> tuple[int, int, float, int]: ...
+
+    def features_in(self, features: FrameFeatures) -> list[Frame]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Staged:
+    """An audio message framed and waiting for its analysis: ``windows`` ``(m, win + 1)``
+    are to go through ``formants.analyse`` with the plan ``key`` (rate, win, cut-off,
+    order), alone or stacked with other sessions' windows of the same key."""
+
+    key: tuple[int, int, float, int]
+    windows: npt.NDArray[np.float64]
+
+
 SessionFactory: TypeAlias = Callable[[Start], SessionLike]
 
 
@@ -753,6 +776,8 @@ def default_session_factory(start: Start) -> SessionLike:
         gender=start.gender,
         filter=start.filter,
         tuning=dict(start.tuning),
+        # Only what the client asked for is computed (visemes and the sets cost).
+        outputs=frozenset(start.outputs),
     )
     return Session(cfg)
 
@@ -800,6 +825,8 @@ class PublishProtocol:
         self._factory = session_factory
         self._state = State.AWAIT_START
         self._session: SessionLike | None = None
+        #: the same session, if it can take part in a batched analysis (see stage())
+        self._batchable: BatchableSession | None = None
         self.start: Start | None = None
         #: samples accepted so far (the stream's sample clock)
         self.samples = 0
@@ -870,6 +897,8 @@ class PublishProtocol:
             except InvalidInput as exc:
                 raise ProtocolError(ErrorCode.BAD_SETTINGS, str(exc)) from None
             self._session = session
+            if isinstance(session, BatchableSession):  # checked once: it reads properties
+                self._batchable = session
             self.start = msg
             self._max_samples = math.floor(self.limits.max_session_s * msg.sample_rate)
             self._transition(State.STREAMING)
@@ -895,7 +924,19 @@ class PublishProtocol:
             if self._state is not State.STREAMING:
                 raise ProtocolError(ErrorCode.BAD_STATE, "end before start")
             return self.finish(EndReason.END)
-        # Audio
+        n = self._check_audio(msg)
+        if n == 0:
+            return []
+        assert self._session is not None
+        try:
+            frames = self._session.push(msg.data)
+        except InvalidInput as exc:
+            raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
+        self.samples += n
+        return [self._mouth(f) for f in frames]
+
+    def _check_audio(self, msg: Audio) -> int:
+        """Samples in an audio message allowed now; raises ProtocolError otherwise."""
         if self._state is not State.STREAMING:
             raise ProtocolError(ErrorCode.BAD_STATE, "audio before start")
         assert self._session is not None and self.start is not None
@@ -905,11 +946,42 @@ class PublishProtocol:
                 ErrorCode.SESSION_TOO_LONG,
                 f"session over max_session_s={self.limits.max_session_s} of audio",
             )
-        if n == 0:
-            return []
+        return n
+
+    # -- the batched path: receive() in two halves around a shared analysis step
+
+    def stage(self, data: bytes | bytearray | memoryview | str) -> list[ServerMessage] | Staged:
+        """Like :meth:`receive`, but an audio message for a batching session stops after
+        framing: the caller analyses :attr:`Staged.windows` (with other sessions', by
+        :attr:`Staged.key`: ``lipstream.core.batch.analyse_many``) and passes the
+        features to :meth:`complete`, before feeding this protocol anything else.
+
+        Everything else (control messages, errors, sessions that cannot batch) is
+        handled whole and its messages returned, as by :meth:`receive`.
+        """
+        if self._state in (State.ENDED, State.FAILED):
+            raise InvalidState(f"stage() in state {self._state.name}")
+        session = self._batchable
+        if session is None:
+            return self.receive(data)
         try:
-            frames = self._session.push(msg.data)
-        except InvalidInput as exc:
-            raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
+            msg = decode_client(data, self.limits)
+            if not isinstance(msg, Audio):
+                return self._handle(msg)
+            n = self._check_audio(msg)
+            if n == 0:
+                return []
+            try:
+                windows = session.frame_audio(msg.data)
+            except InvalidInput as exc:
+                raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
+        except ProtocolError as exc:
+            return [self.fail(exc.code, exc.message)]
         self.samples += n
-        return [self._mouth(f) for f in frames]
+        return Staged(session.analysis_key(), windows)
+
+    def complete(self, staged: Staged, features: FrameFeatures) -> list[ServerMessage]:
+        """The messages of an audio message that :meth:`stage` framed, given its features."""
+        session = self._batchable
+        assert session is not None and self._state is State.STREAMING
+        return [self._mouth(f) for f in session.features_in(features)]

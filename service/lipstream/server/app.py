@@ -61,6 +61,7 @@ from lipstream.core.protocol import (
     PublishProtocol,
     ServerMessage,
     SessionFactory,
+    Staged,
     Started,
     State,
     Subscribed,
@@ -70,6 +71,7 @@ from lipstream.core.protocol import (
     encode_json,
 )
 from lipstream.server import auth, http
+from lipstream.server.batching import AnalysisBatcher
 from lipstream.server.broker import Broker, make_broker
 from lipstream.server.metrics import Metrics
 from lipstream.server.rooms import Hub
@@ -186,7 +188,11 @@ class App:
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
         self._publishers: set[asyncio.Task[Any]] = set()
         self._analyze_slots = asyncio.Semaphore(config.limits.max_analyze_concurrent)
+        self._batcher = AnalysisBatcher(self._batch_step) if config.server.batch_analysis else None
         self.port = 0
+
+    def _batch_step(self, sessions: int, rows: int) -> None:
+        self.metrics.analysis_step_sessions.observe(sessions)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -465,7 +471,7 @@ class App:
                     assert isinstance(got, (str, bytes))
                     t0 = time.perf_counter()
                     before = proto.samples
-                    out = proto.receive(got)
+                    out = await self._receive(proto, got)
                     if isinstance(got, bytes) and proto.start is not None:
                         self.metrics.chunk_seconds.observe(time.perf_counter() - t0)
                         self.metrics.audio_seconds.labels(source="live").inc(
@@ -491,6 +497,15 @@ class App:
         finally:
             self.metrics.sessions_active.dec()
             log.debug("session %s closed (%s, open=%s)", sid, proto.state.value, client_open)
+
+    async def _receive(self, proto: PublishProtocol, data: str | bytes) -> list[ServerMessage]:
+        """``proto.receive(data)``, with the analysis in the shared per-iteration step."""
+        if self._batcher is None:
+            return proto.receive(data)
+        staged = proto.stage(data)
+        if not isinstance(staged, Staged):
+            return staged
+        return proto.complete(staged, await self._batcher.analyse(staged))
 
     def _relay(self, room: str | None, out: list[ServerMessage]) -> None:
         """Room messages of a publisher: everything but errors."""

@@ -14,6 +14,9 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 #: Buckets for the per-chunk processing time (seconds): 50 µs .. 0.5 s.
 CHUNK_BUCKETS = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.5)
 
+#: Buckets for the messages per batched analysis step.
+STEP_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
 
 @dataclass(frozen=True, slots=True)
 class Metrics:
@@ -27,6 +30,7 @@ class Metrics:
     broker_errors: Counter
     analyze_requests: Counter
     throttled_seconds: Counter
+    analysis_step_sessions: Histogram
 
     @classmethod
     def create(cls, registry: CollectorRegistry) -> Metrics:
@@ -81,6 +85,12 @@ class Metrics:
             throttled_seconds=Counter(
                 "lipstream_throttled_seconds",
                 "Wall time publishers were held back for sending faster than real time",
+                registry=registry,
+            ),
+            analysis_step_sessions=Histogram(
+                "lipstream_analysis_step_sessions",
+                "Audio messages analysed together in one batched analysis step",
+                buckets=STEP_BUCKETS,
                 registry=registry,
             ),
         )

@@ -1,0 +1,77 @@
+"""One analysis step per event-loop iteration for every session with audio waiting.
+
+Theory of operation
+-------------------
+A publisher's handler frames its audio message (``PublishProtocol.stage``), hands the
+windows to :meth:`AnalysisBatcher.analyse` and awaits their features.  The first request
+of an iteration schedules :meth:`AnalysisBatcher._run` with ``call_soon``, so it runs
+after every handler that became ready in the same iteration (the sockets one
+``epoll`` call reported) has queued its windows: one ``formants.analyse`` call per
+analysis plan for all of them (``lipstream.core.batch.analyse_many``; each row's
+features are what it would get alone, so batching changes no frame).
+
+Nothing waits for a batch to fill: a quiet server analyses each message at once, a busy
+one (messages arriving while the previous step ran) gathers more per step, which is when
+the per-call cost of numpy matters.  A step takes at most :data:`MAX_ROWS` rows; the rest
+goes to the next iteration, so sockets are served in between.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+
+from lipstream.core.batch import analyse_many
+from lipstream.core.formants import FrameFeatures
+from lipstream.core.protocol import Staged
+
+#: Rows (10 ms analysis frames) per step: 10 ms of CPU or so.
+MAX_ROWS = 256
+
+
+class AnalysisBatcher:
+    """Collects staged audio of many sessions and analyses it together.
+
+    ``on_step(requests, rows)`` is called after every step (for metrics).
+    """
+
+    def __init__(self, on_step: Callable[[int, int], None] | None = None) -> None:
+        self._pending: list[tuple[Staged, asyncio.Future[FrameFeatures]]] = []
+        self._scheduled = False
+        self._on_step = on_step
+
+    def analyse(self, staged: Staged) -> asyncio.Future[FrameFeatures]:
+        """The features of ``staged.windows``, from the next step."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[FrameFeatures] = loop.create_future()
+        self._pending.append((staged, fut))
+        if not self._scheduled:
+            self._scheduled = True
+            loop.call_soon(self._run)
+        return fut
+
+    def _run(self) -> None:
+        self._scheduled = False
+        take, rows = 0, 0
+        for staged, _ in self._pending:
+            if take and rows + staged.windows.shape[0] > MAX_ROWS:
+                break
+            rows += staged.windows.shape[0]
+            take += 1
+        batch, self._pending = self._pending[:take], self._pending[take:]
+        if self._pending:
+            self._scheduled = True
+            asyncio.get_running_loop().call_soon(self._run)
+        live = [(s, f) for s, f in batch if not f.done()]  # a handler may have been cancelled
+        try:
+            feats = analyse_many([(s.key, s.windows) for s, _ in live])
+        except Exception as exc:  # our bug: fail these sessions, not the server
+            for _, f in live:
+                if not f.done():
+                    f.set_exception(exc)
+            return
+        for (_, f), ft in zip(live, feats, strict=True):
+            if not f.done():
+                f.set_result(ft)
+        if self._on_step is not None:
+            self._on_step(len(live), rows)

@@ -1,0 +1,119 @@
+"""The batched analysis path: one step per event-loop iteration, frames unchanged."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import msgpack
+import numpy as np
+from srvutil import WAIT, make_config, open_publisher, speechlike, until_closed
+
+from lipstream.core.protocol import (
+    Error,
+    Limits,
+    Mouth,
+    PublishProtocol,
+    Staged,
+    encode_json,
+)
+from lipstream.server.app import App, running
+from lipstream.server.batching import MAX_ROWS, AnalysisBatcher
+
+
+def _start(**kw: object) -> str:
+    return json.dumps({"type": "start", "v": 1, "sample_rate": 16000, "format": "json", **kw})
+
+
+def _via_stage(proto: PublishProtocol, msg: str | bytes) -> list[str]:
+    from lipstream.core.batch import analyse_many
+
+    got = proto.stage(msg)
+    if isinstance(got, Staged):
+        (feats,) = analyse_many([(got.key, got.windows)])
+        got = proto.complete(got, feats)
+    return [encode_json(m) for m in got]  # type: ignore[arg-type]
+
+
+def test_stage_and_complete_equal_receive() -> None:
+    x = speechlike(seconds=2.0).tobytes()
+    a, b = PublishProtocol("s", Limits()), PublishProtocol("s", Limits())
+    msgs: list[str | bytes] = [_start(), *(x[i : i + 3202] for i in range(0, len(x), 3202))]
+    msgs += [b"", json.dumps({"type": "end"})]
+    one = [encode_json(m) for msg in msgs for m in a.receive(msg)]  # type: ignore[arg-type]
+    two = [m for msg in msgs for m in _via_stage(b, msg)]
+    assert one == two
+    assert sum('"mouth"' in m for m in one) > 40
+
+
+def test_stage_refuses_like_receive() -> None:
+    a, b = PublishProtocol("s", Limits()), PublishProtocol("s", Limits())
+    for p in (a, b):
+        p.receive(_start())
+    # odd byte count: an error naming it, sticky, before anything is analysed
+    assert [encode_json(m) for m in a.receive(b"abc")] == _via_stage(b, b"abc")  # type: ignore[arg-type]
+    c = PublishProtocol("c", Limits())
+    c.receive(_start())
+    out = c.stage(b"abc")
+    assert isinstance(out, list) and isinstance(out[0], Error) and "3 bytes" in out[0].message
+    # audio before start
+    d = PublishProtocol("d", Limits())
+    out = d.stage(b"\0\0")
+    assert isinstance(out, list) and isinstance(out[0], Error) and out[0].code.value == "bad_state"
+
+
+async def test_requests_of_one_iteration_share_one_step() -> None:
+    steps: list[tuple[int, int]] = []
+    batcher = AnalysisBatcher(lambda n, rows: steps.append((n, rows)))
+    protos = [PublishProtocol(f"s{i}", Limits()) for i in range(5)]
+    x = speechlike(seconds=0.5).tobytes()
+    staged = []
+    for p in protos:
+        p.receive(_start())
+        s = p.stage(x)
+        assert isinstance(s, Staged)
+        staged.append(s)
+    feats = await asyncio.gather(*(batcher.analyse(s) for s in staged))
+    assert steps == [(5, sum(s.windows.shape[0] for s in staged))]
+    alone = PublishProtocol("a", Limits())
+    alone.receive(_start())
+    ref = [m for m in alone.receive(x) if isinstance(m, Mouth)]
+    got = [m for m in protos[3].complete(staged[3], feats[3]) if isinstance(m, Mouth)]
+    assert [m.fields for m in got] == [m.fields for m in ref] and len(ref) > 5
+
+
+async def test_a_big_step_is_split_so_sockets_are_served() -> None:
+    steps: list[tuple[int, int]] = []
+    batcher = AnalysisBatcher(lambda n, rows: steps.append((n, rows)))
+    rng = np.random.default_rng(0)
+    staged = [Staged((16000, 512, 5000.0, 12), rng.standard_normal((60, 513))) for _ in range(10)]
+    await asyncio.gather(*(batcher.analyse(s) for s in staged))
+    assert sum(n for n, _ in steps) == 10 and len(steps) > 1
+    assert all(rows <= MAX_ROWS for _, rows in steps)
+
+
+async def _stream(app: App, x: bytes, chunk: int) -> list[dict[str, object]]:
+    ws = await open_publisher(app, format="msgpack")
+    for i in range(0, len(x), chunk):
+        await ws.send(x[i : i + chunk])
+    await ws.send(json.dumps({"type": "end"}))
+    got, _ = await until_closed(ws)
+    frames = [msgpack.unpackb(m) for m in got if isinstance(m, bytes)]
+    return [{k: v for k, v in f.items() if k != "session"} for f in frames]
+
+
+async def test_concurrent_publishers_get_what_they_get_alone() -> None:
+    """Eight publishers at once through the batched server equal one through an
+    unbatched server; the step histogram shows messages were analysed together."""
+    signals = [speechlike(seconds=1.5, seed=k).tobytes() for k in range(8)]
+    async with running(make_config(server={"batch_analysis": False})) as plain:
+        alone = [await _stream(plain, x, 640) for x in signals]
+    async with running(make_config()) as app:
+        async with asyncio.timeout(WAIT):
+            together = await asyncio.gather(*(_stream(app, x, 640) for x in signals))
+        count = app.registry.get_sample_value("lipstream_analysis_step_sessions_count")
+        total = app.registry.get_sample_value("lipstream_analysis_step_sessions_sum")
+    assert together == alone
+    assert all(len(f) > 30 for f in alone)
+    assert count is not None and 1 <= count <= total  # type: ignore[operator]
+    assert total == 8 * (len(signals[0]) // 640 + (len(signals[0]) % 640 > 0))
