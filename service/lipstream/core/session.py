@@ -98,6 +98,15 @@ class SessionConfig:
         return p
 
 
+#: Decided frames labelled per viseme step (one model evaluation).
+LABEL_BATCH = 256
+
+
+def _round_lip(lip: float) -> float:
+    """Rounded here (as in the JSON), so fields derived from it match any re-derivation."""
+    return round(float(lip), 4) if math.isfinite(lip) else 0.0
+
+
 def output_frames(n_samples: int, sample_rate: int, fps: int) -> int:
     """One output frame per 1/fps of audio: ``ceil(n · fps / sr)``."""
     return -(-n_samples * fps // sample_rate)
@@ -199,26 +208,49 @@ class Session:
             return self._reference(n_out) if final else []
         tr = self.tracker.push(feats)
         out: list[Frame] = []
-        # Label each frame as soon as it is decided, so the viseme stage holds only
-        # its look-ahead, not a whole push's worth of frames.
+        decided: list[tuple[lipheight.EltFrame, int, float]] = []
         for ef in self.elt.push(tr, feats, final_total=n_out):
             if self.visemes is not None:
                 self.visemes.observe(ef)
-            out.extend(self._frame(d.index, key, lip, d) for d, key, lip in self.filter.push(ef))
+            decided.extend(self.filter.push(ef))
+            if len(decided) >= LABEL_BATCH:  # bounded, even for a whole file in one push
+                out.extend(self._frames(decided))
+                decided = []
         if final:
-            out.extend(self._frame(d.index, key, lip, d) for d, key, lip in self.filter.flush())
+            decided.extend(self.filter.flush())
+        out.extend(self._frames(decided))
         return out
 
-    def _frame(self, i: int, key: int, lip: float, ef: lipheight.EltFrame | None) -> Frame:
+    def _frames(self, decided: list[tuple[lipheight.EltFrame, int, float]]) -> list[Frame]:
+        """Frames for decided ``(ELT frame, key, lip)``, labelled in one viseme step."""
+        if not decided:
+            return []
+        if self.visemes is None:
+            return [self._frame(d.index, key, lip, None) for d, key, lip in decided]
+        rounded = [(d, int(key), _round_lip(lip)) for d, key, lip in decided]
+        labels = self.visemes.label_many(rounded)
+        return [
+            self._frame(d.index, key, lip, None, viseme)
+            for (d, key, lip), viseme in zip(rounded, labels, strict=True)
+        ]
+
+    def _frame(
+        self,
+        i: int,
+        key: int,
+        lip: float,
+        ef: lipheight.EltFrame | None,
+        viseme: str | None = None,
+    ) -> Frame:
         p = self.params
         self.frames_out += 1
-        # Rounded here (as in the JSON), so fields derived from it match any re-derivation.
-        lip = round(float(lip), 4) if math.isfinite(lip) else 0.0
+        lip = _round_lip(lip)
         derived = self._derived
         extra: dict[str, Any] = {}
         if derived:
             # The viseme needs the ELT cues; the paper's offline reference has none.
-            viseme = self.visemes.label(ef, int(key), lip) if self.visemes and ef else None
+            if viseme is None and self.visemes and ef:
+                viseme = self.visemes.label(ef, int(key), lip)
             extra = sets.frame_fields(viseme, int(key), lip, derived)
         return Frame(
             index=i,

@@ -397,3 +397,28 @@ class VisemeStage:
     def label(self, ef: EltFrame, key: int, lip: float) -> str:
         """The class name of decided frame ``ef`` (one of :data:`CLASSES`)."""
         return apply_key_rules(self.scores(ef, key, lip), ef, key, self.rules)
+
+    def label_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> list[str]:
+        """:meth:`label` for consecutive decided frames ``(ef, key, lip)``, in order, with
+        one model evaluation for all of them (the same classes as one at a time: each
+        frame still reads frames up to its own index + reach only)."""
+        if not decided:
+            return []
+        for ef, _, _ in decided:
+            if ef.index not in self._frames and ef.index not in self._cues:
+                self.observe(ef)
+        self._advance(decided[-1][0].index + self.reach)
+        x = np.stack(
+            [
+                model_input(self._cues, ef.index, self.offsets, self.reach, key, lip)
+                for ef, key, lip in decided
+            ]
+        )
+        scores = self.model.logits(x)
+        last = decided[-1][0].index
+        for k in [k for k in self._cues if k < last + 1 - self.past]:
+            del self._cues[k]
+        return [
+            apply_key_rules(sc, ef, key, self.rules)
+            for sc, (ef, key, _) in zip(scores, decided, strict=True)
+        ]
