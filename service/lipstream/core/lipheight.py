@@ -196,6 +196,25 @@ def adaptive_periods_offline(f: FrameFeatures) -> npt.NDArray[np.int64]:
 
 
 # ------------------------------------------------------------------------ causal
+def _running_floor(old: FloatArray, new: FloatArray) -> FloatArray:
+    """Noise floor: for each of ``new``, the minimum of it and the FLOOR_WINDOW − 1
+    values before it (``old`` holds the previous ones, the newest last)."""
+    m = new.size
+    if m >= FLOOR_WINDOW:
+        padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), old, new])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
+        out: FloatArray = windows[old.size : old.size + m].min(axis=1)
+        return out
+    # Frame j's window is tail[j:] plus new[:j + 1]: a suffix minimum
+    # of the old values and a prefix minimum of the new ones.
+    tail = old[-(FLOOR_WINDOW - 1) :]
+    tail = np.concatenate([np.full(FLOOR_WINDOW - 1 - tail.size, np.inf), tail])
+    suffix = np.minimum.accumulate(tail[::-1])[::-1]  # suffix[i] = min(tail[i:])
+    old_part = np.append(suffix, np.inf)[:m]
+    out = np.minimum(old_part, np.minimum.accumulate(new))
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class TrackOut:
     """What :meth:`LipHeightTracker.push` gives per 100 Hz frame (arrays of length m)."""
@@ -247,13 +266,9 @@ class LipHeightTracker:
         silence = np.zeros(m, dtype=bool)
         levels = np.zeros(m)
         hist = np.concatenate([self._hist_db, db])
-        nh = self._hist_db.size
         if m == 0:
             return per, closure, silence, levels, np.zeros(0)
-        # Noise floor: the minimum of the last FLOOR_WINDOW frames, for every frame.
-        padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), hist])
-        windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
-        floors = windows[nh : nh + m].min(axis=1)
+        floors = _running_floor(self._hist_db, db)
         # The rest is a recursion over frames; plain floats are faster than numpy scalars.
         db_l, floor_l = db.tolist(), floors.tolist()
         power_l, lr_l, f1_l = f.power.tolist(), f.low_ratio.tolist(), f.f1.tolist()
