@@ -73,9 +73,10 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("EltStage.push", "core/lipheight.py", "push"),
     ("LimitedFilter.push", "core/streaming.py", "push"),
     ("VisemeStage.observe", "core/visemes.py", "observe"),
-    ("Session._frame", "core/session.py", "_frame"),
-    ("  VisemeStage.label", "core/visemes.py", "label"),
-    ("  sets.frame_fields", "core/sets.py", "frame_fields"),
+    ("Session._frames (labels and fields)", "core/session.py", "_frames"),
+    ("  VisemeStage.label_many", "core/visemes.py", "label_many"),
+    ("  Session._frame", "core/session.py", "_frame"),
+    ("    sets.frame_fields", "core/sets.py", "frame_fields"),
 )
 
 

@@ -86,6 +86,7 @@ OUT_DIR = REPO_ROOT / "bench" / "out"
 LIMIT_MS = 20.0
 RAMP = (5, 10, 15, 20, 25, 30, 40, 50, 70, 100, 140, 200, 400, 1000)
 HIST = "lipstream_chunk_processing_seconds"
+STEPS = "lipstream_analysis_step_sessions"
 
 
 # --- audio and the exact chunk → frames map --------------------------------------------
@@ -385,6 +386,7 @@ def run_step(
     generators: int,
     nice: int = 0,
     cpus: tuple[list[int], list[int]] | None = None,
+    server_env: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """One load step; ``cpus`` = (server CPUs, generator CPUs), default :func:`cores`."""
     srv_cpus, gen_cpus = cpus or cores()
@@ -393,6 +395,7 @@ def run_step(
     env = {k: v for k, v in os.environ.items() if not k.startswith("LIPSTREAM_")}
     env["LIPSTREAM_LIMITS_MAX_SESSIONS"] = str(max(256, n + 16))
     env["LIPSTREAM_LIMITS_MAX_SESSIONS_PER_CLIENT"] = str(max(32, n + 16))
+    env.update(server_env or {})
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")])
     procs: list[subprocess.Popen[Any]] = []
     log = tempfile.TemporaryFile()  # noqa: SIM115 - the server stderr, closed in finally
@@ -495,6 +498,8 @@ def run_step(
     frames = sum(r["frames"] for r in results)
     expected = sum(r["expected"] for r in results)
     b0, b1 = buckets(m0), buckets(m1)
+    steps = metric(m1, STEPS + "_count") - metric(m0, STEPS + "_count")
+    stepped = metric(m1, STEPS + "_sum") - metric(m0, STEPS + "_sum")
     row: dict[str, Any] = {
         "clients": n,
         "chunk_ms": chunk_ms,
@@ -509,6 +514,8 @@ def run_step(
         "generator_core_use": (g1 - g0) / (w1 - w0),
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
+        "messages_per_step": stepped / steps if steps > 0 else float("nan"),
+        "server_env": dict(server_env or {}),
         "chunks_in_window": buckets(m1)[-1][1] - buckets(m0)[-1][1] if b1 else 0,
         "client_p50_ms": q(lat, 50),
         "client_p99_ms": q(lat, 99),
@@ -547,16 +554,18 @@ def run_step(
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
     head = (
         "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
-        "(histogram, DSP) | client p50 / p99 / max ms (send → frames) | send lag p99 ms "
+        "(histogram, DSP) | messages / analysis step "
+        "| client p50 / p99 / max ms (send → frames) | send lag p99 ms "
         "| chunks > 20 ms | dropped / missing / errors | RSS KiB / session "
         "| server waiting for CPU | probe late p99 / max ms | load 1m | pass |"
     )
-    out = [head, "|" + " --- |" * 14]
+    out = [head, "|" + " --- |" * 15]
     for r in rows:
         out.append(
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
             f"| {r['cpu_ms_per_audio_s']:.2f} "
             f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
+            f"| {r.get('messages_per_step', float('nan')):.1f} "
             f"| {r['client_p50_ms']:.2f} / {r['client_p99_ms']:.2f} / {r['client_max_ms']:.1f} "
             f"| {r['send_lag_p99_ms']:.2f} "
             f"| {100 * r.get('client_over_20ms', float('nan')):.1f} % "
@@ -591,12 +600,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         "-10 keeps other jobs from preempting the measured processes",
     )
     ap.add_argument("--no-stop", action="store_true", help="run every N even after a failure")
+    ap.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="environment of the server, e.g. LIPSTREAM_SERVER_BATCH_WINDOW_MS=5 (repeatable)",
+    )
     ap.add_argument("--out", type=Path, default=OUT_DIR / "load.json")
     args = ap.parse_args(argv)
     if args.seconds < args.warmup + 1.5:
         ap.error(f"--seconds={args.seconds} must be >= --warmup + 1.5")
     if max(args.clients) > 2000:
         ap.error("--clients above 2000: bounded on purpose")
+    server_env = dict(kv.split("=", 1) for kv in args.server_env)
+    if any(not k.startswith("LIPSTREAM_") for k in server_env):
+        ap.error(f"--server-env names must start with LIPSTREAM_: {sorted(server_env)}")
     srv_cpus, gen_cpus = cores()
     res: dict[str, Any] = {
         "machine": machine(),
@@ -617,6 +636,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.generators,
                 args.nice,
                 (srv_cpus, gen_cpus),
+                server_env,
             )
             res["rows"].append(row)
             print(markdown([row]).splitlines()[-1], flush=True)

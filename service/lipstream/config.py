@@ -58,6 +58,8 @@ class ServerConfig:
     #: one analysis step per event-loop iteration for every session with audio waiting
     #: (lipstream.server.batching); false: each message analysed on its own
     batch_analysis: bool = True
+    #: how long a step waits for more sessions' audio (0: only what arrived together)
+    batch_window_ms: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +149,12 @@ def _validate(c: Config) -> None:
 
     s, lim, a, b = c.server, c.limits, c.auth, c.broker
     need(bool(s.host), "server.host", s.host, "must not be empty")
+    need(
+        math.isfinite(s.batch_window_ms) and 0 <= s.batch_window_ms <= 50,
+        "server.batch_window_ms",
+        s.batch_window_ms,
+        "must be in [0, 50]",
+    )
     need(0 <= s.port <= 65535, "server.port", s.port, "must be in 0..65535")
     need(1 <= s.workers <= 64, "server.workers", s.workers, "must be in 1..64")
     for name in ("drain_timeout_s", "http_timeout_s"):

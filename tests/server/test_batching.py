@@ -117,3 +117,30 @@ async def test_concurrent_publishers_get_what_they_get_alone() -> None:
     assert all(len(f) > 30 for f in alone)
     assert count is not None and 1 <= count <= total  # type: ignore[operator]
     assert total == 8 * (len(signals[0]) // 640 + (len(signals[0]) % 640 > 0))
+
+
+async def test_a_window_gathers_messages_spread_in_time() -> None:
+    """With a window, messages a few ms apart share a step; without, they do not."""
+    rng = np.random.default_rng(1)
+    key = (16000, 512, 5000.0, 12)
+
+    async def spread(batcher: AnalysisBatcher) -> None:
+        futs = []
+        for _ in range(4):
+            futs.append(batcher.analyse(Staged(key, rng.standard_normal((3, 513)))))
+            await asyncio.sleep(0.002)
+        await asyncio.gather(*futs)
+
+    for window, expect in ((0.0, [1, 1, 1, 1]), (0.2, [4])):
+        steps: list[int] = []
+        await spread(AnalysisBatcher(lambda n, rows, s=steps: s.append(n), window_s=window))
+        assert steps == expect, (window, steps)
+
+
+def test_batch_window_is_validated() -> None:
+    import pytest
+
+    from lipstream.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"server.batch_window_ms=-1.0 must be in \[0, 50\]"):
+        make_config(server={"batch_window_ms": -1.0})

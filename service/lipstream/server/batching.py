@@ -10,9 +10,13 @@ after every handler that became ready in the same iteration (the sockets one
 analysis plan for all of them (``lipstream.core.batch.analyse_many``; each row's
 features are what it would get alone, so batching changes no frame).
 
-Nothing waits for a batch to fill: a quiet server analyses each message at once, a busy
-one (messages arriving while the previous step ran) gathers more per step, which is when
-the per-call cost of numpy matters.  A step takes at most :data:`MAX_ROWS` rows; the rest
+By default nothing waits for a batch to fill: a quiet server analyses each message at
+once, a busy one (messages arriving while the previous step ran) gathers more per step,
+which is when the per-call cost of numpy matters.  ``window_s`` > 0 makes the first
+message of a step wait that long for others (``server.batch_window_ms``): more messages
+per step from clients whose chunks are spread in time, for that much added latency.
+
+A step takes at most :data:`MAX_ROWS` rows; the rest
 goes to the next iteration, so sockets are served in between.
 """
 
@@ -35,7 +39,11 @@ class AnalysisBatcher:
     ``on_step(requests, rows)`` is called after every step (for metrics).
     """
 
-    def __init__(self, on_step: Callable[[int, int], None] | None = None) -> None:
+    def __init__(
+        self, on_step: Callable[[int, int], None] | None = None, window_s: float = 0.0
+    ) -> None:
+        #: how long the first message of a step waits for others (0: the same iteration)
+        self.window_s = window_s
         self._pending: list[tuple[Staged, asyncio.Future[FrameFeatures]]] = []
         self._scheduled = False
         self._on_step = on_step
@@ -47,7 +55,10 @@ class AnalysisBatcher:
         self._pending.append((staged, fut))
         if not self._scheduled:
             self._scheduled = True
-            loop.call_soon(self._run)
+            if self.window_s > 0:
+                loop.call_later(self.window_s, self._run)
+            else:
+                loop.call_soon(self._run)
         return fut
 
     def _run(self) -> None:
