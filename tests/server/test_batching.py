@@ -144,3 +144,10 @@ def test_batch_window_is_validated() -> None:
 
     with pytest.raises(ConfigError, match=r"server.batch_window_ms=-1.0 must be in \[0, 50\]"):
         make_config(server={"batch_window_ms": -1.0})
+
+
+async def test_the_configured_window_reaches_the_batcher() -> None:
+    async with running(make_config(server={"batch_window_ms": 30.0})) as app:
+        assert app._batcher is not None and app._batcher.window_s == 0.03
+    async with running(make_config(server={"batch_analysis": False})) as app:
+        assert app._batcher is None

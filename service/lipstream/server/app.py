@@ -188,7 +188,11 @@ class App:
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
         self._publishers: set[asyncio.Task[Any]] = set()
         self._analyze_slots = asyncio.Semaphore(config.limits.max_analyze_concurrent)
-        self._batcher = AnalysisBatcher(self._batch_step) if config.server.batch_analysis else None
+        self._batcher = (
+            AnalysisBatcher(self._batch_step, config.server.batch_window_ms / 1000.0)
+            if config.server.batch_analysis
+            else None
+        )
         self.port = 0
 
     def _batch_step(self, sessions: int, rows: int) -> None:
