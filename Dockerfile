@@ -25,9 +25,13 @@ WORKDIR /src
 # Only what the wheel needs (pyproject names README.md as the long description).
 COPY pyproject.toml README.md ./
 COPY service/ service/
-# numpy and scipy install as manylinux wheels, so no compiler is needed even here.
+# numpy, scipy and numba install as manylinux wheels, so no compiler is needed even here.
+# The warm-up compiles the engine's numba kernels into the package's __pycache__, which
+# the runtime stage copies (a CPU unlike the build machine's recompiles them in memory at
+# start, before the server listens).
 RUN /opt/lipstream/bin/pip install . \
- && /opt/lipstream/bin/python -c "import lipstream.server.app"
+ && /opt/lipstream/bin/python -c "import lipstream.server.app" \
+ && /opt/lipstream/bin/python -c "from lipstream.core import kernels; kernels.warm_up()"
 
 # --- runtime: the interpreter, the virtualenv, a non-root user; no pip cache, no sources
 FROM python:${PYTHON_VERSION}-slim-bookworm AS runtime

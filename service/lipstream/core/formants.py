@@ -22,6 +22,7 @@ from functools import lru_cache
 import numpy as np
 import numpy.typing as npt
 
+from lipstream.core import kernels
 from lipstream.core.params import PRE_EMPHASIS
 
 FloatArray = npt.NDArray[np.float64]
@@ -211,9 +212,13 @@ def _analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -
     pw = spec.real**2 + spec.imag**2
     # Band-limited autocorrelation at the internal rate 2·kept·sr/nfft.
     r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, : order + 1] * lagwin
-    a = levinson(r, order)
     rate = 2.0 * kept * sample_rate / nfft
-    f1, f2 = formants_from_lpc(a, rate)
+    # Levinson and the LPC roots, compiled per row (kernels.py); the eigenvalue path
+    # (levinson + formants_from_lpc) for any row whose root iteration did not converge.
+    a, f1, f2, ok = kernels.lpc_formants(r, rate, MIN_FORMANT_HZ, MAX_BANDWIDTH_HZ)
+    if not ok.all():
+        bad = ~ok
+        f1[bad], f2[bad] = formants_from_lpc(a[bad], rate)
 
     # Spectral cues from the un-emphasised spectrum.
     spec0 = np.fft.rfft(raw * window, nfft, axis=1)

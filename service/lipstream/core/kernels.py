@@ -1,0 +1,162 @@
+"""Compiled per-row loops of the analysis (numba), where numpy pays per call, not per row.
+
+``lpc_formants`` replaces, per analysis frame, the Levinson recursion and the
+companion-matrix eigenvalues (``formants.levinson`` + ``formants.formants_from_lpc``,
+kept as the reference implementation and the fallback): the LPC roots come from the
+Aberth–Ehrlich iteration, which finds all roots of the degree-``p`` polynomial at once
+and converges in about 7 sweeps for LPC polynomials.  On the natural corpus it gives the
+same F1/F2 as the eigenvalues to 1e-11 Hz (``tests/core/test_kernels.py``).  A row whose
+iteration has not converged in :data:`MAX_SWEEPS` sweeps is flagged, and the caller
+takes the eigenvalue path for it.
+
+The functions are compiled on first use and cached on disk (numba ``cache=True``, in
+``__pycache__`` or ``NUMBA_CACHE_DIR``); :func:`warm_up` compiles them up front, so that
+a server does not stall its first session.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: Aberth sweeps before a row is handed to the eigenvalue fallback.
+MAX_SWEEPS = 60
+#: A root is final once its correction is below this (relative to its magnitude).
+ROOT_TOL = 1e-13
+#: Reflection coefficients are clipped to this magnitude, as in formants.levinson.
+MAX_REFLECTION = 0.9999
+
+
+def _jit(f: F) -> F:
+    return cast(F, numba.njit(cache=True, nogil=True)(f))
+
+
+@_jit
+def _levinson_row(r: FloatArray, a: FloatArray) -> None:
+    """One row of formants.levinson: ``r`` (p+1,) → ``a`` (p+1,), in place."""
+    p = a.shape[0] - 1
+    a[:] = 0.0
+    a[0] = 1.0
+    err = r[0]
+    if not err > 0.0:
+        return
+    prev = np.empty(p + 1)
+    for i in range(1, p + 1):
+        acc = r[i]
+        for k in range(1, i):
+            acc += a[k] * r[i - k]
+        k_i = -acc / err
+        k_i = min(MAX_REFLECTION, max(-MAX_REFLECTION, k_i))
+        for k in range(1, i):
+            prev[k] = a[k]
+        for k in range(1, i):
+            a[k] = prev[k] + k_i * prev[i - k]
+        a[i] = k_i
+        err = err * (1.0 - k_i * k_i)
+
+
+@_jit
+def _aberth_row(a: FloatArray, z: npt.NDArray[np.complex128]) -> bool:
+    """All roots of ``z^p + a[1] z^(p-1) + … + a[p]`` into ``z`` (p,); True if converged."""
+    p = a.shape[0] - 1
+    done = np.zeros(p, dtype=np.bool_)
+    for k in range(p):
+        # Start on a circle inside the unit circle (LPC roots are), off the real axis.
+        z[k] = 0.9 * np.exp(1j * (2.0 * math.pi * (k + 0.25) / p + 0.4))
+    for _ in range(MAX_SWEEPS):
+        all_done = True
+        for k in range(p):
+            if done[k]:
+                continue
+            zk = z[k]
+            pv = 1.0 + 0.0j
+            dv = 0.0j
+            for j in range(1, p + 1):
+                dv = dv * zk + pv
+                pv = pv * zk + a[j]
+            if dv == 0.0:
+                return False
+            ratio = pv / dv
+            s = 0.0j
+            for j in range(p):
+                if j != k:
+                    s += 1.0 / (zk - z[j])
+            denom = 1.0 - ratio * s
+            if denom == 0.0:
+                return False
+            w = ratio / denom
+            z[k] = zk - w
+            if abs(w) < ROOT_TOL * max(1.0, abs(zk)):
+                done[k] = True
+            else:
+                all_done = False
+        if all_done:
+            return True
+    return False
+
+
+@_jit
+def lpc_formants(
+    r: FloatArray, rate: float, min_hz: float, max_bw_hz: float
+) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
+    """Levinson on autocorrelations ``r`` (m, p+1), then F1/F2 from the LPC roots.
+
+    Returns ``a`` (m, p+1) as formants.levinson, ``f1``, ``f2`` (m,) in Hz as
+    formants.formants_from_lpc (NaN where fewer than two resonances), and ``ok`` (m,):
+    False where the root iteration did not converge (f1/f2 of those rows are NaN and
+    must be recomputed by the caller).
+    """
+    m = r.shape[0]
+    p = r.shape[1] - 1
+    a = np.empty((m, p + 1))
+    f1 = np.full(m, np.nan)
+    f2 = np.full(m, np.nan)
+    ok = np.ones(m, dtype=np.bool_)
+    z = np.empty(p, dtype=np.complex128)
+    nyq_lim = rate / 2.0 - 50.0
+    for i in range(m):
+        _levinson_row(r[i], a[i])
+        if not r[i, 0] > 0.0:
+            continue  # digital silence: A(z) = 1, no resonance (f1 = f2 = NaN)
+        if p < 2:
+            ok[i] = False
+            continue
+        if not _aberth_row(a[i], z):
+            ok[i] = False
+            continue
+        lo1 = math.inf
+        lo2 = math.inf
+        for k in range(p):
+            ang = math.atan2(z[k].imag, z[k].real)
+            if not ang > 0.0:
+                continue
+            freq = ang * rate / (2.0 * math.pi)
+            bw = -math.log(max(abs(z[k]), 1e-12)) * rate / math.pi
+            if freq >= min_hz and freq <= nyq_lim and bw <= max_bw_hz:
+                if freq < lo1:
+                    lo2 = lo1
+                    lo1 = freq
+                elif freq < lo2:
+                    lo2 = freq
+        if math.isfinite(lo2):
+            f1[i] = lo1
+            f2[i] = lo2
+    return a, f1, f2, ok
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now."""
+    r = np.zeros((1, 13))
+    r[0, 0] = 1.0
+    r[0, 1] = 0.5
+    lpc_formants(r, 10000.0, 150.0, 600.0)

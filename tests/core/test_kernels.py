@@ -1,0 +1,66 @@
+"""The compiled LPC kernel gives the formants of the eigenvalue reference path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lipstream.core import formants, kernels
+from lipstream.core.pcm import Framer
+
+
+def _autocorr(windows: np.ndarray, sr: int) -> tuple[np.ndarray, float]:
+    window, nfft, kept, lagwin = formants._plan(windows.shape[1] - 1, sr, 5000.0, 12)
+    x = (windows[:, 1:] - 0.97 * windows[:, :-1]) * window
+    spec = np.fft.rfft(x, nfft, axis=1)
+    pw = spec.real**2 + spec.imag**2
+    r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, :13] * lagwin
+    return r, 2.0 * kept * sr / nfft
+
+
+def _frames(x: np.ndarray, sr: int) -> np.ndarray:
+    fr = Framer(sr)
+    return np.concatenate([fr.push(x), fr.flush()])
+
+
+def _same(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    both_nan = np.isnan(a) & np.isnan(b)
+    with np.errstate(invalid="ignore"):
+        return both_nan | (np.abs(a - b) <= tol)
+
+
+def test_kernel_equals_levinson_and_eigenvalues(natural_speech: tuple[np.ndarray, int]) -> None:
+    x, sr = natural_speech
+    rng = np.random.default_rng(0)
+    windows = np.concatenate(
+        [_frames(x, sr), rng.standard_normal((200, 513)) * 1e-3, np.zeros((5, 513))]
+    )
+    r, rate = _autocorr(windows, sr)
+    a, f1, f2, ok = kernels.lpc_formants(r, rate, formants.MIN_FORMANT_HZ, 600.0)
+    ref_a = formants.levinson(r, 12)
+    e1, e2 = formants.formants_from_lpc(ref_a, rate)
+    assert ok.all()
+    np.testing.assert_allclose(a, ref_a, rtol=1e-9, atol=1e-12)
+    assert _same(f1, e1, 1e-6).all() and _same(f2, e2, 1e-6).all()
+    assert np.isfinite(f1).mean() > 0.5  # speech has formants
+    assert np.isnan(f1[-5:]).all() and (a[-5:, 1:] == 0).all()  # digital silence
+
+
+def test_rows_that_do_not_converge_take_the_eigenvalue_path(
+    natural_speech: tuple[np.ndarray, int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    x, sr = natural_speech
+    windows = _frames(x[: sr * 2], sr)
+    ref = formants.analyse(windows, sr, 5000.0, 12)
+    real = kernels.lpc_formants
+
+    def flaky(r: np.ndarray, rate: float, lo: float, bw: float) -> tuple[np.ndarray, ...]:
+        a, f1, f2, ok = real(r, rate, lo, bw)
+        ok[::3] = False
+        f1[::3] = f2[::3] = np.nan
+        return a, f1, f2, ok
+
+    monkeypatch.setattr(kernels, "lpc_formants", flaky)
+    got = formants.analyse(windows, sr, 5000.0, 12)
+    assert _same(got.f1, ref.f1, 1e-6).all() and _same(got.f2, ref.f2, 1e-6).all()
+    assert np.isfinite(got.f1[::3]).any()
