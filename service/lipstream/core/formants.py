@@ -205,11 +205,14 @@ def _analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -
         return FrameFeatures(e, e, e, e, e, e, e, e, np.zeros((0, N_BANDS)))
     window, nfft, kept, lagwin = _plan(win, sample_rate, cutoff, order)
     raw = windows[:, 1:]
-    power = np.mean(raw * raw, axis=1) * (32768.0**2)
-    # §3.1: pre-emphasis 1 − 0.97 z⁻¹, then a 32 ms Hamming window.
-    x = (raw - PRE_EMPHASIS * windows[:, :-1]) * window
-    spec = np.fft.rfft(x, nfft, axis=1)
-    pw = spec.real**2 + spec.imag**2
+    # One FFT call for both spectra: rows 0..m-1 pre-emphasised (§3.1: 1 − 0.97 z⁻¹,
+    # then the 32 ms Hamming window) for LPC, rows m..2m-1 as recorded for the cues.
+    both = np.empty((2 * m, win))
+    np.multiply(raw - PRE_EMPHASIS * windows[:, :-1], window, out=both[:m])
+    np.multiply(raw, window, out=both[m:])
+    spec = np.fft.rfft(both, nfft, axis=1)
+    power2 = spec.real**2 + spec.imag**2
+    pw, p0 = power2[:m], power2[m:]
     # Band-limited autocorrelation at the internal rate 2·kept·sr/nfft.
     r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, : order + 1] * lagwin
     rate = 2.0 * kept * sample_rate / nfft
@@ -220,36 +223,27 @@ def _analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -
         bad = ~ok
         f1[bad], f2[bad] = formants_from_lpc(a[bad], rate)
 
-    # Spectral cues from the un-emphasised spectrum.
-    spec0 = np.fft.rfft(raw * window, nfft, axis=1)
-    p0 = spec0.real**2 + spec0.imag**2
-    binhz = sample_rate / nfft
-    lo = int(LOW_BAND_HZ / binhz)
-    hi = int(HIGH_BAND_HZ / binhz)
-    tot_cut = p0[:, 1 : kept + 1].sum(axis=1) + 1e-20
-    low_ratio = p0[:, 1 : lo + 1].sum(axis=1) / tot_cut
-    band_lo = int(np.ceil(BAND_LO_HZ / binhz))
-    band_power = (
-        2.0 * p0[:, band_lo : kept + 1].sum(axis=1) / (nfft * float(np.sum(window**2))) * 32768.0**2
-    )
-    tot_all = p0[:, 1:].sum(axis=1) + 1e-20
-    high_ratio = p0[:, hi:].sum(axis=1) / tot_all if hi < p0.shape[1] else np.zeros(m)
-
     # Pitch from the autocorrelation of the LPC residual (the band-limited spectrum
     # whitened by |A|²), so formant ringing does not pass for a pitch period.
     inv = np.fft.rfft(a, 2 * kept, axis=1)
     res = pw[:, : kept + 1] * (inv.real**2 + inv.imag**2)
     ac = np.fft.irfft(res, 2 * kept, axis=1)
-    lag_lo = max(2, int(rate / F0_MAX))
-    lag_hi = min(kept - 2, int(rate / F0_MIN))
-    norm = np.maximum(ac[:, :1], 1e-20)
-    seg = ac[:, lag_lo - 1 : lag_hi + 2] / norm
-    # Only interior local maxima count: the edge of the range is no pitch period.
-    peaks = (seg[:, 1:-1] > seg[:, :-2]) & (seg[:, 1:-1] >= seg[:, 2:])
-    cand = np.where(peaks, seg[:, 1:-1], -np.inf)
-    best = np.argmax(cand, axis=1)
-    voicing = np.maximum(cand[np.arange(m), best], 0.0)
-    f0 = np.where(voicing > VOICING_MIN, rate / (best + lag_lo), np.nan)
+    binhz = sample_rate / nfft
     scale = 2.0 / (nfft * float(np.sum(window**2))) * 32768.0**2
+    # Power, band energies and the pitch peak, per row (kernels.spectral_cues).
+    power, band_power, low_ratio, high_ratio, f0, voicing = kernels.spectral_cues(
+        raw,
+        p0,
+        ac,
+        kept,
+        int(LOW_BAND_HZ / binhz),
+        int(HIGH_BAND_HZ / binhz),
+        int(np.ceil(BAND_LO_HZ / binhz)),
+        max(2, int(rate / F0_MAX)),
+        min(kept - 2, int(rate / F0_MIN)),
+        rate,
+        scale,
+        VOICING_MIN,
+    )
     bands = np.log10(p0 @ _mel_matrix(nfft, sample_rate) * scale + 1.0)
     return FrameFeatures(f1, f2, power, band_power, low_ratio, high_ratio, f0, voicing, bands)

@@ -154,9 +154,81 @@ def lpc_formants(
     return a, f1, f2, ok
 
 
+@_jit
+def spectral_cues(
+    raw: FloatArray,
+    p0: FloatArray,
+    ac: FloatArray,
+    kept: int,
+    lo: int,
+    hi: int,
+    band_lo: int,
+    lag_lo: int,
+    lag_hi: int,
+    rate: float,
+    scale: float,
+    voicing_min: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Per row: power, band power, low/high ratios, f0 and voicing (formants.FrameFeatures).
+
+    ``raw`` (m, win): the frames; ``p0`` (m, nfft/2+1): their power spectra; ``ac``
+    (m, 2·kept): the LPC residual's autocorrelation.  Bin limits as in formants.py:
+    ``lo`` (400 Hz), ``hi`` (3 kHz), ``band_lo`` (250 Hz), ``kept`` (the LPC cut-off);
+    pitch lags ``lag_lo .. lag_hi`` (interior local maxima only); ``scale`` turns a bin
+    sum into int16² mean-square units.
+    """
+    m, nbin = p0.shape
+    win = raw.shape[1]
+    power = np.empty(m)
+    band_power = np.empty(m)
+    low_ratio = np.empty(m)
+    high_ratio = np.zeros(m)
+    f0 = np.full(m, np.nan)
+    voicing = np.zeros(m)
+    for i in range(m):
+        acc = 0.0
+        for k in range(win):
+            acc += raw[i, k] * raw[i, k]
+        power[i] = acc / win * (32768.0 * 32768.0)
+        low = 0.0
+        for k in range(1, lo + 1):
+            low += p0[i, k]
+        cut = low
+        for k in range(lo + 1, kept + 1):
+            cut += p0[i, k]
+        band = 0.0
+        for k in range(band_lo, kept + 1):
+            band += p0[i, k]
+        total = cut
+        for k in range(kept + 1, nbin):
+            total += p0[i, k]
+        low_ratio[i] = low / (cut + 1e-20)
+        band_power[i] = band * scale
+        if hi < nbin:
+            high = 0.0
+            for k in range(hi, nbin):
+                high += p0[i, k]
+            high_ratio[i] = high / (total + 1e-20)
+        norm = max(ac[i, 0], 1e-20)
+        best = -np.inf
+        best_lag = 0
+        for lag in range(lag_lo, lag_hi + 1):
+            v = ac[i, lag] / norm
+            if v > ac[i, lag - 1] / norm and v >= ac[i, lag + 1] / norm and v > best:
+                best = v
+                best_lag = lag
+        v = max(best, 0.0)
+        voicing[i] = v
+        if v > voicing_min:
+            f0[i] = rate / best_lag
+    return power, band_power, low_ratio, high_ratio, f0, voicing
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now."""
     r = np.zeros((1, 13))
     r[0, 0] = 1.0
     r[0, 1] = 0.5
     lpc_formants(r, 10000.0, 150.0, 600.0)
+    x = np.zeros((1, 8))
+    spectral_cues(x, np.ones((1, 9)), np.ones((1, 8)), 4, 1, 6, 1, 2, 3, 1.0, 1.0, 0.3)
