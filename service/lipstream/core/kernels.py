@@ -224,6 +224,196 @@ def spectral_cues(
     return power, band_power, low_ratio, high_ratio, f0, voicing
 
 
+#: Slots of the tracker state vector (``track``'s ``state``).
+(
+    ST_LEVEL,
+    ST_LOW_RUN,
+    ST_LAST_VOWEL,
+    ST_PREV,
+    ST_VOTES_F,
+    ST_VOTES_M,
+    ST_N_RECENT,
+    ST_N_HIST,
+    ST_HIST_POS,
+) = range(9)
+TRACK_STATE = 9
+#: Slots of ``track``'s ``consts``.
+(
+    C_LEVEL_DECAY,
+    C_VOWEL_OVER_FLOOR,
+    C_VOWEL_UNDER_LEVEL,
+    C_SILENCE_OVER_FLOOR,
+    C_SILENCE_UNDER_LEVEL,
+    C_CLOSURE_DIP,
+    C_CLOSURE_LOW_RATIO,
+    C_CLOSURE_MAX_F1,
+    C_FIXED_THRESHOLD,
+    C_ALPHA,
+    C_DECAY,
+    C_GENDER_SPLIT,
+    C_F1_LO,
+    C_F1_HI,
+    C_F2_LO,
+    C_F2_HI,
+    C_LOG_C1_MALE,
+    C_LOG_C2_MALE,
+    C_LOG_C1_FEMALE,
+    C_LOG_C2_FEMALE,
+    C_HEIGHT_SCALE,
+    C_SIN,
+    C_COS,
+) = range(23)
+TRACK_CONSTS = 23
+
+
+@_jit
+def track(
+    band_power: FloatArray,
+    power: FloatArray,
+    low_ratio: FloatArray,
+    f1: FloatArray,
+    f2: FloatArray,
+    f0: FloatArray,
+    state: FloatArray,
+    recent: FloatArray,
+    hist: FloatArray,
+    consts: FloatArray,
+    flags: npt.NDArray[np.int64],
+) -> tuple[
+    FloatArray,
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.int64],
+    FloatArray,
+    FloatArray,
+]:
+    """The causal §3.1 recursion of ``lipheight.LipHeightTracker`` over ``m`` frames.
+
+    Inputs per frame (m,): band power and power (int16² mean square), low-band ratio,
+    F1, F2, F0 (Hz, NaN if none).  State, updated in place: ``state`` (TRACK_STATE,),
+    ``recent`` (the dB of recent vowel frames, oldest first, ``state[ST_N_RECENT]`` in
+    use) and ``hist`` (a ring of the last ``len(hist)`` frames' dB for the noise floor,
+    ``state[ST_N_HIST]`` filled, next write at ``state[ST_HIST_POS]``).  ``consts``: the
+    C_* values (lipheight.py's constants and the Params); ``flags``: fixed power (0/1),
+    closure detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
+
+    Returns heights, closure flags, silence flags, periods (0 vowel, 1 consonant,
+    2 voiceless), the speech level and the noise floor (dB), each (m,).
+    """
+    m = band_power.shape[0]
+    heights = np.empty(m)
+    closure = np.zeros(m, dtype=np.bool_)
+    silence = np.zeros(m, dtype=np.bool_)
+    periods = np.empty(m, dtype=np.int64)
+    levels = np.empty(m)
+    floors = np.empty(m)
+    fixed, closure_detect, gender, voiceless_run = flags[0], flags[1], flags[2], flags[3]
+    cap = recent.shape[0]
+    width = hist.shape[0]
+    level = state[ST_LEVEL]
+    low_run = int(state[ST_LOW_RUN])
+    last_vowel = state[ST_LAST_VOWEL]
+    prev = state[ST_PREV]
+    votes_f = int(state[ST_VOTES_F])
+    votes_m = int(state[ST_VOTES_M])
+    n_recent = int(state[ST_N_RECENT])
+    n_hist = int(state[ST_N_HIST])
+    pos = int(state[ST_HIST_POS])
+    for j in range(m):
+        x = 10.0 * math.log10(band_power[j] + 1.0)
+        hist[pos] = x
+        pos = (pos + 1) % width
+        n_hist = min(n_hist + 1, width)
+        floor = hist[0]
+        for k in range(1, n_hist):
+            floor = min(floor, hist[k])
+        floors[j] = floor
+        level = max(x, level - consts[C_LEVEL_DECAY])
+        levels[j] = level
+        if fixed:
+            is_low = power[j] < consts[C_FIXED_THRESHOLD]
+            at_floor = False
+        else:
+            thr = max(floor + consts[C_VOWEL_OVER_FLOOR], level - consts[C_VOWEL_UNDER_LEVEL])
+            is_low = x < thr
+            at_floor = (
+                x < floor + consts[C_SILENCE_OVER_FLOOR]
+                or x < level - consts[C_SILENCE_UNDER_LEVEL]
+            )
+        low_run = low_run + 1 if is_low else 0
+        if is_low and (at_floor or low_run >= voiceless_run):
+            per = 2
+        elif is_low:
+            per = 1
+        else:
+            per = 0
+        periods[j] = per
+        silence[j] = at_floor
+        fj = f1[j]
+        if closure_detect:
+            peak = x
+            if n_recent > 0:
+                peak = recent[0]
+                for k in range(1, n_recent):
+                    peak = max(peak, recent[k])
+            dip = x < peak - consts[C_CLOSURE_DIP]
+            murmur = low_ratio[j] >= consts[C_CLOSURE_LOW_RATIO] and (
+                not math.isfinite(fj) or fj <= consts[C_CLOSURE_MAX_F1]
+            )
+            closure[j] = at_floor or (dip and murmur)
+        if not is_low:
+            if n_recent == cap:
+                for k in range(1, cap):
+                    recent[k - 1] = recent[k]
+                n_recent -= 1
+            recent[n_recent] = x
+            n_recent += 1
+        elif n_recent >= cap:
+            for k in range(1, cap):
+                recent[k - 1] = recent[k]
+            n_recent -= 1
+        # gender=auto: the pitch votes up to and including this frame.
+        if per == 0 and math.isfinite(f0[j]):
+            if f0[j] >= consts[C_GENDER_SPLIT]:
+                votes_f += 1
+            else:
+                votes_m += 1
+        female = votes_f > votes_m if gender == 0 else gender == 2
+        # Eq. 1 in the rotated log-formant plane, for vowel-like formants only.
+        f2j = f2[j]
+        hv = math.nan
+        if (
+            fj >= consts[C_F1_LO]
+            and fj <= consts[C_F1_HI]
+            and f2j >= consts[C_F2_LO]
+            and f2j <= consts[C_F2_HI]
+        ):
+            c1 = consts[C_LOG_C1_FEMALE] if female else consts[C_LOG_C1_MALE]
+            c2 = consts[C_LOG_C2_FEMALE] if female else consts[C_LOG_C2_MALE]
+            d1 = math.log(fj) - c1
+            d2 = math.log(f2j) - c2
+            hv = 0.5 + consts[C_HEIGHT_SCALE] * (consts[C_SIN] * d2 + consts[C_COS] * d1)
+        if per == 0 and math.isfinite(hv):
+            h = hv
+            last_vowel = h
+        elif per == 2:
+            h = consts[C_DECAY] * prev
+        else:
+            h = consts[C_ALPHA] * last_vowel
+        heights[j] = h
+        prev = h
+    state[ST_LEVEL] = level
+    state[ST_LOW_RUN] = low_run
+    state[ST_LAST_VOWEL] = last_vowel
+    state[ST_PREV] = prev
+    state[ST_VOTES_F] = votes_f
+    state[ST_VOTES_M] = votes_m
+    state[ST_N_RECENT] = n_recent
+    state[ST_N_HIST] = n_hist
+    state[ST_HIST_POS] = pos
+    return heights, closure, silence, periods, levels, floors
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now."""
     r = np.zeros((1, 13))
@@ -232,3 +422,7 @@ def warm_up() -> None:
     lpc_formants(r, 10000.0, 150.0, 600.0)
     x = np.zeros((1, 8))
     spectral_cues(x, np.ones((1, 9)), np.ones((1, 8)), 4, 1, 6, 1, 2, 3, 1.0, 1.0, 0.3)
+    one = np.ones(1)
+    st = np.zeros(TRACK_STATE)
+    consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
+    track(one, one, one, one, one, one, st, np.zeros(25), np.zeros(200), consts, flags)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from lipstream.core import kernels
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.params import (
     ANALYSIS_RATE_HZ,
@@ -196,25 +197,6 @@ def adaptive_periods_offline(f: FrameFeatures) -> npt.NDArray[np.int64]:
 
 
 # ------------------------------------------------------------------------ causal
-def _running_floor(old: FloatArray, new: FloatArray) -> FloatArray:
-    """Noise floor: for each of ``new``, the minimum of it and the FLOOR_WINDOW − 1
-    values before it (``old`` holds the previous ones, the newest last)."""
-    m = new.size
-    if m >= FLOOR_WINDOW:
-        padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), old, new])
-        windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
-        out: FloatArray = windows[old.size : old.size + m].min(axis=1)
-        return out
-    # Frame j's window is tail[j:] plus new[:j + 1]: a suffix minimum
-    # of the old values and a prefix minimum of the new ones.
-    tail = old[-(FLOOR_WINDOW - 1) :]
-    tail = np.concatenate([np.full(FLOOR_WINDOW - 1 - tail.size, np.inf), tail])
-    suffix = np.minimum.accumulate(tail[::-1])[::-1]  # suffix[i] = min(tail[i:])
-    old_part = np.append(suffix, np.inf)[:m]
-    out = np.minimum(old_part, np.minimum.accumulate(new))
-    return out
-
-
 @dataclass(frozen=True, slots=True)
 class TrackOut:
     """What :meth:`LipHeightTracker.push` gives per 100 Hz frame (arrays of length m)."""
@@ -237,20 +219,51 @@ class LipHeightTracker:
 
     def __init__(self, p: Params) -> None:
         self.p = p
-        self._hist_db: FloatArray = np.zeros(0)
-        self._level = -math.inf
-        self._recent_vowel_db: list[float] = []  # dB of recent vowel frames (≤ 25)
-        self._low_run = 0
-        self._last_vowel = 0.0
-        self._prev = 0.0
-        self._votes_f = 0
-        self._votes_m = 0
+        # The recursion's state (kernels.track): level, low run, last vowel height,
+        # previous height, pitch votes (female, male), the dB of recent vowel frames, and
+        # a ring of the last FLOOR_WINDOW frames' dB for the noise floor.
+        self._state = np.zeros(kernels.TRACK_STATE)
+        self._state[kernels.ST_LEVEL] = -math.inf
+        self._recent = np.zeros(RECENT_PEAK_FRAMES)
+        self._hist = np.zeros(FLOOR_WINDOW)
+        c = np.zeros(kernels.TRACK_CONSTS)
+        c[kernels.C_LEVEL_DECAY] = LEVEL_DECAY_DB
+        c[kernels.C_VOWEL_OVER_FLOOR] = VOWEL_OVER_FLOOR_DB
+        c[kernels.C_VOWEL_UNDER_LEVEL] = VOWEL_UNDER_LEVEL_DB
+        c[kernels.C_SILENCE_OVER_FLOOR] = SILENCE_OVER_FLOOR_DB
+        c[kernels.C_SILENCE_UNDER_LEVEL] = SILENCE_UNDER_LEVEL_DB
+        c[kernels.C_CLOSURE_DIP] = CLOSURE_DIP_DB
+        c[kernels.C_CLOSURE_LOW_RATIO] = CLOSURE_LOW_RATIO
+        c[kernels.C_CLOSURE_MAX_F1] = CLOSURE_MAX_F1
+        c[kernels.C_FIXED_THRESHOLD] = p.power_threshold
+        c[kernels.C_ALPHA] = p.alpha
+        c[kernels.C_DECAY] = p.decay
+        c[kernels.C_GENDER_SPLIT] = GENDER_F0_SPLIT_HZ
+        c[kernels.C_F1_LO], c[kernels.C_F1_HI] = VOWEL_F1_HZ
+        c[kernels.C_F2_LO], c[kernels.C_F2_HI] = VOWEL_F2_HZ
+        c[kernels.C_LOG_C1_MALE], c[kernels.C_LOG_C2_MALE] = map(math.log, CENTRE_FORMANTS["male"])
+        c[kernels.C_LOG_C1_FEMALE], c[kernels.C_LOG_C2_FEMALE] = map(
+            math.log, CENTRE_FORMANTS["female"]
+        )
+        c[kernels.C_HEIGHT_SCALE] = HEIGHT_SCALE
+        c[kernels.C_SIN], c[kernels.C_COS] = _SIN, _COS
+        self._consts = c
+        self._flags = np.array(
+            [
+                p.power == "fixed",
+                bool(p.closure_detect),
+                {"auto": 0, "male": 1, "female": 2}[p.gender],
+                VOICELESS_FRAMES,
+            ],
+            dtype=np.int64,
+        )
 
     @property
     def gender(self) -> str:
         if self.p.gender != "auto":
             return self.p.gender
-        return "female" if self._votes_f > self._votes_m else "male"
+        st = self._state
+        return "female" if st[kernels.ST_VOTES_F] > st[kernels.ST_VOTES_M] else "male"
 
     def classify(
         self, f: FrameFeatures
@@ -258,95 +271,35 @@ class LipHeightTracker:
         npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray
     ]:
         """Periods (Table 1, causal), closure flags (D4), silence flags, and the
-        speech level and noise floor (dB) at each frame."""
-        m = len(f)
-        db = power_db(f.band_power)
-        per = np.zeros(m, dtype=np.int64)
-        closure = np.zeros(m, dtype=bool)
-        silence = np.zeros(m, dtype=bool)
-        levels = np.zeros(m)
-        hist = np.concatenate([self._hist_db, db])
-        if m == 0:
-            return per, closure, silence, levels, np.zeros(0)
-        floors = _running_floor(self._hist_db, db)
-        # The rest is a recursion over frames; plain floats are faster than numpy scalars.
-        db_l, floor_l = db.tolist(), floors.tolist()
-        power_l, lr_l, f1_l = f.power.tolist(), f.low_ratio.tolist(), f.f1.tolist()
-        fixed = self.p.power == "fixed"
-        recent = self._recent_vowel_db
-        for j in range(m):
-            x = db_l[j]
-            floor = floor_l[j]
-            self._level = max(x, self._level - LEVEL_DECAY_DB)
-            levels[j] = self._level
-            if fixed:
-                is_low = power_l[j] < self.p.power_threshold
-                at_floor = False
-            else:
-                thr = max(floor + VOWEL_OVER_FLOOR_DB, self._level - VOWEL_UNDER_LEVEL_DB)
-                is_low = x < thr
-                at_floor = (
-                    x < floor + SILENCE_OVER_FLOOR_DB or x < self._level - SILENCE_UNDER_LEVEL_DB
-                )
-            self._low_run = self._low_run + 1 if is_low else 0
-            if is_low and (at_floor or self._low_run >= VOICELESS_FRAMES):
-                per[j] = Period.VOICELESS
-            elif is_low:
-                per[j] = Period.CONSONANT
-            else:
-                per[j] = Period.VOWEL
-            silence[j] = at_floor
-            if self.p.closure_detect:
-                peak = max(recent) if recent else x
-                dip = x < peak - CLOSURE_DIP_DB
-                f1 = f1_l[j]
-                murmur = lr_l[j] >= CLOSURE_LOW_RATIO and (
-                    not math.isfinite(f1) or f1 <= CLOSURE_MAX_F1
-                )
-                closure[j] = at_floor or (dip and murmur)
-            if not is_low:
-                recent.append(x)
-                if len(recent) > RECENT_PEAK_FRAMES:
-                    del recent[0]
-            elif len(recent) >= RECENT_PEAK_FRAMES:
-                del recent[0]
-        self._hist_db = hist[-FLOOR_WINDOW:]
-        return per, closure, silence, levels, floors
+        speech level and noise floor (dB) at each frame (advances the state as push)."""
+        tr = self.push(f)
+        return tr.period, tr.closure, tr.silence, tr.level_db, tr.floor_db
 
     def push(self, f: FrameFeatures) -> TrackOut:
-        """Raw heights, closure/silence flags, periods, level and floor of these frames."""
-        per, closure, silence, levels, floors = self.classify(f)
-        m = len(f)
-        # gender=auto: each frame uses the pitch votes up to and including itself, so
-        # the decision does not depend on how the audio was split into chunks.
-        if self.p.gender == "auto":
-            voiced = np.isfinite(f.f0) & (per == Period.VOWEL)
-            with np.errstate(invalid="ignore"):
-                vf = np.cumsum(voiced & (f.f0 >= GENDER_F0_SPLIT_HZ)) + self._votes_f
-                vm = np.cumsum(voiced & (f.f0 < GENDER_F0_SPLIT_HZ)) + self._votes_m
-            female = (vf > vm).tolist()
-            if m:
-                self._votes_f, self._votes_m = int(vf[-1]), int(vm[-1])
-        else:
-            female = [self.p.gender == "female"] * m
-        ok = vowel_like(f.f1, f.f2)
-        hv_m = np.where(ok, height_from_formants(f.f1, f.f2, "male"), np.nan).tolist()
-        hv_f = np.where(ok, height_from_formants(f.f1, f.f2, "female"), np.nan).tolist()
-        per_l = per.tolist()
-        out = np.zeros(m)
-        alpha, decay = self.p.alpha, self.p.decay
-        for j in range(m):
-            hv = hv_f[j] if female[j] else hv_m[j]
-            if per_l[j] == Period.VOWEL and math.isfinite(hv):
-                h = hv
-                self._last_vowel = h
-            elif per_l[j] == Period.VOICELESS:
-                h = decay * self._prev
-            else:
-                h = alpha * self._last_vowel
-            out[j] = h
-            self._prev = h
-        return TrackOut(out, closure, silence, per, levels, floors)
+        """Raw heights, closure/silence flags, periods, level and floor of these frames.
+
+        The recursion over frames is ``kernels.track``: the noise floor is the minimum
+        of the last FLOOR_WINDOW frames; a frame is a vowel when its band power is above
+        both the floor + 10 dB and the speech level − 20 dB (D2); low frames at the floor
+        or in a run of 0.2 s are voiceless; D4 flags power dips with a voice bar or
+        nasal murmur; gender=auto uses the pitch votes up to each frame (so the result
+        does not depend on how the audio was split into chunks).
+        """
+        c = np.ascontiguousarray
+        heights, closure, silence, per, levels, floors = kernels.track(
+            c(f.band_power),
+            c(f.power),
+            c(f.low_ratio),
+            c(f.f1),
+            c(f.f2),
+            c(f.f0),
+            self._state,
+            self._recent,
+            self._hist,
+            self._consts,
+            self._flags,
+        )
+        return TrackOut(heights, closure, silence, per, levels, floors)
 
 
 @dataclass(frozen=True, slots=True)

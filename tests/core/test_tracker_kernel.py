@@ -1,0 +1,196 @@
+"""The compiled tracker recursion equals the plain Python one it replaced."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from lipstream.core import formants
+from lipstream.core.formants import FrameFeatures
+from lipstream.core.lipheight import (
+    CLOSURE_DIP_DB,
+    CLOSURE_LOW_RATIO,
+    CLOSURE_MAX_F1,
+    FLOOR_WINDOW,
+    GENDER_F0_SPLIT_HZ,
+    LEVEL_DECAY_DB,
+    RECENT_PEAK_FRAMES,
+    SILENCE_OVER_FLOOR_DB,
+    SILENCE_UNDER_LEVEL_DB,
+    VOICELESS_FRAMES,
+    VOWEL_OVER_FLOOR_DB,
+    VOWEL_UNDER_LEVEL_DB,
+    LipHeightTracker,
+    Period,
+    TrackOut,
+    height_from_formants,
+    power_db,
+    vowel_like,
+)
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import Framer
+
+FloatArray = npt.NDArray[np.float64]
+
+
+# The tracker as it was before kernels.track (session 1), kept as the reference.
+class ReferenceTracker:
+    """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
+
+    State (all O(1) or bounded): the last 2 s of frame power for the noise floor,
+    the speech-level tracker, the last vowel height, the previous height, the length
+    of the current low-power run, pitch votes for gender=auto.
+    """
+
+    def __init__(self, p: Params) -> None:
+        self.p = p
+        self._hist_db: FloatArray = np.zeros(0)
+        self._level = -math.inf
+        self._recent_vowel_db: list[float] = []  # dB of recent vowel frames (≤ 25)
+        self._low_run = 0
+        self._last_vowel = 0.0
+        self._prev = 0.0
+        self._votes_f = 0
+        self._votes_m = 0
+
+    @property
+    def gender(self) -> str:
+        if self.p.gender != "auto":
+            return self.p.gender
+        return "female" if self._votes_f > self._votes_m else "male"
+
+    def classify(
+        self, f: FrameFeatures
+    ) -> tuple[
+        npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray
+    ]:
+        """Periods (Table 1, causal), closure flags (D4), silence flags, and the
+        speech level and noise floor (dB) at each frame."""
+        m = len(f)
+        db = power_db(f.band_power)
+        per = np.zeros(m, dtype=np.int64)
+        closure = np.zeros(m, dtype=bool)
+        silence = np.zeros(m, dtype=bool)
+        levels = np.zeros(m)
+        hist = np.concatenate([self._hist_db, db])
+        if m == 0:
+            return per, closure, silence, levels, np.zeros(0)
+        nh = self._hist_db.size
+        padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), hist])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
+        floors = windows[nh : nh + m].min(axis=1)
+        # The rest is a recursion over frames; plain floats are faster than numpy scalars.
+        db_l, floor_l = db.tolist(), floors.tolist()
+        power_l, lr_l, f1_l = f.power.tolist(), f.low_ratio.tolist(), f.f1.tolist()
+        fixed = self.p.power == "fixed"
+        recent = self._recent_vowel_db
+        for j in range(m):
+            x = db_l[j]
+            floor = floor_l[j]
+            self._level = max(x, self._level - LEVEL_DECAY_DB)
+            levels[j] = self._level
+            if fixed:
+                is_low = power_l[j] < self.p.power_threshold
+                at_floor = False
+            else:
+                thr = max(floor + VOWEL_OVER_FLOOR_DB, self._level - VOWEL_UNDER_LEVEL_DB)
+                is_low = x < thr
+                at_floor = (
+                    x < floor + SILENCE_OVER_FLOOR_DB or x < self._level - SILENCE_UNDER_LEVEL_DB
+                )
+            self._low_run = self._low_run + 1 if is_low else 0
+            if is_low and (at_floor or self._low_run >= VOICELESS_FRAMES):
+                per[j] = Period.VOICELESS
+            elif is_low:
+                per[j] = Period.CONSONANT
+            else:
+                per[j] = Period.VOWEL
+            silence[j] = at_floor
+            if self.p.closure_detect:
+                peak = max(recent) if recent else x
+                dip = x < peak - CLOSURE_DIP_DB
+                f1 = f1_l[j]
+                murmur = lr_l[j] >= CLOSURE_LOW_RATIO and (
+                    not math.isfinite(f1) or f1 <= CLOSURE_MAX_F1
+                )
+                closure[j] = at_floor or (dip and murmur)
+            if not is_low:
+                recent.append(x)
+                if len(recent) > RECENT_PEAK_FRAMES:
+                    del recent[0]
+            elif len(recent) >= RECENT_PEAK_FRAMES:
+                del recent[0]
+        self._hist_db = hist[-FLOOR_WINDOW:]
+        return per, closure, silence, levels, floors
+
+    def push(self, f: FrameFeatures) -> TrackOut:
+        """Raw heights, closure/silence flags, periods, level and floor of these frames."""
+        per, closure, silence, levels, floors = self.classify(f)
+        m = len(f)
+        # gender=auto: each frame uses the pitch votes up to and including itself, so
+        # the decision does not depend on how the audio was split into chunks.
+        if self.p.gender == "auto":
+            voiced = np.isfinite(f.f0) & (per == Period.VOWEL)
+            with np.errstate(invalid="ignore"):
+                vf = np.cumsum(voiced & (f.f0 >= GENDER_F0_SPLIT_HZ)) + self._votes_f
+                vm = np.cumsum(voiced & (f.f0 < GENDER_F0_SPLIT_HZ)) + self._votes_m
+            female = (vf > vm).tolist()
+            if m:
+                self._votes_f, self._votes_m = int(vf[-1]), int(vm[-1])
+        else:
+            female = [self.p.gender == "female"] * m
+        ok = vowel_like(f.f1, f.f2)
+        hv_m = np.where(ok, height_from_formants(f.f1, f.f2, "male"), np.nan).tolist()
+        hv_f = np.where(ok, height_from_formants(f.f1, f.f2, "female"), np.nan).tolist()
+        per_l = per.tolist()
+        out = np.zeros(m)
+        alpha, decay = self.p.alpha, self.p.decay
+        for j in range(m):
+            hv = hv_f[j] if female[j] else hv_m[j]
+            if per_l[j] == Period.VOWEL and math.isfinite(hv):
+                h = hv
+                self._last_vowel = h
+            elif per_l[j] == Period.VOICELESS:
+                h = decay * self._prev
+            else:
+                h = alpha * self._last_vowel
+            out[j] = h
+            self._prev = h
+        return TrackOut(out, closure, silence, per, levels, floors)
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        {"gender": "female"},
+        {"gender": "male", "closure_detect": False},
+        {"power": "fixed"},
+        {"alpha": 0.3, "decay": 0.8},
+    ],
+)
+def test_compiled_tracker_equals_the_python_one(
+    natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], settings: dict
+) -> None:
+    parts = []
+    for x, sr in (natural_speech, speech):
+        fr = Framer(sr)
+        w = np.concatenate([fr.push(x), fr.flush()])
+        parts.append(formants.analyse(w, sr, 5000.0, 12))
+    feats = FrameFeatures.concat(parts)
+    p = make_params(sample_rate=16000, **settings)
+    new, ref = LipHeightTracker(p), ReferenceTracker(p)
+    rng = np.random.default_rng(3)
+    start = 0
+    while start < len(feats):
+        n = int(rng.integers(0, 40))
+        part = feats.rows(start, start + n)
+        a, b = new.push(part), ref.push(part)
+        for name in TrackOut.__slots__:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert new.gender == ref.gender
+        start += n
+    assert len(feats) > 400
