@@ -242,32 +242,28 @@ def openness(key: int, lip_height: float) -> float:
 def _round_to_one(weights: list[float]) -> list[float]:
     """Round to WEIGHT_DECIMALS and move the rounding residue onto the largest weight."""
     r = [round(w, WEIGHT_DECIMALS) for w in weights]
-    top = max(range(len(r)), key=lambda i: r[i])
+    top = r.index(max(r))  # the first largest, as max(range(n), key=r.__getitem__)
     r[top] = round(r[top] + (1.0 - sum(r)), WEIGHT_DECIMALS)
     return r
 
 
-def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
-    """The 15 Oculus/OpenXR viseme weights (all names, in OCULUS_VISEMES order; sum 1)."""
-    row, h = _check(viseme, key, lip_height)
+# The unchecked forms (row from _check, h clipped), shared by frame_fields, which checks
+# its arguments once for all the sets.
+def _oculus(row: str, key: int, h: float) -> dict[str, float]:
     o = openness(key, h)
     low, high = tables().oculus[row]
     w = _round_to_one([(1.0 - o) * a + o * b for a, b in zip(low, high, strict=True)])
     return dict(zip(OCULUS_VISEMES, w, strict=True))
 
 
-def rhubarb_shape(viseme: str | None, key: int, lip_height: float) -> str:
-    """The Rhubarb / Preston Blair mouth shape letter, ``"A"`` .. ``"H"`` or ``"X"``."""
-    row, h = _check(viseme, key, lip_height)
+def _rhubarb(row: str, key: int, h: float) -> str:
     t = tables()
     if key == KEYS[-1] and h >= t.wide_lip_height and row in t.rhubarb_wide:
         return t.rhubarb_wide[row]
     return t.rhubarb_by_key[row][key]
 
 
-def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
-    """ARKit mouth blendshape weights 0..1, every name of the table, mouthClose ≤ jawOpen."""
-    row, h = _check(viseme, key, lip_height)
+def _arkit(row: str, key: int, h: float) -> dict[str, float]:
     o = openness(key, h)
     t = tables()
     w = {
@@ -277,6 +273,24 @@ def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, 
     if "mouthClose" in w and "jawOpen" in w:
         w["mouthClose"] = min(w["mouthClose"], w["jawOpen"])
     return {n: round(v, WEIGHT_DECIMALS) for n, v in w.items()}
+
+
+def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+    """The 15 Oculus/OpenXR viseme weights (all names, in OCULUS_VISEMES order; sum 1)."""
+    row, h = _check(viseme, key, lip_height)
+    return _oculus(row, key, h)
+
+
+def rhubarb_shape(viseme: str | None, key: int, lip_height: float) -> str:
+    """The Rhubarb / Preston Blair mouth shape letter, ``"A"`` .. ``"H"`` or ``"X"``."""
+    row, h = _check(viseme, key, lip_height)
+    return _rhubarb(row, key, h)
+
+
+def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+    """ARKit mouth blendshape weights 0..1, every name of the table, mouthClose ≤ jawOpen."""
+    row, h = _check(viseme, key, lip_height)
+    return _arkit(row, key, h)
 
 
 def mouth_form(viseme: str | None, key: int = 0, lip_height: float = 0.0) -> float:
@@ -308,22 +322,19 @@ def frame_fields(
     unknown = sorted(outputs - DEFAULT_OUTPUTS)
     if unknown:
         raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
-    _, h = _check(viseme, key, lip_height)
+    row, h = _check(viseme, key, lip_height)
     out: dict[str, Any] = {}
     if "viseme" in outputs:
         out["viseme"] = viseme
     if "oculus" in outputs:
-        out["oculus"] = oculus_weights(viseme, key, h)
+        out["oculus"] = _oculus(row, key, h)
     if "rhubarb" in outputs:
-        out["rhubarb"] = rhubarb_shape(viseme, key, h)
+        out["rhubarb"] = _rhubarb(row, key, h)
     if "arkit" in outputs:
-        out["arkit"] = arkit_weights(viseme, key, h)
+        out["arkit"] = _arkit(row, key, h)
     if "mouth_form" in outputs:
-        out["mouth_form"] = mouth_form(viseme, key, h)
+        out["mouth_form"] = tables().form[row]
     if "live2d" in outputs:
         t = tables()
-        out["live2d"] = {
-            t.live2d_open: round(h, WEIGHT_DECIMALS),
-            t.live2d_form: mouth_form(viseme, key, h),
-        }
+        out["live2d"] = {t.live2d_open: round(h, WEIGHT_DECIMALS), t.live2d_form: t.form[row]}
     return out
