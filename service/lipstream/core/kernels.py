@@ -87,11 +87,20 @@ def _aberth_row(a: FloatArray, z: npt.NDArray[np.complex128]) -> bool:
             if dv == 0.0:
                 return False
             ratio = pv / dv
-            s = 0.0j
+            # s = Σ 1 / (zk − zj), with 1/d = conj(d) / |d|² (numba's complex division
+            # guards against overflow, which roots inside the unit circle cannot cause).
+            sr = 0.0
+            si = 0.0
             for j in range(p):
                 if j != k:
-                    s += 1.0 / (zk - z[j])
-            denom = 1.0 - ratio * s
+                    dr = zk.real - z[j].real
+                    di = zk.imag - z[j].imag
+                    q = dr * dr + di * di
+                    if q == 0.0:
+                        return False
+                    sr += dr / q
+                    si -= di / q
+            denom = 1.0 - ratio * complex(sr, si)
             if denom == 0.0:
                 return False
             w = ratio / denom
