@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -340,14 +341,11 @@ class EltStage:
         self.a = ANALYSIS_RATE_HZ // (2 * p.fps)
         self.reach = max(self.half, self.a)
         self.next_out = 0
-        self._base = 0  # 100 Hz index of _h[0]
-        self._h: FloatArray = np.zeros(0)
-        self._cl: npt.NDArray[np.bool_] = np.zeros(0, dtype=bool)
-        self._si: npt.NDArray[np.bool_] = np.zeros(0, dtype=bool)
-        self._per: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
-        self._lev: FloatArray = np.zeros(0)
-        self._flo: FloatArray = np.zeros(0)
-        self._feat: FrameFeatures | None = None
+        self._base = 0  # 100 Hz index of the first frame held
+        # The held 100 Hz frames, one plain list per field (indexing a list is what the
+        # per-frame reads below need; numpy pays per call for one element).
+        self._cols: dict[str, list[Any]] = {name: [] for name in _ELT_COLUMNS}
+        self._bands: list[npt.NDArray[np.float64]] = []
         self._n = 0  # 100 Hz frames received
 
     def push(
@@ -355,13 +353,24 @@ class EltStage:
     ) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
-        self._h = np.concatenate([self._h, tr.height])
-        self._cl = np.concatenate([self._cl, tr.closure])
-        self._si = np.concatenate([self._si, tr.silence])
-        self._per = np.concatenate([self._per, tr.period])
-        self._lev = np.concatenate([self._lev, tr.level_db])
-        self._flo = np.concatenate([self._flo, tr.floor_db])
-        self._feat = f if self._feat is None else FrameFeatures.concat([self._feat, f])
+        cols = self._cols
+        for name, values in (
+            ("h", tr.height),
+            ("cl", tr.closure),
+            ("si", tr.silence),
+            ("per", tr.period),
+            ("lev", tr.level_db),
+            ("flo", tr.floor_db),
+            ("f1", f.f1),
+            ("f2", f.f2),
+            ("db", power_db(f.band_power)),
+            ("lr", f.low_ratio),
+            ("hr", f.high_ratio),
+            ("f0", f.f0),
+            ("vo", f.voicing),
+        ):
+            cols[name].extend(values.tolist())
+        self._bands.extend(f.bands)
         self._n += len(tr.height)
         out: list[EltFrame] = []
         while True:
@@ -380,30 +389,31 @@ class EltStage:
 
     def _frame(self, i: int, j: int) -> EltFrame:
         b = self._base
+        c = self._cols
         lo = max(0, j - self.half) - b
         hi = min(self._n, j + self.half + 1) - b
-        height = float(self._h[lo:hi].mean())
+        hs = c["h"][lo:hi]
+        # The mean as numpy takes it (a plain left-to-right sum below 8 values).
+        height = sum(hs) / len(hs) if len(hs) < 8 else float(np.mean(hs))
         clo = max(0, j - self.a) - b
         chi = min(self._n, j + self.a + 1) - b
-        f = self._feat
-        assert f is not None
         k = j - b
         return EltFrame(
             index=i,
             height=height,
-            closure=bool(self._cl[clo:chi].any()),
-            silence=bool(self._si[clo:chi].all()),
-            period=int(self._per[k]),
-            f1=float(f.f1[k]),
-            f2=float(f.f2[k]),
-            power_db=float(power_db(f.band_power[k : k + 1])[0]),
-            low_ratio=float(f.low_ratio[k]),
-            high_ratio=float(f.high_ratio[k]),
-            f0=float(f.f0[k]),
-            voicing=float(f.voicing[k]),
-            level_db=float(self._lev[k]),
-            floor_db=float(self._flo[k]),
-            bands=f.bands[k].astype(np.float32),
+            closure=any(c["cl"][clo:chi]),
+            silence=all(c["si"][clo:chi]),
+            period=c["per"][k],
+            f1=c["f1"][k],
+            f2=c["f2"][k],
+            power_db=c["db"][k],
+            low_ratio=c["lr"][k],
+            high_ratio=c["hr"][k],
+            f0=c["f0"][k],
+            voicing=c["vo"][k],
+            level_db=c["lev"][k],
+            floor_db=c["flo"][k],
+            bands=self._bands[k].astype(np.float32),
         )
 
     def _trim(self) -> None:
@@ -411,13 +421,11 @@ class EltStage:
         keep_from = max(0, j_next - self.reach)
         drop = keep_from - self._base
         if drop > 0:
-            self._h = self._h[drop:]
-            self._cl = self._cl[drop:]
-            self._si = self._si[drop:]
-            self._per = self._per[drop:]
-            self._lev = self._lev[drop:]
-            self._flo = self._flo[drop:]
-            assert self._feat is not None
-            ff = self._feat
-            self._feat = FrameFeatures(*(getattr(ff, n)[drop:] for n in FrameFeatures.__slots__))
+            for col in self._cols.values():
+                del col[:drop]
+            del self._bands[:drop]
             self._base = keep_from
+
+
+#: The per-frame fields EltStage holds (TrackOut's and FrameFeatures').
+_ELT_COLUMNS = ("h", "cl", "si", "per", "lev", "flo", "f1", "f2", "db", "lr", "hr", "f0", "vo")

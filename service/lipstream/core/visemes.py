@@ -198,11 +198,12 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
         top = float(b.max())
         v[17] = (10.0 * top - ef.level_db) / DB_SCALE
         n = min(b.size, N_BANDS)
-        v[18 : 18 + n] = np.clip(b[:n] - top, BAND_SHAPE_MIN, 0.0) / BAND_SHAPE_SCALE
+        # (np.minimum/np.maximum: what np.clip computes, without its per-call overhead)
+        v[18 : 18 + n] = np.minimum(np.maximum(b[:n] - top, BAND_SHAPE_MIN), 0.0) / BAND_SHAPE_SCALE
         if norm.bands.size == b.size:
             rel = b[:n] - norm.bands[:n]
             v[18 + N_BANDS : 18 + N_BANDS + n] = (
-                np.clip(rel, -BAND_REL_MAX, BAND_REL_MAX) / BAND_SHAPE_SCALE
+                np.minimum(np.maximum(rel, -BAND_REL_MAX), BAND_REL_MAX) / BAND_SHAPE_SCALE
             )
     return v
 
