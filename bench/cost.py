@@ -55,6 +55,7 @@ import numpy.typing as npt
 from scipy.io import wavfile
 
 from bench.corpus import REPO_ROOT, load_corpus
+from lipstream.core import kernels
 from lipstream.core.session import Session, SessionConfig
 
 SR = 16000
@@ -67,9 +68,10 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("pcm.decode", "core/pcm.py", "decode"),
     ("Framer.push", "core/pcm.py", "push"),
     ("formants.analyse", "core/formants.py", "analyse"),
-    ("  formants.levinson", "core/formants.py", "levinson"),
-    ("  formants.formants_from_lpc", "core/formants.py", "formants_from_lpc"),
+    ("  kernels.lpc_formants (Levinson + roots, compiled)", "core/kernels.py", "lpc_formants"),
+    ("  kernels.spectral_cues (compiled)", "core/kernels.py", "spectral_cues"),
     ("LipHeightTracker.push", "core/lipheight.py", "push"),
+    ("  kernels.track (compiled)", "core/kernels.py", "track"),
     ("EltStage.push", "core/lipheight.py", "push"),
     ("LimitedFilter.push", "core/streaming.py", "push"),
     ("VisemeStage.observe", "core/visemes.py", "observe"),
@@ -468,6 +470,7 @@ def markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    kernels.warm_up()  # steady state: the kernels compile (or load) once per process
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sessions", type=int, default=200)
