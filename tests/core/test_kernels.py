@@ -64,3 +64,61 @@ def test_rows_that_do_not_converge_take_the_eigenvalue_path(
     got = formants.analyse(windows, sr, 5000.0, 12)
     assert _same(got.f1, ref.f1, 1e-6).all() and _same(got.f2, ref.f2, 1e-6).all()
     assert np.isfinite(got.f1[::3]).any()
+
+
+def test_kernels_refuse_inconsistent_shapes() -> None:
+    """numba does not check bounds: a wrong shape must raise, not read past an array."""
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        kernels.viseme_cues(
+            np.zeros((2, kernels.VISEME_FIELDS)),
+            np.zeros((2, 18)),
+            np.ones(6),
+            np.zeros(3),  # the speaker's band means must have one value per band
+            np.ones(kernels.VISEME_CONSTS),
+            54,
+        )
+    one = np.ones(3)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        kernels.track(
+            one,
+            one[:2],  # one power value short
+            one,
+            one,
+            one,
+            one,
+            np.zeros(kernels.TRACK_STATE),
+            np.zeros(25),
+            np.zeros(200),
+            np.zeros(kernels.TRACK_CONSTS),
+            np.zeros(4, np.int64),
+        )
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        kernels.spectral_cues(
+            np.zeros((2, 8)), np.ones((2, 9)), np.ones((1, 8)), 4, 1, 6, 1, 2, 3, 1.0, 1.0, 0.3
+        )
+
+
+def test_viseme_cues_equal_the_python_cues(natural_speech: tuple[np.ndarray, int]) -> None:
+    from lipstream.core.lipheight import EltStage, LipHeightTracker
+    from lipstream.core.params import make_params
+    from lipstream.core.visemes import SpeakerNorm, VisemeStage, frame_cues
+
+    x, sr = natural_speech
+    p = make_params(sample_rate=sr)
+    fr = Framer(sr)
+    feats = formants.analyse(np.concatenate([fr.push(x), fr.flush()]), sr, 5000.0, 12)
+    n_out = len(feats) * p.fps // 100
+    elt = EltStage(p).push(LipHeightTracker(p).push(feats), feats, final_total=n_out)
+    norm = SpeakerNorm()
+    ref = []
+    for ef in elt:
+        norm.update(ef)
+        ref.append(frame_cues(ef, norm))
+    stage = VisemeStage(p, 1)
+    for ef in elt:
+        stage.observe(ef)
+    stage._advance(len(elt))
+    got = np.array([stage._cues[ef.index] for ef in elt])
+    np.testing.assert_array_equal(got, np.array(ref))
+    assert stage.speaker.lf1 == norm.lf1 and np.array_equal(stage.speaker.bands, norm.bands)
+    assert len(elt) > 25

@@ -188,6 +188,10 @@ def spectral_cues(
     """
     m, nbin = p0.shape
     win = raw.shape[1]
+    if raw.shape[0] != m or ac.shape[0] != m or not (0 < lo <= kept < nbin):
+        raise ValueError("spectral_cues: inconsistent shapes")  # numba does not check bounds
+    if not (lag_lo >= 2 and lag_hi + 1 < ac.shape[1] and band_lo >= 0):
+        raise ValueError("spectral_cues: lag or band range outside the arrays")
     power = np.empty(m)
     band_power = np.empty(m)
     low_ratio = np.empty(m)
@@ -310,6 +314,19 @@ def track(
     2 voiceless), the speech level and the noise floor (dB), each (m,).
     """
     m = band_power.shape[0]
+    if (
+        power.shape[0] != m
+        or low_ratio.shape[0] != m
+        or f1.shape[0] != m
+        or f2.shape[0] != m
+        or f0.shape[0] != m
+        or state.shape[0] < TRACK_STATE
+        or consts.shape[0] < TRACK_CONSTS
+        or flags.shape[0] < 4
+        or hist.shape[0] < 1
+        or recent.shape[0] < 1
+    ):
+        raise ValueError("track: inconsistent shapes")  # numba does not check bounds
     heights = np.empty(m)
     closure = np.zeros(m, dtype=np.bool_)
     silence = np.zeros(m, dtype=np.bool_)
@@ -423,6 +440,135 @@ def track(
     return heights, closure, silence, periods, levels, floors
 
 
+#: Columns of ``viseme_cues``'s per-frame input.
+(
+    V_POWER_DB,
+    V_LEVEL_DB,
+    V_FLOOR_DB,
+    V_F1,
+    V_F2,
+    V_LOW_RATIO,
+    V_HIGH_RATIO,
+    V_VOICING,
+    V_F0,
+    V_CLOSURE,
+    V_SILENCE,
+    V_PERIOD,
+) = range(12)
+VISEME_FIELDS = 12
+#: Slots of the speaker state (visemes.SpeakerNorm) and of ``viseme_cues``'s constants.
+N_LF1, N_LF2, N_LF0, N_FORMANT, N_PITCH, N_BANDS_SEEN = range(6)
+(
+    K_REL_LEVEL_MIN,
+    K_DB_SCALE,
+    K_OVER_FLOOR_MAX,
+    K_LOG_REF_F1,
+    K_LOG_REF_F2,
+    K_BAND_SHAPE_MIN,
+    K_BAND_SHAPE_SCALE,
+    K_BAND_REL_MAX,
+    K_MEMORY,
+) = range(9)
+VISEME_CONSTS = 9
+
+
+@_jit
+def viseme_cues(
+    fields: FloatArray,
+    bands: FloatArray,
+    norm: FloatArray,
+    norm_bands: FloatArray,
+    consts: FloatArray,
+    n_cues: int,
+) -> FloatArray:
+    """``visemes.SpeakerNorm.update`` then ``visemes.frame_cues`` for ``n`` frames in order.
+
+    ``fields`` (n, VISEME_FIELDS) per frame (V_* columns; closure/silence as 0/1, period
+    0 vowel / 1 consonant / 2 voiceless), ``bands`` (n, B) log10 band energies; the speaker
+    state ``norm`` (N_* slots; ``N_BANDS_SEEN`` = 0 until the first speech frame) and
+    ``norm_bands`` (B,) are updated in place.  Returns the cue vectors (n, n_cues).
+    """
+    n, nb = bands.shape
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        fields.shape[0] != n
+        or fields.shape[1] < VISEME_FIELDS
+        or norm_bands.shape[0] != nb
+        or norm.shape[0] < 6
+        or consts.shape[0] < VISEME_CONSTS
+        or n_cues < 18 + 2 * nb
+    ):
+        raise ValueError("viseme_cues: inconsistent shapes")
+    out = np.zeros((n, n_cues))
+    memory = consts[K_MEMORY]
+    for i in range(n):
+        fr = fields[i]
+        per = int(fr[V_PERIOD])
+        f1, f2, f0 = fr[V_F1], fr[V_F2], fr[V_F0]
+        # --- the speaker state at this frame
+        if fr[V_SILENCE] == 0.0:
+            if per != 2:
+                if norm[N_BANDS_SEEN] == 0.0:
+                    for k in range(nb):
+                        norm_bands[k] = bands[i, k]
+                    norm[N_BANDS_SEEN] = 1.0
+                else:
+                    cnt = min(norm[N_BANDS_SEEN] + 1.0, memory)
+                    norm[N_BANDS_SEEN] = cnt
+                    for k in range(nb):
+                        norm_bands[k] = norm_bands[k] + (bands[i, k] - norm_bands[k]) / cnt
+            if per == 0:
+                if math.isfinite(f1) and math.isfinite(f2) and f1 > 0 and f2 > 0:
+                    norm[N_FORMANT] = min(norm[N_FORMANT] + 1.0, memory)
+                    w = 1.0 / norm[N_FORMANT]
+                    norm[N_LF1] += w * (math.log(f1) - norm[N_LF1])
+                    norm[N_LF2] += w * (math.log(f2) - norm[N_LF2])
+                if math.isfinite(f0) and f0 > 0:
+                    norm[N_PITCH] = min(norm[N_PITCH] + 1.0, memory)
+                    norm[N_LF0] += (math.log(f0) - norm[N_LF0]) / norm[N_PITCH]
+        # --- the cues
+        v = out[i]
+        dbs = consts[K_DB_SCALE]
+        rel = fr[V_POWER_DB] - fr[V_LEVEL_DB]
+        v[0] = min(0.0, max(consts[K_REL_LEVEL_MIN], rel)) / dbs
+        v[1] = min(consts[K_OVER_FLOOR_MAX], max(0.0, fr[V_POWER_DB] - fr[V_FLOOR_DB])) / dbs
+        if math.isfinite(f1) and math.isfinite(f2) and f1 > 0 and f2 > 0:
+            l1, l2 = math.log(f1), math.log(f2)
+            v[2] = 1.0
+            v[3] = l1 - consts[K_LOG_REF_F1]
+            v[4] = l2 - consts[K_LOG_REF_F2]
+            v[5] = l1 - norm[N_LF1]
+            v[6] = l2 - norm[N_LF2]
+        lr, hr, vo = fr[V_LOW_RATIO], fr[V_HIGH_RATIO], fr[V_VOICING]
+        v[7] = lr if math.isfinite(lr) else 0.0
+        v[8] = hr if math.isfinite(hr) else 0.0
+        v[9] = vo if math.isfinite(vo) else 0.0
+        if math.isfinite(f0) and f0 > 0:
+            v[10] = 1.0
+            v[11] = math.log(f0) - norm[N_LF0]
+        v[12] = fr[V_CLOSURE]
+        v[13] = fr[V_SILENCE]
+        v[14] = 1.0 if per == 0 else 0.0
+        v[15] = 1.0 if per == 1 else 0.0
+        v[16] = 1.0 if per == 2 else 0.0
+        top = bands[i, 0]
+        for k in range(1, nb):
+            top = max(top, bands[i, k])
+        v[17] = (10.0 * top - fr[V_LEVEL_DB]) / dbs
+        shape_min, shape_scale, rel_max = (
+            consts[K_BAND_SHAPE_MIN],
+            consts[K_BAND_SHAPE_SCALE],
+            consts[K_BAND_REL_MAX],
+        )
+        for k in range(nb):
+            v[18 + k] = min(max(bands[i, k] - top, shape_min), 0.0) / shape_scale
+        if norm[N_BANDS_SEEN] > 0.0:
+            for k in range(nb):
+                r = bands[i, k] - norm_bands[k]
+                v[18 + nb + k] = min(max(r, -rel_max), rel_max) / shape_scale
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now."""
     r = np.zeros((1, 13))
@@ -435,3 +581,5 @@ def warm_up() -> None:
     st = np.zeros(TRACK_STATE)
     consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
     track(one, one, one, one, one, one, st, np.zeros(25), np.zeros(200), consts, flags)
+    ones = np.ones(VISEME_CONSTS)  # (no scale of 0: numba raises on division by zero)
+    viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)

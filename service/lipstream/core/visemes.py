@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS
 from lipstream.core.lipheight import EltFrame, Period
 from lipstream.core.params import PAPER_FPS, Params
@@ -208,6 +209,36 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
     return v
 
 
+def _cue_fields(ef: EltFrame) -> tuple[float, ...]:
+    """One row of kernels.viseme_cues's per-frame input (its V_* columns)."""
+    return (
+        ef.power_db,
+        ef.level_db,
+        ef.floor_db,
+        ef.f1,
+        ef.f2,
+        ef.low_ratio,
+        ef.high_ratio,
+        ef.voicing,
+        ef.f0,
+        float(ef.closure),
+        float(ef.silence),
+        float(ef.period),
+    )
+
+
+_CUE_CONSTS = np.zeros(kernels.VISEME_CONSTS)
+_CUE_CONSTS[kernels.K_REL_LEVEL_MIN] = REL_LEVEL_MIN_DB
+_CUE_CONSTS[kernels.K_DB_SCALE] = DB_SCALE
+_CUE_CONSTS[kernels.K_OVER_FLOOR_MAX] = OVER_FLOOR_MAX_DB
+_CUE_CONSTS[kernels.K_LOG_REF_F1] = math.log(REF_F1_HZ)
+_CUE_CONSTS[kernels.K_LOG_REF_F2] = math.log(REF_F2_HZ)
+_CUE_CONSTS[kernels.K_BAND_SHAPE_MIN] = BAND_SHAPE_MIN
+_CUE_CONSTS[kernels.K_BAND_SHAPE_SCALE] = BAND_SHAPE_SCALE
+_CUE_CONSTS[kernels.K_BAND_REL_MAX] = BAND_REL_MAX
+_CUE_CONSTS[kernels.K_MEMORY] = SPEAKER_MEMORY_FRAMES
+
+
 def context_offsets(fps: int) -> tuple[int, ...]:
     """:data:`CONTEXT_24` at ``fps`` (durations kept), duplicates removed, sorted."""
     return tuple(sorted({round(o * fps / PAPER_FPS) for o in CONTEXT_24}))
@@ -364,6 +395,8 @@ class VisemeStage:
         self._frames: dict[int, EltFrame] = {}  # observed, cues not yet computed
         self._cues: dict[int, FloatArray] = {}  # index → cue vector
         self._norm = SpeakerNorm()
+        #: the speaker state as arrays, once the compiled path has taken it over
+        self._kstate: tuple[FloatArray, FloatArray] | None = None
         self._next_cue = 0  # next frame index whose cues (and speaker update) are due
 
     @property
@@ -377,11 +410,52 @@ class VisemeStage:
 
     def _advance(self, upto: int) -> None:
         """Compute cues (and advance the speaker means) through frame ``upto``."""
+        run: list[EltFrame] = []
         while self._next_cue <= upto and self._next_cue in self._frames:
-            ef = self._frames.pop(self._next_cue)
-            self._norm.update(ef)
-            self._cues[ef.index] = frame_cues(ef, self._norm)
+            run.append(self._frames.pop(self._next_cue))
             self._next_cue += 1
+        if not run:
+            return
+        if any(len(ef.bands) != N_BANDS for ef in run):
+            self._norm, self._kstate = self.speaker, None  # back from the arrays, if used
+            for ef in run:  # no band energies (not from the streaming ELT): plain Python
+                self._norm.update(ef)
+                self._cues[ef.index] = frame_cues(ef, self._norm)
+            return
+        # kernels.viseme_cues: SpeakerNorm.update + frame_cues for the whole run, compiled.
+        cues = kernels.viseme_cues(
+            np.array([_cue_fields(ef) for ef in run]),
+            np.array([ef.bands for ef in run], dtype=np.float64),
+            *self._norm_state(),
+        )
+        for ef, row in zip(run, cues, strict=True):
+            self._cues[ef.index] = row
+
+    def _norm_state(self) -> tuple[FloatArray, FloatArray, FloatArray, int]:
+        """The speaker state as kernels.viseme_cues updates it (written back by views)."""
+        nm = self._norm
+        if self._kstate is None:
+            st = np.array([nm.lf1, nm.lf2, nm.lf0, nm.n_formant, nm.n_pitch, nm.n_bands])
+            bands = nm.bands.copy() if nm.bands.size == N_BANDS else np.zeros(N_BANDS)
+            self._kstate = (st, bands)
+        st, bands = self._kstate
+        return st, bands, _CUE_CONSTS, N_CUES
+
+    @property
+    def speaker(self) -> SpeakerNorm:
+        """The speaker state after the frames whose cues are computed so far."""
+        if self._kstate is not None:
+            st, bands = self._kstate
+            return SpeakerNorm(
+                lf1=float(st[kernels.N_LF1]),
+                lf2=float(st[kernels.N_LF2]),
+                lf0=float(st[kernels.N_LF0]),
+                n_formant=float(st[kernels.N_FORMANT]),
+                n_pitch=float(st[kernels.N_PITCH]),
+                bands=bands.copy() if st[kernels.N_BANDS_SEEN] > 0 else np.zeros(0),
+                n_bands=float(st[kernels.N_BANDS_SEEN]),
+            )
+        return self._norm
 
     def scores(self, ef: EltFrame, key: int, lip: float) -> FloatArray:
         """Class scores ``(9,)`` of decided frame ``ef`` (uses frames ≤ index + reach)."""
