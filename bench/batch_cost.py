@@ -1,7 +1,7 @@
 """CPU per second of audio per session: each session pushed alone vs one batched
 analysis step per tick for all sessions (``lipstream.core.batch.push_many``).
 
-    python -m bench.batch_cost [--sessions 100] [--seconds 10] [--chunk-ms 100]
+    python -m bench.batch_cost [--sessions 100] [--seconds 10] [--chunk-ms 100] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -51,15 +51,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--sessions", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--chunk-ms", type=float, default=100.0)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per row; the median is shown")
     a = ap.parse_args(argv)
     print(f"{a.sessions} sessions x {a.seconds} s of 16 kHz speech, {a.chunk_ms:g} ms chunks")
-    print("| path | outputs | ms CPU / audio s / session |")
-    print("|---|---|---|")
+    print(f"| path | outputs | ms CPU / audio s / session (median of {a.repeats}) | min | max |")
+    print("|---|---|---|---|---|")
     for outputs, label in ((None, "all"), (frozenset({"key", "lip_height"}), "key + lip")):
         for batched in (False, True):
-            v = run(a.sessions, a.seconds, a.chunk_ms, batched, outputs)
+            args = (a.sessions, a.seconds, a.chunk_ms, batched, outputs)
+            vs = [run(*args) for _ in range(a.repeats)]
             path = "batched per tick" if batched else "one push per session"
-            print(f"| {path} | {label} | {v:.2f} |")
+            print(f"| {path} | {label} | {np.median(vs):.2f} | {min(vs):.2f} | {max(vs):.2f} |")
 
 
 if __name__ == "__main__":
