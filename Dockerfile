@@ -26,9 +26,8 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY service/ service/
 # numpy, scipy and numba install as manylinux wheels, so no compiler is needed even here.
-# The warm-up compiles the engine's numba kernels into the package's __pycache__, which
-# the runtime stage copies (a CPU unlike the build machine's recompiles them in memory at
-# start, before the server listens).
+# The last step checks that the engine's numba kernels compile (numba caches only in a
+# writable directory, so the runtime caches them in NUMBA_CACHE_DIR under /tmp instead).
 RUN /opt/lipstream/bin/pip install . \
  && /opt/lipstream/bin/python -c "import lipstream.server.app" \
  && /opt/lipstream/bin/python -c "from lipstream.core import kernels; kernels.warm_up()"
@@ -45,7 +44,10 @@ ENV PATH=/opt/lipstream/bin:$PATH \
     LIPSTREAM_SERVER_HOST=0.0.0.0 \
     LIPSTREAM_SERVER_PORT=8765 \
     LIPSTREAM_SERVER_DRAIN_TIMEOUT_S=10 \
-    LIPSTREAM_SERVER_LOG_LEVEL=info
+    LIPSTREAM_SERVER_LOG_LEVEL=info \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
+# `lipstream serve` compiles the kernels (≈ 6 s) into NUMBA_CACHE_DIR before it listens, at
+# the first start of a container; a restart of the same container loads them in < 1 s.
 # Numeric, so Kubernetes' runAsNonRoot can check it without reading /etc/passwd.
 USER 10001:10001
 WORKDIR /tmp

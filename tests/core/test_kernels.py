@@ -122,3 +122,26 @@ def test_viseme_cues_equal_the_python_cues(natural_speech: tuple[np.ndarray, int
     np.testing.assert_array_equal(got, np.array(ref))
     assert stage.speaker.lf1 == norm.lf1 and np.array_equal(stage.speaker.bands, norm.bands)
     assert len(elt) > 25
+
+
+def test_no_writable_cache_means_compiled_in_memory_not_a_crash(tmp_path: object) -> None:
+    """A read-only install (no writable __pycache__, no NUMBA_CACHE_DIR, no home) must
+    still run: numba refuses ``cache=True`` there, and the kernels compile uncached."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "from lipstream.core import kernels; kernels.warm_up(); "
+        "from lipstream.core.session import Session, SessionConfig; "
+        "import numpy as np; s = Session(SessionConfig()); "
+        "s.push(np.zeros(16000, np.int16).tobytes()); print(kernels.CACHED, len(s.flush()))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    # Only a locator that never applies to a plain .py file: no cache location at all.
+    env["NUMBA_CACHE_LOCATOR_CLASSES"] = "ZipCacheLocator"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[0] == "False"

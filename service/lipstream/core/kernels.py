@@ -9,9 +9,11 @@ same F1/F2 as the eigenvalues to 1e-11 Hz (``tests/core/test_kernels.py``).  A r
 iteration has not converged in :data:`MAX_SWEEPS` sweeps is flagged, and the caller
 takes the eigenvalue path for it.
 
-The functions are compiled on first use and cached on disk (numba ``cache=True``, in
-``__pycache__`` or ``NUMBA_CACHE_DIR``); :func:`warm_up` compiles them up front, so that
-a server does not stall its first session.
+The functions are compiled on first use (≈ 6 s for all of them) and cached on disk
+(numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
+this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
+is writable they are compiled in memory at each start (:data:`CACHED` is False).
+:func:`warm_up` compiles them up front, so that a server does not stall its first session.
 """
 
 from __future__ import annotations
@@ -37,8 +39,18 @@ ROOT_TOL = 1e-13
 MAX_REFLECTION = 0.9999
 
 
+#: Whether the kernels are cached on disk (False: no writable cache directory was found,
+#: e.g. a read-only install without NUMBA_CACHE_DIR; they compile in memory at each start).
+CACHED = True
+
+
 def _jit(f: F) -> F:
-    return cast(F, numba.njit(cache=True, nogil=True)(f))
+    global CACHED
+    try:
+        return cast(F, numba.njit(cache=True, nogil=True)(f))
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        CACHED = False
+        return cast(F, numba.njit(nogil=True)(f))
 
 
 @_jit
