@@ -177,12 +177,18 @@ class App:
         self.worker = worker
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = Metrics.create(self.registry)
+        # The per-message label children, looked up once (prometheus_client hashes the
+        # label values on every .labels() call).
+        self._live_audio_seconds = self.metrics.audio_seconds.labels(source="live")
+        self._publish_frames_sent = self.metrics.frames_sent.labels(role="publish")
+        self._subscribe_frames_sent = self.metrics.frames_sent.labels(role="subscribe")
         self.hub = Hub()
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
         self.state = ServerState.STARTING
         self._server: Server | None = None
         self._drain = asyncio.Event()
+        self._drain_waiter: asyncio.Future[Any] | None = None
         self._close_subscribers = asyncio.Event()
         self._sessions_total = 0
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
@@ -255,6 +261,8 @@ class App:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
         await self.broker.close()
+        if self._drain_waiter is not None:
+            self._drain_waiter.cancel()
         self.state = ServerState.STOPPED
         log.info("stopped")
 
@@ -418,13 +426,16 @@ class App:
     async def _recv(self, ws: ServerConnection, timeout: float) -> str | bytes | EndReason | None:
         """Next message; ``None`` on idle timeout; an EndReason on close or drain."""
         recv = asyncio.ensure_future(ws.recv())
-        drain = asyncio.ensure_future(self._drain.wait())
+        # One waiter on the drain event for every connection and message (a task per
+        # message, created and cancelled, was a measurable share of the server's CPU).
+        if self._drain_waiter is None:
+            self._drain_waiter = asyncio.ensure_future(self._drain.wait())
+        drain = self._drain_waiter
         try:
             done, _ = await asyncio.wait(
                 {recv, drain}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
             )
         finally:
-            drain.cancel()
             if not recv.done():
                 recv.cancel()  # websockets: cancelling recv() loses no data
         if recv in done:
@@ -478,7 +489,7 @@ class App:
                     out = await self._receive(proto, got)
                     if isinstance(got, bytes) and proto.start is not None:
                         self.metrics.chunk_seconds.observe(time.perf_counter() - t0)
-                        self.metrics.audio_seconds.labels(source="live").inc(
+                        self._live_audio_seconds.inc(
                             (proto.samples - before) / proto.start.sample_rate
                         )
                 await self._emit(ws, proto, route.room, out)
@@ -537,7 +548,7 @@ class App:
                 frames += 1
             await ws.send(encode(m, fmt))
         if frames:
-            self.metrics.frames_sent.labels(role="publish").inc(frames)
+            self._publish_frames_sent.inc(frames)
 
     async def _subscribe(self, ws: ServerConnection, route: Route) -> None:
         assert route.room is not None
@@ -579,7 +590,7 @@ class App:
     async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
         await ws.send(encode(m, fmt))
         if isinstance(m, Mouth):
-            self.metrics.frames_sent.labels(role="subscribe").inc()
+            self._subscribe_frames_sent.inc()
 
 
 @contextlib.asynccontextmanager
