@@ -36,6 +36,8 @@ fails (unless ``--no-stop``).  Each step is a fresh server:
      ``default_session_factory``) over the same chunks beforehand and records how many
      frames each push returns.  This includes queueing in the server, both loopback
      hops and the generator's own event-loop delay (see ``send lag``).
+   * event loop lag: p99 of ``lipstream_event_loop_lag_seconds`` (how late the server's
+     loop woke a 100 ms timer), the queueing every message of every connection waits.
    * send lag: how late the generator sent chunks versus their schedule (p99): a
      generator that cannot keep up, or TCP back-pressure from a server that cannot.
    * drops: ``lipstream_dropped_frames_total`` (subscriber queues; publishers never drop
@@ -87,6 +89,7 @@ LIMIT_MS = 20.0
 RAMP = (5, 10, 15, 20, 25, 30, 40, 50, 70, 100, 140, 200, 400, 1000)
 HIST = "lipstream_chunk_processing_seconds"
 STEPS = "lipstream_analysis_step_sessions"
+LAG = "lipstream_event_loop_lag_seconds"
 
 
 # --- audio and the exact chunk → frames map --------------------------------------------
@@ -275,10 +278,10 @@ def metric(m: dict[str, float], prefix: str) -> float:
     return sum(v for k, v in m.items() if k.startswith(prefix))
 
 
-def buckets(m: dict[str, float]) -> list[tuple[float, float]]:
+def buckets(m: dict[str, float], name: str = HIST) -> list[tuple[float, float]]:
     out = []
     for k, v in m.items():
-        if k.startswith(HIST + "_bucket{"):
+        if k.startswith(name + "_bucket{"):
             le = k.split('le="', 1)[1].split('"', 1)[0]
             out.append((float(le), v))
     return sorted(out)
@@ -515,6 +518,9 @@ def run_step(
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
         "messages_per_step": stepped / steps if steps > 0 else float("nan"),
+        "loop_lag_p99_ms": 1000.0 * hist_quantile(buckets(m0, LAG), buckets(m1, LAG), 0.99)
+        if buckets(m1, LAG)
+        else float("nan"),
         "server_env": dict(server_env or {}),
         "chunks_in_window": buckets(m1)[-1][1] - buckets(m0)[-1][1] if b1 else 0,
         "client_p50_ms": q(lat, 50),
@@ -554,17 +560,18 @@ def run_step(
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
     head = (
         "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
-        "(histogram, DSP) | messages / analysis step "
+        "(histogram, DSP) | event loop lag p99 ms | messages / analysis step "
         "| client p50 / p99 / max ms (send → frames) | send lag p99 ms "
         "| chunks > 20 ms | dropped / missing / errors | RSS KiB / session "
         "| server waiting for CPU | probe late p99 / max ms | load 1m | pass |"
     )
-    out = [head, "|" + " --- |" * 15]
+    out = [head, "|" + " --- |" * 16]
     for r in rows:
         out.append(
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
             f"| {r['cpu_ms_per_audio_s']:.2f} "
             f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
+            f"| {r.get('loop_lag_p99_ms', float('nan')):.1f} "
             f"| {r.get('messages_per_step', float('nan')):.1f} "
             f"| {r['client_p50_ms']:.2f} / {r['client_p99_ms']:.2f} / {r['client_max_ms']:.1f} "
             f"| {r['send_lag_p99_ms']:.2f} "

@@ -151,3 +151,16 @@ async def test_the_configured_window_reaches_the_batcher() -> None:
         assert app._batcher is not None and app._batcher.window_s == 0.03
     async with running(make_config(server={"batch_analysis": False})) as app:
         assert app._batcher is None
+
+
+async def test_the_event_loop_lag_is_observed() -> None:
+    """lipstream_event_loop_lag_seconds gets a sample every 100 ms while serving."""
+    async with running(make_config()) as app:
+        for _ in range(100):  # bounded: 10 s at most
+            n = app.registry.get_sample_value("lipstream_event_loop_lag_seconds_count")
+            if n is not None and n >= 2:
+                break
+            await asyncio.sleep(0.1)
+        assert n is not None and n >= 2
+        lag = app.registry.get_sample_value("lipstream_event_loop_lag_seconds_sum")
+        assert lag is not None and lag >= 0.0

@@ -78,6 +78,9 @@ from lipstream.server.rooms import Hub
 
 log = logging.getLogger("lipstream.server")
 
+#: How often the event loop's lateness is sampled (lipstream_event_loop_lag_seconds).
+LOOP_LAG_PERIOD_S = 0.1
+
 PUBLISH_PATH: Final = "/v1/publish"
 SUBSCRIBE_PATH: Final = "/v1/subscribe"
 #: Room names: short, and safe as Redis channel suffixes and in logs.
@@ -189,6 +192,7 @@ class App:
         self._server: Server | None = None
         self._drain = asyncio.Event()
         self._drain_waiter: asyncio.Future[Any] | None = None
+        self._lag_probe: asyncio.Future[None] | None = None
         self._close_subscribers = asyncio.Event()
         self._sessions_total = 0
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
@@ -236,6 +240,16 @@ class App:
         )
         self.port = self._server.sockets[0].getsockname()[1]
         self.state = ServerState.SERVING
+        self._lag_probe = asyncio.ensure_future(self._watch_loop_lag())
+
+    async def _watch_loop_lag(self, period: float = LOOP_LAG_PERIOD_S) -> None:
+        """Observe how late a ``period`` timer fires: the loop's queueing delay, which
+        every chunk and frame of every connection waits on top of its own work."""
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(period)
+            self.metrics.loop_lag_seconds.observe(max(0.0, loop.time() - t0 - period))
 
     async def shutdown(self) -> None:
         """Drain and stop (idempotent): see the module docstring."""
@@ -261,8 +275,9 @@ class App:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
         await self.broker.close()
-        if self._drain_waiter is not None:
-            self._drain_waiter.cancel()
+        for task in (self._drain_waiter, self._lag_probe):
+            if task is not None:
+                task.cancel()
         self.state = ServerState.STOPPED
         log.info("stopped")
 

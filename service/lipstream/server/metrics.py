@@ -14,6 +14,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 #: Buckets for the per-chunk processing time (seconds): 50 µs .. 0.5 s.
 CHUNK_BUCKETS = (5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.5)
 
+#: Buckets for the event loop's lateness (seconds): 0.5 ms .. 1 s.
+LAG_BUCKETS = (5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.25, 1.0)
 #: Buckets for the messages per batched analysis step.
 STEP_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
@@ -31,6 +33,7 @@ class Metrics:
     analyze_requests: Counter
     throttled_seconds: Counter
     analysis_step_sessions: Histogram
+    loop_lag_seconds: Histogram
 
     @classmethod
     def create(cls, registry: CollectorRegistry) -> Metrics:
@@ -85,6 +88,13 @@ class Metrics:
             throttled_seconds=Counter(
                 "lipstream_throttled_seconds",
                 "Wall time publishers were held back for sending faster than real time",
+                registry=registry,
+            ),
+            loop_lag_seconds=Histogram(
+                "lipstream_event_loop_lag_seconds",
+                "How late the event loop woke a 100 ms timer: time every connection waited "
+                "for the loop",
+                buckets=LAG_BUCKETS,
                 registry=registry,
             ),
             analysis_step_sessions=Histogram(
