@@ -9,12 +9,12 @@ from lipstream.core import formants, kernels
 from lipstream.core.pcm import Framer
 
 
-def _autocorr(windows: np.ndarray, sr: int) -> tuple[np.ndarray, float]:
-    window, nfft, kept, lagwin = formants._plan(windows.shape[1] - 1, sr, 5000.0, 12)
+def _autocorr(windows: np.ndarray, sr: int, order: int = 12) -> tuple[np.ndarray, float]:
+    window, nfft, kept, lagwin = formants._plan(windows.shape[1] - 1, sr, 5000.0, order)
     x = (windows[:, 1:] - 0.97 * windows[:, :-1]) * window
     spec = np.fft.rfft(x, nfft, axis=1)
     pw = spec.real**2 + spec.imag**2
-    r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, :13] * lagwin
+    r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, : order + 1] * lagwin
     return r, 2.0 * kept * sr / nfft
 
 
@@ -29,20 +29,23 @@ def _same(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
         return both_nan | (np.abs(a - b) <= tol)
 
 
-def test_kernel_equals_levinson_and_eigenvalues(natural_speech: tuple[np.ndarray, int]) -> None:
+@pytest.mark.parametrize("order", [4, 12, 40])  # the range Params allows
+def test_kernel_equals_levinson_and_eigenvalues(
+    natural_speech: tuple[np.ndarray, int], order: int
+) -> None:
     x, sr = natural_speech
     rng = np.random.default_rng(0)
     windows = np.concatenate(
         [_frames(x, sr), rng.standard_normal((200, 513)) * 1e-3, np.zeros((5, 513))]
     )
-    r, rate = _autocorr(windows, sr)
+    r, rate = _autocorr(windows, sr, order)
     a, f1, f2, ok = kernels.lpc_formants(r, rate, formants.MIN_FORMANT_HZ, 600.0)
-    ref_a = formants.levinson(r, 12)
+    ref_a = formants.levinson(r, order)
     e1, e2 = formants.formants_from_lpc(ref_a, rate)
     assert ok.all()
     np.testing.assert_allclose(a, ref_a, rtol=1e-9, atol=1e-12)
     assert _same(f1, e1, 1e-6).all() and _same(f2, e2, 1e-6).all()
-    assert np.isfinite(f1).mean() > 0.5  # speech has formants
+    assert order < 12 or np.isfinite(f1).mean() > 0.5  # speech has formants
     assert np.isnan(f1[-5:]).all() and (a[-5:, 1:] == 0).all()  # digital silence
 
 
