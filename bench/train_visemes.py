@@ -263,8 +263,8 @@ class _Recorder:
         self.inputs: list[FloatArray] = []
 
     def logits(self, x: FloatArray) -> FloatArray:
-        self.inputs.append(x[0].copy())
-        return np.zeros((1, len(CLASSES)))
+        self.inputs.extend(row.copy() for row in x)  # one row per frame, however batched
+        return np.zeros((len(x), len(CLASSES)))
 
 
 @dataclass

@@ -13,6 +13,7 @@ does: ``lipstream.server.batching``).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -53,7 +54,7 @@ def analyse_many(
             n = items[i][1].shape[0]
             results[i] = feats.rows(start, start + n)
             start += n
-    return [r for r in results if r is not None]
+    return cast(list[FrameFeatures], results)  # every index is in exactly one group
 
 
 def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | LipstreamError]:

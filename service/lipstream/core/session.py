@@ -223,40 +223,27 @@ class Session:
 
     def _frames(self, decided: list[tuple[lipheight.EltFrame, int, float]]) -> list[Frame]:
         """Frames for decided ``(ELT frame, key, lip)``, labelled in one viseme step."""
-        if not decided:
-            return []
-        if self.visemes is None:
-            return [self._frame(d.index, key, lip, None) for d, key, lip in decided]
         rounded = [(d, int(key), _round_lip(lip)) for d, key, lip in decided]
+        if self.visemes is None:
+            return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels = self.visemes.label_many(rounded)
         return [
-            self._frame(d.index, key, lip, None, viseme)
+            self._frame(d.index, key, lip, viseme)
             for (d, key, lip), viseme in zip(rounded, labels, strict=True)
         ]
 
-    def _frame(
-        self,
-        i: int,
-        key: int,
-        lip: float,
-        ef: lipheight.EltFrame | None,
-        viseme: str | None = None,
-    ) -> Frame:
+    def _frame(self, i: int, key: int, lip: float, viseme: str | None = None) -> Frame:
+        """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
+        its viseme (None where unknown: no viseme stage, or the paper's reference)."""
         p = self.params
         self.frames_out += 1
-        lip = _round_lip(lip)
         derived = self._derived
-        extra: dict[str, Any] = {}
-        if derived:
-            # The viseme needs the ELT cues; the paper's offline reference has none.
-            if viseme is None and self.visemes and ef:
-                viseme = self.visemes.label(ef, int(key), lip)
-            extra = sets.frame_fields(viseme, int(key), lip, derived)
+        extra = sets.frame_fields(viseme, key, lip, derived) if derived else {}
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),
             time=i / p.fps,
-            key=int(key),
+            key=key,
             lip_height=lip,
             extra=extra,
         )
@@ -274,4 +261,4 @@ class Session:
             keys = reference.constant_quantise(elt)
         else:
             keys = reference.reference_filter(elt, p.fps, p.tau1, p.tau2)
-        return [self._frame(i, int(keys[i]), float(elt[i]), None) for i in range(n_out)]
+        return [self._frame(i, int(keys[i]), _round_lip(float(elt[i]))) for i in range(n_out)]

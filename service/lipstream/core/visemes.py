@@ -459,26 +459,27 @@ class VisemeStage:
 
     def scores(self, ef: EltFrame, key: int, lip: float) -> FloatArray:
         """Class scores ``(9,)`` of decided frame ``ef`` (uses frames ≤ index + reach)."""
-        t = ef.index
-        if t not in self._frames and t not in self._cues:
-            self.observe(ef)
-        self._advance(t + self.reach)
-        x = model_input(self._cues, t, self.offsets, self.reach, key, lip)
-        out: FloatArray = self.model.logits(x[None, :])[0]
-        for k in [k for k in self._cues if k < t + 1 - self.past]:
-            del self._cues[k]
+        out: FloatArray = self._scores_many([(ef, key, lip)])[0]
         return out
 
     def label(self, ef: EltFrame, key: int, lip: float) -> str:
         """The class name of decided frame ``ef`` (one of :data:`CLASSES`)."""
-        return apply_key_rules(self.scores(ef, key, lip), ef, key, self.rules)
+        return self.label_many([(ef, key, lip)])[0]
 
     def label_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> list[str]:
         """:meth:`label` for consecutive decided frames ``(ef, key, lip)``, in order, with
         one model evaluation for all of them (the same classes as one at a time: each
         frame still reads frames up to its own index + reach only)."""
+        scores = self._scores_many(decided)
+        return [
+            apply_key_rules(sc, ef, key, self.rules)
+            for sc, (ef, key, _) in zip(scores, decided, strict=True)
+        ]
+
+    def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
+        """Class scores ``(n, 9)`` of consecutive decided frames, one model evaluation."""
         if not decided:
-            return []
+            return np.zeros((0, len(CLASSES)))
         for ef, _, _ in decided:
             if ef.index not in self._frames and ef.index not in self._cues:
                 self.observe(ef)
@@ -489,11 +490,8 @@ class VisemeStage:
                 for ef, key, lip in decided
             ]
         )
-        scores = self.model.logits(x)
+        scores: FloatArray = self.model.logits(x)
         last = decided[-1][0].index
         for k in [k for k in self._cues if k < last + 1 - self.past]:
             del self._cues[k]
-        return [
-            apply_key_rules(sc, ef, key, self.rules)
-            for sc, (ef, key, _) in zip(scores, decided, strict=True)
-        ]
+        return scores
