@@ -148,3 +148,38 @@ def test_no_writable_cache_means_compiled_in_memory_not_a_crash(tmp_path: object
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[0] == "False"
+
+
+def test_viseme_cues_without_band_energies_equal_the_python_cues() -> None:
+    """Frames with no band vector (not from the streaming ELT) take the same kernel."""
+    from lipstream.core.lipheight import EltFrame
+    from lipstream.core.params import Params
+    from lipstream.core.visemes import SpeakerNorm, VisemeStage, frame_cues
+
+    rng = np.random.default_rng(0)
+    frames = [
+        EltFrame(
+            index=i,
+            height=0.1,
+            closure=i % 3 == 0,
+            silence=i % 7 == 0,
+            period=i % 3,
+            f1=float(rng.uniform(300, 900)),
+            f2=float(rng.uniform(900, 2500)),
+            power_db=50.0,
+            low_ratio=0.3,
+            high_ratio=0.1,
+            f0=120.0,
+        )
+        for i in range(30)
+    ]
+    stage = VisemeStage(Params(), 1)
+    for ef in frames:
+        stage.observe(ef)
+    stage._advance(len(frames))
+    norm, ref = SpeakerNorm(), []
+    for ef in frames:
+        norm.update(ef)
+        ref.append(frame_cues(ef, norm))
+    np.testing.assert_array_equal(np.array([stage._cues[i] for i in range(30)]), np.array(ref))
+    assert stage.speaker.n_bands == norm.n_bands and stage.speaker.lf1 == norm.lf1

@@ -496,16 +496,17 @@ def viseme_cues(
     """``visemes.SpeakerNorm.update`` then ``visemes.frame_cues`` for ``n`` frames in order.
 
     ``fields`` (n, VISEME_FIELDS) per frame (V_* columns; closure/silence as 0/1, period
-    0 vowel / 1 consonant / 2 voiceless), ``bands`` (n, B) log10 band energies; the speaker
-    state ``norm`` (N_* slots; ``N_BANDS_SEEN`` = 0 until the first speech frame) and
-    ``norm_bands`` (B,) are updated in place.  Returns the cue vectors (n, n_cues).
+    0 vowel / 1 consonant / 2 voiceless), ``bands`` (n, B) log10 band energies (B = 0:
+    none, no band cues); the speaker state ``norm`` (N_* slots; ``N_BANDS_SEEN`` = 0 until
+    the first speech frame) and ``norm_bands`` (≥ B) are updated in place.  Returns the
+    cue vectors (n, n_cues).
     """
     n, nb = bands.shape
     # numba does not check bounds: the shapes are checked here, once.
     if (
         fields.shape[0] != n
         or fields.shape[1] < VISEME_FIELDS
-        or norm_bands.shape[0] != nb
+        or norm_bands.shape[0] < nb
         or norm.shape[0] < 6
         or consts.shape[0] < VISEME_CONSTS
         or n_cues < 18 + 2 * nb
@@ -519,7 +520,7 @@ def viseme_cues(
         f1, f2, f0 = fr[V_F1], fr[V_F2], fr[V_F0]
         # --- the speaker state at this frame
         if fr[V_SILENCE] == 0.0:
-            if per != 2:
+            if nb > 0 and per != 2:
                 if norm[N_BANDS_SEEN] == 0.0:
                     for k in range(nb):
                         norm_bands[k] = bands[i, k]
@@ -563,6 +564,8 @@ def viseme_cues(
         v[14] = 1.0 if per == 0 else 0.0
         v[15] = 1.0 if per == 1 else 0.0
         v[16] = 1.0 if per == 2 else 0.0
+        if nb == 0:
+            continue  # no band energies: the band cues stay 0, as in frame_cues
         top = bands[i, 0]
         for k in range(1, nb):
             top = max(top, bands[i, k])

@@ -394,9 +394,11 @@ class VisemeStage:
         self.past = max(0, -self.offsets[0])
         self._frames: dict[int, EltFrame] = {}  # observed, cues not yet computed
         self._cues: dict[int, FloatArray] = {}  # index → cue vector
-        self._norm = SpeakerNorm()
-        #: the speaker state as arrays, once the compiled path has taken it over
-        self._kstate: tuple[FloatArray, FloatArray] | None = None
+        # The speaker state (SpeakerNorm's fields, kernels.N_* slots) and its mean band
+        # vector, as kernels.viseme_cues updates them in place.
+        nm = SpeakerNorm()
+        self._speaker = np.array([nm.lf1, nm.lf2, nm.lf0, nm.n_formant, nm.n_pitch, nm.n_bands])
+        self._speaker_bands = np.zeros(N_BANDS)
         self._next_cue = 0  # next frame index whose cues (and speaker update) are due
 
     @property
@@ -409,53 +411,39 @@ class VisemeStage:
         self._frames[ef.index] = ef
 
     def _advance(self, upto: int) -> None:
-        """Compute cues (and advance the speaker means) through frame ``upto``."""
+        """Compute cues (and advance the speaker means) through frame ``upto``:
+        kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled."""
         run: list[EltFrame] = []
         while self._next_cue <= upto and self._next_cue in self._frames:
             run.append(self._frames.pop(self._next_cue))
             self._next_cue += 1
         if not run:
             return
-        if any(len(ef.bands) != N_BANDS for ef in run):
-            self._norm, self._kstate = self.speaker, None  # back from the arrays, if used
-            for ef in run:  # no band energies (not from the streaming ELT): plain Python
-                self._norm.update(ef)
-                self._cues[ef.index] = frame_cues(ef, self._norm)
-            return
-        # kernels.viseme_cues: SpeakerNorm.update + frame_cues for the whole run, compiled.
         cues = kernels.viseme_cues(
             np.array([_cue_fields(ef) for ef in run]),
-            np.array([ef.bands for ef in run], dtype=np.float64),
-            *self._norm_state(),
+            np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
+            self._speaker,
+            self._speaker_bands,
+            _CUE_CONSTS,
+            N_CUES,
         )
         for ef, row in zip(run, cues, strict=True):
             self._cues[ef.index] = row
 
-    def _norm_state(self) -> tuple[FloatArray, FloatArray, FloatArray, int]:
-        """The speaker state as kernels.viseme_cues updates it (written back by views)."""
-        nm = self._norm
-        if self._kstate is None:
-            st = np.array([nm.lf1, nm.lf2, nm.lf0, nm.n_formant, nm.n_pitch, nm.n_bands])
-            bands = nm.bands.copy() if nm.bands.size == N_BANDS else np.zeros(N_BANDS)
-            self._kstate = (st, bands)
-        st, bands = self._kstate
-        return st, bands, _CUE_CONSTS, N_CUES
-
     @property
     def speaker(self) -> SpeakerNorm:
         """The speaker state after the frames whose cues are computed so far."""
-        if self._kstate is not None:
-            st, bands = self._kstate
-            return SpeakerNorm(
-                lf1=float(st[kernels.N_LF1]),
-                lf2=float(st[kernels.N_LF2]),
-                lf0=float(st[kernels.N_LF0]),
-                n_formant=float(st[kernels.N_FORMANT]),
-                n_pitch=float(st[kernels.N_PITCH]),
-                bands=bands.copy() if st[kernels.N_BANDS_SEEN] > 0 else np.zeros(0),
-                n_bands=float(st[kernels.N_BANDS_SEEN]),
-            )
-        return self._norm
+        st = self._speaker
+        seen = st[kernels.N_BANDS_SEEN]
+        return SpeakerNorm(
+            lf1=float(st[kernels.N_LF1]),
+            lf2=float(st[kernels.N_LF2]),
+            lf0=float(st[kernels.N_LF0]),
+            n_formant=float(st[kernels.N_FORMANT]),
+            n_pitch=float(st[kernels.N_PITCH]),
+            bands=self._speaker_bands.copy() if seen > 0 else np.zeros(0),
+            n_bands=float(seen),
+        )
 
     def scores(self, ef: EltFrame, key: int, lip: float) -> FloatArray:
         """Class scores ``(9,)`` of decided frame ``ef`` (uses frames ≤ index + reach)."""
