@@ -503,6 +503,7 @@ def run_step(
     b0, b1 = buckets(m0), buckets(m1)
     steps = metric(m1, STEPS + "_count") - metric(m0, STEPS + "_count")
     stepped = metric(m1, STEPS + "_sum") - metric(m0, STEPS + "_sum")
+    lag0, lag1 = buckets(m0, LAG), buckets(m1, LAG)
     row: dict[str, Any] = {
         "clients": n,
         "chunk_ms": chunk_ms,
@@ -518,11 +519,9 @@ def run_step(
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
         "messages_per_step": stepped / steps if steps > 0 else float("nan"),
-        "loop_lag_p99_ms": 1000.0 * hist_quantile(buckets(m0, LAG), buckets(m1, LAG), 0.99)
-        if buckets(m1, LAG)
-        else float("nan"),
+        "loop_lag_p99_ms": 1000.0 * hist_quantile(lag0, lag1, 0.99) if lag1 else float("nan"),
         "server_env": dict(server_env or {}),
-        "chunks_in_window": buckets(m1)[-1][1] - buckets(m0)[-1][1] if b1 else 0,
+        "chunks_in_window": b1[-1][1] - b0[-1][1] if b1 else 0,
         "client_p50_ms": q(lat, 50),
         "client_p99_ms": q(lat, 99),
         "client_max_ms": max(lat) if lat else float("nan"),
