@@ -1,13 +1,14 @@
 """The Godot 4 addon: every .gd parses and lints (gdtoolkit), and its wire names match the
-golden examples. Godot itself cannot run here, so the GDScript is never executed: these
-tests check syntax and style, and read the protocol names out of the source.
+golden examples. Godot itself cannot run here, so these tests check syntax and style, read
+the protocol names out of the source, and run the functions that build the ``start``
+message and handle server messages translated into Python (``gdsubset``), with Python
+stand-ins for the few Godot built-ins they call.
 
 Needs gdtoolkit 4 (``pip install 'gdtoolkit>=4,<5'``), which provides gdparse and gdlint.
 """
 
 from __future__ import annotations
 
-import ast
 import configparser
 import json
 import re
@@ -17,10 +18,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import gdsubset
 import pytest
 from clientutil import EXAMPLES, ROOT, WAIT
+from gdsubset import GArray, GDict, Signal
 
-from lipstream.core.protocol import Start, decode_client
+from lipstream.core.params import Params
+from lipstream.core.protocol import (
+    Start,
+    decode_client,
+    default_session_factory,
+    effective_tuning,
+)
 
 GODOT = ROOT / "clients" / "godot"
 ADDON = GODOT / "addons" / "lipstream"
@@ -71,17 +80,106 @@ def function_body(text: str, name: str) -> str:
     return m.group(0)
 
 
-def test_start_message_has_the_golden_fields_and_the_server_accepts_it() -> None:
-    body = function_body(source(), "start_message")
-    literal = body[body.index("return {") + len("return ") :].strip()
-    # GDScript → Python literal: the two computed values get sample values.
-    literal = literal.replace("_publish_rate()", "16000").replace(": fps,", ": 24,")
-    literal = re.sub(r"\bnull\b", "None", literal)
-    msg = ast.literal_eval(literal)
-    # Every field of the full golden start but "outputs" (left out: the server sends all).
-    assert set(msg) == set(golden("c2s-start.json")["c2s-start.json"]) - {"outputs"}
+def start_message(tuning: dict[str, Any], *, fps: int = 24, rate: int = 16000) -> Any:
+    """``start_message()`` of the addon, run with these member values."""
+    ns = gdsubset.load(
+        source(),
+        ["start_message", "tuning_message"],
+        {"tuning": GDict(tuning), "fps": fps, "_publish_rate": lambda: rate},
+    )
+    return ns["start_message"]()
+
+
+def accepted(msg: dict[str, Any]) -> Start:
+    """The server's decoding of ``msg`` as JSON text; the engine's check of its settings."""
     start = decode_client(json.dumps(msg))
-    assert isinstance(start, Start) and start.format == "json" and start.encoding == "s16le"
+    assert isinstance(start, Start)
+    default_session_factory(start)  # raises InvalidInput on a value the engine refuses
+    return start
+
+
+def test_start_message_has_the_golden_fields_and_the_server_accepts_it() -> None:
+    msg = start_message({}, fps=30, rate=48000)
+    # Every field of the full golden start but "outputs" (left out: the server sends all).
+    # No tuning set: no "tuning" field, so that servers from before it accept the start.
+    assert set(msg) == set(golden("c2s-start.json")["c2s-start.json"]) - {"outputs"}
+    start = accepted(msg)
+    assert start.format == "json" and start.encoding == "s16le" and start.tuning == {}
+    assert (start.sample_rate, start.fps) == (48000, 30)
+
+
+def test_start_message_with_tuning_is_the_golden_one() -> None:
+    want = golden("c2s-start-tuning.json")["c2s-start-tuning.json"]
+    msg = start_message(want["tuning"])
+    # The golden file leaves out the two fields whose defaults the addon always sends.
+    assert (msg.pop("gender"), msg.pop("filter")) == ("auto", "streaming")
+    assert msg == want
+    assert accepted(msg).tuning == want["tuning"]
+
+
+def test_tuning_whole_floats_go_out_as_integers() -> None:
+    """Values as Godot holds them after JSON (all floats) or from the inspector (mixed)."""
+    tuning = {"smoothing": 9.0, "horizon": 0.0, "tau1": 0.03, "lpc_cutoff_hz": 4000.0}
+    tuning |= {"closure_detect": False, "quantiser": "level", "disk": 4}
+    msg = start_message(tuning)
+    sent = msg["tuning"]
+    want = {"smoothing": 9, "horizon": 0, "tau1": 0.03, "lpc_cutoff_hz": 4000}
+    want |= {"closure_detect": False, "quantiser": "level", "disk": 4}
+    assert sent == want
+    assert {k: type(v) for k, v in sent.items()} == {k: type(v) for k, v in want.items()}
+    assert accepted(msg).tuning == want
+
+
+def test_started_tuning_sent_back_is_accepted_with_the_same_settings() -> None:
+    """``last_tuning`` of a session, set as ``tuning`` of the next: the same engine settings."""
+    started = (EXAMPLES / "s2c-started.json").read_text()
+    ns = handle(started)
+    echo = ns["last_tuning"]
+    assert {type(v) for v in echo.values()} == {float, bool, str}  # Godot's JSON numbers
+    start = accepted(start_message(echo))
+    params = default_session_factory(start).params
+    assert effective_tuning(params) == json.loads(started)["tuning"]
+    assert effective_tuning(params) == effective_tuning(Params())  # the golden ones: defaults
+
+
+def handle(*texts: str) -> dict[str, Any]:
+    """Run the addon's ``_handle`` on server text messages; returns its member namespace."""
+    env: dict[str, Any] = {
+        name: Signal() for name in ("started", "subscribed", "ended", "dropped", "failed")
+    }
+    env |= {
+        "_queue": GArray(),
+        "last_started": {},
+        "last_tuning": GDict({"stale": 1.0}),  # from an earlier session
+        "_backoff_s": 4.0,
+        "backoff_initial_s": 0.5,
+        "_set_state": lambda state: None,
+        "_fail": lambda code, message: env["failed"].emit(code, message),
+        "State": type("State", (), {"OPEN": 2, "ENDED": 4, "FAILED": 5}),
+        "Mode": type("Mode", (), {"SUBSCRIBE": 0, "PUBLISH_MICROPHONE": 1}),
+        "mode": 1,
+        "_end_requested": False,
+    }
+    ns = gdsubset.load(source(), ["_handle"], env)
+    for text in texts:
+        ns["_handle"](text)
+    return ns
+
+
+def test_started_tuning_is_kept_in_last_tuning() -> None:
+    for name in ("s2c-started.json", "s2c-started-offline.json"):
+        text = (EXAMPLES / name).read_text()
+        ns = handle(text)
+        want = json.loads(text)
+        assert want["tuning"] and ns["last_tuning"] == want["tuning"], name
+        assert ns["last_started"] == want and ns["started"].calls == [(want,)], name
+        assert ns["_backoff_s"] == 0.5, name
+    # A server from before tuning: the last session's tuning does not linger.
+    old = json.loads((EXAMPLES / "s2c-started.json").read_text())
+    del old["tuning"]
+    ns = handle((EXAMPLES / "s2c-started.json").read_text(), json.dumps(old))
+    assert ns["last_tuning"] == {} and ns["last_started"] == old
+    assert len(ns["started"].calls) == 2 and not ns["failed"].calls
 
 
 def test_end_message_is_the_golden_one() -> None:

@@ -19,6 +19,15 @@ import pytest
 from clientutil import EXAMPLES, LIPSTREAM, ROOT, WAIT, Lines, free_port, serve, stop
 
 from lipstream import client
+from lipstream.core.params import Params
+from lipstream.core.protocol import (
+    TUNING_FIELDS,
+    Start,
+    decode_client,
+    default_session_factory,
+    effective_tuning,
+    parse_tuning_value,
+)
 
 CORE = ROOT / "clients" / "unity" / "Runtime" / "Core"
 DRIVER = Path(__file__).parent / "unity" / "CoreTest.cs"
@@ -92,6 +101,63 @@ def test_started_and_subscribed_expose_tuning_and_worker(core_exe: Path) -> None
     assert typed["s2c-started.json"]["tuning"]["smoothing"] == 5
 
 
+def accepted(msg: dict[str, Any]) -> Start:
+    """The server's decoding of ``msg`` as JSON text; the engine's check of its settings."""
+    start = decode_client(json.dumps(msg))
+    assert isinstance(start, Start)
+    default_session_factory(start)  # raises InvalidInput on a value the engine refuses
+    return start
+
+
+def with_types(value: Any) -> Any:
+    """``value`` with the type of every scalar, so that 1 ≠ 1.0 ≠ True."""
+    if isinstance(value, dict):
+        return {k: with_types(v) for k, v in value.items()}
+    return (type(value).__name__, value)
+
+
+def test_tuning_settings_from_the_inspector_give_the_golden_start(core_exe: Path) -> None:
+    lines = run(core_exe, "golden", str(EXAMPLES))
+    (got,) = [x["value"] for x in lines if x["kind"] == "settings"]
+    want = json.loads((EXAMPLES / "c2s-start-tuning.json").read_text())
+    assert with_types(got) == with_types(want)
+    assert accepted(got).tuning == want["tuning"]
+
+
+#: Setting texts of ``TuningEntry.value`` (as of ``lipstream analyze --set``).
+TEXTS = ["0.03", "9", " 9 ", "-2", "1e-3", "true", "false", "eq5", '"level"', "null"]
+TEXTS += ["[1]", "{}", "NaN", "Infinity", "", "1e400", "x y"]
+
+
+def test_tuning_settings(core_exe: Path) -> None:
+    lines = run(core_exe, "tuning", *TEXTS)
+    out = {(x["kind"], x["name"]): x["value"] for x in lines}
+    # Nothing overridden: no tuning object, and no "tuning" field in start.
+    assert out["none", "tuning"] is None and out["blank", "tuning"] is None
+    assert "tuning" not in out["none", "start"] and accepted(out["none", "start"]).tuning == {}
+    # Every toggle on: exactly the engine's tuning names, with its defaults, typed alike
+    # (a C# double is written with ".0", an int without).
+    defaults = effective_tuning(Params())
+    assert set(out["all", "tuning"]) == set(TUNING_FIELDS)
+    assert with_types(out["all", "tuning"]) == with_types(defaults)
+    for name, kind in out["types", "tuning"].items():
+        want_kind = {bool: "Boolean", int: "Int32", float: "Double", str: "String"}
+        assert kind == want_kind[type(defaults[name])], name
+    start = {"type": "start", "v": 1, "sample_rate": 16000, "format": "json"}
+    assert accepted({**start, "tuning": out["all", "tuning"]}).tuning == defaults
+    enums = out["enums", "tuning"]
+    names = ("power", "quantiser", "closure_detect")
+    assert [enums[k] for k in names] == ["fixed", "level", False]
+    params = default_session_factory(accepted({**start, "tuning": enums})).params
+    assert (params.power, params.quantiser, params.closure_detect) == ("fixed", "level", False)
+    # Extra entries: names trimmed, blank ones skipped, values parsed, later ones win.
+    extra = {"smoothing": 7, "quantiser": "level", "future_knob": True}
+    assert with_types(out["extra", "tuning"]) == with_types(extra)
+    # ParseValue reads a text as the server's --set / query parameters do.
+    for text in TEXTS:
+        assert with_types(out["parsed", text]) == with_types(parse_tuning_value(text)), text
+
+
 def test_core_units(core_exe: Path) -> None:
     lines = run(core_exe, "units")
     assert sum(x["kind"] == "ok" for x in lines) >= 20
@@ -99,9 +165,9 @@ def test_core_units(core_exe: Path) -> None:
     assert "message needs field 'frame'" in errors
 
 
-def analyze_frames(wav: Path) -> list[dict[str, Any]]:
+def analyze_frames(wav: Path, *args: str) -> list[dict[str, Any]]:
     r = subprocess.run(
-        [*LIPSTREAM, "analyze", str(wav)], capture_output=True, text=True, timeout=WAIT
+        [*LIPSTREAM, "analyze", str(wav), *args], capture_output=True, text=True, timeout=WAIT
     )
     assert r.returncode == 0, r.stderr
     frames: list[dict[str, Any]] = json.loads(r.stdout)["frames"]
@@ -135,6 +201,26 @@ def test_stream_a_wav_gives_the_frames_of_analyze(
     assert events[0]["latency_samples"] > 0
     (states,) = [x for x in lines if x["kind"] == "states"]
     assert states["value"] == ["Connecting", "Open", "Ended"]
+
+
+def test_stream_with_tuning_gives_the_frames_of_analyze_with_those_settings(
+    core_exe: Path, server_url: str, speech_path: Path
+) -> None:
+    """The C# Tuned() settings (fields, an enum, an extra entry) reach the engine."""
+    settings = {"smoothing": 9, "tau1": 0.03, "quantiser": "level", "horizon": 2}
+    lines = run(core_exe, "tuning")
+    (tuned,) = [x["value"] for x in lines if x["kind"] == "tuned"]
+    assert with_types(tuned) == with_types(settings)
+    lines = run(core_exe, "stream", server_url, str(speech_path), "tuned")
+    events = [x["value"] for x in lines if x["kind"] == "event"]
+    assert [e["type"] for e in events] == ["started", "ended"]
+    echo = events[0]["tuning"]
+    assert {k: echo[k] for k in settings} == settings
+    args = [a for k, v in settings.items() for a in ("--set", f"{k}={v}")]
+    ref = analyze_frames(speech_path, *args)
+    # The settings change this file's frames, so frames of the defaults would not pass.
+    assert ref != analyze_frames(speech_path)
+    same_frames([x["value"] for x in lines if x["kind"] == "mouth"], ref)
 
 
 def test_subscriber_reconnects_until_the_server_is_up_then_gets_the_room(

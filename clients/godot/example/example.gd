@@ -8,6 +8,9 @@ extends Node2D
 const URL := "ws://127.0.0.1:8765"
 const ROOM := "stage-1"
 const PUBLISH := false
+## Engine settings of the published session (PROTOCOL.md §Tuning), e.g. {"smoothing": 9};
+## empty = the engine defaults.
+const TUNING := {}
 
 var _label: Label
 
@@ -18,6 +21,7 @@ func _ready() -> void:
 	client.room = ROOM
 	if PUBLISH:
 		client.mode = LipstreamClient.Mode.PUBLISH_MICROPHONE
+		client.tuning = TUNING.duplicate()
 	add_child(client)
 
 	var sprite := Sprite2D.new()
@@ -37,6 +41,7 @@ func _ready() -> void:
 	add_child(_label)
 	client.mouth_state.connect(_on_mouth_state)
 	client.state_changed.connect(_on_state_changed)
+	client.started.connect(_on_started)
 	client.failed.connect(_on_failed)
 
 
@@ -44,6 +49,11 @@ func _on_mouth_state(frame: Dictionary, audio_time: float) -> void:
 	_label.text = "frame %d  t=%.3f s  key=%d  lip_height=%.2f" % [
 		int(frame["frame"]), audio_time, int(frame.get("key", 0)), float(frame.get("lip_height", 0.0))
 	]
+
+
+func _on_started(info: Dictionary) -> void:
+	var tuning: Dictionary = info.get("tuning", {})
+	print("lipstream: session ", info["session"], " smoothing=", tuning.get("smoothing"))
 
 
 func _on_failed(code: String, message: String) -> void:

@@ -22,6 +22,10 @@ namespace Lipstream.Unity
         public Mode mode = Mode.Subscribe;
         [Tooltip("Publishers: frames per second asked of the server")]
         public int fps = 24;
+        [Tooltip("Publishers: engine settings sent as start.tuning (PROTOCOL.md §Tuning). Only the "
+                 + "overridden ones are sent; with none, the engine defaults and no tuning field. "
+                 + "Fixed for the session: changes apply from the next StartPublishing.")]
+        public TuningSettings tuning = new TuningSettings();
         [Tooltip("Extra delay (s) before a frame is shown, to line up with audio played back later")]
         public float delaySeconds = 0f;
 
@@ -41,11 +45,17 @@ namespace Lipstream.Unity
             if (mode == Mode.Subscribe) StartClient(null);
         }
 
-        /// <summary>Publish audio at <paramref name="sampleRate"/> Hz (called by LipstreamMicrophonePublisher).</summary>
+        /// <summary>Publish audio at <paramref name="sampleRate"/> Hz (called by LipstreamMicrophonePublisher),
+        /// with <see cref="fps"/> and the overridden <see cref="tuning"/> settings.</summary>
         public LipstreamClient StartPublishing(int sampleRate)
         {
             mode = Mode.Publish;
-            StartClient(new StartMessage { SampleRate = sampleRate, Fps = fps });
+            StartClient(new StartMessage
+            {
+                SampleRate = sampleRate,
+                Fps = fps,
+                Tuning = tuning == null ? null : tuning.ToDictionary(),
+            });
             return Client;
         }
 

@@ -3,9 +3,10 @@
 // Python test compares with the golden examples and with `lipstream analyze`.
 //
 //   CoreTest.exe golden DIR            parse every s2c-*.json; print the start/end messages
-//   CoreTest.exe stream URL WAV        publish a 16-bit mono WAV; print every mouth state
+//   CoreTest.exe stream URL WAV [tuned] publish a 16-bit mono WAV (with Tuned()); print every mouth state
 //   CoreTest.exe subscribe URL ROOM    print "subscribed", then the room's mouth states until ended
 //   CoreTest.exe units                 Backoff, MouthQueue, Resampler, MouthShapes, bad input
+//   CoreTest.exe tuning TEXT...        TuningSettings: the objects it builds; ParseValue of each TEXT
 using System;
 using System.Collections.Generic;
 using System.IO;
@@ -23,7 +24,8 @@ static class CoreTest
         switch (args[0])
         {
             case "golden": return Golden(args[1]);
-            case "stream": return Stream(args[1], args[2]);
+            case "stream": return Stream(args[1], args[2], args.Length > 3 && args[3] == "tuned");
+            case "tuning": return Tuning(args);
             case "subscribe": return Subscribe(args[1], args[2]);
             case "units": return Units();
         }
@@ -77,6 +79,66 @@ static class CoreTest
         };
         Line("sent", "c2s-start-tuning.json", tuned.ToDictionary());
         Line("sent", "c2s-end.json", Json.Parse(EndMessage.ToJson()));
+        // The same tuned start from the inspector's fields (LipstreamSource.tuning).
+        var fields = new TuningSettings
+        {
+            overrideTau1 = true, tau1 = 0.03, overrideTau2 = true, tau2 = 0.04,
+            overrideAlpha = true, alpha = 0.4, overrideSmoothing = true, smoothing = 9,
+        };
+        Line("settings", "c2s-start-tuning.json", new StartMessage { SampleRate = 16000, Tuning = fields.ToDictionary() }.ToDictionary());
+        return 0;
+    }
+
+    /// <summary>The settings of "stream URL WAV tuned": typed fields, an enum and an extra entry.</summary>
+    static TuningSettings Tuned()
+    {
+        var t = new TuningSettings
+        {
+            overrideSmoothing = true, smoothing = 9, overrideTau1 = true, tau1 = 0.03,
+            overrideQuantiser = true, quantiser = Quantiser.Level,
+        };
+        t.extra.Add(new TuningEntry("horizon", "2"));
+        return t;
+    }
+
+    static int Tuning(string[] args)
+    {
+        var none = new TuningSettings();
+        Line("none", "tuning", none.ToDictionary());
+        Line("none", "start", new StartMessage { SampleRate = 16000, Tuning = none.ToDictionary() }.ToDictionary());
+        // Every toggle on: every name, with the default values next to the toggles.
+        var all = new TuningSettings
+        {
+            overrideLpcCutoffHz = true, overrideLpcOrder = true, overridePower = true,
+            overridePowerThreshold = true, overrideAlpha = true, overrideDecay = true,
+            overrideSmoothing = true, overrideTau1 = true, overrideTau2 = true,
+            overrideClosureDetect = true, overrideValleyKeys = true, overrideMinValleyDepth = true,
+            overrideValleyCloseBelow = true, overrideCausalEmphasis = true, overrideQuantiser = true,
+            overridePartLevel = true, overrideOpenLevel = true, overrideCloseValleyDepth = true,
+            overrideDisk = true, overrideHorizon = true,
+        };
+        Line("all", "tuning", all.ToDictionary());
+        // Types of the values, as the JSON writer sees them (int stays integral, double gets ".0").
+        var types = new Dictionary<string, object>();
+        foreach (var e in all.ToDictionary()) types[e.Key] = e.Value.GetType().Name;
+        Line("types", "tuning", types);
+        all.power = PowerMode.Fixed;
+        all.quantiser = Quantiser.Level;
+        all.closureDetect = false;
+        Line("enums", "tuning", all.ToDictionary());
+        // Extra entries: trimmed names, parsed values, empty names skipped, last one wins.
+        var extra = new TuningSettings { overrideSmoothing = true, smoothing = 9 };
+        extra.extra.Add(new TuningEntry(" smoothing ", "7"));
+        extra.extra.Add(new TuningEntry("", "0.5"));
+        extra.extra.Add(null);
+        extra.extra.Add(new TuningEntry("quantiser", "level"));
+        extra.extra.Add(new TuningEntry("future_knob", "true"));
+        Line("extra", "tuning", extra.ToDictionary());
+        var onlyBlank = new TuningSettings();
+        onlyBlank.extra.Add(new TuningEntry("  ", "1"));
+        Line("blank", "tuning", onlyBlank.ToDictionary());
+        Line("tuned", "tuning", Tuned().ToDictionary());
+        for (int i = 1; i < args.Length; i++) Line("parsed", args[i], TuningSettings.ParseValue(args[i]));
         return 0;
     }
 
@@ -114,11 +176,11 @@ static class CoreTest
         Line("mouth", m.Session, m.ToDictionary());
     }
 
-    static int Stream(string url, string wav)
+    static int Stream(string url, string wav, bool tuned)
     {
         int rate;
         short[] x = ReadWav16(wav, out rate);
-        var start = new StartMessage { SampleRate = rate };
+        var start = new StartMessage { SampleRate = rate, Tuning = tuned ? Tuned().ToDictionary() : null };
         var states = new List<string>();
         using (var c = LipstreamClient.Publisher(url, start))
         {

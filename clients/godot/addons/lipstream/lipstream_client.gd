@@ -43,6 +43,11 @@ const MAX_QUEUE := 256
 @export var publish_sample_rate: int = 16000
 ## Publishers: audio bus holding the AudioEffectCapture (created, muted, if missing).
 @export var capture_bus: String = "LipstreamRecord"
+## Publishers: engine settings sent as [code]start.tuning[/code] (PROTOCOL.md §Tuning),
+## by name: [code]{"tau1": 0.03, "smoothing": 9}[/code]. Values are numbers, bools or
+## strings; the server checks each one and refuses a bad one with bad_settings. Empty:
+## the engine defaults, and no "tuning" field at all (servers from before it refuse it).
+@export var tuning: Dictionary = {}
 ## Extra delay (s) before a state is emitted, to line up with audio played back later.
 @export var delay_s: float = 0.0
 @export var backoff_initial_s: float = 0.5
@@ -50,6 +55,10 @@ const MAX_QUEUE := 256
 
 var state: State = State.IDLE
 var last_started: Dictionary = {}
+## [code]tuning[/code] of [member last_started]: every engine setting in effect for that
+## session, by name, as the server sent it (numbers arrive as floats). Empty until a
+## [code]started[/code] arrives, or if the server sends no tuning (servers from before it).
+var last_tuning: Dictionary = {}
 
 var _ws: WebSocketPeer = null
 var _backoff_s: float = 0.5
@@ -113,8 +122,9 @@ func push_samples(samples: PackedFloat32Array) -> void:
 
 ## The `start` message this client sends (PROTOCOL.md §Start). "outputs" is left out,
 ## so the server sends every per-frame field it has (oculus, arkit, ... once it has them).
+## "tuning" is there only when [member tuning] has entries.
 func start_message() -> Dictionary:
-	return {
+	var msg := {
 		"type": "start",
 		"v": 1,
 		"sample_rate": _publish_rate(),
@@ -125,6 +135,23 @@ func start_message() -> Dictionary:
 		"filter": "streaming",
 		"format": "json",
 	}
+	if not tuning.is_empty():
+		msg["tuning"] = tuning_message(tuning)
+	return msg
+
+
+## [member tuning] as sent: String keys, and whole floats as ints. Godot's JSON reads every
+## number as a float, so a value copied from [member last_tuning] is one (smoothing 9.0,
+## horizon 0.0), and JSON.stringify writes some whole floats as floats (0.0 as "0.0"),
+## which integer settings refuse. The server takes an int wherever it takes a float.
+static func tuning_message(settings: Dictionary) -> Dictionary:
+	var out := {}
+	for key in settings:
+		var value: Variant = settings[key]
+		if typeof(value) == TYPE_FLOAT and absf(value) < 1e15 and value == roundf(value):
+			value = int(value)
+		out[str(key)] = value
+	return out
 
 
 ## The endpoint URL: /v1/publish or /v1/subscribe with room, format and token.
@@ -219,6 +246,7 @@ func _handle(text: String) -> void:
 				_queue.pop_front()
 		"started":
 			last_started = msg
+			last_tuning = msg.get("tuning", {})
 			_backoff_s = backoff_initial_s
 			_set_state(State.OPEN)
 			started.emit(msg)
