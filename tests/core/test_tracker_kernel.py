@@ -190,7 +190,12 @@ def test_compiled_tracker_equals_the_python_one(
         part = feats.rows(start, start + n)
         a, b = new.push(part), ref.push(part)
         for name in TrackOut.__slots__:
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+            got, want = getattr(a, name), getattr(b, name)
+            if got.dtype.kind == "f":
+                # The compiled math.log and numpy's SIMD log may differ in the last bit.
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)
+            else:
+                np.testing.assert_array_equal(got, want, err_msg=name)
         assert new.gender == ref.gender
         start += n
     assert len(feats) > 400

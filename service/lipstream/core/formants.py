@@ -100,11 +100,34 @@ class FrameFeatures:
         return FrameFeatures(*(getattr(self, n)[start:stop] for n in FrameFeatures.__slots__))
 
 
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """What the analysis of one (window, rate, cut-off, order) needs, computed once.
+
+    window: the Hamming window; nfft: the FFT size (≥ 2 · win, so the autocorrelation
+    is linear, not circular); kept: bins up to the LPC cut-off; lagwin: the LPC lag
+    window; cos_tab: ``cos(π l k / kept)`` for lags ``l ≤ order`` and bins ``k ≤ kept``
+    (the inverse FFT of the kept bins, for the few lags LPC needs); mel, mel_lo, mel_hi:
+    the mel filters as ``(N_BANDS, nfft // 2 + 1)`` and the bin range where each is
+    nonzero; rate: the internal rate (Hz); ints, floats: the bin limits, pitch lags and
+    constants of ``kernels.analyse_rows``.
+    """
+
+    window: FloatArray
+    nfft: int
+    kept: int
+    lagwin: FloatArray
+    cos_tab: FloatArray
+    mel: FloatArray
+    mel_lo: npt.NDArray[np.int64]
+    mel_hi: npt.NDArray[np.int64]
+    rate: float
+    ints: npt.NDArray[np.int64]
+    floats: FloatArray
+
+
 @lru_cache(maxsize=32)
-def _plan(
-    win: int, sample_rate: int, cutoff: float, order: int
-) -> tuple[FloatArray, int, int, FloatArray]:
-    """Hamming window, FFT size, number of kept bins, and the LPC lag window."""
+def _plan(win: int, sample_rate: int, cutoff: float, order: int) -> Plan:
     window = np.hamming(win)
     nfft = 1 << int(np.ceil(np.log2(2 * win)))
     kept = int(np.floor(cutoff / sample_rate * nfft))
@@ -114,13 +137,35 @@ def _plan(
     lags = np.arange(order + 1)
     lagwin = np.exp(-0.5 * (2 * np.pi * 60.0 * lags / internal_rate) ** 2)
     lagwin[0] *= 1.0 + 1e-4
-    return window, nfft, kept, lagwin
+    cos_tab = np.cos(np.pi * np.outer(np.arange(kept + 1), lags) / kept)
+    mel = np.ascontiguousarray(_mel_matrix(nfft, sample_rate).T)
+    nonzero = mel > 0
+    mel_lo = np.where(nonzero.any(axis=1), nonzero.argmax(axis=1), 0).astype(np.int64)
+    last = mel.shape[1] - nonzero[:, ::-1].argmax(axis=1)
+    mel_hi = np.where(nonzero.any(axis=1), last, 0).astype(np.int64)
+    binhz = sample_rate / nfft
+    ints = np.array(
+        [
+            int(LOW_BAND_HZ / binhz),
+            int(HIGH_BAND_HZ / binhz),
+            int(np.ceil(BAND_LO_HZ / binhz)),
+            max(2, int(internal_rate / F0_MAX)),
+            min(kept - 2, int(internal_rate / F0_MIN)),
+        ],
+        dtype=np.int64,
+    )
+    scale = 2.0 / (nfft * float(np.sum(window**2))) * 32768.0**2
+    floats = np.array(
+        [sample_rate, internal_rate, scale, VOICING_MIN, MIN_FORMANT_HZ, MAX_BANDWIDTH_HZ]
+    )
+    return Plan(
+        window, nfft, kept, lagwin, cos_tab, mel, mel_lo, mel_hi, internal_rate, ints, floats
+    )
 
 
 def internal_rate(sample_rate: int, win: int, cutoff: float, order: int) -> float:
     """The rate (Hz) at which LPC sees the band-limited frame."""
-    _, nfft, kept, _ = _plan(win, sample_rate, cutoff, order)
-    return 2.0 * kept * sample_rate / nfft
+    return _plan(win, sample_rate, cutoff, order).rate
 
 
 def levinson(r: FloatArray, order: int) -> FloatArray:
@@ -174,76 +219,39 @@ def formants_from_lpc(a: FloatArray, rate: float) -> tuple[FloatArray, FloatArra
     return f1, f2
 
 
-#: Rows analysed per block: the working set of a block ((rows, nfft) spectra) stays in
-#: the CPU cache; 1000 rows at once run at half the speed per row (bench/batch_cost.py).
-BLOCK_ROWS = 64
-
-
 def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
     """Features of each window row; see :class:`FrameFeatures`.
 
-    Rows are independent, so any batch (one session's push, or every session's windows
-    of a server tick) gives each row the same features; it is worked in blocks of
-    :data:`BLOCK_ROWS` rows.
+    Rows are independent (the kernel works one row at a time, the row's data in the CPU
+    cache), so any batch (one session's push, or every session's windows of a server
+    tick) gives each row the same features.
     """
-    m = windows.shape[0]
-    if m > BLOCK_ROWS:
-        return FrameFeatures.concat(
-            [
-                _analyse(windows[i : i + BLOCK_ROWS], sample_rate, cutoff, order)
-                for i in range(0, m, BLOCK_ROWS)
-            ]
-        )
-    return _analyse(windows, sample_rate, cutoff, order)
-
-
-def _analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
     m = windows.shape[0]
     win = windows.shape[1] - 1
     if m == 0:
         e = np.zeros(0)
         return FrameFeatures(e, e, e, e, e, e, e, e, np.zeros((0, N_BANDS)))
-    window, nfft, kept, lagwin = _plan(win, sample_rate, cutoff, order)
-    raw = windows[:, 1:]
-    # One FFT call for both spectra: rows 0..m-1 pre-emphasised (§3.1: 1 − 0.97 z⁻¹,
-    # then the 32 ms Hamming window) for LPC, rows m..2m-1 as recorded for the cues.
-    both = np.empty((2 * m, win))
-    np.multiply(raw - PRE_EMPHASIS * windows[:, :-1], window, out=both[:m])
-    np.multiply(raw, window, out=both[m:])
-    spec = np.fft.rfft(both, nfft, axis=1)
-    power2 = spec.real**2 + spec.imag**2
-    pw, p0 = power2[:m], power2[m:]
-    # Band-limited autocorrelation at the internal rate 2·kept·sr/nfft.
-    r = np.fft.irfft(pw[:, : kept + 1], 2 * kept, axis=1)[:, : order + 1] * lagwin
-    rate = 2.0 * kept * sample_rate / nfft
-    # Levinson and the LPC roots, compiled per row (kernels.py); the eigenvalue path
-    # (levinson + formants_from_lpc) for any row whose root iteration did not converge.
-    a, f1, f2, ok = kernels.lpc_formants(r, rate, MIN_FORMANT_HZ, MAX_BANDWIDTH_HZ)
-    if not ok.all():
-        bad = ~ok
-        f1[bad], f2[bad] = formants_from_lpc(a[bad], rate)
-
-    # Pitch from the autocorrelation of the LPC residual (the band-limited spectrum
-    # whitened by |A|²), so formant ringing does not pass for a pitch period.
-    inv = np.fft.rfft(a, 2 * kept, axis=1)
-    res = pw[:, : kept + 1] * (inv.real**2 + inv.imag**2)
-    ac = np.fft.irfft(res, 2 * kept, axis=1)
-    binhz = sample_rate / nfft
-    scale = 2.0 / (nfft * float(np.sum(window**2))) * 32768.0**2
-    # Power, band energies and the pitch peak, per row (kernels.spectral_cues).
-    power, band_power, low_ratio, high_ratio, f0, voicing = kernels.spectral_cues(
-        raw,
-        p0,
-        ac,
-        kept,
-        int(LOW_BAND_HZ / binhz),
-        int(HIGH_BAND_HZ / binhz),
-        int(np.ceil(BAND_LO_HZ / binhz)),
-        max(2, int(rate / F0_MAX)),
-        min(kept - 2, int(rate / F0_MIN)),
-        rate,
-        scale,
-        VOICING_MIN,
+    plan = _plan(win, sample_rate, cutoff, order)
+    # The whole analysis per row, compiled (kernels.analyse_rows): pre-emphasis (§3.1:
+    # 1 − 0.97 z⁻¹) and the 32 ms Hamming window, the spectra, LPC on the band-limited
+    # autocorrelation at the internal rate, the roots, pitch, power and band energies.
+    feats, bands, ok, a = kernels.analyse_rows(
+        windows,
+        plan.window,
+        PRE_EMPHASIS,
+        plan.nfft,
+        plan.kept,
+        plan.lagwin,
+        plan.cos_tab,
+        plan.ints,
+        plan.floats,
+        plan.mel,
+        plan.mel_lo,
+        plan.mel_hi,
     )
-    bands = np.log10(p0 @ _mel_matrix(nfft, sample_rate) * scale + 1.0)
+    f1, f2 = feats[0], feats[1]
+    if not ok.all():  # the eigenvalue path for rows whose root iteration did not converge
+        bad = ~ok
+        f1[bad], f2[bad] = formants_from_lpc(a[bad], plan.rate)
+    power, band_power, low_ratio, high_ratio, f0, voicing = feats[2:]
     return FrameFeatures(f1, f2, power, band_power, low_ratio, high_ratio, f0, voicing, bands)

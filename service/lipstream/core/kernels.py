@@ -1,15 +1,20 @@
-"""Compiled per-row loops of the analysis (numba), where numpy pays per call, not per row.
+"""Compiled per-row loops of the engine (numba), where numpy pays per call, not per row.
 
-``lpc_formants`` replaces, per analysis frame, the Levinson recursion and the
-companion-matrix eigenvalues (``formants.levinson`` + ``formants.formants_from_lpc``,
-kept as the reference implementation and the fallback): the LPC roots come from the
-Aberth–Ehrlich iteration, which finds all roots of the degree-``p`` polynomial at once
-and converges in about 7 sweeps for LPC polynomials.  On the natural corpus it gives the
-same F1/F2 as the eigenvalues to 1e-11 Hz (``tests/core/test_kernels.py``).  A row whose
-iteration has not converged in :data:`MAX_SWEEPS` sweeps is flagged, and the caller
-takes the eigenvalue path for it.
+``analyse_rows`` is the whole per-frame analysis of ``formants.py``: both spectra from
+one complex FFT per frame (DUCC0's transforms called from compiled code, by rocket-fft's
+``lowlevel``), the band-limited LPC autocorrelation, Levinson, the LPC roots, pitch,
+power and the band energies, worked one row at a time while the row is in the CPU
+cache.  The LPC roots come from the Aberth–Ehrlich iteration, which finds all roots of
+the degree-``p`` polynomial at once and converges in about 7 sweeps for LPC
+polynomials, in place of the companion-matrix eigenvalues (``formants.levinson`` +
+``formants.formants_from_lpc``, kept as the reference and the fallback).
+``tests/core/test_kernels.py`` checks the kernel against a plain numpy implementation of
+the same analysis (F1/F2 to 1e-6 Hz, the rest to 1e-9) at every allowed rate, order and
+cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` sweeps is
+flagged, and the caller takes the eigenvalue path for it.
+``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
 
-The functions are compiled on first use (≈ 6 s for all of them) and cached on disk
+The functions are compiled on first use (≈ 8 s for all of them) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
 is writable they are compiled in memory at each start (:data:`CACHED` is False).
@@ -25,6 +30,7 @@ from typing import Any, TypeVar, cast
 import numba
 import numpy as np
 import numpy.typing as npt
+from rocket_fft import lowlevel  # FFTs inside numba-compiled code
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -44,13 +50,20 @@ MAX_REFLECTION = 0.9999
 CACHED = True
 
 
-def _jit(f: F) -> F:
+def _jit(f: F, **options: Any) -> F:
     global CACHED
     try:
-        return cast(F, numba.njit(cache=True, nogil=True)(f))
+        return cast(F, numba.njit(cache=True, nogil=True, **options)(f))
     except RuntimeError:  # numba: "cannot cache function ...: no locator available"
         CACHED = False
-        return cast(F, numba.njit(nogil=True)(f))
+        return cast(F, numba.njit(nogil=True, **options)(f))
+
+
+def _jit_numpy_errors(f: F) -> F:
+    """:func:`_jit` with numpy's float semantics (x / 0 → inf or NaN instead of
+    ZeroDivisionError), for loops that check finiteness themselves: without the check
+    per division the loops vectorise."""
+    return _jit(f, error_model="numpy")
 
 
 @_jit
@@ -77,176 +90,295 @@ def _levinson_row(r: FloatArray, a: FloatArray) -> None:
         err = err * (1.0 - k_i * k_i)
 
 
-@_jit
-def _aberth_row(a: FloatArray, z: npt.NDArray[np.complex128]) -> bool:
-    """All roots of ``z^p + a[1] z^(p-1) + … + a[p]`` into ``z`` (p,); True if converged."""
+@_jit_numpy_errors
+def _aberth_row(a: FloatArray, zr: FloatArray, zi: FloatArray, scratch: FloatArray) -> bool:
+    """All roots of ``z^p + a[1] z^(p-1) + … + a[p]`` into ``zr + j·zi`` (p,).
+
+    Aberth–Ehrlich iteration in its simultaneous (Jacobi) form: each sweep evaluates
+    the polynomial, its derivative and the repulsion sums at every current root, then
+    moves every root not yet final (a root is final once its correction is below
+    :data:`ROOT_TOL`, relative, as in the sequential form); the real and imaginary parts
+    live in separate arrays and the inner loops run across the roots, so they vectorise.
+    ``scratch`` (6, p).  True once every root is final, False if the sweeps run out or
+    a value is not finite (coinciding estimates).
+    """
     p = a.shape[0] - 1
-    done = np.zeros(p, dtype=np.bool_)
+    pr, pi, dr, di, sr, si = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    final = np.zeros(p, dtype=np.bool_)
     for k in range(p):
         # Start on a circle inside the unit circle (LPC roots are), off the real axis.
-        z[k] = 0.9 * np.exp(1j * (2.0 * math.pi * (k + 0.25) / p + 0.4))
+        ang = 2.0 * math.pi * (k + 0.25) / p + 0.4
+        zr[k] = 0.9 * math.cos(ang)
+        zi[k] = 0.9 * math.sin(ang)
     for _ in range(MAX_SWEEPS):
-        all_done = True
+        # p(z) and p'(z) by Horner, at every root at once.
         for k in range(p):
-            if done[k]:
-                continue
-            zk = z[k]
-            pv = 1.0 + 0.0j
-            dv = 0.0j
-            for j in range(1, p + 1):
-                dv = dv * zk + pv
-                pv = pv * zk + a[j]
-            if dv == 0.0:
-                return False
-            ratio = pv / dv
-            # s = Σ 1 / (zk − zj), with 1/d = conj(d) / |d|² (numba's complex division
-            # guards against overflow, which roots inside the unit circle cannot cause).
-            sr = 0.0
-            si = 0.0
-            for j in range(p):
+            pr[k] = 1.0
+            pi[k] = 0.0
+            dr[k] = 0.0
+            di[k] = 0.0
+        for j in range(1, p + 1):
+            aj = a[j]
+            for k in range(p):
+                xr = zr[k]
+                xi = zi[k]
+                ndr = dr[k] * xr - di[k] * xi + pr[k]
+                ndi = dr[k] * xi + di[k] * xr + pi[k]
+                pr_k = pr[k] * xr - pi[k] * xi + aj
+                pi[k] = pr[k] * xi + pi[k] * xr
+                pr[k] = pr_k
+                dr[k] = ndr
+                di[k] = ndi
+        # s_k = Σ_{j≠k} 1 / (z_k − z_j).
+        for k in range(p):
+            sr[k] = 0.0
+            si[k] = 0.0
+        for j in range(p):
+            for k in range(p):
                 if j != k:
-                    dr = zk.real - z[j].real
-                    di = zk.imag - z[j].imag
-                    q = dr * dr + di * di
-                    if q == 0.0:
-                        return False
-                    sr += dr / q
-                    si -= di / q
-            denom = 1.0 - ratio * complex(sr, si)
-            if denom == 0.0:
-                return False
-            w = ratio / denom
-            z[k] = zk - w
-            if abs(w) < ROOT_TOL * max(1.0, abs(zk)):
-                done[k] = True
+                    ddr = zr[k] - zr[j]
+                    ddi = zi[k] - zi[j]
+                    iq = 1.0 / (ddr * ddr + ddi * ddi)
+                    sr[k] += ddr * iq
+                    si[k] -= ddi * iq
+        # w_k = (p/p') / (1 − (p/p') · s_k); z_k −= w_k, for the roots not yet final.
+        done = True
+        finite = True
+        for k in range(p):
+            if final[k]:
+                continue
+            q = dr[k] * dr[k] + di[k] * di[k]
+            rr = (pr[k] * dr[k] + pi[k] * di[k]) / q
+            ri = (pi[k] * dr[k] - pr[k] * di[k]) / q
+            er = 1.0 - (rr * sr[k] - ri * si[k])
+            ei = -(rr * si[k] + ri * sr[k])
+            qe = er * er + ei * ei
+            wr = (rr * er + ri * ei) / qe
+            wi = (ri * er - rr * ei) / qe
+            zr[k] -= wr
+            zi[k] -= wi
+            step = wr * wr + wi * wi
+            size = max(1.0, zr[k] * zr[k] + zi[k] * zi[k])
+            if step < ROOT_TOL * ROOT_TOL * size:
+                final[k] = True
             else:
-                all_done = False
-        if all_done:
+                done = False  # (also where step is NaN)
+            finite = finite and math.isfinite(zr[k]) and math.isfinite(zi[k])
+        if not finite:
+            return False
+        if done:
             return True
     return False
 
 
 @_jit
-def lpc_formants(
-    r: FloatArray, rate: float, min_hz: float, max_bw_hz: float
-) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
-    """Levinson on autocorrelations ``r`` (m, p+1), then F1/F2 from the LPC roots.
-
-    Returns ``a`` (m, p+1) as formants.levinson, ``f1``, ``f2`` (m,) in Hz as
-    formants.formants_from_lpc (NaN where fewer than two resonances), and ``ok`` (m,):
-    False where the root iteration did not converge (f1/f2 of those rows are NaN and
-    must be recomputed by the caller).
-    """
-    m = r.shape[0]
-    p = r.shape[1] - 1
-    a = np.empty((m, p + 1))
-    f1 = np.full(m, np.nan)
-    f2 = np.full(m, np.nan)
-    ok = np.ones(m, dtype=np.bool_)
-    z = np.empty(p, dtype=np.complex128)
+def _pick_formants(
+    zr: FloatArray, zi: FloatArray, rate: float, min_hz: float, max_bw_hz: float
+) -> tuple[float, float]:
+    """F1, F2 (Hz) from the LPC roots ``zr + j·zi``, as formants.formants_from_lpc (NaN,
+    NaN where fewer than two roots are resonances)."""
+    lo1 = math.inf
+    lo2 = math.inf
     nyq_lim = rate / 2.0 - 50.0
-    for i in range(m):
-        _levinson_row(r[i], a[i])
-        if not r[i, 0] > 0.0:
-            continue  # digital silence: A(z) = 1, no resonance (f1 = f2 = NaN)
-        if p < 2:
-            ok[i] = False
+    for k in range(zr.shape[0]):
+        ang = math.atan2(zi[k], zr[k])
+        if not ang > 0.0:
             continue
-        if not _aberth_row(a[i], z):
-            ok[i] = False
-            continue
-        lo1 = math.inf
-        lo2 = math.inf
-        for k in range(p):
-            ang = math.atan2(z[k].imag, z[k].real)
-            if not ang > 0.0:
-                continue
-            freq = ang * rate / (2.0 * math.pi)
-            bw = -math.log(max(abs(z[k]), 1e-12)) * rate / math.pi
-            if freq >= min_hz and freq <= nyq_lim and bw <= max_bw_hz:
-                if freq < lo1:
-                    lo2 = lo1
-                    lo1 = freq
-                elif freq < lo2:
-                    lo2 = freq
-        if math.isfinite(lo2):
-            f1[i] = lo1
-            f2[i] = lo2
-    return a, f1, f2, ok
+        freq = ang * rate / (2.0 * math.pi)
+        bw = -math.log(max(math.hypot(zr[k], zi[k]), 1e-12)) * rate / math.pi
+        if freq >= min_hz and freq <= nyq_lim and bw <= max_bw_hz:
+            if freq < lo1:
+                lo2 = lo1
+                lo1 = freq
+            elif freq < lo2:
+                lo2 = freq
+    if math.isfinite(lo2):
+        return lo1, lo2
+    return math.nan, math.nan
 
 
 @_jit
-def spectral_cues(
-    raw: FloatArray,
-    p0: FloatArray,
-    ac: FloatArray,
+def analyse_rows(
+    windows: FloatArray,
+    window: FloatArray,
+    pre: float,
+    nfft: int,
     kept: int,
-    lo: int,
-    hi: int,
-    band_lo: int,
-    lag_lo: int,
-    lag_hi: int,
-    rate: float,
-    scale: float,
-    voicing_min: float,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Per row: power, band power, low/high ratios, f0 and voicing (formants.FrameFeatures).
+    lagwin: FloatArray,
+    cos_tab: FloatArray,
+    ints: npt.NDArray[np.int64],
+    floats: FloatArray,
+    mel: FloatArray,
+    mel_lo: npt.NDArray[np.int64],
+    mel_hi: npt.NDArray[np.int64],
+) -> tuple[FloatArray, FloatArray, BoolArray, FloatArray]:
+    """The whole per-frame analysis of formants.py, one window row at a time.
 
-    ``raw`` (m, win): the frames; ``p0`` (m, nfft/2+1): their power spectra; ``ac``
-    (m, 2·kept): the LPC residual's autocorrelation.  Bin limits as in formants.py:
-    ``lo`` (400 Hz), ``hi`` (3 kHz), ``band_lo`` (250 Hz), ``kept`` (the LPC cut-off);
-    pitch lags ``lag_lo .. lag_hi`` (interior local maxima only); ``scale`` turns a bin
-    sum into int16² mean-square units.
+    ``windows`` (m, win + 1): column 0 is the sample before the window (for the
+    pre-emphasis 1 − ``pre`` z⁻¹).  Per row, in the CPU cache:
+
+    1. the pre-emphasised and the recorded frame, Hamming-windowed (``window``), as the
+       real and imaginary parts of one complex FFT of ``nfft`` points, and their two
+       power spectra from it;
+    2. LPC: the autocorrelation of the power spectrum's first ``kept + 1`` bins (the
+       frame band-limited to the cut-off, at the internal rate 2 · kept · sr / nfft)
+       for lags ``0..p``, times ``lagwin`` (p + 1 values); Levinson; the roots by
+       Aberth–Ehrlich; F1/F2 (:func:`_pick_formants`);
+    3. pitch: the autocorrelation of the LPC residual (the band-limited spectrum times
+       |A|²), its highest interior local maximum in lags ``lag_lo .. lag_hi``;
+    4. power (time domain), band power, low/high ratios and the mel band energies from
+       the recorded frame's power spectrum.
+
+    ``cos_tab`` (kept + 1, p + 1): ``cos(π k l / kept)``, for the autocorrelations of
+    step 2 and |A|² of step 3 as cosine sums over the kept bins (p + 1 terms each,
+    where an inverse FFT would compute 2 · kept).
+    ``ints`` = (lo, hi, band_lo, lag_lo, lag_hi) bins and lags (formants.py names them);
+    ``floats`` = (sr, rate, scale, voicing_min, min_hz, max_bw_hz); ``mel`` (bands,
+    nfft/2+1) with each band nonzero only on bins ``mel_lo[b] .. mel_hi[b] - 1``.
+
+    Returns ``feats`` (8, m): f1, f2, power, band_power, low_ratio, high_ratio, f0,
+    voicing; ``bands`` (m, bands); ``ok`` (m,): False where the root iteration did not
+    converge (f1/f2 are NaN there, the caller recomputes them from ``a``); ``a`` (m, p+1).
     """
-    m, nbin = p0.shape
-    win = raw.shape[1]
-    if raw.shape[0] != m or ac.shape[0] != m or not (0 < lo <= kept < nbin):
-        raise ValueError("spectral_cues: inconsistent shapes")  # numba does not check bounds
-    if not (lag_lo >= 2 and lag_hi + 1 < ac.shape[1] and band_lo >= 0):
-        raise ValueError("spectral_cues: lag or band range outside the arrays")
-    power = np.empty(m)
-    band_power = np.empty(m)
-    low_ratio = np.empty(m)
-    high_ratio = np.zeros(m)
-    f0 = np.full(m, np.nan)
-    voicing = np.zeros(m)
+    m = windows.shape[0]
+    win = window.shape[0]
+    p = lagwin.shape[0] - 1
+    nbin = nfft // 2 + 1
+    nb = mel.shape[0]
+    lo, hi, band_lo, lag_lo, lag_hi = ints[0], ints[1], ints[2], ints[3], ints[4]
+    rate, scale, voicing_min, min_hz, max_bw = floats[1], floats[2], floats[3], floats[4], floats[5]
+    if windows.shape[1] != win + 1 or nfft < 2 * win or ints.shape[0] != 5 or floats.shape[0] != 6:
+        raise ValueError("analyse_rows: inconsistent shapes")  # numba does not check bounds
+    if not (0 < lo <= kept < nbin and p + 1 <= kept and band_lo >= 0):
+        raise ValueError("analyse_rows: band range outside the spectrum")
+    if not (lag_lo >= 2 and lag_hi + 1 < 2 * kept):
+        raise ValueError("analyse_rows: pitch lags outside the residual autocorrelation")
+    if mel.shape[1] != nbin or mel_lo.shape[0] != nb or mel_hi.shape[0] != nb:
+        raise ValueError("analyse_rows: inconsistent shapes")
+    if cos_tab.shape[0] != kept + 1 or cos_tab.shape[1] != p + 1:
+        raise ValueError("analyse_rows: inconsistent shapes")
+    for b in range(nb):
+        if not (0 <= mel_lo[b] <= mel_hi[b] <= nbin):
+            raise ValueError("analyse_rows: mel band range outside the spectrum")
+    feats = np.empty((8, m))
+    bands = np.empty((m, nb))
+    ok = np.ones(m, dtype=np.bool_)
+    a = np.empty((m, p + 1))
+    # Both frames of a row in one complex FFT: pre-emphasised as the real part, as
+    # recorded as the imaginary part, zero-padded to nfft (so the autocorrelations below
+    # are linear).  One 1-D transform per row, so a row's values do not depend on the
+    # rows batched with it (a batched transform runs some rows in SIMD lanes and the
+    # rest in scalar code, which round differently): chunk invariance.
+    both = np.zeros(nfft, dtype=np.complex128)
+    row = np.empty(nfft, dtype=np.complex128)
+    residual = np.zeros(kept + 1, dtype=np.complex128)
+    ac = np.empty(2 * kept)
+    axis = np.zeros(1, dtype=np.int64)
+    pw = np.empty(kept + 1)
+    p0 = np.empty(nbin)
+    r = np.empty(p + 1)
+    ca = np.empty(p + 1)
+    zr = np.empty(p)
+    zi = np.empty(p)
+    scratch = np.empty((6, p))
+    inv_n = 1.0 / (2.0 * kept)
     for i in range(m):
         acc = 0.0
         for k in range(win):
-            acc += raw[i, k] * raw[i, k]
-        power[i] = acc / win * (32768.0 * 32768.0)
+            x = windows[i, k + 1]
+            both[k] = complex((x - pre * windows[i, k]) * window[k], x * window[k])
+            acc += x * x
+        feats[2, i] = acc / win * (32768.0 * 32768.0)
+        lowlevel.c2c(both, row, axis, True, 1.0, 1)
+
+        # The two power spectra: with Z = FFT(x + j·y) of real x, y, X[k] = (Z[k] +
+        # conj Z[N−k]) / 2 and Y[k] = (Z[k] − conj Z[N−k]) / 2j.
+        for k in range(nbin):
+            zk = row[k]
+            zn = row[nfft - k if k > 0 else 0]
+            xr = zk.real + zn.real
+            xi = zk.imag - zn.imag
+            yr = zk.imag + zn.imag
+            yi = zk.real - zn.real
+            p0[k] = 0.25 * (yr * yr + yi * yi)
+            if k <= kept:
+                pw[k] = 0.25 * (xr * xr + xi * xi)
+
+        # LPC on the band-limited autocorrelation: lags 0..p of irfft(pw, 2 · kept), as
+        # a cosine sum (the inner loop runs over the lags, so it vectorises).
+        for lag in range(p + 1):
+            r[lag] = pw[0] + pw[kept] * cos_tab[kept, lag]
+        for k in range(1, kept):
+            w2 = 2.0 * pw[k]
+            for lag in range(p + 1):
+                r[lag] += w2 * cos_tab[k, lag]
+        for lag in range(p + 1):
+            r[lag] *= inv_n * lagwin[lag]
+        ai = a[i]
+        _levinson_row(r, ai)
+        feats[0, i] = math.nan
+        feats[1, i] = math.nan
+        if r[0] > 0.0:  # (digital silence: A(z) = 1, no resonance)
+            if p >= 2 and _aberth_row(ai, zr, zi, scratch):
+                feats[0, i], feats[1, i] = _pick_formants(zr, zi, rate, min_hz, max_bw)
+            else:
+                ok[i] = False
+
+        # The LPC residual's power spectrum, pw · |A|² at the kept bins, with
+        # |A|² = c_0 + 2 Σ_l c_l cos(π l k / kept) and c_l the autocorrelation of a.
+        for lag in range(p + 1):
+            c = 0.0
+            for n in range(p + 1 - lag):
+                c += ai[n] * ai[n + lag]
+            ca[lag] = c if lag == 0 else 2.0 * c
+        for k in range(kept + 1):
+            mag = ca[0]
+            for lag in range(1, p + 1):
+                mag += ca[lag] * cos_tab[k, lag]
+            residual[k] = pw[k] * mag
+
+        # Band energies of the recorded frame.
         low = 0.0
         for k in range(1, lo + 1):
-            low += p0[i, k]
+            low += p0[k]
         cut = low
         for k in range(lo + 1, kept + 1):
-            cut += p0[i, k]
+            cut += p0[k]
         band = 0.0
         for k in range(band_lo, kept + 1):
-            band += p0[i, k]
+            band += p0[k]
         total = cut
         for k in range(kept + 1, nbin):
-            total += p0[i, k]
-        low_ratio[i] = low / (cut + 1e-20)
-        band_power[i] = band * scale
+            total += p0[k]
+        feats[4, i] = low / (cut + 1e-20)
+        feats[3, i] = band * scale
+        feats[5, i] = 0.0
         if hi < nbin:
             high = 0.0
             for k in range(hi, nbin):
-                high += p0[i, k]
-            high_ratio[i] = high / (total + 1e-20)
-        norm = max(ac[i, 0], 1e-20)
+                high += p0[k]
+            feats[5, i] = high / (total + 1e-20)
+        for b in range(nb):
+            e = 0.0
+            for k in range(mel_lo[b], mel_hi[b]):
+                e += p0[k] * mel[b, k]
+            bands[i, b] = math.log10(e * scale + 1.0)
+
+        # Pitch: the highest interior local maximum of the residual's autocorrelation.
+        lowlevel.c2r(residual, ac, axis, False, inv_n, 1)
+        norm = max(ac[0], 1e-20)
         best = -np.inf
         best_lag = 0
         for lag in range(lag_lo, lag_hi + 1):
-            v = ac[i, lag] / norm
-            if v > ac[i, lag - 1] / norm and v >= ac[i, lag + 1] / norm and v > best:
+            v = ac[lag] / norm
+            if v > ac[lag - 1] / norm and v >= ac[lag + 1] / norm and v > best:
                 best = v
                 best_lag = lag
         v = max(best, 0.0)
-        voicing[i] = v
-        if v > voicing_min:
-            f0[i] = rate / best_lag
-    return power, band_power, low_ratio, high_ratio, f0, voicing
+        feats[7, i] = v
+        feats[6, i] = rate / best_lag if v > voicing_min else math.nan
+
+    return feats, bands, ok, a
 
 
 #: Slots of the tracker state vector (``track``'s ``state``).
@@ -586,12 +718,22 @@ def viseme_cues(
 
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now."""
-    r = np.zeros((1, 13))
-    r[0, 0] = 1.0
-    r[0, 1] = 0.5
-    lpc_formants(r, 10000.0, 150.0, 600.0)
-    x = np.zeros((1, 8))
-    spectral_cues(x, np.ones((1, 9)), np.ones((1, 8)), 4, 1, 6, 1, 2, 3, 1.0, 1.0, 0.3)
+    w = np.zeros((1, 9))
+    edges = np.array([0, 9], np.int64)
+    analyse_rows(
+        w,
+        np.ones(8),
+        0.97,
+        16,
+        4,
+        np.ones(3),
+        np.ones((5, 3)),
+        np.array([1, 3, 1, 2, 5], np.int64),
+        np.array([16.0, 8.0, 1.0, 0.3, 1.0, 1.0]),
+        np.ones((1, 9)),
+        edges[:1],
+        edges[1:],
+    )
     one = np.ones(1)
     st = np.zeros(TRACK_STATE)
     consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
