@@ -266,13 +266,14 @@ def _rhubarb(row: str, key: int, h: float) -> str:
 def _arkit(row: str, key: int, h: float) -> dict[str, float]:
     o = openness(key, h)
     t = tables()
-    w = {
-        n: min(1.0, max(0.0, base + gain * o))
-        for n, (base, gain) in zip(t.arkit_names, t.arkit[row], strict=True)
-    }
-    if "mouthClose" in w and "jawOpen" in w:
-        w["mouthClose"] = min(w["mouthClose"], w["jawOpen"])
-    return {n: round(v, WEIGHT_DECIMALS) for n, v in w.items()}
+    # base + gain · o clipped to [0, 1] (≤ 0, −0.0 included, gives 0.0 as max(0.0, v)).
+    w = [base + gain * o for base, gain in t.arkit[row]]
+    w = [0.0 if v <= 0.0 else (1.0 if v > 1.0 else v) for v in w]
+    names = t.arkit_names
+    if "mouthClose" in names and "jawOpen" in names:
+        close, jaw = names.index("mouthClose"), names.index("jawOpen")
+        w[close] = min(w[close], w[jaw])
+    return dict(zip(names, [round(v, WEIGHT_DECIMALS) for v in w], strict=True))
 
 
 def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:

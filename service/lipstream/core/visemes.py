@@ -352,8 +352,8 @@ def default_model() -> VisemeModel:
 
 def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[str, bool]) -> str:
     """The class for one frame from its scores ``(9,)``, consistent with the key image."""
-    order = np.argsort(-scores)
-    best = CLASSES[int(order[0])]
+    sc: list[float] = scores.tolist()
+    best = CLASSES[sc.index(max(sc))]
     flagged = ef.silence or (ef.closure and rules.get("closure_key0", False))
     if (
         key == 0
@@ -363,7 +363,7 @@ def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[s
         ic, isl = CLASSES.index(CLOSED), CLASSES.index(SILENT)
         return CLOSED if scores[ic] >= scores[isl] else SILENT
     if rules.get("open_key2", False) and key == 2 and best not in OPEN_CLASSES:
-        return next(CLASSES[int(i)] for i in order if CLASSES[int(i)] in OPEN_CLASSES)
+        return max((c for c in CLASSES if c in OPEN_CLASSES), key=lambda c: sc[CLASSES.index(c)])
     return best
 
 
