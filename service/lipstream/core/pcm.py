@@ -74,6 +74,10 @@ def frame_centre(j: int, sample_rate: int) -> int:
     return (j * sample_rate) // ANALYSIS_RATE_HZ
 
 
+#: Up to this many windows per push are copied as slices, more by one gather.
+SLICE_ROWS = 16
+
+
 class Framer:
     """Turns a stream of samples into analysis windows, whatever the chunk sizes.
 
@@ -128,13 +132,17 @@ class Framer:
             j += 1
         if not js:
             return np.zeros((0, win + 1))
-        starts = np.array([frame_centre(k, sr) - half - 1 for k in js])  # incl. history sample
-        rel = starts - self._start
+        # Start of each window in the buffer, with the history sample; increasing.
+        rel = [frame_centre(k, sr) - half - 1 - self._start for k in js]
         # Left zero padding for frames reaching before sample 0.
-        padl = int(max(0, -rel.min()))
+        padl = max(0, -rel[0])
         buf = np.concatenate([np.zeros(padl), self._buf]) if padl else self._buf
-        idx = (rel + padl)[:, None] + np.arange(win + 1)[None, :]
-        out = buf[idx]
+        if len(rel) <= SLICE_ROWS:  # a few rows: slices, fewer numpy calls than a gather
+            out = np.empty((len(rel), win + 1))
+            for r, s in enumerate(rel):
+                out[r] = buf[s + padl : s + padl + win + 1]
+        else:
+            out = buf[np.add.outer(np.array(rel) + padl, np.arange(win + 1))]
         self.next_frame = j
         keep_from = self._first_needed()
         drop = keep_from - self._start
