@@ -106,8 +106,8 @@ class Plan:
 
     window: the Hamming window; nfft: the FFT size (≥ 2 · win, so the autocorrelation
     is linear, not circular); kept: bins up to the LPC cut-off; lagwin: the LPC lag
-    window; cos_tab: ``cos(π l k / kept)`` for lags ``l ≤ order`` and bins ``k ≤ kept``
-    (the inverse FFT of the kept bins, for the few lags LPC needs); mel, mel_lo, mel_hi:
+    window; cos_tab: ``cos(π k l / kept)``, shape ``(kept + 1, order + 1)`` (bins by lags:
+    the inverse FFT of the kept bins, for the few lags LPC needs); mel, mel_lo, mel_hi:
     the mel filters as ``(N_BANDS, nfft // 2 + 1)`` and the bin range where each is
     nonzero; rate: the internal rate (Hz); ints, floats: the bin limits, pitch lags and
     constants of ``kernels.analyse_rows``.
@@ -155,9 +155,7 @@ def _plan(win: int, sample_rate: int, cutoff: float, order: int) -> Plan:
         dtype=np.int64,
     )
     scale = 2.0 / (nfft * float(np.sum(window**2))) * 32768.0**2
-    floats = np.array(
-        [sample_rate, internal_rate, scale, VOICING_MIN, MIN_FORMANT_HZ, MAX_BANDWIDTH_HZ]
-    )
+    floats = np.array([internal_rate, scale, VOICING_MIN, MIN_FORMANT_HZ, MAX_BANDWIDTH_HZ])
     return Plan(
         window, nfft, kept, lagwin, cos_tab, mel, mel_lo, mel_hi, internal_rate, ints, floats
     )

@@ -233,7 +233,7 @@ def analyse_rows(
     step 2 and |A|² of step 3 as cosine sums over the kept bins (p + 1 terms each,
     where an inverse FFT would compute 2 · kept).
     ``ints`` = (lo, hi, band_lo, lag_lo, lag_hi) bins and lags (formants.py names them);
-    ``floats`` = (sr, rate, scale, voicing_min, min_hz, max_bw_hz); ``mel`` (bands,
+    ``floats`` = (rate, scale, voicing_min, min_hz, max_bw_hz); ``mel`` (bands,
     nfft/2+1) with each band nonzero only on bins ``mel_lo[b] .. mel_hi[b] - 1``.
 
     Returns ``feats`` (8, m): f1, f2, power, band_power, low_ratio, high_ratio, f0,
@@ -246,8 +246,8 @@ def analyse_rows(
     nbin = nfft // 2 + 1
     nb = mel.shape[0]
     lo, hi, band_lo, lag_lo, lag_hi = ints[0], ints[1], ints[2], ints[3], ints[4]
-    rate, scale, voicing_min, min_hz, max_bw = floats[1], floats[2], floats[3], floats[4], floats[5]
-    if windows.shape[1] != win + 1 or nfft < 2 * win or ints.shape[0] != 5 or floats.shape[0] != 6:
+    rate, scale, voicing_min, min_hz, max_bw = floats[0], floats[1], floats[2], floats[3], floats[4]
+    if windows.shape[1] != win + 1 or nfft < 2 * win or ints.shape[0] != 5 or floats.shape[0] != 5:
         raise ValueError("analyse_rows: inconsistent shapes")  # numba does not check bounds
     if not (0 < lo <= kept < nbin and p + 1 <= kept and band_lo >= 0):
         raise ValueError("analyse_rows: band range outside the spectrum")
@@ -729,7 +729,7 @@ def warm_up() -> None:
         np.ones(3),
         np.ones((5, 3)),
         np.array([1, 3, 1, 2, 5], np.int64),
-        np.array([16.0, 8.0, 1.0, 0.3, 1.0, 1.0]),
+        np.array([8.0, 1.0, 0.3, 1.0, 1.0]),
         np.ones((1, 9)),
         edges[:1],
         edges[1:],
