@@ -116,6 +116,8 @@ class Tables:
     arkit_names: tuple[str, ...]
     #: row → (base, gain) per name of arkit_names.
     arkit: Mapping[str, tuple[tuple[float, float], ...]]
+    #: Indices of mouthClose and jawOpen in arkit_names (mouthClose ≤ jawOpen), if both.
+    arkit_close_jaw: tuple[int, int] | None
     live2d_open: str
     live2d_form: str
     #: row → mouth form, −1 .. +1.
@@ -207,6 +209,11 @@ def tables() -> Tables:
         preston_blair=pb,
         arkit_names=names,
         arkit=arkit,
+        arkit_close_jaw=(
+            (names.index("mouthClose"), names.index("jawOpen"))
+            if "mouthClose" in names and "jawOpen" in names
+            else None
+        ),
         live2d_open=str(l2["open_parameter"]),
         live2d_form=str(l2["form_parameter"]),
         form=form,
@@ -269,11 +276,10 @@ def _arkit(row: str, key: int, h: float) -> dict[str, float]:
     # base + gain · o clipped to [0, 1] (≤ 0, −0.0 included, gives 0.0 as max(0.0, v)).
     w = [base + gain * o for base, gain in t.arkit[row]]
     w = [0.0 if v <= 0.0 else (1.0 if v > 1.0 else v) for v in w]
-    names = t.arkit_names
-    if "mouthClose" in names and "jawOpen" in names:
-        close, jaw = names.index("mouthClose"), names.index("jawOpen")
+    if t.arkit_close_jaw is not None:
+        close, jaw = t.arkit_close_jaw
         w[close] = min(w[close], w[jaw])
-    return dict(zip(names, [round(v, WEIGHT_DECIMALS) for v in w], strict=True))
+    return dict(zip(t.arkit_names, [round(v, WEIGHT_DECIMALS) for v in w], strict=True))
 
 
 def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:

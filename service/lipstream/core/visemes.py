@@ -73,6 +73,8 @@ CLOSED = "closed"
 SILENT = "silent"
 #: Classes whose mouth is visibly open (a key-2 frame is never shown ``closed``).
 OPEN_CLASSES: frozenset[str] = frozenset(CLASSES) - {CLOSED, SILENT}
+#: Their indices in CLASSES, in CLASSES order.
+OPEN_INDICES: tuple[int, ...] = tuple(i for i, c in enumerate(CLASSES) if c in OPEN_CLASSES)
 
 #: Context of the classifier: offsets (output frames at 24 fps) around frame t.
 #: The last (largest) offset is the future the model wants; it is cut to the look-ahead.
@@ -363,7 +365,7 @@ def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[s
         ic, isl = CLASSES.index(CLOSED), CLASSES.index(SILENT)
         return CLOSED if scores[ic] >= scores[isl] else SILENT
     if rules.get("open_key2", False) and key == 2 and best not in OPEN_CLASSES:
-        return max((c for c in CLASSES if c in OPEN_CLASSES), key=lambda c: sc[CLASSES.index(c)])
+        return CLASSES[max(OPEN_INDICES, key=sc.__getitem__)]
     return best
 
 
