@@ -67,15 +67,15 @@ def _jit_numpy_errors(f: F) -> F:
 
 
 @_jit
-def _levinson_row(r: FloatArray, a: FloatArray) -> None:
-    """One row of formants.levinson: ``r`` (p+1,) → ``a`` (p+1,), in place."""
+def _levinson_row(r: FloatArray, a: FloatArray, prev: FloatArray) -> None:
+    """One row of formants.levinson: ``r`` (p+1,) → ``a`` (p+1,), in place; ``prev``
+    (p+1,) is scratch."""
     p = a.shape[0] - 1
     a[:] = 0.0
     a[0] = 1.0
     err = r[0]
     if not err > 0.0:
         return
-    prev = np.empty(p + 1)
     for i in range(1, p + 1):
         acc = r[i]
         for k in range(1, i):
@@ -278,6 +278,7 @@ def analyse_rows(
     p0 = np.empty(nbin)
     r = np.empty(p + 1)
     ca = np.empty(p + 1)
+    prev = np.empty(p + 1)
     zr = np.empty(p)
     zi = np.empty(p)
     scratch = np.empty((6, p))
@@ -315,7 +316,7 @@ def analyse_rows(
         for lag in range(p + 1):
             r[lag] *= inv_n * lagwin[lag]
         ai = a[i]
-        _levinson_row(r, ai)
+        _levinson_row(r, ai, prev)
         feats[0, i] = math.nan
         feats[1, i] = math.nan
         if r[0] > 0.0:  # (digital silence: A(z) = 1, no resonance)
