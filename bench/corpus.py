@@ -5,8 +5,9 @@ phone boundaries from libespeak-ng's espeakEVENT_PHONEME sample positions (a pho
 its event to the next event). Generated once into `bench/out/corpus/synthetic/` (WAV + JSON
 phone list, keyed by a hash of text, voice and generator version) and reused.
 
-Natural: the 84 recordings in /work/shared/data/natural (see SOURCES.md there), located as
-`<repo>/../shared/data/natural` unless env LIPSTREAM_NATURAL_DATA points elsewhere.
+Natural: the 84 recordings in `bench/data/natural/` (each source's origin, commit and licence
+in `bench/data/natural/SOURCES.md`, its licence file beside its recordings); env
+LIPSTREAM_NATURAL_DATA points elsewhere if set.
 
     utts = load_corpus("all")          # list[Utterance]
     samples, sr = utts[0].read()       # float64 in [-1, 1), mono
@@ -243,7 +244,7 @@ def natural_dir() -> Path:
     env = os.environ.get("LIPSTREAM_NATURAL_DATA")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data" / "natural"
+    return Path(__file__).resolve().parent / "data" / "natural"
 
 
 _SKIP_LINE = re.compile(r"^\s*[\w ]*\[\s*\d*\s*\]\s*:?\s*$")  # "item [1]:", "intervals [3]:"
