@@ -178,6 +178,8 @@ class Start:
     format: str = "msgpack"
     #: Further engine settings (names from :data:`TUNING_FIELDS`), checked by the engine.
     tuning: Mapping[str, TuningValue] = field(default_factory=dict)
+    #: Send the frames decided by one audio message as one ``mouths`` message (§Mouths).
+    mouths: bool = False
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
@@ -196,6 +198,8 @@ class Start:
         # Only when set, so that a client without tuning speaks to any v1 server.
         if self.tuning:
             d["tuning"] = dict(self.tuning)
+        if self.mouths:  # likewise
+            d["mouths"] = True
         return d
 
 
@@ -240,6 +244,8 @@ class Started:
     tuning: Mapping[str, TuningValue] | None = None
     #: Index of the server process serving this connection (``None``: not sent).
     worker: int | None = None
+    #: ``True`` when frames come as ``mouths`` messages (sent only then).
+    mouths: bool = False
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
@@ -263,6 +269,8 @@ class Started:
             d["tuning"] = dict(self.tuning)
         if self.worker is not None:
             d["worker"] = self.worker
+        if self.mouths:
+            d["mouths"] = True
         return d
 
 
@@ -272,6 +280,8 @@ class Mouth:
 
     ``fields`` holds the requested outputs (``key``, ``lip_height``, ``viseme``, ...).
     ``frame_dict()`` is exactly the frame object of ``lipstream analyze`` JSON.
+    ``wire`` caches the encoded message by format (:func:`encode`): one frame is
+    encoded once, however many connections (the publisher, every subscriber) send it.
     """
 
     session: str
@@ -279,6 +289,7 @@ class Mouth:
     sample: int
     time: float
     fields: Mapping[str, Any] = field(default_factory=dict)
+    wire: dict[str, str | bytes] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def from_frame(cls, session: str, frame: Frame, outputs: Sequence[str]) -> Mouth:
@@ -294,6 +305,25 @@ class Mouth:
 
 
 _MOUTH_CLOCK: Final = ("frame", "sample", "time")
+
+
+@dataclass(frozen=True, slots=True)
+class Mouths:
+    """Server → publisher, msgpack or JSON: every frame one audio message decided (§Mouths).
+
+    Sent instead of one :class:`Mouth` per frame when ``start.mouths`` is true; never
+    empty. ``frames`` are :class:`Mouth` messages of this session, in order.
+    """
+
+    session: str
+    frames: tuple[Mouth, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "type": "mouths",
+            "session": self.session,
+            "frames": [m.frame_dict() for m in self.frames],
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -369,7 +399,7 @@ class Subscribed:
         return d
 
 
-ServerMessage: TypeAlias = Started | Mouth | Dropped | Ended | Error | Subscribed
+ServerMessage: TypeAlias = Started | Mouth | Mouths | Dropped | Ended | Error | Subscribed
 
 
 def close_code(message: ServerMessage, *, shutting_down: bool = False) -> int:
@@ -408,8 +438,18 @@ def encode_msgpack(message: ServerMessage) -> bytes:
 
 
 def encode(message: ServerMessage, fmt: str) -> str | bytes:
-    """Wire form of a server message: mouth states in ``fmt``; control messages as JSON text."""
-    if isinstance(message, Mouth) and fmt == "msgpack":
+    """Wire form of a server message: mouth states in ``fmt``; control messages as JSON text.
+
+    A :class:`Mouth` is encoded once per format and kept in ``message.wire``, so the
+    publisher and every subscriber of its room send the same bytes object.
+    """
+    if isinstance(message, Mouth):
+        data = message.wire.get(fmt)
+        if data is None:
+            data = encode_msgpack(message) if fmt == "msgpack" else encode_json(message)
+            message.wire[fmt] = data
+        return data
+    if isinstance(message, Mouths) and fmt == "msgpack":
         return encode_msgpack(message)
     return encode_json(message)
 
@@ -430,6 +470,8 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
         "str?": v is None or isinstance(v, str),
         "int?": v is None or (isinstance(v, int) and not isinstance(v, bool)),
         "strs": isinstance(v, list) and all(isinstance(x, str) for x in v),
+        "bool": isinstance(v, bool),
+        "list": isinstance(v, list),
     }[kind]
     if not ok:
         want = {
@@ -440,6 +482,8 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
             "str?": "a string or null",
             "int?": "an integer or null",
             "strs": "a list of strings",
+            "bool": "true or false",
+            "list": "a list",
         }[kind]
         raise ProtocolError(ErrorCode.MALFORMED, f"{key}={echo(v)} must be {want}")
     return v
@@ -472,6 +516,7 @@ _START_FIELDS: Final = (
     "outputs",
     "format",
     "tuning",
+    "mouths",
 )
 
 
@@ -548,6 +593,7 @@ def _start_from(d: Mapping[str, Any]) -> Start:
         outputs=outputs,
         format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", FORMATS),
         tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
+        mouths=_get(d, "mouths", "bool", False, what="start"),
         v=v,
     )
 
@@ -643,19 +689,16 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
     t = obj.get("type")
     w = str(t)
     if t == "mouth":
-        # Unknown fields are ignored: servers may add fields within a version.
-        fields = {k: v for k, v in obj.items() if k in OUTPUTS}
-        if "key" in fields:
-            _get(fields, "key", "int", what=w)
-        if "lip_height" in fields:
-            _get(fields, "lip_height", "num", what=w)
-        return Mouth(
-            session=_get(obj, "session", "str", what=w),
-            frame=_get(obj, "frame", "int", what=w),
-            sample=_get(obj, "sample", "int", what=w),
-            time=float(_get(obj, "time", "num", what=w)),
-            fields=fields,
-        )
+        return _mouth_from(obj, _get(obj, "session", "str", what=w), w)
+    if t == "mouths":
+        session = _get(obj, "session", "str", what=w)
+        frames = _get(obj, "frames", "list", what=w)
+        if not frames:
+            raise ProtocolError(ErrorCode.MALFORMED, "mouths message with no frames")
+        for f in frames:
+            if not isinstance(f, dict):
+                raise ProtocolError(ErrorCode.MALFORMED, f"mouths frame={echo(f)} not an object")
+        return Mouths(session, tuple(_mouth_from(f, session, "mouths frame") for f in frames))
     if t == "started":
         v = _get(obj, "v", "int", what=w)
         if v not in SUPPORTED_VERSIONS:
@@ -678,6 +721,7 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             room=_get(obj, "room", "str?", None, what=w),
             tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
             worker=_get(obj, "worker", "int?", None, what=w),
+            mouths=_get(obj, "mouths", "bool", False, what=w),
             v=v,
         )
     if t == "dropped":
@@ -704,6 +748,23 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             v=_get(obj, "v", "int", PROTOCOL_VERSION, what=w),
         )
     raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} is not a server message")
+
+
+def _mouth_from(obj: Mapping[str, Any], session: str, what: str) -> Mouth:
+    """One frame object (a ``mouth`` message, or an element of ``mouths.frames``)."""
+    # Unknown fields are ignored: servers may add fields within a version.
+    fields = {k: v for k, v in obj.items() if k in OUTPUTS}
+    if "key" in fields:
+        _get(fields, "key", "int", what=what)
+    if "lip_height" in fields:
+        _get(fields, "lip_height", "num", what=what)
+    return Mouth(
+        session=session,
+        frame=_get(obj, "frame", "int", what=what),
+        sample=_get(obj, "sample", "int", what=what),
+        time=float(_get(obj, "time", "num", what=what)),
+        fields=fields,
+    )
 
 
 def _tuning_echo(obj: object) -> dict[str, TuningValue]:
@@ -876,17 +937,22 @@ class PublishProtocol:
         if self._state is not State.STREAMING:
             raise InvalidState(f"finish() in state {self._state.name}")
         assert self._session is not None and self.start is not None
-        out: list[ServerMessage] = [self._mouth(f) for f in self._session.flush()]
+        out = self._out(self._session.flush())
         self._transition(State.ENDED)
         out.append(Ended(self.session_id, self.frames, self.samples, reason.value))
         return out
 
     # -- internals
 
-    def _mouth(self, frame: Frame) -> Mouth:
+    def _out(self, frames: Sequence[Frame]) -> list[ServerMessage]:
+        """The messages carrying ``frames``: one ``mouth`` each, or one ``mouths``."""
         assert self.start is not None
-        self.frames += 1
-        return Mouth.from_frame(self.session_id, frame, self.start.outputs)
+        sid, outputs = self.session_id, self.start.outputs
+        self.frames += len(frames)
+        mouths = [Mouth.from_frame(sid, f, outputs) for f in frames]
+        if not self.start.mouths:
+            return list(mouths)
+        return [Mouths(sid, tuple(mouths))] if mouths else []
 
     def _handle(self, msg: ClientMessage) -> list[ServerMessage]:
         if isinstance(msg, Start):
@@ -918,6 +984,7 @@ class PublishProtocol:
                     room=self.room,
                     tuning=effective_tuning(session.params),
                     worker=self.worker,
+                    mouths=msg.mouths,
                 )
             ]
         if isinstance(msg, End):
@@ -933,7 +1000,7 @@ class PublishProtocol:
         except InvalidInput as exc:
             raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
         self.samples += n
-        return [self._mouth(f) for f in frames]
+        return self._out(frames)
 
     def _check_audio(self, msg: Audio) -> int:
         """Samples in an audio message allowed now; raises ProtocolError otherwise."""
@@ -984,4 +1051,4 @@ class PublishProtocol:
         """The messages of an audio message that :meth:`stage` framed, given its features."""
         session = self._batchable
         assert session is not None and self._state is State.STREAMING
-        return [self._mouth(f) for f in session.features_in(features)]
+        return self._out(session.features_in(features))

@@ -58,6 +58,7 @@ from lipstream.core.protocol import (
     Error,
     ErrorCode,
     Mouth,
+    Mouths,
     PublishProtocol,
     ServerMessage,
     SessionFactory,
@@ -73,13 +74,19 @@ from lipstream.core.protocol import (
 from lipstream.server import auth, http
 from lipstream.server.batching import AnalysisBatcher
 from lipstream.server.broker import Broker, make_broker
+from lipstream.server.interrupt import Reason, Waker
 from lipstream.server.metrics import Metrics
-from lipstream.server.rooms import Hub
+from lipstream.server.rooms import Hub, Subscription
 
 log = logging.getLogger("lipstream.server")
 
 #: How often the event loop's lateness is sampled (lipstream_event_loop_lag_seconds).
 LOOP_LAG_PERIOD_S = 0.1
+#: Kernel send buffer of a subscriber's socket (SO_SNDBUF; Linux doubles it). Left to
+#: autotuning it grows to megabytes on loopback (tcp_wmem), which hides a stuck
+#: subscriber for minutes of mouth states; this bounds it to a few seconds of the
+#: largest stream (all outputs, JSON: about 25 KB/s) before its queue drops the oldest.
+SUBSCRIBER_SNDBUF = 64 * 1024
 
 PUBLISH_PATH: Final = "/v1/publish"
 SUBSCRIBE_PATH: Final = "/v1/subscribe"
@@ -180,23 +187,19 @@ class App:
         self.worker = worker
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = Metrics.create(self.registry)
-        # The per-message label children, looked up once (prometheus_client hashes the
-        # label values on every .labels() call).
-        self._live_audio_seconds = self.metrics.audio_seconds.labels(source="live")
-        self._publish_frames_sent = self.metrics.frames_sent.labels(role="publish")
-        self._subscribe_frames_sent = self.metrics.frames_sent.labels(role="subscribe")
+        #: the per-message metrics: plain numbers, read by the registry when scraped
+        self._hot = self.metrics.hot
         self.hub = Hub()
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
         self.state = ServerState.STARTING
         self._server: Server | None = None
-        self._drain = asyncio.Event()
-        self._drain_waiter: asyncio.Future[Any] | None = None
         self._lag_probe: asyncio.Future[None] | None = None
-        self._close_subscribers = asyncio.Event()
         self._sessions_total = 0
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
-        self._publishers: set[asyncio.Task[Any]] = set()
+        #: the open connections' handlers, woken by shutdown (lipstream.server.interrupt)
+        self._publishers: set[Waker] = set()
+        self._subscribers: set[Waker] = set()
         self._analyze_slots = asyncio.Semaphore(config.limits.max_analyze_concurrent)
         self._batcher = (
             AnalysisBatcher(self._batch_step, config.server.batch_window_ms / 1000.0)
@@ -260,10 +263,14 @@ class App:
         deadline = loop.time() + self.config.server.drain_timeout_s
         log.info("shutting down: draining %d publisher session(s)", len(self._publishers))
         self._server.close(close_connections=False)  # stop accepting
-        self._drain.set()
+        for w in list(self._publishers):
+            w.interrupt(Reason.SHUTDOWN)
         if self._publishers:
-            await asyncio.wait(set(self._publishers), timeout=max(0.0, deadline - loop.time()))
-        self._close_subscribers.set()
+            await asyncio.wait(
+                {w.task for w in self._publishers}, timeout=max(0.0, deadline - loop.time())
+            )
+        for w in list(self._subscribers):
+            w.interrupt(Reason.SHUTDOWN)
         try:
             await asyncio.wait_for(self._server.wait_closed(), max(0.01, deadline - loop.time()))
         except TimeoutError:
@@ -275,9 +282,8 @@ class App:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
         await self.broker.close()
-        for task in (self._drain_waiter, self._lag_probe):
-            if task is not None:
-                task.cancel()
+        if self._lag_probe is not None:
+            self._lag_probe.cancel()
         self.state = ServerState.STOPPED
         log.info("stopped")
 
@@ -386,7 +392,7 @@ class App:
             except InvalidInput as exc:
                 done(400)
                 return http.error_response(conn, 400, "bad_settings", str(exc))
-        self.metrics.audio_seconds.labels(source="analyze").inc(seconds)
+        self._hot.audio_analyze += seconds
         done(200)
         return http.response(conn, 200, data, ctype)
 
@@ -411,13 +417,7 @@ class App:
         self._sessions_by_addr[addr] += 1
         try:
             if route.role is auth.Role.PUBLISH:
-                task = asyncio.current_task()
-                assert task is not None
-                self._publishers.add(task)
-                try:
-                    await self._publish(ws, route)
-                finally:
-                    self._publishers.discard(task)
+                await self._publish(ws, route)
             else:
                 await self._subscribe(ws, route)
         except ConnectionClosed:
@@ -438,32 +438,29 @@ class App:
             await ws.send(encode_json(err))
             await ws.close(close_code(err), err.code.value)
 
-    async def _recv(self, ws: ServerConnection, timeout: float) -> str | bytes | EndReason | None:
-        """Next message; ``None`` on idle timeout; an EndReason on close or drain."""
-        recv = asyncio.ensure_future(ws.recv())
-        # One waiter on the drain event for every connection and message (a task per
-        # message, created and cancelled, was a measurable share of the server's CPU).
-        if self._drain_waiter is None:
-            self._drain_waiter = asyncio.ensure_future(self._drain.wait())
-        drain = self._drain_waiter
-        try:
-            done, _ = await asyncio.wait(
-                {recv, drain}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
-            )
-        finally:
-            if not recv.done():
-                recv.cancel()  # websockets: cancelling recv() loses no data
-        if recv in done:
-            exc = recv.exception()
-            if isinstance(exc, ConnectionClosed):
-                return EndReason.DISCONNECT
-            if exc is not None:
-                raise exc
-            data: str | bytes = recv.result()
-            return data
-        if drain in done:
-            return EndReason.SHUTDOWN
-        return None
+    async def _next(self, ws: ServerConnection, waker: Waker) -> str | bytes | Reason:
+        """The next message, or why there is none (IDLE, SHUTDOWN).
+
+        One ``ws.recv()`` per message, awaited directly (:class:`Waker`). Once shutdown
+        has begun, messages already received are still returned (their frames are
+        flushed with the rest), then SHUTDOWN.
+        """
+        while True:
+            reason = waker.reason
+            if reason is None:
+                data = await waker.wait(ws.recv(), idle=True)
+                if data is not None:
+                    return data
+                continue
+            if reason is not Reason.SHUTDOWN:
+                return reason
+            try:
+                # A message already queued completes recv() without suspending; an
+                # empty queue hits the zero timeout at the next loop iteration.
+                async with asyncio.timeout(0):
+                    return await ws.recv()
+            except TimeoutError:
+                return Reason.SHUTDOWN
 
     async def _publish(self, ws: ServerConnection, route: Route) -> None:
         lim = self.config.limits
@@ -476,26 +473,23 @@ class App:
             session_factory=self.session_factory,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
+        hot = self._hot
+        waker = Waker(lim.idle_timeout_s)
+        self._publishers.add(waker)
         client_open = True
         self.metrics.sessions_active.inc()
         log.debug("session %s open (room=%s)", sid, route.room)
         try:
             while True:
-                got = await self._recv(ws, lim.idle_timeout_s)
-                if got is EndReason.DISCONNECT:
-                    client_open = False
-                    if proto.state is State.STREAMING:
-                        # Subscribers still get the flushed tail and an ``ended``.
-                        self._relay(route.room, proto.finish(EndReason.DISCONNECT))
-                    return
-                if got is None:
+                got = await self._next(ws, waker)
+                if got is Reason.IDLE:
                     out: list[ServerMessage] = [
                         proto.fail(
                             ErrorCode.IDLE_TIMEOUT,
                             f"nothing received for idle_timeout_s={lim.idle_timeout_s}",
                         )
                     ]
-                elif got is EndReason.SHUTDOWN:
+                elif got is Reason.SHUTDOWN:
                     out = proto.finish(EndReason.SHUTDOWN)
                 else:
                     assert isinstance(got, (str, bytes))
@@ -503,28 +497,28 @@ class App:
                     before = proto.samples
                     out = await self._receive(proto, got)
                     if isinstance(got, bytes) and proto.start is not None:
-                        self.metrics.chunk_seconds.observe(time.perf_counter() - t0)
-                        self._live_audio_seconds.inc(
-                            (proto.samples - before) / proto.start.sample_rate
-                        )
+                        hot.observe_chunk(time.perf_counter() - t0)
+                        hot.audio_live += (proto.samples - before) / proto.start.sample_rate
                 await self._emit(ws, proto, route.room, out)
                 if proto.state in (State.ENDED, State.FAILED):
                     last = out[-1] if out else None
-                    code = 1001 if last is None or got is EndReason.SHUTDOWN else close_code(last)
+                    code = 1001 if last is None or got is Reason.SHUTDOWN else close_code(last)
                     await ws.close(code)
                     return
                 if proto.start is not None:
                     wait = gate.delay(proto.samples / proto.start.sample_rate, time.monotonic())
                     if wait > 0:
                         self.metrics.throttled_seconds.inc(wait)
-                        with contextlib.suppress(TimeoutError):
-                            # Woken early by shutdown, which then flushes.
-                            await asyncio.wait_for(self._drain.wait(), wait)
+                        # Ended early by shutdown, which then flushes.
+                        await waker.wait(asyncio.sleep(wait))
         except ConnectionClosed:
             client_open = False
             if proto.state is State.STREAMING:
+                # Subscribers still get the flushed tail and an ``ended``.
                 self._relay(route.room, proto.finish(EndReason.DISCONNECT))
         finally:
+            waker.close()
+            self._publishers.discard(waker)
             self.metrics.sessions_active.dec()
             log.debug("session %s closed (%s, open=%s)", sid, proto.state.value, client_open)
 
@@ -538,11 +532,14 @@ class App:
         return proto.complete(staged, await self._batcher.analyse(staged))
 
     def _relay(self, room: str | None, out: list[ServerMessage]) -> None:
-        """Room messages of a publisher: everything but errors."""
+        """Room messages of a publisher: everything but errors; a ``mouths`` as its frames."""
         if room is None:
             return
         for m in out:
-            if isinstance(m, Started | Mouth | Ended):
+            if isinstance(m, Mouths):
+                for f in m.frames:
+                    self.broker.publish(room, f)
+            elif isinstance(m, Started | Mouth | Ended):
                 self.broker.publish(room, m)
 
     async def _emit(
@@ -552,18 +549,20 @@ class App:
         room: str | None,
         out: list[ServerMessage],
     ) -> None:
+        if not out:
+            return
         fmt = proto.start.format if proto.start is not None else "json"
         self._relay(room, out)
-        frames = 0
+        hot = self._hot
         for m in out:
-            if isinstance(m, Error):
+            if isinstance(m, Mouth):
+                hot.frames_publish += 1
+            elif isinstance(m, Mouths):
+                hot.frames_publish += len(m.frames)
+            elif isinstance(m, Error):
                 self.metrics.protocol_errors.labels(reason=m.code.value).inc()
                 log.info("session %s: %s: %s", proto.session_id, m.code.value, m.message)
-            elif isinstance(m, Mouth):
-                frames += 1
             await ws.send(encode(m, fmt))
-        if frames:
-            self._publish_frames_sent.inc(frames)
 
     async def _subscribe(self, ws: ServerConnection, route: Route) -> None:
         assert route.room is not None
@@ -571,41 +570,51 @@ class App:
             route.room, self.config.limits.subscriber_queue, self.metrics.dropped_frames.inc
         )
         self.metrics.subscribers_active.inc()
-        reader = asyncio.ensure_future(ws.recv())
-        closing = asyncio.ensure_future(self._close_subscribers.wait())
+        sock = ws.transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SUBSCRIBER_SNDBUF)
+        waker = Waker()
+        self._subscribers.add(waker)
+        # One task for the connection's life: a subscriber sends nothing, so whatever
+        # it sends, or its going away, ends the subscription.
+        reader = asyncio.ensure_future(self._watch_subscriber(ws, waker))
+        fmt = route.format
         try:
-            await ws.send(encode_json(Subscribed(route.room, route.format, worker=self.worker)))
-            while True:
-                get = asyncio.ensure_future(sub.get())
-                done, _ = await asyncio.wait(
-                    {get, reader, closing}, return_when=asyncio.FIRST_COMPLETED
-                )
-                if get in done:
-                    await self._send_sub(ws, get.result(), route.format)
-                    continue
-                get.cancel()
-                if reader in done:
-                    if isinstance(reader.exception(), ConnectionClosed):
-                        return
-                    await self._send_error(
-                        ws, Error(ErrorCode.BAD_STATE, "subscribers send nothing")
-                    )
-                    return
-                # Shutdown: send what is queued (publishers have flushed), then go.
-                while (m := sub.get_nowait()) is not None:
-                    await self._send_sub(ws, m, route.format)
+            await ws.send(encode_json(Subscribed(route.room, fmt, worker=self.worker)))
+            while (m := await waker.wait(sub.get())) is not None:
+                await self._send_sub(ws, m, fmt)
+                # Whatever else is queued goes out without a wait per message.
+                await self._send_queued(ws, sub, fmt)
+            if waker.reason is Reason.INPUT:
+                await self._send_error(ws, Error(ErrorCode.BAD_STATE, "subscribers send nothing"))
+            elif waker.reason is Reason.SHUTDOWN:
+                # Send what is queued (publishers have flushed), then go.
+                await self._send_queued(ws, sub, fmt)
                 await ws.close(1001)
-                return
         finally:
             reader.cancel()
-            closing.cancel()
+            self._subscribers.discard(waker)
             self.hub.unsubscribe(sub)
             self.metrics.subscribers_active.dec()
 
     async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
-        await ws.send(encode(m, fmt))
         if isinstance(m, Mouth):
-            self._subscribe_frames_sent.inc()
+            self._hot.frames_subscribe += 1
+        await ws.send(encode(m, fmt))
+
+    async def _send_queued(self, ws: ServerConnection, sub: Subscription, fmt: str) -> None:
+        while (m := sub.get_nowait()) is not None:
+            await self._send_sub(ws, m, fmt)
+
+    @staticmethod
+    async def _watch_subscriber(ws: ServerConnection, waker: Waker) -> None:
+        try:
+            await ws.recv()
+        except ConnectionClosed:
+            waker.interrupt(Reason.DISCONNECT)
+        else:
+            waker.interrupt(Reason.INPUT)
 
 
 @contextlib.asynccontextmanager
