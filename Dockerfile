@@ -25,10 +25,10 @@ WORKDIR /src
 # Only what the wheel needs (pyproject names README.md as the long description).
 COPY pyproject.toml README.md ./
 COPY service/ service/
-# numpy, scipy, numba and rocket-fft install as wheels, so no compiler is needed even here.
+# numpy, scipy, numba, rocket-fft and uvloop install as wheels, so no compiler is needed even here.
 # The last step checks that the engine's numba kernels compile (numba caches only in a
 # writable directory, so the runtime caches them in NUMBA_CACHE_DIR under /tmp instead).
-RUN /opt/lipstream/bin/pip install . \
+RUN /opt/lipstream/bin/pip install '.[uvloop]' \
  && /opt/lipstream/bin/python -c "import lipstream.server.app" \
  && /opt/lipstream/bin/python -c "from lipstream.core import kernels; kernels.warm_up()"
 

@@ -34,6 +34,7 @@ from lipstream.core.protocol import (
     Ended,
     Error,
     Mouth,
+    Mouths,
     ProtocolError,
     ServerMessage,
     Start,
@@ -139,6 +140,7 @@ async def stream_samples(
     format: str = "msgpack",
     tuning: Mapping[str, TuningValue] | None = None,
     chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
+    mouths: bool = False,
     realtime: bool = False,
     room: str | None = None,
     token: str | None = None,
@@ -151,7 +153,9 @@ async def stream_samples(
     the audio's own rate, like a microphone. Raises :class:`ClientError` on an
     ``error`` message or an unexpected close. ``tuning`` is sent as ``start.tuning``
     (engine settings such as ``{"tau1": 0.03}``; the server echoes the effective ones in
-    ``started.tuning``).
+    ``started.tuning``). ``mouths`` asks for one ``mouths`` message per audio message
+    instead of one ``mouth`` per frame (PROTOCOL.md §Mouths); the frames collected are
+    the same either way.
     """
     if chunk_samples < 1:
         raise ValueError(f"chunk_samples={chunk_samples!r} must be >= 1")
@@ -166,6 +170,7 @@ async def stream_samples(
         outputs=tuple(outputs),
         format=format,
         tuning=dict(tuning or {}),
+        mouths=mouths,
     )
     width = 2 if start.encoding == "s16le" else 4
     step = chunk_samples * width
@@ -218,6 +223,8 @@ async def _collect(ws: ClientConnection, result: StreamResult) -> None:
         m = _decode(data)
         if isinstance(m, Mouth):
             result.frames.append(m)
+        elif isinstance(m, Mouths):
+            result.frames.extend(m.frames)
         elif isinstance(m, Ended):
             result.ended = m
             return

@@ -39,6 +39,10 @@ from lipstream.core.protocol import Limits as ProtocolLimits
 ENV_PREFIX: Final = "LIPSTREAM_"
 
 
+#: Values of ``server.event_loop``.
+EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
+
+
 class ConfigError(LipstreamError, ValueError):
     """A configuration value is invalid; the message names it."""
 
@@ -60,6 +64,9 @@ class ServerConfig:
     batch_analysis: bool = True
     #: how long a step waits for more sessions' audio (0: only what arrived together)
     batch_window_ms: float = 0.0
+    #: event loop: "uvloop" (needs the ``uvloop`` extra), "asyncio", or "auto" (uvloop
+    #: when it is installed; it halves the cost of the sockets and timers per message)
+    event_loop: str = "auto"
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,6 +163,12 @@ def _validate(c: Config) -> None:
         "must be in [0, 50]",
     )
     need(0 <= s.port <= 65535, "server.port", s.port, "must be in 0..65535")
+    need(
+        s.event_loop in EVENT_LOOPS,
+        "server.event_loop",
+        s.event_loop,
+        f"not in {EVENT_LOOPS}",
+    )
     need(1 <= s.workers <= 64, "server.workers", s.workers, "must be in 1..64")
     for name in ("drain_timeout_s", "http_timeout_s"):
         v = getattr(s, name)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ from lipstream.core.protocol import (
     InvalidState,
     Limits,
     Mouth,
+    Mouths,
     ProtocolError,
     PublishProtocol,
     Start,
@@ -56,7 +58,7 @@ def test_there_are_examples_of_every_message() -> None:
     names = {p.stem for p in EXAMPLES.glob("*.json")}
     for t in ("start", "end"):
         assert f"c2s-{t}" in names
-    for t in ("started", "mouth", "dropped", "ended", "error", "subscribed"):
+    for t in ("started", "mouth", "mouths", "dropped", "ended", "error", "subscribed"):
         assert f"s2c-{t}" in names
 
 
@@ -392,3 +394,73 @@ def test_clients_ignore_unknown_tuning_names_and_missing_fields() -> None:
     old = decode_server(json.dumps(d))
     assert isinstance(old, Started) and old.tuning is None and old.worker is None
     assert old.to_dict() == d
+
+
+# --- mouths: every frame of one audio message in one message (start.mouths) -------------------
+
+
+def _run(start: str, pcm: bytes, step: int) -> list[Any]:
+    p = PublishProtocol("abc")
+    out = p.receive(start)
+    for off in range(0, len(pcm), step):
+        out += p.receive(pcm[off : off + step])
+    return out + p.receive('{"type":"end"}')
+
+
+@pytest.mark.parametrize("step", [2, 640, 3202, 10**6])
+def test_mouths_carry_the_same_frames_one_message_per_audio_message(step: int) -> None:
+    pcm = speechlike(seconds=0.8 if step > 2 else 0.2).astype("<i2").tobytes()
+    plain = _run(START, pcm, step)
+    grouped = _run(START[:-1] + ',"mouths":true}', pcm, step)
+    assert isinstance(grouped[0], Started) and grouped[0].mouths
+    assert grouped[0].to_dict()["mouths"] is True and "mouths" not in plain[0].to_dict()
+    assert all(not isinstance(m, Mouth) for m in grouped)
+    batches = [m for m in grouped if isinstance(m, Mouths)]
+    assert all(b.frames and b.session == "abc" for b in batches)  # never empty
+    assert [f for b in batches for f in b.frames] == [m for m in plain if isinstance(m, Mouth)]
+    assert grouped[-1] == plain[-1]  # ended counts frames, not messages
+    # The server sends a mouths message for an audio message exactly when it decides
+    # frames, in order: so there are at most as many as audio messages (+ the flush).
+    assert len(batches) <= len(range(0, len(pcm), step)) + 1
+
+
+def test_mouths_codecs_round_trip_and_match_the_frames() -> None:
+    res = analyze_samples(speechlike(), 16000)
+    ms = Mouths("s", tuple(Mouth.from_frame("s", f, OUTPUTS) for f in res.frames[:5]))
+    d = ms.to_dict()
+    assert d["type"] == "mouths" and d["frames"] == [f.to_dict() for f in res.frames[:5]]
+    assert msgpack.unpackb(encode(ms, "msgpack")) == json.loads(encode(ms, "json")) == d
+    assert decode_server(encode(ms, "msgpack")) == ms == decode_server(encode(ms, "json"))
+
+
+@pytest.mark.parametrize(
+    ("obj", "needle"),
+    [
+        ({"type": "mouths", "session": "s", "frames": []}, "no frames"),
+        ({"type": "mouths", "session": "s", "frames": 3}, "frames=3"),
+        ({"type": "mouths", "session": "s", "frames": [7]}, "frame=7"),
+        ({"type": "mouths", "session": "s", "frames": [{"frame": 0}]}, "'sample'"),
+        ({"type": "mouths", "frames": [{"frame": 0, "sample": 0, "time": 0}]}, "'session'"),
+    ],
+)
+def test_bad_mouths_messages_are_named(obj: dict[str, Any], needle: str) -> None:
+    with pytest.raises(ProtocolError, match=re.escape(needle)):
+        decode_server(json.dumps(obj))
+
+
+def test_start_mouths_must_be_a_boolean_and_is_sent_only_when_set() -> None:
+    bad = START[:-1] + ',"mouths":1}'
+    out = PublishProtocol("s").receive(bad)
+    assert isinstance(out[0], Error) and out[0].code is ErrorCode.MALFORMED
+    assert "mouths=1" in out[0].message
+    assert "mouths" not in Start(16000).to_dict()
+    assert Start(16000, mouths=True).to_dict()["mouths"] is True
+
+
+def test_a_mouth_is_encoded_once_per_format() -> None:
+    m = Mouth("s", 3, 2000, 0.125, {"key": 1, "lip_height": 0.5})
+    first = encode(m, "msgpack")
+    assert encode(m, "msgpack") is first  # the cached bytes, shared by every connection
+    assert first == msgpack.packb(m.to_dict(), use_bin_type=True)
+    assert encode(m, "json") == json.dumps(m.to_dict(), separators=(",", ":"))
+    assert m == Mouth("s", 3, 2000, 0.125, {"key": 1, "lip_height": 0.5})  # cache not compared

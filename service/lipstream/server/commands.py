@@ -16,11 +16,15 @@ import signal
 import sys
 import urllib.error
 import urllib.request
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from lipstream import config as config_mod
 from lipstream.core.errors import InvalidInput
 from lipstream.core.params import FILTERS, GENDERS
+
+if TYPE_CHECKING:
+    from lipstream.core.protocol import SessionFactory
 
 log = logging.getLogger("lipstream")
 
@@ -49,6 +53,11 @@ def register(sub: Any) -> None:
     p.add_argument("--room", help="publish into this room")
     p.add_argument("--token", help="auth token (if the service has auth on)")
     p.add_argument("--chunk-ms", type=float, default=100.0, help="audio per message (default 100)")
+    p.add_argument(
+        "--mouths",
+        action="store_true",
+        help="ask for one 'mouths' message per audio message (PROTOCOL.md §Mouths)",
+    )
     p.set_defaults(func=run_stream)
 
     p = sub.add_parser("subscribe", help="print a room's mouth states as JSON lines")
@@ -119,23 +128,63 @@ def run_serve(args: argparse.Namespace) -> int:
     return serve_process(cfg)
 
 
-def serve_process(cfg: config_mod.Config, worker: int | None = None) -> int:
-    """Run one server process until SIGTERM/SIGINT; returns the exit code."""
+def loop_factory(choice: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """``server.event_loop`` → the event loop factory (None: asyncio's default loop).
+
+    ``auto`` takes uvloop when it is importable; ``uvloop`` insists on it.
+    """
+    if choice == "asyncio":
+        return None
     try:
-        asyncio.run(_serve(cfg, worker))
+        import uvloop
+    except ImportError:
+        if choice == "uvloop":
+            raise config_mod.ConfigError(
+                "server.event_loop='uvloop' but uvloop is not installed "
+                "(pip install 'lipstream[uvloop]')"
+            ) from None
+        return None
+    factory: Callable[[], asyncio.AbstractEventLoop] = uvloop.new_event_loop
+    return factory
+
+
+def serve_process(
+    cfg: config_mod.Config,
+    worker: int | None = None,
+    *,
+    session_factory: SessionFactory | None = None,
+) -> int:
+    """Run one server process until SIGTERM/SIGINT; returns the exit code.
+
+    ``session_factory`` replaces the engine (``bench/load.py``'s do-nothing engine).
+    """
+    try:
+        factory = loop_factory(cfg.server.event_loop)
+    except config_mod.ConfigError as exc:
+        return _fail(str(exc))
+    try:
+        with asyncio.Runner(loop_factory=factory) as runner:
+            runner.run(_serve(cfg, worker, session_factory))
     except OSError as exc:
         return _fail(f"cannot listen on {cfg.server.host}:{cfg.server.port}: {exc.strerror}", 1)
     return 0
 
 
-async def _serve(cfg: config_mod.Config, worker: int | None) -> None:
+async def _serve(
+    cfg: config_mod.Config, worker: int | None, session_factory: SessionFactory | None = None
+) -> None:
     from lipstream.core import kernels
+    from lipstream.core.protocol import default_session_factory
     from lipstream.server.app import App
 
     # Compile (or load from the cache) the engine's numba kernels before listening, so
     # that no session waits for them.
     kernels.warm_up()
-    app = App(cfg, worker=0 if worker is None else worker)
+    app = App(
+        cfg,
+        worker=0 if worker is None else worker,
+        session_factory=session_factory or default_session_factory,
+    )
     await app.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -149,9 +198,10 @@ async def _serve(cfg: config_mod.Config, worker: int | None) -> None:
     gc.collect()
     gc.freeze()
     # Tests and scripts read this line to learn the port when --port 0.
+    loop_name = type(loop).__module__.split(".")[0]  # "asyncio" or "uvloop"
     print(
         f"lipstream: listening on http://{cfg.server.host}:{app.port}{who} "
-        f"broker={cfg.broker.kind}",
+        f"broker={cfg.broker.kind} loop={loop_name}",
         file=sys.stderr,
         flush=True,
     )
@@ -187,6 +237,7 @@ def run_stream(args: argparse.Namespace) -> int:
                 lookahead_ms=args.lookahead_ms,
                 tuning=tuning,
                 chunk_samples=max(1, round(args.chunk_ms * sr / 1000)),
+                mouths=args.mouths,
                 realtime=args.realtime,
                 room=args.room,
                 token=args.token,
