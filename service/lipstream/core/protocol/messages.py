@@ -1,0 +1,541 @@
+"""Protocol messages (§Messages): frozen dataclasses, and their validation from decoded objects.
+
+Like h11's events: each message is a value; :func:`client_message_from_dict` and
+:func:`server_message_from_dict` build one from a decoded JSON / msgpack object or raise a
+:class:`~lipstream.core.protocol.errors.ProtocolError` that names the bad value. The wire
+forms (bytes and text) are :mod:`lipstream.core.protocol.codec`'s.
+
+Time is integer samples: every :class:`Mouth` carries the sample position it describes
+(``sample``, at the session's input rate) besides ``frame`` and ``time``.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any, Final, TypeAlias
+
+import numpy as np
+
+from lipstream.core import sets
+from lipstream.core.frames import Frame
+from lipstream.core.params import Params
+from lipstream.core.protocol.errors import (
+    CLOSE_CODES,
+    CLOSE_GOING_AWAY,
+    CLOSE_NORMAL,
+    ErrorCode,
+    ProtocolError,
+    echo,
+)
+
+#: Protocol version spoken by this module (``v`` in ``start`` and ``started``).
+PROTOCOL_VERSION: Final = 1
+SUPPORTED_VERSIONS: Final[tuple[int, ...]] = (1,)
+ENCODINGS: Final[tuple[str, ...]] = ("s16le", "f32le")
+#: Bytes per sample of each encoding (§Audio).
+SAMPLE_WIDTH: Final[Mapping[str, int]] = {"s16le": 2, "f32le": 4}
+#: Encodings of mouth-state messages (§Formats). Control messages are always JSON text.
+FORMATS: Final[tuple[str, ...]] = ("msgpack", "json")
+#: Per-frame outputs a client may ask for; ``frame``, ``sample``, ``time`` are always sent.
+OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
+DEFAULT_OUTPUTS: Final[tuple[str, ...]] = OUTPUTS
+#: Fields of :class:`~lipstream.core.params.Params` that are top-level ``start`` fields,
+#: hence not tuning.
+_TOP_LEVEL_PARAMS: Final = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
+#: Names ``start.tuning`` (and ``POST /v1/analyze`` query parameters) may set: every
+#: :class:`Params` field but the top-level ones, taken from Params itself so that a new
+#: engine setting is tunable without a protocol change (§Start, ``tuning``).
+TUNING_FIELDS: Final[tuple[str, ...]] = tuple(
+    f.name for f in fields(Params) if f.name not in _TOP_LEVEL_PARAMS
+)
+#: Most keys one ``tuning`` object may hold (there are fewer tunable fields than this).
+MAX_TUNING_KEYS: Final = 32
+#: A tuning value: a JSON scalar (the engine checks the type and range of each).
+TuningValue: TypeAlias = bool | int | float | str
+
+
+# --- messages ------------------------------------------------------------------------
+# Frozen dataclasses, validated on the way in by the decoders (h11 / wsproto events).
+
+
+@dataclass(frozen=True, slots=True)
+class Start:
+    """Client → server, JSON: open a session (§Start)."""
+
+    sample_rate: int
+    encoding: str = "s16le"
+    fps: int = 24
+    lookahead_ms: float | None = None
+    gender: str = "auto"
+    filter: str = "streaming"
+    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
+    format: str = "msgpack"
+    #: Further engine settings (names from :data:`TUNING_FIELDS`), checked by the engine.
+    tuning: Mapping[str, TuningValue] = field(default_factory=dict)
+    v: int = PROTOCOL_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "type": "start",
+            "v": self.v,
+            "sample_rate": self.sample_rate,
+            "encoding": self.encoding,
+            "fps": self.fps,
+            "lookahead_ms": self.lookahead_ms,
+            "gender": self.gender,
+            "filter": self.filter,
+            "outputs": list(self.outputs),
+            "format": self.format,
+        }
+        # Only when set, so that a client without tuning speaks to any v1 server.
+        if self.tuning:
+            d["tuning"] = dict(self.tuning)
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class End:
+    """Client → server, JSON: no more audio; flush and finish (§End)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "end"}
+
+
+@dataclass(frozen=True, slots=True)
+class Audio:
+    """Client → server, binary: PCM samples in the session's encoding (§Audio)."""
+
+    data: bytes
+
+
+ClientMessage: TypeAlias = Start | End | Audio
+
+
+@dataclass(frozen=True, slots=True)
+class Started:
+    """Server → client, JSON: the session is open; its settings and latency (§Started)."""
+
+    session: str
+    #: Algorithmic latency: audio needed after a frame's instant before it is sent.
+    #: ``None`` for the offline filters, which send every frame after ``end``.
+    latency_ms: float | None
+    latency_samples: int | None
+    sample_rate: int
+    encoding: str
+    fps: int
+    lookahead_ms: float | None
+    gender: str
+    filter: str
+    outputs: tuple[str, ...]
+    format: str
+    room: str | None = None
+    #: The engine settings in effect: every :data:`TUNING_FIELDS` value, defaults included
+    #: (``None``: not sent, as by servers before this field was added).
+    tuning: Mapping[str, TuningValue] | None = None
+    #: Index of the server process serving this connection (``None``: not sent).
+    worker: int | None = None
+    v: int = PROTOCOL_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "type": "started",
+            "v": self.v,
+            "session": self.session,
+            "latency_ms": self.latency_ms,
+            "latency_samples": self.latency_samples,
+            "sample_rate": self.sample_rate,
+            "encoding": self.encoding,
+            "fps": self.fps,
+            "lookahead_ms": self.lookahead_ms,
+            "gender": self.gender,
+            "filter": self.filter,
+            "outputs": list(self.outputs),
+            "format": self.format,
+            "room": self.room,
+        }
+        if self.tuning is not None:
+            d["tuning"] = dict(self.tuning)
+        if self.worker is not None:
+            d["worker"] = self.worker
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class Mouth:
+    """Server → client, msgpack or JSON: one frame of mouth state (§Mouth).
+
+    ``fields`` holds the requested outputs (``key``, ``lip_height``, ``viseme``, ...).
+    ``frame_dict()`` is exactly the frame object of ``lipstream analyze`` JSON.
+    """
+
+    session: str
+    frame: int
+    sample: int
+    time: float
+    fields: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_frame(cls, session: str, frame: Frame, outputs: Sequence[str]) -> Mouth:
+        d = frame.to_dict()
+        extra = {k: v for k, v in d.items() if k not in _MOUTH_CLOCK and k in outputs}
+        return cls(session, d["frame"], d["sample"], d["time"], extra)
+
+    def frame_dict(self) -> dict[str, Any]:
+        return {"frame": self.frame, "time": self.time, "sample": self.sample, **self.fields}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "mouth", "session": self.session, **self.frame_dict()}
+
+
+_MOUTH_CLOCK: Final = ("frame", "sample", "time")
+
+
+@dataclass(frozen=True, slots=True)
+class Dropped:
+    """Server → subscriber, JSON: ``count`` mouth messages were dropped just before the next one.
+
+    Sent in-band, in order, when a subscriber's queue overflowed (oldest dropped first).
+    ``total`` counts every drop of this subscription so far.
+    """
+
+    count: int
+    total: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "dropped", "count": self.count, "total": self.total}
+
+
+class EndReason(enum.Enum):
+    END = "end"  #: the client sent ``end``
+    SHUTDOWN = "shutdown"  #: the server is shutting down (close code 1001)
+    DISCONNECT = "disconnect"  #: the publisher went away (relayed to subscribers only)
+
+
+@dataclass(frozen=True, slots=True)
+class Ended:
+    """Server → client, JSON: the session is over; every frame has been sent (§Ended)."""
+
+    session: str
+    frames: int
+    samples: int
+    reason: str = EndReason.END.value
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "type": "ended",
+            "session": self.session,
+            "frames": self.frames,
+            "samples": self.samples,
+            "reason": self.reason,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Error:
+    """Server → client, JSON: the last message before the close (§Errors)."""
+
+    code: ErrorCode
+    message: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "error", "code": self.code.value, "message": self.message}
+
+
+@dataclass(frozen=True, slots=True)
+class Subscribed:
+    """Server → subscriber, JSON: the subscription is open (§Subscribe)."""
+
+    room: str
+    format: str
+    #: Index of the server process serving this subscription (``None``: not sent).
+    worker: int | None = None
+    v: int = PROTOCOL_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "type": "subscribed",
+            "v": self.v,
+            "room": self.room,
+            "format": self.format,
+        }
+        if self.worker is not None:
+            d["worker"] = self.worker
+        return d
+
+
+ServerMessage: TypeAlias = Started | Mouth | Dropped | Ended | Error | Subscribed
+
+
+def close_code(message: ServerMessage, *, shutting_down: bool = False) -> int:
+    """WebSocket close code that follows ``message`` when it is the last one sent."""
+    if isinstance(message, Error):
+        return CLOSE_CODES[message.code]
+    return CLOSE_GOING_AWAY if shutting_down else CLOSE_NORMAL
+
+
+# --- validation of decoded objects ------------------------------------------------
+
+
+def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what: str) -> Any:
+    """Field ``key`` of ``d`` checked against ``kind``; ProtocolError naming it otherwise."""
+    if key not in d:
+        if default is ...:
+            raise ProtocolError(ErrorCode.MALFORMED, f"{what} message needs field {key!r}")
+        return default
+    v = d[key]
+    ok = {
+        "int": isinstance(v, int) and not isinstance(v, bool),
+        "str": isinstance(v, str),
+        "num": isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+        "num?": v is None
+        or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)),
+        "str?": v is None or isinstance(v, str),
+        "int?": v is None or (isinstance(v, int) and not isinstance(v, bool)),
+        "strs": isinstance(v, list) and all(isinstance(x, str) for x in v),
+    }[kind]
+    if not ok:
+        want = {
+            "int": "an integer",
+            "str": "a string",
+            "num": "a finite number",
+            "num?": "a finite number or null",
+            "str?": "a string or null",
+            "int?": "an integer or null",
+            "strs": "a list of strings",
+        }[kind]
+        raise ProtocolError(ErrorCode.MALFORMED, f"{key}={echo(v)} must be {want}")
+    return v
+
+
+def _check_fields(d: Mapping[str, Any], allowed: Sequence[str], what: str) -> None:
+    unknown = sorted(k for k in d if k not in allowed)
+    if unknown:
+        raise ProtocolError(
+            ErrorCode.MALFORMED,
+            f"unknown field(s) {echo(unknown)} in {what}; allowed: {list(allowed)}",
+        )
+
+
+def _choice(value: str, key: str, allowed: Sequence[str]) -> str:
+    if value not in allowed:
+        raise ProtocolError(ErrorCode.BAD_SETTINGS, f"{key}={echo(value)} not in {tuple(allowed)}")
+    return value
+
+
+_START_FIELDS: Final = (
+    "type",
+    "v",
+    "sample_rate",
+    "encoding",
+    "fps",
+    "lookahead_ms",
+    "gender",
+    "filter",
+    "outputs",
+    "format",
+    "tuning",
+)
+
+
+def _scalar(v: object) -> bool:
+    """A JSON scalar a tuning value may be: bool, int, finite float or string (not null)."""
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return isinstance(v, (bool, int, str))
+
+
+def check_tuning(obj: object, *, what: str = "start") -> dict[str, TuningValue]:
+    """``tuning`` of a ``start`` → a dict; ProtocolError naming the bad key or value.
+
+    Checks the shape here (an object of at most :data:`MAX_TUNING_KEYS` known names with
+    scalar values); the engine checks each value's type and range when the session is
+    built (``bad_settings`` too). Also used for the query parameters of ``/v1/analyze``.
+    """
+    if not isinstance(obj, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, f"tuning={echo(obj)} must be an object")
+    if len(obj) > MAX_TUNING_KEYS:
+        raise ProtocolError(
+            ErrorCode.BAD_SETTINGS,
+            f"tuning has {len(obj)} keys; at most MAX_TUNING_KEYS={MAX_TUNING_KEYS}",
+        )
+    for k, v in obj.items():
+        if k in _TOP_LEVEL_PARAMS:
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS, f"tuning may not set {k!r}; it is a field of {what}"
+            )
+        if k not in TUNING_FIELDS:
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS,
+                f"unknown tuning setting {echo(k)}; known: {list(TUNING_FIELDS)}",
+            )
+        if not _scalar(v):
+            raise ProtocolError(
+                ErrorCode.BAD_SETTINGS,
+                f"tuning.{k}={echo(v)} must be a number, a string or true/false",
+            )
+    return dict(obj)
+
+
+def parse_tuning_value(text: str) -> TuningValue:
+    """Text of a tuning value (a query parameter, ``--set NAME=VALUE``) → its value.
+
+    JSON scalars (``0.03``, ``9``, ``true``) become numbers and booleans; anything else
+    stays the string it is (``eq5``), and the engine names it if it is wrong.
+    """
+    try:
+        v = json.loads(text, parse_constant=lambda name: name)
+    except (ValueError, RecursionError):
+        return text
+    return v if _scalar(v) else text
+
+
+def start_from_dict(d: Mapping[str, Any]) -> Start:
+    _check_fields(d, _START_FIELDS, "start")
+    v = _get(d, "v", "int", what="start")
+    if v not in SUPPORTED_VERSIONS:
+        raise ProtocolError(
+            ErrorCode.UNSUPPORTED_VERSION, f"v={echo(v)} not in {SUPPORTED_VERSIONS}"
+        )
+    outputs = tuple(_get(d, "outputs", "strs", list(DEFAULT_OUTPUTS), what="start"))
+    for o in outputs:
+        _choice(o, "outputs", OUTPUTS)
+    la = _get(d, "lookahead_ms", "num?", None, what="start")
+    return Start(
+        sample_rate=_get(d, "sample_rate", "int", what="start"),
+        encoding=_choice(_get(d, "encoding", "str", "s16le", what="start"), "encoding", ENCODINGS),
+        fps=_get(d, "fps", "int", 24, what="start"),
+        lookahead_ms=None if la is None else float(la),
+        gender=_get(d, "gender", "str", "auto", what="start"),
+        filter=_get(d, "filter", "str", "streaming", what="start"),
+        outputs=outputs,
+        format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", FORMATS),
+        tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
+        v=v,
+    )
+
+
+_CLIENT_TYPES: Final = ("start", "end")
+
+
+def client_message_from_dict(obj: Any) -> Start | End:
+    """A decoded JSON object → a client control message, validated."""
+    if not isinstance(obj, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, f"message must be a JSON object, got {echo(obj)}")
+    t = obj.get("type")
+    if not isinstance(t, str):
+        raise ProtocolError(ErrorCode.MALFORMED, f"type={echo(t)} must be a string")
+    if t == "start":
+        return start_from_dict(obj)
+    if t == "end":
+        _check_fields(obj, ("type",), "end")
+        return End()
+    raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} not in {_CLIENT_TYPES}")
+
+
+def check_audio(data: bytes, encoding: str) -> int:
+    """Number of samples in ``data``; ProtocolError(BAD_AUDIO) if partial or non-finite."""
+    width = SAMPLE_WIDTH[encoding]
+    if len(data) % width:
+        raise ProtocolError(
+            ErrorCode.BAD_AUDIO,
+            f"audio message of {len(data)} bytes is not a whole number of {encoding} samples "
+            f"({width} bytes each)",
+        )
+    if encoding == "f32le" and data:
+        x = np.frombuffer(data, dtype="<f4")
+        bad = ~np.isfinite(x)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ProtocolError(
+                ErrorCode.BAD_AUDIO,
+                f"audio sample {i} of the message is {float(x[i])!r}; samples must be finite",
+            )
+    return len(data) // width
+
+
+def server_message_from_dict(obj: Any) -> ServerMessage:
+    """A decoded JSON / msgpack object → a server message, validated."""
+    if not isinstance(obj, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, f"message must be an object, got {echo(obj)}")
+    t = obj.get("type")
+    w = str(t)
+    if t == "mouth":
+        # Unknown fields are ignored: servers may add fields within a version.
+        fields = {k: v for k, v in obj.items() if k in OUTPUTS}
+        if "key" in fields:
+            _get(fields, "key", "int", what=w)
+        if "lip_height" in fields:
+            _get(fields, "lip_height", "num", what=w)
+        return Mouth(
+            session=_get(obj, "session", "str", what=w),
+            frame=_get(obj, "frame", "int", what=w),
+            sample=_get(obj, "sample", "int", what=w),
+            time=float(_get(obj, "time", "num", what=w)),
+            fields=fields,
+        )
+    if t == "started":
+        v = _get(obj, "v", "int", what=w)
+        if v not in SUPPORTED_VERSIONS:
+            raise ProtocolError(
+                ErrorCode.UNSUPPORTED_VERSION, f"v={echo(v)} not in {SUPPORTED_VERSIONS}"
+            )
+        la = _get(obj, "lookahead_ms", "num?", None, what=w)
+        return Started(
+            session=_get(obj, "session", "str", what=w),
+            latency_ms=_opt_float(_get(obj, "latency_ms", "num?", what=w)),
+            latency_samples=_get(obj, "latency_samples", "int?", what=w),
+            sample_rate=_get(obj, "sample_rate", "int", what=w),
+            encoding=_get(obj, "encoding", "str", what=w),
+            fps=_get(obj, "fps", "int", what=w),
+            lookahead_ms=None if la is None else float(la),
+            gender=_get(obj, "gender", "str", what=w),
+            filter=_get(obj, "filter", "str", what=w),
+            outputs=tuple(_get(obj, "outputs", "strs", what=w)),
+            format=_get(obj, "format", "str", what=w),
+            room=_get(obj, "room", "str?", None, what=w),
+            tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
+            worker=_get(obj, "worker", "int?", None, what=w),
+            v=v,
+        )
+    if t == "dropped":
+        return Dropped(_get(obj, "count", "int", what=w), _get(obj, "total", "int", what=w))
+    if t == "ended":
+        return Ended(
+            session=_get(obj, "session", "str", what=w),
+            frames=_get(obj, "frames", "int", what=w),
+            samples=_get(obj, "samples", "int", what=w),
+            reason=_get(obj, "reason", "str", EndReason.END.value, what=w),
+        )
+    if t == "error":
+        code = _get(obj, "code", "str", what=w)
+        try:
+            ec = ErrorCode(code)
+        except ValueError:
+            raise ProtocolError(ErrorCode.MALFORMED, f"error code={echo(code)} unknown") from None
+        return Error(ec, _get(obj, "message", "str", what=w))
+    if t == "subscribed":
+        return Subscribed(
+            room=_get(obj, "room", "str", what=w),
+            format=_get(obj, "format", "str", what=w),
+            worker=_get(obj, "worker", "int?", None, what=w),
+            v=_get(obj, "v", "int", PROTOCOL_VERSION, what=w),
+        )
+    raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} is not a server message")
+
+
+def _tuning_echo(obj: object) -> dict[str, TuningValue]:
+    """``started.tuning``: an object of scalars. Names are not checked against
+    :data:`TUNING_FIELDS`: a newer server may have settings this client does not know."""
+    if not isinstance(obj, dict) or not all(_scalar(v) for v in obj.values()):
+        raise ProtocolError(
+            ErrorCode.MALFORMED, f"started tuning={echo(obj)} must be an object of scalars"
+        )
+    return dict(obj)
+
+
+def _opt_float(v: float | None) -> float | None:
+    return None if v is None else float(v)
