@@ -41,6 +41,10 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("motionless_share", "still%", "pct"),
     ("lag_ms_lip", "lag", "int"),
     ("viseme_accuracy", "vis%", "pct"),
+    ("open_shown_closed", "opn→0%", "pct"),
+    ("open_vowel_closed", "ov→0%", "pct"),
+    ("partly_share", "key1%", "pct"),
+    ("r_key_speech", "r_key_sp", "f2"),
 )
 
 

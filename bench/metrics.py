@@ -25,6 +25,12 @@ Definitions (all times in seconds; T = 1/fps):
   frames that lie in holds.
 - lag: for shifts d in -200..+200 ms (10 ms steps) r(d) = corr(out(t), truth(t - d)); lag is the
   d maximising r; positive = the output is late. Aggregate: argmax of the mean r(d) curve.
+- key truth: what the three drawings should show at a frame: 0 (closed) inside bilabials (p b m)
+  and silence, 2 (open) inside open vowels (openness >= 0.8), 1 (partly open) in every other
+  phone. Over speech frames (frames inside a non-silence, non-noise phone): `open_shown_closed` =
+  share of truth-1-or-2 frames shown key 0; `open_vowel_closed` = share of open-vowel frames
+  shown key 0; `partly_share` = share of speech frames shown key 1; `r_key_speech` = Pearson r of
+  key against the openness curve over speech frames only (mean of per-utterance r).
 - viseme accuracy: frames with a "viseme" field vs the viseme of the phone at that time
   (silence -> "silent"; noise frames excluded); confusion[truth][predicted] counts.
 """
@@ -141,6 +147,13 @@ class Score:
     lag_curves_lip: list[list[float]] = field(default_factory=list)
     lag_curves_key: list[list[float]] = field(default_factory=list)
     viseme_confusion: dict[str, dict[str, int]] = field(default_factory=dict)
+    open_frames: int = 0  # speech frames whose truth is partly open or open
+    open_closed: int = 0  # ... of them shown key 0
+    ov_frames: int = 0  # open-vowel frames
+    ov_closed: int = 0  # ... of them shown key 0
+    partly_frames: int = 0  # speech frames shown key 1
+    key_speech_frames: int = 0  # speech frames (denominator of partly_share)
+    r_key_speech: list[float] = field(default_factory=list)
 
     def summary(self) -> dict[str, float | int | None]:
         def share(a: int, b: int) -> float | None:
@@ -174,6 +187,10 @@ class Score:
             "lag_ms_lip": lag(self.lag_curves_lip),
             "lag_ms_key": lag(self.lag_curves_key),
             "viseme_accuracy": share(vis_ok, vis_total),
+            "open_shown_closed": share(self.open_closed, self.open_frames),
+            "open_vowel_closed": share(self.ov_closed, self.ov_frames),
+            "partly_share": share(self.partly_frames, self.key_speech_frames),
+            "r_key_speech": mean(self.r_key_speech),
         }
 
 
@@ -258,6 +275,52 @@ def best_lag_ms(curve: Sequence[float]) -> float | None:
     return float(LAG_SHIFTS_MS[int(np.nanargmax(arr))])
 
 
+def key_truth(
+    frames: Sequence[Frame], phones: Sequence[Phone]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """(truth key per frame, speech mask, open-vowel mask); see the module docstring."""
+    t, _, _ = _arrays(frames)
+    idx = _phone_index(phones, t)
+    truth = np.zeros(len(t), dtype=np.int64)
+    speech = np.zeros(len(t), dtype=bool)
+    ov = np.zeros(len(t), dtype=bool)
+    for n, i in enumerate(idx):
+        if i < 0:
+            continue
+        c = phones[i].cls
+        if c.is_silence or not math.isfinite(c.openness):
+            continue
+        speech[n] = True
+        if c.is_bilabial:
+            truth[n] = 0
+        elif c.is_open_vowel:
+            truth[n], ov[n] = 2, True
+        else:
+            truth[n] = 1
+    return truth, speech, ov
+
+
+def key_meaning(
+    frames: Sequence[Frame], phones: Sequence[Phone]
+) -> tuple[int, int, int, int, int, int, float]:
+    """(open frames, of them closed, open-vowel frames, of them closed, key-1 speech frames,
+    speech frames, r of key vs openness over speech frames)."""
+    t, key, _ = _arrays(frames)
+    truth, speech, ov = key_truth(frames, phones)
+    want_open = speech & (truth > 0)
+    grid, curve = truth_curve(phones)
+    r = pearson(np.where(speech, key, np.nan), _sample(grid, curve, t))
+    return (
+        int(want_open.sum()),
+        int((want_open & (key == 0)).sum()),
+        int(ov.sum()),
+        int((ov & (key == 0)).sum()),
+        int((speech & (key == 1)).sum()),
+        int(speech.sum()),
+        r,
+    )
+
+
 def viseme_confusion(frames: Sequence[Frame], phones: Sequence[Phone]) -> dict[str, dict[str, int]]:
     conf: dict[str, dict[str, int]] = {}
     t, _, _ = _arrays(frames)
@@ -288,6 +351,16 @@ def score_utterance(frames: Sequence[Frame], utt: Utterance, fps: float) -> Scor
     s.r_key, s.r_lip = [r_key], [r_lip]
     s.lag_curves_lip, s.lag_curves_key = [lag_lip], [lag_key]
     s.viseme_confusion = viseme_confusion(frames, phones)
+    (
+        s.open_frames,
+        s.open_closed,
+        s.ov_frames,
+        s.ov_closed,
+        s.partly_frames,
+        s.key_speech_frames,
+        r_sp,
+    ) = key_meaning(frames, phones)
+    s.r_key_speech = [r_sp]
     return s
 
 
@@ -305,6 +378,13 @@ def aggregate(scores: Sequence[Score]) -> Score:
         out.speech_frames += s.speech_frames
         out.motionless_frames += s.motionless_frames
         out.r_key += s.r_key
+        out.r_key_speech += s.r_key_speech
+        out.open_frames += s.open_frames
+        out.open_closed += s.open_closed
+        out.ov_frames += s.ov_frames
+        out.ov_closed += s.ov_closed
+        out.partly_frames += s.partly_frames
+        out.key_speech_frames += s.key_speech_frames
         out.r_lip += s.r_lip
         out.lag_curves_lip += s.lag_curves_lip
         out.lag_curves_key += s.lag_curves_key
