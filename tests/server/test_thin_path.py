@@ -16,7 +16,6 @@ from websockets.asyncio.client import connect
 
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
-from lipstream.core.protocol import Mouth, encode
 from lipstream.server.app import App, running
 from lipstream.server.commands import loop_factory
 from lipstream.server.interrupt import Reason, Waker
