@@ -88,3 +88,37 @@ test("the subscriber hands subscribed (worker) and a relayed started (tuning, wo
   assert.deepEqual(started, [golden("s2c-started.json")]);
   assert.equal(started[0].tuning.smoothing, 5);
 });
+
+test("mouths: asked for as in c2s-start-mouths.json, and each frame of s2c-mouths.json reaches onMouth as a mouth", () => {
+  const want = golden("c2s-start-mouths.json");
+  const opts = { sampleRate: 16000, fps: 24, lookaheadMs: null, outputs: want.outputs, mouths: true };
+  assert.deepEqual(new LipstreamClient(opts)._startMessage(), want);
+  assert.equal("mouths" in new LipstreamClient()._startMessage(), false); // old servers refuse it
+  const batch = golden("s2c-mouths.json");
+  const seen = [];
+  withFakeWebSocket(() => {
+    const client = new LipstreamClient({ url: "ws://test/v1/publish", onMouth: (m, t) => seen.push([m, t]) });
+    const sess = client._newSession();
+    sess.t0 = 2.0;
+    client._onMessage(sess, text("s2c-mouths.json"));
+  });
+  assert.ok(batch.frames.length >= 2);
+  assert.deepEqual(
+    seen.map(([m]) => m),
+    batch.frames.map((f) => ({ type: "mouth", session: batch.session, ...f })),
+  );
+  assert.deepEqual(
+    seen.map(([, t]) => t.audioTime),
+    batch.frames.map((f) => 2.0 + f.sample / 16000),
+  );
+  // the same frame as a mouth message gives the same callback
+  const single = [];
+  withFakeWebSocket(() => {
+    const client = new LipstreamClient({ url: "ws://test/v1/publish", onMouth: (m, t) => single.push([m, t]) });
+    const sess = client._newSession();
+    sess.t0 = 2.0;
+    client._onMessage(sess, text("s2c-mouth.json"));
+  });
+  assert.deepEqual(single[0][0], golden("s2c-mouth.json"));
+  assert.deepEqual(single[0][0], seen[0][0]);
+});

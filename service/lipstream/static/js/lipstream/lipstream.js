@@ -100,6 +100,9 @@ function backoffMs(attempt, maxMs) {
  *   encoding       "s16le" (default) or "f32le"
  *   fps, lookaheadMs, gender, filter, outputs    the `start` settings (server defaults)
  *   tuning         extra object sent as `start.tuning` (only if the server accepts it)
+ *   mouths         true: ask for one `mouths` message per audio message instead of one
+ *                  `mouth` per frame (PROTOCOL.md §Mouths; servers from before it refuse
+ *                  it); onMouth still gets one frame at a time, the same frames
  *   chunkFrames    capture chunk at the context rate (default 1024, ~21 ms at 48 kHz)
  *   playbackDelay  true: client.output delays audio by the announced latency (default true)
  *   extraDelayMs   network margin added to the playback delay (default 40)
@@ -123,7 +126,8 @@ export class LipstreamClient {
       filter: undefined,
       outputs: undefined,
       tuning: undefined,
-      ...pick(options, ["sampleRate", "encoding", "fps", "lookaheadMs", "gender", "filter", "outputs", "tuning"]),
+      mouths: undefined,
+      ...pick(options, ["sampleRate", "encoding", "fps", "lookaheadMs", "gender", "filter", "outputs", "tuning", "mouths"]),
     };
     this.chunkFrames = options.chunkFrames ?? 1024;
     this.playbackDelayOn = options.playbackDelay ?? true;
@@ -236,6 +240,7 @@ export class LipstreamClient {
     if (s.filter != null) msg.filter = s.filter;
     if (s.outputs != null) msg.outputs = s.outputs;
     if (s.tuning != null && Object.keys(s.tuning).length) msg.tuning = s.tuning;
+    if (s.mouths) msg.mouths = true; // only when set, like tuning
     return msg;
   }
 
@@ -312,12 +317,12 @@ export class LipstreamClient {
         }
         this.options.onStarted?.(msg);
         break;
-      case "mouth": {
-        const audioTime = sess.t0 == null ? null : sess.t0 + msg.sample / sess.sampleRate;
-        const playTime = audioTime == null ? null : audioTime + this.playbackDelay;
-        this.options.onMouth?.(msg, { audioTime, playTime, session: msg.session });
+      case "mouth":
+        this._onMouth(sess, msg);
         break;
-      }
+      case "mouths": // every frame of one audio message: handed on one at a time, as mouth
+        for (const frame of msg.frames ?? []) this._onMouth(sess, { type: "mouth", session: msg.session, ...frame });
+        break;
       case "ended":
         sess.ended = true;
         this.options.onEnded?.(msg);
@@ -334,6 +339,12 @@ export class LipstreamClient {
       default:
         break; // fields and messages we do not know are ignored (PROTOCOL.md §Versioning)
     }
+  }
+
+  _onMouth(sess, msg) {
+    const audioTime = sess.t0 == null ? null : sess.t0 + msg.sample / sess.sampleRate;
+    const playTime = audioTime == null ? null : audioTime + this.playbackDelay;
+    this.options.onMouth?.(msg, { audioTime, playTime, session: msg.session });
   }
 
   _onClose(sess, e) {
