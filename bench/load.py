@@ -1,61 +1,80 @@
-"""Load test: N real WebSocket publishers against one ``lipstream serve`` on one core.
+"""Load test: N real WebSocket publishers against one server process on one core.
 
-    python -m bench.load [--clients 5 10 15 20 25 30 40 50 70 100 ... 1000] [--chunk-ms 100 20]
-                         [--seconds 25] [--warmup 4] [--generators 4] [--nice 0] [--no-stop]
+    python -m bench.load [--clients 5 10 ... 1000] [--chunk-ms 100 20] [--engine real null]
+                         [--repeats 3] [--seconds 25] [--warmup 4] [--generators 0]
+                         [--nice 0] [--no-stop] [--server-env NAME=VALUE]
                          [--out bench/out/load.json]
 
-For every chunk size, N is ramped in the order given; the ramp stops at the first N that
-fails (unless ``--no-stop``).  Each step is a fresh server:
+For every chunk size and engine, N is ramped in the order given, ``--repeats`` times
+(three by default); a ramp stops at the first N that fails (unless ``--no-stop``). The
+*boundary* of a ramp is the largest N that passed before its first failure; the report
+gives each ramp's boundary and their median. Each step is a fresh server:
 
-1. ``lipstream serve`` on a free 127.0.0.1 port, its own process pinned to the first CPU
-   of this process's affinity set (``os.sched_setaffinity`` before exec), with
-   ``limits.max_sessions`` / ``max_sessions_per_client`` raised to N + 16 by environment
-   (every client is 127.0.0.1).  One warm-up session of 1 s, then the idle RSS baseline.
-2. ``--generators`` load-generator processes (``python -m bench.load --_generator``),
-   pinned to the remaining CPUs, each running its share of the N clients as asyncio
-   websockets connections.  All connect and get ``started`` first; then, from a common
-   ``time.monotonic()`` instant t0 (CLOCK_MONOTONIC is system-wide), client i of N sends
-   chunk k at t0 + (i/N + k)·chunk_ms: real-time pace, clients spread evenly over one
-   chunk interval.  Audio: the 26.7 s natural recording ``nat-mfa-acoustic_corpus``
-   (bench/corpus.py, 16 kHz s16le) looped, each generator starting at a different offset.
-   After ``--seconds`` of audio: ``end``, wait for ``ended``.
-3. The steady-state window is [t0 + warmup, t0 + seconds − 0.5].  At both ends the parent
+1. The server on a free 127.0.0.1 port, its own process pinned to the first CPU of this
+   process's affinity set (``os.sched_setaffinity`` before exec): ``lipstream serve``
+   for ``--engine real``; for ``--engine null`` the same process code
+   (``serve_process``) with the do-nothing engine of ``bench/null_engine.py`` (the real
+   frame clock, latency and message sizes, no DSP), so that the two runs report the
+   transport (sockets, websockets, protocol, the server's own Python) and the DSP apart.
+   Its environment has no ``LIPSTREAM_*`` variable but ``limits.max_sessions`` /
+   ``max_sessions_per_client`` raised to N + 16 (every client is 127.0.0.1) and those of
+   ``--server-env``; the load generators keep this process's environment. One warm-up
+   session of 1 s, then the idle RSS baseline.
+2. Load-generator processes (``python -m bench.load --_generator``), pinned to the
+   remaining CPUs: ``--generators`` of them, or with 0 (the default) one per 100 clients
+   and at least 2, each running its share of the N clients as asyncio websockets
+   connections. All connect and get ``started`` first; then, from a common
+   ``time.monotonic()`` instant t0 (CLOCK_MONOTONIC is system-wide), client i sends
+   chunk k at t0 + φ_i + k·chunk_ms: real-time pace, each client at a random phase φ_i
+   uniform in [0, chunk_ms), drawn from a seed that depends on N and the repeat (the
+   same for both engines). Audio: the 26.7 s natural recording ``nat-mfa-acoustic_corpus``
+   (bench/corpus.py, 16 kHz s16le) looped, each generator starting at a different
+   offset. After ``--seconds`` of audio: ``end``, wait for ``ended``.
+3. Every generator checks itself: it measures its own event-loop lag (how late a 5 ms
+   timer wakes, through the window) and the parent its CPU use. A step where a generator
+   lagged (p99 over 5 ms) or used more than 80 % of a core is **invalid**: its clients'
+   latencies would include the generator's own queueing. An invalid step is reported,
+   never counted as a pass or a failure, and ends its ramp (the boundary is then a lower
+   bound, marked "≥"): run it again with more ``--generators`` or more CPUs.
+4. The steady-state window is [t0 + warmup, t0 + seconds − 0.5]. At both ends the parent
    reads the server's ``/proc/<pid>/stat`` (utime + stime) and ``/metrics``:
    * CPU per session = ΔCPU / Δ``lipstream_audio_seconds_total{source="live"}``, i.e. ms
-     of server CPU per second of audio of one session (all of the server process:
-     sockets, websockets framing, protocol and DSP).  Core use = ΔCPU / Δwall.
+     of server CPU per second of audio of one session (all of the server process).
+     Core use = ΔCPU / Δwall.
    * server p50/p99 from the ``lipstream_chunk_processing_seconds`` histogram deltas
-     (Prometheus-style linear interpolation inside a bucket; buckets …5, 10, 25, 50 ms).
-     That histogram times only ``PublishProtocol.receive`` (decode + engine push +
-     message building) after the server has read the message: not the wait in the
-     server's receive queue, nor the send.  So the clients also measure
+     (linear inside a bucket; buckets 2.5 ms apart from 10 to 25 ms). That histogram times
+     the protocol and engine work on a message after the server has read it, not the wait
+     in the server's receive queue nor the send. So the clients also measure
    * client p50/p99: for every chunk sent in the window that decides ≥ 1 frame, the time
      from just before ``ws.send(chunk)`` to the arrival of the last ``mouth`` message
-     that chunk decides.  Which frames a chunk decides is known exactly: the engine is
-     deterministic, so each generator runs the same core Session (the server's
-     ``default_session_factory``) over the same chunks beforehand and records how many
-     frames each push returns.  This includes queueing in the server, both loopback
-     hops and the generator's own event-loop delay (see ``send lag``).
+     that chunk decides. Which frames a chunk decides is known exactly: the engines are
+     deterministic, so each generator runs the server's engine (real or null) over the
+     same chunks beforehand and records how many frames each push returns. The share of
+     latencies at or under each of ``LAT_BUCKETS_MS`` (1 ms apart from 10 to 25 ms) is
+     kept too (``client_latency_cdf``).
    * event loop lag: p99 of ``lipstream_event_loop_lag_seconds`` (how late the server's
      loop woke a 100 ms timer), the queueing every message of every connection waits.
-   * send lag: how late the generator sent chunks versus their schedule (p99): a
+   * send lag: how late the generators sent chunks versus their schedule (p99): a
      generator that cannot keep up, or TCP back-pressure from a server that cannot.
-   * drops: ``lipstream_dropped_frames_total`` (subscriber queues; publishers never drop
-     by design, so also) frames received vs the frames the engine decides for the audio
-     sent (``missing``), and errors (connect failures, ``error`` messages, no ``ended``).
+   * drops: ``lipstream_dropped_frames_total``, frames received vs the frames the engine
+     decides for the audio sent (``missing``), and errors (connect failures, ``error``
+     messages, no ``ended``).
    * memory per session: (peak server VmRSS during the window − idle baseline) / N.
    * probe late: a trivial process on the server's CPU, same priority, sleeping 5 ms in a
      loop through the window: p99 / max of how late it woke (what the machine took).
-   * chunks > 20 ms: the share of client latencies over the limit.
    * server waiting for CPU: the share of the window the server's threads were runnable
-     but not running (``/proc/<pid>/task/*/schedstat``), i.e. how much other processes on
-     its core (other people's jobs on a shared machine) took from it.  ``--nice -10``
-     (root) gives the server and the generators priority over such jobs.
-4. A step passes if client p99 ≤ 20 ms, server p99 ≤ 20 ms, send-lag p99 ≤ 20 ms, no
-   drops, nothing missing and no errors.
+     but not running (``/proc/<pid>/task/*/schedstat``): other processes on its core.
+     ``--nice -10`` (root) gives the server and the generators priority over such jobs.
+5. A valid step passes if client p99 ≤ 20 ms, server p99 ≤ 20 ms, send-lag p99 ≤ 20 ms,
+   no drops, nothing missing and no errors.
+
+The report: every step's row; the boundaries (each ramp's and the median) per chunk size
+and engine; and per N run with both engines, the server CPU per session-second with the
+real engine, with the null one (transport) and their difference (DSP), medians over the
+repeats.
 
 Everything is bounded: steps, clients, seconds, connect and end timeouts; the server and
-the generators are killed (by pid) when a step ends, also on error or Ctrl-C.
+the generators are killed (by process group) when a step ends, also on error or Ctrl-C.
 Offline speed (``lipstream analyze``, ``POST /v1/analyze``) is ``bench/cost.py``'s.
 """
 
@@ -66,6 +85,7 @@ import asyncio
 import contextlib
 import functools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -86,7 +106,20 @@ SR = 16000
 WAV_ID = "nat-mfa-acoustic_corpus"
 OUT_DIR = REPO_ROOT / "bench" / "out"
 LIMIT_MS = 20.0
-RAMP = (5, 10, 15, 20, 25, 30, 40, 50, 70, 100, 140, 200, 400, 1000)
+RAMP = (5, 10, 15, 20, 25, 30, 40, 50, 70, 100, 140, 200, 300, 400, 500, 700, 1000)
+ENGINES = ("real", "null")
+#: A generator whose own event loop woke a 5 ms timer later than this (p99) invalidates
+#: its step: its clients' latencies would include its own queueing.
+GEN_LAG_LIMIT_MS = 5.0
+#: ... and so does one that used more of a core than this.
+GEN_CORE_LIMIT = 0.8
+#: Clients per load-generator process when ``--generators 0`` (auto; at least 2).
+CLIENTS_PER_GENERATOR = 100
+#: Client latency buckets (ms): the share at or under each, 1 ms apart around 20 ms.
+LAT_BUCKETS_MS = (
+    1, 2, 5, 8, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20,
+    21, 22, 23, 24, 25, 30, 40, 50, 100, 250, 1000,
+)  # fmt: skip
 HIST = "lipstream_chunk_processing_seconds"
 STEPS = "lipstream_analysis_step_sessions"
 LAG = "lipstream_event_loop_lag_seconds"
@@ -115,13 +148,36 @@ def stream_chunks(seconds: float, chunk_ms: int, offset_s: float) -> list[bytes]
     return [pcm[i : i + step] for i in range(0, len(pcm), step)]
 
 
-def frames_per_chunk(chunks: Sequence[bytes]) -> tuple[list[int], int]:
+def frames_per_chunk(chunks: Sequence[bytes], engine: str = "real") -> tuple[list[int], int]:
     """How many frames the server's engine decides on each push, and on the final flush."""
+    from bench.null_engine import NullSession
     from lipstream.core.protocol import Start, default_session_factory
 
-    s = default_session_factory(Start(sample_rate=SR))
+    start = Start(sample_rate=SR)
+    s = NullSession(start) if engine == "null" else default_session_factory(start)
     counts = [len(s.push(c)) for c in chunks]
     return counts, len(s.flush())
+
+
+def generator_count(n: int, asked: int) -> int:
+    """Load-generator processes for N clients: ``asked``, or with 0 one per
+    :data:`CLIENTS_PER_GENERATOR` clients and at least 2 (never more than N)."""
+    g = asked if asked > 0 else max(2, math.ceil(n / CLIENTS_PER_GENERATOR))
+    return max(1, min(g, n))
+
+
+def phases(n: int, chunk_ms: int, seed: int) -> list[float]:
+    """Each client's random arrival phase (s), uniform in one chunk interval."""
+    rng = np.random.default_rng(seed)
+    return [float(x) for x in rng.uniform(0.0, chunk_ms / 1000.0, n)]
+
+
+def latency_cdf(lat_ms: Sequence[float]) -> dict[str, float]:
+    """{"<=B": share of latencies at or under B ms} for B in LAT_BUCKETS_MS."""
+    if not lat_ms:
+        return {}
+    x = np.sort(np.asarray(lat_ms))
+    return {f"<={b}": float(np.searchsorted(x, b, side="right")) / x.size for b in LAT_BUCKETS_MS}
 
 
 # --- load generator (a child process) ---------------------------------------------------
@@ -132,7 +188,7 @@ async def _client(
 ) -> dict[str, Any]:
     """Client ``i`` of N on an open, started connection: stream, ``end``, wait for ``ended``."""
     dt = spec["chunk_ms"] / 1000.0
-    start = t0 + (i / spec["n_total"]) * dt
+    start = t0 + spec["phases"][i]
     w0, w1 = t0 + spec["warmup"], t0 + spec["seconds"] - 0.5
     last_of: dict[int, int] = {}  # frame number → the chunk whose last decided frame it is
     f = 0
@@ -185,11 +241,21 @@ async def _client(
     return out
 
 
+async def _own_lag(w0: float, w1: float, period: float = 0.005) -> list[float]:
+    """How late (ms) this generator's loop woke a ``period`` timer within [w0, w1]."""
+    late: list[float] = []
+    while (t := time.monotonic()) < w1:
+        await asyncio.sleep(period)
+        if t >= w0:
+            late.append((time.monotonic() - t - period) * 1000.0)
+    return late
+
+
 async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
     from websockets.asyncio.client import connect
 
     chunks = stream_chunks(spec["seconds"], spec["chunk_ms"], spec["offset_s"])
-    counts, flush = frames_per_chunk(chunks)
+    counts, flush = frames_per_chunk(chunks, spec.get("engine", "real"))
     start_msg = json.dumps({"type": "start", "v": 1, "sample_rate": SR})
     sem = asyncio.Semaphore(32)
     errors: list[str] = []
@@ -210,9 +276,11 @@ async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
     line = await asyncio.get_running_loop().run_in_executor(None, sys.stdin.readline)
     t0 = float(line.split()[1])
     ids = list(spec["clients"])[: len(conns)]
+    own = asyncio.ensure_future(_own_lag(t0 + spec["warmup"], t0 + spec["seconds"] - 0.5))
     res = await asyncio.gather(
         *(_client(ws, i, spec, chunks, counts, t0) for ws, i in zip(conns, ids, strict=True))
     )
+    own_lag = await own
     expected = sum(counts) + flush
     lat = [x for r in res for x in r["lat"]]
     lag = [x for r in res for x in r["lag"]]
@@ -225,6 +293,8 @@ async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
         "lat_ms": lat,
         "lag_ms": lag,
         "errors": errors,
+        "own_lag_p99_ms": q(own_lag, 99),
+        "own_lag_max_ms": max(own_lag, default=float("nan")),
     }
 
 
@@ -363,6 +433,36 @@ def q(xs: Sequence[float], p: float) -> float:
     return float(np.percentile(np.asarray(xs), p))
 
 
+def _pythonpath(env: dict[str, str]) -> dict[str, str]:
+    """``env`` with this checkout first on PYTHONPATH: ``bench`` importable, and the
+    server under test this checkout's ``lipstream`` even if another one is installed."""
+    parts = [str(REPO_ROOT), str(REPO_ROOT / "service"), env.get("PYTHONPATH", "")]
+    return {**env, "PYTHONPATH": os.pathsep.join(p for p in parts if p)}
+
+
+def helper_env() -> dict[str, str]:
+    """Environment of the generators and the probe: this process's, unchanged (so that
+    e.g. ``LIPSTREAM_NATURAL_DATA`` reaches ``bench.corpus`` in a generator)."""
+    return _pythonpath(dict(os.environ))
+
+
+def server_environ(n: int, extra: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment of the server: no ``LIPSTREAM_*`` from this process (the server reads
+    them all as its configuration, refuses unknown ones, and the benchmark measures the
+    defaults), then the session limits for N clients and ``extra`` (``--server-env``)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LIPSTREAM_")}
+    env["LIPSTREAM_LIMITS_MAX_SESSIONS"] = str(max(256, n + 16))
+    env["LIPSTREAM_LIMITS_MAX_SESSIONS_PER_CLIENT"] = str(max(32, n + 16))
+    env.update(extra or {})
+    return _pythonpath(env)
+
+
+def server_cmd(engine: str, port: int) -> list[str]:
+    if engine == "null":
+        return [sys.executable, "-m", "bench.load", "--_server", str(port)]
+    return [*lipstream_cmd(), "serve", "--host", "127.0.0.1", "--port", str(port), *QUIET]
+
+
 def spawn_helper(mode: str, payload: Any, env: dict[str, str]) -> subprocess.Popen[str]:
     """Start ``python -m bench.load <mode>`` (a generator or the probe) and send it its
     JSON job on stdin; the caller reads its stdout and kills it at the end."""
@@ -386,25 +486,28 @@ def run_step(
     chunk_ms: int,
     seconds: float,
     warmup: float,
-    generators: int,
+    generators: int = 0,
     nice: int = 0,
     cpus: tuple[list[int], list[int]] | None = None,
     server_env: dict[str, str] | None = None,
+    *,
+    engine: str = "real",
+    seed: int = 0,
 ) -> dict[str, Any]:
-    """One load step; ``cpus`` = (server CPUs, generator CPUs), default :func:`cores`."""
+    """One load step; ``cpus`` = (server CPUs, generator CPUs), default :func:`cores`;
+    ``generators`` 0: :func:`generator_count`; ``seed`` draws the arrival phases."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r} not in {ENGINES}")
     srv_cpus, gen_cpus = cpus or cores()
     port = free_port()
     base, url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/v1/publish"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("LIPSTREAM_")}
-    env["LIPSTREAM_LIMITS_MAX_SESSIONS"] = str(max(256, n + 16))
-    env["LIPSTREAM_LIMITS_MAX_SESSIONS_PER_CLIENT"] = str(max(32, n + 16))
-    env.update(server_env or {})
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")])
+    env = server_environ(n, server_env)
+    henv = helper_env()
     procs: list[subprocess.Popen[Any]] = []
     log = tempfile.TemporaryFile()  # noqa: SIM115 - the server stderr, closed in finally
     try:
         srv = subprocess.Popen(
-            [*lipstream_cmd(), "serve", "--host", "127.0.0.1", "--port", str(port), *QUIET],
+            server_cmd(engine, port),
             env=env,
             stdout=subprocess.DEVNULL,
             stderr=log,
@@ -432,12 +535,14 @@ def run_step(
             if line.startswith("Cpus_allowed_list:")
         ]
 
-        g = max(1, min(generators, n))
+        g = generator_count(n, generators)
+        phase = phases(n, chunk_ms, seed)
         for j in range(g):
             spec = {
                 "url": url,
                 "clients": list(range(j, n, g)),
-                "n_total": n,
+                "phases": phase,
+                "engine": engine,
                 "chunk_ms": chunk_ms,
                 "seconds": seconds,
                 "warmup": warmup,
@@ -446,7 +551,7 @@ def run_step(
                 "cpus": gen_cpus,
                 "nice": nice,
             }
-            procs.append(spawn_helper("--_generator", spec, env))
+            procs.append(spawn_helper("--_generator", spec, henv))
         gens = procs[1:]
         for p in gens:
             assert p.stdout is not None
@@ -464,18 +569,18 @@ def run_step(
             time.sleep(max(0.0, t - time.monotonic()))
 
         sleep_until(t0 + warmup)
-        probe = spawn_helper("--_probe", [srv_cpus, nice, seconds - warmup - 1.0], env)
+        probe = spawn_helper("--_probe", [srv_cpus, nice, seconds - warmup - 1.0], henv)
         procs.append(probe)
         m0, c0, w0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
         r0 = runq_wait_s(srv.pid)
-        g0 = sum(proc_cpu(p.pid) for p in gens)
+        g0 = [proc_cpu(p.pid) for p in gens]
         peak = rss_kib(srv.pid)
         while time.monotonic() < t0 + seconds - 0.5:
             time.sleep(0.25)
             peak = max(peak, rss_kib(srv.pid))
         m1, c1, w1 = scrape(base), proc_cpu(srv.pid), time.monotonic()
         r1 = runq_wait_s(srv.pid)
-        g1 = sum(proc_cpu(p.pid) for p in gens)
+        g1 = [proc_cpu(p.pid) for p in gens]
 
         pout, _ = probe.communicate(timeout=30)
         probed = json.loads(pout.split("RESULT ", 1)[1]) if "RESULT " in pout else {}
@@ -504,9 +609,15 @@ def run_step(
     steps = metric(m1, STEPS + "_count") - metric(m0, STEPS + "_count")
     stepped = metric(m1, STEPS + "_sum") - metric(m0, STEPS + "_sum")
     lag0, lag1 = buckets(m0, LAG), buckets(m1, LAG)
+    wall = w1 - w0
+    gen_core = [(b - a) / wall for a, b in zip(g0, g1, strict=True)]
+    gen_lag = [r.get("own_lag_p99_ms", float("nan")) for r in results]
     row: dict[str, Any] = {
+        "engine": engine,
         "clients": n,
         "chunk_ms": chunk_ms,
+        "seed": seed,
+        "generators": len(gens),
         "seconds": seconds,
         "window_s": w1 - w0,
         "server_core_use": (c1 - c0) / (w1 - w0),
@@ -515,7 +626,10 @@ def run_step(
         "probe_late_p99_ms": probed.get("p99", float("nan")),
         "probe_late_max_ms": probed.get("max", float("nan")),
         "client_over_20ms": sum(x > LIMIT_MS for x in lat) / len(lat) if lat else float("nan"),
-        "generator_core_use": (g1 - g0) / (w1 - w0),
+        "generator_core_use": sum(gen_core),
+        "generator_core_use_max": max(gen_core),
+        "generator_lag_p99_ms": max(gen_lag),
+        "generator_lag_max_ms": max(r.get("own_lag_max_ms", float("nan")) for r in results),
         "server_p50_ms": 1000.0 * hist_quantile(b0, b1, 0.50),
         "server_p99_ms": 1000.0 * hist_quantile(b0, b1, 0.99),
         "messages_per_step": stepped / steps if steps > 0 else float("nan"),
@@ -525,6 +639,7 @@ def run_step(
         "client_p50_ms": q(lat, 50),
         "client_p99_ms": q(lat, 99),
         "client_max_ms": max(lat) if lat else float("nan"),
+        "client_latency_cdf": latency_cdf(lat),
         "latency_samples": len(lat),
         "send_lag_p99_ms": q(lag, 99),
         "dropped": metric(m2, "lipstream_dropped_frames_total"),
@@ -542,8 +657,13 @@ def run_step(
         "load_avg_1m_at_start": load0,
         "load_avg_1m_at_end": os.getloadavg()[0],
     }
+    # NaN (no sample) compares false: such a generator is not known to have kept up.
+    row["valid"] = bool(
+        all(x <= GEN_LAG_LIMIT_MS for x in gen_lag) and max(gen_core) <= GEN_CORE_LIMIT
+    )
     row["pass"] = bool(
-        row["client_p99_ms"] <= LIMIT_MS
+        row["valid"]
+        and row["client_p99_ms"] <= LIMIT_MS
         and row["server_p99_ms"] <= LIMIT_MS
         and row["send_lag_p99_ms"] <= LIMIT_MS
         and row["dropped"] == 0
@@ -556,33 +676,136 @@ def run_step(
 # --- report -----------------------------------------------------------------------------
 
 
+def _verdict(r: dict[str, Any]) -> str:
+    if not r.get("valid", True):
+        return "invalid (generator lagged)"
+    return "yes" if r["pass"] else "**no**"
+
+
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
     head = (
-        "| chunk | N | server core use | CPU ms / audio s / session | server p50 / p99 ms "
-        "(histogram, DSP) | event loop lag p99 ms | messages / analysis step "
-        "| client p50 / p99 / max ms (send → frames) | send lag p99 ms "
-        "| chunks > 20 ms | dropped / missing / errors | RSS KiB / session "
+        "| engine | chunk | N | server core use | CPU ms / audio s / session "
+        "| server p50 / p99 ms (histogram) | event loop lag p99 ms | messages / analysis step "
+        "| client p50 / p99 / max ms (send → frames) | client ≤ 15 / 20 / 25 ms "
+        "| send lag p99 ms | dropped / missing / errors | RSS KiB / session "
+        "| generators: n, own lag p99 ms, max core use "
         "| server waiting for CPU | probe late p99 / max ms | load 1m | pass |"
     )
-    out = [head, "|" + " --- |" * 16]
+    out = [head, "|" + " --- |" * 18]
     for r in rows:
+        cdf = r.get("client_latency_cdf") or {}
+        shares = " / ".join(f"{100 * cdf.get(f'<={b}', float('nan')):.1f}" for b in (15, 20, 25))
         out.append(
+            f"| {r.get('engine', 'real')} "
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
             f"| {r['cpu_ms_per_audio_s']:.2f} "
             f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
             f"| {r.get('loop_lag_p99_ms', float('nan')):.1f} "
             f"| {r.get('messages_per_step', float('nan')):.1f} "
             f"| {r['client_p50_ms']:.2f} / {r['client_p99_ms']:.2f} / {r['client_max_ms']:.1f} "
+            f"| {shares} % "
             f"| {r['send_lag_p99_ms']:.2f} "
-            f"| {100 * r.get('client_over_20ms', float('nan')):.1f} % "
             f"| {r['dropped']:.0f} / {r['missing']} / {r['errors']} "
             f"| {r['rss_kib_per_session']:.0f} "
+            f"| {r.get('generators', '?')}, {r.get('generator_lag_p99_ms', float('nan')):.1f}, "
+            f"{100 * r.get('generator_core_use_max', float('nan')):.0f} % "
             f"| {100 * r.get('server_runq_wait', float('nan')):.0f} % "
             f"| {r.get('probe_late_p99_ms', float('nan')):.1f} / "
             f"{r.get('probe_late_max_ms', float('nan')):.0f} "
             f"| {r['load_avg_1m_at_start']:.2f} "
-            f"| {'yes' if r['pass'] else '**no**'} |"
+            f"| {_verdict(r)} |"
         )
+    return "\n".join(out)
+
+
+def boundary(ramp: Sequence[dict[str, Any]]) -> tuple[int, bool]:
+    """(largest N that passed before the ramp's first failure, whether that is only a
+    lower bound because the ramp ended on an invalid step or never failed)."""
+    best = 0
+    for r in ramp:
+        if not r.get("valid", True):
+            return best, True
+        if not r["pass"]:
+            return best, False
+        best = r["clients"]
+    return best, True
+
+
+def summarize(ramps: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (chunk, engine): every ramp's boundary and their median."""
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for rp in ramps:
+        groups.setdefault((rp["chunk_ms"], rp["engine"]), []).append(rp)
+    out = []
+    for (chunk, engine), rps in groups.items():
+        bounds = [rp["boundary"] for rp in rps]
+        out.append(
+            {
+                "chunk_ms": chunk,
+                "engine": engine,
+                "boundaries": bounds,
+                "lower_bound": [rp["lower_bound"] for rp in rps],
+                "median_boundary": float(np.median(bounds)),
+            }
+        )
+    return out
+
+
+def split_cost(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (chunk, N) run with both engines: median server CPU (ms per session-second)
+    and client p99 of each, over the repeats and valid steps; DSP = real − null."""
+    by: dict[tuple[int, int, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        if r.get("valid", True):
+            by.setdefault((r["chunk_ms"], r["clients"], r.get("engine", "real")), []).append(r)
+    out = []
+    for chunk, n in sorted({(c, n) for c, n, _ in by}):
+        real, null = by.get((chunk, n, "real")), by.get((chunk, n, "null"))
+        if not real or not null:
+            continue
+
+        def med(rs: list[dict[str, Any]], k: str) -> float:
+            return float(np.median([r[k] for r in rs]))
+
+        cr, cn = med(real, "cpu_ms_per_audio_s"), med(null, "cpu_ms_per_audio_s")
+        out.append(
+            {
+                "chunk_ms": chunk,
+                "clients": n,
+                "cpu_real": cr,
+                "cpu_transport": cn,
+                "cpu_dsp": cr - cn,
+                "p99_real": med(real, "client_p99_ms"),
+                "p99_transport": med(null, "client_p99_ms"),
+            }
+        )
+    return out
+
+
+def summary_markdown(summary: Sequence[dict[str, Any]], split: Sequence[dict[str, Any]]) -> str:
+    out = [
+        "| engine | chunk | boundary of each ramp (N) | median boundary |",
+        "| --- | --- | --- | --- |",
+    ]
+    for s in summary:
+        each = ", ".join(
+            f"≥ {b}" if lb else str(b)
+            for b, lb in zip(s["boundaries"], s["lower_bound"], strict=True)
+        )
+        out.append(f"| {s['engine']} | {s['chunk_ms']} ms | {each} | {s['median_boundary']:.0f} |")
+    if split:
+        out += [
+            "",
+            "| chunk | N | server CPU ms / session-s: real engine | null engine (transport) "
+            "| difference (DSP) | client p99 ms: real / null |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for c in split:
+            out.append(
+                f"| {c['chunk_ms']} ms | {c['clients']} | {c['cpu_real']:.2f} "
+                f"| {c['cpu_transport']:.2f} | {c['cpu_dsp']:.2f} "
+                f"| {c['p99_real']:.2f} / {c['p99_transport']:.2f} |"
+            )
     return "\n".join(out)
 
 
@@ -592,12 +815,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         return generator_main()
     if argv[:1] == ["--_probe"]:
         return probe_main()
+    if argv[:1] == ["--_server"]:
+        from bench.null_engine import serve
+
+        return serve(int(argv[1]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--clients", type=int, nargs="+", default=list(RAMP))
     ap.add_argument("--chunk-ms", type=int, nargs="+", default=[100, 20], choices=[20, 100])
+    ap.add_argument("--engine", nargs="+", default=list(ENGINES), choices=ENGINES)
+    ap.add_argument("--repeats", type=int, default=3, help="ramps per chunk size and engine")
     ap.add_argument("--seconds", type=float, default=25.0, help="audio per client per step")
     ap.add_argument("--warmup", type=float, default=4.0, help="seconds before the window")
-    ap.add_argument("--generators", type=int, default=4, help="load-generator processes")
+    ap.add_argument(
+        "--generators",
+        type=int,
+        default=0,
+        help=f"load-generator processes (0: one per {CLIENTS_PER_GENERATOR} clients, >= 2)",
+    )
     ap.add_argument(
         "--nice",
         type=int,
@@ -619,6 +853,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"--seconds={args.seconds} must be >= --warmup + 1.5")
     if max(args.clients) > 2000:
         ap.error("--clients above 2000: bounded on purpose")
+    if not 1 <= args.repeats <= 9:
+        ap.error(f"--repeats={args.repeats} not in 1..9")
     server_env = dict(kv.split("=", 1) for kv in args.server_env)
     if any(not k.startswith("LIPSTREAM_") for k in server_env):
         ap.error(f"--server-env names must start with LIPSTREAM_: {sorted(server_env)}")
@@ -630,28 +866,50 @@ def main(argv: Sequence[str] | None = None) -> int:
         "command": "python -m bench.load " + " ".join(argv),
         "nice": args.nice,
         "rows": [],
+        "ramps": [],
     }
     os.sched_setaffinity(0, set(gen_cpus))  # keep this process off the server's core
     for chunk_ms in args.chunk_ms:
-        for n in args.clients:
-            row = run_step(
-                n,
-                chunk_ms,
-                args.seconds,
-                args.warmup,
-                args.generators,
-                args.nice,
-                (srv_cpus, gen_cpus),
-                server_env,
-            )
-            res["rows"].append(row)
-            print(markdown([row]).splitlines()[-1], flush=True)
-            if not row["pass"] and not args.no_stop:
-                break
+        for repeat in range(args.repeats):
+            for engine in args.engine:  # interleaved, so both see the same machine
+                ramp: list[dict[str, Any]] = []
+                for n in args.clients:
+                    row = run_step(
+                        n,
+                        chunk_ms,
+                        args.seconds,
+                        args.warmup,
+                        args.generators,
+                        args.nice,
+                        (srv_cpus, gen_cpus),
+                        server_env,
+                        engine=engine,
+                        seed=1_000_003 * repeat + n,
+                    )
+                    row["repeat"] = repeat
+                    ramp.append(row)
+                    res["rows"].append(row)
+                    print(markdown([row]).splitlines()[-1], flush=True)
+                    if not row["valid"] or (not row["pass"] and not args.no_stop):
+                        break
+                b, lower = boundary(ramp)
+                res["ramps"].append(
+                    {
+                        "chunk_ms": chunk_ms,
+                        "engine": engine,
+                        "repeat": repeat,
+                        "boundary": b,
+                        "lower_bound": lower,
+                    }
+                )
+    res["summary"] = summarize(res["ramps"])
+    res["split"] = split_cost(res["rows"])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1), encoding="utf-8")
     print()
     print(markdown(res["rows"]))
+    print()
+    print(summary_markdown(res["summary"], res["split"]))
     return 0
 
 

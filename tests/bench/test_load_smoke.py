@@ -3,8 +3,20 @@
 from __future__ import annotations
 
 import math
+import os
 
-from bench.load import markdown, run_step
+import pytest
+from bench.corpus import REPO_ROOT
+from bench.load import (
+    boundary,
+    generator_count,
+    helper_env,
+    latency_cdf,
+    markdown,
+    phases,
+    run_step,
+    server_environ,
+)
 
 
 def test_two_clients_produce_a_clean_row() -> None:
@@ -17,3 +29,45 @@ def test_two_clients_produce_a_clean_row() -> None:
     assert row["latency_samples"] > 0
     assert math.isfinite(row["cpu_ms_per_audio_s"])
     assert "| 100 ms | 2 |" in markdown([row])
+
+
+def test_the_null_engine_row_predicts_every_frame_too() -> None:
+    """The do-nothing engine (transport only) goes through the same harness."""
+    row = run_step(n=2, chunk_ms=100, seconds=2.5, warmup=0.5, generators=2, engine="null")
+    assert row["engine"] == "null" and row["errors"] == 0, row["error_examples"]
+    assert row["frames_received"] > 0 and row["missing"] == 0
+    assert row["generators"] == 2 and math.isfinite(row["generator_lag_p99_ms"])
+    assert "| null | 100 ms | 2 |" in markdown([row])
+
+
+def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The server gets no LIPSTREAM_* of ours (it would read them as its config and
+    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA: issue 15)."""
+    monkeypatch.setenv("LIPSTREAM_NATURAL_DATA", "/somewhere/natural")
+    monkeypatch.setenv("LIPSTREAM_AUTH_SECRET", "x" * 20)
+    srv = server_environ(50, {"LIPSTREAM_SERVER_BATCH_WINDOW_MS": "5"})
+    assert sorted(k for k in srv if k.startswith("LIPSTREAM_")) == [
+        "LIPSTREAM_LIMITS_MAX_SESSIONS",
+        "LIPSTREAM_LIMITS_MAX_SESSIONS_PER_CLIENT",
+        "LIPSTREAM_SERVER_BATCH_WINDOW_MS",
+    ]
+    gen = helper_env()
+    assert gen["LIPSTREAM_NATURAL_DATA"] == "/somewhere/natural"
+    for env in (srv, gen):  # this checkout's bench and lipstream come first
+        first = env["PYTHONPATH"].split(os.pathsep)[:2]
+        assert first == [str(REPO_ROOT), str(REPO_ROOT / "service")]
+
+
+def test_phases_buckets_generators_and_boundaries() -> None:
+    p = phases(500, 100, seed=7)
+    assert p == phases(500, 100, seed=7) and p != phases(500, 100, seed=8)
+    assert all(0.0 <= x < 0.1 for x in p) and max(p) - min(p) > 0.09
+    cdf = latency_cdf([5.0, 19.5, 20.0, 20.5, 300.0])
+    assert (cdf["<=19"], cdf["<=20"], cdf["<=21"], cdf["<=1000"]) == (0.2, 0.6, 0.8, 1.0)
+    assert [generator_count(n, 0) for n in (1, 5, 100, 201, 1000)] == [1, 2, 2, 3, 10]
+    assert generator_count(50, 8) == 8
+    ok = {"valid": True, "pass": True}
+    rows = [{**ok, "clients": 10}, {**ok, "clients": 20}, {**ok, "clients": 40, "pass": False}]
+    assert boundary(rows) == (20, False)
+    assert boundary(rows[:2]) == (20, True)  # never failed: a lower bound
+    assert boundary([rows[0], {**rows[1], "valid": False}]) == (10, True)  # generator-bound
