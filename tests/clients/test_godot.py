@@ -80,12 +80,14 @@ def function_body(text: str, name: str) -> str:
     return m.group(0)
 
 
-def start_message(tuning: dict[str, Any], *, fps: int = 24, rate: int = 16000) -> Any:
+def start_message(
+    tuning: dict[str, Any], *, fps: int = 24, rate: int = 16000, mouths: bool = False
+) -> Any:
     """``start_message()`` of the addon, run with these member values."""
     ns = gdsubset.load(
         source(),
         ["start_message", "tuning_message"],
-        {"tuning": GDict(tuning), "fps": fps, "_publish_rate": lambda: rate},
+        {"tuning": GDict(tuning), "fps": fps, "_publish_rate": lambda: rate, "mouths": mouths},
     )
     return ns["start_message"]()
 
@@ -180,6 +182,21 @@ def test_started_tuning_is_kept_in_last_tuning() -> None:
     ns = handle((EXAMPLES / "s2c-started.json").read_text(), json.dumps(old))
     assert ns["last_tuning"] == {} and ns["last_started"] == old
     assert len(ns["started"].calls) == 2 and not ns["failed"].calls
+
+
+def test_mouths_are_asked_for_only_when_set_and_queued_frame_by_frame() -> None:
+    assert "mouths" not in start_message({})  # servers from before mouths refuse the field
+    msg = start_message({}, mouths=True)
+    assert msg["mouths"] is True and accepted(msg).mouths
+    batch = golden("s2c-mouths.json")["s2c-mouths.json"]
+    single = golden("s2c-mouth.json")["s2c-mouth.json"]
+    ns = handle((EXAMPLES / "s2c-mouths.json").read_text())
+    queued = [{k: v for k, v in m.items()} for m in ns["_queue"]]
+    # Each frame becomes the mouth message it stands for (Godot's JSON: numbers as floats).
+    want = [{"type": "mouth", "session": batch["session"], **f} for f in batch["frames"]]
+    assert queued == want and len(queued) == 2
+    assert queued[0] == single  # the first frame is the golden mouth message
+    assert not ns["failed"].calls
 
 
 def test_end_message_is_the_golden_one() -> None:

@@ -203,6 +203,18 @@ def test_stream_a_wav_gives_the_frames_of_analyze(
     assert states["value"] == ["Connecting", "Open", "Ended"]
 
 
+def test_stream_with_mouths_queues_the_same_frames(
+    core_exe: Path, server_url: str, speech_path: Path
+) -> None:
+    """start.mouths: one mouths message per audio message, each frame queued as a Mouth."""
+    lines = run(core_exe, "stream", server_url, str(speech_path), "mouths")
+    ref = analyze_frames(speech_path)
+    same_frames([x["value"] for x in lines if x["kind"] == "mouth"], ref)
+    events = [x["value"] for x in lines if x["kind"] == "event"]
+    assert [e["type"] for e in events] == ["started", "ended"]
+    assert events[0]["mouths"] is True and events[1]["frames"] == len(ref)
+
+
 def test_stream_with_tuning_gives_the_frames_of_analyze_with_those_settings(
     core_exe: Path, server_url: str, speech_path: Path
 ) -> None:

@@ -26,6 +26,10 @@ namespace Lipstream.Unity
                  + "overridden ones are sent; with none, the engine defaults and no tuning field. "
                  + "Fixed for the session: changes apply from the next StartPublishing.")]
         public TuningSettings tuning = new TuningSettings();
+        [Tooltip("Publishers: ask for one 'mouths' message per audio message instead of one 'mouth' "
+                 + "per frame (PROTOCOL.md §Mouths): fewer messages, the same frames. Servers from "
+                 + "before it refuse it.")]
+        public bool mouths = false;
         [Tooltip("Extra delay (s) before a frame is shown, to line up with audio played back later")]
         public float delaySeconds = 0f;
 
@@ -55,6 +59,7 @@ namespace Lipstream.Unity
                 SampleRate = sampleRate,
                 Fps = fps,
                 Tuning = tuning == null ? null : tuning.ToDictionary(),
+                Mouths = mouths,
             });
             return Client;
         }

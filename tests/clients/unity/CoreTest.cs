@@ -24,7 +24,7 @@ static class CoreTest
         switch (args[0])
         {
             case "golden": return Golden(args[1]);
-            case "stream": return Stream(args[1], args[2], args.Length > 3 && args[3] == "tuned");
+            case "stream": return Stream(args[1], args[2], Array.IndexOf(args, "tuned") > 2, Array.IndexOf(args, "mouths") > 2);
             case "tuning": return Tuning(args);
             case "subscribe": return Subscribe(args[1], args[2]);
             case "units": return Units();
@@ -79,6 +79,8 @@ static class CoreTest
         };
         Line("sent", "c2s-start-tuning.json", tuned.ToDictionary());
         Line("sent", "c2s-end.json", Json.Parse(EndMessage.ToJson()));
+        var batched = new StartMessage { SampleRate = 16000, Outputs = new[] { "key", "lip_height" }, Mouths = true };
+        Line("sent", "c2s-start-mouths.json", batched.ToDictionary());
         // The same tuned start from the inspector's fields (LipstreamSource.tuning).
         var fields = new TuningSettings
         {
@@ -176,11 +178,11 @@ static class CoreTest
         Line("mouth", m.Session, m.ToDictionary());
     }
 
-    static int Stream(string url, string wav, bool tuned)
+    static int Stream(string url, string wav, bool tuned, bool mouths)
     {
         int rate;
         short[] x = ReadWav16(wav, out rate);
-        var start = new StartMessage { SampleRate = rate, Tuning = tuned ? Tuned().ToDictionary() : null };
+        var start = new StartMessage { SampleRate = rate, Tuning = tuned ? Tuned().ToDictionary() : null, Mouths = mouths };
         var states = new List<string>();
         using (var c = LipstreamClient.Publisher(url, start))
         {

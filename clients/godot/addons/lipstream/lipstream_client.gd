@@ -25,7 +25,7 @@ enum Mode { SUBSCRIBE, PUBLISH_MICROPHONE }
 enum State { IDLE, CONNECTING, OPEN, RECONNECTING, ENDED, FAILED, STOPPED }
 
 ## Server message types this client handles (checked against protocol/examples/).
-const SERVER_TYPES := ["started", "mouth", "dropped", "ended", "error", "subscribed"]
+const SERVER_TYPES := ["started", "mouth", "mouths", "dropped", "ended", "error", "subscribed"]
 ## Error codes after which reconnecting would get the same answer.
 const RETRY_CODES := ["capacity", "idle_timeout", "internal"]
 ## Sample rates the service takes (PROTOCOL.md §Start).
@@ -48,6 +48,10 @@ const MAX_QUEUE := 256
 ## strings; the server checks each one and refuses a bad one with bad_settings. Empty:
 ## the engine defaults, and no "tuning" field at all (servers from before it refuse it).
 @export var tuning: Dictionary = {}
+## Publishers: ask for one [code]mouths[/code] message per audio message instead of one
+## [code]mouth[/code] per frame (PROTOCOL.md §Mouths): fewer messages, the same frames and
+## the same [signal mouth_state]s. Servers from before it refuse it (malformed).
+@export var mouths: bool = false
 ## Extra delay (s) before a state is emitted, to line up with audio played back later.
 @export var delay_s: float = 0.0
 @export var backoff_initial_s: float = 0.5
@@ -137,6 +141,8 @@ func start_message() -> Dictionary:
 	}
 	if not tuning.is_empty():
 		msg["tuning"] = tuning_message(tuning)
+	if mouths:
+		msg["mouths"] = true
 	return msg
 
 
@@ -244,6 +250,15 @@ func _handle(text: String) -> void:
 			_queue.append(msg)
 			if _queue.size() > MAX_QUEUE:
 				_queue.pop_front()
+		"mouths":
+			# Each frame queued as the mouth message it stands for.
+			for frame in msg["frames"]:
+				var one: Dictionary = frame.duplicate()
+				one["type"] = "mouth"
+				one["session"] = msg["session"]
+				_queue.append(one)
+				if _queue.size() > MAX_QUEUE:
+					_queue.pop_front()
 		"started":
 			last_started = msg
 			last_tuning = msg.get("tuning", {})

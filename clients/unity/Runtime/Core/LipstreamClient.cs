@@ -436,7 +436,12 @@ namespace Lipstream
         bool? Dispatch(ServerMessage m)
         {
             var mouth = m as Mouth;
+            var batch = m as MouthsMessage;
             if (mouth != null) Mouths.Enqueue(mouth);
+            else if (batch != null)
+            {
+                foreach (var f in batch.Frames) Mouths.Enqueue(f);
+            }
             else
             {
                 Events.Enqueue(m);

@@ -43,6 +43,9 @@ namespace Lipstream
         /// <summary>Engine settings by name (tau1, smoothing, ...; PROTOCOL.md §Tuning):
         /// numbers, bools or strings. Null or empty = the defaults (and no "tuning" field).</summary>
         public Dictionary<string, object> Tuning;
+        /// <summary>True: one <c>mouths</c> message per audio message instead of one
+        /// <c>mouth</c> per frame (§Mouths). Sent only when true (older servers refuse it).</summary>
+        public bool Mouths;
 
         public Dictionary<string, object> ToDictionary()
         {
@@ -59,6 +62,7 @@ namespace Lipstream
             d["format"] = Format;
             // Only when set: servers from before start.tuning refuse unknown fields.
             if (Tuning != null && Tuning.Count > 0) d["tuning"] = new Dictionary<string, object>(Tuning);
+            if (Mouths) d["mouths"] = true;
             return d;
         }
 
@@ -101,6 +105,7 @@ namespace Lipstream
             switch (t)
             {
                 case "mouth": m = Mouth.From(d); break;
+                case "mouths": m = MouthsMessage.From(d); break;
                 case "started": m = Started.From(d); break;
                 case "dropped": m = new Dropped { Count = F.Int(d, "count"), Total = F.Int(d, "total") }; break;
                 case "ended":
@@ -172,6 +177,15 @@ namespace Lipstream
             var d = new Dictionary<string, object>();
             d["type"] = "mouth";
             d["session"] = Session;
+            foreach (var e in FrameDictionary()) d[e.Key] = e.Value;
+            return d;
+        }
+
+        /// <summary>The frame object: this message without type and session (an element of
+        /// <c>mouths.frames</c>, and of <c>lipstream analyze</c>'s frames).</summary>
+        public Dictionary<string, object> FrameDictionary()
+        {
+            var d = new Dictionary<string, object>();
             d["frame"] = FrameIndex;
             d["time"] = Time;
             d["sample"] = Sample;
@@ -180,6 +194,44 @@ namespace Lipstream
             if (Viseme != null) d["viseme"] = Viseme;
             if (Oculus != null) d["oculus"] = Oculus;
             if (Arkit != null) d["arkit"] = Arkit;
+            return d;
+        }
+    }
+
+    /// <summary>Every frame one audio message decided (§Mouths), for a publisher that asked for them.
+    /// The client queues each frame as the <see cref="Mouth"/> it stands for.</summary>
+    public sealed class MouthsMessage : ServerMessage
+    {
+        public string Session;
+        public List<Mouth> Frames;
+
+        public override string Type { get { return "mouths"; } }
+
+        internal static MouthsMessage From(Dictionary<string, object> d)
+        {
+            var m = new MouthsMessage { Session = F.Str(d, "session"), Frames = new List<Mouth>() };
+            var frames = d.ContainsKey("frames") ? d["frames"] as List<object> : null;
+            if (frames == null || frames.Count == 0)
+                throw new ProtocolException("mouths message needs a non-empty list 'frames'");
+            foreach (object o in frames)
+            {
+                var f = o as Dictionary<string, object>;
+                if (f == null) throw new ProtocolException("mouths frames must be objects");
+                var one = new Dictionary<string, object>(f);
+                one["session"] = m.Session;
+                m.Frames.Add(Mouth.From(one));
+            }
+            return m;
+        }
+
+        public override Dictionary<string, object> ToDictionary()
+        {
+            var d = new Dictionary<string, object>();
+            d["type"] = "mouths";
+            d["session"] = Session;
+            var frames = new List<object>();
+            foreach (var f in Frames) frames.Add(f.FrameDictionary());
+            d["frames"] = frames;
             return d;
         }
     }
@@ -205,6 +257,8 @@ namespace Lipstream
         public Dictionary<string, object> Tuning;
         /// <summary>Index of the server process serving the publisher; null if not sent.</summary>
         public int? Worker;
+        /// <summary>True when frames come as <c>mouths</c> messages (§Mouths).</summary>
+        public bool Mouths;
 
         public override string Type { get { return "started"; } }
 
@@ -227,6 +281,7 @@ namespace Lipstream
                 Room = d.ContainsKey("room") ? F.OptStr(d, "room") : null,
                 Tuning = d.ContainsKey("tuning") ? F.Dict(d, "tuning") : null,
                 Worker = d.ContainsKey("worker") ? F.OptInt(d, "worker") : null,
+                Mouths = d.ContainsKey("mouths") && d["mouths"] is bool && (bool)d["mouths"],
             };
             if (s.V != Protocol.Version)
                 throw new ProtocolException("started v=" + s.V + " is not " + Protocol.Version);
@@ -252,6 +307,7 @@ namespace Lipstream
             d["room"] = Room;
             if (Tuning != null) d["tuning"] = Tuning;
             if (Worker.HasValue) d["worker"] = Worker.Value;
+            if (Mouths) d["mouths"] = true;
             return d;
         }
     }
