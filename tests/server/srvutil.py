@@ -5,6 +5,9 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import os
+import re
+import sys
 import urllib.error
 import urllib.request
 from typing import Any
@@ -92,3 +95,29 @@ async def open_publisher(app: App, **start: Any) -> ClientConnection:
     first = json.loads(await ws.recv())
     assert first["type"] == "started", first
     return ws
+
+
+async def serve_cli(
+    *args: str, env: dict[str, str] | None = None
+) -> tuple[asyncio.subprocess.Process, int, str]:
+    """`lipstream serve --port 0 ARGS` in a subprocess; returns it, its port and the
+    "listening on" line (which also names the broker and the event loop)."""
+    p = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "lipstream.cli",
+        "serve",
+        "--port",
+        "0",
+        *args,
+        stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, **(env or {})},
+    )
+    assert p.stderr is not None
+    async with asyncio.timeout(WAIT):
+        while True:
+            line = (await p.stderr.readline()).decode()
+            assert line, "server exited before listening"
+            m = re.search(r"listening on http://[^:]+:(\d+)", line)
+            if m:
+                return p, int(m.group(1)), line

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import re
 import signal
 import sys
 
 import msgpack
 import pytest
-from srvutil import WAIT, make_config, speechlike, until_closed, ws_url
+from srvutil import WAIT, make_config, serve_cli, speechlike, until_closed, ws_url
 from websockets.asyncio.client import connect
 
 from lipstream import client
@@ -148,29 +146,11 @@ def test_loop_factory_choices(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.mark.parametrize(("choice", "loop"), [("auto", "uvloop"), ("asyncio", "asyncio")])
 async def test_serve_on_either_loop_streams_the_analyze_frames(choice: str, loop: str) -> None:
     """`auto` is uvloop (installed by the test extra), `asyncio` the default loop."""
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        "serve",
-        "--port",
-        "0",
-        "--log-level",
-        "warning",
-        stderr=asyncio.subprocess.PIPE,
-        env={**os.environ, "LIPSTREAM_SERVER_EVENT_LOOP": choice},
+    p, port, line = await serve_cli(
+        "--log-level", "warning", env={"LIPSTREAM_SERVER_EVENT_LOOP": choice}
     )
     try:
-        assert p.stderr is not None
-        async with asyncio.timeout(WAIT):
-            while True:
-                line = (await p.stderr.readline()).decode()
-                assert line, "server exited before listening"
-                m = re.search(r"listening on http://[^:]+:(\d+) .*loop=(\w+)", line)
-                if m:
-                    break
-        port = int(m.group(1))
-        assert m.group(2) == loop
+        assert f"loop={loop}" in line, line
         x = speechlike(seconds=1.0)
         r = await client.stream_samples(f"ws://127.0.0.1:{port}", x, 16000, mouths=True)
         assert r.analyze_json() == analyze_samples(x, 16000).to_json()
