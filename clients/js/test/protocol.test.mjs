@@ -89,19 +89,25 @@ test("the subscriber hands subscribed (worker) and a relayed started (tuning, wo
   assert.equal(started[0].tuning.smoothing, 5);
 });
 
+/** What onMouth gets for one golden server message, on a session whose t0 is 2 s. */
+function mouthsOf(name) {
+  const seen = [];
+  withFakeWebSocket(() => {
+    const client = new LipstreamClient({ url: "ws://test/v1/publish", onMouth: (m, t) => seen.push([m, t]) });
+    const sess = client._newSession();
+    sess.t0 = 2.0;
+    client._onMessage(sess, text(name));
+  });
+  return seen;
+}
+
 test("mouths: asked for as in c2s-start-mouths.json, and each frame of s2c-mouths.json reaches onMouth as a mouth", () => {
   const want = golden("c2s-start-mouths.json");
   const opts = { sampleRate: 16000, fps: 24, lookaheadMs: null, outputs: want.outputs, mouths: true };
   assert.deepEqual(new LipstreamClient(opts)._startMessage(), want);
   assert.equal("mouths" in new LipstreamClient()._startMessage(), false); // old servers refuse it
   const batch = golden("s2c-mouths.json");
-  const seen = [];
-  withFakeWebSocket(() => {
-    const client = new LipstreamClient({ url: "ws://test/v1/publish", onMouth: (m, t) => seen.push([m, t]) });
-    const sess = client._newSession();
-    sess.t0 = 2.0;
-    client._onMessage(sess, text("s2c-mouths.json"));
-  });
+  const seen = mouthsOf("s2c-mouths.json");
   assert.ok(batch.frames.length >= 2);
   assert.deepEqual(
     seen.map(([m]) => m),
@@ -112,13 +118,7 @@ test("mouths: asked for as in c2s-start-mouths.json, and each frame of s2c-mouth
     batch.frames.map((f) => 2.0 + f.sample / 16000),
   );
   // the same frame as a mouth message gives the same callback
-  const single = [];
-  withFakeWebSocket(() => {
-    const client = new LipstreamClient({ url: "ws://test/v1/publish", onMouth: (m, t) => single.push([m, t]) });
-    const sess = client._newSession();
-    sess.t0 = 2.0;
-    client._onMessage(sess, text("s2c-mouth.json"));
-  });
+  const single = mouthsOf("s2c-mouth.json");
   assert.deepEqual(single[0][0], golden("s2c-mouth.json"));
-  assert.deepEqual(single[0][0], seen[0][0]);
+  assert.deepEqual(single, seen.slice(0, 1));
 });
