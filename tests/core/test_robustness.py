@@ -49,11 +49,16 @@ def test_20_db_snr_noise_is_nearly_the_same(speech: tuple[np.ndarray, int]) -> N
 
 @pytest.mark.parametrize("gain_db", [-20.0])
 def test_fixed_threshold_is_not_robust(speech: tuple[np.ndarray, int], gain_db: float) -> None:
-    """The paper's fixed 1e4 threshold is kept as an option, and shows why D2 exists."""
+    """The paper's fixed 1e4 threshold is kept as an option, and shows why D2 exists.
+
+    With the per-peak key images (``keys="peaks"``) the drawing follows the tracker's
+    periods; the default ``levels`` keys also read the adaptive level and floor (D10),
+    which hides the fixed threshold's fault from the key track.
+    """
     x, sr = padded(speech)
     noise = np.random.default_rng(0).normal(size=x.size) * speech_rms(x) * 10 ** (-20 / 20)
-    k0, _ = tracks(x, sr, power="fixed")
-    k1, _ = tracks(x + noise, sr, power="fixed")
-    k2, _ = tracks(x * 10 ** (gain_db / 20), sr, power="fixed")
+    k0, _ = tracks(x, sr, power="fixed", keys="peaks")
+    k1, _ = tracks(x + noise, sr, power="fixed", keys="peaks")
+    k2, _ = tracks(x * 10 ** (gain_db / 20), sr, power="fixed", keys="peaks")
     assert np.mean(k0 == k1) < 0.8
     assert np.mean(k0 == k2) < 0.95

@@ -23,6 +23,9 @@ GENDERS: tuple[str, ...] = ("auto", "male", "female")
 #: §3.1 as printed), kept to measure what the adaptive filter buys.
 FILTERS: tuple[str, ...] = ("streaming", "offline", "reference", "eq2")
 POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
+#: How lipstream's filter picks the drawing (D10): ``levels`` from what each frame is
+#: (closure, pause, opening level); ``peaks`` the paper's one opening per ELT peak.
+KEY_MODES: tuple[str, ...] = ("levels", "peaks")
 
 Gender = Literal["auto", "male", "female"]
 FilterName = Literal["streaming", "offline", "reference"]
@@ -97,6 +100,7 @@ class Params:
     tau1: float = TAU1
     tau2: float = TAU2
     # departures of lipstream's filter (each switchable)
+    keys: str = "levels"  # D10: key images by level ("peaks": §3.2's per-peak Eq. 3–5)
     closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
     valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
@@ -111,9 +115,14 @@ class Params:
 
     @property
     def lookahead_frames(self) -> int:
-        """L, the streaming filter's look-ahead in output frames."""
+        """L, the streaming filter's look-ahead in output frames: the whole frames that fit
+        in ``lookahead_ms``, but at least one whenever ``lookahead_ms > 0`` (at 12 and 15 fps
+        the default 42 ms is less than a frame; it is rounded up to one frame, 83 / 67 ms,
+        rather than silently becoming the zero-look-ahead mode).  ``lookahead_ms = 0``
+        asks for that mode explicitly."""
         ms = DEFAULT_LOOKAHEAD_MS if self.lookahead_ms is None else self.lookahead_ms
-        return max(0, math.floor(ms * self.fps / 1000.0 + 1e-9))
+        frames = math.floor(ms * self.fps / 1000.0 + 1e-9)
+        return max(1, frames) if ms > 0 else 0
 
     def with_(self, **changes: Any) -> Params:
         return make_params(**{**self.as_dict(), **changes})
@@ -131,6 +140,7 @@ class Params:
             closure_detect=False,
             valley_keys=False,
             causal_emphasis=False,
+            keys="peaks",
         )
         base.update(changes)
         return make_params(**base)
@@ -184,6 +194,8 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"lpc_order={p.lpc_order!r} must be an integer in 4..40")
     if not _finite(p.power_threshold) or p.power_threshold <= 0:
         raise InvalidInput(f"power_threshold={p.power_threshold!r} must be > 0")
+    if p.keys not in KEY_MODES:
+        raise InvalidInput(f"keys={p.keys!r} not in {KEY_MODES}")
     if p.quantiser not in ("level", "eq5"):
         raise InvalidInput(f"quantiser={p.quantiser!r} not in ('level', 'eq5')")
     for name in (

@@ -39,12 +39,27 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from lipstream.core.lipheight import EltFrame
+from lipstream.core.lipheight import EltFrame, Period
 from lipstream.core.params import EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
 HISTORY_S = 1.0  # seconds: how far back a segment's min/max is looked for
+
+# D10, key images by level (``keys="levels"``, the default): what each drawing means.
+#: A frame the D4 detector flags closes when it is this far (dB) below the speech level...
+CLOSE_REL_DB = -12.0
+#: ... or when it is the power minimum of its neighbourhood (t-2 .. t+1); the frame after
+#: such a dip stays closed while it is flagged and within this many dB of it.
+DIP_SPREAD_DB = 6.0
+#: Pause: this far (dB) below the speech level, or this close above the noise floor.
+PAUSE_REL_DB = -25.0
+PAUSE_OVER_FLOOR_DB = 6.0
+#: Absolute floor (dBFS, band power against a full-scale sine): below it the mouth is
+#: closed and the frame neither opens the mouth nor widens the normalisation range, so a
+#: stream that starts after digital silence does not open fully on its first faint sound.
+ABS_FLOOR_DBFS = -60.0
+FULL_SCALE_SINE_DB = 10.0 * math.log10(0.5 * 32768.0**2)  # power_db of a full-scale sine
 
 
 @dataclass(slots=True)
@@ -73,6 +88,9 @@ class LimitedFilter:
         self.keyflag: dict[int, bool] = {}  # finalised key status of frames
         self.last_key = -(10**9)
         self._limit = 0  # decision horizon of the frame being decided
+        self.levels = p.keys == "levels"
+        self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
+        self._prev_dip = False  # levels: the previous frame was a closing dip
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -203,7 +221,55 @@ class LimitedFilter:
             return self._key(k + 1).value
         return None
 
+    def _below_floor(self, f: EltFrame) -> bool:
+        return not f.power_db >= self._floor_db  # (NaN: below)
+
+    def _level_key(self, t: int) -> int:
+        """D10: the drawing of frame t from what the frame is, not from its ELT peak.
+
+        Closed (0): a pause (silence flag, D2's voiceless period, far below the speech
+        level or at the noise floor, under the absolute floor) or a closure (a D4-flagged
+        frame that is a power dip of its neighbourhood, follows one closely, or lies deep
+        below the speech level).  Otherwise open (2) from ``open_level`` of the normalised
+        height, partly open (1) below it, and a 1↔2 change that the next frame would undo
+        is held (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1 only with a
+        look-ahead; at the end of the stream the last frame stands in for it).
+        """
+        f = self.frames[t - self.base]
+        n = self._n()
+
+        def db(k: int) -> float:
+            return self.frames[min(max(k, self.base), n - 1) - self.base].power_db
+
+        nxt = t if self.L == 0 else t + 1
+        rel = f.power_db - f.level_db
+        dip = f.closure and f.power_db <= min(db(t - 1), db(t - 2), db(nxt))
+        closed = (
+            dip
+            or (f.closure and rel <= CLOSE_REL_DB)
+            or (f.closure and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
+        )
+        self._prev_dip = dip
+        pause = (
+            f.silence
+            or f.period == Period.VOICELESS
+            or rel <= PAUSE_REL_DB
+            or f.power_db - f.floor_db <= PAUSE_OVER_FLOOR_DB
+            or self._below_floor(f)
+        )
+        if pause or closed:
+            return 0
+        v = 2 if self._norm(t) >= self.p.open_level else 1
+        prev = self.out[-1] if self.out else 0
+        if self.L != 0 and prev in (1, 2) and v != prev and t + 1 < n:
+            v_next = 2 if self._norm(t + 1) >= self.p.open_level else 1
+            if v_next != v:
+                v = prev
+        return v
+
     def _decide(self, t: int) -> int:
+        if self.levels:
+            return self._level_key(t)
         # D9: dilation and erosion look at most `horizon` frames past t, so that the
         # offline form takes the same decisions as the default 1-frame look-ahead.
         self._limit = self._n() if self.p.horizon == 0 else t + self.p.horizon
@@ -253,7 +319,10 @@ class LimitedFilter:
     def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
         """Add one ELT frame; return the frames decided now as (frame, key, lip 0..1)."""
         self.frames.append(f)
-        if math.isfinite(f.height):
+        # levels (D10): only voiced frames above the absolute floor set the range, so
+        # noise (unvoiced) and faint sounds never make the mouth's widest opening
+        learn = not self.levels or not self._below_floor(f)
+        if math.isfinite(f.height) and learn:
             self.lo = min(self.lo, f.height)
             self.hi = max(self.hi, f.height)
         n = self._n()
@@ -282,6 +351,8 @@ class LimitedFilter:
         self.next_t += 1
         f = self.frames[t - self.base]
         lip = min(1.0, max(0.0, (f.height - self.lo) / max(self.hi - self.lo, 1e-9)))
+        if self.levels and self._below_floor(f):
+            lip = 0.0
         return f, key, lip
 
     def _trim(self) -> None:

@@ -113,7 +113,8 @@ static class CoreTest
             overridePowerThreshold = true, overrideAlpha = true, overrideDecay = true,
             overrideSmoothing = true, overrideTau1 = true, overrideTau2 = true,
             overrideClosureDetect = true, overrideValleyKeys = true, overrideMinValleyDepth = true,
-            overrideValleyCloseBelow = true, overrideCausalEmphasis = true, overrideQuantiser = true,
+            overrideValleyCloseBelow = true, overrideCausalEmphasis = true, overrideKeys = true,
+            overrideQuantiser = true,
             overridePartLevel = true, overrideOpenLevel = true, overrideCloseValleyDepth = true,
             overrideDisk = true, overrideHorizon = true,
         };

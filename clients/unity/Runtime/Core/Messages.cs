@@ -205,6 +205,8 @@ namespace Lipstream
         public Dictionary<string, object> Tuning;
         /// <summary>Index of the server process serving the publisher; null if not sent.</summary>
         public int? Worker;
+        /// <summary>Look-ahead in effect, in output frames; null for the offline filters or if not sent.</summary>
+        public int? LookaheadFrames;
 
         public override string Type { get { return "started"; } }
 
@@ -227,6 +229,7 @@ namespace Lipstream
                 Room = d.ContainsKey("room") ? F.OptStr(d, "room") : null,
                 Tuning = d.ContainsKey("tuning") ? F.Dict(d, "tuning") : null,
                 Worker = d.ContainsKey("worker") ? F.OptInt(d, "worker") : null,
+                LookaheadFrames = d.ContainsKey("lookahead_frames") ? F.OptInt(d, "lookahead_frames") : null,
             };
             if (s.V != Protocol.Version)
                 throw new ProtocolException("started v=" + s.V + " is not " + Protocol.Version);
@@ -252,6 +255,7 @@ namespace Lipstream
             d["room"] = Room;
             if (Tuning != null) d["tuning"] = Tuning;
             if (Worker.HasValue) d["worker"] = Worker.Value;
+            if (LookaheadFrames.HasValue) d["lookahead_frames"] = LookaheadFrames.Value;
             return d;
         }
     }

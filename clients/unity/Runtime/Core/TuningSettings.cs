@@ -18,6 +18,9 @@ namespace Lipstream
     /// <summary>tuning.quantiser: "eq5" (the paper's Eq. 5) or "level" (capped by absolute levels).</summary>
     public enum Quantiser { Eq5, Level }
 
+    /// <summary>tuning.keys: "levels" (the drawing from what each frame is) or "peaks" (one opening per ELT peak).</summary>
+    public enum KeyMode { Levels, Peaks }
+
     /// <summary>One tuning setting by name, with its value as text (see <see cref="TuningSettings.ParseValue"/>).</summary>
     [Serializable]
     public sealed class TuningEntry
@@ -85,6 +88,8 @@ namespace Lipstream
         public double valleyCloseBelow = 1.0;
         public bool overrideCausalEmphasis;
         public bool causalEmphasis = true;
+        public bool overrideKeys;
+        public KeyMode keys = KeyMode.Levels;
         public bool overrideQuantiser;
         public Quantiser quantiser = Quantiser.Eq5;
         public bool overridePartLevel;
@@ -128,6 +133,7 @@ namespace Lipstream
             if (overrideMinValleyDepth) d["min_valley_depth"] = minValleyDepth;
             if (overrideValleyCloseBelow) d["valley_close_below"] = valleyCloseBelow;
             if (overrideCausalEmphasis) d["causal_emphasis"] = causalEmphasis;
+            if (overrideKeys) d["keys"] = keys == KeyMode.Peaks ? "peaks" : "levels";
             if (overrideQuantiser) d["quantiser"] = quantiser == Quantiser.Level ? "level" : "eq5";
             if (overridePartLevel) d["part_level"] = partLevel;
             if (overrideOpenLevel) d["open_level"] = openLevel;

@@ -138,6 +138,9 @@ class Started:
     tuning: Mapping[str, TuningValue] | None = None
     #: Index of the server process serving this connection (``None``: not sent).
     worker: int | None = None
+    #: The look-ahead in effect, in output frames (``None``: offline filters, or not sent):
+    #: ``lookahead_ms`` rounded to whole frames, at least one when it is above 0.
+    lookahead_frames: int | None = None
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
@@ -161,6 +164,8 @@ class Started:
             d["tuning"] = dict(self.tuning)
         if self.worker is not None:
             d["worker"] = self.worker
+        if self.lookahead_frames is not None:
+            d["lookahead_frames"] = self.lookahead_frames
         return d
 
 
@@ -499,6 +504,7 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             room=_get(obj, "room", "str?", None, what=w),
             tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
             worker=_get(obj, "worker", "int?", None, what=w),
+            lookahead_frames=_get(obj, "lookahead_frames", "int?", None, what=w),
             v=v,
         )
     if t == "dropped":

@@ -238,6 +238,9 @@ class PublishProtocol:
                     room=self.room,
                     tuning=effective_tuning(session.params),
                     worker=self.worker,
+                    lookahead_frames=(
+                        None if latency_ms is None else session.params.lookahead_frames
+                    ),
                 )
             ]
         if isinstance(msg, End):
