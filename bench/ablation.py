@@ -50,7 +50,7 @@ def run(subset: str) -> list[tuple[str, str, dict[str, Any]]]:
         for u, (x, sr) in zip(utts, audio, strict=True):
             res = analyze_samples(x, sr, outputs=frozenset(), **tune)
             by_src.setdefault(u.source, []).append(
-                metrics.score_utterance(res.to_json()["frames"], u, 24)
+                metrics.score_utterance(res.to_json()["frames"], u, res.params.fps)
             )
         for src, scores in sorted(by_src.items()):
             rows.append((label, src, metrics.aggregate(scores).summary()))

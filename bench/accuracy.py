@@ -23,6 +23,7 @@ from typing import Any
 from bench import metrics
 from bench.baselines import energy_flap
 from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
+from lipstream.core.params import DEFAULT_FPS
 
 CORE_FILTERS = ("reference", "eq2", "offline", "streaming")
 BENCH_FILTERS = ("flap",)
@@ -106,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--filters", default=DEFAULT_FILTERS)
     ap.add_argument("--lookahead", type=float, default=None, help="streaming look-ahead, ms")
     ap.add_argument("--subset", choices=SUBSETS, default="all")
-    ap.add_argument("--fps", type=int, default=24)
+    ap.add_argument("--fps", type=int, default=DEFAULT_FPS)
     ap.add_argument("--language", default=None, help="only this language (en, cmn, ja, ms)")
     ap.add_argument(
         "--tune",

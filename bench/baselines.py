@@ -12,13 +12,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from lipstream.core.params import DEFAULT_FPS
+
 FLAP_WINDOW_S = 0.040
 FLAP_CLOSED_BELOW = 0.10  # fraction of peak RMS
 FLAP_OPEN_FROM = 0.40
 
 
 def energy_flap(
-    samples: npt.NDArray[np.float64], sample_rate: int, fps: int = 24
+    samples: npt.NDArray[np.float64], sample_rate: int, fps: int = DEFAULT_FPS
 ) -> list[dict[str, Any]]:
     """Frames in the `lipstream analyze` JSON format: frame, time, key, lip_height."""
     x = np.asarray(samples, dtype=np.float64)

@@ -25,6 +25,7 @@ import numpy as np
 from bench import metrics
 from bench.corpus import REPO_ROOT, load_corpus
 from lipstream.core.analyze import analyze_samples
+from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.session import Session, SessionConfig
 
 LOOKAHEADS = (0, 1, 2, 3, 4, 6, 8)
@@ -94,7 +95,7 @@ def run(subset: str, fps: int) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--subset", default="all", choices=["all", "synthetic", "natural"])
-    ap.add_argument("--fps", type=int, default=24)
+    ap.add_argument("--fps", type=int, default=DEFAULT_FPS)
     ap.add_argument("--out", default=str(REPO_ROOT / "bench" / "out" / "lookahead.json"))
     args = ap.parse_args(argv)
     res = run(args.subset, args.fps)

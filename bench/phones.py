@@ -25,19 +25,10 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from lipstream.core.sets import VISEMES
+
 TABLE_PATH = Path(__file__).resolve().parent / "data" / "phones.json"
 
-VISEMES: tuple[str, ...] = (
-    "closed",
-    "strongly_spread",
-    "spread",
-    "tightly_spread",
-    "neutral",
-    "strongly_rounded",
-    "rounded",
-    "tightly_rounded",
-    "silent",
-)
 SCHEMES: tuple[str, ...] = (
     "arpabet",
     "ipa",

@@ -54,7 +54,7 @@ from bench.visemes import (
     summarise,
     truth_labels,
 )
-from lipstream.core.params import Params
+from lipstream.core.params import DEFAULT_FPS, Params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
@@ -283,7 +283,7 @@ class Features:
 
 
 def extract(
-    utts: Sequence[Utterance], fps: int = 24, lookahead_ms: float | None = None
+    utts: Sequence[Utterance], fps: int = DEFAULT_FPS, lookahead_ms: float | None = None
 ) -> Features:
     """Model inputs and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)

@@ -36,7 +36,7 @@ except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(REPO_ROOT / "service"))
     from lipstream.core import formants, lipheight
 from lipstream.core.lipheight import EltFrame
-from lipstream.core.params import Params, make_params
+from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import LimitedFilter
@@ -64,7 +64,7 @@ def run_engine(
     samples: npt.NDArray[np.float64],
     sr: int,
     *,
-    fps: int = 24,
+    fps: int = DEFAULT_FPS,
     gender: str = "auto",
     lookahead_ms: float | None = None,
     offline: bool = False,
@@ -172,7 +172,7 @@ def group_keys(u: Utterance) -> list[tuple[str, str, str]]:
 def evaluate(
     utts: Sequence[Utterance],
     *,
-    fps: int = 24,
+    fps: int = DEFAULT_FPS,
     lookahead_ms: float | None = None,
     make_stage: StageFactory | None = None,
 ) -> dict[tuple[str, str, str], Confusion]:
@@ -250,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--subset", choices=SUBSETS, default="all")
     ap.add_argument("--lookahead", type=float, default=None, help="look-ahead ms (core default)")
-    ap.add_argument("--fps", type=int, default=24)
+    ap.add_argument("--fps", type=int, default=DEFAULT_FPS)
     ap.add_argument("--language", default=None, help="only this language (en, cmn, ja, ms)")
     ap.add_argument("--model", type=Path, default=None, help="model JSON (default: packaged)")
     ap.add_argument("--no-key-rules", action="store_true", help="ignore the key image")

@@ -18,7 +18,7 @@ from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
-from lipstream.core.params import ALLOWED_FPS, FILTERS
+from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, FILTERS
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.wavfile import read_wav
 
@@ -27,7 +27,9 @@ def register(sub: Any) -> None:
     a = sub.add_parser("analyze", help="analyse a WAV file and write mouth states as JSON")
     a.add_argument("audio", help="WAV file (mono or stereo, PCM or float)")
     a.add_argument("-o", "--output", help="output file (default: stdout)")
-    a.add_argument("--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS}")
+    a.add_argument(
+        "--fps", type=int, default=DEFAULT_FPS, help=f"frames per second, one of {ALLOWED_FPS}"
+    )
     a.add_argument("--lookahead-ms", type=float, default=None, help="streaming look-ahead in ms")
     a.add_argument("--gender", default="auto", choices=["auto", "male", "female"])
     mode = a.add_mutually_exclusive_group()

@@ -27,6 +27,7 @@ from websockets.exceptions import ConnectionClosed
 
 from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import LipstreamError
+from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.protocol import (
     DEFAULT_OUTPUTS,
     Dropped,
@@ -131,7 +132,7 @@ async def stream_samples(
     samples: npt.NDArray[np.generic],
     sample_rate: int,
     *,
-    fps: int = 24,
+    fps: int = DEFAULT_FPS,
     gender: str = "auto",
     filter: str = "streaming",
     lookahead_ms: float | None = None,

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Final, get_type_hints
 
 from lipstream.core.errors import LipstreamError
+from lipstream.core.protocol import DEFAULT_LIMITS
 from lipstream.core.protocol import Limits as ProtocolLimits
 
 ENV_PREFIX: Final = "LIPSTREAM_"
@@ -64,13 +65,13 @@ class ServerConfig:
 
 @dataclass(frozen=True, slots=True)
 class LimitsConfig:
-    # WebSocket messages
-    max_control_bytes: int = 4096
-    max_audio_bytes: int = 1 << 18  #: one binary audio message (256 KiB ≈ 8 s of 16 kHz s16le)
+    # WebSocket messages (defaults: the protocol's, lipstream.core.protocol.limits)
+    max_control_bytes: int = DEFAULT_LIMITS.max_control_bytes  #: one JSON text message
+    max_audio_bytes: int = DEFAULT_LIMITS.max_audio_bytes  #: one binary audio message
     # Sessions (per worker process)
     max_sessions: int = 256  #: publishers and subscribers together
     max_sessions_per_client: int = 32  #: per client IP address
-    max_session_s: float = 4 * 3600.0  #: audio seconds one publisher may send
+    max_session_s: float = DEFAULT_LIMITS.max_session_s  #: audio seconds one publisher may send
     idle_timeout_s: float = 30.0  #: publisher: nothing received for this long → closed
     # Real-time policing of live audio (a token bucket in samples): a publisher may be at
     # most ``realtime_burst_s`` ahead of ``realtime_ratio`` × wall clock; beyond that the

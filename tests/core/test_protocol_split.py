@@ -75,6 +75,7 @@ def test_the_package_re_exports_every_public_name_of_its_modules() -> None:
     modules = (*ENGINE_FREE[1:], "lipstream.core.protocol.session_factory")
     defined = {n: m for m in modules for n in _defined(m)}
     assert "PublishProtocol" in defined and "decode_client" in defined
-    assert sorted(defined) == sorted(protocol.__all__)
+    borrowed = {"ENCODINGS", "SAMPLE_WIDTH"}  # the engine's, from lipstream.core.pcm
+    assert sorted(defined) == sorted(set(protocol.__all__) - borrowed)
     for name, module in defined.items():
         assert getattr(protocol, name) is getattr(importlib.import_module(module), name)

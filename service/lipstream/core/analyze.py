@@ -9,7 +9,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lipstream.core.frames import Frame
-from lipstream.core.params import Params
+from lipstream.core.params import DEFAULT_FPS, Params
 from lipstream.core.session import Session, SessionConfig
 
 JSON_VERSION = 1
@@ -43,7 +43,7 @@ def analyze_samples(
     samples: npt.NDArray[np.generic],
     sample_rate: int,
     *,
-    fps: int = 24,
+    fps: int = DEFAULT_FPS,
     gender: str = "auto",
     filter: str = "streaming",
     lookahead_ms: float | None = None,

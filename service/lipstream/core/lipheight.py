@@ -191,8 +191,7 @@ def paper_elt(f: FrameFeatures, p: Params, n_out: int) -> FloatArray:
 def adaptive_periods_offline(f: FrameFeatures) -> npt.NDArray[np.int64]:
     """The paper's Table 1 with the adaptive threshold of D2 (used with --reference
     --power adaptive, to separate the effect of the threshold from the filter)."""
-    t = LipHeightTracker(Params())
-    per, _, _, _, _ = t.classify(f)
+    per = LipHeightTracker(Params()).push(f).period
     low = per != Period.VOWEL
     return paper_periods(np.where(low, 0.0, 1.0), 0.5)
 
@@ -265,16 +264,6 @@ class LipHeightTracker:
             return self.p.gender
         st = self._state
         return "female" if st[kernels.ST_VOTES_F] > st[kernels.ST_VOTES_M] else "male"
-
-    def classify(
-        self, f: FrameFeatures
-    ) -> tuple[
-        npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_], FloatArray, FloatArray
-    ]:
-        """Periods (Table 1, causal), closure flags (D4), silence flags, and the
-        speech level and noise floor (dB) at each frame (advances the state as push)."""
-        tr = self.push(f)
-        return tr.period, tr.closure, tr.silence, tr.level_db, tr.floor_db
 
     def push(self, f: FrameFeatures) -> TrackOut:
         """Raw heights, closure/silence flags, periods, level and floor of these frames.

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, Literal
+from typing import Any
 
 from lipstream.core.errors import InvalidInput
 
@@ -23,9 +23,6 @@ GENDERS: tuple[str, ...] = ("auto", "male", "female")
 #: §3.1 as printed), kept to measure what the adaptive filter buys.
 FILTERS: tuple[str, ...] = ("streaming", "offline", "reference", "eq2")
 POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
-
-Gender = Literal["auto", "male", "female"]
-FilterName = Literal["streaming", "offline", "reference"]
 
 # --- §3.1, lip motion estimation --------------------------------------------------
 PRE_EMPHASIS = 0.97  # §3.1: "pre-emphasized by 1 − 0.97 z⁻¹"
@@ -50,6 +47,8 @@ PAPER_POWER_THRESHOLD = 1.0e4
 TAU1 = 0.01  # Eq. 3
 TAU2 = 0.02  # Eq. 4
 PAPER_FPS = 24  # the frame-counted constants below are given at 24 fps
+#: The output frame rate when none is asked for: the paper's.
+DEFAULT_FPS = PAPER_FPS
 DISK_FRAMES = 5  # §3.2: Poisson disk "of five frames"
 DILATION_FRAMES = 2  # §3.2: "the size of the dilation window is 2 frames"
 EMPH_LONG = 9  # Table 2: 9 ≤ l
@@ -77,7 +76,7 @@ class Params:
     """
 
     sample_rate: int = 16000
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     gender: str = "auto"
     filter: str = "streaming"
     #: Look-ahead of the streaming filter in ms; ``None`` = the default (see bench).

@@ -8,7 +8,8 @@ before the window is kept for the pre-emphasis filter.
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Mapping
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -16,8 +17,9 @@ import numpy.typing as npt
 from lipstream.core.errors import InvalidInput
 from lipstream.core.params import ANALYSIS_RATE_HZ, WINDOW_S
 
-Encoding = Literal["s16le", "f32le"]
-ENCODINGS: tuple[str, ...] = ("s16le", "f32le")
+#: Bytes per sample of each PCM encoding (PROTOCOL.md §Audio); its keys are the encodings.
+SAMPLE_WIDTH: Final[Mapping[str, int]] = {"s16le": 2, "f32le": 4}
+ENCODINGS: Final[tuple[str, ...]] = tuple(SAMPLE_WIDTH)
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -42,7 +44,7 @@ def decode(
     if encoding not in ENCODINGS:
         raise InvalidInput(f"encoding={encoding!r} not in {ENCODINGS}")
     buf = bytes(data)
-    width = 2 if encoding == "s16le" else 4
+    width = SAMPLE_WIDTH[encoding]
     if len(buf) % width:
         raise InvalidInput(
             f"audio chunk of {len(buf)} bytes is not a whole number of {encoding} samples "

@@ -32,7 +32,7 @@ from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.frames import Frame
-from lipstream.core.params import Params, make_params
+from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
@@ -60,7 +60,7 @@ class SessionConfig:
 
     sample_rate: int = 16000
     encoding: str = "s16le"
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     lookahead_ms: float | None = None
     gender: str = "auto"
     filter: str = "streaming"
@@ -136,7 +136,6 @@ class Session:
         # needs the classifier, whether or not "viseme" itself is sent)
         self.visemes = VisemeStage(p, lookahead) if self._derived else None
         self._held: list[FrameFeatures] = []  # reference filter: whole utterance
-        self.frames_out = 0
 
     # ------------------------------------------------------------- latency
     @property
@@ -236,7 +235,6 @@ class Session:
         """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
         its viseme (None where unknown: no viseme stage, or the paper's reference)."""
         p = self.params
-        self.frames_out += 1
         derived = self._derived
         extra = sets.frame_fields(viseme, key, lip, derived) if derived else {}
         return Frame(

@@ -75,6 +75,7 @@ OUTPUTS: Final[tuple[str, ...]] = (
     "mouth_form",
     "live2d",
 )
+#: Outputs computed when none are chosen: all of them.
 DEFAULT_OUTPUTS: Final[frozenset[str]] = frozenset(OUTPUTS)
 #: Outputs that are fields of :meth:`Frame.to_dict` already (not added by this module).
 FRAME_OUTPUTS: Final[frozenset[str]] = frozenset({"key", "lip_height"})

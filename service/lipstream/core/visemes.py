@@ -54,21 +54,12 @@ from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS
 from lipstream.core.lipheight import EltFrame, Period
 from lipstream.core.params import PAPER_FPS, Params
+from lipstream.core.sets import VISEMES
 
 FloatArray = npt.NDArray[np.float64]
 
 #: Fig. 17 of seed paper 001, columns A–H, then ``silent``.  The output vocabulary.
-CLASSES: tuple[str, ...] = (
-    "closed",
-    "strongly_spread",
-    "spread",
-    "tightly_spread",
-    "neutral",
-    "strongly_rounded",
-    "rounded",
-    "tightly_rounded",
-    "silent",
-)
+CLASSES: tuple[str, ...] = VISEMES
 CLOSED = "closed"
 SILENT = "silent"
 #: Classes whose mouth is visibly open (a key-2 frame is never shown ``closed``).
@@ -239,11 +230,6 @@ _CUE_CONSTS[kernels.K_BAND_SHAPE_MIN] = BAND_SHAPE_MIN
 _CUE_CONSTS[kernels.K_BAND_SHAPE_SCALE] = BAND_SHAPE_SCALE
 _CUE_CONSTS[kernels.K_BAND_REL_MAX] = BAND_REL_MAX
 _CUE_CONSTS[kernels.K_MEMORY] = SPEAKER_MEMORY_FRAMES
-
-
-def context_offsets(fps: int) -> tuple[int, ...]:
-    """:data:`CONTEXT_24` at ``fps`` (durations kept), duplicates removed, sorted."""
-    return tuple(sorted({round(o * fps / PAPER_FPS) for o in CONTEXT_24}))
 
 
 def model_input(

@@ -20,7 +20,7 @@ from typing import Any
 
 from lipstream import config as config_mod
 from lipstream.core.errors import InvalidInput
-from lipstream.core.params import FILTERS, GENDERS
+from lipstream.core.params import DEFAULT_FPS, FILTERS, GENDERS
 
 log = logging.getLogger("lipstream")
 
@@ -67,7 +67,7 @@ def register(sub: Any) -> None:
 
 
 def _analysis_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--fps", type=int, default=24)
+    p.add_argument("--fps", type=int, default=DEFAULT_FPS)
     p.add_argument("--gender", default="auto", choices=GENDERS)
     p.add_argument("--lookahead-ms", type=float, default=None)
     p.add_argument("--filter", default="streaming", choices=FILTERS)

@@ -20,6 +20,8 @@ re-exports every public name, so ``from lipstream.core.protocol import X`` is th
 
 from __future__ import annotations
 
+# The PCM encodings are the engine's (lipstream.core.pcm, engine-free too).
+from lipstream.core.pcm import ENCODINGS, SAMPLE_WIDTH
 from lipstream.core.protocol.codec import (
     decode_client,
     decode_server,
@@ -43,12 +45,11 @@ from lipstream.core.protocol.limits import (
 )
 from lipstream.core.protocol.messages import (
     DEFAULT_OUTPUTS,
-    ENCODINGS,
     FORMATS,
     MAX_TUNING_KEYS,
+    MOUTH_FORMATS,
     OUTPUTS,
     PROTOCOL_VERSION,
-    SAMPLE_WIDTH,
     SUPPORTED_VERSIONS,
     TUNING_FIELDS,
     Audio,
@@ -95,6 +96,7 @@ __all__ = [
     "FORMATS",
     "MAX_ECHO",
     "MAX_TUNING_KEYS",
+    "MOUTH_FORMATS",
     "OUTPUTS",
     "PROTOCOL_VERSION",
     "SAMPLE_WIDTH",

@@ -1,4 +1,8 @@
-"""Per-connection bounds the protocol enforces (§Limits); the server adds its own."""
+"""Per-connection bounds the protocol enforces; the server adds its own.
+
+These defaults are the server's too: ``lipstream.config.LimitsConfig`` takes them from
+here, so PROTOCOL.md, the protocol and a default server agree.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +22,12 @@ class Limits:
     """
 
     max_control_bytes: int = 4096
-    max_audio_bytes: int = 1 << 20
-    max_session_s: float = 3600.0
+    #: 256 KiB: 8 s of 16 kHz s16le, 1.4 s of 48 kHz f32le. Clients send 10-100 ms
+    #: chunks, so this only bounds what one message (times the server's queue of
+    #: ``ws_max_queue`` messages) can make a connection hold.
+    max_audio_bytes: int = 1 << 18
+    #: Four hours of audio: a long recording session, not an unbounded one.
+    max_session_s: float = 4 * 3600.0
 
     def __post_init__(self) -> None:
         if not 256 <= self.max_control_bytes <= 1 << 20:

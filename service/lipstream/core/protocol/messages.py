@@ -22,10 +22,10 @@ import numpy as np
 
 from lipstream.core import sets
 from lipstream.core.frames import Frame
-from lipstream.core.params import Params
+from lipstream.core.params import DEFAULT_FPS, Params
+from lipstream.core.pcm import ENCODINGS, SAMPLE_WIDTH
 from lipstream.core.protocol.errors import (
     CLOSE_CODES,
-    CLOSE_GOING_AWAY,
     CLOSE_NORMAL,
     ErrorCode,
     ProtocolError,
@@ -35,14 +35,17 @@ from lipstream.core.protocol.errors import (
 #: Protocol version spoken by this module (``v`` in ``start`` and ``started``).
 PROTOCOL_VERSION: Final = 1
 SUPPORTED_VERSIONS: Final[tuple[int, ...]] = (1,)
-ENCODINGS: Final[tuple[str, ...]] = ("s16le", "f32le")
-#: Bytes per sample of each encoding (§Audio).
-SAMPLE_WIDTH: Final[Mapping[str, int]] = {"s16le": 2, "f32le": 4}
-#: Encodings of mouth-state messages (§Formats). Control messages are always JSON text.
-FORMATS: Final[tuple[str, ...]] = ("msgpack", "json")
+#: Wire encodings of mouth-state messages (§Formats): ``start.format``, ``?format=``.
+#: Control messages are always JSON text. (Not the file formats of ``lipstream analyze``,
+#: which are :data:`lipstream.core.export.FORMATS`.)
+MOUTH_FORMATS: Final[tuple[str, ...]] = ("msgpack", "json")
+#: The old name of :data:`MOUTH_FORMATS`, kept while ``server/app.py`` imports it.
+FORMATS: Final = MOUTH_FORMATS
 #: Per-frame outputs a client may ask for; ``frame``, ``sample``, ``time`` are always sent.
 OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
-DEFAULT_OUTPUTS: Final[tuple[str, ...]] = OUTPUTS
+#: The outputs of a ``start`` that names none: :data:`lipstream.core.sets.DEFAULT_OUTPUTS`
+#: in wire order.
+DEFAULT_OUTPUTS: Final[tuple[str, ...]] = tuple(o for o in OUTPUTS if o in sets.DEFAULT_OUTPUTS)
 #: Fields of :class:`~lipstream.core.params.Params` that are top-level ``start`` fields,
 #: hence not tuning.
 _TOP_LEVEL_PARAMS: Final = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
@@ -68,7 +71,7 @@ class Start:
 
     sample_rate: int
     encoding: str = "s16le"
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     lookahead_ms: float | None = None
     gender: str = "auto"
     filter: str = "streaming"
@@ -270,11 +273,13 @@ class Subscribed:
 ServerMessage: TypeAlias = Started | Mouth | Dropped | Ended | Error | Subscribed
 
 
-def close_code(message: ServerMessage, *, shutting_down: bool = False) -> int:
-    """WebSocket close code that follows ``message`` when it is the last one sent."""
+def close_code(message: ServerMessage) -> int:
+    """WebSocket close code that follows ``message`` when it is the last one sent
+    (:data:`CLOSE_NORMAL` after anything but an error; a server shutting down closes
+    with :data:`CLOSE_GOING_AWAY` whatever it sent last)."""
     if isinstance(message, Error):
         return CLOSE_CODES[message.code]
-    return CLOSE_GOING_AWAY if shutting_down else CLOSE_NORMAL
+    return CLOSE_NORMAL
 
 
 # --- validation of decoded objects ------------------------------------------------
@@ -407,12 +412,12 @@ def start_from_dict(d: Mapping[str, Any]) -> Start:
     return Start(
         sample_rate=_get(d, "sample_rate", "int", what="start"),
         encoding=_choice(_get(d, "encoding", "str", "s16le", what="start"), "encoding", ENCODINGS),
-        fps=_get(d, "fps", "int", 24, what="start"),
+        fps=_get(d, "fps", "int", DEFAULT_FPS, what="start"),
         lookahead_ms=None if la is None else float(la),
         gender=_get(d, "gender", "str", "auto", what="start"),
         filter=_get(d, "filter", "str", "streaming", what="start"),
         outputs=outputs,
-        format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", FORMATS),
+        format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", MOUTH_FORMATS),
         tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
         v=v,
     )
