@@ -37,6 +37,7 @@ from websockets.server import ServerProtocol
 from lipstream.core import export, sets
 from lipstream.core.analyze import AnalysisResult, analyze_samples
 from lipstream.core.errors import InvalidInput
+from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.protocol import (
     TUNING_FIELDS,
     ProtocolError,
@@ -201,13 +202,8 @@ def _exporter(fmt: str) -> Exporter:
     return write
 
 
-#: ``?format=`` name → writer. Add export formats with :func:`register_format`.
+#: ``?format=`` name → writer, one per :data:`lipstream.core.export.FORMATS`.
 EXPORTERS: dict[str, Exporter] = {fmt: _exporter(fmt) for fmt in export.FORMATS}
-
-
-def register_format(name: str, exporter: Exporter) -> None:
-    """Make ``POST /v1/analyze?format=<name>`` use ``exporter``."""
-    EXPORTERS[name] = exporter
 
 
 _ANALYZE_PARAMS: Final = ("fps", "gender", "lookahead_ms", "filter", "format", "outputs")
@@ -217,7 +213,7 @@ _ANALYZE_KNOWN: Final = _ANALYZE_PARAMS + TUNING_FIELDS
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class AnalyzeQuery:
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     gender: str = "auto"
     lookahead_ms: float | None = None
     filter: str = "streaming"
@@ -323,6 +319,3 @@ def static_file(root: Path, url_path: str) -> tuple[bytes, str] | None:
 
 async def read_static(root: Path, url_path: str) -> tuple[bytes, str] | None:
     return await asyncio.to_thread(static_file, root, url_path)
-
-
-STATUS_TEXT: Final = {s.value: s.phrase for s in http.HTTPStatus}
