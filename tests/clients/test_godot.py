@@ -34,7 +34,8 @@ from lipstream.core.protocol import (
 GODOT = ROOT / "clients" / "godot"
 ADDON = GODOT / "addons" / "lipstream"
 GD_FILES = sorted(GODOT.rglob("*.gd"))
-#: Mouth fields that the addon reads before any golden example has them (issue 4's sets).
+#: Mouth fields the addon reads that the golden mouth example (key, lip height) lacks:
+#: the weight sets of PROTOCOL.md §Mouth.
 FUTURE_MOUTH_FIELDS = {"oculus", "arkit"}
 
 

@@ -121,7 +121,7 @@ func push_samples(samples: PackedFloat32Array) -> void:
 
 
 ## The `start` message this client sends (PROTOCOL.md §Start). "outputs" is left out,
-## so the server sends every per-frame field it has (oculus, arkit, ... once it has them).
+## so the server sends every per-frame field it has (key, lip_height, viseme, oculus, arkit, ...).
 ## "tuning" is there only when [member tuning] has entries.
 func start_message() -> Dictionary:
 	var msg := {
