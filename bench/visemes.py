@@ -1,4 +1,4 @@
-"""Viseme benchmark: 8 lip-shape classes (+ silent) of seed paper 001 per frame, vs phone timing.
+"""Viseme benchmark: the 8 lip-shape classes (+ silent) of Loh & Shaharuddin per frame, vs phones.
 
     python -m bench.visemes [--subset synthetic|natural|all] [--lookahead MS] [--fps 24]
                             [--model PATH] [--no-key-rules] [--out bench/out/visemes.json]
@@ -43,8 +43,10 @@ from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import CLASSES, KEY_RULES, VisemeModel, VisemeStage
 
 SPEECH_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c != "silent")
-GOAL_ACCURACY = 0.60  # issue 4: 8-class frame accuracy on held-out voices, speech frames
-GOAL_MIN_RECALL = 0.35  # issue 4: no class below this recall
+#: The targets: 8-class frame accuracy on held-out voices (speech frames), and no class
+#: recalled less often than this.
+GOAL_ACCURACY = 0.60
+GOAL_MIN_RECALL = 0.35
 
 
 @dataclass(frozen=True)

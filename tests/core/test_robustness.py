@@ -1,4 +1,4 @@
-"""The same speech quieter or in noise gives nearly the same mouth (issue 2, D2).
+"""The same speech quieter or in noise gives nearly the same mouth (departure D2).
 
 The adaptive power threshold follows the noise floor and the speech level, so
 −20 dB of gain changes nothing and white noise at 20 dB SNR changes little; the

@@ -1,4 +1,4 @@
-"""Viseme classes (seed paper 001, Fig. 17): known answers, key consistency, bounded state,
+"""Viseme classes (Loh & Shaharuddin, Fig. 17): known answers, key consistency, bounded state,
 look-ahead-only use, chunk invariance, and the packaged model file."""
 
 from __future__ import annotations

@@ -349,7 +349,7 @@ def test_dashboard_uses_only_real_metrics_and_labels() -> None:
             assert any(lb in exposed[n] for n in names), f"{title}: no label {lb!r} on {names}"
         if "histogram_quantile" in expr:
             assert re.search(r"_bucket\[", expr) and re.search(r"by \([^)]*\ble\b", expr), expr
-    # The panels the issue asks for: sessions, audio seconds, chunk latency, errors, drops.
+    # The panels an operator needs: sessions, audio seconds, chunk latency, errors, drops.
     for needed in (
         "lipstream_sessions_active",
         "lipstream_audio_seconds_total",

@@ -1,6 +1,7 @@
 """Every constant of the method in one place, with where it comes from.
 
-Paper = seed paper 000, Furukawa et al., *Voice Animator*, ACE 2017.  §3.1 gives the
+Paper = Furukawa et al., *Voice Animator: Automatic Lip-Synching in Limited Animation by
+Audio*, ACE 2017 ([VA] in docs/METHOD.md, which describes the method).  §3.1 gives the
 lip-height estimate, §3.2 the limited-animation filter.  Constants that lipstream
 changes are listed as *departures* (``D1`` ...) with the benchmark figure that
 justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
@@ -14,7 +15,7 @@ from typing import Any
 
 from lipstream.core.errors import InvalidInput
 
-#: Input sample rates accepted everywhere (issue 2).
+#: Input sample rates accepted everywhere.
 ALLOWED_RATES: tuple[int, ...] = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 #: Output frame rates: film/anime 24, PAL video 25, NTSC/web 30, games 60 (and friends).
 ALLOWED_FPS: tuple[int, ...] = (12, 15, 24, 25, 30, 48, 50, 60)

@@ -186,7 +186,8 @@ def reference_filter(
     """The whole of §3.2 on an ELT (0..1) → key images 0/1/2, one per frame.
 
     With ``keys_only=False`` the thresholds of Eq. 5 are applied on every frame and
-    nothing else is done (the "Eq. 5 on every frame" reading of METHOD-NOTES).
+    nothing else is done: the "Eq. 5 on every frame" reading of §3.2, kept to measure
+    what the key-frame sampling costs at closures (docs/METHOD.md).
     """
     n = elt.size
     if n == 0:

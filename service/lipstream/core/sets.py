@@ -3,7 +3,7 @@
 Theory of operation
 -------------------
 A frame's mouth is known to the core as a lip-shape class (one of :data:`VISEMES`,
-seed paper 001 Fig. 17, or ``None`` when no classifier ran), the key image (0 closed,
+Loh & Shaharuddin's Fig. 17, or ``None`` when no classifier ran), the key image (0 closed,
 1 partly open, 2 open) and the continuous lip height (0..1).  Avatars and animation
 tools want the same mouth in their own vocabularies; :func:`frame_fields` gives them
 all, as JSON fields to add to a frame of the ``lipstream analyze`` JSON:
@@ -50,7 +50,8 @@ from typing import Any, Final
 
 from lipstream.core.errors import InvalidInput, LipstreamError
 
-#: The eight lip-shape classes of seed paper 001 (Fig. 17, columns A–H) and ``silent``.
+#: The eight lip-shape classes of Loh & Shaharuddin (Fig. 17, columns A–H; docs/METHOD.md)
+#: and ``silent``: the one definition (visemes.CLASSES and bench/phones use it).
 VISEMES: Final[tuple[str, ...]] = (
     "closed",
     "strongly_spread",

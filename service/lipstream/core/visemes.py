@@ -1,4 +1,4 @@
-"""The eight lip-shape classes of Loh & Shaharuddin (seed paper 001, Fig. 17), from audio.
+"""The eight lip-shape classes of Loh & Shaharuddin (Fig. 17; docs/METHOD.md), from audio.
 
 Theory of operation
 -------------------
@@ -58,7 +58,7 @@ from lipstream.core.sets import VISEMES
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Fig. 17 of seed paper 001, columns A–H, then ``silent``.  The output vocabulary.
+#: Fig. 17 of Loh & Shaharuddin, columns A–H, then ``silent``.  The output vocabulary.
 CLASSES: tuple[str, ...] = VISEMES
 CLOSED = "closed"
 SILENT = "silent"

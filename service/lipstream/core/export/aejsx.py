@@ -1,6 +1,6 @@
 """An Adobe After Effects ExtendScript (``.jsx``) that keyframes a mouth layer's time remap.
 
-The Voice Animator paper's plug-in workflow (seed paper 000): the animator makes a
+The Voice Animator paper's plug-in workflow ([VA] in docs/METHOD.md): the animator makes a
 layer whose source holds the three key images at source frames 0 (closed),
 1 (partly open) and 2 (open) — an image-sequence footage layer or a precomp — selects
 it, and runs the script (File › Scripts › Run Script File…).  The script
