@@ -1,6 +1,7 @@
 """Every constant of the method in one place, with where it comes from.
 
-Paper = seed paper 000, Furukawa et al., *Voice Animator*, ACE 2017.  §3.1 gives the
+Paper = Furukawa et al., *Voice Animator: Automatic Lip-Synching in Limited Animation by
+Audio*, ACE 2017 ([VA] in docs/METHOD.md, which describes the method).  §3.1 gives the
 lip-height estimate, §3.2 the limited-animation filter.  Constants that lipstream
 changes are listed as *departures* (``D1`` ...) with the benchmark figure that
 justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
@@ -10,11 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, Literal
+from typing import Any
 
 from lipstream.core.errors import InvalidInput
 
-#: Input sample rates accepted everywhere (issue 2).
+#: Input sample rates accepted everywhere.
 ALLOWED_RATES: tuple[int, ...] = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 #: Output frame rates: film/anime 24, PAL video 25, NTSC/web 30, games 60 (and friends).
 ALLOWED_FPS: tuple[int, ...] = (12, 15, 24, 25, 30, 48, 50, 60)
@@ -26,9 +27,6 @@ POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
 #: How lipstream's filter picks the drawing (D10): ``levels`` from what each frame is
 #: (closure, pause, opening level); ``peaks`` the paper's one opening per ELT peak.
 KEY_MODES: tuple[str, ...] = ("levels", "peaks")
-
-Gender = Literal["auto", "male", "female"]
-FilterName = Literal["streaming", "offline", "reference"]
 
 # --- §3.1, lip motion estimation --------------------------------------------------
 PRE_EMPHASIS = 0.97  # §3.1: "pre-emphasized by 1 − 0.97 z⁻¹"
@@ -53,6 +51,8 @@ PAPER_POWER_THRESHOLD = 1.0e4
 TAU1 = 0.01  # Eq. 3
 TAU2 = 0.02  # Eq. 4
 PAPER_FPS = 24  # the frame-counted constants below are given at 24 fps
+#: The output frame rate when none is asked for: the paper's.
+DEFAULT_FPS = PAPER_FPS
 DISK_FRAMES = 5  # §3.2: Poisson disk "of five frames"
 DILATION_FRAMES = 2  # §3.2: "the size of the dilation window is 2 frames"
 EMPH_LONG = 9  # Table 2: 9 ≤ l
@@ -80,7 +80,7 @@ class Params:
     """
 
     sample_rate: int = 16000
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     gender: str = "auto"
     filter: str = "streaming"
     #: Look-ahead of the streaming filter in ms; ``None`` = the default (see bench).
