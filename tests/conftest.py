@@ -1,4 +1,5 @@
-"""Shared fixtures: real speech for the tests (espeak-ng, and one natural file)."""
+"""Shared fixtures: real speech for the tests (espeak-ng, and one natural file); the
+suite's deadlines (pytest-timeout's limit scaled as every other wait, see ``harness``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import harness
 from lipstream.wavfile import read_wav
 
 DATA = Path(__file__).parent / "data"
@@ -19,12 +21,31 @@ SENTENCES = {
 }
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    if not config.pluginmanager.hasplugin("timeout"):
+        raise pytest.UsageError("pytest-timeout is required: pip install -e '.[test]'")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Scale the suite-wide timeout (``timeout`` in pyproject.toml) by the deadline scale,
+    unless ``--timeout`` was given; a test's own ``@pytest.mark.timeout`` is scaled too."""
+    if harness.SCALE == 1 or config.getoption("timeout", None) is not None:
+        return
+    base = float(config.getini("timeout"))
+    for item in items:
+        own = item.get_closest_marker("timeout")
+        seconds = float(own.args[0]) if own is not None and own.args else base
+        item.add_marker(pytest.mark.timeout(harness.deadline(seconds)), append=False)
+
+
 def espeak_wav(tmp: Path, text: str, voice: str = "en-us") -> Path:
     """Synthesise ``text`` with espeak-ng; fails (never skips) if it is missing."""
     exe = shutil.which("espeak-ng")
     assert exe, "espeak-ng is required by the tests (apt-get install espeak-ng)"
     out = tmp / f"{abs(hash((text, voice)))}.wav"
-    subprocess.run([exe, "-v", voice, "-w", str(out), text], check=True)
+    subprocess.run(
+        [exe, "-v", voice, "-w", str(out), text], check=True, timeout=harness.deadline(60)
+    )
     return out
 
 

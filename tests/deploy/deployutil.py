@@ -10,6 +10,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -23,13 +24,11 @@ import pytest
 import yaml
 from dockerfile_parse import DockerfileParser
 
+from harness import START, WAIT, spawn, stop, wait_until
+
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 K8S = DEPLOY / "k8s"
-
-#: Upper bound for any single wait (a hang guard, not a timing assertion).
-WAIT = 20.0
-
 
 # --- Dockerfile ------------------------------------------------------------------------
 
@@ -178,16 +177,15 @@ def free_port() -> int:
 
 
 class Server:
-    """A server subprocess whose stderr goes to a file; waits for its "listening on" line."""
+    """A server subprocess in its own process group, its output to a file; waits for
+    ``listening`` "listening on" lines (one per worker)."""
 
     def __init__(self, argv: list[str], env: dict[str, str], log: Path, *, listening: int = 1):
         self.log = log
         self._fh = log.open("wb")
-        self.proc = subprocess.Popen(
-            argv, env=env, stdin=subprocess.DEVNULL, stdout=self._fh, stderr=subprocess.STDOUT
-        )
+        self.proc = spawn(argv, env=env, stdout=self._fh, stderr=subprocess.STDOUT)
         self.port = 0
-        deadline = time.monotonic() + WAIT
+        deadline = time.monotonic() + START
         while True:
             text = self.text()
             ports = re.findall(r"listening on http://[^ ]+:(\d+)", text)
@@ -195,19 +193,19 @@ class Server:
                 self.port = int(ports[0])
                 return
             if self.proc.poll() is not None:
+                self.stop()
                 pytest.fail(f"server exited with {self.proc.returncode} before listening:\n{text}")
             if time.monotonic() > deadline:
                 self.stop()
-                pytest.fail(f"server did not start listening within {WAIT} s:\n{text}")
+                pytest.fail(f"server did not start listening within {START} s:\n{text}")
             time.sleep(0.05)
 
     def text(self) -> str:
         return self.log.read_text(errors="replace")
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        """Stop the server's whole process group (its workers too); safe to call twice."""
+        stop(self.proc, signal.SIGKILL)
         self._fh.close()
 
 
@@ -217,7 +215,7 @@ def redis_server(tmp: Path) -> tuple[subprocess.Popen[bytes], int]:
     if exe is None:
         pytest.fail("redis-server is not installed (Debian package redis-server); needed here")
     port = free_port()
-    proc = subprocess.Popen(
+    proc = spawn(
         [
             exe,
             "--port",
@@ -233,18 +231,21 @@ def redis_server(tmp: Path) -> tuple[subprocess.Popen[bytes], int]:
         ],
         stdout=subprocess.DEVNULL,
     )
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline:
+
+    def pong() -> bool:
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+            with socket.create_connection(("127.0.0.1", port), timeout=WAIT) as s:
                 s.sendall(b"PING\r\n")
-                if s.recv(16).startswith(b"+PONG"):
-                    return proc, port
+                return s.recv(16).startswith(b"+PONG")
         except OSError:
-            pass
-        time.sleep(0.05)
-    proc.kill()
-    pytest.fail("redis-server did not answer PING")
+            return False
+
+    try:
+        wait_until(pong, "redis-server answering PING")
+    except AssertionError:
+        stop(proc, signal.SIGKILL)
+        raise
+    return proc, port
 
 
 def tone(seconds: float, sr: int = 16000) -> bytes:

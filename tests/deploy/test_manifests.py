@@ -52,6 +52,7 @@ from prometheus_client import CollectorRegistry
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from harness import deadline, run
 from lipstream import config as config_mod
 from lipstream.server.metrics import Metrics
 from lipstream.server.workers import KILL_MARGIN_S
@@ -95,7 +96,7 @@ def check_compose(path: Path) -> subprocess.CompletedProcess[str]:
         ],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=deadline(60),
     )
 
 
@@ -459,7 +460,7 @@ def run_healthcheck(port: int) -> subprocess.CompletedProcess[str]:
         argv = resolve(argv)
     else:  # the shell finds `lipstream` on PATH, as in the image's venv
         env["PATH"] = f"{Path(resolve(['lipstream'])[0]).parent}:{env.get('PATH', '')}"
-    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout + WAIT)
+    return run(argv, env=env, capture_output=True, text=True, timeout=timeout + WAIT)
 
 
 def get(port: int, path: str) -> tuple[int, bytes]:
@@ -511,7 +512,7 @@ def test_entrypoint_drains_a_live_session_on_sigterm_and_exits_0(tmp_path: Path)
         assert msgs[-1]["type"] == "ended" and msgs[-1]["reason"] == "shutdown"
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
         # Exits by itself within the drain timeout (plus interpreter exit), with code 0.
-        assert srv.proc.wait(timeout=drain + KILL_MARGIN_S) == 0
+        assert srv.proc.wait(timeout=deadline(drain + KILL_MARGIN_S)) == 0
     finally:
         srv.stop()
     assert "Traceback" not in srv.text(), srv.text()

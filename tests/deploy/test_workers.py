@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
+import socket
 import sys
 import urllib.request
 from pathlib import Path
@@ -21,6 +23,7 @@ from typing import Any
 from deployutil import WAIT, Server, base_env, redis_server, tone
 from websockets.sync.client import ClientConnection, connect
 
+from harness import LIPSTREAM, deadline, running, stop, wait_until
 from lipstream.server.workers import KILL_MARGIN_S
 
 #: Connections tried to land on a given worker; each lands on a worker at random, so
@@ -124,10 +127,44 @@ def test_publisher_on_one_worker_reaches_subscriber_on_the_other(tmp_path: Path)
         assert len(frames) == 24 and relayed == frames
 
         srv.proc.send_signal(signal.SIGTERM)
-        assert srv.proc.wait(timeout=10.0 + 2 * KILL_MARGIN_S) == 0
+        assert srv.proc.wait(timeout=deadline(10.0 + 2 * KILL_MARGIN_S)) == 0
         assert "Traceback" not in srv.text(), srv.text()
     finally:
         if srv is not None:
             srv.stop()
-        redis.kill()
-        redis.wait()
+        stop(redis, signal.SIGKILL)
+
+
+def port_free(port: int) -> bool:
+    """Whether a plain listener (no SO_REUSEPORT) can take ``port``: nobody listens on it."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+            s.listen()
+        except OSError:
+            return False
+    return True
+
+
+def test_kill_9_of_the_supervisor_takes_its_workers_down(tmp_path: Path) -> None:
+    """SIGKILL gives the supervisor no chance to stop its workers: they notice on their
+    own (PR_SET_PDEATHSIG, the parent pipe), drain, exit, and free the port."""
+    argv = [*LIPSTREAM, "serve", "--host", "127.0.0.1", "--port", "0", "--workers", "2"]
+    srv = Server(argv, base_env(), tmp_path / "server.log", listening=2)
+    try:
+        pids: dict[int, int] = {}  # worker → pid, from /readyz (each lands on either)
+        for _ in range(TRIES):
+            with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/readyz", timeout=WAIT) as r:
+                ready = json.loads(r.read())
+            pids[ready["worker"]] = ready["pid"]
+            if len(pids) == 2:
+                break
+        assert len(set(pids.values())) == 2 and not port_free(srv.port), pids
+        os.kill(srv.proc.pid, signal.SIGKILL)  # the supervisor alone, not its group
+        assert srv.proc.wait(timeout=WAIT) == -signal.SIGKILL
+        wait_until(lambda: not any(map(running, pids.values())), "workers exit", WAIT)
+        wait_until(lambda: port_free(srv.port), f"port {srv.port} free", WAIT)
+        assert "Traceback" not in srv.text(), srv.text()
+    finally:
+        srv.stop()

@@ -1,10 +1,12 @@
-"""Shared helpers: an in-process server on a free loopback port, test audio, raw sockets."""
+"""Shared helpers: an in-process server on a free loopback port, a ``lipstream serve``
+child process, test audio, raw sockets."""
 
 from __future__ import annotations
 
 import asyncio
 import io
 import json
+import os
 import urllib.error
 import urllib.request
 from typing import Any
@@ -14,11 +16,9 @@ from scipy.io import wavfile
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
+from harness import LIPSTREAM, START, WAIT, arun, aspawn, astop, await_line
 from lipstream.config import Config
 from lipstream.server.app import App
-
-#: Upper bound for any single wait in these tests (a hang guard, not a timing assertion).
-WAIT = 20.0
 
 
 def make_config(**groups: dict[str, Any]) -> Config:
@@ -80,6 +80,40 @@ async def until_closed(ws: ClientConnection) -> tuple[list[str | bytes], int | N
     except ConnectionClosed as exc:
         return got, exc.rcvd.code if exc.rcvd else None
     raise AssertionError("unreachable")
+
+
+async def start_server(
+    *args: str, env: dict[str, str] | None = None, listening: int = 1
+) -> tuple[asyncio.subprocess.Process, int]:
+    """``lipstream serve --port 0 ARGS`` in its own process group; returns it and its port
+    once ``listening`` workers have printed their "listening on" line (``--workers N``: N).
+    Stop it with :func:`harness.astop` in ``finally``; stderr stays a pipe (read it or
+    not, it is closed with the group)."""
+    p = await aspawn(
+        *LIPSTREAM,
+        "serve",
+        "--port",
+        "0",
+        *args,
+        stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, **(env or {})},
+    )
+    assert p.stderr is not None
+    try:
+        port = 0
+        for _ in range(listening):
+            m, _seen = await await_line(p.stderr, r"listening on http://[^ ]+:(\d+)", START)
+            port = int(m.group(1))
+        return p, port
+    except BaseException:
+        await astop(p)
+        raise
+
+
+async def run_cli(*args: str, **kw: Any) -> tuple[int, bytes | None, bytes | None]:
+    """``lipstream ARGS`` to the end (bounded, in its own process group); ``kw`` as for
+    ``asyncio.create_subprocess_exec`` (pipes)."""
+    return await arun(*LIPSTREAM, *args, **kw)
 
 
 def start_msg(**kw: Any) -> str:

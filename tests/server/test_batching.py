@@ -9,6 +9,7 @@ import msgpack
 import numpy as np
 from srvutil import WAIT, make_config, open_publisher, speechlike, until_closed
 
+from harness import deadline
 from lipstream.core.protocol import (
     Error,
     Limits,
@@ -115,8 +116,29 @@ async def test_concurrent_publishers_get_what_they_get_alone() -> None:
         total = app.registry.get_sample_value("lipstream_analysis_step_sessions_sum")
     assert together == alone
     assert all(len(f) > 30 for f in alone)
-    assert count is not None and 1 <= count <= total  # type: ignore[operator]
+    # Every audio message was analysed in exactly one step (how many shared a step
+    # depends on timing here; the next test pins the sharing itself).
+    assert count is not None and count >= 1
     assert total == 8 * (len(signals[0]) // 640 + (len(signals[0]) % 640 > 0))
+
+
+async def test_messages_waiting_together_are_analysed_in_one_step() -> None:
+    """Eight publishers' chunks, all in the server's sockets when its loop next runs, are
+    analysed in one step: the batcher's guarantee (one step per loop iteration)."""
+    async with running(make_config()) as app:
+        pubs = [await open_publisher(app, format="json") for _ in range(8)]
+        x = speechlike(seconds=0.2).tobytes()
+        # ws.send writes to the socket without yielding to the loop (no back-pressure for
+        # 6 KiB), and the server shares this loop: it reads all eight in one iteration.
+        for ws in pubs:
+            await ws.send(x)
+        async with asyncio.timeout(WAIT):
+            for ws in pubs:
+                assert json.loads(await ws.recv())["type"] == "mouth"
+                await ws.close()
+        count = app.registry.get_sample_value("lipstream_analysis_step_sessions_count")
+        total = app.registry.get_sample_value("lipstream_analysis_step_sessions_sum")
+    assert (count, total) == (1, 8)
 
 
 async def test_a_window_gathers_messages_spread_in_time() -> None:
@@ -131,7 +153,7 @@ async def test_a_window_gathers_messages_spread_in_time() -> None:
             await asyncio.sleep(0.002)
         await asyncio.gather(*futs)
 
-    for window, expect in ((0.0, [1, 1, 1, 1]), (0.2, [4])):
+    for window, expect in ((0.0, [1, 1, 1, 1]), (deadline(0.2), [4])):
         steps: list[int] = []
         await spread(AnalysisBatcher(lambda n, rows, s=steps: s.append(n), window_s=window))
         assert steps == expect, (window, steps)
@@ -155,12 +177,11 @@ async def test_the_configured_window_reaches_the_batcher() -> None:
 
 async def test_the_event_loop_lag_is_observed() -> None:
     """lipstream_event_loop_lag_seconds gets a sample every 100 ms while serving."""
-    async with running(make_config()) as app:
-        for _ in range(100):  # bounded: 10 s at most
+    async with running(make_config()) as app, asyncio.timeout(WAIT):
+        while True:
             n = app.registry.get_sample_value("lipstream_event_loop_lag_seconds_count")
             if n is not None and n >= 2:
                 break
             await asyncio.sleep(0.1)
-        assert n is not None and n >= 2
         lag = app.registry.get_sample_value("lipstream_event_loop_lag_seconds_sum")
         assert lag is not None and lag >= 0.0

@@ -5,10 +5,9 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import sys
 from pathlib import Path
 
-from srvutil import WAIT, ahttp, make_config, speechlike, wav_bytes, ws_url
+from srvutil import WAIT, ahttp, make_config, run_cli, speechlike, wav_bytes, ws_url
 
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
@@ -59,10 +58,7 @@ async def test_analyze_matches_the_cli_byte_for_byte(app: App, tmp_path: Path) -
     wav = tmp_path / "a.wav"
     wav.write_bytes(wav_bytes(speechlike(seconds=0.7), 16000))
     out = tmp_path / "a.json"
-    p = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "lipstream.cli", "analyze", str(wav), "-o", str(out)
-    )
-    assert await asyncio.wait_for(p.wait(), WAIT) == 0
+    assert (await run_cli("analyze", str(wav), "-o", str(out)))[0] == 0
     status, body, _ = await ahttp(app, "/v1/analyze", method="POST", body=wav.read_bytes())
     assert status == 200 and body == out.read_bytes()
 
@@ -129,16 +125,7 @@ async def test_unknown_paths_and_static_files(tmp_path: Path) -> None:
 
 async def test_healthcheck_command(app: App) -> None:
     async def run(url: str) -> int:
-        p = await asyncio.create_subprocess_exec(
-            sys.executable,
-            "-m",
-            "lipstream.cli",
-            "healthcheck",
-            "--url",
-            url,
-            stderr=asyncio.subprocess.DEVNULL,
-        )
-        return await asyncio.wait_for(p.wait(), WAIT)
+        return (await run_cli("healthcheck", "--url", url, stderr=asyncio.subprocess.DEVNULL))[0]
 
     assert await run(f"http://127.0.0.1:{app.port}/healthz") == 0
     assert await run(f"http://127.0.0.1:{app.port}/nothing") == 1

@@ -8,21 +8,21 @@ from __future__ import annotations
 
 import asyncio
 import json
-import re
 import shutil
 import signal
 import socket
 import subprocess
-import sys
+import urllib.request
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 
 import pytest
-from srvutil import WAIT, make_config, speechlike, ws_url
-from test_shutdown import start_server
+from srvutil import WAIT, make_config, speechlike, start_server, ws_url
+from websockets.asyncio.client import connect
 
+from harness import astop, deadline, spawn, stop, wait_until
 from lipstream import client
-from lipstream.core.protocol import Ended, Mouth, Started
+from lipstream.core.protocol import Ended, Mouth, Started, decode_server
 from lipstream.server.app import App, running
 
 
@@ -47,7 +47,7 @@ class RedisServer:
         return f"redis://127.0.0.1:{self.port}/0"
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(
+        self.proc = spawn(
             [
                 self.exe,
                 "--port",
@@ -63,21 +63,19 @@ class RedisServer:
             ],
             stdout=subprocess.DEVNULL,
         )
-        for _ in range(200):  # wait for PONG (bounded)
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as s:
-                    s.sendall(b"PING\r\n")
-                    if s.recv(16).startswith(b"+PONG"):
-                        return
-            except OSError:
-                pass
-            subprocess.run(["sleep", "0.05"], check=True)
-        pytest.fail("redis-server did not start")
+        wait_until(self.pong, "redis-server answering PING")
+
+    def pong(self) -> bool:
+        try:
+            with socket.create_connection(("127.0.0.1", self.port), timeout=WAIT) as s:
+                s.sendall(b"PING\r\n")
+                return s.recv(16).startswith(b"+PONG")
+        except OSError:
+            return False
 
     def kill(self) -> None:
         assert self.proc is not None
-        self.proc.kill()
-        self.proc.wait()
+        stop(self.proc, signal.SIGKILL)
 
 
 @pytest.fixture
@@ -113,7 +111,7 @@ async def room_roundtrip(
     await until(lambda: sub_app.hub.subscribers() >= 1, "subscribed")
     r = await client.stream_samples(ws_url(pub_app), speechlike(seconds=seconds), 16000, room=room)
     try:
-        async with asyncio.timeout(5.0):
+        async with asyncio.timeout(deadline(5.0)):
             await t
     except TimeoutError:
         t.cancel()
@@ -172,51 +170,41 @@ async def test_redis_outage_local_sessions_carry_on_and_broker_reconnects(
 
 
 def _get(port: int, path: str) -> tuple[int, bytes]:
-    import urllib.request
-
     with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=WAIT) as r:
         return r.status, r.read()
 
 
 async def test_workers_share_the_port_and_rooms(redis_server: RedisServer) -> None:
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        "serve",
-        "--port",
-        "0",
-        "--workers",
-        "2",
-        "--broker",
-        redis_server.url,
-        "--log-level",
-        "warning",
-        stderr=asyncio.subprocess.PIPE,
+    p, port = await start_server(
+        "--workers", "2", "--broker", redis_server.url, "--log-level", "warning", listening=2
     )
-    assert p.stderr is not None
     try:
-        port, ready = 0, 0
+        # Both workers' brokers are connected (each /readyz lands on either worker).
+        ready: dict[int, str] = {}
         async with asyncio.timeout(WAIT):
-            while ready < 2:
-                line = (await p.stderr.readline()).decode()
-                assert line, "supervisor exited"
-                if m := re.search(r"supervisor of 2 workers on [^:]+:(\d+)", line):
-                    port = int(m.group(1))
-                if "listening on" in line:
-                    ready += 1
+            while len(ready) < 2 or set(ready.values()) != {"ok"}:
+                _, body = await asyncio.to_thread(_get, port, "/readyz")
+                r = json.loads(body)
+                ready[r["worker"]] = r["broker"]
         url = f"ws://127.0.0.1:{port}"
         # Several subscribers: the kernel spreads them (and the publisher) over both workers.
         outs: list[list[object]] = [[] for _ in range(4)]
+        subscribed = [asyncio.Event() for _ in outs]
 
-        async def sub(out: list[object]) -> None:
-            async for m in client.subscribe(url, "w", format="json"):
-                out.append(m)
-                if isinstance(m, Ended):
-                    return
+        async def sub(out: list[object], ok: asyncio.Event) -> None:
+            uri = f"{url}/v1/subscribe?room=w&format=json"
+            async with connect(uri, open_timeout=WAIT) as ws:
+                assert json.loads(await ws.recv())["type"] == "subscribed"
+                ok.set()
+                async for raw in ws:
+                    m = decode_server(raw)
+                    out.append(m)
+                    if isinstance(m, Ended):
+                        return
 
-        tasks = [asyncio.create_task(sub(o)) for o in outs]
-        await asyncio.sleep(0.5)  # let the subscriptions open (a settle, not an assertion)
+        tasks = [asyncio.create_task(sub(o, e)) for o, e in zip(outs, subscribed, strict=True)]
+        async with asyncio.timeout(WAIT):
+            await asyncio.gather(*(e.wait() for e in subscribed))
         r = await client.stream_samples(url, speechlike(seconds=0.5), 16000, room="w")
         async with asyncio.timeout(WAIT):
             await asyncio.gather(*tasks)
@@ -226,9 +214,7 @@ async def test_workers_share_the_port_and_rooms(redis_server: RedisServer) -> No
         p.send_signal(signal.SIGTERM)
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
-        if p.returncode is None:
-            p.kill()
-            await p.wait()
+        await astop(p)
 
 
 async def test_single_process_serve_with_redis_flag(redis_server: RedisServer) -> None:
@@ -239,6 +225,4 @@ async def test_single_process_serve_with_redis_flag(redis_server: RedisServer) -
         p.send_signal(signal.SIGTERM)
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
-        if p.returncode is None:
-            p.kill()
-            await p.wait()
+        await astop(p)

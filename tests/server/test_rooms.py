@@ -10,6 +10,7 @@ import msgpack
 from srvutil import WAIT, make_config, speechlike, until_closed, ws_url
 from websockets.asyncio.client import connect
 
+from harness import LIPSTREAM, aspawn, astop
 from lipstream import client
 from lipstream.core.protocol import Dropped, Ended, Mouth, Started
 from lipstream.server.app import App, running
@@ -157,12 +158,8 @@ async def test_publisher_disconnect_ends_the_room_session(app: App) -> None:
 
 
 async def test_subscribe_cli_prints_json_lines(app: App) -> None:
-    import sys
-
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
+    p = await aspawn(
+        *LIPSTREAM,
         "subscribe",
         "--url",
         ws_url(app),
@@ -172,11 +169,14 @@ async def test_subscribe_cli_prints_json_lines(app: App) -> None:
         "5",
         stdout=asyncio.subprocess.PIPE,
     )
-    async with asyncio.timeout(WAIT):
-        while app.hub.subscribers() < 1:
-            await asyncio.sleep(0.01)
-    r = await client.stream_samples(ws_url(app), speechlike(seconds=0.5), 16000, room="cli")
-    out, _ = await asyncio.wait_for(p.communicate(), WAIT)
+    try:
+        async with asyncio.timeout(WAIT):
+            while app.hub.subscribers() < 1:
+                await asyncio.sleep(0.01)
+        r = await client.stream_samples(ws_url(app), speechlike(seconds=0.5), 16000, room="cli")
+        out, _ = await asyncio.wait_for(p.communicate(), WAIT)
+    finally:
+        await astop(p)
     assert p.returncode == 0
     lines = [json.loads(x) for x in out.decode().splitlines()]
     mouths = [d for d in lines if d["type"] == "mouth"]

@@ -4,40 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import re
 import signal
-import sys
 
-from srvutil import WAIT, speechlike, until_closed
+from srvutil import WAIT, speechlike, start_server, until_closed
 from websockets.asyncio.client import connect
 
+from harness import astop
 from lipstream.core.analyze import analyze_samples
-
-
-async def start_server(
-    *args: str, env: dict[str, str] | None = None
-) -> tuple[asyncio.subprocess.Process, int]:
-    """`lipstream serve --port 0 ...` in a subprocess; returns it and its port."""
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        "serve",
-        "--port",
-        "0",
-        *args,
-        stderr=asyncio.subprocess.PIPE,
-        env={**os.environ, **(env or {})},
-    )
-    assert p.stderr is not None
-    async with asyncio.timeout(WAIT):
-        while True:
-            line = (await p.stderr.readline()).decode()
-            assert line, "server exited before listening"
-            m = re.search(r"listening on http://[^:]+:(\d+)", line)
-            if m:
-                return p, int(m.group(1))
 
 
 async def test_sigterm_flushes_sessions_and_closes_with_1001() -> None:
@@ -72,6 +45,4 @@ async def test_sigterm_flushes_sessions_and_closes_with_1001() -> None:
         assert idle_code == 1001
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
-        if p.returncode is None:
-            p.kill()
-            await p.wait()
+        await astop(p)

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import asyncio
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from srvutil import WAIT, speechlike, wav_bytes, ws_url
+from srvutil import run_cli, speechlike, wav_bytes, ws_url
 
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
@@ -71,8 +70,7 @@ async def test_stream_cli_writes_the_analyze_json_byte_for_byte(app: App, tmp_pa
     out_stream, out_analyze = tmp_path / "s.json", tmp_path / "a.json"
 
     async def run(*args: str) -> int:
-        p = await asyncio.create_subprocess_exec(sys.executable, "-m", "lipstream.cli", *args)
-        return await asyncio.wait_for(p.wait(), WAIT)
+        return (await run_cli(*args))[0]
 
     assert (
         await run(
@@ -87,30 +85,11 @@ async def test_stream_cli_writes_the_analyze_json_byte_for_byte(app: App, tmp_pa
 async def test_stream_cli_realtime_and_refusal(app: App, tmp_path: Path) -> None:
     wav = tmp_path / "a.wav"
     wav.write_bytes(wav_bytes(speechlike(seconds=0.3), 16000))
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        "stream",
-        str(wav),
-        "--url",
-        ws_url(app),
-        "--realtime",
-        stdout=asyncio.subprocess.PIPE,
+    code, out, _ = await run_cli(
+        "stream", str(wav), "--url", ws_url(app), "--realtime", stdout=asyncio.subprocess.PIPE
     )
-    out, _ = await asyncio.wait_for(p.communicate(), WAIT)
-    assert p.returncode == 0 and b'"frames":[' in out
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        "stream",
-        str(wav),
-        "--url",
-        ws_url(app),
-        "--fps",
-        "7",
-        stderr=asyncio.subprocess.PIPE,
+    assert code == 0 and out is not None and b'"frames":[' in out
+    code, _, err = await run_cli(
+        "stream", str(wav), "--url", ws_url(app), "--fps", "7", stderr=asyncio.subprocess.PIPE
     )
-    _, err = await asyncio.wait_for(p.communicate(), WAIT)
-    assert p.returncode == 2 and b"bad_settings" in err and b"fps=7" in err
+    assert code == 2 and err is not None and b"bad_settings" in err and b"fps=7" in err

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-from srvutil import WAIT, ahttp, open_publisher, speechlike, until_closed, wav_bytes, ws_url
+import srvutil
+from srvutil import ahttp, open_publisher, speechlike, until_closed, wav_bytes, ws_url
 from websockets.asyncio.client import connect
 
 from lipstream import client
@@ -105,17 +105,11 @@ async def test_analyze_query_refusals_name_the_tuning_value(
 
 
 async def run_cli(*args: str) -> tuple[int, bytes, bytes]:
-    p = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "lipstream.cli",
-        *args,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
+    code, out, err = await srvutil.run_cli(
+        *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
     )
-    out, err = await asyncio.wait_for(p.communicate(), WAIT)
-    assert p.returncode is not None
-    return p.returncode, out, err
+    assert out is not None and err is not None
+    return code, out, err
 
 
 async def test_stream_set_equals_analyze_set_and_http(app: App, tmp_path: Path) -> None:

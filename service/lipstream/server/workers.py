@@ -6,16 +6,26 @@ sees only publishers of its own worker (a warning says so). Each worker drains o
 own; the supervisor forwards SIGTERM/SIGINT, waits ``drain_timeout_s`` plus a margin,
 then kills what is left. If a worker dies unexpectedly the supervisor stops the rest and
 exits 1, so the orchestrator restarts the whole unit (no half-alive services).
+
+If the supervisor itself dies without that (``kill -9``, OOM killer), its workers follow:
+each asks the kernel for SIGTERM when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``)
+and, on every platform, watches its end of the pipe multiprocessing keeps to the parent
+(:func:`watch_parent`). Either way it drains as on SIGTERM and then exits, at the latest
+``drain_timeout_s`` plus :data:`KILL_MARGIN_S` later; no orphan keeps serving the port.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
+import os
 import signal
 import socket
 import sys
+import threading
 import time
 from types import FrameType
 
@@ -27,6 +37,45 @@ log = logging.getLogger("lipstream.workers")
 KILL_MARGIN_S = 5.0
 
 
+#: prctl(2) option: the signal this process gets when its parent dies (linux/prctl.h).
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(grace_s: float) -> None:
+    """Make this process (a spawned worker) stop when its parent does: SIGTERM from the
+    kernel on Linux, and :func:`watch_parent` everywhere. Exits at once if the parent is
+    already gone."""
+    parent = mp.parent_process()
+    assert parent is not None, "die_with_parent() is for multiprocessing children"
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG): %s", os.strerror(ctypes.get_errno()))
+    # The parent may have died before prctl took effect: then nobody will signal us.
+    if os.getppid() != parent.pid:
+        log.error("the supervisor (pid %s) is gone; exiting", parent.pid)
+        sys.exit(1)
+    watch_parent(parent.sentinel, grace_s)
+
+
+def watch_parent(sentinel: int, grace_s: float) -> threading.Thread:
+    """A daemon thread that waits for ``sentinel`` (the parent's pipe, which reads as
+    closed once the parent is gone), then sends this process SIGTERM (drain) and, if it
+    is still alive ``grace_s`` later, ends it with exit code 1."""
+
+    def watch() -> None:
+        multiprocessing.connection.wait([sentinel])
+        log.error("the supervisor is gone; draining and exiting")
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace_s)
+        log.error("still running %.1f s after the supervisor died; exiting", grace_s)
+        os._exit(1)
+
+    t = threading.Thread(target=watch, name="lipstream-parent-watch", daemon=True)
+    t.start()
+    return t
+
+
 def _worker(cfg: Config, index: int) -> None:
     from lipstream.server.commands import serve_process
 
@@ -34,6 +83,7 @@ def _worker(cfg: Config, index: int) -> None:
         level=cfg.server.log_level.upper(),
         format=f"%(asctime)s %(levelname)s %(name)s[w{index}]: %(message)s",
     )
+    die_with_parent(cfg.server.drain_timeout_s + KILL_MARGIN_S)
     sys.exit(serve_process(cfg, worker=index))
 
 
