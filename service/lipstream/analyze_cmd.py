@@ -18,28 +18,71 @@ from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
-from lipstream.core.params import ALLOWED_FPS, FILTERS
+from lipstream.core.params import ALLOWED_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.wavfile import read_wav
 
+#: ``--filter``, for ``analyze`` and ``stream``.
+FILTER_HELP = (
+    "how lip height becomes key images: streaming (default; the server's filter: causal, "
+    "fixed look-ahead), offline (the same filter seeing the whole file), reference (the "
+    "paper's filter, section 3.2, as printed), eq2 (the "
+    "paper's baseline, its Eq. 2: fixed thresholds 1/3 and 2/3 on the lip height, no "
+    "peaks or holds; for comparison only)"
+)
+
+#: What the frame fields mean when they seem to disagree (``analyze``, ``stream``,
+#: ``subscribe``; PROTOCOL.md says the same).
+FIELDS_EPILOG = (
+    "Frame fields: key is the drawing to show (0 closed, 1 partly open, 2 open). The "
+    "limited-animation filter picks it from the lip height of several frames (peaks, "
+    "holds, look-ahead), so it can stay 0 while lip_height already reads 0.7 (say on "
+    "frame 0, before the first key frame) and it holds a drawing through small changes. "
+    "lip_height is the continuous mouth opening (0..1) at that frame, the smoothed "
+    "measure the filter starts from. "
+    "viseme is the lip-shape class (spread, rounded, ...) from the formants: a shape, "
+    "not an opening; it is closed or silent when the filter closes the mouth at the "
+    "noise floor and never closed or silent while key is 2. Drive three drawings "
+    "from key, a jaw or blendshape from lip_height, the mouth shape from viseme."
+)
+
 
 def register(sub: Any) -> None:
-    a = sub.add_parser("analyze", help="analyse a WAV file and write mouth states as JSON")
+    a = sub.add_parser(
+        "analyze",
+        help="analyse a WAV file and write mouth states as JSON",
+        description="Analyse a WAV file and write its mouth states (the analyze JSON, "
+        "or an export format with --format).",
+        epilog=FIELDS_EPILOG,
+    )
     a.add_argument("audio", help="WAV file (mono or stereo, PCM or float)")
     a.add_argument("-o", "--output", help="output file (default: stdout)")
-    a.add_argument("--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS}")
-    a.add_argument("--lookahead-ms", type=float, default=None, help="streaming look-ahead in ms")
-    a.add_argument("--gender", default="auto", choices=["auto", "male", "female"])
+    a.add_argument(
+        "--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS} (default 24)"
+    )
+    a.add_argument(
+        "--lookahead-ms",
+        type=float,
+        default=None,
+        help="look-ahead of the streaming filter in ms "
+        f"(default {DEFAULT_LOOKAHEAD_MS:g}: one frame at 24 fps)",
+    )
+    a.add_argument(
+        "--gender",
+        default="auto",
+        choices=GENDERS,
+        help="speaker's formant range: auto (from pitch, default), male or female",
+    )
     mode = a.add_mutually_exclusive_group()
-    mode.add_argument("--offline", action="store_true", help="our filter, unbounded look-ahead")
-    mode.add_argument("--reference", action="store_true", help="the paper's filter as printed")
+    mode.add_argument("--offline", action="store_true", help="= --filter offline")
+    mode.add_argument("--reference", action="store_true", help="= --filter reference")
     # The spelling of `lipstream stream` and of /v1/analyze?filter=; --offline and
     # --reference stay (a contract). Exclusive with them, so they cannot disagree.
     mode.add_argument(
         "--filter",
         choices=FILTERS,
         default=None,
-        help="streaming (default), offline (= --offline) or reference (= --reference)",
+        help=FILTER_HELP,
     )
     a.add_argument(
         "--set",

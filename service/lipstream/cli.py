@@ -15,9 +15,23 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from lipstream import __version__
+
+DESCRIPTION = (
+    "Streaming lip-sync: speech audio in, mouth states out (key images, lip height, "
+    "visemes). `lipstream serve` runs the service with its demo page; `lipstream analyze` "
+    "works on a file without it."
+)
+EPILOG = (
+    "`lipstream COMMAND --help` explains a command and its options. Exit codes: 0 "
+    "success, 2 bad input or usage (one line on stderr), 1 other failure (service "
+    "unreachable, unhealthy)."
+)
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lipstream", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="lipstream", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"lipstream {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     from lipstream import analyze_cmd

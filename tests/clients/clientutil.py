@@ -7,18 +7,18 @@ import queue
 import re
 import socket
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from harness import LIPSTREAM, START, deadline, spawn, stop
+
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "protocol" / "examples"
-#: The ``lipstream`` command of this interpreter.
-LIPSTREAM = (sys.executable, "-m", "lipstream.cli")
-#: Upper bound for any single wait in these tests (a hang guard, not a timing assertion).
-WAIT = 60.0
+#: Upper bound for any single wait in these tests (a hang guard, not a timing assertion);
+#: longer than elsewhere: Mono and the Godot tools start slowly.
+WAIT = deadline(60.0)
 
 
 class Lines:
@@ -59,26 +59,15 @@ def free_port() -> int:
 @contextlib.contextmanager
 def serve(port: int = 0) -> Iterator[str]:
     """Run ``lipstream serve`` on ``port`` (0: any free one); yield ``ws://127.0.0.1:PORT``."""
-    proc = subprocess.Popen(
+    proc = spawn(
         [*LIPSTREAM, "serve", "--host", "127.0.0.1", "--port", str(port)],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
-        stdin=subprocess.DEVNULL,
         text=True,
     )
     assert proc.stderr is not None
     try:
-        m = Lines(proc.stderr).until(r"listening on http://127\.0\.0\.1:(\d+)")
+        m = Lines(proc.stderr).until(r"listening on http://127\.0\.0\.1:(\d+)", START)
         yield f"ws://127.0.0.1:{m.group(1)}"
     finally:
-        stop(proc)
-
-
-def stop(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-    try:
-        proc.wait(timeout=WAIT)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        stop(proc)  # SIGTERM to its group, then SIGKILL

@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 from clientutil import EXAMPLES, LIPSTREAM, ROOT, WAIT, Lines, free_port, serve, stop
 
+from harness import spawn
 from lipstream import client
 from lipstream.core.params import Params
 from lipstream.core.protocol import (
@@ -228,11 +229,10 @@ def test_subscriber_reconnects_until_the_server_is_up_then_gets_the_room(
 ) -> None:
     port = free_port()
     url = f"ws://127.0.0.1:{port}"
-    proc = subprocess.Popen(
+    proc = spawn(
         [tool("mono"), str(core_exe), "subscribe", url, "unity-room"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
         text=True,
     )
     assert proc.stdout is not None

@@ -15,6 +15,7 @@ from clientutil import LIPSTREAM, WAIT, Lines, free_port, serve, stop
 from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import BlockingOSCUDPServer
 
+from harness import spawn
 from lipstream import client, vmc
 from lipstream.cli import main
 
@@ -53,11 +54,10 @@ def receiver() -> Iterator[OscReceiver]:
 def start_bridge(
     url: str, room: str, port: int, *extra: str
 ) -> tuple[subprocess.Popen[str], Lines]:
-    proc = subprocess.Popen(
+    proc = spawn(
         [*LIPSTREAM, "vmc", "--url", url, "--room", room, "--to", f"127.0.0.1:{port}", *extra],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
-        stdin=subprocess.DEVNULL,
         text=True,
     )
     assert proc.stderr is not None

@@ -246,8 +246,14 @@ def test_no_writable_cache_means_compiled_in_memory_not_a_crash(tmp_path: object
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     # Only a locator that never applies to a plain .py file: no cache location at all.
     env["NUMBA_CACHE_LOCATOR_CLASSES"] = "ZipCacheLocator"
+    from harness import deadline
+
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=deadline(240),
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[0] == "False"

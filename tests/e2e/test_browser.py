@@ -37,8 +37,6 @@ import json
 import shutil
 import socket
 import subprocess
-import sys
-import time
 import urllib.request
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
@@ -49,6 +47,8 @@ import numpy as np
 import pytest
 from scipy.io import wavfile
 from scipy.signal import resample_poly
+
+import harness
 
 ROOT = Path(__file__).resolve().parents[2]
 JS = ROOT / "clients" / "js"
@@ -85,41 +85,26 @@ def server() -> Iterator[str]:
     port = free_port()
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     log = (ARTIFACTS / "serve.log").open("wb")
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "lipstream.cli",
-            "serve",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
+    proc = harness.spawn(
+        [*harness.LIPSTREAM, "serve", "--host", "127.0.0.1", "--port", str(port)],
         stdout=log,
         stderr=subprocess.STDOUT,
     )
     base = f"http://127.0.0.1:{port}"
+
+    def healthy() -> bool:
+        assert proc.poll() is None, "lipstream serve exited; see artifacts/e2e/serve.log"
+        try:
+            with urllib.request.urlopen(f"{base}/healthz", timeout=harness.WAIT) as r:
+                return bool(r.status == 200)
+        except OSError:
+            return False
+
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            assert proc.poll() is None, "lipstream serve exited; see artifacts/e2e/serve.log"
-            try:
-                with urllib.request.urlopen(f"{base}/healthz", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, "lipstream serve did not answer /healthz"
-            time.sleep(0.1)
+        harness.wait_until(healthy, "lipstream serve answering /healthz", harness.START)
         yield base
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        harness.stop(proc)
         log.close()
 
 
@@ -130,7 +115,9 @@ def mic_wav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
     espeak = shutil.which("espeak-ng")
     assert espeak, "espeak-ng is required by the browser tests (apt-get install espeak-ng)"
     subprocess.run(
-        [espeak, "-v", "en-us", "-w", str(tmp / "s.wav"), SENTENCE], check=True, timeout=60
+        [espeak, "-v", "en-us", "-w", str(tmp / "s.wav"), SENTENCE],
+        check=True,
+        timeout=harness.deadline(60),
     )
     sr, x = wavfile.read(tmp / "s.wav")
     y = resample_poly(x.astype(np.float64), RATE // 150, sr // 150) if sr != RATE else x
@@ -146,7 +133,7 @@ def mic_wav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
 def analyze(base: str, wav: Path, **query: Any) -> bytes:
     qs = "&".join(f"{k}={v}" for k, v in query.items())
     req = urllib.request.Request(f"{base}/v1/analyze?{qs}", data=wav.read_bytes(), method="POST")
-    with urllib.request.urlopen(req, timeout=60) as r:
+    with urllib.request.urlopen(req, timeout=harness.deadline(60)) as r:
         return bytes(r.read())
 
 
@@ -157,7 +144,10 @@ def run_script(name: str, **kw: Any) -> dict[str, Any]:
     cmd = [node(), str(E2E / name), "--out", str(out), "--artifacts", str(ARTIFACTS)]
     for k, v in kw.items():
         cmd += [f"--{k}", str(v)]
-    proc = subprocess.run(cmd, cwd=JS, capture_output=True, text=True, timeout=SCRIPT_TIMEOUT_S)
+    # Its own process group: a time-out takes Chromium down with node.
+    proc = harness.run(
+        cmd, cwd=JS, capture_output=True, text=True, timeout=harness.deadline(SCRIPT_TIMEOUT_S)
+    )
     assert proc.returncode == 0, f"{name} failed:\n{proc.stdout}\n{proc.stderr}"
     result: dict[str, Any] = json.loads((out / name.replace(".mjs", ".json")).read_text())
     return result
@@ -194,8 +184,12 @@ def best_lag(page: np.ndarray, ref: np.ndarray, max_lag: int) -> tuple[int, floa
 def test_js_unit_tests() -> None:
     files = sorted(str(p) for p in (JS / "test").glob("*.test.mjs"))
     assert files, "no JS unit tests found"
-    proc = subprocess.run(
-        [node(), "--test", *files], cwd=JS, capture_output=True, text=True, timeout=120
+    proc = harness.run(
+        [node(), "--test", *files],
+        cwd=JS,
+        capture_output=True,
+        text=True,
+        timeout=harness.deadline(120),
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "# fail 0" in proc.stdout
@@ -209,7 +203,7 @@ def test_static_files_served(server: str) -> None:
         ("/js/lipstream/capture-worklet.js", "text/javascript"),
         ("/img/mouth/key-2.svg", "image/svg+xml"),
     ]:
-        with urllib.request.urlopen(server + path, timeout=10) as r:
+        with urllib.request.urlopen(server + path, timeout=harness.WAIT) as r:
             assert r.status == 200
             assert r.headers["Content-Type"].startswith(ctype), (path, r.headers["Content-Type"])
 

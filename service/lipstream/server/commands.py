@@ -1,4 +1,4 @@
-"""The service's sub-commands: ``serve``, ``stream``, ``subscribe``, ``healthcheck``.
+"""The service's sub-commands: ``serve``, ``stream``, ``subscribe``, ``token``, ``healthcheck``.
 
 Each ``run_*`` returns the exit code: 0 success, 2 bad input or usage (one line on
 stderr), 1 other failure (server unreachable, unhealthy).
@@ -19,11 +19,14 @@ import urllib.request
 from typing import Any
 
 from lipstream import config as config_mod
+from lipstream.analyze_cmd import FIELDS_EPILOG, FILTER_HELP
 from lipstream.core.errors import InvalidInput
-from lipstream.core.params import FILTERS, GENDERS
+from lipstream.core.params import ALLOWED_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
+from lipstream.server.auth import Role, make_token
 
 log = logging.getLogger("lipstream")
 
+DEFAULT_URL = "ws://127.0.0.1:8765"
 DEFAULT_HEALTH_URL = "http://127.0.0.1:8765/healthz"
 
 
@@ -35,42 +38,112 @@ def register(sub: Any) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML config file (env LIPSTREAM_CONFIG)")
     p.add_argument("--broker", metavar="URL", help="'memory' (default) or redis://host:port/db")
     p.add_argument("--workers", type=int, help="processes sharing the port (default 1)")
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    p.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        help="log detail on stderr (default info; env LIPSTREAM_SERVER_LOG_LEVEL)",
+    )
     p.set_defaults(func=run_serve)
 
-    p = sub.add_parser("stream", help="stream a WAV file through the service; write analyze JSON")
-    p.add_argument("audio", metavar="AUDIO.wav")
-    p.add_argument("--url", default="ws://127.0.0.1:8765", help="service URL (ws://host:port)")
-    p.add_argument("--realtime", action="store_true", help="pace the audio at its own rate")
+    p = sub.add_parser(
+        "stream",
+        help="stream a WAV file through the service; write analyze JSON",
+        description="Send a WAV file to a running service as a live stream and write what "
+        "comes back as the analyze JSON (byte for byte what `lipstream analyze` writes).",
+        epilog=FIELDS_EPILOG,
+    )
+    p.add_argument("audio", metavar="AUDIO.wav", help="WAV file (mono or stereo, PCM or float)")
+    p.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the audio at its own rate, as a microphone would (default: as fast as "
+        "the service takes it)",
+    )
     p.add_argument(
         "-o", "--output", metavar="OUT.json", help="write the JSON here (default stdout)"
     )
     _analysis_args(p)
-    p.add_argument("--room", help="publish into this room")
-    p.add_argument("--token", help="auth token (if the service has auth on)")
-    p.add_argument("--chunk-ms", type=float, default=100.0, help="audio per message (default 100)")
+    p.add_argument(
+        "--room", help="also publish into this room (subscribers of the room see the frames)"
+    )
+    p.add_argument(
+        "--token", help="publish token, if the service has auth on (see `lipstream token`)"
+    )
+    p.add_argument(
+        "--chunk-ms", type=float, default=100.0, help="audio per message in ms (default 100)"
+    )
     p.set_defaults(func=run_stream)
 
-    p = sub.add_parser("subscribe", help="print a room's mouth states as JSON lines")
-    p.add_argument("--url", default="ws://127.0.0.1:8765")
-    p.add_argument("--room", required=True)
-    p.add_argument("--token")
+    p = sub.add_parser(
+        "subscribe",
+        help="print a room's mouth states as JSON lines",
+        description="Subscribe to a room and print every message (started, mouth, ended, "
+        "...) as one JSON line, until the service closes or --count mouth states.",
+        epilog=FIELDS_EPILOG,
+    )
+    p.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
+    p.add_argument("--room", required=True, help="room to subscribe to")
+    p.add_argument(
+        "--token", help="subscribe token, if the service has auth on (see `lipstream token`)"
+    )
     p.add_argument("--count", type=int, help="stop after this many mouth states")
     p.set_defaults(func=run_subscribe)
 
     p = sub.add_parser(
+        "token",
+        help="print a token the service accepts (auth on: auth.secret set)",
+        description="Print a signed token (JWT, HS256) for one room and role, made with the "
+        "service's auth.secret: from LIPSTREAM_AUTH_SECRET or the [auth] secret of the "
+        "config file, as `lipstream serve` reads them. Clients send it as "
+        "`Authorization: Bearer TOKEN` or ?token=TOKEN.",
+    )
+    p.add_argument("--room", required=True, help="the room the token is for")
+    p.add_argument(
+        "--role",
+        required=True,
+        choices=[r.value for r in Role],
+        help="publish: may publish into the room; subscribe: may subscribe to it",
+    )
+    p.add_argument(
+        "--ttl",
+        type=float,
+        default=3600.0,
+        metavar="SECONDS",
+        help="valid for this long (default 3600)",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML config file (env LIPSTREAM_CONFIG)")
+    p.set_defaults(func=run_token)
+
+    p = sub.add_parser(
         "healthcheck", help="exit 0 if the service answers /healthz (for containers)"
     )
-    p.add_argument("--url", default=DEFAULT_HEALTH_URL)
-    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument(
+        "--url", default=DEFAULT_HEALTH_URL, help=f"URL to ask (default {DEFAULT_HEALTH_URL})"
+    )
+    p.add_argument(
+        "--timeout", type=float, default=3.0, help="seconds to wait for the answer (default 3)"
+    )
     p.set_defaults(func=run_healthcheck)
 
 
 def _analysis_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--fps", type=int, default=24)
-    p.add_argument("--gender", default="auto", choices=GENDERS)
-    p.add_argument("--lookahead-ms", type=float, default=None)
-    p.add_argument("--filter", default="streaming", choices=FILTERS)
+    p.add_argument(
+        "--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS} (default 24)"
+    )
+    p.add_argument(
+        "--gender",
+        default="auto",
+        choices=GENDERS,
+        help="speaker's formant range: auto (from pitch, default), male or female",
+    )
+    p.add_argument(
+        "--lookahead-ms",
+        type=float,
+        default=None,
+        help=f"look-ahead of the streaming filter in ms (default {DEFAULT_LOOKAHEAD_MS:g})",
+    )
+    p.add_argument("--filter", default="streaming", choices=FILTERS, help=FILTER_HELP)
     p.add_argument(
         "--set",
         action="append",
@@ -241,6 +314,25 @@ def run_subscribe(args: argparse.Namespace) -> int:
         return _fail(f"cannot reach {args.url}: {exc}", 1)
     except Exception as exc:
         return _fail(f"cannot subscribe at {args.url}: {exc}", 1)
+    return 0
+
+
+# --------------------------------------------------------------------------- token
+
+
+def run_token(args: argparse.Namespace) -> int:
+    if not (args.ttl > 0 and args.ttl < float("inf")):
+        return _fail(f"--ttl={args.ttl!r} must be a positive number of seconds")
+    try:
+        cfg = config_mod.load(file=args.config)
+    except config_mod.ConfigError as exc:
+        return _fail(str(exc))
+    if cfg.auth.secret is None:
+        return _fail(
+            "no auth.secret to sign with: set LIPSTREAM_AUTH_SECRET or [auth] secret in the "
+            "config file (the same the service reads)"
+        )
+    print(make_token(cfg.auth.secret, args.room, args.role, ttl_s=args.ttl))
     return 0
 
 
