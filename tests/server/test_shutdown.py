@@ -6,18 +6,11 @@ import asyncio
 import json
 import signal
 
-from srvutil import WAIT, serve_cli, speechlike, until_closed
+from srvutil import WAIT, speechlike, start_server, until_closed
 from websockets.asyncio.client import connect
 
+from harness import astop
 from lipstream.core.analyze import analyze_samples
-
-
-async def start_server(
-    *args: str, env: dict[str, str] | None = None
-) -> tuple[asyncio.subprocess.Process, int]:
-    """`lipstream serve --port 0 ...` in a subprocess; returns it and its port."""
-    p, port, _ = await serve_cli(*args, env=env)
-    return p, port
 
 
 async def test_sigterm_flushes_sessions_and_closes_with_1001() -> None:
@@ -52,6 +45,4 @@ async def test_sigterm_flushes_sessions_and_closes_with_1001() -> None:
         assert idle_code == 1001
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
-        if p.returncode is None:
-            p.kill()
-            await p.wait()
+        await astop(p)

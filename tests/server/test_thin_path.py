@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import sys
 
 import msgpack
 import pytest
-from srvutil import WAIT, make_config, serve_cli, speechlike, until_closed, ws_url
+from srvutil import WAIT, make_config, speechlike, until_closed, ws_url
 from websockets.asyncio.client import connect
 
+from harness import LIPSTREAM, START, aspawn, astop, await_line
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
 from lipstream.server.app import App, running
@@ -145,18 +147,27 @@ def test_loop_factory_choices(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.parametrize(("choice", "loop"), [("auto", "uvloop"), ("asyncio", "asyncio")])
 async def test_serve_on_either_loop_streams_the_analyze_frames(choice: str, loop: str) -> None:
-    """`auto` is uvloop (installed by the test extra), `asyncio` the default loop."""
-    p, port, line = await serve_cli(
-        "--log-level", "warning", env={"LIPSTREAM_SERVER_EVENT_LOOP": choice}
+    """`auto` is uvloop (installed by the test extra), `asyncio` the default loop; the
+    "listening on" line names the one in use."""
+    p = await aspawn(
+        *LIPSTREAM,
+        "serve",
+        "--port",
+        "0",
+        "--log-level",
+        "warning",
+        stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, "LIPSTREAM_SERVER_EVENT_LOOP": choice},
     )
     try:
-        assert f"loop={loop}" in line, line
+        assert p.stderr is not None
+        m, _ = await await_line(p.stderr, r"listening on http://[^ ]+:(\d+) .*loop=(\w+)", START)
+        assert m.group(2) == loop
         x = speechlike(seconds=1.0)
-        r = await client.stream_samples(f"ws://127.0.0.1:{port}", x, 16000, mouths=True)
+        url = f"ws://127.0.0.1:{m.group(1)}"
+        r = await client.stream_samples(url, x, 16000, mouths=True)
         assert r.analyze_json() == analyze_samples(x, 16000).to_json()
         p.send_signal(signal.SIGTERM)
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
-        if p.returncode is None:
-            p.kill()
-            await p.wait()
+        await astop(p)

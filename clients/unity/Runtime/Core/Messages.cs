@@ -259,6 +259,8 @@ namespace Lipstream
         public int? Worker;
         /// <summary>True when frames come as <c>mouths</c> messages (§Mouths).</summary>
         public bool Mouths;
+        /// <summary>Look-ahead in effect, in output frames; null for the offline filters or if not sent.</summary>
+        public int? LookaheadFrames;
 
         public override string Type { get { return "started"; } }
 
@@ -282,6 +284,7 @@ namespace Lipstream
                 Tuning = d.ContainsKey("tuning") ? F.Dict(d, "tuning") : null,
                 Worker = d.ContainsKey("worker") ? F.OptInt(d, "worker") : null,
                 Mouths = d.ContainsKey("mouths") && d["mouths"] is bool && (bool)d["mouths"],
+                LookaheadFrames = d.ContainsKey("lookahead_frames") ? F.OptInt(d, "lookahead_frames") : null,
             };
             if (s.V != Protocol.Version)
                 throw new ProtocolException("started v=" + s.V + " is not " + Protocol.Version);
@@ -308,6 +311,7 @@ namespace Lipstream
             if (Tuning != null) d["tuning"] = Tuning;
             if (Worker.HasValue) d["worker"] = Worker.Value;
             if (Mouths) d["mouths"] = true;
+            if (LookaheadFrames.HasValue) d["lookahead_frames"] = LookaheadFrames.Value;
             return d;
         }
     }

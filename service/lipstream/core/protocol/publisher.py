@@ -245,6 +245,9 @@ class PublishProtocol:
                     tuning=effective_tuning(session.params),
                     worker=self.worker,
                     mouths=msg.mouths,
+                    lookahead_frames=(
+                        None if latency_ms is None else session.params.lookahead_frames
+                    ),
                 )
             ]
         if isinstance(msg, End):
