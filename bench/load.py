@@ -1,7 +1,7 @@
 """Load test: N real WebSocket publishers against one server process on one core.
 
     python -m bench.load [--clients 5 10 ... 1000] [--chunk-ms 100 20] [--engine real null]
-                         [--repeats 3] [--seconds 25] [--warmup 4] [--generators 0]
+                         [--repeats 3] [--mouths] [--seconds 25] [--warmup 4] [--generators 0]
                          [--nice 0] [--no-stop] [--server-env NAME=VALUE]
                          [--out bench/out/load.json]
 
@@ -29,7 +29,8 @@ gives each ramp's boundary and their median. Each step is a fresh server:
    uniform in [0, chunk_ms), drawn from a seed that depends on N and the repeat (the
    same for both engines). Audio: the 26.7 s natural recording ``nat-mfa-acoustic_corpus``
    (bench/corpus.py, 16 kHz s16le) looped, each generator starting at a different
-   offset. After ``--seconds`` of audio: ``end``, wait for ``ended``.
+   offset. After ``--seconds`` of audio: ``end``, wait for ``ended``. With ``--mouths`` the
+   clients ask for one ``mouths`` message per chunk instead of one ``mouth`` per frame.
 3. Every generator checks itself: it measures its own event-loop lag (how late a 5 ms
    timer wakes, through the window) and the parent its CPU use. A step where a generator
    lagged (p99 over 5 ms) or used more than 80 % of a core is **invalid**: its clients'
@@ -183,19 +184,39 @@ def latency_cdf(lat_ms: Sequence[float]) -> dict[str, float]:
 # --- load generator (a child process) ---------------------------------------------------
 
 
+def message_map(counts: Sequence[int], flush: int, mouths: bool) -> tuple[list[int], list[int]]:
+    """For the n-th binary message a client receives: (the chunk it completes, or -1 if
+    none does; the frames it carries). One per frame (the last frame of a chunk completes
+    it), or with ``mouths`` one per chunk that decides frames, then the flush."""
+    chunk_of: list[int] = []
+    frames: list[int] = []
+    for k, c in enumerate(counts):
+        if mouths and c:
+            chunk_of.append(k)
+            frames.append(c)
+        elif c:
+            chunk_of += [-1] * (c - 1) + [k]
+            frames += [1] * c
+    if flush:
+        chunk_of += [-1] if mouths else [-1] * flush
+        frames += [flush] if mouths else [1] * flush
+    return chunk_of, frames
+
+
 async def _client(
-    ws: Any, i: int, spec: dict[str, Any], chunks: list[bytes], counts: list[int], t0: float
+    ws: Any,
+    i: int,
+    spec: dict[str, Any],
+    chunks: list[bytes],
+    counts: list[int],
+    flush: int,
+    t0: float,
 ) -> dict[str, Any]:
     """Client ``i`` of N on an open, started connection: stream, ``end``, wait for ``ended``."""
     dt = spec["chunk_ms"] / 1000.0
     start = t0 + spec["phases"][i]
     w0, w1 = t0 + spec["warmup"], t0 + spec["seconds"] - 0.5
-    last_of: dict[int, int] = {}  # frame number → the chunk whose last decided frame it is
-    f = 0
-    for k, c in enumerate(counts):
-        f += c
-        if c:
-            last_of[f - 1] = k
+    chunk_of, carried = message_map(counts, flush, spec.get("mouths", False))
     sent_at = [0.0] * len(chunks)
     lat: list[float] = []
     lag: list[float] = []
@@ -204,13 +225,13 @@ async def _client(
     async def receiver() -> None:
         n = 0
         async for msg in ws:
-            if isinstance(msg, bytes):  # a msgpack mouth message; order is guaranteed
+            if isinstance(msg, bytes):  # msgpack mouth (or mouths); order is guaranteed
                 now = time.monotonic()
-                k = last_of.get(n)
-                if k is not None and sent_at[k] and w0 <= sent_at[k] <= w1:
+                k = chunk_of[n] if n < len(chunk_of) else -1
+                if k >= 0 and sent_at[k] and w0 <= sent_at[k] <= w1:
                     lat.append(round((now - sent_at[k]) * 1000.0, 3))
+                out["frames"] += carried[n] if n < len(carried) else 1
                 n += 1
-                out["frames"] = n
             else:
                 m = json.loads(msg)
                 if m.get("type") == "ended":
@@ -256,7 +277,8 @@ async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
 
     chunks = stream_chunks(spec["seconds"], spec["chunk_ms"], spec["offset_s"])
     counts, flush = frames_per_chunk(chunks, spec.get("engine", "real"))
-    start_msg = json.dumps({"type": "start", "v": 1, "sample_rate": SR})
+    start = {"type": "start", "v": 1, "sample_rate": SR}
+    start_msg = json.dumps({**start, "mouths": True} if spec.get("mouths") else start)
     sem = asyncio.Semaphore(32)
     errors: list[str] = []
 
@@ -278,7 +300,7 @@ async def _generator(spec: dict[str, Any]) -> dict[str, Any]:
     ids = list(spec["clients"])[: len(conns)]
     own = asyncio.ensure_future(_own_lag(t0 + spec["warmup"], t0 + spec["seconds"] - 0.5))
     res = await asyncio.gather(
-        *(_client(ws, i, spec, chunks, counts, t0) for ws, i in zip(conns, ids, strict=True))
+        *(_client(ws, i, spec, chunks, counts, flush, t0) for ws, i in zip(conns, ids, strict=True))
     )
     own_lag = await own
     expected = sum(counts) + flush
@@ -493,9 +515,11 @@ def run_step(
     *,
     engine: str = "real",
     seed: int = 0,
+    mouths: bool = False,
 ) -> dict[str, Any]:
     """One load step; ``cpus`` = (server CPUs, generator CPUs), default :func:`cores`;
-    ``generators`` 0: :func:`generator_count`; ``seed`` draws the arrival phases."""
+    ``generators`` 0: :func:`generator_count`; ``seed`` draws the arrival phases;
+    ``mouths``: the clients ask for one ``mouths`` message per chunk (PROTOCOL.md)."""
     if engine not in ENGINES:
         raise ValueError(f"engine={engine!r} not in {ENGINES}")
     srv_cpus, gen_cpus = cpus or cores()
@@ -543,6 +567,7 @@ def run_step(
                 "clients": list(range(j, n, g)),
                 "phases": phase,
                 "engine": engine,
+                "mouths": mouths,
                 "chunk_ms": chunk_ms,
                 "seconds": seconds,
                 "warmup": warmup,
@@ -614,6 +639,7 @@ def run_step(
     gen_lag = [r.get("own_lag_p99_ms", float("nan")) for r in results]
     row: dict[str, Any] = {
         "engine": engine,
+        "mouths": mouths,
         "clients": n,
         "chunk_ms": chunk_ms,
         "seed": seed,
@@ -695,8 +721,9 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     for r in rows:
         cdf = r.get("client_latency_cdf") or {}
         shares = " / ".join(f"{100 * cdf.get(f'<={b}', float('nan')):.1f}" for b in (15, 20, 25))
+        engine = r.get("engine", "real") + (" (mouths)" if r.get("mouths") else "")
         out.append(
-            f"| {r.get('engine', 'real')} "
+            f"| {engine} "
             f"| {r['chunk_ms']} ms | {r['clients']} | {100 * r['server_core_use']:.0f} % "
             f"| {r['cpu_ms_per_audio_s']:.2f} "
             f"| {r['server_p50_ms']:.2f} / {r['server_p99_ms']:.2f} "
@@ -824,6 +851,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--chunk-ms", type=int, nargs="+", default=[100, 20], choices=[20, 100])
     ap.add_argument("--engine", nargs="+", default=list(ENGINES), choices=ENGINES)
     ap.add_argument("--repeats", type=int, default=3, help="ramps per chunk size and engine")
+    ap.add_argument(
+        "--mouths",
+        action="store_true",
+        help="clients ask for one 'mouths' message per chunk instead of one 'mouth' per frame",
+    )
     ap.add_argument("--seconds", type=float, default=25.0, help="audio per client per step")
     ap.add_argument("--warmup", type=float, default=4.0, help="seconds before the window")
     ap.add_argument(
@@ -885,6 +917,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         server_env,
                         engine=engine,
                         seed=1_000_003 * repeat + n,
+                        mouths=args.mouths,
                     )
                     row["repeat"] = repeat
                     ramp.append(row)

@@ -13,6 +13,7 @@ from bench.load import (
     helper_env,
     latency_cdf,
     markdown,
+    message_map,
     phases,
     run_step,
     server_environ,
@@ -32,12 +33,16 @@ def test_two_clients_produce_a_clean_row() -> None:
 
 
 def test_the_null_engine_row_predicts_every_frame_too() -> None:
-    """The do-nothing engine (transport only) goes through the same harness."""
-    row = run_step(n=2, chunk_ms=100, seconds=2.5, warmup=0.5, generators=2, engine="null")
-    assert row["engine"] == "null" and row["errors"] == 0, row["error_examples"]
+    """The do-nothing engine (transport only) goes through the same harness, here with
+    clients that ask for mouths messages."""
+    row = run_step(
+        n=2, chunk_ms=100, seconds=2.5, warmup=0.5, generators=2, engine="null", mouths=True
+    )
+    assert row["engine"] == "null" and row["mouths"], row
+    assert row["errors"] == 0, row["error_examples"]
     assert row["frames_received"] > 0 and row["missing"] == 0
     assert row["generators"] == 2 and math.isfinite(row["generator_lag_p99_ms"])
-    assert "| null | 100 ms | 2 |" in markdown([row])
+    assert "| null (mouths) | 100 ms | 2 |" in markdown([row])
 
 
 def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -56,6 +61,17 @@ def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
     for env in (srv, gen):  # this checkout's bench and lipstream come first
         first = env["PYTHONPATH"].split(os.pathsep)[:2]
         assert first == [str(REPO_ROOT), str(REPO_ROOT / "service")]
+
+
+def test_message_map_of_mouth_and_mouths() -> None:
+    counts, flush = [0, 2, 3, 0, 1], 2
+    # one message per frame: the last frame of a chunk completes it
+    assert message_map(counts, flush, False) == (
+        [-1, 1, -1, -1, 2, 4, -1, -1],
+        [1] * 8,
+    )
+    # one message per chunk that decides frames, then the flush
+    assert message_map(counts, flush, True) == ([1, 2, 4, -1], [2, 3, 1, 2])
 
 
 def test_phases_buckets_generators_and_boundaries() -> None:
