@@ -171,3 +171,36 @@ async def test_serve_on_either_loop_streams_the_analyze_frames(choice: str, loop
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
     finally:
         await astop(p)
+
+
+# --- metrics as plain numbers ------------------------------------------------------------
+
+
+def test_fast_metrics_export_what_prometheus_client_would() -> None:
+    """The per-message metrics give the samples a Counter / Histogram would (``le`` is
+    inclusive, as in Prometheus), read when the registry is scraped."""
+    from prometheus_client import CollectorRegistry, Counter, Histogram
+
+    from lipstream.server.metrics import CHUNK_BUCKETS, Metrics
+
+    ours, theirs = CollectorRegistry(), CollectorRegistry()
+    m = Metrics.create(ours)
+    h = Histogram("lipstream_chunk_processing_seconds", "x", buckets=CHUNK_BUCKETS, registry=theirs)
+    c = Counter("lipstream_frames_sent", "x", ["role"], registry=theirs)
+    for x in (0.0025, 0.0, 0.019, 0.02, 0.0201, 3.0):
+        m.chunk_seconds.observe(x)
+        h.observe(x)
+    m.frames_sent.values["subscribe"] += 7
+    c.labels(role="subscribe").inc(7)
+
+    def samples(reg: CollectorRegistry) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+        return {
+            (s.name, tuple(sorted(s.labels.items()))): s.value
+            for fam in reg.collect()
+            for s in fam.samples
+            if not s.name.endswith("_created")
+        }
+
+    got, want = samples(ours), samples(theirs)
+    assert {k: v for k, v in got.items() if k in want} == want
+    assert got[("lipstream_frames_sent_total", (("role", "publish"),))] == 0

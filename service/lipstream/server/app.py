@@ -187,8 +187,10 @@ class App:
         self.worker = worker
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = Metrics.create(self.registry)
-        #: the per-message metrics: plain numbers, read by the registry when scraped
-        self._hot = self.metrics.hot
+        # The per-message metrics: plain numbers, read by the registry when scraped.
+        self._audio = self.metrics.audio_seconds.values
+        self._frames = self.metrics.frames_sent.values
+        self._chunk = self.metrics.chunk_seconds
         self.hub = Hub()
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
@@ -392,7 +394,7 @@ class App:
             except InvalidInput as exc:
                 done(400)
                 return http.error_response(conn, 400, "bad_settings", str(exc))
-        self._hot.audio_analyze += seconds
+        self._audio["analyze"] += seconds
         done(200)
         return http.response(conn, 200, data, ctype)
 
@@ -473,7 +475,7 @@ class App:
             session_factory=self.session_factory,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
-        hot = self._hot
+        audio, chunk = self._audio, self._chunk
         waker = Waker(lim.idle_timeout_s)
         self._publishers.add(waker)
         client_open = True
@@ -497,8 +499,8 @@ class App:
                     before = proto.samples
                     out = await self._receive(proto, got)
                     if isinstance(got, bytes) and proto.start is not None:
-                        hot.observe_chunk(time.perf_counter() - t0)
-                        hot.audio_live += (proto.samples - before) / proto.start.sample_rate
+                        chunk.observe(time.perf_counter() - t0)
+                        audio["live"] += (proto.samples - before) / proto.start.sample_rate
                 await self._emit(ws, proto, route.room, out)
                 if proto.state in (State.ENDED, State.FAILED):
                     last = out[-1] if out else None
@@ -553,12 +555,12 @@ class App:
             return
         fmt = proto.start.format if proto.start is not None else "json"
         self._relay(room, out)
-        hot = self._hot
+        frames = self._frames
         for m in out:
             if isinstance(m, Mouth):
-                hot.frames_publish += 1
+                frames["publish"] += 1
             elif isinstance(m, Mouths):
-                hot.frames_publish += len(m.frames)
+                frames["publish"] += len(m.frames)
             elif isinstance(m, Error):
                 self.metrics.protocol_errors.labels(reason=m.code.value).inc()
                 log.info("session %s: %s: %s", proto.session_id, m.code.value, m.message)
@@ -600,7 +602,7 @@ class App:
 
     async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
         if isinstance(m, Mouth):
-            self._hot.frames_subscribe += 1
+            self._frames["subscribe"] += 1
         await ws.send(encode(m, fmt))
 
     async def _send_queued(self, ws: ServerConnection, sub: Subscription, fmt: str) -> None:

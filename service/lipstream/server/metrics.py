@@ -5,10 +5,11 @@ the protocol's :class:`~lipstream.core.protocol.ErrorCode` values, ``op`` ∈ {p
 subscribe, connect}. No session ids, rooms or addresses.
 
 The metrics that change on every audio message or frame (audio seconds, frames sent,
-chunk processing time) are :class:`HotCounters`: plain Python numbers that the handlers
-add to, read by the registry only when it is scraped. A prometheus_client ``Counter``
-or ``Histogram`` takes a lock and looks up its child on every update, which at a few
-hundred sessions was a measurable share of the server's own CPU.
+chunk processing time) are :class:`FastCounter` / :class:`FastHistogram`: plain Python
+numbers that the handlers add to, read by the registry only when it is scraped. A
+prometheus_client ``Counter`` or ``Histogram`` takes a lock and looks up its child on
+every update, which at a few hundred sessions was a measurable share of the server's
+own CPU.
 """
 
 from __future__ import annotations
@@ -52,59 +53,75 @@ LAG_BUCKETS = (5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.25, 1.0)
 STEP_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
-class HotCounters(Collector):
-    """The per-message metrics as plain numbers; a collector that exports them on scrape.
+class FastCounter(Collector):
+    """A counter with one label, as plain numbers: ``c.values[label_value] += x``.
 
-    Handlers add to the attributes directly (``hot.frames_publish += n``) and call
-    :meth:`observe_chunk`; nothing is locked (one event loop owns the object).
+    Exported as ``<name>_total`` when the registry is scraped. Nothing is locked: one
+    event loop owns it (a prometheus_client ``Counter`` locks, and looks its child up by
+    label, on every ``inc``).
     """
 
-    def __init__(self) -> None:
-        self.audio_live = 0.0
-        self.audio_analyze = 0.0
-        self.frames_publish = 0
-        self.frames_subscribe = 0
-        #: per-bucket (not cumulative) counts of CHUNK_BUCKETS, + one for +Inf
-        self.chunk_counts = [0] * (len(CHUNK_BUCKETS) + 1)
-        self.chunk_sum = 0.0
+    def __init__(self, name: str, documentation: str, label: str, values: tuple[str, ...]):
+        self.name, self.documentation = name, documentation
+        #: label names, as prometheus_client's metrics keep them
+        self._labelnames = (label,)
+        self.values = dict.fromkeys(values, 0.0)
 
-    def observe_chunk(self, seconds: float) -> None:
-        self.chunk_counts[bisect.bisect_left(CHUNK_BUCKETS, seconds)] += 1
-        self.chunk_sum += seconds
+    def _family(self) -> CounterMetricFamily:
+        return CounterMetricFamily(self.name, self.documentation, labels=self._labelnames)
+
+    def describe(self) -> list[Metric]:
+        return [self._family()]
 
     def collect(self) -> Iterator[Metric]:
-        audio = CounterMetricFamily(
-            "lipstream_audio_seconds",
-            "Seconds of audio analysed (live sessions and /v1/analyze)",
-            labels=["source"],
+        family = self._family()
+        for value, n in self.values.items():
+            family.add_metric([value], n)
+        yield family
+
+
+class FastHistogram(Collector):
+    """A histogram without labels, as plain numbers: ``h.observe(x)`` (a bisect and two
+    adds), exported when the registry is scraped."""
+
+    def __init__(self, name: str, documentation: str, buckets: tuple[float, ...]):
+        self.name, self.documentation = name, documentation
+        self._labelnames: tuple[str, ...] = ()
+        self.buckets = buckets
+        #: per-bucket (not cumulative) counts of ``buckets``, and one for +Inf
+        self.counts = [0] * (len(buckets) + 1)
+        self.sum = 0.0
+
+    def observe(self, value: float) -> None:
+        self.counts[bisect.bisect_left(self.buckets, value)] += 1
+        self.sum += value
+
+    def _family(self, buckets: list[tuple[str, float]] | None = None) -> HistogramMetricFamily:
+        return HistogramMetricFamily(
+            self.name,
+            self.documentation,
+            buckets=buckets,
+            sum_value=self.sum if buckets is not None else None,
         )
-        audio.add_metric(["live"], self.audio_live)
-        audio.add_metric(["analyze"], self.audio_analyze)
-        yield audio
-        frames = CounterMetricFamily(
-            "lipstream_frames_sent", "Mouth-state messages sent", labels=["role"]
-        )
-        frames.add_metric(["publish"], self.frames_publish)
-        frames.add_metric(["subscribe"], self.frames_subscribe)
-        yield frames
+
+    def describe(self) -> list[Metric]:
+        return [self._family()]
+
+    def collect(self) -> Iterator[Metric]:
         cum, acc = [], 0
-        for le, n in zip((*CHUNK_BUCKETS, float("inf")), self.chunk_counts, strict=True):
+        for le, n in zip((*self.buckets, float("inf")), self.counts, strict=True):
             acc += n
-            cum.append((repr(le) if le != float("inf") else "+Inf", float(acc)))
-        yield HistogramMetricFamily(
-            "lipstream_chunk_processing_seconds",
-            "Wall time to analyse one audio message",
-            buckets=cum,
-            sum_value=self.chunk_sum,
-        )
+            cum.append(("+Inf" if le == float("inf") else repr(le), float(acc)))
+        yield self._family(cum)
 
 
 @dataclass(frozen=True, slots=True)
 class Metrics:
     sessions_active: Gauge
     subscribers_active: Gauge
-    #: audio seconds, frames sent and chunk processing time
-    hot: HotCounters
+    audio_seconds: FastCounter
+    frames_sent: FastCounter
+    chunk_seconds: FastHistogram
     protocol_errors: Counter
     dropped_frames: Counter
     broker_errors: Counter
@@ -115,8 +132,23 @@ class Metrics:
 
     @classmethod
     def create(cls, registry: CollectorRegistry) -> Metrics:
-        hot = HotCounters()
-        registry.register(hot)
+        # The three that change on every audio message or frame (see the module).
+        audio = FastCounter(
+            "lipstream_audio_seconds",
+            "Seconds of audio analysed (live sessions and /v1/analyze)",
+            "source",
+            ("live", "analyze"),
+        )
+        frames = FastCounter(
+            "lipstream_frames_sent", "Mouth-state messages sent", "role", ("publish", "subscribe")
+        )
+        chunk = FastHistogram(
+            "lipstream_chunk_processing_seconds",
+            "Wall time to analyse one audio message",
+            CHUNK_BUCKETS,
+        )
+        for c in (audio, frames, chunk):
+            registry.register(c)
         return cls(
             sessions_active=Gauge(
                 "lipstream_sessions_active", "Publisher sessions open", registry=registry
@@ -124,7 +156,9 @@ class Metrics:
             subscribers_active=Gauge(
                 "lipstream_subscribers_active", "Subscriber connections open", registry=registry
             ),
-            hot=hot,
+            audio_seconds=audio,
+            frames_sent=frames,
+            chunk_seconds=chunk,
             protocol_errors=Counter(
                 "lipstream_protocol_errors",
                 "Connections closed with a protocol error, by error code",
