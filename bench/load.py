@@ -20,10 +20,10 @@ gives each ramp's boundary and their median. Each step is a fresh server:
    ``max_sessions_per_client`` raised to N + 16 (every client is 127.0.0.1) and those of
    ``--server-env``; the load generators keep this process's environment. One warm-up
    session of 1 s, then the idle RSS baseline.
-2. Load-generator processes (``python -m bench.load --_generator``), pinned to the
-   remaining CPUs: ``--generators`` of them, or with 0 (the default) one per 100 clients
-   and at least 2, each running its share of the N clients as asyncio websockets
-   connections. All connect and get ``started`` first; then, from a common
+2. Load-generator processes (``python -m bench.load --_generator``, on uvloop when it is
+   installed), pinned to the remaining CPUs: ``--generators`` of them, or with 0 (the
+   default) one per 100 clients and at least 2, each running its share of the N clients
+   as asyncio websockets connections. All connect and get ``started`` first; then, from a common
    ``time.monotonic()`` instant t0 (CLOCK_MONOTONIC is system-wide), client i sends
    chunk k at t0 + φ_i + k·chunk_ms: real-time pace, each client at a random phase φ_i
    uniform in [0, chunk_ms), drawn from a seed that depends on N and the repeat (the
@@ -326,7 +326,13 @@ def generator_main() -> int:
         os.sched_setaffinity(0, set(spec["cpus"]))
     if spec.get("nice"):
         os.nice(spec["nice"])
-    res = asyncio.run(_generator(spec))
+    from lipstream.server.commands import loop_factory
+
+    # The server's own choice (uvloop when installed): a cheaper loop for the generator.
+    factory = loop_factory("auto")
+    with asyncio.Runner(loop_factory=factory) as runner:
+        res = runner.run(_generator(spec))
+    res["loop"] = "asyncio" if factory is None else "uvloop"
     print("RESULT " + json.dumps(res), flush=True)
     return 0
 
@@ -644,6 +650,7 @@ def run_step(
         "chunk_ms": chunk_ms,
         "seed": seed,
         "generators": len(gens),
+        "generator_loop": sorted({r.get("loop", "asyncio") for r in results}),
         "seconds": seconds,
         "window_s": w1 - w0,
         "server_core_use": (c1 - c0) / (w1 - w0),

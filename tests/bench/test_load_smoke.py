@@ -42,6 +42,7 @@ def test_the_null_engine_row_predicts_every_frame_too() -> None:
     assert row["errors"] == 0, row["error_examples"]
     assert row["frames_received"] > 0 and row["missing"] == 0
     assert row["generators"] == 2 and math.isfinite(row["generator_lag_p99_ms"])
+    assert row["generator_loop"] == ["uvloop"]  # the test extra installs it
     assert "| null (mouths) | 100 ms | 2 |" in markdown([row])
 
 
