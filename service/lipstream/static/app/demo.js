@@ -9,6 +9,7 @@ import {
   visemeFromKey,
   visemeOf,
 } from "/js/lipstream/lipstream.js";
+import { kv, label } from "/app/ui.js";
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -29,21 +30,37 @@ const DEFAULT_KEYS = KEYS.map((_, k) => `/img/mouth/key-${k}.svg`);
 let keyImages = [...DEFAULT_KEYS];
 const visemeImage = (name) => `/img/mouth/${name}.svg`;
 
+/** The drawings in use, each labelled: the three key images, then the viseme shapes. */
 function showChips() {
   const chips = $("chips");
   chips.replaceChildren();
-  const all = [...keyImages.map((src, k) => [src, `key ${k}: ${KEYS[k]}`, `k${k}`]), ...VISEMES.map((v) => [visemeImage(v), v, v])];
-  for (const [src, title, id] of all) {
+  const heading = (text) => {
+    const h = document.createElement("h3");
+    h.textContent = text;
+    return h;
+  };
+  const chip = (src, caption, id) => {
+    const fig = document.createElement("figure");
+    fig.className = "chip";
+    fig.dataset.id = id;
     const img = new Image();
     img.src = src;
-    img.title = title;
-    img.dataset.id = id;
-    chips.append(img);
-  }
+    img.alt = caption;
+    const cap = document.createElement("figcaption");
+    cap.textContent = caption;
+    fig.append(img, cap);
+    return fig;
+  };
+  chips.append(
+    heading("Key images (three key images style)"),
+    ...keyImages.map((src, k) => chip(src, `${k} ${label(KEYS[k])}`, `k${k}`)),
+    heading("Viseme shapes (eight viseme shapes style)"),
+    ...VISEMES.map((v) => chip(visemeImage(v), label(v), v)),
+  );
 }
 
 function highlightChip(id) {
-  for (const img of $("chips").children) img.classList.toggle("on", img.dataset.id === id);
+  for (const fig of $("chips").querySelectorAll(".chip")) fig.classList.toggle("on", fig.dataset.id === id);
 }
 
 function setKeyImages(files) {
@@ -108,15 +125,6 @@ function draw(img, frame) {
 let client = null;
 let lastFrame = null;
 const scheduler = new MouthScheduler();
-
-function kv(table, obj) {
-  table.replaceChildren();
-  for (const [k, v] of Object.entries(obj)) {
-    const tr = table.insertRow();
-    tr.insertCell().textContent = k;
-    tr.insertCell().textContent = Array.isArray(v) ? v.join(", ") : String(v);
-  }
-}
 
 function showLatency() {
   const a = state.started?.latency_ms;
