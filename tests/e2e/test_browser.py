@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -305,10 +307,23 @@ def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -
     assert res["reconnects"] >= 1
     assert any(f["session"] != first for f in res["frames"])
 
+    # Readable at 1280 and 390 px: no horizontal scrolling, every row of the session and
+    # frame tables as text (the session's tuning as names and values, not
+    # "[object Object]"), and each of the twelve drawings labelled.
+    for name in ("layoutWide", "layoutPhone"):
+        lay = res[name]
+        assert_readable(lay, name)
+        tuning = next(r["text"][1] for r in lay["rows"] if r["text"][0] == "tuning")
+        assert "tau1 " in tuning and "smoothing " in tuning, tuning
+        chips = lay["chips"]
+        assert len(chips) == 12, chips
+        assert all(c["caption"].strip() and c["visible"] and not c["clipped"] for c in chips), chips
+        captions = [c["caption"] for c in chips]
+        assert captions[:3] == ["0 closed", "1 partly open", "2 open"], captions
+        assert "strongly rounded" in captions and "silent" in captions, captions
+
 
 # --- the director console -----------------------------------------------------------------
-
-FORMAT_ERROR = "not in ("  # the server's refusal of a format it does not write yet
 
 
 def check_export(fmt: str, data: bytes) -> None:
@@ -353,9 +368,12 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
     # It plotted: lip-height line, waveform and open-key blocks are on the canvas.
     plot = res["plot"]
     assert plot["lip"] > 200 and plot["wave"] > 200 and plot["keyOpen"] > 20, plot
+    assert_no_joined_sessions(plot)
 
     # Settings were applied to the running stream: each change restarted the session.
-    assert res["started"]["gender"] == "female" and res["started"]["fps"] == 30
+    log = res["startedLog"]
+    before, tau, smooth, after_refusal = log
+    assert after_refusal["gender"] == "female" and after_refusal["fps"] == 30
     assert res["restarts"] >= 5 and res["sessions"] >= 5
     by_session: dict[str, list[dict[str, Any]]] = {}
     for f in res["frames"]:
@@ -363,8 +381,6 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
     assert any(fs[0]["dur"] == pytest.approx(1 / 30) and len(fs) > 10 for fs in by_session.values())
     # τ1 and smoothing went to the server in start.tuning; each session echoed them.
     assert res["tuningSupported"] is True
-    log = res["startedLog"]
-    before, tau, smooth, after_refusal = log
     # The first session ran on the engine's defaults (which the controls then showed).
     assert before["tuning"]["tau1"] != 0.03 and before["tuning"]["smoothing"] != 9
     assert tau["tuning"]["tau1"] == 0.03
@@ -373,39 +389,118 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
     assert len({before["session"], tau["session"], smooth["session"]}) == 3
     # Wider smoothing reaches further ahead: the session's announced latency grew with it.
     assert smooth["latency_samples"] > tau["latency_samples"]
-    assert sum(f["session"] == smooth["session"] for f in res["frames"]) > 10
-    # smoothing=4 (even) was refused with the value named, and the page went back to 9.
+    # smoothing=4 (even) was refused with the value named, and the page went back to 9;
+    # the status line says so (not just "streaming").
     assert "smoothing=4" in res["tuningError"] and after_refusal["tuning"]["smoothing"] == 9
-    assert res["controls"]["tau1"] == "0.03" and res["controls"]["smoothing"] == "9"
+    status = res["statusAfterRefusal"]
+    assert "streaming" in status and "refused" in status and "smoothing=4" in status, status
+    assert "smoothing=9" in status, status
+
+    # The layout: nothing wider than the window at 1280 and 390 px, every row of the
+    # session table readable (no "[object Object]", nothing clipped or in the next panel).
+    for name in ("layoutPlaying", "layoutWide", "layoutPhone"):
+        assert_readable(res[name], name)
+    rows = {r["text"][0]: r["text"][1] for r in res["layoutWide"]["rows"]}
+    assert "tau1 0.03" in rows["tuning"] and "smoothing 9" in rows["tuning"], rows["tuning"]
+    assert "rhubarb" in rows["outputs"], rows
+    # On a phone the plot is drawn at its real size (not a 1400 px drawing shrunk to a
+    # strip): tall enough to read, one canvas pixel per screen pixel, a shorter window.
+    phone = res["plotPhone"]
+    assert phone["cssHeight"] >= 240 and phone["cssWidth"] <= 390, phone
+    assert phone["width"] == round(phone["cssWidth"] * phone["dpr"]) and phone["dpr"] >= 1
+    assert phone["windowS"] == 3 and phone["lip"] > 100, phone
+    # The legend names every key image and viseme colour.
+    keys = {e["text"]: e["colour"] for e in res["legend"] if e["group"] == "key"}
+    visemes = {e["text"]: e["colour"] for e in res["legend"] if e["group"] == "viseme"}
+    assert set(keys) == {"0 closed", "1 partly open", "2 open"}, keys
+    assert {"closed", "strongly spread", "neutral", "tightly rounded", "silent"} <= set(visemes)
+    assert len(visemes) == 9 and len(set(visemes.values())) == 9, visemes
+    assert len(set(keys.values())) == 3, keys
+
+    # Typing τ1 and clicking Stop stopped the running session: no new session first.
+    b, a = res["beforeStop"], res["afterStop"]
+    assert a["sessions"] == b["sessions"] and a["session"] == b["session"], (b, a)
+    assert a["ended"]["session"] == b["session"] and a["ended"]["frames"] > 30, a
+    assert a["status"] == f"done: {a['ended']['frames']} frames", a
+    assert a["tau1"] == "0.04"  # kept for the next stream
+    assert res["plotStopped"]["lip"] > 200, "the plot was wiped by Stop"
+    # The second stream on the page started with it, and its trace is its own.
+    second = res["second"]
+    assert second["tuning"]["tau1"] == 0.04 and second["session"] != b["session"]
+    two = res["plotTwo"]
+    assert_no_joined_sessions(two)
+    trace_of = {t["session"]: t for t in two["traces"]}
+    first_t, second_t = trace_of[b["session"]], trace_of[second["session"]]
+    # Both are on screen, with a gap between them (where a joining line would be drawn).
+    assert second_t["x0"] - first_t["x1"] > 8, (first_t, second_t)
     assert res["fileEnded"]["type"] == "ended"
 
-    # Exports: json is always there and must match the server's analysis with the settings.
+    # Exports: every format answers 200, is named after the file, and is exactly what the
+    # server's analysis in that format gives with the settings the controls show.
+    hint = res["exportHintPlaying"]
+    assert "speech-48k-x3.wav" in hint and "load a WAV" not in hint, hint
     by_fmt = {e["format"]: e for e in res["exports"]}
-    assert set(by_fmt) == {
-        "json",
-        "rhubarb-tsv",
-        "rhubarb-json",
-        "rhubarb-xml",
-        "moho",
-        "aejsx",
-        "csv",
+    names = {
+        "json": "lipstream.json",
+        "rhubarb-tsv": "rhubarb.tsv",
+        "rhubarb-json": "rhubarb.json",
+        "rhubarb-xml": "rhubarb.xml",
+        "moho": "dat",
+        "aejsx": "jsx",
+        "csv": "csv",
     }
-    exported = json.loads(Path(by_fmt["json"]["path"]).read_bytes())
-    settings = {"format": "json", "fps": 30, "gender": "female"}
-    # All four controls go with the export: τ1 and smoothing as set, τ2 and α as echoed.
-    t = smooth["tuning"]
-    tuned = json.loads(
-        analyze(server, wav, **settings, tau1=0.03, tau2=t["tau2"], alpha=t["alpha"], smoothing=9)
-    )
-    assert exported == tuned
+    assert set(by_fmt) == set(names)
+    t = second["tuning"]
+    settings = {
+        "fps": 30,
+        "gender": "female",
+        "tau1": 0.04,
+        "tau2": t["tau2"],
+        "alpha": t["alpha"],
+        "smoothing": 9,
+    }
+    assert res["controls"] == {k: str(settings[k]) for k in ("tau1", "tau2", "alpha", "smoothing")}
+    for fmt, e in by_fmt.items():
+        assert e["status"] == 200, e
+        assert e["downloaded"] == e["filename"] == f"speech-48k-x3.{names[fmt]}", e
+        data = Path(e["path"]).read_bytes()
+        check_export(fmt, data)
+        assert data == analyze(server, wav, format=fmt, **settings), fmt
     # The settings change this file's frames: the export is not the untuned analysis.
-    untuned = json.loads(analyze(server, wav, **settings))
-    assert [f["lip_height"] for f in tuned["frames"]] != [
+    untuned = json.loads(analyze(server, wav, format="json", fps=30, gender="female"))
+    exported = json.loads(Path(by_fmt["json"]["path"]).read_bytes())
+    assert [f["lip_height"] for f in exported["frames"]] != [
         f["lip_height"] for f in untuned["frames"]
     ]
-    for fmt, e in by_fmt.items():
-        if e["status"] == 200:
-            check_export(fmt, Path(e["path"]).read_bytes())
-        else:
-            # Formats still being added on the server side are refused by name (400).
-            assert e["status"] == 400 and FORMAT_ERROR in e["error"] and fmt in e["error"], e
+
+    # A microphone take is exported as one, under its own name.
+    assert "microphone take" in res["micHint"] and "speech-48k" not in res["micHint"]
+    m = res["micExport"]
+    assert m["status"] == 200 and re.fullmatch(r"mic-take-\d{8}-\d{6}\.csv", m["downloaded"]), m
+    check_export("csv", Path(m["path"]).read_bytes())
+
+
+def assert_readable(lay: dict[str, Any], name: str) -> None:
+    """No horizontal scrolling, no element out of its panel, every table row readable."""
+    assert lay["scrollWidth"] <= lay["width"], (name, lay["scrollWidth"], lay["width"])
+    assert not lay["outside"], (name, lay["outside"])
+    assert lay["rows"], name
+    for r in lay["rows"]:
+        assert not r["clipped"], (name, r)
+        assert all(c.strip() for c in r["text"]), (name, r)
+        assert not any("[object" in c for c in r["text"]), (name, r)
+
+
+def assert_no_joined_sessions(plot: dict[str, Any]) -> None:
+    """Each session is one trace, drawn left to right, and between two sessions' traces
+    the lip lane has no lip-height pixel: no line joins one session to the next."""
+    traces = sorted(plot["traces"], key=lambda t: t["x0"])
+    assert traces, plot["traces"]
+    sessions = [t["session"] for t in traces]
+    assert len(set(sessions)) == len(sessions), sessions
+    assert all(t["increasing"] for t in traces), traces
+    cols = plot["lipCols"]
+    for a, b in itertools.pairwise(traces):
+        lo, hi = int(a["x1"]) + 3, int(b["x0"]) - 2  # the 2 px line's own width
+        assert a["x1"] <= b["x0"] + 1, ("traces overlap", a, b)
+        assert sum(cols[lo:hi]) == 0, ("a line joins two sessions", a, b, cols[lo:hi])

@@ -66,3 +66,38 @@ export function writeResults(dir, name, obj) {
   mkdirSync(dir, { recursive: true });
   writeFileSync(join(dir, name), JSON.stringify(obj, null, 1));
 }
+
+/**
+ * What a reader sees of the page's layout: the page's width against the window's (no
+ * horizontal scrolling), every row of the given key/value tables as text with whether
+ * it is clipped or sticks out of its panel, and any element that sticks out of its panel
+ * (text running into the next one).
+ */
+export async function layout(page, tables) {
+  return page.evaluate((sels) => {
+    const out = (el) => {
+      const s = el.closest("section")?.getBoundingClientRect();
+      const r = el.getBoundingClientRect();
+      return !!s && r.width > 0 && (r.right > s.right + 1 || r.left < s.left - 1);
+    };
+    const rows = [];
+    for (const sel of sels) {
+      for (const tr of document.querySelectorAll(`${sel} tr`)) {
+        const cells = [...tr.cells];
+        rows.push({
+          table: sel,
+          text: cells.map((c) => c.innerText),
+          clipped: cells.some((c) => c.scrollWidth > c.clientWidth + 1 || out(c)),
+        });
+      }
+    }
+    const name = (el) => el.id || `${el.tagName.toLowerCase()}.${el.className}`;
+    return {
+      width: window.innerWidth,
+      scrollWidth: document.documentElement.scrollWidth,
+      rows,
+      outside: [...document.querySelectorAll("section *")].filter(out).map(name).slice(0, 20),
+    };
+  }, tables);
+}
+

@@ -12,7 +12,7 @@ import { join } from "node:path";
 
 import { encodeWav } from "../../src/resample.js";
 
-import { args, launch, until, watchPage, writeResults } from "./browser.mjs";
+import { args, launch, layout, until, watchPage, writeResults } from "./browser.mjs";
 
 const a = args();
 if (!a) {
@@ -61,6 +61,23 @@ try {
   await page.screenshot({ path: join(a.artifacts, "demo-silence.png"), fullPage: true });
   await watcher.screenshot({ path: join(a.artifacts, "demo-watcher.png"), fullPage: true });
 
+  // What a reader sees: the session and frame tables, and each drawing's label, at 1280
+  // and at 390 px (a phone).
+  const chips = () =>
+    page.evaluate(() =>
+      [...document.querySelectorAll("#chips .chip")].map((c) => {
+        const cap = c.querySelector("figcaption");
+        const r = cap?.getBoundingClientRect();
+        return { id: c.dataset.id, caption: cap?.innerText ?? "", visible: !!r && r.width > 0 && r.height > 0, clipped: !!cap && cap.scrollWidth > cap.clientWidth + 1 };
+      }),
+    );
+  const layoutWide = { ...(await layout(page, ["#settings", "#frame"])), chips: await chips() };
+  await page.setViewportSize({ width: 390, height: 844 });
+  await page.waitForTimeout(200);
+  const layoutPhone = { ...(await layout(page, ["#settings", "#frame"])), chips: await chips() };
+  await page.screenshot({ path: join(a.artifacts, "demo-390.png"), fullPage: true });
+  await page.setViewportSize({ width: 1280, height: 1000 });
+
   // Drop the connection: the client must reconnect and stream on in a new session.
   const before = await page.evaluate(() => window.lipstreamDemo.started.session);
   await page.evaluate(() => window.lipstreamDemo.client.dropConnection());
@@ -84,7 +101,7 @@ try {
   mkdirSync(a.out, { recursive: true }); // a fresh clone has no artifacts/ yet
   writeFileSync(join(a.out, "demo-sent.wav"), Buffer.from(encodeWav(Float32Array.from(sent), 16000)));
   const watch = await watcher.evaluate(() => ({ frames: window.lipstreamDemo.watchFrames }));
-  writeResults(a.out, "demo.json", { ...demo, dom, watchFrames: watch.frames, before, log });
+  writeResults(a.out, "demo.json", { ...demo, dom, watchFrames: watch.frames, before, layoutWide, layoutPhone, log });
 } finally {
   await ctx.close();
 }

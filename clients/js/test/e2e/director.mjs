@@ -3,12 +3,14 @@
 //   node director.mjs --base http://127.0.0.1:PORT --wav speech.wav --out DIR --artifacts DIR
 //
 // Loads the WAV, plays it (streamed, played back delayed), changes gender, fps, τ1 and
-// smoothing while it plays (recording each session's `started`), checks the plot has drawn,
-// waits for the end, then clicks every export button and saves what downloads. Writes
-// DIR/director.json; pytest parses the files and asserts.
+// smoothing while it plays (recording each session's `started`), has a value refused,
+// checks the plot and the layout at 1280 and 390 px, types a setting and clicks Stop,
+// plays the file a second time on the same page (the plot then shows two sessions), then
+// clicks every export button and saves what downloads, and records a microphone take and
+// exports it. Writes DIR/director.json and screenshots; pytest parses the files and asserts.
 import { join } from "node:path";
 
-import { args, launch, until, watchPage, writeResults } from "./browser.mjs";
+import { args, launch, layout, until, watchPage, writeResults } from "./browser.mjs";
 
 const a = args();
 if (!a) {
@@ -16,6 +18,7 @@ if (!a) {
   process.exit(0);
 }
 const log = [];
+const shot = (page, name) => page.screenshot({ path: join(a.artifacts, name), fullPage: true });
 
 /** Set a control and fire its change event in one step inside the page, so that no
  * `started` (which shows the session's settings in the controls) can land in between. */
@@ -26,15 +29,67 @@ async function setControl(page, id, value) {
     el.dispatchEvent(new Event("change"));
   }, [id, value]);
 }
+
+/** The plot as drawn in one animation frame: pixel counts by colour, the lip-height
+ * pixels of each canvas column inside the lip lane, and the page's own account of what
+ * it drew (view, lanes, one trace per session). */
+function readPlot(page) {
+  return page.evaluate(
+    () =>
+      new Promise((resolve) =>
+        // Runs after the page's own frame callback (registered earlier), in the same frame.
+        requestAnimationFrame(() => {
+          const c = document.getElementById("plot");
+          const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+          // (A page that does not say what it drew gets the lanes of a 360 px plot, no traces.)
+          const p = window.lipstreamDirector.plot ?? { width: c.clientWidth, lanes: { lip: [0.31 * 360, 0.7 * 360] }, traces: [] };
+          const dpr = c.width / p.width;
+          const [la, lb] = p.lanes.lip.map((v) => Math.round((v * c.height) / (p.height ?? 360)));
+          let lip = 0;
+          let wave = 0;
+          let keyOpen = 0;
+          const lipCols = new Array(c.width).fill(0);
+          const near = (i, rgb, tol) => Math.abs(d[i] - rgb[0]) < tol && Math.abs(d[i + 1] - rgb[1]) < tol && Math.abs(d[i + 2] - rgb[2]) < tol;
+          for (let i = 0; i < d.length; i += 4) {
+            const row = Math.floor(i / 4 / c.width);
+            if (near(i, [0xb8, 0x47, 0x4f], 12)) {
+              lip++;
+              if (row > la && row < lb) lipCols[(i / 4) % c.width]++;
+            }
+            if (near(i, [0x4a, 0x6d, 0x7c], 12)) wave++;
+            if (near(i, [0xc2, 0x41, 0x3b], 6)) keyOpen++;
+          }
+          const traces = p.traces.map((t) => ({
+            session: t.session,
+            n: t.points.length,
+            x0: t.points[0][0] * dpr,
+            x1: t.points[t.points.length - 1][0] * dpr,
+            increasing: t.points.every((q, k) => k === 0 || q[0] > t.points[k - 1][0]),
+          }));
+          resolve({ lip, wave, keyOpen, lipCols, traces, width: c.width, height: c.height, dpr, cssWidth: c.clientWidth, cssHeight: c.clientHeight, windowS: p.windowS });
+        }),
+      ),
+  );
+}
+
+const text = (page, id) => page.evaluate((i) => document.getElementById(i)?.innerText ?? null, id);
+
 const ctx = await launch(a.wav);
 try {
   const page = await ctx.newPage();
   watchPage(page, "director", log);
   await page.goto(`${a.base}/director`);
+  // An export before anything is loaded only explains itself (a disabled button: no event).
+  await page.evaluate(() => document.getElementById("export-json").click());
+  const exportHintBefore = await text(page, "export");
   await page.setInputFiles("#file", a.wav);
   await until(page, () => !document.getElementById("play").disabled, null, "the file to load");
   await page.click("#play");
   await until(page, () => window.lipstreamDirector.frames.length >= 40, null, "40 frames");
+  const exportHintPlaying = await text(page, "export");
+  // A session is on: its settings (the long `tuning` among them) are in the table.
+  const layoutPlaying = await layout(page, ["#settings"]);
+  await shot(page, "director-1280-playing.png");
 
   // Settings applied to the running stream (each restarts the session).
   await page.selectOption("#gender", "female");
@@ -59,44 +114,69 @@ try {
   await until(page, () => !!window.lipstreamDirector.tuningError, null, "the refusal of smoothing=4");
   await until(page, () => window.lipstreamDirector.status === "streaming" && document.getElementById("smoothing").value === "9", null, "streaming again with smoothing=9");
   startedLog.push(await page.evaluate(() => window.lipstreamDirector.started));
+  const statusAfterRefusal = await text(page, "status");
+  await shot(page, "director-refused.png");
 
-  // The plot has drawn: count lip-height-coloured pixels in the canvas.
-  const plot = await page.evaluate(() => {
-    const c = document.getElementById("plot");
-    const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
-    let lip = 0;
-    let wave = 0;
-    let keyOpen = 0;
-    for (let i = 0; i < d.length; i += 4) {
-      const [r, g, b] = [d[i], d[i + 1], d[i + 2]];
-      if (Math.abs(r - 0xb8) < 12 && Math.abs(g - 0x47) < 12 && Math.abs(b - 0x4f) < 12) lip++;
-      if (Math.abs(r - 0x4a) < 12 && Math.abs(g - 0x6d) < 12 && Math.abs(b - 0x7c) < 12) wave++;
-      if (Math.abs(r - 0xc2) < 6 && Math.abs(g - 0x41) < 6 && Math.abs(b - 0x3b) < 6) keyOpen++;
-    }
-    return { lip, wave, keyOpen, width: c.width, height: c.height };
-  });
-  await page.screenshot({ path: join(a.artifacts, "director-playing.png"), fullPage: true });
+  const plot = await readPlot(page);
+  const layoutWide = await layout(page, ["#settings"]);
+  await shot(page, "director-playing.png");
 
-  await until(page, () => !!window.lipstreamDirector.fileEnded, null, "the end of the file", 60000);
+  // A phone-width screen: nothing wider than the screen, the plot drawn at its real size.
+  await page.setViewportSize({ width: 390, height: 844 });
+  await page.waitForTimeout(300); // a few frames at the new size (the plot follows its box)
+  const layoutPhone = await layout(page, ["#settings"]);
+  const plotPhone = await readPlot(page);
+  await shot(page, "director-390.png");
+  await page.setViewportSize({ width: 1280, height: 1000 });
 
-  // Every export button: a download (saved) or the server's refusal (recorded).
+  // Type a setting (not yet committed), then click Stop: the running session stops.
+  const beforeStop = await page.evaluate(() => ({ sessions: window.lipstreamDirector.sessions, session: window.lipstreamDirector.started.session }));
+  await page.fill("#tau1", "0.04");
+  await page.click("#stop");
+  await until(page, () => /done/.test(window.lipstreamDirector.status), null, "the end of the stopped session");
+  await page.waitForTimeout(300); // a late `started` of a session begun by the click would show by now
+  const afterStop = await page.evaluate(() => ({
+    sessions: window.lipstreamDirector.sessions,
+    session: window.lipstreamDirector.started.session,
+    status: window.lipstreamDirector.status,
+    ended: window.lipstreamDirector.lastEnded,
+    tau1: document.getElementById("tau1").value,
+  }));
+  const plotStopped = await readPlot(page);
+  await shot(page, "director-stopped.png");
+
+  // A second stream on the same page: its trace starts afresh, nothing joins it to the first.
+  await page.click("#play");
+  await until(page, (s) => window.lipstreamDirector.started?.session !== s && window.lipstreamDirector.status === "streaming", afterStop.session, "a second session");
+  const second = await page.evaluate(() => window.lipstreamDirector.started);
+  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 30, second.session, "30 frames of the second session");
+  const plotTwo = await readPlot(page);
+  await shot(page, "director-two-sessions.png");
+  await page.click("#stop");
+  await until(page, () => /done/.test(window.lipstreamDirector.status), null, "the end of the second session");
+  await until(page, () => !!window.lipstreamDirector.fileEnded, null, "the file's ended");
+
+  // Every export button: a download (saved) and its status.
   const exports = [];
-  for (const format of ["json", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho", "aejsx", "csv"]) {
-    const n = await page.evaluate(() => window.lipstreamDirector.exports.length);
-    const download = page.waitForEvent("download", { timeout: 30000 }).catch(() => null);
-    await page.click(`#export-${format}`);
-    await until(page, (k) => window.lipstreamDirector.exports.length > k && window.lipstreamDirector.exports[k].status !== null, n, `the ${format} export`);
-    const entry = await page.evaluate((k) => window.lipstreamDirector.exports[k], n);
-    if (entry.status === 200) {
-      const d = await download;
-      const path = join(a.artifacts, "exports", d.suggestedFilename());
-      await d.saveAs(path);
-      exports.push({ ...entry, path, filename: d.suggestedFilename() });
-    } else {
-      exports.push(entry);
+  const exportAll = async (formats) => {
+    for (const format of formats) {
+      const k = await page.evaluate(() => window.lipstreamDirector.exports.length);
+      const download = page.waitForEvent("download", { timeout: 30000 }).catch(() => null);
+      await page.click(`#export-${format}`);
+      await until(page, (j) => window.lipstreamDirector.exports.length > j && window.lipstreamDirector.exports[j].status !== null, k, `the ${format} export`);
+      const entry = await page.evaluate((j) => window.lipstreamDirector.exports[j], k);
+      const d = entry.status === 200 ? await download : null;
+      if (d) {
+        const path = join(a.artifacts, "exports", d.suggestedFilename());
+        await d.saveAs(path);
+        exports.push({ ...entry, path, downloaded: d.suggestedFilename() });
+      } else {
+        exports.push(entry);
+      }
     }
-  }
-  await page.screenshot({ path: join(a.artifacts, "director-done.png"), fullPage: true });
+  };
+  await exportAll(["json", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho", "aejsx", "csv"]);
+  await shot(page, "director-done.png");
 
   const d = await page.evaluate(() => {
     const s = window.lipstreamDirector;
@@ -108,11 +188,46 @@ try {
       tuningError: s.tuningError ?? null,
       controls: Object.fromEntries(["tau1", "tau2", "alpha", "smoothing"].map((k) => [k, document.getElementById(k).value])),
       fileEnded: s.fileEnded,
-      frames: s.frames.map((f) => ({ t: f.t, dur: f.dur, key: f.key, lip: f.lip, session: f.raw.session })),
+      frames: s.frames.map((f) => ({ t: f.t, dur: f.dur, key: f.key, lip: f.lip, session: f.session ?? f.raw?.session })),
       tuningNote: document.getElementById("tuning-note").textContent,
+      legend: [...document.querySelectorAll("#legend .item")].map((e) => ({ group: e.dataset.group, text: e.innerText, colour: getComputedStyle(e.firstChild).backgroundColor })),
     };
   });
-  writeResults(a.out, "director.json", { ...d, startedLog, plot, exports, log });
+
+  // A microphone take: exported under its own name, not the last file's.
+  await page.click("#mic");
+  await until(page, () => window.lipstreamDirector.status === "streaming" && window.lipstreamDirector.source === "mic", null, "the microphone session");
+  const mic = await page.evaluate(() => window.lipstreamDirector.started.session);
+  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 24, mic, "24 microphone frames");
+  await page.click("#stop");
+  await until(page, () => /done/.test(window.lipstreamDirector.status), null, "the end of the microphone session");
+  const micHint = await text(page, "export-source");
+  const fileExports = exports.length;
+  await exportAll(["csv"]);
+  const micExport = exports.splice(fileExports)[0];
+  await shot(page, "director-mic-take.png");
+
+  writeResults(a.out, "director.json", {
+    ...d,
+    startedLog,
+    plot,
+    plotPhone,
+    plotStopped,
+    plotTwo,
+    second,
+    beforeStop,
+    afterStop,
+    statusAfterRefusal,
+    layoutPlaying,
+    layoutWide,
+    layoutPhone,
+    exportHintBefore,
+    exportHintPlaying,
+    exports,
+    micExport,
+    micHint,
+    log,
+  });
 } finally {
   await ctx.close();
 }
