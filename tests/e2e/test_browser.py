@@ -430,6 +430,7 @@ def test_director_console(server: str, mic_wav: tuple[Path, float]) -> None:
     two = res["plotTwo"]
     assert_no_joined_sessions(two)
     trace_of = {t["session"]: t for t in two["traces"]}
+    assert {b["session"], second["session"]} <= set(trace_of), ("both sessions in view", trace_of)
     first_t, second_t = trace_of[b["session"]], trace_of[second["session"]]
     # Both are on screen, with a gap between them (where a joining line would be drawn).
     assert second_t["x0"] - first_t["x1"] > 8, (first_t, second_t)

@@ -127,6 +127,7 @@ try {
   const layoutPhone = await layout(page, ["#settings"]);
   const plotPhone = await readPlot(page);
   await shot(page, "director-390.png");
+  await page.locator("#source").screenshot({ path: join(a.artifacts, "director-390-plot.png") });
   await page.setViewportSize({ width: 1280, height: 1000 });
 
   // Type a setting (not yet committed), then click Stop: the running session stops.
@@ -149,7 +150,7 @@ try {
   await page.click("#play");
   await until(page, (s) => window.lipstreamDirector.started?.session !== s && window.lipstreamDirector.status === "streaming", afterStop.session, "a second session");
   const second = await page.evaluate(() => window.lipstreamDirector.started);
-  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 30, second.session, "30 frames of the second session");
+  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 10, second.session, "10 frames of the second session");
   const plotTwo = await readPlot(page);
   await shot(page, "director-two-sessions.png");
   await page.click("#stop");

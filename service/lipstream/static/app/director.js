@@ -183,6 +183,7 @@ function thresholdsOf(m) {
 
 function makeClient(source) {
   audio ??= new AudioContext();
+  let lastEnded = null; // this client's last `ended`
   const c = new LipstreamClient({
     ...settings(),
     audioContext: audio,
@@ -190,11 +191,12 @@ function makeClient(source) {
     playbackDelay: source === "file",
     onStatus: (s) => {
       if (c !== client) return; // a stream the page has moved on from
-      if ((s === "closed" || s.startsWith("failed")) && live) stopAll(); // nothing more comes
-      status(s === "closed" && c.lastEnded ? `done: ${c.lastEnded.frames} frames` : s);
+      // Nothing more comes; what is scheduled still plays (the mouth follows the voice).
+      if ((s === "closed" || s.startsWith("failed")) && live) stopAll({ now: false });
+      status(s === "closed" && lastEnded ? `done: ${lastEnded.frames} frames` : s);
     },
     onEnded: (m) => {
-      c.lastEnded = m;
+      lastEnded = m;
       state.lastEnded = m;
     },
     onStarted: (m) => {
@@ -274,16 +276,19 @@ function trim(arr) {
   if (i) arr.splice(0, i);
 }
 
-/** Stop the current stream (its last frames still arrive and are plotted). */
-function stopAll() {
+/** Stop the current stream (its last frames still arrive and are plotted). `now`: also
+ * close the mouth at once (a click on Stop) rather than let scheduled frames play out. */
+function stopAll({ now = true } = {}) {
   sourceButtonDown = false;
   if (client && live) {
     viewEnd = client.ctx?.currentTime ?? viewEnd;
     client.stop();
   }
   live = false;
-  scheduler.clear();
-  showMouth(0);
+  if (now) {
+    scheduler.clear();
+    showMouth(0);
+  }
   $("stop").disabled = true;
   $("mic").disabled = false;
   $("play").disabled = !fileBuf;
@@ -321,6 +326,7 @@ $("mic").addEventListener("click", async () => {
   } catch (err) {
     if (c !== client) return;
     notice(`microphone: ${err.message}`);
+    state.exportSource = fileBuf ? "file" : null;
     stopAll();
   }
 });
@@ -360,10 +366,10 @@ $("play").addEventListener("click", async () => {
     if (c !== client) return;
     notice(`file: ${err.message}`);
   }
-  if (c === client) stopAll();
+  if (c === client) stopAll({ now: false });
 });
 
-$("stop").addEventListener("click", stopAll);
+$("stop").addEventListener("click", () => stopAll());
 
 // --- export ----------------------------------------------------------------------------------
 
@@ -395,7 +401,7 @@ function exportBody() {
 function showExportSource() {
   const src = exportSource();
   const text = src
-    ? `Exports ${src.what} as ${src.name}.…, with the settings above.`
+    ? `Exports ${src.what} with the settings above, as ${src.name}.* files.`
     : "Nothing to export yet: load a WAV file or record from the microphone.";
   if ($("export-source").textContent !== text) $("export-source").textContent = text;
   for (const b of $("exports").children) b.disabled = !src?.ready;
@@ -660,8 +666,8 @@ function showMouth(key) {
 let hintAt = 0;
 function tick(now) {
   drawPlot();
-  if (live && client?.ctx) {
-    const f = scheduler.current(client.ctx.currentTime);
+  if (audio) {
+    const f = scheduler.current(audio.currentTime);
     if (f) showMouth(f.key);
   }
   if (now - hintAt > 500) {
