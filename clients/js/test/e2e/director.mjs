@@ -41,10 +41,9 @@ function readPlot(page) {
         requestAnimationFrame(() => {
           const c = document.getElementById("plot");
           const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
-          // (A page that does not say what it drew gets the lanes of a 360 px plot, no traces.)
-          const p = window.lipstreamDirector.plot ?? { width: c.clientWidth, lanes: { lip: [0.31 * 360, 0.7 * 360] }, traces: [] };
+          const p = window.lipstreamDirector.plot;
           const dpr = c.width / p.width;
-          const [la, lb] = p.lanes.lip.map((v) => Math.round((v * c.height) / (p.height ?? 360)));
+          const [la, lb] = p.lanes.lip.map((v) => Math.round(v * dpr));
           let lip = 0;
           let wave = 0;
           let keyOpen = 0;
@@ -150,7 +149,7 @@ try {
   await page.click("#play");
   await until(page, (s) => window.lipstreamDirector.started?.session !== s && window.lipstreamDirector.status === "streaming", afterStop.session, "a second session");
   const second = await page.evaluate(() => window.lipstreamDirector.started);
-  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 10, second.session, "10 frames of the second session");
+  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => f.session === s).length >= 10, second.session, "10 frames of the second session");
   const plotTwo = await readPlot(page);
   await shot(page, "director-two-sessions.png");
   await page.click("#stop");
@@ -189,7 +188,7 @@ try {
       tuningError: s.tuningError ?? null,
       controls: Object.fromEntries(["tau1", "tau2", "alpha", "smoothing"].map((k) => [k, document.getElementById(k).value])),
       fileEnded: s.fileEnded,
-      frames: s.frames.map((f) => ({ t: f.t, dur: f.dur, key: f.key, lip: f.lip, session: f.session ?? f.raw?.session })),
+      frames: s.frames.map((f) => ({ t: f.t, dur: f.dur, key: f.key, lip: f.lip, session: f.session })),
       tuningNote: document.getElementById("tuning-note").textContent,
       legend: [...document.querySelectorAll("#legend .item")].map((e) => ({ group: e.dataset.group, text: e.innerText, colour: getComputedStyle(e.firstChild).backgroundColor })),
     };
@@ -199,7 +198,7 @@ try {
   await page.click("#mic");
   await until(page, () => window.lipstreamDirector.status === "streaming" && window.lipstreamDirector.source === "mic", null, "the microphone session");
   const mic = await page.evaluate(() => window.lipstreamDirector.started.session);
-  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => (f.session ?? f.raw?.session) === s).length >= 24, mic, "24 microphone frames");
+  await until(page, (s) => window.lipstreamDirector.frames.filter((f) => f.session === s).length >= 24, mic, "24 microphone frames");
   await page.click("#stop");
   await until(page, () => /done/.test(window.lipstreamDirector.status), null, "the end of the microphone session");
   const micHint = await text(page, "export-source");
