@@ -3,7 +3,10 @@
 A real ``lipstream serve`` on a free loopback port; Debian's Chromium driven by Playwright
 (``playwright-core`` from npm, ``clients/js/node_modules``; no browser download) with a WAV
 file as its fake microphone. The node scripts in ``clients/js/test/e2e/`` drive the pages
-and write what they saw; the assertions are here. Screenshots go to ``artifacts/e2e/``.
+and write what they saw; the assertions are here. Screenshots go to ``artifacts/e2e/``
+(``demo-*.png``, ``director-*.png``: each page at 1280 and 390 px, the director playing,
+after a refusal, stopped, with two sessions and after a microphone take), the downloads to
+``artifacts/e2e/exports/``.
 
 Needs: ``apt-get install -y chromium espeak-ng nodejs`` and ``npm ci --prefix clients/js``.
 A missing piece fails the test (never skips).
