@@ -58,6 +58,10 @@ class Utterance:
     source: str  # synthetic | natural
     phones: tuple[Phone, ...]
     text: str = ""
+    #: the hold-out unit of leave-one-source-out validation: the engine family of synthetic
+    #: speech ("espeak", "festival-diphone", ...; bench/training_data.py), the speaker group
+    #: of a natural recording (its `voice`)
+    family: str = ""
 
     def read(self) -> tuple[npt.NDArray[np.float64], int]:
         """Samples as float64 mono in [-1, 1) and the sample rate (Hz)."""
@@ -155,6 +159,30 @@ def _ssml(text: str) -> str:
     return f"<speak>{body}</speak>"
 
 
+def espeak_phones(
+    text: str, voice: str
+) -> tuple[npt.NDArray[np.int16], int, list[tuple[float, float, str]]]:
+    """espeak-ng speech of `text` (commas get COMMA_BREAK) after LEAD_SILENCE_S of zeros.
+
+    Returns int16 samples, the sample rate and (start_s, end_s, mnemonic) phones covering
+    the whole signal: the lead is `_`, each phone runs from its event to the next one.
+    """
+    from bench.espeak import synthesize
+
+    syn = synthesize(_ssml(text), voice)
+    sr = syn.sample_rate
+    lead = round(LEAD_SILENCE_S * sr)
+    samples = np.concatenate([np.zeros(lead, dtype=np.int16), syn.samples])
+    events = [(lead + ev.sample, ev.phoneme) for ev in syn.events]
+    phones: list[tuple[float, float, str]] = [(0.0, lead / sr, "_")]
+    for i, (pos, name) in enumerate(events):
+        end = events[i + 1][0] if i + 1 < len(events) else len(samples)
+        end = min(end, len(samples))
+        if end > pos:
+            phones.append((pos / sr, end / sr, name))
+    return samples, sr, phones
+
+
 def synthetic_specs() -> list[tuple[str, str, str, str, int]]:
     """(utterance id, language, variant, text, sentence index) for the whole synthetic set."""
     specs = []
@@ -187,20 +215,8 @@ def synthesize_utterance(
         if meta.get("hash") != digest:
             meta = None
     if meta is None:
-        from bench.espeak import synthesize
-
         voice = f"{ESPEAK_VOICE[lang]}+{variant}"
-        syn = synthesize(_ssml(text), voice)
-        sr = syn.sample_rate
-        lead = round(LEAD_SILENCE_S * sr)
-        samples = np.concatenate([np.zeros(lead, dtype=np.int16), syn.samples])
-        events = [(lead + ev.sample, ev.phoneme) for ev in syn.events]
-        phones: list[tuple[float, float, str]] = [(0.0, lead / sr, "_")]
-        for i, (pos, name) in enumerate(events):
-            end = events[i + 1][0] if i + 1 < len(events) else len(samples)
-            end = min(end, len(samples))
-            if end > pos:
-                phones.append((pos / sr, end / sr, name))
+        samples, sr, phones = espeak_phones(text, voice)
         wavfile.write(wav_path, sr, samples)
         meta = {
             "id": utt_id,
@@ -222,6 +238,7 @@ def synthesize_utterance(
         source="synthetic",
         phones=make_phones(((a, b, lab) for a, b, lab in meta["phones"]), ESPEAK_SCHEME[lang]),
         text=text,
+        family="espeak",
     )
 
 
@@ -332,7 +349,8 @@ def _nat(
     scheme: str,
     text: str = "",
 ) -> Utterance:
-    return Utterance(uid, wav, lang, gender, voice, "natural", make_phones(intervals, scheme), text)
+    phones = make_phones(intervals, scheme)
+    return Utterance(uid, wav, lang, gender, voice, "natural", phones, text, family=voice)
 
 
 def load_natural(root: Path | None = None) -> list[Utterance]:

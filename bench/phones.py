@@ -10,8 +10,15 @@ looks labels up and applies two context rules that no table can express:
   (bilabial), otherwise uvular/velar [ɴ].
 
 Schemes: "arpabet" (CMUdict/MFA, stress digits), "ipa" (MFA English IPA set, hand IPA
-labels), "sampa", "julius", "pinyin" (initials/finals with tone digits), and espeak-ng
-mnemonics per language: "espeak-en", "espeak-cmn", "espeak-ja", "espeak-ms".
+labels), "sampa", "julius", "pinyin" (initials/finals with tone digits), espeak-ng
+mnemonics per language: "espeak-en", "espeak-cmn", "espeak-ja", "espeak-ms", festival's and
+flite's English set "radio", and festival's phone sets "festival-it", "festival-fi",
+"festival-cs", "festival-ru", "festival-ca". In the table's "strict" schemes only the listed
+labels count (an inventory key is not taken verbatim: festival-ru `y` is [ɨ], not [y]).
+
+Classes follow Fig. 17 of seed 001 per language: the inventory gives each phone its class,
+and "overrides" (language -> {phone: viseme}) change it where the figure classes a phone of
+one language differently (the language of a scheme is in "scheme_languages").
 """
 
 from __future__ import annotations
@@ -37,17 +44,6 @@ VISEMES: tuple[str, ...] = (
     "rounded",
     "tightly_rounded",
     "silent",
-)
-SCHEMES: tuple[str, ...] = (
-    "arpabet",
-    "ipa",
-    "sampa",
-    "julius",
-    "pinyin",
-    "espeak-en",
-    "espeak-cmn",
-    "espeak-ja",
-    "espeak-ms",
 )
 _GEMINATE = "GEMINATE"
 _MORAIC_NASALS = {"ɴ"}
@@ -93,7 +89,24 @@ def _table() -> dict[str, Any]:
     for key, (_kind, _open, viseme) in data["inventory"].items():
         if viseme is not None and viseme not in VISEMES:
             raise ValueError(f"phones.json: viseme={viseme!r} of {key!r} not in {VISEMES}")
+    for lang, table in data["overrides"].items():
+        for key, viseme in table.items():
+            if key not in data["inventory"] or viseme not in VISEMES:
+                raise ValueError(f"phones.json: override {lang}: {key!r} -> {viseme!r}")
     return data
+
+
+def schemes() -> tuple[str, ...]:
+    """Every scheme of the table."""
+    return tuple(_table()["schemes"])
+
+
+def scheme_language(scheme: str) -> str:
+    """The language code whose Fig. 17 row a scheme's phones follow ("en", "cmn", ...)."""
+    langs: dict[str, str] = _table()["scheme_languages"]
+    if scheme not in langs:
+        raise ValueError(f"scheme={scheme!r} not in {sorted(langs)}")
+    return langs[scheme]
 
 
 def canonical(label: str, scheme: str) -> str:
@@ -111,7 +124,7 @@ def canonical(label: str, scheme: str) -> str:
     for cand in candidates:
         if cand in aliases:
             return aliases[cand]
-        if cand in inventory and not scheme.startswith("espeak"):
+        if cand in inventory and scheme not in data["strict"]:
             return cand
     raise UnknownPhoneError(f"label={label!r} unknown in scheme={scheme!r}")
 
@@ -119,6 +132,7 @@ def canonical(label: str, scheme: str) -> str:
 def _make(label: str, scheme: str, key: str) -> PhoneClass:
     data = _table()
     kind, openness, viseme = data["inventory"][key]
+    viseme = data["overrides"].get(scheme_language(scheme), {}).get(key, viseme)
     value = math.nan if openness is None else float(openness)
     open_vowel = kind == "vowel" and value >= float(data["open_vowel_min_openness"])
     return PhoneClass(label, scheme, key, kind, value, viseme, open_vowel)
