@@ -5,7 +5,7 @@ float64 mono samples in [-1, 1), the sample rate in Hz and the utterance's phone
 (bench.corpus.Phone, seconds). A transform that changes the duration scales every phone time
 by the exact length ratio, so phones that covered the input cover the output.
 
-Speaker:  `vtl_warp` (formants ×factor, pitch and timing kept: the spectral envelope of each
+Speaker:  `vtl_warp` (formants ×factor, pitch and timing kept: the LPC envelope of each
           STFT frame is warped, the harmonic fine structure kept), `pitch` (sox WSOLA pitch
           shift with the formants put back by `vtl_warp`), `tempo` (sox WSOLA), `speed`
           (resampling: pitch, formants and tempo together, Kaldi's speed perturbation).
@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal as sps
 from scipy.io import wavfile
+from scipy.linalg import solve_toeplitz
 
 from bench.corpus import Phone
 
@@ -122,25 +123,37 @@ def _stft_params(sr: int) -> tuple[int, int]:
     return n_fft, n_fft // 4
 
 
+def _lpc_log_envelopes(power: FloatArray, order: int) -> FloatArray:
+    """Log LPC envelopes (bins, frames) from STFT power spectra (bins, frames): the
+    autocorrelation is the inverse FFT of the power; Levinson via solve_toeplitz per frame."""
+    n_fft = 2 * (power.shape[0] - 1)
+    r = np.fft.irfft(power, n=n_fft, axis=0)[: order + 1]
+    out = np.empty_like(power)
+    for j in range(power.shape[1]):
+        rj = r[:, j]
+        if rj[0] <= 1e-12:
+            out[:, j] = 0.0
+            continue
+        rj = rj.copy()
+        rj[0] *= 1.0 + 1e-6  # white-noise floor keeps the system well conditioned
+        a = solve_toeplitz(rj[:order], -rj[1 : order + 1])
+        spec = np.fft.rfft(np.concatenate([[1.0], a]), n=n_fft)
+        out[:, j] = -np.log(np.abs(spec) + 1e-9)
+    return out
+
+
 def vtl_warp(samples: FloatArray, sr: int, phones: Phones, factor: float) -> Result:
     """Scale the formants by `factor` (>1: shorter vocal tract, a child or a smaller adult;
-    <1: longer), keeping pitch and timing. Per STFT frame the log spectrum is split by
-    cepstral liftering (quefrency < 1.8 ms) into envelope and fine structure; the envelope is
-    resampled on the frequency axis, the fine structure and the phases are kept."""
+    <1: longer), keeping pitch and timing. Per STFT frame (~32 ms) the spectrum is divided
+    into an LPC envelope (order 2 + sr/1000) and the residual fine structure; the envelope is
+    resampled on the frequency axis (f -> f*factor), the fine structure and phases kept."""
     if not 0.5 <= factor <= 2.0:
         raise ValueError(f"factor={factor!r} outside [0.5, 2]")
     n = len(samples)
     n_fft, hop = _stft_params(sr)
     _, _, z = sps.stft(samples, sr, nperseg=n_fft, noverlap=n_fft - hop, boundary="even")
-    mag = np.abs(z)
-    logmag = np.log(mag + 1e-9)
-    cep = np.fft.irfft(logmag, n=n_fft, axis=0)
-    cut = max(2, int(0.0018 * sr))
-    lifter = np.zeros(n_fft)
-    lifter[:cut] = 1.0
-    lifter[n_fft - cut + 1 :] = 1.0
-    env = np.fft.rfft(cep * lifter[:, None], axis=0).real
-    bins = np.arange(mag.shape[0], dtype=np.float64)
+    env = _lpc_log_envelopes(np.abs(z) ** 2, 2 + sr // 1000)
+    bins = np.arange(env.shape[0], dtype=np.float64)
     src = bins / factor
     warped = np.empty_like(env)
     for j in range(env.shape[1]):
@@ -198,25 +211,31 @@ def speed(samples: FloatArray, sr: int, phones: Phones, factor: float) -> Result
 # --------------------------------------------------------------------------------- room
 
 
-def room_impulse(sr: int, rt60: float, rng: np.random.Generator) -> FloatArray:
+def room_impulse(sr: int, rt60: float, drr_db: float, rng: np.random.Generator) -> FloatArray:
     """A synthetic room impulse response: unit direct path at t=0, 6 early reflections in
-    the first 3-25 ms, then Gaussian noise decaying 60 dB in `rt60` seconds from 5 ms."""
+    the first 3-25 ms, then Gaussian noise decaying 60 dB in `rt60` seconds from 5 ms; the
+    reflections and tail together carry 10^(-drr_db/10) of the direct path's energy."""
     if not 0.05 <= rt60 <= 3.0:
         raise ValueError(f"rt60={rt60!r} outside [0.05, 3] s")
+    if not -10.0 <= drr_db <= 30.0:
+        raise ValueError(f"drr_db={drr_db!r} outside [-10, 30] dB")
     n = int(rt60 * sr)
     t = np.arange(n) / sr
-    h = rng.standard_normal(n) * 10.0 ** (-3.0 * t / rt60) * 0.3
+    h = rng.standard_normal(n) * 10.0 ** (-3.0 * t / rt60)
     h[: int(0.005 * sr)] = 0.0
     for _ in range(6):
-        k = int(rng.uniform(0.003, 0.025) * sr)
-        h[k] += rng.uniform(-0.6, 0.6)
+        h[int(rng.uniform(0.003, 0.025) * sr)] += rng.uniform(-3.0, 3.0)
+    h[0] = 0.0
+    h *= np.sqrt(10.0 ** (-drr_db / 10.0) / max(float(np.sum(h**2)), 1e-12))
     h[0] = 1.0
     return h
 
 
-def reverb(samples: FloatArray, sr: int, phones: Phones, rt60: float, seed: int) -> Result:
+def reverb(
+    samples: FloatArray, sr: int, phones: Phones, rt60: float, drr_db: float, seed: int
+) -> Result:
     """Convolve with `room_impulse` (direct path first: no delay); length kept, peak kept."""
-    h = room_impulse(sr, rt60, np.random.default_rng(seed))
+    h = room_impulse(sr, rt60, drr_db, np.random.default_rng(seed))
     y = sps.fftconvolve(samples, h)[: len(samples)]
     peak_in, peak_out = np.max(np.abs(samples)), np.max(np.abs(y))
     if peak_out > 0:
@@ -404,7 +423,8 @@ def random_chain(rng: np.random.Generator, babble_available: bool = True) -> lis
         chain.append(("tempo", {"factor": round(float(u(0.85, 1.2)), 3)}))
     if u() < 0.4:
         seed = int(rng.integers(2**31))
-        chain.append(("reverb", {"rt60": round(float(u(0.15, 0.8)), 3), "seed": seed}))
+        rt60, drr = round(float(u(0.15, 0.8)), 3), round(float(u(-2.0, 12.0)), 1)
+        chain.append(("reverb", {"rt60": rt60, "drr_db": drr, "seed": seed}))
     r = u()
     if r < 0.35:
         beta = float(rng.choice([0.0, 1.0, 2.0]))

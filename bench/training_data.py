@@ -297,7 +297,7 @@ def load_synthetic_training(
     return out
 
 
-def _augmented(
+def augmented_copy(
     utt: Utterance, k: int, seed: int, pool: Sequence[Utterance], root: Path
 ) -> Utterance:
     """Augmented copy k of `utt` (cached): a random_chain drawn from (seed, utt.id, k)."""
@@ -365,7 +365,7 @@ def load_training(
         utts.append(u)
     if augment:
         pool = list(utts)
-        utts += [_augmented(u, k, seed, pool, base) for u in pool for k in range(augment)]
+        utts += [augmented_copy(u, k, seed, pool, base) for u in pool for k in range(augment)]
     return utts
 
 

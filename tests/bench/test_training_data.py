@@ -1,0 +1,129 @@
+"""Training speech: one word per engine family with exact, covering phone times; the cache."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import corpus, training_data
+
+#: one voice of each family (and of each festival synthesis method), with a word to say
+WORDS: dict[str, tuple[str, str]] = {
+    "espeak": ("en-us+m2", "mama"),
+    "festival-diphone": ("kal_diphone", "mama"),
+    "festival-hts": ("cmu_us_slt_arctic_hts", "mama"),
+    "festival-clunits": ("msu_ru_nsh_clunits", "мама"),
+    "flite-diphone": ("kal16", "mama"),
+    "flite-cg": ("slt", "mama"),
+}
+
+
+def _voice(family: str) -> training_data.Voice:
+    name = WORDS[family][0]
+    (voice,) = [v for v in training_data.VOICES if v.family == family and v.name == name]
+    return voice
+
+
+def test_every_family_has_a_word_test() -> None:
+    assert set(WORDS) == set(training_data.SYNTHETIC_FAMILIES)
+
+
+@pytest.mark.parametrize("family", sorted(WORDS))
+def test_one_word_per_engine(family: str, tmp_path: Path) -> None:
+    voice = _voice(family)
+    (utt,) = training_data.synthesise_voice(voice, [WORDS[family][1]], tmp_path)
+    assert utt.family == family and utt.language == voice.language
+    x, sr = utt.read()
+    ph = utt.phones
+    # monotone, contiguous, from 0 to the end of the audio (within one sample)
+    assert ph[0].start == 0.0
+    for a, b in itertools.pairwise(ph):
+        assert a.start < a.end and a.end == pytest.approx(b.start, abs=1e-6)
+    assert abs(ph[-1].end - len(x) / sr) <= 1.0 / sr + 1e-6
+    # the times describe this audio: zeros in the lead silence, the vowels loud
+    lead = ph[0]
+    assert lead.cls.is_silence and lead.end >= corpus.LEAD_SILENCE_S - 1e-6
+    assert np.all(x[: int(corpus.LEAD_SILENCE_S * sr)] == 0)
+    vowels = [p for p in ph if p.cls.is_vowel]
+    labials = [p for p in ph if p.cls.is_bilabial]
+    assert len(vowels) >= 2 and len(labials) >= 2, [p.label for p in ph]
+    v = np.concatenate([x[int(p.start * sr) : int(p.end * sr)] for p in vowels])
+    assert np.sqrt(np.mean(v**2)) > 0.01
+
+
+def test_unknown_label_refuses_the_utterance(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    voice = _voice("flite-cg")
+    (good,) = training_data.synthesise_voice(voice, ["map"], tmp_path)
+    meta_path = good.wav.with_suffix(".json")
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    meta["phones"][1][2] = "XX9"
+    meta_path.write_text(json.dumps(meta), encoding="utf-8")
+    assert training_data.synthesise_voice(voice, ["map"], tmp_path) == []
+    assert "'XX9'" in capsys.readouterr().err
+
+
+def test_cache_is_reused(tmp_path: Path) -> None:
+    voice = _voice("festival-diphone")
+    (first,) = training_data.synthesise_voice(voice, ["bob"], tmp_path)
+    stamp = first.wav.stat().st_mtime_ns
+    os.utime(first.wav, ns=(stamp - 10**9, stamp - 10**9))
+    before = first.wav.stat().st_mtime_ns
+    (again,) = training_data.synthesise_voice(voice, ["bob"], tmp_path)
+    assert again.wav == first.wav and again.wav.stat().st_mtime_ns == before  # not rewritten
+    assert again.phones == first.phones
+    (other,) = training_data.synthesise_voice(voice, ["pop"], tmp_path)  # a new text: new entry
+    assert other.wav != first.wav
+
+
+def test_augmented_copies_are_cached_and_reproducible(tmp_path: Path) -> None:
+    voice = _voice("flite-diphone")
+    utts = training_data.synthesise_voice(voice, ["bob", "mama", "pop"], tmp_path)
+    a = [training_data.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
+    b = [training_data.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
+    assert [u.wav for u in a] == [u.wav for u in b]
+    assert all(u.id.endswith("-aug0") and u.family == "flite-diphone" for u in a)
+    for orig, copy in zip(utts, a, strict=True):
+        x, sr = copy.read()
+        assert len(copy.phones) == len(orig.phones)
+        assert abs(copy.phones[-1].end - len(x) / sr) <= 2.0 / sr
+    c = training_data.augmented_copy(utts[0], 1, 7, utts, tmp_path)
+    assert c.wav != a[0].wav  # another copy, another chain
+
+
+def test_texts_are_new() -> None:
+    """No training sentence is a benchmark sentence or a natural recording's text."""
+    bench_texts = {t for _, _, _, t, _ in corpus.synthetic_specs()}
+    natural = {u.text.strip().lower() for u in corpus.load_natural() if u.text}
+    for lang, texts in training_data.training_texts().items():
+        assert len(set(texts)) == len(texts), lang
+        for t in texts:
+            assert t not in bench_texts and t.strip().lower() not in natural, (lang, t)
+    voice_langs = {v.language for v in training_data.VOICES}
+    assert voice_langs == set(training_data.training_texts())
+
+
+def test_natural_recordings_carry_their_speaker_group() -> None:
+    nat = corpus.load_natural()
+    assert all(u.family == u.voice and u.family for u in nat)
+    assert {u.family for u in nat if u.id.startswith("nat-mfa-")} == {"mfa-michael"}
+
+
+def test_no_mbrola_voice() -> None:
+    for v in training_data.VOICES:
+        assert "mbrola" not in v.name.lower() and not v.name.startswith("mb-"), v
+    with pytest.raises(ValueError, match="MBROLA"):
+        training_data.synthesise_voice(
+            training_data.Voice("espeak", "mb-en1", "espeak", "en", "male", "espeak-en"), ["bob"]
+        )
+
+
+def test_unknown_family_is_named() -> None:
+    with pytest.raises(ValueError, match="festival-mbrola"):
+        training_data.load_training(families=["festival-mbrola"])
