@@ -101,6 +101,16 @@ def schemes() -> tuple[str, ...]:
     return tuple(_table()["schemes"])
 
 
+def viseme_for(key: str, language: str) -> str | None:
+    """Fig. 17 class of inventory phone `key` in `language` (its override, else the
+    inventory's class); None for noise."""
+    data = _table()
+    if key not in data["inventory"]:
+        raise UnknownPhoneError(f"phone={key!r} not in the inventory")
+    viseme: str | None = data["overrides"].get(language, {}).get(key, data["inventory"][key][2])
+    return viseme
+
+
 def scheme_language(scheme: str) -> str:
     """The language code whose Fig. 17 row a scheme's phones follow ("en", "cmn", ...)."""
     langs: dict[str, str] = _table()["scheme_languages"]
@@ -131,8 +141,8 @@ def canonical(label: str, scheme: str) -> str:
 
 def _make(label: str, scheme: str, key: str) -> PhoneClass:
     data = _table()
-    kind, openness, viseme = data["inventory"][key]
-    viseme = data["overrides"].get(scheme_language(scheme), {}).get(key, viseme)
+    kind, openness, _ = data["inventory"][key]
+    viseme = viseme_for(key, scheme_language(scheme))
     value = math.nan if openness is None else float(openness)
     open_vowel = kind == "vowel" and value >= float(data["open_vowel_min_openness"])
     return PhoneClass(label, scheme, key, kind, value, viseme, open_vowel)
