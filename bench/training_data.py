@@ -10,8 +10,9 @@ Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 - espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms, ESPEAK_VARIANTS (none of the
   benchmark's variants m1 m3 m7 f2 f3 f4); phone starts from libespeak-ng's phoneme events.
 - festival with Debian's festvox voices: `festival-diphone` (English kal/ked, Italian,
-  Finnish, Czech), `festival-hts` (English slt, Catalan ona), `festival-clunits` (Russian
-  nsh); phone ends from the utterance's Segment relation (bench/festival.py).
+  Finnish, Czech, and one speaker's Hindi, Marathi and Telugu), `festival-hts` (English
+  slt, Catalan ona), `festival-clunits` (Russian nsh); phone ends from the utterance's
+  Segment relation (bench/festival.py).
 - flite (libflite1): `flite-diphone` (kal 8 kHz, kal16) and `flite-cg` (clustergen awb, rms,
   slt); phone ends from the Segment relation through the C API (bench/flite.py).
 
@@ -112,6 +113,10 @@ FESTIVAL_VOICES: tuple[Voice, ...] = (
     Voice("festival", "czech_krb", "festival-diphone", "cs", "male", "festival-cs", _L2, "a child"),
     Voice("festival", "msu_ru_nsh_clunits", "festival-clunits", "ru", "male", "festival-ru"),
     Voice("festival", "upc_ca_ona_hts", "festival-hts", "ca", "female", "festival-ca", _L1),
+    # one speaker (NSK) and one phone set for three languages
+    Voice("festival", "hindi_NSK_diphone", "festival-diphone", "hi", "male", "festival-indic"),
+    Voice("festival", "marathi_NSK_diphone", "festival-diphone", "mr", "male", "festival-indic"),
+    Voice("festival", "telugu_NSK_diphone", "festival-diphone", "te", "male", "festival-indic"),
 )
 FLITE_VOICES: tuple[Voice, ...] = (
     Voice("flite", "kal", "flite-diphone", "en", "male", "radio", note="8 kHz"),
@@ -140,6 +145,7 @@ PAUSE: dict[str, str] = {
     "festival-cs": "#",
     "festival-ru": "pau",
     "festival-ca": "pau",
+    "festival-indic": "pau",
 }
 
 
@@ -344,8 +350,8 @@ def load_training(
     families: None for all, else names from SYNTHETIC_FAMILIES and/or natural speaker groups
     (a natural utterance's `family` is its speaker group, e.g. "mfa-michael"; "natural"
     selects them all). languages: None for all, else codes ("en", "cmn", "ja", "ms", "it",
-    "fi", "cs", "ru", "ca"). Augmented copies get ids `<id>-aug<k>`; their chains depend
-    only on (seed, id, k)."""
+    "fi", "cs", "ru", "ca", "hi", "mr", "te"). Augmented copies get ids `<id>-aug<k>`;
+    their chains depend only on (seed, id, k)."""
     if augment < 0:
         raise ValueError(f"augment={augment!r} < 0")
     base = root or OUT_DIR
