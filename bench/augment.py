@@ -37,7 +37,6 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal as sps
 from scipy.io import wavfile
-from scipy.linalg import solve_toeplitz
 
 from bench.corpus import Phone
 
@@ -125,21 +124,19 @@ def _stft_params(sr: int) -> tuple[int, int]:
 
 def _lpc_log_envelopes(power: FloatArray, order: int) -> FloatArray:
     """Log LPC envelopes (bins, frames) from STFT power spectra (bins, frames): the
-    autocorrelation is the inverse FFT of the power; Levinson via solve_toeplitz per frame."""
+    autocorrelation is the inverse FFT of the power; Levinson-Durbin for all frames at once."""
     n_fft = 2 * (power.shape[0] - 1)
-    r = np.fft.irfft(power, n=n_fft, axis=0)[: order + 1]
-    out = np.empty_like(power)
-    for j in range(power.shape[1]):
-        rj = r[:, j]
-        if rj[0] <= 1e-12:
-            out[:, j] = 0.0
-            continue
-        rj = rj.copy()
-        rj[0] *= 1.0 + 1e-6  # white-noise floor keeps the system well conditioned
-        a = solve_toeplitz(rj[:order], -rj[1 : order + 1])
-        spec = np.fft.rfft(np.concatenate([[1.0], a]), n=n_fft)
-        out[:, j] = -np.log(np.abs(spec) + 1e-9)
-    return out
+    r = np.fft.irfft(power, n=n_fft, axis=0)[: order + 1].T.copy()  # (frames, order+1)
+    r[:, 0] = r[:, 0] * (1.0 + 1e-6) + 1e-12  # a white-noise floor keeps every frame stable
+    a = np.zeros((r.shape[0], order + 1))
+    a[:, 0] = 1.0
+    err = r[:, 0].copy()
+    for i in range(1, order + 1):
+        k = -np.einsum("fj,fj->f", a[:, :i], r[:, i:0:-1]) / err
+        a[:, 1 : i + 1] = a[:, 1 : i + 1] + k[:, None] * a[:, i - 1 :: -1][:, :i]
+        err = err * (1.0 - k * k)
+    spec = np.fft.rfft(a, n=n_fft, axis=1).T  # (bins, frames)
+    return np.asarray(-np.log(np.abs(spec) + 1e-9), dtype=np.float64)
 
 
 def vtl_warp(samples: FloatArray, sr: int, phones: Phones, factor: float) -> Result:
@@ -153,13 +150,14 @@ def vtl_warp(samples: FloatArray, sr: int, phones: Phones, factor: float) -> Res
     n_fft, hop = _stft_params(sr)
     _, _, z = sps.stft(samples, sr, nperseg=n_fft, noverlap=n_fft - hop, boundary="even")
     env = _lpc_log_envelopes(np.abs(z) ** 2, 2 + sr // 1000)
-    bins = np.arange(env.shape[0], dtype=np.float64)
-    src = bins / factor
-    warped = np.empty_like(env)
-    for j in range(env.shape[1]):
-        warped[:, j] = np.interp(src, bins, env[:, j])
+    n_bins = env.shape[0]
+    src = np.arange(n_bins, dtype=np.float64) / factor
+    pos = np.minimum(src, n_bins - 1.0)
+    i0 = np.minimum(pos.astype(np.int64), n_bins - 2)
+    w = (pos - i0)[:, None]
+    warped = env[i0] * (1.0 - w) + env[i0 + 1] * w
     # beyond the source's Nyquist (factor > 1) the envelope decays instead of holding
-    warped[src > bins[-1]] -= 6.0
+    warped[src > n_bins - 1] -= 6.0
     z2 = np.exp(warped - env) * z
     _, y = sps.istft(z2, sr, nperseg=n_fft, noverlap=n_fft - hop, boundary=True)
     return _fit(np.asarray(y, dtype=np.float64), n), sr, phones
@@ -308,9 +306,12 @@ def babble(
 
 
 def lowpass(samples: FloatArray, sr: int, phones: Phones, cutoff: float) -> Result:
-    """Zero-phase 8th-order Butterworth low-pass at `cutoff` Hz (no delay)."""
-    if not 0 < cutoff < sr / 2:
-        raise ValueError(f"cutoff={cutoff!r} not in (0, {sr / 2})")
+    """Zero-phase 8th-order Butterworth low-pass at `cutoff` Hz (no delay); a cutoff at or
+    above 0.95 of the Nyquist frequency leaves the (already narrower) signal as it is."""
+    if cutoff <= 0:
+        raise ValueError(f"cutoff={cutoff!r} <= 0")
+    if cutoff >= 0.95 * sr / 2:
+        return samples, sr, phones
     sos = sps.butter(8, cutoff, btype="lowpass", fs=sr, output="sos")
     return np.asarray(sps.sosfiltfilt(sos, samples), dtype=np.float64), sr, phones
 

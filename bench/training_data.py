@@ -149,6 +149,12 @@ PAUSE: dict[str, str] = {
 }
 
 
+#: per loaded synthetic utterance, the seconds its synthesis took (recorded in its cache
+#: entry), and per family the utterances refused for an unmapped label; for --list
+SYNTHESIS_SECONDS: dict[str, float] = {}
+REFUSED: Counter[str] = Counter()
+
+
 def training_texts() -> dict[str, list[str]]:
     data: dict[str, Any] = json.loads(TEXTS_PATH.read_text(encoding="utf-8"))
     return {k: list(v) for k, v in data.items() if not k.startswith("_")}
@@ -239,7 +245,9 @@ def synthesise_voice(
     digests = [_digest(voice, t) for t in texts]
     missing = [k for k, d in enumerate(digests) if not (vdir / f"{d}.json").exists()]
     if missing:
+        t0 = time.perf_counter()
         made = _synthesise(voice, [texts[k] for k in missing])
+        seconds = (time.perf_counter() - t0) / len(missing)
         for k, (samples, sr, phones) in zip(missing, made, strict=True):
             wavfile.write(vdir / f"{digests[k]}.wav", sr, samples)
             meta = {
@@ -251,6 +259,7 @@ def synthesise_voice(
                 "scheme": voice.scheme,
                 "text": texts[k],
                 "generator_version": GENERATOR_VERSION,
+                "synthesis_seconds": round(seconds, 4),
                 "sample_rate": sr,
                 "phones": [[round(a, 6), round(b, 6), lab] for a, b, lab in phones],
             }
@@ -262,8 +271,12 @@ def synthesise_voice(
     short = voice.name.replace("+", "-").replace("_", "-")
     for k, (text, digest) in enumerate(zip(texts, digests, strict=True)):
         meta = json.loads((vdir / f"{digest}.json").read_text(encoding="utf-8"))
+        SYNTHESIS_SECONDS[f"{voice.engine}:{voice.name}:{digest}"] = float(
+            meta.get("synthesis_seconds", 0.0)
+        )
         bad = unknown_labels(meta["phones"], voice.scheme)
         if bad:
+            REFUSED[voice.family] += 1
             print(
                 f"training_data: {voice.engine}:{voice.name} text={text!r}: labels"
                 f" {sorted(set(bad))} unknown in scheme={voice.scheme!r}; utterance refused",
@@ -404,7 +417,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f" {secs[key]:8.1f}"
             )
         print(f"total {len(utts)} utterances, {sum(u.duration for u in utts):.1f} s")
-    print(f"loaded (synthesising what was not cached) in {elapsed:.1f} s")
+        refused = ", ".join(f"{f} {n}" for f, n in sorted(REFUSED.items())) or "none"
+        print(f"refused (unmapped labels): {refused}")
+        print(
+            f"synthesis of these {len(SYNTHESIS_SECONDS)} synthetic utterances took"
+            f" {sum(SYNTHESIS_SECONDS.values()):.1f} s (as recorded when each was made)"
+        )
+    print(f"this run: {elapsed:.1f} s (cached entries are reused)")
 
 
 if __name__ == "__main__":

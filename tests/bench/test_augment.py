@@ -163,5 +163,23 @@ def test_bad_parameters_are_named(utt: corpus.Utterance) -> None:
         augment.vtl_warp(x, sr, utt.phones, 3.0)
     with pytest.raises(ValueError, match="kind='flac'"):
         augment.codec(x, sr, utt.phones, "flac", 32)
+    with pytest.raises(ValueError, match="cutoff=-1"):
+        augment.lowpass(x, sr, utt.phones, -1.0)
+    same, _, _ = augment.lowpass(x[::2].copy(), 8000, utt.phones, 6000.0)  # above Nyquist
+    assert np.array_equal(same, x[::2])
     with pytest.raises(ValueError, match="transform='echo'"):
         augment.apply_chain(x, sr, utt.phones, [("echo", {})])
+
+
+@pytest.mark.parametrize("rate", [8000, 22050, 32000, 44100])
+def test_random_chains_run_at_every_engine_rate(utt: corpus.Utterance, rate: int) -> None:
+    """The engines' rates (flite kal 8 kHz ... festival czech_ph 44.1 kHz): every drawn chain
+    runs and keeps the phones on the audio."""
+    x, sr = utt.read()
+    y = augment._resample(x, sr, rate)
+    ph = utt.phones
+    for s in range(8):
+        chain = augment.random_chain(np.random.default_rng(1000 + s))
+        z, sr2, ph2 = augment.apply_chain(y, rate, ph, chain, [(y[::-1].copy(), rate)])
+        assert abs(ph2[-1].end - len(z) / sr2) <= 1.5 / sr2 + abs(ph[-1].end - len(y) / rate)
+        assert np.all(np.isfinite(z)) and np.max(np.abs(z)) < 1.0, chain
