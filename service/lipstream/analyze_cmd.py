@@ -5,22 +5,43 @@ fields of :mod:`lipstream.core.sets` in every frame, to stdout or ``-o``; or, wi
 ``--format``, one of the exports of :mod:`lipstream.core.export` (the same
 :func:`~lipstream.core.export.render` the HTTP endpoint uses).  ``--outputs`` picks
 the frame fields of the ``json`` and ``csv`` formats.
+
+:class:`FileAnalysis` is the file path itself, shared with ``POST /v1/analyze``: the
+WAV is read in blocks (:class:`~lipstream.wavfile.WavReader`) and pushed through one
+engine :class:`~lipstream.core.session.Session` block by block, so memory does not grow
+with the file beyond the frames themselves (with ``filter=offline``/``reference`` the
+engine also holds the utterance's per-10-ms features until the end, by design). The
+engine's output does not depend on how the audio is split, so this gives exactly the
+frames of analysing the whole signal at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import sys
+from collections.abc import Mapping
 from typing import Any
 
 from lipstream.core import sets
-from lipstream.core.analyze import analyze_samples
+from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import InvalidInput
-from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
+from lipstream.core.export import (
+    DEFAULT_FORMAT,
+    FORMATS,
+    MEDIA_TYPES,
+    TABULAR,
+    check_format,
+    enrich,
+    render,
+)
+from lipstream.core.frames import Frame
 from lipstream.core.params import ALLOWED_FPS, FILTERS
 from lipstream.core.protocol import parse_tuning_value
-from lipstream.wavfile import read_wav
+from lipstream.core.session import Session, SessionConfig
+from lipstream.wavfile import WavReader, read_blocks
 
 
 def register(sub: Any) -> None:
@@ -78,6 +99,118 @@ def parse_setting(text: str) -> tuple[str, Any]:
     return name, parse_tuning_value(value)
 
 
+#: Frames enriched and encoded at a time when the analyze JSON is written.
+JSON_CHUNK = 1024
+
+
+class FileAnalysis:
+    """A WAV file, fed in blocks of any size, → the engine's frames → one export.
+
+    ``push(block)`` for each block of the file, then ``finish()`` → the result, then
+    ``render(result)`` → the bytes of ``format``. The settings are checked on
+    construction (InvalidInput naming the value), before any audio is read; audio
+    problems raise :class:`~lipstream.wavfile.BadAudio`.
+
+    Memory: frames are kept with the fields the engine decides (key, lip height and, if
+    any standard-set field is wanted, the viseme class); the set fields (oculus, arkit,
+    ...) are derived from those when the output is written (the very function the
+    engine would call, so the bytes are the same), and the analyze JSON is written
+    :data:`JSON_CHUNK` frames at a time, so no whole-document copy of the frames exists.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        fps: int = 24,
+        gender: str = "auto",
+        filter: str = "streaming",
+        lookahead_ms: float | None = None,
+        outputs: frozenset[str] = sets.DEFAULT_OUTPUTS,
+        tuning: Mapping[str, Any] | None = None,
+        format: str = DEFAULT_FORMAT,
+    ) -> None:
+        self.name = name
+        self.format = check_format(format)
+        self.outputs = sets.parse_outputs(outputs)
+        wanted = self.outputs if format in TABULAR else frozenset(sets.OUTPUTS)
+        kept = sets.FRAME_OUTPUTS | ({"viseme"} if wanted - sets.FRAME_OUTPUTS else set())
+        self._settings: dict[str, Any] = {
+            "fps": fps,
+            "gender": gender,
+            "filter": filter,
+            "lookahead_ms": lookahead_ms,
+            "tuning": dict(tuning or {}),
+            "outputs": frozenset(kept),
+        }
+        self._config(16000)  # every setting but the rate, checked before the audio
+        self.reader = WavReader(name)
+        self.session: Session | None = None
+        self.frames: list[Frame] = []
+
+    def _config(self, rate: int) -> SessionConfig:
+        return SessionConfig(sample_rate=rate, encoding="f32le", **self._settings)
+
+    @property
+    def samples(self) -> int:
+        """Samples read so far (at the file's rate)."""
+        return self.reader.samples_out
+
+    def push(self, block: bytes | bytearray | memoryview) -> None:
+        x = self.reader.push(block)
+        if self.session is None:
+            rate = self.reader.sample_rate
+            if rate is None:
+                return
+            self.session = Session(self._config(rate))
+        if x.size:
+            self.frames.extend(self.session.push(x))
+
+    def finish(self) -> AnalysisResult:
+        self.reader.finish()
+        s = self.session
+        assert s is not None, "finish() succeeded, so the header was read"
+        self.frames.extend(s.flush())
+        frames, self.frames = self.frames, []
+        return AnalysisResult(frames, s.config.params, s.latency_ms, self.reader.samples_out)
+
+    def render(
+        self, result: AnalysisResult, sound_file: str | None = None, preston_blair: bool = False
+    ) -> tuple[bytes, str]:
+        """(the export's bytes, its media type): what :func:`export.render` gives."""
+        if self.format != "json":
+            doc = result.to_json()
+            text, media_type = render(
+                doc, self.format, sound_file, outputs=self.outputs, preston_blair=preston_blair
+            )
+            return text.encode("utf-8"), media_type
+        if preston_blair:
+            render({"frames": []}, "json", None, preston_blair=True)  # its error
+        # table.write_json is json.dumps(doc, separators=(",", ":")) + "\n", and "frames"
+        # is the document's last key: the same bytes, a chunk of frames at a time.
+        head = dataclasses.replace(result, frames=[]).to_json()
+        assert list(head)[-1] == "frames", "frames is the last key of the analyze JSON"
+        del head["frames"]
+        dumps = json.JSONEncoder(separators=(",", ":")).encode
+        parts = [dumps(head)[:-1].encode() + b',"frames":[']
+        frames = result.frames
+        for i in range(0, len(frames), JSON_CHUNK):
+            chunk = {"frames": [f.to_dict() for f in frames[i : i + JSON_CHUNK]]}
+            enriched = enrich(chunk, self.outputs)["frames"]
+            parts.append(("," if i else "").encode() + ",".join(map(dumps, enriched)).encode())
+        parts.append(b"]}\n")
+        return b"".join(parts), MEDIA_TYPES["json"]
+
+
+def analyze_file(path: str, *, preston_blair: bool = False, **settings: Any) -> bytes:
+    """The export of the WAV file at ``path`` (settings: :class:`FileAnalysis`'s)."""
+    fa = FileAnalysis(path, **settings)
+    for block in read_blocks(path):
+        fa.push(block)
+    # Rhubarb's soundFile is the absolute path
+    return fa.render(fa.finish(), os.path.abspath(path), preston_blair)[0]
+
+
 def run(args: argparse.Namespace) -> int:
     filt = (
         args.filter
@@ -91,31 +224,26 @@ def run(args: argparse.Namespace) -> int:
     try:
         tuning = dict(parse_setting(s) for s in args.set)
         outputs = sets.parse_outputs(args.outputs.split(","))
-        samples, rate = read_wav(args.audio)
-        result = analyze_samples(
-            samples,
-            rate,
+        data = analyze_file(
+            args.audio,
             fps=args.fps,
             gender=args.gender,
             filter=filt,
             lookahead_ms=args.lookahead_ms,
             outputs=outputs,
-            **tuning,
-        )
-        text, _ = render(
-            result.to_json(),
-            args.format,
-            os.path.abspath(args.audio),  # Rhubarb's soundFile is the absolute path
-            outputs=outputs,
+            tuning=tuning,
+            format=args.format,
             preston_blair=args.preston_blair,
         )
     except InvalidInput as exc:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
     if args.output:
-        # newline="": the text's own line ends (CRLF in CSV) go to the file unchanged
-        with open(args.output, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
+        # bytes: the text's own line ends (CRLF in CSV) go to the file unchanged
+        with open(args.output, "wb") as fh:
+            fh.write(data)
     else:
-        sys.stdout.write(text)
+        sys.stdout.flush()
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
     return 0

@@ -25,6 +25,7 @@ naming it (``limits.max_sessions=-1 must be >= 1``).
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import os
 import tomllib
@@ -60,6 +61,10 @@ class ServerConfig:
     batch_analysis: bool = True
     #: how long a step waits for more sessions' audio (0: only what arrived together)
     batch_window_ms: float = 0.0
+    #: addresses or networks (CIDR) of reverse proxies whose ``X-Forwarded-For`` /
+    #: ``Forwarded`` header names the client for the per-address limit; empty (the
+    #: default): the TCP peer is the client and those headers are ignored
+    trusted_proxies: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,7 +88,14 @@ class LimitsConfig:
     ws_write_limit: int = 1 << 16  #: outgoing bytes buffered before send() waits
     # HTTP
     max_analyze_bytes: int = 64 << 20  #: POST /v1/analyze body (64 MiB ≈ 35 min 16 kHz s16le)
-    max_analyze_concurrent: int = 4  #: analyses running at once (threads); others get 503
+    #: analyses (bodies being received or analysed) at once; counted when the headers
+    #: arrive, before any body byte is read; others get 503
+    max_analyze_concurrent: int = 4
+    # Messages per publisher session (a token bucket, besides the real-time gate on
+    # audio): on average at most ``max_messages_per_s``, in bursts of ``message_burst``;
+    # beyond that the session ends with ``rate_limited``.
+    max_messages_per_s: float = 500.0
+    message_burst: float = 2000.0
 
     def protocol_limits(self) -> ProtocolLimits:
         return ProtocolLimits(
@@ -98,6 +110,8 @@ class AuthConfig:
     secret: str | None = None  #: HS256 key; setting it turns token auth on
     origins: tuple[str, ...] = ()  #: allowed Origin headers for WebSockets; empty = any
     leeway_s: float = 5.0  #: clock skew tolerated on token expiry
+    #: if set, ``GET /metrics`` needs ``Authorization: Bearer <metrics_token>``
+    metrics_token: str | None = None
 
     @property
     def enabled(self) -> bool:
@@ -182,6 +196,18 @@ def _validate(c: Config) -> None:
     if a.secret is not None:
         need(len(a.secret) >= 16, "auth.secret", "<hidden>", "must be at least 16 characters")
     need(a.leeway_s >= 0, "auth.leeway_s", a.leeway_s, "must be >= 0")
+    if a.metrics_token is not None:
+        need(
+            len(a.metrics_token) >= 16,
+            "auth.metrics_token",
+            "<hidden>",
+            "must be at least 16 characters",
+        )
+    for net in s.trusted_proxies:
+        try:
+            ipaddress.ip_network(net, strict=False)
+        except ValueError:
+            need(False, "server.trusted_proxies", net, "is not an IP address or network")
     need(
         b.url == "memory" or b.url.startswith(("redis://", "rediss://", "unix://")),
         "broker.url",
@@ -235,7 +261,7 @@ def _coerce(group: str, name: str, typ: Any, raw: Any, source: str) -> Any:
                 return tuple(raw)
             raise ValueError
     except ValueError:
-        shown = "<hidden>" if name == "secret" else repr(raw)
+        shown = "<hidden>" if name in ("secret", "metrics_token") else repr(raw)
         raise ConfigError(f"{label}={shown} (from {source}) is not a valid {typ}") from None
     raise AssertionError(f"unhandled config type {typ!r} for {label}")  # our bug
 
@@ -320,6 +346,7 @@ def load(
 def describe(cfg: Config) -> dict[str, Any]:
     """The config as a dict with the secret hidden (for logs and ``/readyz``)."""
     d = dataclasses.asdict(cfg)
-    if d["auth"]["secret"] is not None:
-        d["auth"]["secret"] = "<hidden>"
+    for key in ("secret", "metrics_token"):
+        if d["auth"][key] is not None:
+            d["auth"][key] = "<hidden>"
     return d

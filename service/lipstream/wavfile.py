@@ -1,52 +1,308 @@
-"""Reading WAV files (path or bytes) into mono float samples.
+"""Reading WAV files (a path, bytes, or a stream of blocks) into mono float samples.
 
-Uses :mod:`scipy.io.wavfile`, which handles PCM 8/16/24/32-bit and float WAVs.
-Stereo (or more channels) is downmixed by averaging.  Anything that is not a
-readable WAV raises :class:`InvalidInput` with one line saying why.
+:class:`WavReader` is an incremental, sans-I/O RIFF/WAVE reader: feed it the file in
+blocks of any size (``push``), get back the mono samples each block completed, and call
+``finish`` at the end. It holds at most one partial chunk header and one partial sample
+frame, so reading a file of any length needs memory for one block only (the server's
+``POST /v1/analyze`` and ``lipstream analyze`` both stream through it).
+
+Supported: PCM 8/16/24/32-bit and IEEE float 32/64-bit, plain or
+``WAVE_FORMAT_EXTENSIBLE``, any number of channels (downmixed by averaging). The
+scaling is scipy's: int16 / 2**15, 24- and 32-bit as left-justified int32 / 2**31,
+uint8 (x − 128) / 128, floats unchanged.
+
+Anything else (not RIFF/WAVE, a header with 0 channels, 0 bits or a block size that
+does not match, an oversized ``fmt`` chunk, a data chunk cut short, non-finite floats)
+raises :class:`BadAudio` with one line naming the values. No text of any other
+library's exceptions reaches the message.
 """
 
 from __future__ import annotations
 
-import io
-import warnings
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from scipy.io import wavfile
 
 from lipstream.core.errors import InvalidInput
 from lipstream.core.params import ALLOWED_RATES
 
+FloatArray = npt.NDArray[np.float64]
 
-def read_wav(src: str | Path | bytes) -> tuple[npt.NDArray[np.float64], int]:
-    """(samples in [-1, 1] as float64, sample_rate).  Validates the rate."""
+#: Largest ``fmt `` chunk accepted (the extensible header is 40 bytes; 0xFFFFFFF0 is a lie).
+MAX_FMT_BYTES: Final = 1024
+#: More channels than this is not a recording a mouth can follow.
+MAX_CHANNELS: Final = 64
+#: Rates outside this range are refused whatever the caller does with them.
+MIN_RATE: Final = 1000
+MAX_RATE: Final = 384_000
+#: A data chunk size that writers of unbounded streams use for "until the end".
+UNKNOWN_SIZE: Final = 0xFFFFFFFF
+#: Block size for reading files from disk.
+FILE_BLOCK: Final = 1 << 18
+
+_PCM: Final = 1
+_FLOAT: Final = 3
+_EXTENSIBLE: Final = 0xFFFE
+_SUPPORTED_BITS: Final = {_PCM: (8, 16, 24, 32), _FLOAT: (32, 64)}
+
+
+class BadAudio(InvalidInput):
+    """The audio is not a WAV file lipstream can read; the message says why, with values."""
+
+
+@dataclass(frozen=True, slots=True)
+class WavFormat:
+    """What the ``fmt `` chunk says."""
+
+    tag: int  #: 1 PCM, 3 IEEE float (an extensible header's sub-format)
+    channels: int
+    sample_rate: int
+    bits: int
+    block_align: int  #: bytes per sample frame (all channels)
+
+    @property
+    def bytes_per_second(self) -> int:
+        return self.sample_rate * self.block_align
+
+    def describe(self) -> str:
+        kind = "float" if self.tag == _FLOAT else "PCM"
+        return f"{self.sample_rate} Hz, {self.channels} channel(s), {self.bits}-bit {kind}"
+
+
+def _parse_fmt(body: bytes, name: str) -> WavFormat:
+    if len(body) < 16:
+        raise BadAudio(f"{name}: fmt chunk of {len(body)} bytes is too short (need 16)")
+    tag, channels, rate, _, block_align, bits = struct.unpack_from("<HHIIHH", body)
+    if tag == _EXTENSIBLE:
+        if len(body) < 40:
+            raise BadAudio(
+                f"{name}: extensible fmt chunk of {len(body)} bytes is too short (need 40)"
+            )
+        tag = struct.unpack_from("<H", body, 24)[0]  # the sub-format GUID's first field
+    if tag not in _SUPPORTED_BITS:
+        raise BadAudio(f"{name}: WAV format tag {tag} is not PCM (1) or IEEE float (3)")
+    if not 1 <= channels <= MAX_CHANNELS:
+        raise BadAudio(
+            f"{name}: channels={channels} in the WAV header must be in 1..{MAX_CHANNELS}"
+        )
+    if bits not in _SUPPORTED_BITS[tag]:
+        kind = "PCM" if tag == _PCM else "float"
+        raise BadAudio(
+            f"{name}: bits_per_sample={bits} in the WAV header; {kind} needs one of "
+            f"{_SUPPORTED_BITS[tag]}"
+        )
+    if block_align != channels * (bits // 8):
+        raise BadAudio(
+            f"{name}: block_align={block_align} in the WAV header does not match "
+            f"channels={channels} × {bits // 8} bytes"
+        )
+    if not MIN_RATE <= rate <= MAX_RATE:
+        raise BadAudio(
+            f"{name}: sample_rate={rate} in the WAV header must be in {MIN_RATE}..{MAX_RATE}"
+        )
+    return WavFormat(tag, channels, rate, bits, block_align)
+
+
+def _decode(raw: bytes, fmt: WavFormat, name: str) -> FloatArray:
+    """Whole sample frames → mono float64 (scipy's scaling, then the channel mean)."""
+    if fmt.tag == _FLOAT:
+        x = np.frombuffer(raw, dtype="<f4" if fmt.bits == 32 else "<f8").astype(np.float64)
+        if x.size and not np.all(np.isfinite(x)):
+            raise BadAudio(f"{name}: contains non-finite samples")
+    elif fmt.bits == 8:
+        x = (np.frombuffer(raw, dtype=np.uint8).astype(np.float64) - 128.0) / 128.0
+    elif fmt.bits == 16:
+        x = np.frombuffer(raw, dtype="<i2").astype(np.float64) / 32768.0
+    elif fmt.bits == 32:
+        x = np.frombuffer(raw, dtype="<i4").astype(np.float64) / 2147483648.0
+    else:  # 24-bit: left-justify into int32, as scipy does
+        b = np.frombuffer(raw, dtype=np.uint8).reshape(-1, 3).astype(np.int32)
+        v = (b[:, 0] << 8) | (b[:, 1] << 16) | (b[:, 2] << 24)
+        x = v.astype(np.float64) / 2147483648.0
+    if fmt.channels > 1:
+        mono: FloatArray = x.reshape(-1, fmt.channels).mean(axis=1)
+        return mono
+    return x
+
+
+class WavReader:
+    """Incremental WAV reader: ``push(block) → samples``, then ``finish()``.
+
+    Theory of operation: a small state machine over RIFF chunks. ``_need`` bytes are
+    gathered into ``_buf`` for the fixed-size parts (the 12-byte RIFF header, 8-byte
+    chunk headers, the ``fmt `` body); other chunks are skipped by counting; the data
+    chunk is decoded as it streams, keeping back only a partial sample frame.
+    """
+
+    def __init__(self, name: str = "audio") -> None:
+        self.name = name
+        self.format: WavFormat | None = None
+        #: the data chunk's declared size in bytes (None before it, or "until the end")
+        self.data_declared: int | None = None
+        self.data_seen = 0
+        self.samples_out = 0
+        self._buf = bytearray()
+        self._state = "riff"
+        self._need = 12
+        self._skip = 0
+        self._data_left: int | None = None
+        self._pending_fmt = 0
+        self._bytes_in = 0
+
+    @property
+    def sample_rate(self) -> int | None:
+        return None if self.format is None else self.format.sample_rate
+
+    def push(self, block: bytes | bytearray | memoryview) -> FloatArray:
+        """Mono samples completed by ``block`` (possibly none). Raises :class:`BadAudio`."""
+        mv = memoryview(block).cast("B")
+        self._bytes_in += len(mv)
+        out: list[FloatArray] = []
+        while len(mv):
+            if self._state == "data":
+                mv = self._data(mv, out)
+            elif self._state == "skip":
+                n = min(self._skip, len(mv))
+                self._skip -= n
+                mv = mv[n:]
+                if self._skip == 0:
+                    self._expect_chunk()
+            elif self._state == "after":
+                break  # chunks after the data chunk (LIST, ...) are ignored
+            else:
+                take = min(self._need - len(self._buf), len(mv))
+                self._buf += mv[:take]
+                mv = mv[take:]
+                if len(self._buf) == self._need:
+                    data = bytes(self._buf)
+                    self._buf.clear()
+                    self._header(data)
+        if not out:
+            return np.zeros(0)
+        return out[0] if len(out) == 1 else np.concatenate(out)
+
+    def finish(self) -> None:
+        """End of the file: raises :class:`BadAudio` if it ended early or had no audio."""
+        name = self.name
+        if self._state == "riff":
+            raise BadAudio(f"{name}: not a WAV file ({self._bytes_in} bytes, no RIFF header)")
+        if self.format is None:
+            raise BadAudio(f"{name}: no fmt chunk before the end of the file")
+        if self._state not in ("data", "after"):
+            raise BadAudio(f"{name}: no data chunk before the end of the file")
+        fmt = self.format
+        if self._data_left:
+            declared = self.data_declared or 0
+            raise BadAudio(
+                f"{name}: the WAV header declares {declared} bytes of audio "
+                f"({declared / fmt.bytes_per_second:.3g} s at {fmt.describe()}) "
+                f"but the file holds only {self.data_seen} "
+                f"({self.data_seen / fmt.bytes_per_second:.3g} s)"
+            )
+        if len(self._buf):
+            raise BadAudio(
+                f"{name}: the data chunk ends in a partial sample frame "
+                f"({len(self._buf)} of {fmt.block_align} bytes)"
+            )
+
+    # -- the state machine
+
+    def _expect_chunk(self) -> None:
+        self._state, self._need = "chunk", 8
+
+    def _header(self, data: bytes) -> None:
+        name = self.name
+        if self._state == "riff":
+            if data[:4] != b"RIFF" or data[8:12] != b"WAVE":
+                raise BadAudio(
+                    f"{name}: not a WAV file (starts with {data[:4]!r}…{data[8:12]!r}, "
+                    "expected b'RIFF'…b'WAVE')"
+                )
+            self._expect_chunk()
+        elif self._state == "chunk":
+            cid, size = data[:4], struct.unpack_from("<I", data, 4)[0]
+            if cid == b"fmt ":
+                if not 16 <= size <= MAX_FMT_BYTES:
+                    raise BadAudio(f"{name}: fmt chunk size {size} must be in 16..{MAX_FMT_BYTES}")
+                self._state, self._need, self._pending_fmt = "fmt", size, size & 1
+            elif cid == b"data":
+                if self.format is None:
+                    raise BadAudio(f"{name}: data chunk before the fmt chunk")
+                self.data_declared = None if size == UNKNOWN_SIZE else size
+                self._data_left = self.data_declared
+                self._state = "data"
+            else:
+                self._skip = size + (size & 1)  # chunks are padded to even sizes
+                self._state = "skip"
+                if self._skip == 0:
+                    self._expect_chunk()
+        elif self._state == "fmt":
+            if self.format is not None:
+                raise BadAudio(f"{name}: a second fmt chunk")
+            self.format = _parse_fmt(data, name)
+            self._skip = self._pending_fmt
+            if self._skip:
+                self._state = "skip"
+            else:
+                self._expect_chunk()
+
+    def _data(self, mv: memoryview, out: list[FloatArray]) -> memoryview:
+        fmt = self.format
+        assert fmt is not None
+        n = len(mv) if self._data_left is None else min(self._data_left, len(mv))
+        chunk, rest = mv[:n], mv[n:]
+        self.data_seen += n
+        if self._data_left is not None:
+            self._data_left -= n
+        align = fmt.block_align
+        if self._buf:  # complete the partial frame left by the last block
+            take = min(align - len(self._buf), len(chunk))
+            self._buf += chunk[:take]
+            chunk = chunk[take:]
+            if len(self._buf) == align:
+                out.append(_decode(bytes(self._buf), fmt, self.name))
+                self._buf.clear()
+        whole = len(chunk) - len(chunk) % align
+        if whole:
+            out.append(_decode(bytes(chunk[:whole]), fmt, self.name))
+        self._buf += chunk[whole:]
+        self.samples_out += sum(x.size for x in out)
+        if self._data_left == 0:
+            self._state = "after"
+        return rest
+
+
+def read_wav(src: str | Path | bytes) -> tuple[FloatArray, int]:
+    """(samples in [-1, 1] as float64, sample_rate) of a whole file; the rate must be one
+    of the protocol's (live streams); :class:`BadAudio` or :class:`InvalidInput` if not."""
     name = "request body" if isinstance(src, bytes) else str(src)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", wavfile.WavFileWarning)
-            rate, data = wavfile.read(io.BytesIO(src) if isinstance(src, bytes) else src)
-    except FileNotFoundError:
-        raise InvalidInput(f"{name}: no such file") from None
-    except (ValueError, EOFError, OSError) as exc:
-        raise InvalidInput(f"{name}: not a readable WAV file ({exc})") from None
+    r = WavReader(name)
+    parts: list[FloatArray] = []
+    if isinstance(src, bytes):
+        parts.append(r.push(src))
+    else:
+        for block in read_blocks(src):
+            parts.append(r.push(block))
+    r.finish()
+    rate = r.sample_rate
+    assert rate is not None
     if rate not in ALLOWED_RATES:
         raise InvalidInput(f"{name}: sample_rate={rate} not in {ALLOWED_RATES}")
-    x = _to_float(data, name)
-    if x.ndim == 2:
-        x = x.mean(axis=1)
-    if x.size and not np.all(np.isfinite(x)):
-        raise InvalidInput(f"{name}: contains non-finite samples")
-    return x, int(rate)
+    return (np.concatenate(parts) if parts else np.zeros(0)), rate
 
 
-def _to_float(data: npt.NDArray[np.generic], name: str) -> npt.NDArray[np.float64]:
-    if data.dtype == np.int16:
-        return data.astype(np.float64) / 32768.0
-    if data.dtype == np.int32:
-        return data.astype(np.float64) / 2147483648.0
-    if data.dtype == np.uint8:
-        return (data.astype(np.float64) - 128.0) / 128.0
-    if data.dtype.kind == "f":
-        return data.astype(np.float64)
-    raise InvalidInput(f"{name}: unsupported WAV sample type {data.dtype}")
+def read_blocks(path: str | Path, block: int = FILE_BLOCK) -> Iterator[bytes]:
+    """The file's bytes in blocks of ``block``; InvalidInput (not OSError) if unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            while data := fh.read(block):
+                yield data
+    except FileNotFoundError:
+        raise InvalidInput(f"{path}: no such file") from None
+    except OSError as exc:
+        raise InvalidInput(f"{path}: cannot read ({exc.strerror})") from None

@@ -75,7 +75,7 @@ async def test_analyze_refusals_name_the_bad_value(app: App) -> None:
         ("/v1/analyze?fps=abc", good, 400, "fps='abc'"),
         ("/v1/analyze?colour=red", good, 400, "colour"),
         ("/v1/analyze?filter=magic", good, 400, "filter='magic'"),
-        ("/v1/analyze", b"RIFF not really a wav", 400, "not a readable WAV"),
+        ("/v1/analyze", b"RIFF not really a wav", 400, "not a WAV file"),
         (
             "/v1/analyze",
             wav_bytes(speechlike(sr=11025, seconds=0.1), 11025),

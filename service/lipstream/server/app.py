@@ -32,6 +32,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
 import enum
 import logging
 import os
@@ -39,7 +40,7 @@ import re
 import secrets
 import socket
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass
 from typing import Any, Final
 from urllib.parse import parse_qs, urlsplit
@@ -197,7 +198,12 @@ class App:
         self._sessions_total = 0
         self._sessions_by_addr: collections.Counter[str] = collections.Counter()
         self._publishers: set[asyncio.Task[Any]] = set()
-        self._analyze_slots = asyncio.Semaphore(config.limits.max_analyze_concurrent)
+        self._analyzer = http.Analyzer(
+            config.limits.max_analyze_concurrent,
+            config.server.http_timeout_s,
+            lambda status: self.metrics.analyze_requests.labels(status=str(status)).inc(),
+            self.metrics.audio_seconds.labels(source="analyze").inc,
+        )
         self._batcher = (
             AnalysisBatcher(self._batch_step, config.server.batch_window_ms / 1000.0)
             if config.server.batch_analysis
@@ -285,7 +291,11 @@ class App:
 
     async def _process_request(self, conn: ServerConnection, request: Request) -> Response | None:
         try:
-            return await self._route_http(conn, request)
+            resp = await self._route_http(conn, request)
+            if resp is not None and request.method == "HEAD":
+                # HEAD: the headers GET would send (Content-Length included), no body.
+                resp = dataclasses.replace(resp, body=b"")
+            return resp
         except Exception:
             log.error("HTTP handler failed", exc_info=True)
             self.metrics.protocol_errors.labels(reason=ErrorCode.INTERNAL.value).inc()
@@ -323,6 +333,9 @@ class App:
             # failing every replica at once on a Redis blip would take the service down.
             return http.json_response(conn, 200 if ready else 503, body)
         if url.path == "/metrics":
+            refusal = auth.check_metrics(self.config.auth, request.headers.get("Authorization"))
+            if refusal is not None:
+                return http.error_response(conn, refusal.status, refusal.code, refusal.message)
             return http.response(
                 conn, 200, generate_latest(self.registry), CONTENT_TYPE_LATEST.split(";")[0]
             )
@@ -355,14 +368,11 @@ class App:
         return None
 
     async def _analyze(self, conn: ServerConnection, request: Request, query: str) -> Response:
-        def done(status: int) -> None:
-            self.metrics.analyze_requests.labels(status=str(status)).inc()
+        def refuse(status: int, code: str, message: str) -> Awaitable[Response]:
+            return self._analyzer.refuse(conn, request, status, code, message)
 
-        body = getattr(request, "body", b"")
         if getattr(request, "body_too_large", False):
-            done(413)
-            return http.error_response(
-                conn,
+            return await refuse(
                 413,
                 "too_big",
                 f"body over max_analyze_bytes={self.config.limits.max_analyze_bytes}",
@@ -370,25 +380,16 @@ class App:
         try:
             q = http.parse_analyze_query(query)
         except InvalidInput as exc:
-            done(400)
-            return http.error_response(conn, 400, "bad_settings", str(exc))
-        if not body:
-            done(400)
-            return http.error_response(conn, 400, "bad_audio", "empty body; POST a WAV file")
-        if self._analyze_slots.locked():
-            done(503)
-            return http.error_response(
-                conn, 503, "capacity", "too many analyses running; retry later"
-            )
-        async with self._analyze_slots:
-            try:
-                ctype, data, seconds = await asyncio.to_thread(http.run_analysis, body, q)
-            except InvalidInput as exc:
-                done(400)
-                return http.error_response(conn, 400, "bad_settings", str(exc))
-        self.metrics.audio_seconds.labels(source="analyze").inc(seconds)
-        done(200)
-        return http.response(conn, 200, data, ctype)
+            return await refuse(400, "bad_settings", str(exc))
+        refusal = auth.check_analyze(
+            self.config.auth,
+            origin=request.headers.get("Origin"),
+            token=q.token or auth.bearer(request.headers.get("Authorization")),
+        )
+        if refusal is not None:
+            self.metrics.protocol_errors.labels(reason=refusal.code).inc()
+            return await refuse(refusal.status, refusal.code, refusal.message)
+        return await self._analyzer.handle(conn, request, q)
 
     # ------------------------------------------------------------------ WebSockets
 

@@ -4,15 +4,22 @@ A token is a JWT (HS256, ``auth.secret``) with claims::
 
     {"room": "stage-1", "role": "publish" | "subscribe", "exp": 1735689600}
 
-``exp`` is required. A publisher's token allows publishing into its room only; a
-subscriber's token allows subscribing to its room only. Tokens travel in the
-``Authorization: Bearer <token>`` header or, for browsers (which cannot set headers on
-a WebSocket), the ``token`` query parameter.
+``exp`` is required; ``exp``, ``nbf`` and ``iat`` must be JSON numbers (PyJWT alone
+takes digit strings too). A publisher's token allows publishing into its room only; a
+subscriber's token allows subscribing to its room only. ``POST /v1/analyze`` takes a
+token of role ``analyze`` or ``publish`` (any room: it publishes nowhere). Tokens travel
+in the ``Authorization: Bearer <token>`` header or, for browsers (which cannot set
+headers on a WebSocket), the ``token`` query parameter.
+
+``GET /metrics`` is separate: if ``auth.metrics_token`` is set, it needs
+``Authorization: Bearer <metrics_token>`` (a static secret, as Prometheus'
+``authorization`` scrape setting sends).
 """
 
 from __future__ import annotations
 
 import enum
+import hmac
 import time
 from dataclasses import dataclass
 
@@ -24,6 +31,11 @@ from lipstream.config import AuthConfig
 class Role(enum.Enum):
     PUBLISH = "publish"
     SUBSCRIBE = "subscribe"
+    ANALYZE = "analyze"
+
+
+#: Registered claims that are times: JSON numbers only (RFC 7519 §2 "NumericDate").
+TIME_CLAIMS = ("exp", "nbf", "iat")
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,6 +53,46 @@ def make_token(secret: str, room: str, role: Role | str, ttl_s: float = 3600.0) 
     return jwt.encode({"room": room, "role": r, "exp": int(time.time() + ttl_s)}, secret, "HS256")
 
 
+def bearer(authorization: str | None) -> str | None:
+    """The token of an ``Authorization: Bearer <token>`` header, if that is what it is."""
+    if authorization and authorization.lower().startswith("bearer "):
+        return authorization[7:].strip()
+    return None
+
+
+def _claims(cfg: AuthConfig, token: str | None) -> dict[str, object] | Refusal:
+    """The verified claims of ``token``, or why it is refused (auth is on)."""
+    assert cfg.secret is not None
+    if not token:
+        return Refusal(401, "unauthorized", "a token is required")
+    try:
+        claims: dict[str, object] = jwt.decode(
+            token,
+            cfg.secret,
+            algorithms=["HS256"],
+            options={"require": ["exp", "role"]},
+            leeway=cfg.leeway_s,
+        )
+    except jwt.ExpiredSignatureError:
+        return Refusal(401, "unauthorized", "token expired")
+    except jwt.InvalidTokenError:
+        # PyJWT's messages are safe, but "invalid" is all a client needs to know.
+        return Refusal(401, "unauthorized", "invalid token")
+    for name in TIME_CLAIMS:
+        v = claims.get(name)
+        if name in claims and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            return Refusal(401, "unauthorized", f"token claim {name!r} must be a number")
+    return claims
+
+
+def _origin(cfg: AuthConfig, origin: str | None) -> Refusal | None:
+    if cfg.origins and origin is not None and origin not in cfg.origins:
+        # Browsers always send Origin; non-browser clients may omit it (and can fake it
+        # anyway), so a missing Origin is left to the token check.
+        return Refusal(403, "forbidden", f"Origin {origin[:80]!r} is not allowed")
+    return None
+
+
 def check(
     cfg: AuthConfig,
     *,
@@ -50,29 +102,41 @@ def check(
     role: Role,
 ) -> Refusal | None:
     """``None`` if the connection may go on, else the :class:`Refusal` to answer with."""
-    if cfg.origins and origin is not None and origin not in cfg.origins:
-        # Browsers always send Origin; non-browser clients may omit it (and can fake it
-        # anyway), so a missing Origin is left to the token check.
-        return Refusal(403, "forbidden", f"Origin {origin[:80]!r} is not allowed")
-    if cfg.secret is None:
-        return None
-    if not token:
-        return Refusal(401, "unauthorized", "a token is required")
-    try:
-        claims = jwt.decode(
-            token,
-            cfg.secret,
-            algorithms=["HS256"],
-            options={"require": ["exp", "room", "role"]},
-            leeway=cfg.leeway_s,
-        )
-    except jwt.ExpiredSignatureError:
-        return Refusal(401, "unauthorized", "token expired")
-    except jwt.InvalidTokenError:
-        # PyJWT's messages are safe, but "invalid" is all a client needs to know.
-        return Refusal(401, "unauthorized", "invalid token")
+    refused = _origin(cfg, origin)
+    if refused is not None or cfg.secret is None:
+        return refused
+    claims = _claims(cfg, token)
+    if isinstance(claims, Refusal):
+        return claims
     if claims.get("role") != role.value:
         return Refusal(403, "forbidden", f"token role does not allow {role.value}")
+    if "room" not in claims:
+        return Refusal(401, "unauthorized", "invalid token")
     if room is None or claims.get("room") != room:
         return Refusal(403, "forbidden", "token is for another room")
+    return None
+
+
+def check_analyze(cfg: AuthConfig, *, origin: str | None, token: str | None) -> Refusal | None:
+    """As :func:`check`, for ``POST /v1/analyze``: role ``analyze`` or ``publish``."""
+    refused = _origin(cfg, origin)
+    if refused is not None or cfg.secret is None:
+        return refused
+    claims = _claims(cfg, token)
+    if isinstance(claims, Refusal):
+        return claims
+    if claims.get("role") not in (Role.ANALYZE.value, Role.PUBLISH.value):
+        return Refusal(403, "forbidden", "token role does not allow analyze")
+    return None
+
+
+def check_metrics(cfg: AuthConfig, authorization: str | None) -> Refusal | None:
+    """``GET /metrics``: None if ``auth.metrics_token`` is unset or was sent."""
+    if cfg.metrics_token is None:
+        return None
+    sent = bearer(authorization)
+    if sent is None:
+        return Refusal(401, "unauthorized", "metrics need Authorization: Bearer <metrics_token>")
+    if not hmac.compare_digest(sent.encode(), cfg.metrics_token.encode()):
+        return Refusal(403, "forbidden", "wrong metrics token")
     return None

@@ -18,6 +18,8 @@ Routes (``PROTOCOL.md`` §HTTP):
 from __future__ import annotations
 
 import asyncio
+import collections
+import contextlib
 import dataclasses
 import http
 import json
@@ -34,8 +36,9 @@ from websockets.http11 import Request, Response, parse_headers, parse_line
 from websockets.protocol import State as WsState
 from websockets.server import ServerProtocol
 
+from lipstream.analyze_cmd import FileAnalysis
 from lipstream.core import export, sets
-from lipstream.core.analyze import AnalysisResult, analyze_samples
+from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import InvalidInput
 from lipstream.core.protocol import (
     TUNING_FIELDS,
@@ -44,17 +47,113 @@ from lipstream.core.protocol import (
     check_tuning,
     parse_tuning_value,
 )
-from lipstream.wavfile import read_wav
+from lipstream.wavfile import BadAudio
 
 # --- a request parser that reads bodies -------------------------------------------------
 
 
+#: Time kept, before ``http_timeout_s`` runs out, to answer /v1/analyze in.
+RESPONSE_MARGIN_S: Final = 1.0
+#: Body bytes handed to the analysis per block (≈ 2 s of 16 kHz s16le).
+BODY_BLOCK: Final = 1 << 16
+#: Body bytes buffered between the socket and the analysis before reading pauses.
+BODY_HIGH_WATER: Final = 2 * BODY_BLOCK
+
+
+class BodyIncomplete(Exception):
+    """The client closed the connection before sending the whole body."""
+
+
+class BodyStream:
+    """A request body as it arrives: fed by the parser, read by the handler in blocks.
+
+    Bounded: when more than :data:`BODY_HIGH_WATER` bytes wait unread, the parser
+    pauses the transport (``pause``) until the reader catches up (``resume``), so TCP
+    holds the rest of the body on the client's side.
+    """
+
+    def __init__(
+        self,
+        length: int,
+        pause: Callable[[], None] = lambda: None,
+        resume: Callable[[], None] = lambda: None,
+    ) -> None:
+        self.length = length
+        self.received = 0
+        self._blocks: collections.deque[bytes] = collections.deque()
+        self._buffered = 0
+        self._paused = False
+        self._pause, self._resume = pause, resume
+        self._ready = asyncio.Event()
+        self._failed = False
+        self._discarding = False
+
+    # parser side
+    def feed(self, block: bytes) -> None:
+        self.received += len(block)
+        if self._discarding:
+            self._ready.set()
+            return
+        self._blocks.append(block)
+        self._buffered += len(block)
+        self._ready.set()
+        if self._buffered > BODY_HIGH_WATER and not self._paused:
+            self._paused = True
+            self._pause()
+
+    def fail(self) -> None:
+        self._failed = True
+        self._ready.set()
+
+    @property
+    def done(self) -> bool:
+        """The whole body arrived, or never will."""
+        return self.received >= self.length or self._failed
+
+    async def discard(self) -> None:
+        """Drop the rest of the body as it arrives (nothing is kept) until it is all in.
+
+        Answering before the body is read, then closing, makes the client's kernel see
+        a reset while it still sends, and it may lose the answer; so refusals read the
+        rest first (callers bound the wait)."""
+        self._discarding = True
+        self._blocks.clear()
+        self._buffered = 0
+        if self._paused:
+            self._paused = False
+            self._resume()
+        while not self.done:
+            self._ready.clear()
+            await self._ready.wait()
+
+    # handler side
+    async def read(self) -> bytes:
+        """The next block; ``b""`` once the whole body was read. Raises BodyIncomplete."""
+        while not self._blocks:
+            if self.received >= self.length:
+                return b""
+            if self._failed:
+                raise BodyIncomplete(f"body ended after {self.received} of {self.length} bytes")
+            self._ready.clear()
+            await self._ready.wait()
+        block = self._blocks.popleft()
+        self._buffered -= len(block)
+        if self._paused and self._buffered <= BODY_HIGH_WATER // 2:
+            self._paused = False
+            self._resume()
+        return block
+
+
 @dataclasses.dataclass
 class HttpRequest(Request):
-    """A websockets :class:`Request` with the body of a POST (``b""`` otherwise)."""
+    """A websockets :class:`Request` with the body of a POST, streamed (None otherwise).
 
-    body: bytes = b""
-    #: Content-Length was over the limit; the body was not read.
+    The request is handed on as soon as its headers are in; the body follows in
+    ``stream`` while the handler runs, so nothing is buffered whole.
+    """
+
+    stream: BodyStream | None = None
+    #: Content-Length was over the limit; the body is not read.
     body_too_large: bool = False
 
 
@@ -75,10 +174,14 @@ def error_body_response(proto: ServerProtocol, status: http.HTTPStatus, message:
 
 def parse_request(
     read_line: Callable[[int, type[Exception]], Generator[None, None, bytes | bytearray]],
-    read_exact: Callable[[int], Generator[None, None, bytes | bytearray]],
     max_body: int,
+    new_stream: Callable[[int], BodyStream] = BodyStream,
 ) -> Generator[None, None, HttpRequest]:
-    """Generator-based coroutine (websockets' style) parsing one HTTP/1.1 request."""
+    """Generator-based coroutine (websockets' style) parsing one request's head.
+
+    A POST with a body gets a :class:`BodyStream` of its ``Content-Length``; the caller
+    then feeds it with :func:`read_body`.
+    """
     request_line = yield from parse_line(read_line, SecurityError)
     raw_method, raw_path, raw_protocol = request_line.split(b" ", 2)
     if raw_protocol not in (b"HTTP/1.1", b"HTTP/1.0"):
@@ -100,22 +203,45 @@ def parse_request(
     if length > max_body:
         req.body_too_large = True
     elif length:
-        req.body = bytes((yield from read_exact(length)))
+        req.stream = new_stream(length)
     return req
+
+
+def read_body(
+    read_exact: Callable[[int], Generator[None, None, bytes | bytearray]], stream: BodyStream
+) -> Generator[None]:
+    """Feed ``stream`` with the body, block by block (EOF first: ``stream.fail()``)."""
+    try:
+        while stream.received < stream.length:
+            n = min(BODY_BLOCK, stream.length - stream.received)
+            stream.feed(bytes((yield from read_exact(n))))
+    except EOFError:
+        stream.fail()
 
 
 class BodyServerProtocol(ServerProtocol):
     """websockets' server protocol, with :func:`parse_request` as the request parser."""
 
     max_body: int = 0
+    #: (pause_reading, resume_reading) of the transport, once connected
+    flow: tuple[Callable[[], None], Callable[[], None]] | None = None
+
+    def _new_stream(self, length: int) -> BodyStream:
+        def pause() -> None:
+            if self.flow is not None:
+                self.flow[0]()
+
+        def resume() -> None:
+            if self.flow is not None:
+                self.flow[1]()
+
+        return BodyStream(length, pause, resume)
 
     def parse(self) -> Generator[None]:
         if self.state is WsState.CONNECTING:
             try:
                 request = yield from parse_request(
-                    self.reader.read_line,
-                    self.reader.read_exact,
-                    self.max_body,
+                    self.reader.read_line, self.max_body, self._new_stream
                 )
             except LengthRequired as exc:
                 # A well-formed request we do not serve: say so, then close.
@@ -134,12 +260,21 @@ class BodyServerProtocol(ServerProtocol):
                 next(self.parser)
                 yield
             self.events.append(request)
+            if request.stream is not None:
+                # The handler runs while the body arrives (the event is delivered when
+                # this generator next waits for data); after the body, nothing is read:
+                # every HTTP response closes the connection.
+                yield from read_body(self.reader.read_exact, request.stream)
+                while not (yield from self.reader.at_eof()):
+                    self.reader.discard()
+                while True:
+                    yield
         # Skip ServerProtocol.parse (its request parser); the frame parser is Protocol's.
         yield from super(ServerProtocol, self).parse()
 
 
 def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
-    """A ServerConnection subclass whose protocol reads POST bodies up to ``max_body``."""
+    """A ServerConnection subclass whose protocol streams POST bodies up to ``max_body``."""
 
     class Protocol(BodyServerProtocol):
         pass
@@ -152,6 +287,14 @@ def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
             super().__init__(
                 Protocol(max_size=max_message, logger=protocol.logger), *args, **kwargs
             )
+
+        def connection_made(self, transport: asyncio.BaseTransport) -> None:
+            super().connection_made(transport)
+            #: when the connection opened (the start of /v1/analyze's time budget)
+            self.opened_at = self.loop.time()
+            assert isinstance(transport, asyncio.Transport)
+            assert isinstance(self.protocol, BodyServerProtocol)
+            self.protocol.flow = (transport.pause_reading, transport.resume_reading)
 
     return Connection
 
@@ -210,7 +353,15 @@ def register_format(name: str, exporter: Exporter) -> None:
     EXPORTERS[name] = exporter
 
 
-_ANALYZE_PARAMS: Final = ("fps", "gender", "lookahead_ms", "filter", "format", "outputs")
+_ANALYZE_PARAMS: Final = (
+    "fps",
+    "gender",
+    "lookahead_ms",
+    "filter",
+    "format",
+    "outputs",
+    "token",
+)
 #: Every query parameter /v1/analyze knows: its own and the tuning names of ``start``.
 _ANALYZE_KNOWN: Final = _ANALYZE_PARAMS + TUNING_FIELDS
 
@@ -226,6 +377,8 @@ class AnalyzeQuery:
     outputs: frozenset[str] = sets.DEFAULT_OUTPUTS
     #: Engine settings, as ``start.tuning`` (``?tau1=0.03&smoothing=9``).
     tuning: Mapping[str, TuningValue] = dataclasses.field(default_factory=dict)
+    #: Auth token (``?token=``, for browsers; others send ``Authorization: Bearer``).
+    token: str | None = None
 
 
 def parse_analyze_query(query: str) -> AnalyzeQuery:
@@ -276,27 +429,148 @@ def parse_analyze_query(query: str) -> AnalyzeQuery:
         filter=one.get("filter", q.filter),
         format=one.get("format", q.format),
         tuning=tuning,
+        token=one.get("token"),
     )
     if q.format not in EXPORTERS:
         raise InvalidInput(f"format={q.format[:40]!r} not in {tuple(sorted(EXPORTERS))}")
     return q
 
 
-def run_analysis(body: bytes, q: AnalyzeQuery) -> tuple[str, bytes, float]:
-    """CPU work of /v1/analyze (runs in a thread): (content type, body, audio seconds)."""
-    samples, sr = read_wav(body)
-    tuning: dict[str, Any] = dict(q.tuning)  # names checked: none is an argument's own
-    result = analyze_samples(
-        samples,
-        sr,
-        fps=q.fps,
-        gender=q.gender,
-        filter=q.filter,
-        lookahead_ms=q.lookahead_ms,
-        **tuning,
-    )
-    ctype, data = EXPORTERS[q.format](result, q.outputs)
-    return ctype, data, samples.size / sr
+class Analyzer:
+    """``POST /v1/analyze``: admission, the body streamed through the engine, a deadline.
+
+    * At most ``max_concurrent`` requests are admitted, counted when the headers arrive
+      (before any body byte is read); others get 503 ``capacity`` at once.
+    * The body is read in blocks (:class:`BodyStream`) and each block goes through one
+      :class:`~lipstream.analyze_cmd.FileAnalysis` in a worker thread: memory is one
+      block plus one engine session and its frames, whatever the file's length.
+    * The work stops at the deadline (``timeout_s`` after the connection opened, minus
+      :data:`RESPONSE_MARGIN_S` to answer in): no block is started after it, the
+      client gets 503 ``timeout``, and the admission slot is released only when the
+      block running in its thread has returned, so no more than ``max_concurrent``
+      analyses ever run.
+    """
+
+    def __init__(
+        self,
+        max_concurrent: int,
+        timeout_s: float,
+        on_done: Callable[[int], None] = lambda status: None,
+        on_audio: Callable[[float], None] = lambda seconds: None,
+    ) -> None:
+        self.max_concurrent = max_concurrent
+        self.timeout_s = timeout_s
+        #: admitted requests whose work (thread included) has not finished
+        self.running = 0
+        self._on_done, self._on_audio = on_done, on_audio
+
+    def _budget(self, conn: ServerConnection) -> float:
+        """The loop time by which the response must be ready."""
+        loop = asyncio.get_running_loop()
+        opened = getattr(conn, "opened_at", None) or loop.time()
+        margin = min(RESPONSE_MARGIN_S, 0.2 * self.timeout_s)
+        return float(opened) + self.timeout_s - margin
+
+    async def _error(
+        self,
+        conn: ServerConnection,
+        status: int,
+        code: str,
+        message: str,
+        stream: BodyStream | None = None,
+    ) -> Response:
+        if stream is not None and not stream.done:
+            loop = asyncio.get_running_loop()
+            # Read (and drop) the rest of the body, within the time left, so that the
+            # client gets to read the answer.
+            left = self._budget(conn) + min(RESPONSE_MARGIN_S, 0.2 * self.timeout_s) / 2
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout_at(max(left, loop.time())):
+                    await stream.discard()
+        self._on_done(status)
+        return error_response(conn, status, code, message)
+
+    async def refuse(
+        self, conn: ServerConnection, request: Request, status: int, code: str, message: str
+    ) -> Response:
+        """An error answer to a request refused before its analysis (the body is drained)."""
+        stream = getattr(request, "stream", None)
+        return await self._error(
+            conn, status, code, message, stream if isinstance(stream, BodyStream) else None
+        )
+
+    async def handle(self, conn: ServerConnection, request: Request, q: AnalyzeQuery) -> Response:
+        stream = getattr(request, "stream", None)
+        if not isinstance(stream, BodyStream):
+            return await self._error(conn, 400, "bad_audio", "empty body; POST a WAV file")
+        try:
+            fa = FileAnalysis(
+                "request body",
+                fps=q.fps,
+                gender=q.gender,
+                filter=q.filter,
+                lookahead_ms=q.lookahead_ms,
+                outputs=q.outputs,
+                tuning=q.tuning,
+                # a format plugged in with register_format gets the analyze JSON's frames
+                format=q.format if q.format in export.FORMATS else export.DEFAULT_FORMAT,
+            )
+        except InvalidInput as exc:
+            return await self._error(conn, 400, "bad_settings", str(exc), stream)
+        if self.running >= self.max_concurrent:
+            return await self._error(
+                conn,
+                503,
+                "capacity",
+                f"max_analyze_concurrent={self.max_concurrent} analyses running; retry later",
+                stream,
+            )
+        self.running += 1
+        loop = asyncio.get_running_loop()
+        pending: asyncio.Future[Any] | None = None
+
+        def release(_: object = None) -> None:
+            self.running -= 1
+
+        async def run(fn: Callable[..., Any], *args: Any) -> Any:
+            nonlocal pending
+            pending = loop.run_in_executor(None, fn, *args)
+            return await asyncio.shield(pending)
+
+        try:
+            async with asyncio.timeout_at(self._budget(conn)):
+                counted = 0
+                while block := await stream.read():
+                    await run(fa.push, block)
+                    if fa.samples > counted and fa.reader.sample_rate:
+                        # Counted as it is analysed (the metric shows work, not results).
+                        self._on_audio((fa.samples - counted) / fa.reader.sample_rate)
+                        counted = fa.samples
+                result = await run(fa.finish)
+                if q.format in export.FORMATS:
+                    data, ctype = await run(fa.render, result)
+                else:
+                    ctype, data = await run(EXPORTERS[q.format], result, q.outputs)
+        except TimeoutError:
+            message = (
+                f"the analysis did not finish within http_timeout_s={self.timeout_s:g}"
+                f" ({stream.received} of {stream.length} body bytes received); "
+                "send a shorter file or retry later"
+            )
+            return await self._error(conn, 503, "timeout", message, stream)
+        except BodyIncomplete as exc:
+            return await self._error(conn, 400, "bad_audio", str(exc))
+        except BadAudio as exc:
+            return await self._error(conn, 400, "bad_audio", str(exc), stream)
+        except InvalidInput as exc:
+            return await self._error(conn, 400, "bad_settings", str(exc), stream)
+        finally:
+            if pending is not None and not pending.done():
+                pending.add_done_callback(release)  # its thread is still in one step
+            else:
+                release()
+        self._on_done(200)
+        return response(conn, 200, data, ctype)
 
 
 # --- static files -----------------------------------------------------------------------
