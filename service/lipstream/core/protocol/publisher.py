@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, TypeAlias, runtime_checkable
 
@@ -48,6 +48,7 @@ from lipstream.core.protocol.messages import (
     EndReason,
     Error,
     Mouth,
+    Mouths,
     ServerMessage,
     Start,
     Started,
@@ -195,17 +196,22 @@ class PublishProtocol:
         if self._state is not State.STREAMING:
             raise InvalidState(f"finish() in state {self._state.name}")
         assert self._session is not None and self.start is not None
-        out: list[ServerMessage] = [self._mouth(f) for f in self._session.flush()]
+        out = self._out(self._session.flush())
         self._transition(State.ENDED)
         out.append(Ended(self.session_id, self.frames, self.samples, reason.value))
         return out
 
     # -- internals
 
-    def _mouth(self, frame: Frame) -> Mouth:
+    def _out(self, frames: Sequence[Frame]) -> list[ServerMessage]:
+        """The messages carrying ``frames``: one ``mouth`` each, or one ``mouths``."""
         assert self.start is not None
-        self.frames += 1
-        return Mouth.from_frame(self.session_id, frame, self.start.outputs)
+        sid, outputs = self.session_id, self.start.outputs
+        self.frames += len(frames)
+        mouths = [Mouth.from_frame(sid, f, outputs) for f in frames]
+        if not self.start.mouths:
+            return list(mouths)
+        return [Mouths(sid, tuple(mouths))] if mouths else []
 
     def _handle(self, msg: ClientMessage) -> list[ServerMessage]:
         if isinstance(msg, Start):
@@ -238,6 +244,7 @@ class PublishProtocol:
                     room=self.room,
                     tuning=effective_tuning(session.params),
                     worker=self.worker,
+                    mouths=msg.mouths,
                     lookahead_frames=(
                         None if latency_ms is None else session.params.lookahead_frames
                     ),
@@ -256,7 +263,7 @@ class PublishProtocol:
         except InvalidInput as exc:
             raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
         self.samples += n
-        return [self._mouth(f) for f in frames]
+        return self._out(frames)
 
     def _check_audio(self, msg: Audio) -> int:
         """Samples in an audio message allowed now; raises ProtocolError otherwise."""
@@ -307,4 +314,4 @@ class PublishProtocol:
         """The messages of an audio message that :meth:`stage` framed, given its features."""
         session = self._batchable
         assert session is not None and self._state is State.STREAMING
-        return [self._mouth(f) for f in session.features_in(features)]
+        return self._out(session.features_in(features))
