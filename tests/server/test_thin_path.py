@@ -10,7 +10,7 @@ import sys
 
 import msgpack
 import pytest
-from srvutil import WAIT, make_config, speechlike, until_closed, ws_url
+from srvutil import WAIT, ahttp, make_config, speechlike, until_closed, ws_url
 from websockets.asyncio.client import connect
 
 from harness import LIPSTREAM, START, aspawn, astop, await_line
@@ -163,9 +163,13 @@ async def test_serve_on_either_loop_streams_the_analyze_frames(choice: str, loop
         assert p.stderr is not None
         m, _ = await await_line(p.stderr, r"listening on http://[^ ]+:(\d+) .*loop=(\w+)", START)
         assert m.group(2) == loop
+        port = int(m.group(1))
+        # Plain HTTP too: its connection class must work with either loop's transports.
+        assert (await ahttp(port, "/healthz"))[:2] == (200, b"ok\n")
+        status, body, _ = await ahttp(port, "/readyz")
+        assert status == 200 and json.loads(body)["ready"] is True
         x = speechlike(seconds=1.0)
-        url = f"ws://127.0.0.1:{m.group(1)}"
-        r = await client.stream_samples(url, x, 16000, mouths=True)
+        r = await client.stream_samples(f"ws://127.0.0.1:{port}", x, 16000, mouths=True)
         assert r.analyze_json() == analyze_samples(x, 16000).to_json()
         p.send_signal(signal.SIGTERM)
         assert await asyncio.wait_for(p.wait(), WAIT) == 0
