@@ -1,4 +1,5 @@
-"""The truth table (bench/data/phones.json): Fig. 17 of seed 001 per language, and every label
+"""The truth table (bench/data/phones.json): Fig. 17 of Loh & Shaharuddin (docs/METHOD.md)
+per language, and every label
 that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
