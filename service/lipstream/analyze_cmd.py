@@ -18,7 +18,7 @@ from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.core.export import DEFAULT_FORMAT, FORMATS, render
-from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, FILTERS
+from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, FILTERS, GENDERS
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.wavfile import read_wav
 
@@ -31,7 +31,7 @@ def register(sub: Any) -> None:
         "--fps", type=int, default=DEFAULT_FPS, help=f"frames per second, one of {ALLOWED_FPS}"
     )
     a.add_argument("--lookahead-ms", type=float, default=None, help="streaming look-ahead in ms")
-    a.add_argument("--gender", default="auto", choices=["auto", "male", "female"])
+    a.add_argument("--gender", default="auto", choices=GENDERS)
     mode = a.add_mutually_exclusive_group()
     mode.add_argument("--offline", action="store_true", help="our filter, unbounded look-ahead")
     mode.add_argument("--reference", action="store_true", help="the paper's filter as printed")
