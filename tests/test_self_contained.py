@@ -52,6 +52,6 @@ def test_the_method_document_cites_both_papers_by_authors_and_title() -> None:
         "Different Languages" in text
     )
     core = ROOT / "service" / "lipstream" / "core"
-    named = {d for f in core.glob("*.py") for d in re.findall(r"\bD\d\b", f.read_text())}
-    described = set(re.findall(r"\| (D\d) \|", text))
+    named = {d for f in core.glob("*.py") for d in re.findall(r"\bD\d+\b", f.read_text())}
+    described = set(re.findall(r"\| (D\d+) \|", text))
     assert named and named == described, (named, described)
