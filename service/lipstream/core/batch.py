@@ -27,6 +27,8 @@ from lipstream.core.session import Session
 Chunk = bytes | bytearray | memoryview | npt.NDArray[np.generic]
 
 
+#: The plan a batch of windows is analysed with: (sample rate, window length, LPC
+#: cut-off Hz, LPC order). Windows of one key can be stacked into one analysis.
 AnalysisKey = tuple[int, int, float, int]
 
 

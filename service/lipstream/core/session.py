@@ -23,7 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -36,6 +36,9 @@ from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
+
+if TYPE_CHECKING:
+    from lipstream.core.batch import AnalysisKey  # batch imports this module
 
 
 class SessionClosed(LipstreamError):
@@ -177,7 +180,7 @@ class Session:
         self.state = State.STREAMING
         return self.framer.push(x)
 
-    def analysis_key(self) -> tuple[int, int, float, int]:
+    def analysis_key(self) -> AnalysisKey:
         """Sessions with equal keys can share one ``formants.analyse`` call."""
         p = self.params
         return (p.sample_rate, self.framer.win, p.lpc_cutoff_hz, p.lpc_order)

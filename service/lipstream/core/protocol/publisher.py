@@ -57,7 +57,9 @@ from lipstream.core.protocol.messages import (
 from lipstream.core.protocol.session_factory import default_session_factory
 
 if TYPE_CHECKING:
-    from lipstream.core.formants import FrameFeatures  # imports the kernels (numba)
+    # Both import the kernels (numba): for annotations only.
+    from lipstream.core.batch import AnalysisKey
+    from lipstream.core.formants import FrameFeatures
 
 
 class SessionLike(Protocol):
@@ -83,7 +85,7 @@ class BatchableSession(SessionLike, Protocol):
 
     def frame_audio(self, data: bytes) -> npt.NDArray[np.float64]: ...
 
-    def analysis_key(self) -> tuple[int, int, float, int]: ...
+    def analysis_key(self) -> AnalysisKey: ...
 
     def features_in(self, features: FrameFeatures) -> list[Frame]: ...
 
@@ -94,7 +96,7 @@ class Staged:
     are to go through ``formants.analyse`` with the plan ``key`` (rate, win, cut-off,
     order), alone or stacked with other sessions' windows of the same key."""
 
-    key: tuple[int, int, float, int]
+    key: AnalysisKey
     windows: npt.NDArray[np.float64]
 
 
