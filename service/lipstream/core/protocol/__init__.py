@@ -23,6 +23,7 @@ from __future__ import annotations
 # The PCM encodings are the engine's (lipstream.core.pcm, engine-free too).
 from lipstream.core.pcm import ENCODINGS, SAMPLE_WIDTH
 from lipstream.core.protocol.codec import (
+    WebSocketData,
     decode_client,
     decode_server,
     encode,
@@ -125,6 +126,7 @@ __all__ = [
     "State",
     "Subscribed",
     "TuningValue",
+    "WebSocketData",
     "check_audio",
     "check_tuning",
     "client_message_from_dict",

@@ -9,7 +9,7 @@ cannot make us echo megabytes).
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, TypeAlias
 
 import msgpack
 
@@ -25,6 +25,10 @@ from lipstream.core.protocol.messages import (
     client_message_from_dict,
     server_message_from_dict,
 )
+
+#: One WebSocket message as the I/O layer has it: ``str`` for a text frame, bytes-like
+#: for a binary one.
+WebSocketData: TypeAlias = bytes | bytearray | memoryview | str
 
 
 def _reject_constant(name: str) -> Any:
@@ -59,9 +63,7 @@ def encode(message: ServerMessage, fmt: str) -> str | bytes:
     return encode_json(message)
 
 
-def decode_client(
-    data: bytes | bytearray | memoryview | str, limits: Limits = DEFAULT_LIMITS
-) -> ClientMessage:
+def decode_client(data: WebSocketData, limits: Limits = DEFAULT_LIMITS) -> ClientMessage:
     """One client WebSocket message → a message, or raise :class:`ProtocolError`.
 
     Binary messages are :class:`Audio` (their samples are checked by the state machine,
@@ -86,7 +88,7 @@ def decode_client(
     return Audio(bytes(data))
 
 
-def _load_any(data: bytes | bytearray | memoryview | str) -> Any:
+def _load_any(data: WebSocketData) -> Any:
     if isinstance(data, str):
         return _json_loads(data)
     try:
@@ -98,7 +100,7 @@ def _load_any(data: bytes | bytearray | memoryview | str) -> Any:
         ) from None
 
 
-def decode_server(data: bytes | bytearray | memoryview | str) -> ServerMessage:
+def decode_server(data: WebSocketData) -> ServerMessage:
     """One server WebSocket message (JSON text or msgpack binary) → a message.
 
     Used by clients and by the golden-example tests. Raises :class:`ProtocolError`.

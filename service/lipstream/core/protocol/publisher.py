@@ -36,7 +36,7 @@ import numpy.typing as npt
 from lipstream.core.errors import InvalidInput
 from lipstream.core.frames import Frame
 from lipstream.core.params import Params
-from lipstream.core.protocol.codec import decode_client
+from lipstream.core.protocol.codec import WebSocketData, decode_client
 from lipstream.core.protocol.errors import ErrorCode, InvalidState, ProtocolError
 from lipstream.core.protocol.limits import DEFAULT_LIMITS, Limits
 from lipstream.core.protocol.messages import (
@@ -170,7 +170,7 @@ class PublishProtocol:
             raise InvalidState(f"transition {self._state.name} -> {new.name} not allowed")
         self._state = new
 
-    def receive(self, data: bytes | bytearray | memoryview | str) -> list[ServerMessage]:
+    def receive(self, data: WebSocketData) -> list[ServerMessage]:
         """Feed one WebSocket message; returns the messages to send, in order."""
         if self._state in (State.ENDED, State.FAILED):
             raise InvalidState(f"receive() in state {self._state.name}")
@@ -275,7 +275,7 @@ class PublishProtocol:
 
     # -- the batched path: receive() in two halves around a shared analysis step
 
-    def stage(self, data: bytes | bytearray | memoryview | str) -> list[ServerMessage] | Staged:
+    def stage(self, data: WebSocketData) -> list[ServerMessage] | Staged:
         """Like :meth:`receive`, but an audio message for a batching session stops after
         framing: the caller analyses :attr:`Staged.windows` (with other sessions', by
         :attr:`Staged.key`: ``lipstream.core.batch.analyse_many``) and passes the
