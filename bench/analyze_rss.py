@@ -10,7 +10,7 @@ warm-up request the idle RSS is read (``VmRSS``). Then the WAV (the looped natur
 recording of bench/corpus.py, 16 kHz mono s16le) is POSTed over a socket, and the
 server's ``VmHWM`` (peak RSS, which the kernel tracks for the process) is read when the
 response has arrived. Reported: idle, peak, peak − idle (the analysis' cost), the
-body size and the response size. Goal (issue 14): flat in the length, under 100 MiB
+body size and the response size. Goal: flat in the length, under 100 MiB
 above idle at 30 minutes.
 
 Only loopback; the server is killed (its process group) after each step, also on

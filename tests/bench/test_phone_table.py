@@ -1,5 +1,5 @@
-"""The truth table (bench/data/phones.json): Fig. 17 of seed 001 per language, and every label
-that an engine or a data set of this project emits is mapped."""
+"""The truth table (bench/data/phones.json): Fig. 17 of Loh & Shaharuddin per language, and
+every label that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
 

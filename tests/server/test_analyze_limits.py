@@ -1,4 +1,4 @@
-"""``POST /v1/analyze`` cannot take a server down (issue 14 §1), over a real socket.
+"""``POST /v1/analyze`` cannot take a server down, over a real socket.
 
 The body is streamed through the engine in blocks (memory does not follow the file),
 admission is counted when the headers arrive (before any body byte), the deadline
