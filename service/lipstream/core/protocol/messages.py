@@ -79,6 +79,8 @@ class Start:
     format: str = "msgpack"
     #: Further engine settings (names from :data:`TUNING_FIELDS`), checked by the engine.
     tuning: Mapping[str, TuningValue] = field(default_factory=dict)
+    #: Send the frames decided by one audio message as one ``mouths`` message (§Mouths).
+    mouths: bool = False
     v: int = PROTOCOL_VERSION
 
     def to_dict(self) -> dict[str, Any]:
@@ -97,6 +99,8 @@ class Start:
         # Only when set, so that a client without tuning speaks to any v1 server.
         if self.tuning:
             d["tuning"] = dict(self.tuning)
+        if self.mouths:  # likewise
+            d["mouths"] = True
         return d
 
 
@@ -141,6 +145,8 @@ class Started:
     tuning: Mapping[str, TuningValue] | None = None
     #: Index of the server process serving this connection (``None``: not sent).
     worker: int | None = None
+    #: ``True`` when frames come as ``mouths`` messages (sent only then).
+    mouths: bool = False
     #: The look-ahead in effect, in output frames (``None``: offline filters, or not sent):
     #: ``lookahead_ms`` rounded to whole frames, at least one when it is above 0.
     lookahead_frames: int | None = None
@@ -167,6 +173,8 @@ class Started:
             d["tuning"] = dict(self.tuning)
         if self.worker is not None:
             d["worker"] = self.worker
+        if self.mouths:
+            d["mouths"] = True
         if self.lookahead_frames is not None:
             d["lookahead_frames"] = self.lookahead_frames
         return d
@@ -178,6 +186,8 @@ class Mouth:
 
     ``fields`` holds the requested outputs (``key``, ``lip_height``, ``viseme``, ...).
     ``frame_dict()`` is exactly the frame object of ``lipstream analyze`` JSON.
+    ``wire`` caches the encoded message by format (``codec.encode``): one frame is
+    encoded once, however many connections (the publisher, every subscriber) send it.
     """
 
     session: str
@@ -185,6 +195,7 @@ class Mouth:
     sample: int
     time: float
     fields: Mapping[str, Any] = field(default_factory=dict)
+    wire: dict[str, str | bytes] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def from_frame(cls, session: str, frame: Frame, outputs: Sequence[str]) -> Mouth:
@@ -200,6 +211,25 @@ class Mouth:
 
 
 _MOUTH_CLOCK: Final = ("frame", "sample", "time")
+
+
+@dataclass(frozen=True, slots=True)
+class Mouths:
+    """Server → publisher, msgpack or JSON: every frame one audio message decided (§Mouths).
+
+    Sent instead of one :class:`Mouth` per frame when ``start.mouths`` is true; never
+    empty. ``frames`` are :class:`Mouth` messages of this session, in order.
+    """
+
+    session: str
+    frames: tuple[Mouth, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "type": "mouths",
+            "session": self.session,
+            "frames": [m.frame_dict() for m in self.frames],
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -275,7 +305,7 @@ class Subscribed:
         return d
 
 
-ServerMessage: TypeAlias = Started | Mouth | Dropped | Ended | Error | Subscribed
+ServerMessage: TypeAlias = Started | Mouth | Mouths | Dropped | Ended | Error | Subscribed
 
 
 def close_code(message: ServerMessage) -> int:
@@ -306,6 +336,8 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
         "str?": v is None or isinstance(v, str),
         "int?": v is None or (isinstance(v, int) and not isinstance(v, bool)),
         "strs": isinstance(v, list) and all(isinstance(x, str) for x in v),
+        "bool": isinstance(v, bool),
+        "list": isinstance(v, list),
     }[kind]
     if not ok:
         want = {
@@ -316,6 +348,8 @@ def _get(d: Mapping[str, Any], key: str, kind: str, default: Any = ..., *, what:
             "str?": "a string or null",
             "int?": "an integer or null",
             "strs": "a list of strings",
+            "bool": "true or false",
+            "list": "a list",
         }[kind]
         raise ProtocolError(ErrorCode.MALFORMED, f"{key}={echo(v)} must be {want}")
     return v
@@ -348,6 +382,7 @@ _START_FIELDS: Final = (
     "outputs",
     "format",
     "tuning",
+    "mouths",
 )
 
 
@@ -424,6 +459,7 @@ def start_from_dict(d: Mapping[str, Any]) -> Start:
         outputs=outputs,
         format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", MOUTH_FORMATS),
         tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
+        mouths=_get(d, "mouths", "bool", False, what="start"),
         v=v,
     )
 
@@ -474,19 +510,16 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
     t = obj.get("type")
     w = str(t)
     if t == "mouth":
-        # Unknown fields are ignored: servers may add fields within a version.
-        fields = {k: v for k, v in obj.items() if k in OUTPUTS}
-        if "key" in fields:
-            _get(fields, "key", "int", what=w)
-        if "lip_height" in fields:
-            _get(fields, "lip_height", "num", what=w)
-        return Mouth(
-            session=_get(obj, "session", "str", what=w),
-            frame=_get(obj, "frame", "int", what=w),
-            sample=_get(obj, "sample", "int", what=w),
-            time=float(_get(obj, "time", "num", what=w)),
-            fields=fields,
-        )
+        return _mouth_from(obj, _get(obj, "session", "str", what=w), w)
+    if t == "mouths":
+        session = _get(obj, "session", "str", what=w)
+        frames = _get(obj, "frames", "list", what=w)
+        if not frames:
+            raise ProtocolError(ErrorCode.MALFORMED, "mouths message with no frames")
+        for f in frames:
+            if not isinstance(f, dict):
+                raise ProtocolError(ErrorCode.MALFORMED, f"mouths frame={echo(f)} not an object")
+        return Mouths(session, tuple(_mouth_from(f, session, "mouths frame") for f in frames))
     if t == "started":
         v = _get(obj, "v", "int", what=w)
         if v not in SUPPORTED_VERSIONS:
@@ -509,6 +542,7 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             room=_get(obj, "room", "str?", None, what=w),
             tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
             worker=_get(obj, "worker", "int?", None, what=w),
+            mouths=_get(obj, "mouths", "bool", False, what=w),
             lookahead_frames=_get(obj, "lookahead_frames", "int?", None, what=w),
             v=v,
         )
@@ -536,6 +570,23 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
             v=_get(obj, "v", "int", PROTOCOL_VERSION, what=w),
         )
     raise ProtocolError(ErrorCode.UNKNOWN_TYPE, f"type={echo(t)} is not a server message")
+
+
+def _mouth_from(obj: Mapping[str, Any], session: str, what: str) -> Mouth:
+    """One frame object (a ``mouth`` message, or an element of ``mouths.frames``)."""
+    # Unknown fields are ignored: servers may add fields within a version.
+    fields = {k: v for k, v in obj.items() if k in OUTPUTS}
+    if "key" in fields:
+        _get(fields, "key", "int", what=what)
+    if "lip_height" in fields:
+        _get(fields, "lip_height", "num", what=what)
+    return Mouth(
+        session=session,
+        frame=_get(obj, "frame", "int", what=what),
+        sample=_get(obj, "sample", "int", what=what),
+        time=float(_get(obj, "time", "num", what=what)),
+        fields=fields,
+    )
 
 
 def _tuning_echo(obj: object) -> dict[str, TuningValue]:
