@@ -47,7 +47,8 @@ def test_the_null_engine_row_predicts_every_frame_too() -> None:
 
 def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
     """The server gets no LIPSTREAM_* of ours (it would read them as its config and
-    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA: issue 15)."""
+    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA, where the
+    natural recordings are read from)."""
     monkeypatch.setenv("LIPSTREAM_NATURAL_DATA", "/somewhere/natural")
     monkeypatch.setenv("LIPSTREAM_AUTH_SECRET", "x" * 20)
     srv = server_environ(50, {"LIPSTREAM_SERVER_BATCH_WINDOW_MS": "5"})
