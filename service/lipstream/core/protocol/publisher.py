@@ -36,7 +36,7 @@ import numpy.typing as npt
 from lipstream.core.errors import InvalidInput
 from lipstream.core.frames import Frame
 from lipstream.core.params import Params
-from lipstream.core.protocol.codec import decode_client
+from lipstream.core.protocol.codec import WebSocketData, decode_client
 from lipstream.core.protocol.errors import ErrorCode, InvalidState, ProtocolError
 from lipstream.core.protocol.limits import DEFAULT_LIMITS, Limits
 from lipstream.core.protocol.messages import (
@@ -58,7 +58,9 @@ from lipstream.core.protocol.messages import (
 from lipstream.core.protocol.session_factory import default_session_factory
 
 if TYPE_CHECKING:
-    from lipstream.core.formants import FrameFeatures  # imports the kernels (numba)
+    # Both import the kernels (numba): for annotations only.
+    from lipstream.core.batch import AnalysisKey
+    from lipstream.core.formants import FrameFeatures
 
 
 class SessionLike(Protocol):
@@ -84,7 +86,7 @@ class BatchableSession(SessionLike, Protocol):
 
     def frame_audio(self, data: bytes) -> npt.NDArray[np.float64]: ...
 
-    def analysis_key(self) -> tuple[int, int, float, int]: ...
+    def analysis_key(self) -> AnalysisKey: ...
 
     def features_in(self, features: FrameFeatures) -> list[Frame]: ...
 
@@ -95,7 +97,7 @@ class Staged:
     are to go through ``formants.analyse`` with the plan ``key`` (rate, win, cut-off,
     order), alone or stacked with other sessions' windows of the same key."""
 
-    key: tuple[int, int, float, int]
+    key: AnalysisKey
     windows: npt.NDArray[np.float64]
 
 
@@ -169,7 +171,7 @@ class PublishProtocol:
             raise InvalidState(f"transition {self._state.name} -> {new.name} not allowed")
         self._state = new
 
-    def receive(self, data: bytes | bytearray | memoryview | str) -> list[ServerMessage]:
+    def receive(self, data: WebSocketData) -> list[ServerMessage]:
         """Feed one WebSocket message; returns the messages to send, in order."""
         if self._state in (State.ENDED, State.FAILED):
             raise InvalidState(f"receive() in state {self._state.name}")
@@ -280,7 +282,7 @@ class PublishProtocol:
 
     # -- the batched path: receive() in two halves around a shared analysis step
 
-    def stage(self, data: bytes | bytearray | memoryview | str) -> list[ServerMessage] | Staged:
+    def stage(self, data: WebSocketData) -> list[ServerMessage] | Staged:
         """Like :meth:`receive`, but an audio message for a batching session stops after
         framing: the caller analyses :attr:`Staged.windows` (with other sessions', by
         :attr:`Staged.key`: ``lipstream.core.batch.analyse_many``) and passes the
