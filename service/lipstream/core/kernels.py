@@ -717,8 +717,7 @@ def viseme_cues(
     return out
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel now."""
+def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
     analyse_rows(
@@ -735,9 +734,43 @@ def warm_up() -> None:
         edges[:1],
         edges[1:],
     )
+
+
+def _warm_track() -> None:
     one = np.ones(1)
     st = np.zeros(TRACK_STATE)
     consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
     track(one, one, one, one, one, one, st, np.zeros(25), np.zeros(200), consts, flags)
+
+
+def _warm_viseme_cues() -> None:
     ones = np.ones(VISEME_CONSTS)  # (no scale of 0: numba raises on division by zero)
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
+
+
+_A1 = numba.types.Array(numba.float64, 1, "C")
+_A2 = numba.types.Array(numba.float64, 2, "C")
+_F8 = numba.float64
+
+#: Every compiled function by name, with how to compile it (or load it from the cache):
+#: the callees of ``analyse_rows`` by the signatures it calls them with (compiled on
+#: their own, ``analyse_rows`` then loads them instead of compiling them again), the
+#: three kernels by a call on tiny inputs. In dependency order.
+WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
+    "_levinson_row": (_levinson_row, lambda: _levinson_row.compile((_A1, _A1, _A1))),  # type: ignore[attr-defined]
+    "_aberth_row": (_aberth_row, lambda: _aberth_row.compile((_A1, _A1, _A1, _A2))),  # type: ignore[attr-defined]
+    "_pick_formants": (
+        _pick_formants,
+        lambda: _pick_formants.compile((_A1, _A1, _F8, _F8, _F8)),  # type: ignore[attr-defined]
+    ),
+    "analyse_rows": (analyse_rows, _warm_analyse_rows),
+    "track": (track, _warm_track),
+    "viseme_cues": (viseme_cues, _warm_viseme_cues),
+}
+
+
+def warm_up(names: tuple[str, ...] | None = None) -> None:
+    """Compile (or load from the cache) the kernels ``names`` (default: all) now."""
+    for name, (_, step) in WARM_UP_STEPS.items():
+        if names is None or name in names:
+            step()

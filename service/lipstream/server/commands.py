@@ -202,12 +202,12 @@ def serve_process(cfg: config_mod.Config, worker: int | None = None) -> int:
 
 
 async def _serve(cfg: config_mod.Config, worker: int | None) -> None:
-    from lipstream.core import kernels
+    from lipstream.server import warmup
     from lipstream.server.app import App
 
     # Compile (or load from the cache) the engine's numba kernels before listening, so
-    # that no session waits for them.
-    kernels.warm_up()
+    # that no session waits for them; it says so on stderr, with the time it took.
+    warmup.prepare()
     app = App(cfg, worker=0 if worker is None else worker)
     await app.start()
     stop = asyncio.Event()

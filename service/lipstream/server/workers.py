@@ -76,6 +76,13 @@ def watch_parent(sentinel: int, grace_s: float) -> threading.Thread:
     return t
 
 
+def _fill_cache(cfg: Config) -> None:
+    from lipstream.server.warmup import fill_cache
+
+    die_with_parent(cfg.server.drain_timeout_s + KILL_MARGIN_S)
+    fill_cache()
+
+
 def _worker(cfg: Config, index: int) -> None:
     from lipstream.server.commands import serve_process
 
@@ -113,6 +120,19 @@ def supervise(cfg: Config) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # The kernels compile once, into the cache, for all workers (warmup.prepare says so).
+    warm = ctx.Process(target=_fill_cache, args=(cfg,), name="lipstream-warmup")
+    warm.start()
+    while warm.is_alive() and not stopping:
+        warm.join(0.2)
+    if stopping or warm.exitcode != 0:
+        warm.terminate()
+        warm.join()
+        holder.close()
+        if stopping:
+            return 0
+        log.error("the kernel warm-up exited with %s", warm.exitcode)
+        return 1
     for p in procs:
         p.start()
     print(
