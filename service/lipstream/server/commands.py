@@ -21,7 +21,7 @@ from typing import Any
 from lipstream import config as config_mod
 from lipstream.analyze_cmd import FIELDS_EPILOG, FILTER_HELP
 from lipstream.core.errors import InvalidInput
-from lipstream.core.params import ALLOWED_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
+from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
 from lipstream.server.auth import Role, make_token
 
 log = logging.getLogger("lipstream")
@@ -129,7 +129,10 @@ def register(sub: Any) -> None:
 
 def _analysis_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--fps", type=int, default=24, help=f"frames per second, one of {ALLOWED_FPS} (default 24)"
+        "--fps",
+        type=int,
+        default=DEFAULT_FPS,
+        help=f"frames per second, one of {ALLOWED_FPS} (default {DEFAULT_FPS})",
     )
     p.add_argument(
         "--gender",
