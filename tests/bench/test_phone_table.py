@@ -3,14 +3,13 @@ that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import tempfile
 from pathlib import Path
 
 import pytest
 
+import harness
 from bench import corpus, phones, training_data
 
 FESTIVAL_TIMEOUT_S = 120.0
@@ -74,18 +73,12 @@ def _festival_phone_sets() -> dict[str, list[str]]:
     with tempfile.TemporaryDirectory() as tmp:
         script = Path(tmp) / "sets.scm"
         script.write_text("\n".join(lines) + "\n", encoding="ascii")
-        proc = subprocess.Popen(
+        out = harness.run(
             ["festival", "-b", str(script)],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        try:
-            out, _ = proc.communicate(timeout=FESTIVAL_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-            raise
+            timeout=harness.deadline(FESTIVAL_TIMEOUT_S),
+        ).stdout
     sets: dict[str, list[str]] = {}
     for line in out.decode("latin-1").splitlines():
         name, _, rest = line.partition(" ")

@@ -14,7 +14,8 @@ cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` swe
 flagged, and the caller takes the eigenvalue path for it.
 ``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
 
-The functions are compiled on first use (≈ 8 s for all of them) and cached on disk
+The functions are compiled on first use (7.7 s of CPU for all of them, one after another;
+``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
 is writable they are compiled in memory at each start (:data:`CACHED` is False).
