@@ -8,6 +8,8 @@ import re
 import subprocess
 from pathlib import Path
 
+from harness import deadline
+
 ROOT = Path(__file__).resolve().parents[1]
 OUTSIDE = re.compile(
     r"seed paper|seed 00\d|METHOD-NOTES|shared/(?:seeds|data|reference)|/work/|\bissues? \d+\b",
@@ -23,7 +25,12 @@ THIS = Path(__file__).relative_to(ROOT).as_posix()
 
 def _tracked() -> list[str]:
     out = subprocess.run(
-        ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True, timeout=60
+        ["git", "ls-files"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=deadline(60),
     ).stdout.splitlines()
     return [p for p in out if Path(p).suffix in SUFFIXES and p not in PENDING and p != THIS]
 

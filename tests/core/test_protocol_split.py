@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import lipstream.core.protocol as protocol
+from harness import deadline
 
 #: Every module of the package but the session factory's: none of them may load numba.
 ENGINE_FREE = (
@@ -33,7 +34,11 @@ def test_engine_free_modules_import_without_numba(module: str) -> None:
         "assert 'numba' not in sys.modules, 'numba was imported'\n"
     )
     r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=deadline(60),
+        check=False,
     )
     assert r.returncode == 0, r.stderr
 
@@ -50,7 +55,11 @@ def test_decoding_and_the_state_machine_run_without_numba() -> None:
         "assert 'numba' not in sys.modules, 'numba was imported'\n"
     )
     r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=deadline(60),
+        check=False,
     )
     assert r.returncode == 0, r.stderr
 
