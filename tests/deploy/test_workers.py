@@ -15,6 +15,7 @@ import json
 import os
 import signal
 import socket
+import subprocess
 import sys
 import urllib.request
 from pathlib import Path
@@ -23,7 +24,7 @@ from typing import Any
 from deployutil import WAIT, Server, base_env, redis_server, tone
 from websockets.sync.client import ClientConnection, connect
 
-from harness import LIPSTREAM, deadline, running, stop, wait_until
+from harness import LIPSTREAM, deadline, running, spawn, stop, wait_until
 from lipstream.server.workers import KILL_MARGIN_S
 
 #: Connections tried to land on a given worker; each lands on a worker at random, so
@@ -168,3 +169,42 @@ def test_kill_9_of_the_supervisor_takes_its_workers_down(tmp_path: Path) -> None
         assert "Traceback" not in srv.text(), srv.text()
     finally:
         srv.stop()
+
+
+ORPHAN = """
+import multiprocessing as mp
+import sys
+import time
+
+from lipstream.server import workers
+
+
+def child() -> None:
+    parent = mp.parent_process()
+    assert parent is not None
+    workers.watch_parent(parent.sentinel, grace_s=float(sys.argv[1]))
+    time.sleep(600)  # until the watch's SIGTERM (no handler: it ends the process)
+
+
+if __name__ == "__main__":
+    p = mp.get_context("spawn").Process(target=child)
+    p.start()
+    print(p.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def test_the_parent_pipe_alone_stops_an_orphaned_worker(tmp_path: Path) -> None:
+    """The portable half (no prctl): a spawned child that only watches its parent's pipe
+    stops when the parent is SIGKILLed."""
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHAN)
+    proc = spawn([sys.executable, str(script), str(WAIT)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        child = int(proc.stdout.readline())
+        assert running(child)
+        os.kill(proc.pid, signal.SIGKILL)
+        wait_until(lambda: not running(child), "the orphan exits", WAIT)
+    finally:
+        stop(proc, signal.SIGKILL)
