@@ -8,8 +8,9 @@
   workers of ``serve --workers N``, a browser's helpers): the group is signalled, the leader
   waited for with a deadline, then the group is SIGKILLed and the leader reaped. No orphan
   keeps a port or a pipe open, so a cleanup never waits forever.
-* :func:`wait_line` / :func:`await_line` wait for a readiness line ("listening on ...")
-  with a deadline, never a sleep.
+* :func:`await_line` waits for a readiness line ("listening on ...") with a deadline,
+  :func:`wait_until` for any condition (a PING answered, a process gone); never a sleep.
+* :func:`run` / :func:`arun`: a command to its end, in its own group, bounded.
 
 The tests import this module as ``harness`` (``tests/`` is on ``sys.path``: pytest puts the
 directory of the root ``conftest.py`` there).
@@ -56,7 +57,7 @@ def deadline(seconds: float) -> float:
 #: Upper bound for any single wait in the tests (a hang guard, not a timing assertion).
 WAIT = deadline(20.0)
 #: Bound for a ``lipstream serve`` to print "listening on": imports, and the numba kernels
-#: loaded from the cache, or compiled on a fresh clone (every worker at once).
+#: loaded from the cache, or compiled on a fresh clone.
 START = deadline(90.0)
 #: Bound for a process to exit after SIGKILL (only the kernel's work is left).
 REAP = deadline(10.0)
