@@ -14,7 +14,7 @@ cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` swe
 flagged, and the caller takes the eigenvalue path for it.
 ``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
 
-The functions are compiled on first use (7.7 s of CPU for all of them, one after another;
+The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
@@ -749,21 +749,9 @@ def _warm_viseme_cues() -> None:
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
 
 
-_A1 = numba.types.Array(numba.float64, 1, "C")
-_A2 = numba.types.Array(numba.float64, 2, "C")
-_F8 = numba.float64
-
-#: Every compiled function by name, with how to compile it (or load it from the cache):
-#: the callees of ``analyse_rows`` by the signatures it calls them with (compiled on
-#: their own, ``analyse_rows`` then loads them instead of compiling them again), the
-#: three kernels by a call on tiny inputs. In dependency order.
+#: Every kernel by name, with how to compile it (or load it from the cache): a call on
+#: tiny inputs (its callees, ``_levinson_row`` and the rest, compile with it).
 WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
-    "_levinson_row": (_levinson_row, lambda: _levinson_row.compile((_A1, _A1, _A1))),  # type: ignore[attr-defined]
-    "_aberth_row": (_aberth_row, lambda: _aberth_row.compile((_A1, _A1, _A1, _A2))),  # type: ignore[attr-defined]
-    "_pick_formants": (
-        _pick_formants,
-        lambda: _pick_formants.compile((_A1, _A1, _F8, _F8, _F8)),  # type: ignore[attr-defined]
-    ),
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),

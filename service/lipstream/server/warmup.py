@@ -10,7 +10,7 @@ on disk; from the cache they load in about a second. Only the first start of an 
 * when some kernels are not in the cache and the machine has a core free for each of
   :data:`PLAN`'s independent groups but the one this process runs on, compiles the
   groups in parallel processes, each writing the cache, then loads them all here from
-  the cache (about 5 s of CPU for the larger group against 7.7 s for all: the groups pay
+  the cache (about 5.4 s of CPU for the larger group against 8 s for all: the groups pay
   their own imports and numba set-up, so on a busy machine parallel processes would only
   slow each other down);
 * otherwise (busy or one core, or no cache: a read-only install, where
@@ -30,13 +30,9 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any, TextIO
 
 #: Groups of :data:`lipstream.core.kernels.WARM_UP_STEPS` that can compile in separate
-#: processes, balanced (about 5 s and 6 s of compiling each, cold, on one core).
-#: ``analyse_rows`` comes last in its group: it calls ``_levinson_row``, which the other
-#: group compiles first, and loads it from the cache once that is written.
-PLAN: tuple[tuple[str, ...], ...] = (
-    ("_aberth_row", "_pick_formants", "analyse_rows"),
-    ("_levinson_row", "track", "viseme_cues"),
-)
+#: processes: ``analyse_rows`` with its callees (about 5 s of CPU, cold) and the rest
+#: (about 3 s).
+PLAN: tuple[tuple[str, ...], ...] = (("analyse_rows",), ("track", "viseme_cues"))
 
 
 def _cached(dispatcher: Any) -> bool | None:
