@@ -26,7 +26,7 @@ import json
 import mimetypes
 from collections.abc import Callable, Generator, Mapping
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, cast
 from urllib.parse import parse_qs
 
 from websockets.asyncio.server import ServerConnection
@@ -293,9 +293,11 @@ def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
             super().connection_made(transport)
             #: when the connection opened (the start of /v1/analyze's time budget)
             self.opened_at = self.loop.time()
-            assert isinstance(transport, asyncio.Transport)
+            # Duck-typed: uvloop's transports have these methods but do not derive from
+            # asyncio.Transport (an isinstance check fails every connection under uvloop).
+            t = cast(asyncio.Transport, transport)
             assert isinstance(self.protocol, BodyServerProtocol)
-            self.protocol.flow = (transport.pause_reading, transport.resume_reading)
+            self.protocol.flow = (t.pause_reading, t.resume_reading)
 
     return Connection
 
