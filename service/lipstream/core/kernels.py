@@ -14,7 +14,8 @@ cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` swe
 flagged, and the caller takes the eigenvalue path for it.
 ``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
 
-The functions are compiled on first use (≈ 8 s for all of them) and cached on disk
+The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
+``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
 is writable they are compiled in memory at each start (:data:`CACHED` is False).
@@ -717,8 +718,7 @@ def viseme_cues(
     return out
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel now."""
+def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
     analyse_rows(
@@ -735,9 +735,31 @@ def warm_up() -> None:
         edges[:1],
         edges[1:],
     )
+
+
+def _warm_track() -> None:
     one = np.ones(1)
     st = np.zeros(TRACK_STATE)
     consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
     track(one, one, one, one, one, one, st, np.zeros(25), np.zeros(200), consts, flags)
+
+
+def _warm_viseme_cues() -> None:
     ones = np.ones(VISEME_CONSTS)  # (no scale of 0: numba raises on division by zero)
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
+
+
+#: Every kernel by name, with how to compile it (or load it from the cache): a call on
+#: tiny inputs (its callees, ``_levinson_row`` and the rest, compile with it).
+WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
+    "analyse_rows": (analyse_rows, _warm_analyse_rows),
+    "track": (track, _warm_track),
+    "viseme_cues": (viseme_cues, _warm_viseme_cues),
+}
+
+
+def warm_up(names: tuple[str, ...] | None = None) -> None:
+    """Compile (or load from the cache) the kernels ``names`` (default: all) now."""
+    for name, (_, step) in WARM_UP_STEPS.items():
+        if names is None or name in names:
+            step()
