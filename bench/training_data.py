@@ -8,7 +8,9 @@ the natural recordings, and seeded augmentation. One loader for training and ben
 Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 
 - espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms, ESPEAK_VARIANTS (none of the
-  benchmark's variants m1 m3 m7 f2 f3 f4); phone starts from libespeak-ng's phoneme events.
+  benchmark's variants m1 m3 m7 f2 f3 f4); phone starts from libespeak-ng's phoneme events,
+  with the closure of a voiceless stop (exact zeros that espeak puts before the stop's
+  event) given to the stop (`espeak_closures`).
 - festival with Debian's festvox voices: `festival-diphone` (English kal/ked, Italian,
   Finnish, Czech, and one speaker's Hindi, Marathi and Telugu), `festival-hts` (English
   slt, Catalan ona), `festival-clunits` (Russian nsh); phone ends from the utterance's
@@ -62,7 +64,12 @@ from bench.corpus import (
 )
 from bench.phones import UnknownPhoneError, canonical
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 3  # 3: espeak stop closures go to the stop that follows them
+CLOSURE_WINDOW_S = 0.005
+CLOSURE_DROP_DB = 20.0
+CLOSURE_MAX_S = 0.15
+#: canonical phones whose espeak event marks the release (bench/data/phones.json keys)
+VOICELESS_STOPS = frozenset({"p", "t", "k", "tʃ", "ts", "tɕ", "ʈʂ"})
 AUGMENT_VERSION = 1
 OUT_DIR = REPO_ROOT / "bench" / "out" / "training"
 TEXTS_PATH = Path(__file__).resolve().parent / "data" / "training_texts.json"
@@ -197,11 +204,53 @@ def segments_to_intervals(
     return np.concatenate([np.zeros(lead, dtype=np.int16), body]), out
 
 
+def espeak_closures(
+    samples: npt.NDArray[np.int16],
+    sr: int,
+    phones: Sequence[tuple[float, float, str]],
+    scheme: str,
+) -> list[tuple[float, float, str]]:
+    """espeak-ng's event of a voiceless stop or affricate comes at its release: the closure
+    before it (exact zeros, or a near-silent decay) is left in the previous phone's time
+    (e.g. "a pa": the zeros from 65 to 110 ms belong to `a#`, the `p` event is at 110 ms).
+    The closure, the quiet stretch that ends at the event (RMS over CLOSURE_WINDOW_S more
+    than CLOSURE_DROP_DB below the previous phone's loudest), is given to the stop (the lips
+    close there for p, the tongue for t and k); at most CLOSURE_MAX_S, and the previous phone
+    keeps at least CLOSURE_WINDOW_S. Other phones and pauses are left as they are."""
+    starts = [float(a) for a, _, _ in phones]
+    ends = [float(b) for _, b, _ in phones]
+    labels = [str(lab) for _, _, lab in phones]
+    x = samples.astype(np.float64)
+    win = max(1, round(CLOSURE_WINDOW_S * sr))
+    csum = np.concatenate([[0.0], np.cumsum(x * x)])
+    power = (csum[win:] - csum[:-win]) / win  # power[j]: mean of x[j : j + win]
+    for i in range(1, len(labels)):
+        if canonical(labels[i], scheme) not in VOICELESS_STOPS or labels[i - 1].startswith("_"):
+            continue
+        if canonical(labels[i - 1], scheme) == "sil":
+            continue
+        event, lo = round(starts[i] * sr), round(starts[i - 1] * sr) + win
+        if event - win <= lo:
+            continue
+        threshold = float(np.max(power[lo - win : event - win])) * 10.0 ** (-CLOSURE_DROP_DB / 10)
+        start = event
+        floor = max(lo, event - round(CLOSURE_MAX_S * sr))
+        while start - win >= floor and power[start - win] < threshold:
+            start -= 1
+        if event - start >= win:
+            ends[i - 1] = starts[i] = start / sr
+    return list(zip(starts, ends, labels, strict=True))
+
+
 def _synthesise(
     voice: Voice, texts: Sequence[str]
 ) -> list[tuple[npt.NDArray[np.int16], int, list[tuple[float, float, str]]]]:
     if voice.engine == "espeak":
-        return [espeak_phones(t, voice.name) for t in texts]
+        res_e = []
+        for t in texts:
+            samples, sr, phones = espeak_phones(t, voice.name)
+            res_e.append((samples, sr, espeak_closures(samples, sr, phones, voice.scheme)))
+        return res_e
     if voice.engine == "flite":
         from bench import flite
 
@@ -319,12 +368,16 @@ def load_synthetic_training(
 def augmented_copy(
     utt: Utterance, k: int, seed: int, pool: Sequence[Utterance], root: Path
 ) -> Utterance:
-    """Augmented copy k of `utt` (cached): a random_chain drawn from (seed, utt.id, k)."""
+    """Augmented copy k of `utt` (cached by its audio, phones and chain): a random_chain
+    drawn from (seed, utt.id, k); babble from up to 4 other utterances of `pool`."""
     ident = f"{utt.id}\0{k}\0{seed}".encode()
     rng = np.random.default_rng(list(hashlib.sha256(ident).digest()[:8]))
     chain = aug.random_chain(rng, babble_available=len(pool) > 1)
     source_digest = hashlib.sha256(utt.wav.read_bytes()).hexdigest()[:16]
-    key = json.dumps([AUGMENT_VERSION, source_digest, chain], sort_keys=True)
+    source_phones = [[round(p.start, 6), round(p.end, 6), p.label] for p in utt.phones]
+    key = json.dumps(
+        [AUGMENT_VERSION, source_digest, source_phones, chain], sort_keys=True, ensure_ascii=False
+    )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     adir = root / "augmented"
     wav, meta_path = adir / f"{digest}.wav", adir / f"{digest}.json"

@@ -127,3 +127,33 @@ def test_no_mbrola_voice() -> None:
 def test_unknown_family_is_named() -> None:
     with pytest.raises(ValueError, match="festival-mbrola"):
         training_data.load_training(families=["festival-mbrola"])
+
+
+def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
+    """espeak-ng's event of a voiceless stop comes at its release; the closure before it
+    (zeros or a near-silent decay) is given to the stop, not left in the vowel before."""
+    voice = _voice("espeak")
+    text = "a papa, a tapa."
+    (utt,) = training_data.synthesise_voice(voice, [text], tmp_path)
+    x, sr = utt.read()
+    raw = corpus.espeak_phones(text, voice.name)[2]
+    assert [lab for _, _, lab in raw] == [p.label for p in utt.phones]
+    n = int(0.005 * sr)
+
+    def rms_db(a: float, b: float) -> float:
+        seg = x[int(a * sr) : int(b * sr)]
+        return float(10 * np.log10(np.mean(seg**2) + 1e-12))
+
+    checked = 0
+    for i, p in enumerate(utt.phones):
+        prev = utt.phones[i - 1]
+        if p.label in ("p", "t") and prev.cls.is_vowel:
+            moved = raw[i][0] - p.start
+            assert 0.02 <= moved <= training_data.CLOSURE_MAX_S, (p, moved)
+            loud = max(
+                rms_db(t, t + 0.005) for t in np.arange(prev.start, prev.end - 0.005, 0.0025)
+            )
+            assert rms_db(p.start, p.start + n / sr) < loud - 20  # the stop opens with its closure
+            assert rms_db(prev.end - 2 * n / sr, prev.end) > loud - 30  # the vowel ends voiced
+            checked += 1
+    assert checked == 4
