@@ -58,6 +58,7 @@ from bench.corpus import (
     LEAD_SILENCE_S,
     REPO_ROOT,
     Utterance,
+    espeak_closures,
     espeak_phones,
     load_natural,
     make_phones,
@@ -65,11 +66,6 @@ from bench.corpus import (
 from bench.phones import UnknownPhoneError, canonical
 
 GENERATOR_VERSION = 3  # 3: espeak stop closures go to the stop that follows them
-CLOSURE_WINDOW_S = 0.005
-CLOSURE_DROP_DB = 20.0
-CLOSURE_MAX_S = 0.15
-#: canonical phones whose espeak event marks the release (bench/data/phones.json keys)
-VOICELESS_STOPS = frozenset({"p", "t", "k", "tʃ", "ts", "tɕ", "ʈʂ"})
 AUGMENT_VERSION = 1
 OUT_DIR = REPO_ROOT / "bench" / "out" / "training"
 TEXTS_PATH = Path(__file__).resolve().parent / "data" / "training_texts.json"
@@ -202,44 +198,6 @@ def segments_to_intervals(
     if total > out[-1][1]:
         out.append((out[-1][1], total, pause))
     return np.concatenate([np.zeros(lead, dtype=np.int16), body]), out
-
-
-def espeak_closures(
-    samples: npt.NDArray[np.int16],
-    sr: int,
-    phones: Sequence[tuple[float, float, str]],
-    scheme: str,
-) -> list[tuple[float, float, str]]:
-    """espeak-ng's event of a voiceless stop or affricate comes at its release: the closure
-    before it (exact zeros, or a near-silent decay) is left in the previous phone's time
-    (e.g. "a pa": the zeros from 65 to 110 ms belong to `a#`, the `p` event is at 110 ms).
-    The closure, the quiet stretch that ends at the event (RMS over CLOSURE_WINDOW_S more
-    than CLOSURE_DROP_DB below the previous phone's loudest), is given to the stop (the lips
-    close there for p, the tongue for t and k); at most CLOSURE_MAX_S, and the previous phone
-    keeps at least CLOSURE_WINDOW_S. Other phones and pauses are left as they are."""
-    starts = [float(a) for a, _, _ in phones]
-    ends = [float(b) for _, b, _ in phones]
-    labels = [str(lab) for _, _, lab in phones]
-    x = samples.astype(np.float64)
-    win = max(1, round(CLOSURE_WINDOW_S * sr))
-    csum = np.concatenate([[0.0], np.cumsum(x * x)])
-    power = (csum[win:] - csum[:-win]) / win  # power[j]: mean of x[j : j + win]
-    for i in range(1, len(labels)):
-        if canonical(labels[i], scheme) not in VOICELESS_STOPS or labels[i - 1].startswith("_"):
-            continue
-        if canonical(labels[i - 1], scheme) == "sil":
-            continue
-        event, lo = round(starts[i] * sr), round(starts[i - 1] * sr) + win
-        if event - win <= lo:
-            continue
-        threshold = float(np.max(power[lo - win : event - win])) * 10.0 ** (-CLOSURE_DROP_DB / 10)
-        start = event
-        floor = max(lo, event - round(CLOSURE_MAX_S * sr))
-        while start - win >= floor and power[start - win] < threshold:
-            start -= 1
-        if event - start >= win:
-            ends[i - 1] = starts[i] = start / sr
-    return list(zip(starts, ends, labels, strict=True))
 
 
 def _synthesise(

@@ -149,7 +149,7 @@ def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
         prev = utt.phones[i - 1]
         if p.label in ("p", "t") and prev.cls.is_vowel:
             moved = raw[i][0] - p.start
-            assert 0.02 <= moved <= training_data.CLOSURE_MAX_S, (p, moved)
+            assert 0.02 <= moved <= corpus.CLOSURE_MAX_S, (p, moved)
             loud = max(
                 rms_db(t, t + 0.005) for t in np.arange(prev.start, prev.end - 0.005, 0.0025)
             )
