@@ -23,6 +23,7 @@ from typing import Any
 from bench import metrics
 from bench.baselines import energy_flap
 from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
+from lipstream.core.params import DEFAULT_FPS
 
 CORE_FILTERS = ("reference", "eq2", "offline", "streaming")
 BENCH_FILTERS = ("flap",)
@@ -41,6 +42,10 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("motionless_share", "still%", "pct"),
     ("lag_ms_lip", "lag", "int"),
     ("viseme_accuracy", "vis%", "pct"),
+    ("open_shown_closed", "opn→0%", "pct"),
+    ("open_vowel_closed", "ov→0%", "pct"),
+    ("partly_share", "key1%", "pct"),
+    ("r_key_speech", "r_key_sp", "f2"),
 )
 
 
@@ -106,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--filters", default=DEFAULT_FILTERS)
     ap.add_argument("--lookahead", type=float, default=None, help="streaming look-ahead, ms")
     ap.add_argument("--subset", choices=SUBSETS, default="all")
-    ap.add_argument("--fps", type=int, default=24)
+    ap.add_argument("--fps", type=int, default=DEFAULT_FPS)
     ap.add_argument("--language", default=None, help="only this language (en, cmn, ja, ms)")
     ap.add_argument(
         "--tune",

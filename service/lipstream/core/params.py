@@ -1,6 +1,7 @@
 """Every constant of the method in one place, with where it comes from.
 
-Paper = seed paper 000, Furukawa et al., *Voice Animator*, ACE 2017.  §3.1 gives the
+Paper = Furukawa et al., *Voice Animator: Automatic Lip-Synching in Limited Animation by
+Audio*, ACE 2017 ([VA] in docs/METHOD.md, which describes the method).  §3.1 gives the
 lip-height estimate, §3.2 the limited-animation filter.  Constants that lipstream
 changes are listed as *departures* (``D1`` ...) with the benchmark figure that
 justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
@@ -10,11 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, Literal
+from typing import Any
 
 from lipstream.core.errors import InvalidInput
 
-#: Input sample rates accepted everywhere (issue 2).
+#: Input sample rates accepted everywhere.
 ALLOWED_RATES: tuple[int, ...] = (8000, 16000, 22050, 24000, 32000, 44100, 48000)
 #: Output frame rates: film/anime 24, PAL video 25, NTSC/web 30, games 60 (and friends).
 ALLOWED_FPS: tuple[int, ...] = (12, 15, 24, 25, 30, 48, 50, 60)
@@ -23,9 +24,9 @@ GENDERS: tuple[str, ...] = ("auto", "male", "female")
 #: §3.1 as printed), kept to measure what the adaptive filter buys.
 FILTERS: tuple[str, ...] = ("streaming", "offline", "reference", "eq2")
 POWER_MODES: tuple[str, ...] = ("adaptive", "fixed")
-
-Gender = Literal["auto", "male", "female"]
-FilterName = Literal["streaming", "offline", "reference"]
+#: How lipstream's filter picks the drawing (D10): ``levels`` from what each frame is
+#: (closure, pause, opening level); ``peaks`` the paper's one opening per ELT peak.
+KEY_MODES: tuple[str, ...] = ("levels", "peaks")
 
 # --- §3.1, lip motion estimation --------------------------------------------------
 PRE_EMPHASIS = 0.97  # §3.1: "pre-emphasized by 1 − 0.97 z⁻¹"
@@ -50,6 +51,8 @@ PAPER_POWER_THRESHOLD = 1.0e4
 TAU1 = 0.01  # Eq. 3
 TAU2 = 0.02  # Eq. 4
 PAPER_FPS = 24  # the frame-counted constants below are given at 24 fps
+#: The output frame rate when none is asked for: the paper's.
+DEFAULT_FPS = PAPER_FPS
 DISK_FRAMES = 5  # §3.2: Poisson disk "of five frames"
 DILATION_FRAMES = 2  # §3.2: "the size of the dilation window is 2 frames"
 EMPH_LONG = 9  # Table 2: 9 ≤ l
@@ -77,7 +80,7 @@ class Params:
     """
 
     sample_rate: int = 16000
-    fps: int = 24
+    fps: int = DEFAULT_FPS
     gender: str = "auto"
     filter: str = "streaming"
     #: Look-ahead of the streaming filter in ms; ``None`` = the default (see bench).
@@ -97,6 +100,7 @@ class Params:
     tau1: float = TAU1
     tau2: float = TAU2
     # departures of lipstream's filter (each switchable)
+    keys: str = "levels"  # D10: key images by level ("peaks": §3.2's per-peak Eq. 3–5)
     closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
     valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
@@ -111,9 +115,14 @@ class Params:
 
     @property
     def lookahead_frames(self) -> int:
-        """L, the streaming filter's look-ahead in output frames."""
+        """L, the streaming filter's look-ahead in output frames: the whole frames that fit
+        in ``lookahead_ms``, but at least one whenever ``lookahead_ms > 0`` (at 12 and 15 fps
+        the default 42 ms is less than a frame; it is rounded up to one frame, 83 / 67 ms,
+        rather than silently becoming the zero-look-ahead mode).  ``lookahead_ms = 0``
+        asks for that mode explicitly."""
         ms = DEFAULT_LOOKAHEAD_MS if self.lookahead_ms is None else self.lookahead_ms
-        return max(0, math.floor(ms * self.fps / 1000.0 + 1e-9))
+        frames = math.floor(ms * self.fps / 1000.0 + 1e-9)
+        return max(1, frames) if ms > 0 else 0
 
     def with_(self, **changes: Any) -> Params:
         return make_params(**{**self.as_dict(), **changes})
@@ -131,6 +140,7 @@ class Params:
             closure_detect=False,
             valley_keys=False,
             causal_emphasis=False,
+            keys="peaks",
         )
         base.update(changes)
         return make_params(**base)
@@ -184,6 +194,8 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"lpc_order={p.lpc_order!r} must be an integer in 4..40")
     if not _finite(p.power_threshold) or p.power_threshold <= 0:
         raise InvalidInput(f"power_threshold={p.power_threshold!r} must be > 0")
+    if p.keys not in KEY_MODES:
+        raise InvalidInput(f"keys={p.keys!r} not in {KEY_MODES}")
     if p.quantiser not in ("level", "eq5"):
         raise InvalidInput(f"quantiser={p.quantiser!r} not in ('level', 'eq5')")
     for name in (
