@@ -16,9 +16,9 @@ flite's English set "radio", and festival's phone sets "festival-it", "festival-
 "festival-cs", "festival-ru", "festival-ca". In the table's "strict" schemes only the listed
 labels count (an inventory key is not taken verbatim: festival-ru `y` is [ɨ], not [y]).
 
-Classes follow Fig. 17 of seed 001 per language: the inventory gives each phone its class,
-and "overrides" (language -> {phone: viseme}) change it where the figure classes a phone of
-one language differently (the language of a scheme is in "scheme_languages").
+Classes follow Fig. 17 of [LS] (docs/METHOD.md) per language: the inventory gives each
+phone its class, and "overrides" (language -> {phone: viseme}) change it where the figure
+classes a phone of one language differently (a scheme's language is in "scheme_languages").
 """
 
 from __future__ import annotations

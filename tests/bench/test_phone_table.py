@@ -1,16 +1,14 @@
-"""The truth table (bench/data/phones.json): Fig. 17 of seed 001 per language, and every label
-that an engine or a data set of this project emits is mapped."""
+"""The truth table (bench/data/phones.json): Fig. 17 of [LS] (docs/METHOD.md) per language,
+and every label that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import tempfile
 from pathlib import Path
 
 import pytest
 
+import harness
 from bench import corpus, phones, training_data
 
 FESTIVAL_TIMEOUT_S = 120.0
@@ -74,18 +72,12 @@ def _festival_phone_sets() -> dict[str, list[str]]:
     with tempfile.TemporaryDirectory() as tmp:
         script = Path(tmp) / "sets.scm"
         script.write_text("\n".join(lines) + "\n", encoding="ascii")
-        proc = subprocess.Popen(
+        proc = harness.run(
             ["festival", "-b", str(script)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
+            timeout=harness.deadline(FESTIVAL_TIMEOUT_S),
+            capture_output=True,
         )
-        try:
-            out, _ = proc.communicate(timeout=FESTIVAL_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-            raise
+    out = proc.stdout + proc.stderr
     sets: dict[str, list[str]] = {}
     for line in out.decode("latin-1").splitlines():
         name, _, rest = line.partition(" ")
