@@ -157,3 +157,19 @@ def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
             assert rms_db(prev.end - 2 * n / sr, prev.end) > loud - 30  # the vowel ends voiced
             checked += 1
     assert checked == 4
+
+
+def test_load_training_reuses_its_cache(tmp_path: Path) -> None:
+    utts = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    texts = training_data.training_texts()["en"]
+    assert len(utts) == 3 * len(texts)  # awb, rms, slt
+    assert {u.family for u in utts} == {"flite-cg"} and {u.gender for u in utts} == {
+        "male",
+        "female",
+    }
+    stamps = {u.wav: u.wav.stat().st_mtime_ns for u in utts}
+    again = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    assert [u.id for u in again] == [u.id for u in utts]
+    assert {u.wav: u.wav.stat().st_mtime_ns for u in again} == stamps
+    natural = training_data.load_training(families=["natural"], languages=["ja"], root=tmp_path)
+    assert natural and all(u.source == "natural" and u.language == "ja" for u in natural)
