@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from bench import augment, corpus, training_data
+from lipstream.core.params import ALLOWED_RATES
 
 
 @pytest.fixture(scope="module")
@@ -183,3 +184,4 @@ def test_random_chains_run_at_every_engine_rate(utt: corpus.Utterance, rate: int
         z, sr2, ph2 = augment.apply_chain(y, rate, ph, chain, [(y[::-1].copy(), rate)])
         assert abs(ph2[-1].end - len(z) / sr2) <= 1.5 / sr2 + abs(ph[-1].end - len(y) / rate)
         assert np.all(np.isfinite(z)) and np.max(np.abs(z)) < 1.0, chain
+        assert sr2 in ALLOWED_RATES

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bench import corpus, training_data
+from lipstream.core.params import ALLOWED_RATES
 
 #: one voice of each family (and of each festival synthesis method), with a word to say
 WORDS: dict[str, tuple[str, str]] = {
@@ -39,6 +40,7 @@ def test_one_word_per_engine(family: str, tmp_path: Path) -> None:
     (utt,) = training_data.synthesise_voice(voice, [WORDS[family][1]], tmp_path)
     assert utt.family == family and utt.language == voice.language
     x, sr = utt.read()
+    assert sr in ALLOWED_RATES  # the engine takes it as it is
     ph = utt.phones
     # monotone, contiguous, from 0 to the end of the audio (within one sample)
     assert ph[0].start == 0.0
