@@ -42,6 +42,7 @@ CLOSURE_DROP_DB = 20.0
 CLOSURE_MAX_S = 0.15
 #: canonical phones whose espeak event marks the release (bench/data/phones.json keys)
 VOICELESS_STOPS = frozenset({"p", "t", "k", "tʃ", "ts", "tɕ", "ʈʂ"})
+SYLLABLE_BREAK = "_|"  # espeak's short pause between syllables (Mandarin: before a stop)
 
 LANGUAGES = ("en", "cmn", "ja", "ms")
 SUBSETS = ("synthetic", "natural", "all")
@@ -198,25 +199,38 @@ def espeak_closures(
 ) -> list[tuple[float, float, str]]:
     """espeak-ng's event of a voiceless stop or affricate comes at its release: the closure
     before it (exact zeros, or a near-silent decay) is left in the previous phone's time
-    (e.g. "a pa": the zeros from 65 to 110 ms belong to `a#`, the `p` event is at 110 ms).
-    The closure, the quiet stretch that ends at the event (RMS over CLOSURE_WINDOW_S more
-    than CLOSURE_DROP_DB below the previous phone's loudest), is given to the stop (the lips
-    close there for p, the tongue for t and k); at most CLOSURE_MAX_S, and the previous phone
-    keeps at least CLOSURE_WINDOW_S. Other phones and pauses are left as they are."""
+    (e.g. "a pa": the zeros from 65 to 110 ms belong to `a#`, the `p` event is at 110 ms),
+    or, in Mandarin, in a syllable-break pause `_|` of its own (~40 ms before ph, k, t).
+    The closure is given to the stop (the lips close there for p, the tongue for t and k):
+    a `_|` between a phone and the stop becomes part of the stop, and so does the quiet
+    stretch ending there (RMS over CLOSURE_WINDOW_S more than CLOSURE_DROP_DB below the
+    previous phone's loudest; at most CLOSURE_MAX_S; the previous phone keeps at least
+    CLOSURE_WINDOW_S). Other phones and real pauses are left as they are."""
     starts = [float(a) for a, _, _ in phones]
     ends = [float(b) for _, b, _ in phones]
     labels = [str(lab) for _, _, lab in phones]
+    gone: set[int] = set()
     x = samples.astype(np.float64)
     win = max(1, round(CLOSURE_WINDOW_S * sr))
     csum = np.concatenate([[0.0], np.cumsum(x * x)])
     power = (csum[win:] - csum[:-win]) / win  # power[j]: mean of x[j : j + win]
+
+    def pause(k: int) -> bool:
+        return labels[k].startswith("_") or canonical(labels[k], scheme) == "sil"
+
     for i in range(1, len(labels)):
-        if canonical(labels[i], scheme) not in VOICELESS_STOPS or labels[i - 1].startswith("_"):
+        if canonical(labels[i], scheme) not in VOICELESS_STOPS:
             continue
-        if canonical(labels[i - 1], scheme) == "sil":
+        prev = i - 1
+        if labels[prev] == SYLLABLE_BREAK and prev >= 1 and not pause(prev - 1):
+            starts[i] = starts[prev]
+            gone.add(prev)
+            prev -= 1
+        if pause(prev):
             continue
-        event, lo = round(starts[i] * sr), round(starts[i - 1] * sr) + win
+        event, lo = round(starts[i] * sr), round(starts[prev] * sr) + win
         if event - win <= lo:
+            ends[prev] = starts[i]
             continue
         threshold = float(np.max(power[lo - win : event - win])) * 10.0 ** (-CLOSURE_DROP_DB / 10)
         start = event
@@ -224,8 +238,13 @@ def espeak_closures(
         while start - win >= floor and power[start - win] < threshold:
             start -= 1
         if event - start >= win:
-            ends[i - 1] = starts[i] = start / sr
-    return list(zip(starts, ends, labels, strict=True))
+            starts[i] = start / sr
+        ends[prev] = starts[i]
+    return [
+        (a, b, lab)
+        for k, (a, b, lab) in enumerate(zip(starts, ends, labels, strict=True))
+        if k not in gone
+    ]
 
 
 def synthetic_specs() -> list[tuple[str, str, str, str, int]]:

@@ -65,7 +65,7 @@ from bench.corpus import (
 )
 from bench.phones import UnknownPhoneError, canonical
 
-GENERATOR_VERSION = 3  # 3: espeak stop closures go to the stop that follows them
+GENERATOR_VERSION = 4  # 3: espeak stop closures go to the stop; 4: also a `_|` before it
 AUGMENT_VERSION = 1
 OUT_DIR = REPO_ROOT / "bench" / "out" / "training"
 TEXTS_PATH = Path(__file__).resolve().parent / "data" / "training_texts.json"

@@ -175,3 +175,18 @@ def test_load_training_reuses_its_cache(tmp_path: Path) -> None:
     assert {u.wav: u.wav.stat().st_mtime_ns for u in again} == stamps
     natural = training_data.load_training(families=["natural"], languages=["ja"], root=tmp_path)
     assert natural and all(u.source == "natural" and u.language == "ja" for u in natural)
+
+
+def test_espeak_mandarin_syllable_break_before_a_stop_is_its_closure() -> None:
+    text, voice = "wu3 ge4 ping2 guo3.", "cmn-latn-pinyin+m2"
+    samples, sr, raw = corpus.espeak_phones(text, voice)
+    fixed = corpus.espeak_closures(samples, sr, raw, "espeak-cmn")
+    labels = [lab for _, _, lab in raw]
+    breaks = [i for i in range(1, len(raw)) if labels[i - 1] == "_|" and labels[i] in ("k", "ph")]
+    assert len(breaks) >= 3, labels
+    assert len(fixed) == len(raw) - len(breaks)  # each `_|` before a stop joined the stop
+    for a, b in itertools.pairwise(fixed):
+        assert a[1] == b[0] and a[0] < a[1]
+    for i in breaks:
+        (stop,) = [p for p in fixed if p[1] == raw[i][1]]
+        assert stop[2] == labels[i] and stop[0] <= raw[i - 1][0]
