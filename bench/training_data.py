@@ -399,10 +399,57 @@ def load_training(
     return utts
 
 
+def closure_alignment(utts: Sequence[Utterance]) -> dict[str, tuple[int, float, float, float]]:
+    """How each family's phone times sit on its audio, measured at every p between vowels:
+    the closure is the longest stretch (5 ms windows, 2.5 ms hop) 30 dB below the vowel
+    before. Per family: (count, median p duration, median closure start - p start, median
+    closure end - p end), seconds. A closure inside its p (start > 0, end < 0, the burst
+    after it) means the times describe the audio; espeak's raw events leave the closure
+    before the p (corpus.espeak_closures moves it in)."""
+    found: defaultdict[str, list[tuple[float, float, float]]] = defaultdict(list)
+    hop, half = 0.0025, 0.0025
+    for u in utts:
+        ph = u.phones
+        if not any(p.cls.canonical == "p" for p in ph):
+            continue
+        x, sr = u.read()
+        for i in range(1, len(ph) - 1):
+            p, before, after = ph[i], ph[i - 1], ph[i + 1]
+            if p.cls.canonical != "p" or not (before.cls.is_vowel and after.cls.is_vowel):
+                continue
+            ts = np.arange(before.start + half, after.end - half, hop)
+            e = np.array([np.mean(x[int((t - half) * sr) : int((t + half) * sr)] ** 2) for t in ts])
+            in_vowel = (ts >= before.start) & (ts < before.end)
+            if not in_vowel.any():
+                continue
+            low = e < np.max(e[in_vowel]) * 1e-3
+            best, k = (0, 0, 0), 0
+            while k < len(low):
+                j = k
+                while j < len(low) and low[j]:
+                    j += 1
+                if j - k > best[0]:
+                    best = (j - k, k, j)
+                k = j + 1
+            if best[0] >= 3:
+                found[u.family].append(
+                    (p.end - p.start, ts[best[1]] - p.start, ts[best[2] - 1] - p.end)
+                )
+    out = {}
+    for fam, rows in sorted(found.items()):
+        arr = np.array(rows)
+        med = np.median(arr, axis=0)
+        out[fam] = (len(rows), float(med[0]), float(med[1]), float(med[2]))
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="build/inspect the viseme training data")
     ap.add_argument("--list", action="store_true", help="counts and seconds per group")
     ap.add_argument("--augment", type=int, default=0)
+    ap.add_argument(
+        "--closures", action="store_true", help="where each family's p closures sit (truth check)"
+    )
     ap.add_argument("--family", action="append", help="only these families (repeatable)")
     ap.add_argument("--language", action="append", help="only these languages (repeatable)")
     args = ap.parse_args(argv)
@@ -435,6 +482,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             f" {sum(SYNTHESIS_SECONDS.values()):.1f} s (as recorded when each was made)"
         )
     print(f"this run: {elapsed:.1f} s (cached entries are reused)")
+    if args.closures:
+        print("p between vowels: closure (30 dB below the vowel before) relative to the p phone")
+        print(f"{'family':18s} {'n':>5s} {'p dur':>7s} {'start':>7s} {'end':>7s}  (ms)")
+        for fam, (n, dur, start, end) in closure_alignment(utts).items():
+            print(f"{fam:18s} {n:5d} {1000 * dur:7.0f} {1000 * start:+7.0f} {1000 * end:+7.0f}")
 
 
 if __name__ == "__main__":

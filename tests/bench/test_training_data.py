@@ -190,3 +190,15 @@ def test_espeak_mandarin_syllable_break_before_a_stop_is_its_closure() -> None:
     for i in breaks:
         (stop,) = [p for p in fixed if p[1] == raw[i][1]]
         assert stop[2] == labels[i] and stop[0] <= raw[i - 1][0]
+
+
+def test_closures_sit_inside_their_p(tmp_path: Path) -> None:
+    """The truth check of --closures: in every family's speech the silent closure of a p
+    between vowels lies inside the p phone (espeak's raw events put it in the vowel)."""
+    utts = []
+    for family in ("espeak", "festival-diphone", "flite-cg"):
+        utts += training_data.synthesise_voice(_voice(family), ["a papa, a happy puppy"], tmp_path)
+    table = training_data.closure_alignment(utts)
+    assert set(table) == {"espeak", "festival-diphone", "flite-cg"}
+    for fam, (n, _dur, start, end) in table.items():
+        assert n >= 2 and start >= -0.003 and end <= 0.0, (fam, table[fam])
