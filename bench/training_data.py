@@ -7,10 +7,10 @@ the natural recordings, and seeded augmentation. One loader for training and ben
 
 Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 
-- espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms, ESPEAK_VARIANTS (none of the
-  benchmark's variants m1 m3 m7 f2 f3 f4); phone starts from libespeak-ng's phoneme events,
-  with the closure of a voiceless stop (exact zeros that espeak puts before the stop's
-  event) given to the stop (`espeak_closures`).
+- espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms with ESPEAK_VARIANTS (none of
+  the benchmark's variants m1 m3 m7 f2 f3 f4), it/fi/cs/ru/ca with four of them; phone
+  starts from libespeak-ng's phoneme events, with the closure of a voiceless stop (which
+  espeak leaves before the stop's event) given to the stop (`corpus.espeak_closures`).
 - festival with Debian's festvox voices: `festival-diphone` (English kal/ked, Italian,
   Finnish, Czech, and one speaker's Hindi, Marathi and Telugu), `festival-hts` (English
   slt, Catalan ona), `festival-clunits` (Russian nsh); phone ends from the utterance's
@@ -53,7 +53,6 @@ from scipy.io import wavfile
 
 from bench import augment as aug
 from bench.corpus import (
-    ESPEAK_SCHEME,
     ESPEAK_VOICE,
     LEAD_SILENCE_S,
     REPO_ROOT,
@@ -99,7 +98,10 @@ ESPEAK_VARIANTS: dict[str, str] = {
     "belinda": "female",
     "grandma": "female",
 }
-ESPEAK_LANGUAGES = ("en", "cmn", "ja", "ms")
+ESPEAK_LANGUAGES = ("en", "cmn", "ja", "ms", "it", "fi", "cs", "ru", "ca")
+#: the festival languages are read by fewer variants (espeak is the largest family already)
+ESPEAK_FEW_VARIANTS = ("m2", "m6", "f1", "Annie")
+_ESPEAK_VOICE = {**ESPEAK_VOICE, "it": "it", "fi": "fi", "cs": "cs", "ru": "ru", "ca": "ca"}
 
 _L1, _L2 = "iso-8859-1", "iso-8859-2"
 FESTIVAL_VOICES: tuple[Voice, ...] = (
@@ -129,9 +131,10 @@ FLITE_VOICES: tuple[Voice, ...] = (
     Voice("flite", "slt", "flite-cg", "en", "female", "radio"),
 )
 ESPEAK_VOICES: tuple[Voice, ...] = tuple(
-    Voice("espeak", f"{ESPEAK_VOICE[lang]}+{variant}", "espeak", lang, gender, ESPEAK_SCHEME[lang])
+    Voice("espeak", f"{_ESPEAK_VOICE[lang]}+{variant}", "espeak", lang, gender, f"espeak-{lang}")
     for lang in ESPEAK_LANGUAGES
     for variant, gender in ESPEAK_VARIANTS.items()
+    if lang in ESPEAK_VOICE or variant in ESPEAK_FEW_VARIANTS
 )
 VOICES: tuple[Voice, ...] = ESPEAK_VOICES + FESTIVAL_VOICES + FLITE_VOICES
 SYNTHETIC_FAMILIES: tuple[str, ...] = tuple(sorted({v.family for v in VOICES}))

@@ -102,11 +102,13 @@ def test_every_espeak_and_flite_label_of_the_texts_is_mapped() -> None:
     from bench import espeak, flite
 
     texts = training_data.training_texts()
-    for lang in training_data.ESPEAK_LANGUAGES:
-        sentences = texts[lang] + list(corpus.SENTENCES[lang])
+    voices = {v.language: v.name.split("+")[0] for v in training_data.ESPEAK_VOICES}
+    assert set(voices) == set(training_data.ESPEAK_LANGUAGES)
+    for lang, voice in voices.items():
+        sentences = texts[lang] + list(corpus.SENTENCES.get(lang, ()))
         for text in sentences:
-            _, _, ph = corpus.espeak_phones(text, corpus.ESPEAK_VOICE[lang])
-            assert not training_data.unknown_labels(ph, corpus.ESPEAK_SCHEME[lang]), text
+            _, _, ph = corpus.espeak_phones(text, voice)
+            assert not training_data.unknown_labels(ph, f"espeak-{lang}"), (lang, text)
     assert espeak.synthesize("a", "en-us").sample_rate > 0
     for text in texts["en"] + list(corpus.SENTENCES["en"]):
         for voice in ("kal16", "slt"):
