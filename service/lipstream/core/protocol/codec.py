@@ -20,6 +20,7 @@ from lipstream.core.protocol.messages import (
     ClientMessage,
     End,
     Mouth,
+    Mouths,
     ServerMessage,
     Start,
     client_message_from_dict,
@@ -53,8 +54,18 @@ def encode_msgpack(message: ServerMessage) -> bytes:
 
 
 def encode(message: ServerMessage, fmt: str) -> str | bytes:
-    """Wire form of a server message: mouth states in ``fmt``; control messages as JSON text."""
-    if isinstance(message, Mouth) and fmt == "msgpack":
+    """Wire form of a server message: mouth states in ``fmt``; control messages as JSON text.
+
+    A :class:`Mouth` is encoded once per format and kept in ``message.wire``, so the
+    publisher and every subscriber of its room send the same bytes object.
+    """
+    if isinstance(message, Mouth):
+        data = message.wire.get(fmt)
+        if data is None:
+            data = encode_msgpack(message) if fmt == "msgpack" else encode_json(message)
+            message.wire[fmt] = data
+        return data
+    if isinstance(message, Mouths) and fmt == "msgpack":
         return encode_msgpack(message)
     return encode_json(message)
 
