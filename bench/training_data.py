@@ -7,8 +7,10 @@ the natural recordings, and seeded augmentation. One loader for training and ben
 
 Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 
-- espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms, ESPEAK_VARIANTS (none of the
-  benchmark's variants m1 m3 m7 f2 f3 f4); phone starts from libespeak-ng's phoneme events.
+- espeak-ng (formant synthesis): family `espeak`, en/cmn/ja/ms with ESPEAK_VARIANTS (none of
+  the benchmark's variants m1 m3 m7 f2 f3 f4), it/fi/cs/ru/ca with four of them; phone
+  starts from libespeak-ng's phoneme events, with the closure of a voiceless stop (which
+  espeak leaves before the stop's event) given to the stop (`corpus.espeak_closures`).
 - festival with Debian's festvox voices: `festival-diphone` (English kal/ked, Italian,
   Finnish, Czech, and one speaker's Hindi, Marathi and Telugu), `festival-hts` (English
   slt, Catalan ona), `festival-clunits` (Russian nsh); phone ends from the utterance's
@@ -51,18 +53,18 @@ from scipy.io import wavfile
 
 from bench import augment as aug
 from bench.corpus import (
-    ESPEAK_SCHEME,
     ESPEAK_VOICE,
     LEAD_SILENCE_S,
     REPO_ROOT,
     Utterance,
+    espeak_closures,
     espeak_phones,
     load_natural,
     make_phones,
 )
 from bench.phones import UnknownPhoneError, canonical
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 4  # 3: espeak stop closures go to the stop; 4: also a `_|` before it
 AUGMENT_VERSION = 1
 OUT_DIR = REPO_ROOT / "bench" / "out" / "training"
 TEXTS_PATH = Path(__file__).resolve().parent / "data" / "training_texts.json"
@@ -96,7 +98,10 @@ ESPEAK_VARIANTS: dict[str, str] = {
     "belinda": "female",
     "grandma": "female",
 }
-ESPEAK_LANGUAGES = ("en", "cmn", "ja", "ms")
+ESPEAK_LANGUAGES = ("en", "cmn", "ja", "ms", "it", "fi", "cs", "ru", "ca")
+#: the festival languages are read by fewer variants (espeak is the largest family already)
+ESPEAK_FEW_VARIANTS = ("m2", "m6", "f1", "Annie")
+_ESPEAK_VOICE = {**ESPEAK_VOICE, "it": "it", "fi": "fi", "cs": "cs", "ru": "ru", "ca": "ca"}
 
 _L1, _L2 = "iso-8859-1", "iso-8859-2"
 FESTIVAL_VOICES: tuple[Voice, ...] = (
@@ -126,9 +131,10 @@ FLITE_VOICES: tuple[Voice, ...] = (
     Voice("flite", "slt", "flite-cg", "en", "female", "radio"),
 )
 ESPEAK_VOICES: tuple[Voice, ...] = tuple(
-    Voice("espeak", f"{ESPEAK_VOICE[lang]}+{variant}", "espeak", lang, gender, ESPEAK_SCHEME[lang])
+    Voice("espeak", f"{_ESPEAK_VOICE[lang]}+{variant}", "espeak", lang, gender, f"espeak-{lang}")
     for lang in ESPEAK_LANGUAGES
     for variant, gender in ESPEAK_VARIANTS.items()
+    if lang in ESPEAK_VOICE or variant in ESPEAK_FEW_VARIANTS
 )
 VOICES: tuple[Voice, ...] = ESPEAK_VOICES + FESTIVAL_VOICES + FLITE_VOICES
 SYNTHETIC_FAMILIES: tuple[str, ...] = tuple(sorted({v.family for v in VOICES}))
@@ -201,7 +207,11 @@ def _synthesise(
     voice: Voice, texts: Sequence[str]
 ) -> list[tuple[npt.NDArray[np.int16], int, list[tuple[float, float, str]]]]:
     if voice.engine == "espeak":
-        return [espeak_phones(t, voice.name) for t in texts]
+        res_e = []
+        for t in texts:
+            samples, sr, phones = espeak_phones(t, voice.name)
+            res_e.append((samples, sr, espeak_closures(samples, sr, phones, voice.scheme)))
+        return res_e
     if voice.engine == "flite":
         from bench import flite
 
@@ -319,12 +329,16 @@ def load_synthetic_training(
 def augmented_copy(
     utt: Utterance, k: int, seed: int, pool: Sequence[Utterance], root: Path
 ) -> Utterance:
-    """Augmented copy k of `utt` (cached): a random_chain drawn from (seed, utt.id, k)."""
+    """Augmented copy k of `utt` (cached by its audio, phones and chain): a random_chain
+    drawn from (seed, utt.id, k); babble from up to 4 other utterances of `pool`."""
     ident = f"{utt.id}\0{k}\0{seed}".encode()
     rng = np.random.default_rng(list(hashlib.sha256(ident).digest()[:8]))
     chain = aug.random_chain(rng, babble_available=len(pool) > 1)
     source_digest = hashlib.sha256(utt.wav.read_bytes()).hexdigest()[:16]
-    key = json.dumps([AUGMENT_VERSION, source_digest, chain], sort_keys=True)
+    source_phones = [[round(p.start, 6), round(p.end, 6), p.label] for p in utt.phones]
+    key = json.dumps(
+        [AUGMENT_VERSION, source_digest, source_phones, chain], sort_keys=True, ensure_ascii=False
+    )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     adir = root / "augmented"
     wav, meta_path = adir / f"{digest}.wav", adir / f"{digest}.json"
@@ -388,10 +402,57 @@ def load_training(
     return utts
 
 
+def closure_alignment(utts: Sequence[Utterance]) -> dict[str, tuple[int, float, float, float]]:
+    """How each family's phone times sit on its audio, measured at every p between vowels:
+    the closure is the longest stretch (5 ms windows, 2.5 ms hop) 30 dB below the vowel
+    before. Per family: (count, median p duration, median closure start - p start, median
+    closure end - p end), seconds. A closure inside its p (start > 0, end < 0, the burst
+    after it) means the times describe the audio; espeak's raw events leave the closure
+    before the p (corpus.espeak_closures moves it in)."""
+    found: defaultdict[str, list[tuple[float, float, float]]] = defaultdict(list)
+    hop, half = 0.0025, 0.0025
+    for u in utts:
+        ph = u.phones
+        if not any(p.cls.canonical == "p" for p in ph):
+            continue
+        x, sr = u.read()
+        for i in range(1, len(ph) - 1):
+            p, before, after = ph[i], ph[i - 1], ph[i + 1]
+            if p.cls.canonical != "p" or not (before.cls.is_vowel and after.cls.is_vowel):
+                continue
+            ts = np.arange(before.start + half, after.end - half, hop)
+            e = np.array([np.mean(x[int((t - half) * sr) : int((t + half) * sr)] ** 2) for t in ts])
+            in_vowel = (ts >= before.start) & (ts < before.end)
+            if not in_vowel.any():
+                continue
+            low = e < np.max(e[in_vowel]) * 1e-3
+            best, k = (0, 0, 0), 0
+            while k < len(low):
+                j = k
+                while j < len(low) and low[j]:
+                    j += 1
+                if j - k > best[0]:
+                    best = (j - k, k, j)
+                k = j + 1
+            if best[0] >= 3:
+                found[u.family].append(
+                    (p.end - p.start, ts[best[1]] - p.start, ts[best[2] - 1] - p.end)
+                )
+    out = {}
+    for fam, rows in sorted(found.items()):
+        arr = np.array(rows)
+        med = np.median(arr, axis=0)
+        out[fam] = (len(rows), float(med[0]), float(med[1]), float(med[2]))
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="build/inspect the viseme training data")
     ap.add_argument("--list", action="store_true", help="counts and seconds per group")
     ap.add_argument("--augment", type=int, default=0)
+    ap.add_argument(
+        "--closures", action="store_true", help="where each family's p closures sit (truth check)"
+    )
     ap.add_argument("--family", action="append", help="only these families (repeatable)")
     ap.add_argument("--language", action="append", help="only these languages (repeatable)")
     args = ap.parse_args(argv)
@@ -424,6 +485,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             f" {sum(SYNTHESIS_SECONDS.values()):.1f} s (as recorded when each was made)"
         )
     print(f"this run: {elapsed:.1f} s (cached entries are reused)")
+    if args.closures:
+        print("p between vowels: closure (30 dB below the vowel before) relative to the p phone")
+        print(f"{'family':18s} {'n':>5s} {'p dur':>7s} {'start':>7s} {'end':>7s}  (ms)")
+        for fam, (n, dur, start, end) in closure_alignment(utts).items():
+            print(f"{fam:18s} {n:5d} {1000 * dur:7.0f} {1000 * start:+7.0f} {1000 * end:+7.0f}")
 
 
 if __name__ == "__main__":
