@@ -22,7 +22,7 @@ from srvutil import WAIT, make_config, speechlike, ws_url
 from test_shutdown import start_server
 
 from lipstream import client
-from lipstream.core.protocol import Ended, Mouth, Started
+from lipstream.core.protocol import Dropped, Ended, Mouth, Started
 from lipstream.server.app import App, running
 
 
@@ -242,3 +242,86 @@ async def test_single_process_serve_with_redis_flag(redis_server: RedisServer) -
         if p.returncode is None:
             p.kill()
             await p.wait()
+
+
+# --- recovery from any outage or stall (issue 14 §2) -----------------------------------
+
+
+def redis_cli(redis: RedisServer, *args: str) -> str:
+    exe = shutil.which("redis-cli")
+    if exe is None:
+        pytest.fail("redis-cli is not installed (Debian package redis-tools)")
+    r = subprocess.run(
+        [exe, "-p", str(redis.port), *args], capture_output=True, text=True, timeout=WAIT
+    )
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip()
+
+
+async def _disrupt(how: str, redis: RedisServer) -> None:
+    if how == "pause":  # a failover or a slow Redis (longer than any publish may take)
+        await asyncio.to_thread(redis_cli, redis, "CLIENT", "PAUSE", "6000", "WRITE")
+    elif how == "kill_restart":
+        redis.kill()
+        await asyncio.sleep(1.5)  # down for a while (the outage under test)
+        redis.start()
+    elif how in ("kill_pubsub", "kill_normal"):  # a dropped connection
+        kind = how.split("_")[1]
+        await asyncio.to_thread(redis_cli, redis, "CLIENT", "KILL", "TYPE", kind)
+    else:
+        raise AssertionError(how)
+
+
+@pytest.mark.parametrize("how", ["pause", "kill_restart", "kill_pubsub", "kill_normal"])
+async def test_broker_recovers_by_itself_and_reports_what_was_lost(
+    how: str, two_apps: tuple[App, App, RedisServer]
+) -> None:
+    """A stream from app ``a`` to a subscriber on app ``b`` through Redis; mid-stream,
+    Redis pauses writes / dies and comes back / drops its connections. The subscriber
+    gets every frame or a ``dropped`` notice in its place, and ``ended``; both brokers
+    recover by themselves (``/readyz`` said ``down`` while they were down); afterwards a
+    new session crosses processes whole."""
+    a, b, redis = two_apps
+    await cross_ok(a, b)
+    got: list[object] = []
+
+    async def sub() -> None:
+        async for m in client.subscribe(ws_url(b), "live", format="json"):
+            got.append(m)
+            if isinstance(m, Ended):
+                return
+
+    t = asyncio.create_task(sub())
+    await until(lambda: b.hub.subscribers() >= 1, "subscribed")
+    # 20 s of audio: 5 s at once, then paced at 1.25 x real time by the server (≈ 12 s).
+    pub = asyncio.create_task(
+        client.stream_samples(ws_url(a), speechlike(seconds=20.0), 16000, room="live")
+    )
+    await asyncio.sleep(1.0)
+    down_seen: list[str] = []
+
+    async def watch() -> None:
+        while True:
+            _, body = await asyncio.to_thread(_get, a.port, "/readyz")
+            down_seen.append(json.loads(body)["broker"])
+            await asyncio.sleep(0.1)
+
+    watcher = asyncio.create_task(watch())
+    try:
+        await _disrupt(how, redis)
+        r = await asyncio.wait_for(pub, WAIT)
+        async with asyncio.timeout(WAIT):
+            await t
+        await until(lambda: a.broker.status() == "ok" and b.broker.status() == "ok", "healed")
+    finally:
+        watcher.cancel()
+    mouths = [m for m in got if isinstance(m, Mouth)]
+    drops = [m for m in got if isinstance(m, Dropped)]
+    assert isinstance(got[-1], Ended), got[-5:]
+    assert len(mouths) + sum(d.count for d in drops) == len(r.frames), (len(mouths), drops)
+    assert mouths == [f for f in r.frames if f in mouths]  # in order, unchanged
+    if how in ("pause", "kill_restart"):
+        assert drops and "down" in down_seen, (drops, set(down_seen))
+    # A new session afterwards crosses processes whole.
+    got2, frames2 = await room_roundtrip(a, b, "after")
+    assert [m for m in got2 if isinstance(m, Mouth)] == frames2 and isinstance(got2[-1], Ended)

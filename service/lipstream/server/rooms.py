@@ -49,6 +49,16 @@ class Subscription:
         self._queue.append(message)
         self._ready.set()
 
+    def note_gap(self, n: int) -> None:
+        """``n`` messages for this subscriber were lost upstream (the broker): report them
+        in-band, before the next message, as queue drops are."""
+        if self.closed or n <= 0:
+            return
+        self._pending_drops += n
+        self.dropped_total += n
+        self._on_drop(n)
+        self._ready.set()
+
     def get_nowait(self) -> ServerMessage | None:
         """The next message to send: a ``Dropped`` notice first if messages were lost."""
         if self._pending_drops:
@@ -100,6 +110,15 @@ class Hub:
             return 0
         for s in subs:
             s.put(message)
+        return len(subs)
+
+    def deliver_gap(self, room: str, n: int) -> int:
+        """Tell every local subscriber of ``room`` that ``n`` messages were lost upstream."""
+        subs = self._rooms.get(room)
+        if not subs:
+            return 0
+        for s in subs:
+            s.note_gap(n)
         return len(subs)
 
     def rooms(self) -> int:
