@@ -83,7 +83,10 @@ class LimitsConfig:
     realtime_ratio: float = 1.25
     realtime_burst_s: float = 5.0
     # Queues
-    subscriber_queue: int = 256  #: mouth messages buffered per subscriber; oldest dropped
+    #: messages buffered per subscriber; beyond that, the oldest are dropped once they
+    #: have waited ``subscriber_max_lag_s`` (a subscriber that keeps up loses nothing)
+    subscriber_queue: int = 256
+    subscriber_max_lag_s: float = 2.0
     ws_max_queue: int = 16  #: incoming messages buffered per connection (websockets max_queue)
     ws_write_limit: int = 1 << 16  #: outgoing bytes buffered before send() waits
     # HTTP

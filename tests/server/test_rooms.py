@@ -5,15 +5,17 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+from typing import Any
 
 import msgpack
+import pytest
 from srvutil import WAIT, make_config, speechlike, until_closed, ws_url
 from websockets.asyncio.client import connect
 
 from lipstream import client
 from lipstream.core.protocol import Dropped, Ended, Mouth, Started
 from lipstream.server.app import App, running
-from lipstream.server.rooms import Hub, Subscription
+from lipstream.server.rooms import HARD_CAP_FACTOR, Hub, Subscription
 
 
 def test_subscription_drops_oldest_and_reports_where() -> None:
@@ -28,6 +30,25 @@ def test_subscription_drops_oldest_and_reports_where() -> None:
     s.put(msgs[0])
     assert s.get_nowait() == msgs[0]
     assert sum(drops) == 7 and s.dropped_total == 7
+
+
+def test_subscription_keeps_a_burst_that_is_young_and_drops_what_is_old() -> None:
+    """Over ``maxlen``, only messages older than ``max_lag_s`` are dropped."""
+    now = [0.0]
+    s = Subscription("r", 3, max_lag_s=1.0, clock=lambda: now[0])
+    msgs = [Mouth("s", i, i * 100, i / 24) for i in range(10)]
+    for m in msgs:  # a burst: all at once
+        s.put(m)
+    assert len(s) == 10
+    assert [s.get_nowait() for _ in range(2)] == msgs[:2]  # read on time: nothing lost
+    now[0] = 1.5  # the reader stalls past max_lag_s: the oldest go, down to maxlen
+    s.put(msgs[0])
+    assert s.get_nowait() == Dropped(6, 6)
+    assert [s.get_nowait() for _ in range(3)] == [*msgs[-2:], msgs[0]]
+    # However young, no more than maxlen × HARD_CAP_FACTOR are held.
+    for _ in range(3 * HARD_CAP_FACTOR + 5):
+        s.put(msgs[1])
+    assert len(s) == 3 * HARD_CAP_FACTOR
 
 
 def test_hub_fans_out_and_forgets_empty_rooms() -> None:
@@ -84,7 +105,12 @@ async def test_a_stuck_subscriber_never_delays_the_publisher() -> None:
     # A small queue and write buffer, and no real-time pacing, so the stuck subscriber
     # overflows quickly.
     cfg = make_config(
-        limits={"subscriber_queue": 16, "ws_write_limit": 1024, "realtime_ratio": 1000.0}
+        limits={
+            "subscriber_queue": 16,
+            "subscriber_max_lag_s": 0.05,
+            "ws_write_limit": 1024,
+            "realtime_ratio": 1000.0,
+        }
     )
     async with running(cfg) as app:
         # A client socket with a tiny receive buffer that we stop reading from.
@@ -181,3 +207,32 @@ async def test_subscribe_cli_prints_json_lines(app: App) -> None:
     lines = [json.loads(x) for x in out.decode().splitlines()]
     mouths = [d for d in lines if d["type"] == "mouth"]
     assert len(mouths) == 5 and mouths[0]["frame"] == r.frames[0].frame
+
+
+@pytest.mark.parametrize(
+    ("what", "kw", "n_frames"),
+    [
+        # the whole utterance's frames come at ``end``, in one burst
+        ("offline", {"filter": "offline"}, 16 * 24 + 1),
+        # fps 60 and 8.2 s audio messages (the most max_audio_bytes allows): 492 per message
+        ("fps60", {"fps": 60, "chunk_samples": 131072}, 16 * 60 + 1),
+    ],
+)
+async def test_a_subscriber_that_keeps_up_loses_nothing(
+    app: App, what: str, kw: dict[str, Any], n_frames: int
+) -> None:
+    got: list[object] = []
+    t = asyncio.create_task(_collect_room(ws_url(app), "burst", "msgpack", asyncio.Event(), got))
+    async with asyncio.timeout(WAIT):
+        while app.hub.subscribers() < 1:
+            await asyncio.sleep(0.01)
+    r = await client.stream_samples(
+        ws_url(app), speechlike(seconds=16.0), 16000, room="burst", **kw
+    )
+    async with asyncio.timeout(WAIT):
+        await t
+    assert abs(len(r.frames) - n_frames) <= 1, len(r.frames)
+    assert not [m for m in got if isinstance(m, Dropped)]
+    assert [m for m in got if isinstance(m, Mouth)] == r.frames
+    assert isinstance(got[-1], Ended)
+    assert app.registry.get_sample_value("lipstream_dropped_frames_total") == 0

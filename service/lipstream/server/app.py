@@ -186,7 +186,7 @@ class App:
         self._live_audio_seconds = self.metrics.audio_seconds.labels(source="live")
         self._publish_frames_sent = self.metrics.frames_sent.labels(role="publish")
         self._subscribe_frames_sent = self.metrics.frames_sent.labels(role="subscribe")
-        self.hub = Hub()
+        self.hub = Hub(config.limits.subscriber_max_lag_s)
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
         self.state = ServerState.STARTING

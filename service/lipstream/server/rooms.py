@@ -2,8 +2,9 @@
 
 A slow or stuck subscriber must never delay the publisher or the other subscribers
 (websockets ``docs/topics/broadcast.rst``). So delivery never awaits: each subscriber
-has a bounded queue; when it is full the *oldest* message is dropped (late mouth
-states are worthless; the newest are what an avatar should show), the drop is counted,
+has a bounded queue (:class:`Subscription`: by count and age); when it is over its
+bounds the *oldest* message is dropped (late mouth states are worthless; the newest
+are what an avatar should show), the drop is counted,
 and the subscriber's sender tells it in-band with a ``dropped`` message placed exactly
 where the gap is. Only the subscriber's own sender task awaits its socket.
 """
@@ -11,22 +12,44 @@ where the gap is. Only the subscriber's own sender task awaits its socket.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections import deque
 from collections.abc import Callable
 
 from lipstream.core.protocol import Dropped, ServerMessage
 
+#: However young its messages, a queue never holds more than this × ``maxlen``.
+HARD_CAP_FACTOR = 64
+
 
 class Subscription:
-    """One subscriber's bounded queue. ``put`` never blocks; ``get`` waits for a message."""
+    """One subscriber's bounded queue. ``put`` never blocks; ``get`` waits for a message.
+
+    Bounded by count *and* age: the oldest message is dropped when more than ``maxlen``
+    are queued and it has waited longer than ``max_lag_s`` (checked on every put and
+    get). So a subscriber that keeps up loses nothing however many messages one audio
+    message yields at once (``filter=offline`` sends a whole utterance's frames on
+    ``end``; fps 60 and long messages hundreds), while one that falls more than
+    ``max_lag_s`` behind loses the oldest. Memory is bounded regardless: at most
+    ``maxlen`` × :data:`HARD_CAP_FACTOR` references (messages are shared by all
+    subscribers, not copied).
+    """
 
     def __init__(
-        self, room: str, maxlen: int, on_drop: Callable[[int], None] = lambda n: None
+        self,
+        room: str,
+        maxlen: int,
+        on_drop: Callable[[int], None] = lambda n: None,
+        max_lag_s: float = 0.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         assert maxlen >= 1, "queue length must be >= 1"
         self.room = room
         self.maxlen = maxlen
-        self._queue: deque[ServerMessage] = deque()
+        self.max_lag_s = max_lag_s
+        self.hard_cap = maxlen * HARD_CAP_FACTOR
+        self._clock = clock
+        self._queue: deque[tuple[float, ServerMessage]] = deque()
         self._ready = asyncio.Event()
         self._on_drop = on_drop
         self._pending_drops = 0
@@ -37,16 +60,24 @@ class Subscription:
     def __len__(self) -> int:
         return len(self._queue)
 
+    def _trim(self, now: float) -> None:
+        q = self._queue
+        dropped = 0
+        while len(q) > self.hard_cap or (len(q) > self.maxlen and now - q[0][0] >= self.max_lag_s):
+            q.popleft()
+            dropped += 1
+        if dropped:
+            self._pending_drops += dropped
+            self.dropped_total += dropped
+            self._on_drop(dropped)
+
     def put(self, message: ServerMessage) -> None:
-        """Queue ``message``; if full, drop the oldest one first (and count it)."""
+        """Queue ``message``; drop the oldest ones that are over the bounds (and count them)."""
         if self.closed:
             return
-        if len(self._queue) >= self.maxlen:
-            self._queue.popleft()
-            self._pending_drops += 1
-            self.dropped_total += 1
-            self._on_drop(1)
-        self._queue.append(message)
+        now = self._clock()
+        self._queue.append((now, message))
+        self._trim(now)
         self._ready.set()
 
     def note_gap(self, n: int) -> None:
@@ -61,11 +92,13 @@ class Subscription:
 
     def get_nowait(self) -> ServerMessage | None:
         """The next message to send: a ``Dropped`` notice first if messages were lost."""
+        if self._queue:
+            self._trim(self._clock())
         if self._pending_drops:
             n, self._pending_drops = self._pending_drops, 0
             return Dropped(n, self.dropped_total)
         if self._queue:
-            return self._queue.popleft()
+            return self._queue.popleft()[1]
         self._ready.clear()
         return None
 
@@ -85,13 +118,14 @@ class Subscription:
 class Hub:
     """Rooms of this process: room name → its local subscriptions."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_lag_s: float = 0.0) -> None:
         self._rooms: dict[str, set[Subscription]] = {}
+        self.max_lag_s = max_lag_s
 
     def subscribe(
         self, room: str, maxlen: int, on_drop: Callable[[int], None] = lambda n: None
     ) -> Subscription:
-        sub = Subscription(room, maxlen, on_drop)
+        sub = Subscription(room, maxlen, on_drop, self.max_lag_s)
         self._rooms.setdefault(room, set()).add(sub)
         return sub
 
