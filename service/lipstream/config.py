@@ -35,9 +35,14 @@ from pathlib import Path
 from typing import Any, Final, get_type_hints
 
 from lipstream.core.errors import LipstreamError
+from lipstream.core.protocol import DEFAULT_LIMITS
 from lipstream.core.protocol import Limits as ProtocolLimits
 
 ENV_PREFIX: Final = "LIPSTREAM_"
+
+
+#: Values of ``server.event_loop``.
+EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
 
 
 class ConfigError(LipstreamError, ValueError):
@@ -65,17 +70,20 @@ class ServerConfig:
     #: ``Forwarded`` header names the client for the per-address limit; empty (the
     #: default): the TCP peer is the client and those headers are ignored
     trusted_proxies: tuple[str, ...] = ()
+    #: event loop: "uvloop" (needs the ``uvloop`` extra), "asyncio", or "auto" (uvloop
+    #: when it is installed; it halves the cost of the sockets and timers per message)
+    event_loop: str = "auto"
 
 
 @dataclass(frozen=True, slots=True)
 class LimitsConfig:
-    # WebSocket messages
-    max_control_bytes: int = 4096
-    max_audio_bytes: int = 1 << 18  #: one binary audio message (256 KiB ≈ 8 s of 16 kHz s16le)
+    # WebSocket messages (defaults: the protocol's, lipstream.core.protocol.limits)
+    max_control_bytes: int = DEFAULT_LIMITS.max_control_bytes  #: one JSON text message
+    max_audio_bytes: int = DEFAULT_LIMITS.max_audio_bytes  #: one binary audio message
     # Sessions (per worker process)
     max_sessions: int = 256  #: publishers and subscribers together
     max_sessions_per_client: int = 32  #: per client IP address
-    max_session_s: float = 4 * 3600.0  #: audio seconds one publisher may send
+    max_session_s: float = DEFAULT_LIMITS.max_session_s  #: audio seconds one publisher may send
     idle_timeout_s: float = 30.0  #: publisher: nothing received for this long → closed
     # Real-time policing of live audio (a token bucket in samples): a publisher may be at
     # most ``realtime_burst_s`` ahead of ``realtime_ratio`` × wall clock; beyond that the
@@ -173,6 +181,12 @@ def _validate(c: Config) -> None:
         "must be in [0, 50]",
     )
     need(0 <= s.port <= 65535, "server.port", s.port, "must be in 0..65535")
+    need(
+        s.event_loop in EVENT_LOOPS,
+        "server.event_loop",
+        s.event_loop,
+        f"not in {EVENT_LOOPS}",
+    )
     need(1 <= s.workers <= 64, "server.workers", s.workers, "must be in 1..64")
     for name in ("drain_timeout_s", "http_timeout_s"):
         v = getattr(s, name)
