@@ -293,9 +293,12 @@ def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
             super().connection_made(transport)
             #: when the connection opened (the start of /v1/analyze's time budget)
             self.opened_at = self.loop.time()
-            assert isinstance(transport, asyncio.Transport)
+            # (duck-typed: uvloop's transports are not asyncio.Transport subclasses)
             assert isinstance(self.protocol, BodyServerProtocol)
-            self.protocol.flow = (transport.pause_reading, transport.resume_reading)
+            self.protocol.flow = (
+                transport.pause_reading,  # type: ignore[attr-defined]
+                transport.resume_reading,  # type: ignore[attr-defined]
+            )
 
     return Connection
 
