@@ -18,9 +18,10 @@ Server states (``ServerState``)::
 
     STARTING --start()--> SERVING --shutdown()--> DRAINING --> STOPPED
 
-Shutdown (SIGTERM): stop accepting; tell every publisher to flush its session's last
-frames, send ``ended`` and close with 1001; then let subscribers send what is queued
-and close with 1001; whatever is still open at ``server.drain_timeout_s`` is aborted.
+Shutdown (SIGTERM): refuse new sessions (503; ``/readyz`` answers 503); tell every
+publisher to flush its session's last frames, send ``ended`` and close with 1001; then
+let subscribers send what is queued and close with 1001; stop listening; whatever is
+still open at ``server.drain_timeout_s`` is aborted.
 
 Errors: client mistakes become an ``error`` message plus a close code (see
 ``PROTOCOL.md`` §Errors). Our own bugs are logged with a traceback, counted as
@@ -268,7 +269,8 @@ class App:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.config.server.drain_timeout_s
         log.info("shutting down: draining %d publisher session(s)", len(self._publishers))
-        self._server.close(close_connections=False)  # stop accepting
+        # Still listening while publishers drain: /readyz answers 503 (PROTOCOL.md) and
+        # new WebSockets get 503 ``capacity``, rather than a refused connection.
         for w in list(self._publishers):
             w.interrupt(Reason.SHUTDOWN)
         if self._publishers:
@@ -277,6 +279,7 @@ class App:
             )
         for w in list(self._subscribers):
             w.interrupt(Reason.SHUTDOWN)
+        self._server.close(close_connections=False)  # stop accepting
         try:
             await asyncio.wait_for(self._server.wait_closed(), max(0.01, deadline - loop.time()))
         except TimeoutError:
@@ -380,6 +383,8 @@ class App:
         def refuse(status: int, code: str, message: str) -> Awaitable[Response]:
             return self._analyzer.refuse(conn, request, status, code, message)
 
+        if self.state is not ServerState.SERVING:
+            return await refuse(503, "capacity", "server is shutting down")
         if getattr(request, "body_too_large", False):
             return await refuse(
                 413,

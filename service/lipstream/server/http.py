@@ -578,20 +578,23 @@ class Analyzer:
 def static_file(root: Path, url_path: str) -> tuple[bytes, str] | None:
     """The file under ``root`` for ``url_path`` ("/" → index.html), or None.
 
-    Paths that resolve outside ``root`` (``..``, symlinks) are not served.
+    Paths that resolve outside ``root`` (``..``, symlinks) are not served; neither are
+    paths the file system refuses (too long, a NUL byte, not readable): all are None,
+    i.e. 404, never an error.
     """
     rel = url_path.lstrip("/") or "index.html"
     try:
         target = (root / rel).resolve()
         base = root.resolve()
+        if target.is_dir():
+            target = target / "index.html"
+        if base not in target.parents or not target.is_file():
+            return None
+        data = target.read_bytes()
     except (OSError, RuntimeError, ValueError):
         return None
-    if target.is_dir():
-        target = target / "index.html"
-    if base not in target.parents or not target.is_file():
-        return None
     ctype = mimetypes.guess_type(target.name)[0] or "application/octet-stream"
-    return target.read_bytes(), ctype
+    return data, ctype
 
 
 async def read_static(root: Path, url_path: str) -> tuple[bytes, str] | None:

@@ -1,0 +1,213 @@
+"""Odd inputs and states of issue 14 §4, over real sockets: WAV headers, file paths, HEAD,
+``/readyz`` while draining; and fuzzing of the WAV reader and the static file path."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from srvutil import WAIT, ahttp, make_config, open_publisher, speechlike, wav_bytes
+
+from harness import arun
+from lipstream.server.app import running
+from lipstream.server.http import static_file
+from lipstream.wavfile import BadAudio, WavReader
+
+
+def wav(
+    *,
+    tag: int = 1,
+    channels: int = 1,
+    rate: int = 16000,
+    bits: int = 16,
+    block_align: int | None = None,
+    fmt_size: int | None = None,
+    data: bytes = b"",
+    data_size: int | None = None,
+) -> bytes:
+    """A WAV file with any header fields (sizes as given, consistent or not)."""
+    ba = channels * (bits // 8) if block_align is None else block_align
+    fmt = struct.pack("<HHIIHH", tag, channels, rate, rate * ba, ba, bits)
+    fmt_chunk = b"fmt " + struct.pack("<I", len(fmt) if fmt_size is None else fmt_size) + fmt
+    size = len(data) if data_size is None else data_size
+    body = b"WAVE" + fmt_chunk + b"data" + struct.pack("<I", size) + data
+    return b"RIFF" + struct.pack("<I", len(body)) + body
+
+
+GOOD = wav(data=speechlike(seconds=0.3).tobytes())
+
+#: (what, body, words the message must contain)
+BAD_WAVS = [
+    ("zero channels", wav(channels=0, block_align=2, data=b"\0" * 100), ["channels=0"]),
+    ("zero bits", wav(bits=0, block_align=2, data=b"\0" * 100), ["bits_per_sample=0"]),
+    ("zero block align", wav(block_align=0, data=b"\0" * 100), ["block_align=0"]),
+    ("huge fmt chunk", wav(fmt_size=0xFFFFFFF0, data=b"\0" * 100), ["4294967280"]),
+    (
+        "truncated data",  # the header says 3.4 s, 1000 bytes are there
+        wav(data=b"\0" * 1000, data_size=16000 * 2 * 17 // 5),
+        ["108800", "3.4 s", "1000", "16000 Hz"],
+    ),
+    ("not a WAV", b"hello, this is not audio at all", ["not a WAV file"]),
+    ("an MP3", b"ID3\x04\x00\x00\x00\x00\x00\x00" + b"\xff\xfb" * 300, ["not a WAV file"]),
+    ("empty RIFF", b"RIFF\x04\x00\x00\x00WAVE", ["no fmt chunk"]),
+]
+
+
+async def test_bad_wav_headers_get_bad_audio_naming_the_values() -> None:
+    async with running(make_config()) as app:
+        for what, body, words in BAD_WAVS:
+            status, text, _ = await ahttp(app, "/v1/analyze", method="POST", body=body)
+            err = json.loads(text)["error"]
+            assert status == 400 and err["code"] == "bad_audio", (what, status, err)
+            for w in words:
+                assert w in err["message"], (what, err["message"])
+            assert "Traceback" not in err["message"] and "scipy" not in err["message"]
+        assert (
+            app.registry.get_sample_value("lipstream_protocol_errors_total", {"reason": "internal"})
+            is None
+        )
+        assert (await ahttp(app, "/v1/analyze", method="POST", body=GOOD))[0] == 200
+
+
+async def test_the_cli_says_the_same(tmp_path: Path) -> None:
+    for what, body, words in BAD_WAVS:
+        f = tmp_path / "x.wav"
+        f.write_bytes(body)
+        code, _, raw = await arun(
+            sys.executable,
+            "-m",
+            "lipstream.cli",
+            "analyze",
+            str(f),
+            "-o",
+            str(tmp_path / "o"),
+            stderr=asyncio.subprocess.PIPE,
+        )
+        assert raw is not None
+        err = raw.decode()
+        assert code == 2, (what, err)
+        assert err.startswith("lipstream analyze: ") and err.count("\n") == 1, (what, err)
+        for w in words:
+            assert w in err, (what, err)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=200), st.data())
+def test_fuzz_wav_reader_on_arbitrary_bytes(junk: bytes, data: st.DataObject) -> None:
+    """Any bytes, split anywhere: samples or BadAudio, nothing else, and the split does
+    not matter."""
+    body = data.draw(st.sampled_from([junk, GOOD[:44] + junk, GOOD[: len(junk)] + junk]))
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(body)), max_size=5)))
+
+    def read(parts: list[bytes]) -> tuple[str, np.ndarray | None]:
+        r = WavReader("x")
+        try:
+            out = [r.push(p) for p in parts]
+            r.finish()
+        except BadAudio as exc:
+            return str(exc), None
+        return "", np.concatenate(out) if out else np.zeros(0)
+
+    whole = read([body])
+    pieces = read([body[a:b] for a, b in zip([0, *cuts], [*cuts, len(body)], strict=True)])
+    assert whole[0] == pieces[0]
+    if whole[1] is not None:
+        assert pieces[1] is not None and np.array_equal(whole[1], pieces[1])
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.sampled_from([1, 3, 0xFFFE, 2, 0]),
+    st.integers(0, 70),
+    st.integers(0, 400_000),
+    st.sampled_from([0, 8, 16, 24, 32, 64, 12]),
+    st.integers(0, 200),
+    st.integers(0, 0xFFFFFFFF),
+    st.integers(0, 0xFFFFFFFF),
+)
+def test_fuzz_wav_reader_on_header_fields(
+    tag: int, channels: int, rate: int, bits: int, ba: int, fmt_size: int, data_size: int
+) -> None:
+    body = wav(
+        tag=tag,
+        channels=channels,
+        rate=rate,
+        bits=bits,
+        block_align=ba,
+        fmt_size=fmt_size if fmt_size % 7 else None,
+        data=b"\x01\x02" * 50,
+        data_size=data_size if data_size % 5 else None,
+    )
+    r = WavReader("x")
+    try:
+        x = r.push(body)
+        r.finish()
+    except BadAudio as exc:
+        assert str(exc).startswith("x: ")
+        return
+    assert x.ndim == 1 and np.all(np.isfinite(x))
+
+
+@settings(
+    max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(st.text(max_size=400))
+def test_fuzz_static_path(tmp_path: Path, path: str) -> None:
+    (tmp_path / "index.html").write_text("hi")
+    got = static_file(tmp_path, "/" + path)
+    assert got is None or got[0] == b"hi"
+
+
+async def test_odd_static_paths_over_a_socket_are_404(tmp_path: Path) -> None:
+    (tmp_path / "index.html").write_text("<h1>demo</h1>")
+    async with running(make_config(server={"static_dir": str(tmp_path)})) as app:
+        for path in ("/" + "a" * 300, "/" + "a" * 300 + "/b", "/%00", "/a/" * 200, "/%ff%fe"):
+            status, text, _ = await ahttp(app, path)
+            assert status == 404, (path[:20], status, text[:200])
+        assert (await ahttp(app, "/"))[0] == 200
+
+
+async def test_head_sends_headers_only(tmp_path: Path) -> None:
+    (tmp_path / "index.html").write_text("<h1>demo</h1>")
+    async with running(make_config(server={"static_dir": str(tmp_path)})) as app:
+        for path in ("/", "/healthz", "/readyz", "/nothing"):
+            r, w = await asyncio.open_connection("127.0.0.1", app.port)
+            w.write(f"HEAD {path} HTTP/1.1\r\nHost: x\r\n\r\n".encode())
+            raw = await asyncio.wait_for(r.read(), WAIT)
+            w.close()
+            head, _, body = raw.partition(b"\r\n\r\n")
+            assert body == b"", (path, raw)
+            length = [h for h in head.split(b"\r\n") if h.lower().startswith(b"content-length")]
+            assert length and int(length[0].split(b":")[1]) > 0, head
+
+
+async def test_readyz_answers_503_while_draining() -> None:
+    """During the drain the server still answers: ``/readyz`` 503 (as PROTOCOL.md says),
+    new WebSockets and analyses 503 ``capacity`` (before, the connection was refused)."""
+    async with running(make_config(server={"drain_timeout_s": 5.0})) as app:
+        pub = await open_publisher(app)
+        await pub.send(speechlike(seconds=1.0).tobytes())
+        pub.transport.pause_reading()  # a publisher slow to go: the drain waits for it
+        stop = asyncio.create_task(app.shutdown())
+        await asyncio.sleep(0)
+        status, text, _ = await ahttp(app, "/readyz")
+        assert status == 503 and json.loads(text)["state"] == "draining", text
+        status, text, _ = await ahttp(app, "/v1/analyze", method="POST", body=GOOD)
+        assert status == 503 and json.loads(text)["error"]["code"] == "capacity"
+        pub.transport.resume_reading()
+        await asyncio.wait_for(stop, WAIT)
+        await pub.close()
+
+
+def test_wav_bytes_helper_is_what_scipy_writes() -> None:
+    """The hand-built header above is the standard one (so the cases differ in one field)."""
+    x = speechlike(seconds=0.3)
+    assert wav(data=x.tobytes()) == wav_bytes(x, 16000)
+    assert io.BytesIO(GOOD).read(4) == b"RIFF"
