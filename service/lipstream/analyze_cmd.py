@@ -168,7 +168,7 @@ class FileAnalysis:
         self,
         name: str,
         *,
-        fps: int = 24,
+        fps: int = DEFAULT_FPS,
         gender: str = "auto",
         filter: str = "streaming",
         lookahead_ms: float | None = None,

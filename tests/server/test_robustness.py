@@ -211,3 +211,61 @@ def test_wav_bytes_helper_is_what_scipy_writes() -> None:
     x = speechlike(seconds=0.3)
     assert wav(data=x.tobytes()) == wav_bytes(x, 16000)
     assert io.BytesIO(GOOD).read(4) == b"RIFF"
+
+
+async def test_a_message_flood_is_limited_and_the_neighbour_is_unchanged() -> None:
+    """1-sample audio messages as fast as a client can send: the session ends with
+    ``rate_limited`` (close 4429) once past its burst; a healthy session beside it gets
+    exactly its frames."""
+    from srvutil import until_closed, ws_url
+
+    from lipstream import client
+    from lipstream.core.analyze import analyze_samples
+
+    cfg = make_config(limits={"max_messages_per_s": 50.0, "message_burst": 100.0})
+    async with running(cfg) as app:
+        healthy = asyncio.create_task(
+            client.stream_samples(ws_url(app), speechlike(seconds=2.0, seed=3), 16000)
+        )
+        flood = await open_publisher(app)
+        sent = 0
+        try:
+            async with asyncio.timeout(WAIT):
+                while sent < 20_000:
+                    await flood.send(b"\x01\x00")
+                    sent += 1
+        except Exception:  # the server closed the connection on us
+            pass
+        got, code = await until_closed(flood)
+        err = json.loads(next(m for m in got if isinstance(m, str) and "error" in m))
+        assert err["code"] == "rate_limited" and code == 4429, (err, code)
+        assert "max_messages_per_s=50" in err["message"]
+        r = await asyncio.wait_for(healthy, WAIT)
+        x = speechlike(seconds=2.0, seed=3)
+        ref = analyze_samples(x, 16000).to_json()["frames"]
+        assert [m.frame_dict() for m in r.frames] == ref
+
+
+async def test_subscribers_get_ended_when_the_publisher_fails_or_times_out() -> None:
+    from srvutil import ws_url
+    from websockets.asyncio.client import connect
+
+    cfg = make_config(limits={"idle_timeout_s": 0.5})
+    async with running(cfg) as app:
+        for how in ("bad message", "idle"):
+            sub = await connect(ws_url(app, "/v1/subscribe?room=r&format=json"))
+            assert json.loads(await sub.recv())["type"] == "subscribed"
+            pub = await connect(ws_url(app, "/v1/publish?room=r"))
+            await pub.send(json.dumps({"type": "start", "v": 1, "sample_rate": 16000}))
+            assert json.loads(await pub.recv())["type"] == "started"
+            await pub.send(speechlike(seconds=0.5).tobytes())
+            if how == "bad message":
+                await pub.send("{not json")
+            got: list[dict[str, object]] = []
+            async with asyncio.timeout(WAIT):
+                while not got or got[-1]["type"] != "ended":
+                    got.append(json.loads(await sub.recv()))
+            assert got[-1]["reason"] == "error", (how, got[-1])
+            assert got[-1]["frames"] == len([d for d in got if d["type"] == "mouth"])
+            await pub.close()
+            await sub.close()

@@ -7,18 +7,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from srvutil import run_cli, speechlike, wav_bytes, ws_url
+from srvutil import make_config, run_cli, speechlike, wav_bytes, ws_url
 
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
-from lipstream.server.app import App
+from lipstream.server.app import App, running
 
 
 @pytest.mark.parametrize("chunk", [1, 160, 1000, 1601, 16000, 10**6])
 async def test_stream_equals_analyze_for_any_chunk_size(app: App, chunk: int) -> None:
     seconds = 0.3 if chunk == 1 else 1.5  # one-sample messages: keep the count bounded
     x = speechlike(seconds=seconds)
-    r = await client.stream_samples(ws_url(app), x, 16000, chunk_samples=chunk)
+    if chunk == 1:
+        # 4800 messages in well under a second: over the default message rate
+        # (limits.max_messages_per_s), which this test is not about.
+        cfg = make_config(limits={"max_messages_per_s": 1e6, "message_burst": 1e6})
+        async with running(cfg) as fast:
+            r = await client.stream_samples(ws_url(fast), x, 16000, chunk_samples=chunk)
+    else:
+        r = await client.stream_samples(ws_url(app), x, 16000, chunk_samples=chunk)
     assert r.ended is not None and r.ended.samples == x.size
     assert r.analyze_json() == analyze_samples(x, 16000).to_json()
 

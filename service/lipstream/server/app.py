@@ -166,6 +166,31 @@ class RealtimeGate:
         return ahead / self.ratio if ahead > 0 else 0.0
 
 
+class MessageRate:
+    """A token bucket of messages: ``rate`` per second on average, ``burst`` at once.
+
+    Audio is policed by :class:`RealtimeGate`; this bounds the messages themselves, since
+    a flood of tiny ones costs the server per message, not per sample. Pure: ``now`` is
+    passed in.
+    """
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate = rate
+        self.burst = burst
+        self._tokens = burst
+        self._t: float | None = None
+
+    def take(self, now: float) -> bool:
+        """One message at ``now``: True if allowed."""
+        if self._t is not None:
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+        self._t = now
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+
 class App:
     """One server process. Build, ``await start()``, ``await shutdown()``.
 
@@ -482,6 +507,7 @@ class App:
             session_factory=self.session_factory,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
+        rate = MessageRate(lim.max_messages_per_s, lim.message_burst)
         hot = self._hot
         waker = Waker(lim.idle_timeout_s)
         self._publishers.add(waker)
@@ -500,6 +526,14 @@ class App:
                     ]
                 elif got is Reason.SHUTDOWN:
                     out = proto.finish(EndReason.SHUTDOWN)
+                elif not rate.take(time.monotonic()):
+                    out = [
+                        proto.fail(
+                            ErrorCode.RATE_LIMITED,
+                            f"more than max_messages_per_s={lim.max_messages_per_s:g} messages "
+                            f"a second (bursts of message_burst={lim.message_burst:g})",
+                        )
+                    ]
                 else:
                     assert isinstance(got, (str, bytes))
                     t0 = time.perf_counter()
@@ -526,6 +560,10 @@ class App:
                 # Subscribers still get the flushed tail and an ``ended``.
                 self._relay(route.room, proto.finish(EndReason.DISCONNECT))
         finally:
+            if proto.start is not None and proto.state is not State.ENDED:
+                # Failed (an error, the idle timeout, our bug): the room is told it ended.
+                end = Ended(sid, proto.frames, proto.samples, EndReason.ERROR.value)
+                self._relay(route.room, [end])
             waker.close()
             self._publishers.discard(waker)
             self.metrics.sessions_active.dec()

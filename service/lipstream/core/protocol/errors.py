@@ -31,6 +31,7 @@ class ErrorCode(enum.Enum):
     UNAUTHORIZED = "unauthorized"  #: no or invalid token (auth on)
     FORBIDDEN = "forbidden"  #: token for another room or role; Origin not allowed
     CAPACITY = "capacity"  #: server or client-address session limit reached
+    RATE_LIMITED = "rate_limited"  #: more messages per second than limits.max_messages_per_s
     INTERNAL = "internal"  #: our bug; details are in the server log, never on the wire
 
 
@@ -49,6 +50,7 @@ CLOSE_CODES: Final[Mapping[ErrorCode, int]] = {
     ErrorCode.UNAUTHORIZED: 4401,
     ErrorCode.FORBIDDEN: 4403,
     ErrorCode.CAPACITY: 1013,
+    ErrorCode.RATE_LIMITED: 4429,
     ErrorCode.INTERNAL: 1011,
 }
 CLOSE_NORMAL: Final = 1000

@@ -251,6 +251,7 @@ class EndReason(enum.Enum):
     END = "end"  #: the client sent ``end``
     SHUTDOWN = "shutdown"  #: the server is shutting down (close code 1001)
     DISCONNECT = "disconnect"  #: the publisher went away (relayed to subscribers only)
+    ERROR = "error"  #: the publisher failed (an error, its idle timeout); subscribers only
 
 
 @dataclass(frozen=True, slots=True)
