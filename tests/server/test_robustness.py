@@ -269,3 +269,50 @@ async def test_subscribers_get_ended_when_the_publisher_fails_or_times_out() -> 
             assert got[-1]["frames"] == len([d for d in got if d["type"] == "mouth"])
             await pub.close()
             await sub.close()
+
+
+def test_client_address_walks_only_trusted_proxies() -> None:
+    from lipstream.server.auth import client_address, trusted_networks
+
+    nets = trusted_networks(["10.0.0.0/8", "127.0.0.1"])
+    xff = [("X-Forwarded-For", "203.0.113.9, 10.1.2.3")]
+    assert client_address("127.0.0.1", xff, nets) == "203.0.113.9"
+    assert client_address("127.0.0.1", xff, ()) == "127.0.0.1"  # off: headers ignored
+    assert client_address("198.51.100.7", xff, nets) == "198.51.100.7"  # untrusted peer
+    # A client's own (forged) entries left of the real one are not believed.
+    forged = [("X-Forwarded-For", "1.2.3.4, 203.0.113.9")]
+    assert client_address("127.0.0.1", forged, nets) == "203.0.113.9"
+    fwd = [("Forwarded", 'for="[2001:db8::17]:4711";proto=https, for=10.0.0.5')]
+    assert client_address("127.0.0.1", fwd, nets) == "2001:db8::17"
+    assert client_address("127.0.0.1", [("X-Forwarded-For", "junk")], nets) == "127.0.0.1"
+    assert client_address("127.0.0.1", [], nets) == "127.0.0.1"
+
+
+async def test_per_address_limit_behind_a_trusted_proxy() -> None:
+    """Behind an ingress every client arrives from the proxy's address: with the proxy
+    trusted, the limit counts each forwarded client; without, X-Forwarded-For is ignored."""
+    from srvutil import ws_url
+    from websockets.asyncio.client import connect
+
+    def via(client_ip: str) -> dict[str, str]:
+        return {"X-Forwarded-For": f"{client_ip}, 127.0.0.1"}
+
+    for trusted, second_ok in ((["127.0.0.1"], True), ([], False)):
+        cfg = make_config(
+            server={"trusted_proxies": trusted}, limits={"max_sessions_per_client": 1}
+        )
+        async with running(cfg) as app:
+            url = ws_url(app, "/v1/subscribe?room=r")
+            a = await connect(url, additional_headers=via("203.0.113.1"))
+            assert json.loads(await a.recv())["type"] == "subscribed"
+            b = await connect(url, additional_headers=via("203.0.113.2"))
+            first = json.loads(await b.recv())
+            assert (first["type"] == "subscribed") is second_ok, (trusted, first)
+            if second_ok:  # the same forwarded client twice is over its limit
+                c = await connect(url, additional_headers=via("203.0.113.2"))
+                assert json.loads(await c.recv())["code"] == "capacity"
+                await c.close()
+            else:
+                assert first["code"] == "capacity"
+            await a.close()
+            await b.close()

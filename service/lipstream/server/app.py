@@ -217,6 +217,7 @@ class App:
         #: the per-message metrics: plain numbers, read by the registry when scraped
         self._hot = self.metrics.hot
         self.hub = Hub(config.limits.subscriber_max_lag_s)
+        self._trusted_proxies = auth.trusted_networks(config.server.trusted_proxies)
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
         self.state = ServerState.STARTING
@@ -436,7 +437,11 @@ class App:
         assert ws.request is not None
         route = parse_route(ws.request.path, ws.request.headers.get("Authorization"))
         assert isinstance(route, Route), "checked in process_request"
-        addr = str(ws.remote_address[0]) if ws.remote_address else "?"
+        addr = auth.client_address(
+            str(ws.remote_address[0]) if ws.remote_address else "?",
+            list(ws.request.headers.raw_items()),
+            self._trusted_proxies,
+        )
         lim = self.config.limits
         if (
             self._sessions_total >= lim.max_sessions

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import enum
 import hmac
+import ipaddress
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import jwt
@@ -140,3 +142,64 @@ def check_metrics(cfg: AuthConfig, authorization: str | None) -> Refusal | None:
     if not hmac.compare_digest(sent.encode(), cfg.metrics_token.encode()):
         return Refusal(403, "forbidden", "wrong metrics token")
     return None
+
+
+# --- the client's address behind trusted reverse proxies --------------------------------
+
+IPNetwork = ipaddress.IPv4Network | ipaddress.IPv6Network
+
+
+def trusted_networks(entries: Sequence[str]) -> tuple[IPNetwork, ...]:
+    """``server.trusted_proxies`` (addresses or CIDR networks) → networks."""
+    return tuple(ipaddress.ip_network(e, strict=False) for e in entries)
+
+
+def _parse_ip(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    t = text.strip().strip('"')
+    if t.startswith("["):  # Forwarded: "[2001:db8::1]:4711"
+        t = t[1 : t.find("]")] if "]" in t else ""
+    elif t.count(":") == 1:  # "192.0.2.1:4711"
+        t = t.split(":", 1)[0]
+    try:
+        return ipaddress.ip_address(t)
+    except ValueError:
+        return None
+
+
+def _forwarded_for(headers: Sequence[tuple[str, str]]) -> list[str]:
+    """The hops named by ``Forwarded`` (RFC 7239 ``for=``), else by ``X-Forwarded-For``,
+    client first."""
+    fwd = [v for k, v in headers if k.lower() == "forwarded"]
+    if fwd:
+        hops = []
+        for element in ",".join(fwd).split(","):
+            pairs = (p.split("=", 1) for p in element.split(";") if "=" in p)
+            hops += [v for k, v in pairs if k.strip().lower() == "for"]
+        return hops
+    xff = [v for k, v in headers if k.lower() == "x-forwarded-for"]
+    return [h for h in ",".join(xff).split(",") if h.strip()]
+
+
+def client_address(
+    peer: str, headers: Sequence[tuple[str, str]], trusted: Sequence[IPNetwork]
+) -> str:
+    """The address the per-address session limit counts.
+
+    The TCP peer, unless it is one of the ``trusted`` proxies: then the proxies' own
+    ``Forwarded`` / ``X-Forwarded-For`` chain is walked from the right (the hop the
+    nearest proxy saw), skipping further trusted proxies, to the first address that
+    is not one; a hop that is not an address stops the walk at the proxy that wrote it.
+    Without trusted proxies (the default) the headers are ignored: anyone can send them.
+    """
+    ip = _parse_ip(peer)
+    if not trusted or ip is None or not any(ip in n for n in trusted):
+        return peer
+    current = peer
+    for hop in reversed(_forwarded_for(headers)):
+        hop_ip = _parse_ip(hop)
+        if hop_ip is None:
+            return current
+        current = str(hop_ip)
+        if not any(hop_ip in n for n in trusted):
+            return current
+    return current

@@ -47,6 +47,12 @@ def register(sub: Any) -> None:
         choices=("debug", "info", "warning", "error"),
         help="log detail on stderr (default info; env LIPSTREAM_SERVER_LOG_LEVEL)",
     )
+    p.add_argument(
+        "--trusted-proxies",
+        metavar="ADDR[,NET...]",
+        help="reverse proxies (addresses or CIDR) whose X-Forwarded-For / Forwarded names the "
+        "client for the per-address limit (default: none; env LIPSTREAM_SERVER_TRUSTED_PROXIES)",
+    )
     p.set_defaults(func=run_serve)
 
     p = sub.add_parser(
@@ -183,6 +189,7 @@ def load_serve_config(args: argparse.Namespace) -> config_mod.Config:
                 "port": args.port,
                 "workers": args.workers,
                 "log_level": args.log_level,
+                "trusted_proxies": args.trusted_proxies,
             },
             "broker": {"url": args.broker},
         },
