@@ -12,7 +12,10 @@ engine :class:`~lipstream.core.session.Session` block by block, so memory does n
 with the file beyond the frames themselves (with ``filter=offline``/``reference`` the
 engine also holds the utterance's per-10-ms features until the end, by design). The
 engine's output does not depend on how the audio is split, so this gives exactly the
-frames of analysing the whole signal at once.
+frames of analysing the whole signal at once. A file whose sample rate the engine does
+not take is resampled (:class:`~lipstream.wavfile.Resampler`, ``resample_poly``'s
+filter, block by block) to the nearest rate it does; the JSON's ``sample_rate`` and
+every ``sample`` are then at that rate.
 """
 
 from __future__ import annotations
@@ -38,10 +41,17 @@ from lipstream.core.export import (
     render,
 )
 from lipstream.core.frames import Frame
-from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
+from lipstream.core.params import (
+    ALLOWED_FPS,
+    ALLOWED_RATES,
+    DEFAULT_FPS,
+    DEFAULT_LOOKAHEAD_MS,
+    FILTERS,
+    GENDERS,
+)
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.core.session import Session, SessionConfig
-from lipstream.wavfile import WavReader, read_blocks
+from lipstream.wavfile import Resampler, WavReader, nearest_rate, read_blocks
 
 #: ``--filter``, for ``analyze`` and ``stream``.
 FILTER_HELP = (
@@ -192,6 +202,10 @@ class FileAnalysis:
         self._config(16000)  # every setting but the rate, checked before the audio
         self.reader = WavReader(name)
         self.session: Session | None = None
+        #: set when the file's rate is not one of the engine's (then resampled)
+        self.resampler: Resampler | None = None
+        #: samples given to the engine (at the analysed rate)
+        self.analysed = 0
         self.frames: list[Frame] = []
 
     def _config(self, rate: int) -> SessionConfig:
@@ -208,17 +222,28 @@ class FileAnalysis:
             rate = self.reader.sample_rate
             if rate is None:
                 return
+            if rate not in ALLOWED_RATES:
+                # A file at any rate is analysed at the nearest one the engine takes.
+                self.resampler = Resampler(rate, nearest_rate(rate))
+                rate = nearest_rate(rate)
             self.session = Session(self._config(rate))
+        if self.resampler is not None:
+            x = self.resampler.push(x)
         if x.size:
+            self.analysed += x.size
             self.frames.extend(self.session.push(x))
 
     def finish(self) -> AnalysisResult:
         self.reader.finish()
         s = self.session
         assert s is not None, "finish() succeeded, so the header was read"
+        if self.resampler is not None:
+            tail = self.resampler.flush()
+            self.analysed += tail.size
+            self.frames.extend(s.push(tail))
         self.frames.extend(s.flush())
         frames, self.frames = self.frames, []
-        return AnalysisResult(frames, s.config.params, s.latency_ms, self.reader.samples_out)
+        return AnalysisResult(frames, s.config.params, s.latency_ms, self.analysed)
 
     def render(
         self, result: AnalysisResult, sound_file: str | None = None, preston_blair: bool = False

@@ -306,3 +306,89 @@ def read_blocks(path: str | Path, block: int = FILE_BLOCK) -> Iterator[bytes]:
         raise InvalidInput(f"{path}: no such file") from None
     except OSError as exc:
         raise InvalidInput(f"{path}: cannot read ({exc.strerror})") from None
+
+
+# --- resampling, for file paths (live streams keep the protocol's rates) ----------------
+
+
+def nearest_rate(rate: int) -> int:
+    """The allowed rate nearest ``rate`` (the higher one on a tie)."""
+    return min(ALLOWED_RATES, key=lambda r: (abs(r - rate), -r))
+
+
+class Resampler:
+    """``scipy.signal.resample_poly(x, up, down)`` of a stream, block by block.
+
+    Output sample ``n`` is ``Σ_k x[k] · h[n·down − k·up + half]`` with resample_poly's own
+    filter (``firwin`` with a Kaiser β = 5 window, ``half = 10 · max(up, down)``, gain
+    ``up``); samples past the end are zeros and there are ``ceil(n_in · up / down)``
+    outputs, as resample_poly gives. Outputs are computed in fixed blocks of
+    :data:`BLOCK` numbered from the start, so the result does not depend on how the
+    input is split (and matches resample_poly of the whole signal to rounding).
+    Memory: the input a block needs (``half / up`` samples on each side) and one block.
+    """
+
+    BLOCK: Final = 4096
+
+    def __init__(self, rate_in: int, rate_out: int) -> None:
+        from math import gcd
+
+        from scipy.signal import firwin
+
+        g = gcd(rate_in, rate_out)
+        self.up, self.down = rate_out // g, rate_in // g
+        m = max(self.up, self.down)
+        self.half = 10 * m
+        self.h = firwin(2 * self.half + 1, 1.0 / m, window=("kaiser", 5.0)) * self.up
+        self.taps = -(-(2 * self.half + 1) // self.up) + 1  # input samples per output
+        self._x = np.zeros(0)  # input from sample index self._x0 on
+        self._x0 = 0
+        self.n_in = 0
+        self.n_out = 0  # outputs produced so far
+
+    def _kstart(self, n: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+        return -((self.half - n * self.down) // self.up)  # ceil((n·down − half) / up)
+
+    def _block(self, n0: int, n1: int) -> FloatArray:
+        n = np.arange(n0, n1, dtype=np.int64)
+        k = self._kstart(n)[:, None] + np.arange(self.taps, dtype=np.int64)[None, :]
+        t = n[:, None] * self.down - k * self.up + self.half
+        ok = (t >= 0) & (t < self.h.size) & (k >= 0) & (k < self.n_in)
+        idx = np.clip(k - self._x0, 0, max(self._x.size - 1, 0))
+        xs = self._x[idx] if self._x.size else np.zeros(k.shape)
+        y: FloatArray = np.where(ok, xs * self.h[np.clip(t, 0, self.h.size - 1)], 0.0).sum(axis=1)
+        return y
+
+    def _run(self, final: bool) -> FloatArray:
+        total = -(-self.n_in * self.up // self.down) if final else None
+        out: list[FloatArray] = []
+        while True:
+            n0 = self.n_out
+            n1 = n0 + self.BLOCK
+            if total is not None:
+                n1 = min(n1, total)
+                if n1 <= n0:
+                    break
+            else:  # a block is done once the last input it needs has arrived
+                last_needed = int(self._kstart(np.array([n1 - 1]))[0]) + self.taps - 1
+                if last_needed >= self.n_in:
+                    break
+            out.append(self._block(n0, n1))
+            self.n_out = n1
+            # Keep only the input later blocks can still need.
+            keep_from = max(int(self._kstart(np.array([n1]))[0]), 0)
+            if keep_from > self._x0:
+                self._x = self._x[keep_from - self._x0 :]
+                self._x0 = keep_from
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def push(self, x: FloatArray) -> FloatArray:
+        """Resampled output that ``x`` completed (possibly none)."""
+        if x.size:
+            self._x = np.concatenate([self._x, x]) if self._x.size else x.copy()
+            self.n_in += x.size
+        return self._run(final=False)
+
+    def flush(self) -> FloatArray:
+        """The rest of the output (the input ends here)."""
+        return self._run(final=True)

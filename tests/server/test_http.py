@@ -74,9 +74,9 @@ async def test_analyze_refusals_name_the_bad_value(app: App) -> None:
         ("/v1/analyze", b"RIFF not really a wav", 400, "not a WAV file"),
         (
             "/v1/analyze",
-            wav_bytes(speechlike(sr=11025, seconds=0.1), 11025),
+            wav_bytes(speechlike(sr=1000, seconds=0.1), 500),
             400,
-            "sample_rate=11025",
+            "sample_rate=500",
         ),
     ]
     for path, body, want, needle in cases:

@@ -316,3 +316,61 @@ async def test_per_address_limit_behind_a_trusted_proxy() -> None:
                 assert first["code"] == "capacity"
             await a.close()
             await b.close()
+
+
+def test_resampler_is_resample_poly_and_chunk_invariant() -> None:
+    from scipy.signal import resample_poly
+
+    from lipstream.wavfile import Resampler, nearest_rate
+
+    assert [nearest_rate(r) for r in (11025, 12000, 96000, 7000, 44100)] == [
+        8000,
+        16000,
+        48000,
+        8000,
+        44100,
+    ]
+    rng = np.random.default_rng(1)
+    for rate in (11025, 96000, 12345):
+        x = 0.3 * rng.standard_normal(2 * rate + 17)
+        whole = Resampler(rate, nearest_rate(rate))
+        y = np.concatenate([whole.push(x), whole.flush()])
+        ref = resample_poly(x, whole.up, whole.down)
+        assert y.size == ref.size and np.max(np.abs(y - ref)) < 1e-12
+        split = Resampler(rate, nearest_rate(rate))
+        cuts = np.cumsum(rng.integers(1, 5000, 400))
+        parts = [split.push(p) for p in np.split(x, cuts[cuts < x.size])]
+        assert np.array_equal(np.concatenate([*parts, split.flush()]), y)
+
+
+async def test_files_at_any_rate_are_resampled_cli_and_http_alike(tmp_path: Path) -> None:
+    from lipstream.core.analyze import analyze_samples
+    from lipstream.wavfile import Resampler
+
+    x = speechlike(sr=11025, seconds=1.5)
+    body = wav_bytes(x, 11025)
+    f = tmp_path / "a.wav"
+    f.write_bytes(body)
+    out = tmp_path / "a.json"
+    code, _, _ = await arun(
+        sys.executable, "-m", "lipstream.cli", "analyze", str(f), "-o", str(out)
+    )
+    assert code == 0
+    async with running(make_config()) as app:
+        status, text, _ = await ahttp(app, "/v1/analyze", method="POST", body=body)
+    assert status == 200 and text == out.read_bytes()
+    doc = json.loads(text)
+    r = Resampler(11025, 8000)
+    y = np.concatenate([r.push(x / 32768.0), r.flush()])
+    assert doc == analyze_samples(y, 8000).to_json()
+    assert doc["sample_rate"] == 8000 and abs(doc["duration_s"] - 1.5) < 1e-3
+
+
+async def test_live_streams_keep_the_protocols_rates() -> None:
+    from srvutil import ws_url
+    from websockets.asyncio.client import connect
+
+    async with running(make_config()) as app, connect(ws_url(app, "/v1/publish")) as ws:
+        await ws.send(json.dumps({"type": "start", "v": 1, "sample_rate": 11025}))
+        err = json.loads(await ws.recv())
+    assert err["code"] == "bad_settings" and "sample_rate=11025" in err["message"]
