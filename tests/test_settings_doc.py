@@ -27,6 +27,7 @@ FLAG_VALUES: dict[str, str] = {
     "--workers": "3",
     "--log-level": "debug",
     "--broker": "redis://example:6379/0",
+    "--trusted-proxies": "10.0.0.0/8",
 }
 
 
@@ -97,7 +98,8 @@ def test_each_flag_sets_its_setting_and_every_serve_flag_is_listed(
         cfg = load_serve_config(args)
         group, name = key.split(".")
         got = getattr(getattr(cfg, group), name)
-        assert str(got) == FLAG_VALUES[flag], f"{flag} did not set {key}"
+        shown = ",".join(got) if isinstance(got, tuple) else str(got)
+        assert shown == FLAG_VALUES[flag], f"{flag} did not set {key}"
 
 
 def test_the_config_file_and_the_env_var_naming_it_are_documented() -> None:
