@@ -1,21 +1,30 @@
 """Train the packaged viseme classifier (`service/lipstream/data/viseme_model.json`).
 
-    python -m bench.train_visemes [--hidden 24] [--epochs 60] [--seed 0] [--lolo]
-                                  [--out service/lipstream/data/viseme_model.json]
+    python -m bench.train_visemes [--augment 1] [--hidden 24] [--seed 0] [--out PATH]
+    python -m bench.train_visemes --tiny --out /tmp/m.json    # seconds: the end-to-end test
 
-Training speech: espeak-ng in en/cmn/ja/ms, voice variants TRAIN_VARIANTS and sentences
-TRAIN_SENTENCES, none of which the benchmark corpus (bench/corpus.py: variants m1 m3 m7 f2
-f3 f4, its own sentences) uses; so `python -m bench.visemes` scores held-out voices and
-texts, and the natural recordings are never seen.  Inputs are taken through the real
-engine and `VisemeStage` itself (a recording stand-in for the model), so training and
-serving see identical features.  Targets: the viseme of the phone at each frame's time.
+One command rebuilds the model from the repository and its packages on a fresh machine:
+the training speech is `bench.training_data.load_training` (espeak-ng, festival and flite
+voices with exact phone times, synthesised once into bench/out/training/; the natural
+recordings of bench/data/natural; `--augment N` seeded copies of each imitating other
+speakers, rooms, noise and channels).  MBROLA voices are never used (they are kept for
+independent evaluation).  Targets: the Fig. 17 class of the phone at each frame's time
+(bench/data/phones.json, per language).
 
-The model: standardised inputs → tanh hidden layer → 9 softmax outputs, trained with Adam
-on a class-weighted cross-entropy (weights ∝ frequency^-BALANCE, so that rare classes such
-as f/v and ʃ/ʒ keep a usable recall), int8-quantised in the JSON.
+Inputs go through the real engine and `VisemeStage` itself (a recording stand-in for the
+model), so training and serving see identical features.  They are cached per utterance in
+bench/out/viseme_features/, keyed by a hash of the audio, the phone times, the frame rate
+and look-ahead, and the source of the engine (every `lipstream/core/*.py`): a change to the
+engine re-extracts, nothing is keyed by hand.
 
-`--lolo` also reports leave-one-language-out: a model trained without language L, scored
-on the benchmark corpus's L (held-out voices too).
+The model: standardised inputs → one tanh hidden layer → 9 softmax outputs
+(scikit-learn's MLPClassifier, Adam, L2), with class weights ∝ frequency^-BALANCE so rare
+classes (f/v, ʃ/ʒ) keep a usable recall; int8-quantised in the JSON.  Its hyper-parameters
+are fixed here, not selected on any test group.  The JSON's `meta` records the data
+(families, voices, utterances, frames), the code version (git commit and the engine
+digest) and the settings.
+
+`bench.visemes` runs the leave-one-source-out validation with this same training function.
 """
 
 from __future__ import annotations
@@ -23,37 +32,19 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import re
-import sys
+import subprocess
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.io import wavfile
 
-from bench.corpus import (
-    CACHE_DIR,
-    COMMA_BREAK,
-    ESPEAK_SCHEME,
-    ESPEAK_VOICE,
-    LANGUAGES,
-    LEAD_SILENCE_S,
-    Utterance,
-    load_corpus,
-    make_phones,
-)
-from bench.phones import UnknownPhoneError, canonical
-from bench.visemes import (
-    ABBR,
-    SPEECH_CLASSES,
-    EngineFrame,
-    run_engine,
-    summarise,
-    truth_labels,
-)
+from bench.corpus import REPO_ROOT, Utterance
+from bench.visemes import ABBR, SPEECH_CLASSES, EngineFrame, run_engine, summarise, truth_labels
 from lipstream.core.params import DEFAULT_FPS, Params
 from lipstream.core.visemes import (
     CLASSES,
@@ -65,193 +56,17 @@ from lipstream.core.visemes import (
 )
 
 FloatArray = npt.NDArray[np.float64]
-REPO = Path(__file__).resolve().parents[1]
-MODEL_PATH = REPO / "service" / "lipstream" / "data" / "viseme_model.json"
-FEATURE_CACHE = REPO / "bench" / "out" / "viseme_features"
-TRAIN_DIR = CACHE_DIR / "train_visemes"
-FEATURE_VERSION = 2
+MODEL_PATH = REPO_ROOT / "service" / "lipstream" / "data" / "viseme_model.json"
+FEATURE_CACHE = REPO_ROOT / "bench" / "out" / "viseme_features"
+CORE_DIR = REPO_ROOT / "service" / "lipstream" / "core"
 
-#: espeak-ng variants used for training only (the benchmark uses m1 m3 m7 f2 f3 f4);
-#: genders from the variant files' `gender` lines, else by their pitch lines (robert, paul,
-#: iven, Mike: 65–120 Hz; adam, klatt, klatt3: espeak's default male pitch).
-TRAIN_VARIANTS: dict[str, str] = {
-    "m2": "male",
-    "m4": "male",
-    "m5": "male",
-    "m6": "male",
-    "f1": "female",
-    "f5": "female",
-    "m8": "male",
-    "Andy": "male",
-    "robert": "male",
-    "Annie": "female",
-    "linda": "female",
-    "aunty": "female",
-    "steph": "female",
-    "Alicia": "female",
-    "anika": "female",
-    "grandma": "female",
-    "belinda": "female",
-    "adam": "male",
-    "paul": "male",
-    "iven": "male",
-    "Mike": "male",
-    "klatt": "male",
-    "klatt3": "male",
-}
-#: Training sentences, disjoint from bench/corpus.py SENTENCES, rich in f/v, ʃ/ʒ, w/u, r.
-TRAIN_SENTENCES: dict[str, tuple[str, ...]] = {
-    "en": (
-        "Five wise wolves chose to move south in the fall.",
-        "She showed us a short video of the shore.",
-        "Would you pour a cup of warm soup for Ruth?",
-        "Father saw a large fox jump over the fence.",
-        "Cheap shoes usually wear out in a few weeks.",
-        "The measure of a good team is how it treats new members.",
-        "Kevin gave Sue a violet flower from the garden.",
-        "Look at the moon, it is round and bright tonight.",
-        "Fish and chips were served with vinegar and salt.",
-        "Will you join the choir at the village church?",
-        "Thank you for the lovely photo of your father.",
-        "Zoe wishes to visit the zoo on Tuesday.",
-    ),
-    "cmn": (
-        "wo3 xi3 huan5 chi1 yu2 he2 mi3 fan4.",
-        "ta1 zai4 shu1 dian4 mai3 le5 san1 ben3 shu1.",
-        "jin1 tian1 tian1 qi4 hen3 hao3, wo3 men5 qu4 gong1 yuan2.",
-        "lao3 shi1 shuo1 hua4 hen3 man4.",
-        "fei1 ji1 cong2 shang4 hai3 fei1 dao4 guang3 zhou1.",
-        "xiao3 gou3 zai4 cao3 di4 shang4 pao3.",
-        "qing3 ni3 bang1 wo3 da3 kai1 chuang1 hu5.",
-        "wu3 ge4 ren2 zuo4 zai4 zhuo1 zi5 pang2 bian1.",
-        "zhong1 guo2 you3 hen3 duo1 gu3 lao3 de5 cheng2 shi4.",
-        "ru2 guo3 ming2 tian1 xia4 yu3, wo3 jiu4 bu2 qu4.",
-        "fu4 qin1 he2 mu3 qin1 dou1 hen3 xi3 huan1 wo3.",
-        "ni3 yao4 he1 cha2 hai2 shi4 ka1 fei1?",
-    ),
-    "ja": (
-        "わたしは まいあさ おちゃを のみます。",
-        "しずかな うみで ふねに のりました。",
-        "きょうは そらが とても きれいです。",
-        "ふゆに なると ゆきが ふります。",
-        "つくえの うえに りんごが みっつ あります。",
-        "せんせいに てがみを かきました。",
-        "えきの まえで ともだちを まちます。",
-        "ちいさい ねこが にわで あそんで います。",
-        "らいしゅう おおさかへ いきます。",
-        "やまの うえから まちが みえます。",
-        "しゅくだいを わすれて、 しかられました。",
-        "ふじさんは にほんで いちばん たかい やまです。",
-    ),
-    "ms": (
-        "Ayah saya bekerja di sebuah kilang kereta.",
-        "Kucing itu suka tidur di atas sofa.",
-        "Cuaca hari ini sangat panas dan lembap.",
-        "Wang itu disimpan di dalam beg merah.",
-        "Mereka makan nasi goreng dan minum teh.",
-        "Kami akan pergi ke sekolah esok pagi.",
-        "Fikiran saya jauh ke kampung halaman.",
-        "Syarikat itu membina jambatan baharu.",
-        "Guru itu mengajar murid membaca dan menulis.",
-        "Hujan turun dengan lebat pada waktu malam.",
-        "Wartawan itu menulis tentang fesyen terbaru.",
-        "Doktor menyuruh dia minum air suam.",
-    ),
-}
-
-#: espeak mnemonics of the training sentences that bench/data/phones.json lacks (training
-#: only; the benchmark's own labels are untouched): label → a label the scheme knows.
-TRAIN_ALIASES: dict[str, dict[str, str]] = {
-    "espeak-cmn": {"ong": "u", "iA": "A", ";": "j", "y&": "y"},  # ong = [ʊŋ]; ';' = palatal glide
-    "espeak-ja": {"_j": "j", "t_s": "ts", "N\\": "N"},
-}
-
+HIDDEN = 24
 BALANCE = 0.5  # class weight ∝ frequency^-BALANCE (0 = none, 1 = fully balanced)
 L2 = 1e-4
 LEARNING_RATE = 3e-3
 BATCH = 256
-
-
-# ------------------------------------------------------------------------ corpus
-def _ssml(text: str) -> str:
-    body = re.sub(r"([,、，])\s*", lambda m: m.group(1) + " " + COMMA_BREAK + " ", text)
-    return f"<speak>{body}</speak>"
-
-
-def training_corpus(languages: Sequence[str] = LANGUAGES) -> list[Utterance]:
-    """The training utterances (synthesised once into bench/out/corpus/train_visemes/)."""
-    TRAIN_DIR.mkdir(parents=True, exist_ok=True)
-    out = []
-    for lang in languages:
-        for variant, gender in TRAIN_VARIANTS.items():
-            for k, text in enumerate(TRAIN_SENTENCES[lang]):
-                uid = f"trn-{lang}-{variant}-{k:02d}"
-                voice = f"{ESPEAK_VOICE[lang]}+{variant}"
-                key = json.dumps([1, LEAD_SILENCE_S, voice, text], ensure_ascii=False)
-                digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-                wav, meta_path = TRAIN_DIR / f"{uid}.wav", TRAIN_DIR / f"{uid}.json"
-                meta: dict[str, Any] | None = None
-                if wav.exists() and meta_path.exists():
-                    meta = json.loads(meta_path.read_text(encoding="utf-8"))
-                    if meta.get("hash") != digest:
-                        meta = None
-                if meta is None:
-                    from bench.espeak import synthesize
-
-                    syn = synthesize(_ssml(text), voice)
-                    sr = syn.sample_rate
-                    lead = round(LEAD_SILENCE_S * sr)
-                    samples = np.concatenate([np.zeros(lead, dtype=np.int16), syn.samples])
-                    ev = [(lead + e.sample, e.phoneme) for e in syn.events]
-                    phones: list[list[Any]] = [[0.0, lead / sr, "_"]]
-                    for i, (pos, name) in enumerate(ev):
-                        end = min(ev[i + 1][0] if i + 1 < len(ev) else len(samples), len(samples))
-                        if end > pos:
-                            phones.append([round(pos / sr, 6), round(end / sr, 6), name])
-                    wavfile.write(wav, sr, samples)
-                    meta = {"hash": digest, "voice": voice, "gender": gender, "phones": phones}
-                    meta_path.write_text(json.dumps(meta, ensure_ascii=False), encoding="utf-8")
-                labels = _known_labels(meta["phones"], ESPEAK_SCHEME[lang])
-                if labels is None:
-                    continue
-                out.append(
-                    Utterance(
-                        id=uid,
-                        wav=wav,
-                        language=lang,
-                        gender=gender,
-                        voice=voice,
-                        source="train",
-                        phones=make_phones(labels, ESPEAK_SCHEME[lang]),
-                        text=text,
-                    )
-                )
-    return out
-
-
-def _known_labels(
-    phones: Sequence[Sequence[Any]], scheme: str
-) -> list[tuple[float, float, str]] | None:
-    """Phone triples with labels bench/phones.py knows; an unknown espeak mnemonic is
-    retried without its digits (e.g. en `aI3` → `aI`); None if one stays unknown
-    (the utterance is then left out, reported on stderr)."""
-    out = []
-    for a, b, lab in phones:
-        alias = TRAIN_ALIASES.get(scheme, {}).get(str(lab), str(lab))
-        for cand in (alias, re.sub(r"[0-9]", "", alias)):
-            try:
-                canonical(cand, scheme)
-            except UnknownPhoneError:
-                continue
-            out.append((float(a), float(b), cand))
-            break
-        else:
-            print(
-                f"train_visemes: label {lab!r} unknown in {scheme}; utterance left out",
-                file=sys.stderr,
-            )
-            return None
-    return out
+EPOCHS = 40
+AUGMENT = 1
 
 
 # ------------------------------------------------------------------------ features
@@ -267,6 +82,24 @@ class _Recorder:
         return np.zeros((len(x), len(CLASSES)))
 
 
+@cache
+def engine_digest() -> str:
+    """Hash of the engine's source (every lipstream/core/*.py): the feature cache's key."""
+    h = hashlib.sha256()
+    for p in sorted(CORE_DIR.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_key(u: Utterance, fps: int, lookahead_ms: float | None) -> str:
+    h = hashlib.sha256()
+    h.update(u.wav.read_bytes())
+    phones = [[round(p.start, 6), round(p.end, 6), p.cls.viseme] for p in u.phones]
+    h.update(json.dumps([phones, fps, lookahead_ms, engine_digest()]).encode())
+    return h.hexdigest()[:24]
+
+
 @dataclass
 class Features:
     """Per-frame arrays over many utterances (n frames)."""
@@ -276,10 +109,13 @@ class Features:
     key: npt.NDArray[np.int64]
     closure: npt.NDArray[np.bool_]
     silence: npt.NDArray[np.bool_]
-    utt: list[str]
-    lang: list[str]
-    gender: list[str]
-    source: list[str]
+    utt: npt.NDArray[np.str_]
+    family: npt.NDArray[np.str_]
+    voice: npt.NDArray[np.str_]
+    lang: npt.NDArray[np.str_]
+
+    def take(self, mask: npt.NDArray[np.bool_]) -> Features:
+        return Features(*(getattr(self, n)[mask] for n in self.__dataclass_fields__))
 
 
 def extract(
@@ -287,12 +123,11 @@ def extract(
 ) -> Features:
     """Model inputs and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)
-    xs, ys, keys, cls_, sils = [], [], [], [], []
-    uid, lang, gender, source = [], [], [], []
+    parts: list[tuple[Any, ...]] = []
     for u in utts:
-        cache = FEATURE_CACHE / f"{u.id}-{fps}-{lookahead_ms}-v{FEATURE_VERSION}.npz"
-        if cache.exists() and cache.stat().st_mtime >= u.wav.stat().st_mtime:
-            z = np.load(cache)
+        cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
+        if cache_file.exists():
+            z = np.load(cache_file)
             x, y, k, c, s = z["x"], z["y"], z["key"], z["closure"], z["silence"]
         else:
             rec = _Recorder()
@@ -311,92 +146,71 @@ def extract(
             k = np.array([f.key for f in frames[:n]], dtype=np.int64)
             c = np.array([f.ef.closure for f in frames[:n]], dtype=bool)
             s = np.array([f.ef.silence for f in frames[:n]], dtype=bool)
-            np.savez(cache, x=x, y=y, key=k, closure=c, silence=s)
-        xs.append(x)
-        ys.append(y)
-        keys.append(k)
-        cls_.append(c)
-        sils.append(s)
-        uid += [u.id] * len(y)
-        lang += [u.language] * len(y)
-        gender += [u.gender] * len(y)
-        source += [u.source] * len(y)
-    return Features(
-        np.concatenate(xs),
-        np.concatenate(ys),
-        np.concatenate(keys),
-        np.concatenate(cls_),
-        np.concatenate(sils),
-        uid,
-        lang,
-        gender,
-        source,
-    )
+            np.savez(cache_file, x=x, y=y, key=k, closure=c, silence=s)
+        n = len(y)
+        tags = tuple(np.full(n, v) for v in (u.id, u.family or u.source, u.voice, u.language))
+        parts.append((x, y, k, c, s, *tags))
+    cols = list(zip(*parts, strict=True))
+    return Features(*(np.concatenate(col) for col in cols))
 
 
 # ------------------------------------------------------------------------ training
+def class_weights(y: npt.NDArray[np.int64], balance: float) -> FloatArray:
+    """Per-class weights ∝ frequency^-balance, normalised to a mean sample weight of 1."""
+    n = len(y)
+    counts = np.bincount(y, minlength=len(CLASSES)).astype(np.float64)
+    cw = np.where(counts > 0, (counts / n + 1e-9) ** -balance, 0.0)
+    cw /= (cw * counts).sum() / n
+    return cw
+
+
 def train(
     x: FloatArray,
     y: npt.NDArray[np.int64],
-    hidden: int,
-    epochs: int,
-    seed: int,
+    *,
+    hidden: int = HIDDEN,
+    epochs: int = EPOCHS,
+    seed: int = 0,
     balance: float = BALANCE,
 ) -> VisemeModel:
-    """Fit the MLP on frames with truth (y ≥ 0)."""
-    rng = np.random.default_rng(seed)
+    """Fit the MLP on frames with truth (y ≥ 0); the result as loaded from its JSON."""
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.neural_network import MLPClassifier
+    from sklearn.utils._testing import ignore_warnings
+
     ok = y >= 0
     x, y = x[ok], y[ok]
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-6, scale, 1.0)
     z = (x - mean) / scale
-    n, d = z.shape
-    c = len(CLASSES)
-    counts = np.bincount(y, minlength=c).astype(np.float64)
-    cw = np.where(counts > 0, (counts / n + 1e-9) ** -balance, 0.0)
-    cw /= (cw * counts).sum() / n
-    w1 = rng.normal(0, 1 / np.sqrt(d), (d, hidden))
-    b1 = np.zeros(hidden)
-    w2 = rng.normal(0, 1 / np.sqrt(hidden), (hidden, c))
-    b2 = np.zeros(c)
-    params = [w1, b1, w2, b2]
-    m = [np.zeros_like(q) for q in params]
-    v = [np.zeros_like(q) for q in params]
-    step = 0
-    for ep in range(epochs):
-        lr = LEARNING_RATE * (0.5 * (1 + np.cos(np.pi * ep / epochs)))
-        perm = rng.permutation(n)
-        for s in range(0, n, BATCH):
-            idx = perm[s : s + BATCH]
-            zb, yb = z[idx], y[idx]
-            h = np.tanh(zb @ w1 + b1)
-            lo = h @ w2 + b2
-            lo -= lo.max(axis=1, keepdims=True)
-            pr = np.exp(lo)
-            pr /= pr.sum(axis=1, keepdims=True)
-            wb = cw[yb]
-            g = pr.copy()
-            g[np.arange(len(yb)), yb] -= 1.0
-            g *= wb[:, None] / len(yb)
-            gw2 = h.T @ g + L2 * w2
-            gb2 = g.sum(axis=0)
-            gh = (g @ w2.T) * (1 - h * h)
-            gw1 = zb.T @ gh + L2 * w1
-            gb1 = gh.sum(axis=0)
-            step += 1
-            for i, gr in enumerate((gw1, gb1, gw2, gb2)):
-                m[i] = 0.9 * m[i] + 0.1 * gr
-                v[i] = 0.999 * v[i] + 0.001 * gr * gr
-                mh = m[i] / (1 - 0.9**step)
-                vh = v[i] / (1 - 0.999**step)
-                params[i] -= lr * mh / (np.sqrt(vh) + 1e-8)
-    return VisemeModel(mean, scale, w1, b1, w2, b2, np.zeros(c))
-
-
-def _quantised(model: VisemeModel) -> VisemeModel:
-    """The model as it will be loaded from its JSON (int8 weights)."""
-    return VisemeModel.from_json(model.to_json())
+    clf = MLPClassifier(
+        hidden_layer_sizes=(hidden,),
+        activation="tanh",
+        solver="adam",
+        alpha=L2,
+        batch_size=BATCH,
+        learning_rate_init=LEARNING_RATE,
+        max_iter=epochs,
+        shuffle=True,
+        random_state=seed,
+        n_iter_no_change=epochs,  # a fixed number of epochs: no early stop on noise
+    )
+    with ignore_warnings(category=ConvergenceWarning):
+        clf.fit(z, y, sample_weight=class_weights(y, balance)[y])
+    # sklearn's classes_ are the labels present; the model scores all 9 (absent: -inf-like)
+    w2 = np.zeros((hidden, len(CLASSES)))
+    b2 = np.full(len(CLASSES), -30.0)
+    present = clf.classes_.astype(np.int64)
+    if len(present) == 2:  # sklearn keeps one logistic output for two classes
+        w2[:, present[1]] = clf.coefs_[1][:, 0]
+        b2[present[1]] = clf.intercepts_[1][0]
+        b2[present[0]] = 0.0
+    else:
+        w2[:, present] = clf.coefs_[1]
+        b2[present] = clf.intercepts_[1]
+    model = VisemeModel(mean, scale, clf.coefs_[0], clf.intercepts_[0], w2, b2, np.zeros(9))
+    return VisemeModel.from_json(model.to_json())  # int8 weights, as served
 
 
 def predict(model: VisemeModel, f: Features, key_rules: bool = True) -> list[str]:
@@ -441,54 +255,88 @@ def report(name: str, conf: dict[str, dict[str, int]]) -> str:
     )
 
 
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--", "service", "bench"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
+        return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def training_utterances(augment: int, tiny: bool) -> list[Utterance]:
+    from bench.training_data import load_training
+
+    if tiny:  # a few utterances of two families: the end-to-end test
+        utts = load_training(families=["flite-cg", "praatio-mary"], languages=["en"])
+        return utts[:3] + [u for u in utts if u.family == "praatio-mary"]
+    return load_training(augment=augment)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--hidden", type=int, default=24)
-    ap.add_argument("--epochs", type=int, default=60)
+    ap.add_argument("--hidden", type=int, default=HIDDEN)
+    ap.add_argument("--epochs", type=int, default=EPOCHS)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--balance", type=float, default=BALANCE)
-    ap.add_argument("--lolo", action="store_true", help="also leave-one-language-out")
+    ap.add_argument("--augment", type=int, default=AUGMENT, help="augmented copies per utterance")
+    ap.add_argument("--tiny", action="store_true", help="a few utterances, a few epochs (tests)")
     ap.add_argument("--out", type=Path, default=MODEL_PATH)
     args = ap.parse_args(argv)
 
-    trn = extract(training_corpus())
-    evl = extract(load_corpus("all"))
-    print(f"train frames {len(trn.y)}, eval frames {len(evl.y)}", file=sys.stderr)
-    model = _quantised(train(trn.x, trn.y, args.hidden, args.epochs, args.seed, args.balance))
+    t0 = time.perf_counter()
+    utts = training_utterances(args.augment, args.tiny)
+    trn = extract(utts)
+    epochs = 3 if args.tiny else args.epochs
+    print(f"[{len(utts)} utterances, {len(trn.y)} frames in {time.perf_counter() - t0:.0f} s]")
+    model = train(
+        trn.x, trn.y, hidden=args.hidden, epochs=epochs, seed=args.seed, balance=args.balance
+    )
     print(report("train (seen)", confusion(trn, predict(model, trn))))
-    pred = predict(model, evl)
-    syn = np.array([s == "synthetic" for s in evl.source])
-    print(report("held-out synthetic", confusion(evl, pred, syn)))
-    print(report("natural (never seen)", confusion(evl, pred, ~syn)))
-    for lang in LANGUAGES:
-        m = syn & np.array([g == lang for g in evl.lang])
-        print(report(f"  held-out syn {lang}", confusion(evl, pred, m)))
-    if args.lolo:
-        for lang in LANGUAGES:
-            keep = np.array([g != lang for g in trn.lang])
-            mdl = _quantised(
-                train(trn.x[keep], trn.y[keep], args.hidden, args.epochs, args.seed, args.balance)
-            )
-            p = predict(mdl, evl)
-            m = syn & np.array([g == lang for g in evl.lang])
-            print(report(f"LOLO syn {lang}", confusion(evl, p, m)))
-            mn = ~syn & np.array([g == lang for g in evl.lang])
-            if mn.any():
-                print(report(f"LOLO natural {lang}", confusion(evl, p, mn)))
+    voices = sorted({(u.family or u.source, u.voice) for u in utts})
     meta = {
-        "trained_by": "bench/train_visemes.py",
-        "hidden": args.hidden,
-        "epochs": args.epochs,
-        "seed": args.seed,
-        "balance": args.balance,
-        "train_variants": list(TRAIN_VARIANTS),
-        "train_frames": int((trn.y >= 0).sum()),
+        "trained_by": "python -m bench.train_visemes",
+        "git_commit": git_commit(),
+        "engine_digest": engine_digest(),
+        "settings": {
+            "hidden": args.hidden,
+            "epochs": epochs,
+            "seed": args.seed,
+            "balance": args.balance,
+            "l2": L2,
+            "learning_rate": LEARNING_RATE,
+            "batch": BATCH,
+            "augment": 0 if args.tiny else args.augment,
+            "fps": DEFAULT_FPS,
+            "context_24": list(CONTEXT_24),
+        },
+        "data": {
+            "families": sorted({f for f, _ in voices}),
+            "voices": [f"{f}/{v}" for f, v in voices],
+            "languages": sorted({u.language for u in utts}),
+            "utterances": len(utts),
+            "frames": int((trn.y >= 0).sum()),
+            "sources": "bench/training_data.py (synthetic), bench/data/natural (SOURCES.md)",
+        },
+        "seconds": round(time.perf_counter() - t0, 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(model.to_json(meta), separators=(",", ":")) + "\n", encoding="utf-8"
     )
-    print(f"written {args.out} ({args.out.stat().st_size} bytes)", file=sys.stderr)
+    print(f"written {args.out} ({args.out.stat().st_size} bytes) in {meta['seconds']} s")
     return 0
 
 

@@ -239,6 +239,107 @@ def confusion_rows(conf: Confusion) -> list[str]:
     return rows
 
 
+# ------------------------------------------------------------------------ leave one out
+#: Fig. 17's classes in the four groups of the earlier studies (closed, spread, neutral,
+#: rounded); a `silent` guess on a speech frame counts as closed.
+GROUP4: dict[str, str] = {
+    "closed": "closed",
+    "silent": "closed",
+    "strongly_spread": "spread",
+    "spread": "spread",
+    "tightly_spread": "spread",
+    "neutral": "neutral",
+    "strongly_rounded": "rounded",
+    "rounded": "rounded",
+    "tightly_rounded": "rounded",
+}
+#: Goals of the leave-one-source-out table (speech frames).
+GOAL_LOSO_ACCURACY = 0.60
+GOAL_LOSO_MIN_RECALL = 0.30
+GOAL_GROUPED = 0.75
+
+
+def grouped_accuracy(conf: Confusion) -> float | None:
+    """4-way accuracy (GROUP4) over speech frames of a confusion."""
+    n = ok = 0
+    for t in SPEECH_CLASSES:
+        for p, k in conf.get(t, {}).items():
+            n += k
+            ok += k * (GROUP4[t] == GROUP4[p])
+    return ok / n if n else None
+
+
+def held_out_groups(families: Sequence[str]) -> list[tuple[str, list[str]]]:
+    """The leave-one-source-out folds: each synthetic family, each natural speaker group.
+
+    Returns (name, families held out); natural groups are held out one speaker at a time
+    and reported both alone and pooled as "natural (by speaker)"."""
+    return [(f, [f]) for f in sorted(families)]
+
+
+def loso(
+    feats: Any, natural_families: set[str], *, epochs: int | None = None, augment_tag: str = ""
+) -> dict[str, Confusion]:
+    """Leave-one-source-out: for each family, a model trained on all others (and on no
+    voice that shares a speaker with it), scored on it.  `feats` is a
+    bench.train_visemes.Features over the training speech; returns confusions by family
+    plus "natural (by speaker)" pooled over the natural groups."""
+    from bench.train_visemes import EPOCHS, predict, train
+    from bench.training_data import SHARED_SPEAKERS
+
+    shared: dict[str, set[str]] = {}
+    for group in SHARED_SPEAKERS:
+        for v in group:
+            shared.setdefault(v, set()).update(group)
+    out: dict[str, Confusion] = {}
+    pooled: Confusion = {}
+    for name, held in held_out_groups(sorted(set(feats.family.tolist()))):
+        test = np.isin(feats.family, held)
+        held_voices = set(feats.voice[test].tolist())
+        blocked = set().union(*(shared.get(v, {v}) for v in held_voices))
+        train_mask = ~test & ~np.isin(feats.voice, sorted(blocked))
+        t0 = time.perf_counter()
+        model = train(feats.x[train_mask], feats.y[train_mask], epochs=epochs or EPOCHS, seed=0)
+        sub = feats.take(test)
+        conf: Confusion = {}
+        add_confusion(
+            conf, [None if y < 0 else CLASSES[int(y)] for y in sub.y], predict(model, sub)
+        )
+        out[name] = conf
+        if name in natural_families:
+            for t, row in conf.items():
+                dst = pooled.setdefault(t, {})
+                for p, k in row.items():
+                    dst[p] = dst.get(p, 0) + k
+        s = summarise(conf)
+        print(
+            f"[held out {name}: {s['speech_frames']} speech frames,"
+            f" {time.perf_counter() - t0:.0f} s]",
+            file=sys.stderr,
+        )
+    if pooled:
+        out["natural (by speaker)"] = pooled
+    return out
+
+
+def loso_rows(folds: dict[str, Confusion]) -> list[str]:
+    """Markdown rows of the leave-one-source-out table."""
+    head = (
+        "| held out | speech frames | speech acc % | 4-way % | min recall % | "
+        + " | ".join(ABBR[c] for c in SPEECH_CLASSES)
+        + " |"
+    )
+    rows = [head, "|" + "---|" * (5 + len(SPEECH_CLASSES))]
+    for name, conf in folds.items():
+        s = summarise(conf)
+        rec = " | ".join(_pct(s["recall"][c]) for c in SPEECH_CLASSES)
+        rows.append(
+            f"| {name} | {s['speech_frames']} | {_pct(s['speech_accuracy'])} |"
+            f" {_pct(grouped_accuracy(conf))} | {_pct(s['min_recall'])} | {rec} |"
+        )
+    return rows
+
+
 def stage_factory(model: VisemeModel | None, key_rules: bool) -> StageFactory:
     rules = KEY_RULES if key_rules else {k: False for k in KEY_RULES}
 
@@ -257,7 +358,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="model JSON (default: packaged)")
     ap.add_argument("--no-key-rules", action="store_true", help="ignore the key image")
     ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "visemes.json")
+    ap.add_argument(
+        "--loso",
+        type=int,
+        default=0,
+        metavar="AUGMENT",
+        help="run the leave-one-source-out table (training speech with AUGMENT copies, -1: "
+        "skip it) before the packaged model's table; default 0 copies",
+    )
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs per fold")
     args = ap.parse_args(argv)
+
+    loso_out: dict[str, Any] = {}
+    if args.loso >= 0:
+        from bench.train_visemes import extract
+        from bench.training_data import load_training
+
+        t0 = time.perf_counter()
+        utts = load_training(augment=args.loso)
+        natural = {u.family for u in utts if u.source == "natural"}
+        feats = extract(utts, fps=args.fps, lookahead_ms=args.lookahead)
+        folds = loso(feats, natural, epochs=args.epochs)
+        print(f"[leave-one-source-out in {time.perf_counter() - t0:.0f} s]", file=sys.stderr)
+        print("## Leave one source out (speech frames)\n")
+        print("\n".join(loso_rows(folds)))
+        print()
+        loso_out = {
+            name: {**summarise(c), "grouped_accuracy": grouped_accuracy(c), "confusion": matrix(c)}
+            for name, c in folds.items()
+        }
 
     model = None
     if args.model is not None:
@@ -300,6 +429,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "/".join(g): {**summarise(c), "confusion": matrix(c)} for g, c in groups.items()
         },
         "overall": overall,
+        "loso": loso_out,
     }
     args.out.write_text(json.dumps(payload, indent=1))
     print(f"written {args.out}", file=sys.stderr)
