@@ -1,0 +1,99 @@
+"""The viseme model's training, end to end on a tiny set, and its leave-one-source-out folds."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bench.train_visemes import Features, class_weights, train
+from tests.harness import deadline, run
+
+from bench import visemes as bv
+from lipstream.core.analyze import analyze_samples
+from lipstream.core.visemes import CLASSES, VisemeModel
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_tiny_training_run_end_to_end(
+    tmp_path: Path, natural_speech: tuple[np.ndarray, int]
+) -> None:
+    """The one command that rebuilds the model, on a few utterances: a model the engine
+    loads and runs, whose JSON records its data, code version and settings."""
+    out = tmp_path / "model.json"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "service") + os.pathsep + str(REPO)}
+    done = run(
+        [sys.executable, "-m", "bench.train_visemes", "--tiny", "--out", str(out)],
+        cwd=REPO,
+        env=env,
+        timeout=deadline(240),
+        capture_output=True,
+    )
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(out.read_text())
+    meta = doc["meta"]
+    assert meta["trained_by"] == "python -m bench.train_visemes"
+    assert len(meta["git_commit"]) >= 40 and len(meta["engine_digest"]) == 16
+    assert meta["data"]["families"] == ["flite-cg", "praatio-mary"]
+    assert meta["data"]["frames"] > 100 and meta["settings"]["hidden"] > 0
+    model = VisemeModel.from_json(doc)
+    # the engine runs with it: a stage built on this model labels real speech
+    from lipstream.core import visemes as core_visemes
+
+    x, sr = natural_speech
+    old = core_visemes.default_model
+    core_visemes.default_model = lambda: model  # type: ignore[assignment]
+    try:
+        frames = analyze_samples(x, sr).frames
+    finally:
+        core_visemes.default_model = old
+    assert {f.extra["viseme"] for f in frames} <= set(CLASSES)
+
+
+def _features(n: int, family: list[str], voice: list[str], rng: np.random.Generator) -> Features:
+    y = rng.integers(0, len(CLASSES), n)
+    x = np.eye(len(CLASSES))[y] + 0.1 * rng.normal(size=(n, len(CLASSES)))
+    z = np.zeros(n, dtype=np.int64)
+    b = np.zeros(n, dtype=bool)
+    return Features(
+        x, y, z, b, b, np.array(["u"] * n), np.array(family), np.array(voice), np.array(["en"] * n)
+    )
+
+
+def test_loso_holds_out_the_family_and_its_shared_speakers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each fold trains without the held-out family and without any voice recorded by the
+    same speaker (flite's kal is festival's kal diphone database)."""
+    rng = np.random.default_rng(0)
+    fam = ["festival-diphone"] * 40 + ["flite-diphone"] * 40 + ["espeak"] * 40
+    voice = ["festival:kal_diphone"] * 40 + ["flite:kal"] * 40 + ["espeak:en+m2"] * 40
+    feats = _features(120, fam, voice, rng)
+    calls = []
+
+    def fake_train(x: np.ndarray, y: np.ndarray, **kw: object) -> VisemeModel:
+        calls.append(len(y))
+        return train(x, y, hidden=4, epochs=2)
+
+    import bench.train_visemes as tv
+
+    monkeypatch.setattr(tv, "train", fake_train)
+    folds = bv.loso(feats, set())
+    assert set(folds) == {"festival-diphone", "flite-diphone", "espeak"}
+    # holding out either kal family leaves only espeak to train on; holding out espeak
+    # leaves both kal families
+    assert sorted(calls) == [40, 40, 80]
+    for name in folds:
+        assert sum(sum(r.values()) for r in folds[name].values()) == 40
+
+
+def test_grouped_accuracy_and_class_weights() -> None:
+    conf = {"spread": {"strongly_spread": 3, "neutral": 1}, "closed": {"silent": 2}}
+    assert bv.grouped_accuracy(conf) == 5 / 6
+    y = np.array([0] * 90 + [1] * 10)
+    w = class_weights(y, 0.5)
+    assert w[1] > w[0] and abs(float(np.mean(w[y])) - 1.0) < 1e-9
