@@ -32,7 +32,7 @@ from bench.phones import PhoneClass, canonical, normalise_sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CACHE_DIR = REPO_ROOT / "bench" / "out" / "corpus"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: voiceless stop closures given to the stop (espeak_closures)
 LEAD_SILENCE_S = 0.3  # zeros prepended to every synthetic utterance (a leading pause)
 COMMA_BREAK = '<break time="300ms"/>'  # added after commas: espeak's own comma pause is 150 ms
 # espeak_closures: the closure of a voiceless stop is the stretch before its event whose RMS
@@ -281,6 +281,8 @@ def synthesize_utterance(
     if meta is None:
         voice = f"{ESPEAK_VOICE[lang]}+{variant}"
         samples, sr, phones = espeak_phones(text, voice)
+        # the closure of a voiceless stop belongs to the stop, not to the phone before
+        phones = espeak_closures(samples, sr, phones, ESPEAK_SCHEME[lang])
         wavfile.write(wav_path, sr, samples)
         meta = {
             "id": utt_id,
