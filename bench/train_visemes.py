@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import subprocess
 import time
 from collections.abc import Sequence
@@ -49,7 +50,9 @@ from lipstream.core.params import DEFAULT_FPS, Params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
+    CUE_NAMES,
     KEY_RULES,
+    N_CUES,
     VisemeModel,
     VisemeStage,
     apply_key_rules,
@@ -65,8 +68,16 @@ BALANCE = 0.5  # class weight ∝ frequency^-BALANCE (0 = none, 1 = fully balanc
 L2 = 1e-4
 LEARNING_RATE = 3e-3
 BATCH = 256
-EPOCHS = 40
+EPOCHS = 20
 AUGMENT = 1
+#: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
+#: context) are near copies, and half the frames train as well in half the time.
+STRIDE = 2
+#: Cues the model is not given (their inputs are standardised to 0 at every offset):
+#: set by LIPSTREAM_VISEME_DROP (comma-separated cue names) for ablations.
+DROP_CUES: tuple[str, ...] = tuple(
+    c for c in os.environ.get("LIPSTREAM_VISEME_DROP", "").split(",") if c
+)
 
 
 # ------------------------------------------------------------------------ features
@@ -178,12 +189,15 @@ def train(
     from sklearn.neural_network import MLPClassifier
     from sklearn.utils._testing import ignore_warnings
 
-    ok = y >= 0
+    ok = np.flatnonzero(y >= 0)[::STRIDE]
     x, y = x[ok], y[ok]
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-6, scale, 1.0)
-    z = (x - mean) / scale
+    for name in DROP_CUES:
+        cols = [k * N_CUES + CUE_NAMES.index(name) for k in range(len(CONTEXT_24))]
+        mean[cols], scale[cols] = 0.0, 1e12  # standardised to 0: the cue is not seen
+    z = ((x - mean) / scale).astype(np.float32)  # float32: twice as fast, same model
     clf = MLPClassifier(
         hidden_layer_sizes=(hidden,),
         activation="tanh",
@@ -318,6 +332,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "l2": L2,
             "learning_rate": LEARNING_RATE,
             "batch": BATCH,
+            "stride": STRIDE,
+            "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,
             "fps": DEFAULT_FPS,
             "context_24": list(CONTEXT_24),

@@ -269,12 +269,30 @@ def grouped_accuracy(conf: Confusion) -> float | None:
     return ok / n if n else None
 
 
-def held_out_groups(families: Sequence[str]) -> list[tuple[str, list[str]]]:
-    """The leave-one-source-out folds: each synthetic family, each natural speaker group.
+#: The natural recordings are cross-validated by speaker in three folds (a speaker is never
+#: in its own fold's training): the Japanese speaker; the two English readers of long
+#: passages; the short recordings of the other five speakers.
+NATURAL_FOLDS: tuple[tuple[str, ...], ...] = (
+    ("objteach-ja",),
+    ("mfa-michael", "librivox-sns01"),
+    ("aishell3-SSB0005", "aishell3-SSB1624", "praatio-bobby", "praatio-mary", "praatio-damon"),
+)
 
-    Returns (name, families held out); natural groups are held out one speaker at a time
-    and reported both alone and pooled as "natural (by speaker)"."""
-    return [(f, [f]) for f in sorted(families)]
+
+def held_out_groups(families: Sequence[str], natural: set[str]) -> list[tuple[str, list[str]]]:
+    """The leave-one-source-out folds: (name, families held out together).
+
+    Each synthetic family alone; the natural speaker groups in NATURAL_FOLDS (any natural
+    group not listed there is a fold of its own)."""
+    folds = [(f, [f]) for f in sorted(families) if f not in natural]
+    listed = set()
+    for group in NATURAL_FOLDS:
+        present = [f for f in group if f in families]
+        listed |= set(group)
+        if present:
+            folds.append(("natural: " + " + ".join(present), present))
+    folds += [(f, [f]) for f in sorted(natural & set(families) - listed)]
+    return folds
 
 
 def loso(
@@ -293,7 +311,7 @@ def loso(
             shared.setdefault(v, set()).update(group)
     out: dict[str, Confusion] = {}
     pooled: Confusion = {}
-    for name, held in held_out_groups(sorted(set(feats.family.tolist()))):
+    for name, held in held_out_groups(sorted(set(feats.family.tolist())), natural_families):
         test = np.isin(feats.family, held)
         held_voices = set(feats.voice[test].tolist())
         blocked = set().union(*(shared.get(v, {v}) for v in held_voices))
@@ -306,7 +324,7 @@ def loso(
             conf, [None if y < 0 else CLASSES[int(y)] for y in sub.y], predict(model, sub)
         )
         out[name] = conf
-        if name in natural_families:
+        if set(held) <= natural_families:
             for t, row in conf.items():
                 dst = pooled.setdefault(t, {})
                 for p, k in row.items():
