@@ -228,7 +228,7 @@ async def test_single_process_serve_with_redis_flag(redis_server: RedisServer) -
         await astop(p)
 
 
-# --- recovery from any outage or stall (issue 14 §2) -----------------------------------
+# --- recovery from any outage or stall ---------------------------------------------------
 
 
 def redis_cli(redis: RedisServer, *args: str) -> str:

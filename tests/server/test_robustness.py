@@ -1,4 +1,4 @@
-"""Odd inputs and states of issue 14 §4, over real sockets: WAV headers, file paths, HEAD,
+"""Odd inputs and states, over real sockets: WAV headers, file paths, HEAD,
 ``/readyz`` while draining; and fuzzing of the WAV reader and the static file path."""
 
 from __future__ import annotations
