@@ -5,7 +5,8 @@
 Runs the streaming filter (default look-ahead) over the corpus with lipstream's
 defaults, then with one departure reverted to the paper's reading, and prints the
 accuracy figures of bench/metrics.py for natural and synthetic speech.  The
-departures are named D1..D9 in ``lipstream.core.params`` / ``streaming``.
+departures are named D1..D10 in ``lipstream.core.params`` / ``streaming``; D5–D7 and D9
+belong to the per-peak filter (``keys="peaks"``), so they are switched off from that one.
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("lipstream defaults", {}),
     ("D2 off: fixed power threshold 1e4", {"power": "fixed"}),
     ("D3 off: 9-frame smoothing", {"smoothing": 9}),
-    ("D4 off: no closure/silence detector", {"closure_detect": False}),
-    ("D5 off: valleys not key frames", {"valley_keys": False}),
-    ("D6 off: no emphasis of holds", {"causal_emphasis": False}),
-    ("D7 on: level quantiser", {"quantiser": "level"}),
-    ("D9 off: unbounded dilation/erosion", {"horizon": 0}),
-    ("paper disk off: key every 2 frames", {"disk": 2}),
+    ("D4 off: no closure detector", {"closure_detect": False}),
+    ("D10 off: per-peak key images (keys=peaks)", {"keys": "peaks"}),
+    ("peaks, D5 off: valleys not key frames", {"keys": "peaks", "valley_keys": False}),
+    ("peaks, D6 off: no emphasis of holds", {"keys": "peaks", "causal_emphasis": False}),
+    ("peaks, D7 on: level quantiser", {"keys": "peaks", "quantiser": "level"}),
+    ("peaks, D9 off: unbounded dilation/erosion", {"keys": "peaks", "horizon": 0}),
 )
 COLS = (
     "closure_recall",
@@ -38,6 +39,9 @@ COLS = (
     "open_vowel_reach",
     "changes_per_s",
     "motionless_share",
+    "open_shown_closed",
+    "open_vowel_closed",
+    "r_key_speech",
 )
 
 
@@ -61,13 +65,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--subset", default="all", choices=["all", "synthetic", "natural"])
     args = ap.parse_args(argv)
-    print("| variant | source | close% | sil% | r_key | r_lip | open% | chg/s | still% |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| variant | source | close% | sil% | r_key | r_lip | open% | chg/s | still% "
+        "| opn→0% | ov→0% | r_key_sp |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, src, s in run(args.subset):
         v = [s[c] for c in COLS]
         print(
             f"| {label} | {src} | {100 * v[0]:.0f} | {100 * v[1]:.0f} | {v[2]:.2f} | {v[3]:.2f} "
-            f"| {100 * v[4]:.0f} | {v[5]:.1f} | {100 * v[6]:.0f} |"
+            f"| {100 * v[4]:.0f} | {v[5]:.1f} | {100 * v[6]:.0f} | {100 * v[7]:.0f} "
+            f"| {100 * v[8]:.0f} | {v[9]:.2f} |"
         )
 
 

@@ -243,11 +243,12 @@ class LimitedFilter:
 
         nxt = t if self.L == 0 else t + 1
         rel = f.power_db - f.level_db
-        dip = f.closure and f.power_db <= min(db(t - 1), db(t - 2), db(nxt))
+        flagged = self.p.closure_detect and f.closure
+        dip = flagged and f.power_db <= min(db(t - 1), db(t - 2), db(nxt))
         closed = (
             dip
-            or (f.closure and rel <= CLOSE_REL_DB)
-            or (f.closure and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
+            or (flagged and rel <= CLOSE_REL_DB)
+            or (flagged and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
         )
         self._prev_dip = dip
         pause = (
