@@ -122,6 +122,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "accuracy.json")
     ap.add_argument("--known-gender", action="store_true", help="pass each voice's gender")
+    ap.add_argument(
+        "--training-families",
+        default=None,
+        metavar="F,F",
+        help="score the training speech of these families (bench.training_data, e.g. "
+        "festival-diphone,flite-cg: voices no key-image rule was designed on) instead of the "
+        "benchmark corpus; groups are then family × language × gender",
+    )
     args = ap.parse_args(argv)
     global KNOWN_GENDER
     KNOWN_GENDER = args.known_gender
@@ -138,7 +146,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         except json.JSONDecodeError:
             tuning[name] = raw
 
-    utts = load_corpus(args.subset)
+    if args.training_families:
+        from dataclasses import replace
+
+        from bench.training_data import load_training
+
+        fams = [f.strip() for f in args.training_families.split(",") if f.strip()]
+        utts = [replace(u, source=u.family) for u in load_training(families=fams)]
+    else:
+        utts = load_corpus(args.subset)
     if args.language:
         utts = [u for u in utts if u.language == args.language]
     per_utt: dict[str, dict[str, dict[str, Any]]] = {}
