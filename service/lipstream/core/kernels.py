@@ -718,6 +718,117 @@ def viseme_cues(
     return out
 
 
+# ------------------------------------------------------------------ ELT stage
+#: numpy sums up to this many values with 8 accumulators, longer runs pairwise in halves;
+#: :func:`_numpy_sum` replicates the first case only (smoothing windows are ≤ 15 frames).
+PAIRWISE_BLOCK = 128
+
+
+@_jit
+def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
+    """``a[lo:hi].sum()`` added in numpy's order (its ``pairwise_sum`` for ``n ≤ 128``:
+    a plain loop below 8 values, else 8 interleaved partial sums, combined as a tree,
+    then the remainder), so that the floats are identical to ``np.mean``'s."""
+    n = hi - lo
+    res: float = 0.0
+    if n < 8:
+        for i in range(lo, hi):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@_jit
+def elt_decimate(
+    height: FloatArray,
+    closure: FloatArray,
+    silence: FloatArray,
+    base: int,
+    next_out: int,
+    fps: int,
+    rate: int,
+    half: int,
+    cue: int,
+    reach: int,
+    final_total: int,
+) -> tuple[npt.NDArray[np.int64], FloatArray, BoolArray, BoolArray]:
+    """``lipheight.EltStage``'s output frames from the 100 Hz frames held.
+
+    ``height``, ``closure``, ``silence`` (h,): the held frames ``base .. base + h - 1``
+    (flags as 0/1).  Output frame ``i`` (from ``next_out``) reads 100 Hz frame
+    ``j = floor(rate · i / fps)``: the mean of the heights ``j ± half`` (in numpy's
+    summation order), whether any frame of ``j ± cue`` is closed and whether all of
+    them are silent.  Without ``final_total`` (< 0) it is emitted once frame
+    ``j + reach`` is held; with it, every ``i < final_total``, ``j`` and the
+    neighbourhoods clipped to the frames there are.  Returns the position of ``j`` in
+    the held arrays, the height, closure and silence of each output frame (m,).
+    """
+    h = height.shape[0]
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        closure.shape[0] != h
+        or silence.shape[0] != h
+        or fps <= 0
+        or base < 0
+        or next_out < 0
+        or half < 0
+        or cue < 0
+        or reach < max(half, cue)
+        or 2 * half + 1 > PAIRWISE_BLOCK
+    ):
+        raise ValueError("elt_decimate: inconsistent shapes or parameters")
+    n = base + h
+    m = 0
+    while True:
+        i = next_out + m
+        j = rate * i // fps
+        if final_total < 0:
+            if j + reach >= n:
+                break
+        elif i >= final_total:
+            break
+        m += 1
+    ks = np.empty(m, np.int64)
+    heights = np.empty(m)
+    closed = np.empty(m, np.bool_)
+    silent = np.empty(m, np.bool_)
+    for q in range(m):
+        j = min(rate * (next_out + q) // fps, n - 1)
+        lo = max(0, j - half) - base
+        hi = min(n, j + half + 1) - base
+        clo = max(0, j - cue) - base
+        chi = min(n, j + cue + 1) - base
+        if j < base or lo < 0 or clo < 0:
+            raise ValueError("elt_decimate: a frame it needs is no longer held")
+        heights[q] = _numpy_sum(height, lo, hi) / (hi - lo)
+        c = False
+        s = True
+        for k in range(clo, chi):
+            c = c or closure[k] != 0.0
+            s = s and silence[k] != 0.0
+        closed[q] = c
+        silent[q] = s
+        ks[q] = j - base
+    return ks, heights, closed, silent
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -749,12 +860,18 @@ def _warm_viseme_cues() -> None:
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
 
 
+def _warm_elt_decimate() -> None:
+    one = np.ones(1)
+    elt_decimate(one, one, one, 0, 0, 24, 100, 0, 0, 0, 1)
+
+
 #: Every kernel by name, with how to compile it (or load it from the cache): a call on
 #: tiny inputs (its callees, ``_levinson_row`` and the rest, compile with it).
 WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
+    "elt_decimate": (elt_decimate, _warm_elt_decimate),
 }
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -321,7 +320,10 @@ class EltStage:
     Output frame ``i`` reads 100 Hz frame ``j = floor(100 i / fps)`` and the cue
     neighbourhood ``[j - a, j + a]`` with ``a = floor(50 / fps)``; it is emitted as
     soon as 100 Hz frame ``j + max(half, a)`` exists (``half = smoothing // 2``).
-    Keeps at most ``2 · max(half, a) + 1`` frames of history.
+    Keeps at most ``2 · max(half, a) + 1`` frames of history, as one array of columns
+    (:data:`_ELT_COLUMNS`) and one of bands; the loop over a push's output frames is
+    ``kernels.elt_decimate`` (the mean in numpy's summation order, so the heights are
+    those of ``np.mean``).
     """
 
     def __init__(self, p: Params) -> None:
@@ -331,90 +333,92 @@ class EltStage:
         self.reach = max(self.half, self.a)
         self.next_out = 0
         self._base = 0  # 100 Hz index of the first frame held
-        # The held 100 Hz frames, one plain list per field (indexing a list is what the
-        # per-frame reads below need; numpy pays per call for one element).
-        self._cols: dict[str, list[Any]] = {name: [] for name in _ELT_COLUMNS}
-        self._bands: list[npt.NDArray[np.float64]] = []
-        self._n = 0  # 100 Hz frames received
+        self._cols: FloatArray = np.zeros((len(_ELT_COLUMNS), 0))  # held frames' fields
+        self._bands: FloatArray | None = None  # held frames' bands (None: none yet)
+
+    @property
+    def _n(self) -> int:
+        """100 Hz frames received."""
+        return self._base + int(self._cols.shape[1])
 
     def push(
         self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None
     ) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
-        cols = self._cols
-        for name, values in (
-            ("h", tr.height),
-            ("cl", tr.closure),
-            ("si", tr.silence),
-            ("per", tr.period),
-            ("lev", tr.level_db),
-            ("flo", tr.floor_db),
-            ("f1", f.f1),
-            ("f2", f.f2),
-            ("db", power_db(f.band_power)),
-            ("lr", f.low_ratio),
-            ("hr", f.high_ratio),
-            ("f0", f.f0),
-            ("vo", f.voicing),
-        ):
-            cols[name].extend(values.tolist())
-        self._bands.extend(f.bands)
-        self._n += len(tr.height)
-        out: list[EltFrame] = []
-        while True:
-            i = self.next_out
-            j = decimate_index(i, self.p.fps)
-            if final_total is None:
-                if j + self.reach >= self._n:
-                    break
-            elif i >= final_total:
-                break
-            j = min(j, self._n - 1)
-            out.append(self._frame(i, j))
-            self.next_out += 1
+        new = np.vstack(
+            (
+                tr.height,
+                tr.closure,
+                tr.silence,
+                tr.period,
+                f.f1,
+                f.f2,
+                power_db(f.band_power),
+                f.low_ratio,
+                f.high_ratio,
+                f.f0,
+                f.voicing,
+                tr.level_db,
+                tr.floor_db,
+            )
+        )
+        cols = self._cols = np.concatenate((self._cols, new), axis=1)
+        fb = np.asarray(f.bands, dtype=np.float64)
+        self._bands = fb if self._bands is None else np.concatenate((self._bands, fb))
+        ks, heights, closure, silence = kernels.elt_decimate(
+            cols[0],
+            cols[1],
+            cols[2],
+            self._base,
+            self.next_out,
+            self.p.fps,
+            ANALYSIS_RATE_HZ,
+            self.half,
+            self.a,
+            self.reach,
+            -1 if final_total is None else final_total,
+        )
+        first = self.next_out
+        self.next_out += ks.shape[0]
+        if not ks.shape[0]:
+            self._trim()
+            return []
+        per, f1, f2, db, lr, hr, f0, vo, lev, flo = cols[3:, ks].tolist()
+        bands = self._bands[ks].astype(np.float32)
+        out = [
+            EltFrame(i, h, c, s, int(pe), a1, a2, d, lr_, hr_, p0, v, le, fl, b)
+            for i, h, c, s, pe, a1, a2, d, lr_, hr_, p0, v, le, fl, b in zip(
+                range(first, self.next_out),
+                heights.tolist(),
+                closure.tolist(),
+                silence.tolist(),
+                per,
+                f1,
+                f2,
+                db,
+                lr,
+                hr,
+                f0,
+                vo,
+                lev,
+                flo,
+                bands,
+                strict=True,
+            )
+        ]
         self._trim()
         return out
 
-    def _frame(self, i: int, j: int) -> EltFrame:
-        b = self._base
-        c = self._cols
-        lo = max(0, j - self.half) - b
-        hi = min(self._n, j + self.half + 1) - b
-        hs = c["h"][lo:hi]
-        # The mean as numpy takes it (a plain left-to-right sum below 8 values).
-        height = sum(hs) / len(hs) if len(hs) < 8 else float(np.mean(hs))
-        clo = max(0, j - self.a) - b
-        chi = min(self._n, j + self.a + 1) - b
-        k = j - b
-        return EltFrame(
-            index=i,
-            height=height,
-            closure=any(c["cl"][clo:chi]),
-            silence=all(c["si"][clo:chi]),
-            period=c["per"][k],
-            f1=c["f1"][k],
-            f2=c["f2"][k],
-            power_db=c["db"][k],
-            low_ratio=c["lr"][k],
-            high_ratio=c["hr"][k],
-            f0=c["f0"][k],
-            voicing=c["vo"][k],
-            level_db=c["lev"][k],
-            floor_db=c["flo"][k],
-            bands=self._bands[k].astype(np.float32),
-        )
-
     def _trim(self) -> None:
         j_next = decimate_index(self.next_out, self.p.fps)
-        keep_from = max(0, j_next - self.reach)
-        drop = keep_from - self._base
+        drop = max(0, j_next - self.reach) - self._base
         if drop > 0:
-            for col in self._cols.values():
-                del col[:drop]
-            del self._bands[:drop]
-            self._base = keep_from
+            self._cols = self._cols[:, drop:]
+            if self._bands is not None:
+                self._bands = self._bands[drop:]
+            self._base += drop
 
 
-#: The per-frame fields EltStage holds (TrackOut's and FrameFeatures').
-_ELT_COLUMNS = ("h", "cl", "si", "per", "lev", "flo", "f1", "f2", "db", "lr", "hr", "f0", "vo")
+#: The per-frame fields EltStage holds (TrackOut's and FrameFeatures'), in its columns.
+_ELT_COLUMNS = ("h", "cl", "si", "per", "f1", "f2", "db", "lr", "hr", "f0", "vo", "lev", "flo")

@@ -1,0 +1,217 @@
+"""The compiled per-frame stages equal the plain Python ones they replaced, on real audio.
+
+``ReferenceEltStage`` is ``lipheight.EltStage`` as it was before ``kernels.elt_decimate``
+(lists per field, one frame at a time), kept here as the reference: the compiled stage
+must give the same frames, field for field and bit for bit, for any chunking, fps and
+smoothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from lipstream.core import formants, kernels, lipheight
+from lipstream.core.formants import FrameFeatures
+from lipstream.core.lipheight import EltFrame, TrackOut, decimate_index, power_db
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import Framer
+from lipstream.core.session import output_frames
+
+
+class ReferenceEltStage:
+    """Smoothing (centred, ``smoothing`` frames) and decimation to ``fps``, causal."""
+
+    def __init__(self, p: Params) -> None:
+        self.p = p
+        self.half = p.smoothing // 2
+        self.a = 100 // (2 * p.fps)
+        self.reach = max(self.half, self.a)
+        self.next_out = 0
+        self._base = 0
+        self._cols: dict[str, list[Any]] = {name: [] for name in _COLUMNS}
+        self._bands: list[npt.NDArray[np.float64]] = []
+        self._n = 0
+
+    def push(
+        self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None
+    ) -> list[EltFrame]:
+        cols = self._cols
+        for name, values in (
+            ("h", tr.height),
+            ("cl", tr.closure),
+            ("si", tr.silence),
+            ("per", tr.period),
+            ("lev", tr.level_db),
+            ("flo", tr.floor_db),
+            ("f1", f.f1),
+            ("f2", f.f2),
+            ("db", power_db(f.band_power)),
+            ("lr", f.low_ratio),
+            ("hr", f.high_ratio),
+            ("f0", f.f0),
+            ("vo", f.voicing),
+        ):
+            cols[name].extend(values.tolist())
+        self._bands.extend(f.bands)
+        self._n += len(tr.height)
+        out: list[EltFrame] = []
+        while True:
+            i = self.next_out
+            j = decimate_index(i, self.p.fps)
+            if final_total is None:
+                if j + self.reach >= self._n:
+                    break
+            elif i >= final_total:
+                break
+            j = min(j, self._n - 1)
+            out.append(self._frame(i, j))
+            self.next_out += 1
+        self._trim()
+        return out
+
+    def _frame(self, i: int, j: int) -> EltFrame:
+        b = self._base
+        c = self._cols
+        lo = max(0, j - self.half) - b
+        hi = min(self._n, j + self.half + 1) - b
+        hs = c["h"][lo:hi]
+        height = sum(hs) / len(hs) if len(hs) < 8 else float(np.mean(hs))
+        clo = max(0, j - self.a) - b
+        chi = min(self._n, j + self.a + 1) - b
+        k = j - b
+        return EltFrame(
+            index=i,
+            height=height,
+            closure=any(c["cl"][clo:chi]),
+            silence=all(c["si"][clo:chi]),
+            period=c["per"][k],
+            f1=c["f1"][k],
+            f2=c["f2"][k],
+            power_db=c["db"][k],
+            low_ratio=c["lr"][k],
+            high_ratio=c["hr"][k],
+            f0=c["f0"][k],
+            voicing=c["vo"][k],
+            level_db=c["lev"][k],
+            floor_db=c["flo"][k],
+            bands=self._bands[k].astype(np.float32),
+        )
+
+    def _trim(self) -> None:
+        j_next = decimate_index(self.next_out, self.p.fps)
+        keep_from = max(0, j_next - self.reach)
+        drop = keep_from - self._base
+        if drop > 0:
+            for col in self._cols.values():
+                del col[:drop]
+            del self._bands[:drop]
+            self._base = keep_from
+
+
+_COLUMNS = ("h", "cl", "si", "per", "lev", "flo", "f1", "f2", "db", "lr", "hr", "f0", "vo")
+
+
+def same_frame(a: EltFrame, b: EltFrame) -> bool:
+    """Field for field, bit for bit (NaN equals NaN), with the same Python types."""
+    for fl in fields(EltFrame):
+        x, y = getattr(a, fl.name), getattr(b, fl.name)
+        if fl.name == "bands":
+            if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
+                return False
+        elif type(x) is not type(y) or repr(x) != repr(y):
+            return False
+    return True
+
+
+def chunk_sizes(n: int, how: str, rng: np.random.Generator) -> list[int]:
+    if how == "whole":
+        return [n]
+    if how == "random":
+        sizes = []
+        while sum(sizes) < n:
+            sizes.append(int(rng.integers(1, 4000)))
+        return sizes
+    step = {"10ms": 160, "100ms": 1600, "1-sample-ish": 37}[how]
+    return [step] * (n // step + 1)
+
+
+def run_elt(stage_cls: Any, x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[EltFrame]:
+    """Framer → analysis → tracker → ``stage_cls(p)``, fed in chunks of ``sizes``."""
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), stage_cls(p)
+    out: list[EltFrame] = []
+
+    def feed(w: np.ndarray, final: bool) -> None:
+        feats = formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
+        n_out = output_frames(framer.total, sr, p.fps) if final else None
+        out.extend(elt.push(tracker.push(feats), feats, final_total=n_out))
+
+    pos = 0
+    for s in sizes:
+        if pos >= x.size:
+            break
+        feed(framer.push(x[pos : pos + s]), False)
+        pos += s
+    feed(framer.flush(), True)
+    return out
+
+
+@pytest.mark.parametrize("fps", [12, 24, 60])
+@pytest.mark.parametrize("how", ["whole", "10ms", "100ms", "random"])
+def test_elt_stage_equals_python(
+    natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], fps: int, how: str
+) -> None:
+    rng = np.random.default_rng(fps)
+    for x, sr in (natural_speech, speech):
+        x = np.concatenate([x, np.zeros(sr // 2, x.dtype), x])  # a pause: silence flags
+        p = make_params(sample_rate=sr, fps=fps)
+        sizes = chunk_sizes(x.size, how, rng)
+        got = run_elt(lipheight.EltStage, x, sr, p, sizes)
+        ref = run_elt(ReferenceEltStage, x, sr, p, sizes)
+        assert len(got) == len(ref) == output_frames(x.size, sr, fps)
+        bad = [i for i, (a, b) in enumerate(zip(got, ref, strict=True)) if not same_frame(a, b)]
+        assert not bad, f"frames differ from the Python stage at {bad[:5]} (fps {fps}, {how})"
+        assert any(f.closure for f in got) and any(f.silence for f in got)
+
+
+@pytest.mark.parametrize("smoothing", [1, 3, 9, 15])
+def test_elt_stage_equals_python_for_any_smoothing(
+    natural_speech: tuple[np.ndarray, int], smoothing: int
+) -> None:
+    """Windows of 8 or more frames take numpy's 8-way summation (np.mean's floats)."""
+    x, sr = natural_speech
+    p = make_params(sample_rate=sr, smoothing=smoothing)
+    sizes = chunk_sizes(x.size, "100ms", np.random.default_rng(0))
+    got = run_elt(lipheight.EltStage, x, sr, p, sizes)
+    ref = run_elt(ReferenceEltStage, x, sr, p, sizes)
+    assert all(same_frame(a, b) for a, b in zip(got, ref, strict=True))
+    assert len(got) == len(ref)
+
+
+def test_numpy_summation_order() -> None:
+    """The compiled sum is numpy's, bit for bit, for every window length it serves
+    (values of very different magnitudes, so that another order would round otherwise)."""
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal(400) * 10.0 ** rng.integers(-8, 8, 400)
+    for n in range(1, kernels.PAIRWISE_BLOCK + 1):
+        for lo in range(0, 200, 7):
+            got = kernels._numpy_sum(a, lo, lo + n)
+            assert got == float(np.sum(a[lo : lo + n])), (n, lo)
+            if n < 8:
+                assert got == sum(a[lo : lo + n].tolist())
+    # and a different order does round otherwise on these values (the test can fail)
+    assert any(sum(a[lo : lo + 9].tolist()) != float(np.sum(a[lo : lo + 9])) for lo in range(200))
+
+
+def test_elt_decimate_checks_its_inputs() -> None:
+    one = np.ones(4)
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.elt_decimate(one, one[:3], one, 0, 0, 24, 100, 2, 2, 2, -1)
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.elt_decimate(one, one, one, 0, 0, 24, 100, 100, 2, 100, -1)  # window > 128
+    with pytest.raises(ValueError, match="no longer held"):
+        kernels.elt_decimate(one, one, one, 50, 0, 24, 100, 2, 2, 2, 1)  # frame 0 dropped
