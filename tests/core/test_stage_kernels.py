@@ -1,13 +1,15 @@
 """The compiled per-frame stages equal the plain Python ones they replaced, on real audio.
 
 ``ReferenceEltStage`` is ``lipheight.EltStage`` as it was before ``kernels.elt_decimate``
-(lists per field, one frame at a time), kept here as the reference: the compiled stage
-must give the same frames, field for field and bit for bit, for any chunking, fps and
-smoothing.
+(lists per field, one frame at a time) and ``ReferenceLevelFilter`` the ``keys="levels"``
+rule of ``streaming.LimitedFilter`` before ``kernels.level_keys``, kept here as the
+references: the compiled stages must give the same frames, field for field and bit for
+bit, for any chunking, fps, smoothing and look-ahead.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 from typing import Any
 
@@ -17,10 +19,22 @@ import pytest
 
 from lipstream.core import formants, kernels, lipheight
 from lipstream.core.formants import FrameFeatures
-from lipstream.core.lipheight import EltFrame, TrackOut, decimate_index, power_db
-from lipstream.core.params import Params, make_params
+from lipstream.core.lipheight import EltFrame, Period, TrackOut, decimate_index, power_db
+from lipstream.core.params import Params, make_params, scale_frames
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
+from lipstream.core.streaming import (
+    ABS_FLOOR_DBFS,
+    CLOSE_REL_DB,
+    DIP_SPREAD_DB,
+    FULL_SCALE_SINE_DB,
+    HISTORY_S,
+    PAUSE_OVER_FLOOR_DB,
+    PAUSE_REL_DB,
+    PRIOR_HI,
+    PRIOR_LO,
+    LimitedFilter,
+)
 
 
 class ReferenceEltStage:
@@ -215,3 +229,163 @@ def test_elt_decimate_checks_its_inputs() -> None:
         kernels.elt_decimate(one, one, one, 0, 0, 24, 100, 100, 2, 100, -1)  # window > 128
     with pytest.raises(ValueError, match="no longer held"):
         kernels.elt_decimate(one, one, one, 50, 0, 24, 100, 2, 2, 2, 1)  # frame 0 dropped
+
+
+class ReferenceLevelFilter:
+    """``LimitedFilter`` with ``keys="levels"`` as it was before ``kernels.level_keys``
+    (one frame at a time, in Python): the reference."""
+
+    def __init__(self, p: Params, lookahead: int | None) -> None:
+        self.p = p
+        self.L = lookahead
+        self.history = max(scale_frames(p.disk, p.fps) * 2, round(HISTORY_S * p.fps))
+        self.frames: list[EltFrame] = []
+        self.base = 0
+        self.lo = PRIOR_LO
+        self.hi = PRIOR_HI
+        self.next_t = 0
+        self.out: list[int] = []
+        self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
+        self._prev_dip = False
+
+    def _n(self) -> int:
+        return self.base + len(self.frames)
+
+    def _norm(self, k: int) -> float:
+        return (self.frames[k - self.base].height - self.lo) / max(self.hi - self.lo, 1e-9)
+
+    def _below_floor(self, f: EltFrame) -> bool:
+        return not f.power_db >= self._floor_db
+
+    def _level_key(self, t: int) -> int:
+        f = self.frames[t - self.base]
+        n = self._n()
+
+        def db(k: int) -> float:
+            return self.frames[min(max(k, self.base), n - 1) - self.base].power_db
+
+        nxt = t if self.L == 0 else t + 1
+        rel = f.power_db - f.level_db
+        dip = f.closure and f.power_db <= min(db(t - 1), db(t - 2), db(nxt))
+        closed = (
+            dip
+            or (f.closure and rel <= CLOSE_REL_DB)
+            or (f.closure and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
+        )
+        self._prev_dip = dip
+        pause = (
+            f.silence
+            or f.period == Period.VOICELESS
+            or rel <= PAUSE_REL_DB
+            or f.power_db - f.floor_db <= PAUSE_OVER_FLOOR_DB
+            or self._below_floor(f)
+        )
+        if pause or closed:
+            return 0
+        v = 2 if self._norm(t) >= self.p.open_level else 1
+        prev = self.out[-1] if self.out else 0
+        if self.L != 0 and prev in (1, 2) and v != prev and t + 1 < n:
+            v_next = 2 if self._norm(t + 1) >= self.p.open_level else 1
+            if v_next != v:
+                v = prev
+        return v
+
+    def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
+        self.frames.append(f)
+        if math.isfinite(f.height) and not self._below_floor(f):
+            self.lo = min(self.lo, f.height)
+            self.hi = max(self.hi, f.height)
+        out = []
+        if self.L is not None:
+            while self.next_t + self.L < self._n():
+                out.append(self._emit())
+        if self.L is not None and self.next_t - self.history > self.base:
+            keep = self.next_t - self.history
+            del self.frames[: keep - self.base]
+            self.base = keep
+        return out
+
+    def flush(self) -> list[tuple[EltFrame, int, float]]:
+        out = []
+        while self.next_t < self._n():
+            out.append(self._emit())
+        return out
+
+    def _emit(self) -> tuple[EltFrame, int, float]:
+        t = self.next_t
+        key = self._level_key(t)
+        self.out.append(key)
+        self.next_t += 1
+        f = self.frames[t - self.base]
+        lip = min(1.0, max(0.0, (f.height - self.lo) / max(self.hi - self.lo, 1e-9)))
+        if self._below_floor(f):
+            lip = 0.0
+        return f, key, lip
+
+
+def elt_pushes(x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[list[EltFrame]]:
+    """The ELT frames of each push (the last: the flush), as a Session makes them."""
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
+    pushes = []
+    pos = 0
+    for s in sizes:
+        if pos >= x.size:
+            break
+        feats = formants.analyse(framer.push(x[pos : pos + s]), sr, p.lpc_cutoff_hz, p.lpc_order)
+        pushes.append(elt.push(tracker.push(feats), feats))
+        pos += s
+    feats = formants.analyse(framer.flush(), sr, p.lpc_cutoff_hz, p.lpc_order)
+    n_out = output_frames(framer.total, sr, p.fps)
+    pushes.append(elt.push(tracker.push(feats), feats, final_total=n_out))
+    return pushes
+
+
+@pytest.mark.parametrize("fps", [12, 24, 60])
+@pytest.mark.parametrize("how", ["whole", "10ms", "100ms", "random"])
+def test_level_keys_equal_python(
+    natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], fps: int, how: str
+) -> None:
+    """Same keys and lip heights, decided at the same pushes, for any look-ahead."""
+    rng = np.random.default_rng(fps + 7)
+    for x, sr in (natural_speech, speech):
+        # quiet, faint (below the absolute floor) and digital-silence stretches too
+        x = np.concatenate([x, np.zeros(sr // 3, x.dtype), (x * 0.0005).astype(x.dtype), x])
+        p = make_params(sample_rate=sr, fps=fps)
+        assert p.keys == "levels"
+        pushes = elt_pushes(x, sr, p, chunk_sizes(x.size, how, rng))
+        for la in (0, 1, p.lookahead_frames, 3, None):
+            got_f, ref_f = LimitedFilter(p, la), ReferenceLevelFilter(p, la)
+            for part in pushes:
+                got = got_f.push_many(part)
+                ref = [d for f in part for d in ref_f.push(f)]
+                assert [(f.index, k, repr(v)) for f, k, v in got] == [
+                    (f.index, k, repr(v)) for f, k, v in ref
+                ], (fps, how, la)
+                assert all(type(k) is int and type(v) is float for _, k, v in got)
+            got, ref = got_f.flush(), ref_f.flush()
+            assert [(f.index, k, v) for f, k, v in got] == [(f.index, k, v) for f, k, v in ref]
+            assert got_f.next_t == ref_f.next_t == sum(map(len, pushes))
+            assert (got_f.lo, got_f.hi) == (ref_f.lo, ref_f.hi)
+            assert set(ref_f.out) == {0, 1, 2}  # every drawing occurs
+
+
+def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) -> None:
+    """``push`` frame by frame gives what ``push_many`` gives."""
+    x, sr = natural_speech
+    p = make_params(sample_rate=sr)
+    frames = [f for part in elt_pushes(x, sr, p, [x.size]) for f in part]
+    a, b = LimitedFilter(p, 1), LimitedFilter(p, 1)
+    one = [d for f in frames for d in a.push(f)] + a.flush()
+    many = b.push_many(frames[:100]) + b.push_many(frames[100:]) + b.flush()
+    assert [(f.index, k, v) for f, k, v in one] == [(f.index, k, v) for f, k, v in many]
+    assert len(one) == len(frames)
+
+
+def test_level_keys_checks_its_inputs() -> None:
+    fields, st, c = np.zeros((3, kernels.LEVEL_FIELDS)), np.zeros(4), np.zeros(6)
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.level_keys(fields[:, :5], 0, 0, 0, 1, False, st, c)
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c)  # frame 3 not held
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c)  # deciding beyond arrivals

@@ -829,6 +829,138 @@ def elt_decimate(
     return ks, heights, closed, silent
 
 
+# ------------------------------------------------------------ key images by level
+#: Columns of ``level_keys``'s ``fields``: an ELT frame's height, power, speech level and
+#: noise floor (dB), closure and silence flags (0/1) and Table 1 period.
+LV_HEIGHT, LV_POWER_DB, LV_LEVEL_DB, LV_FLOOR_DB, LV_CLOSURE, LV_SILENCE, LV_PERIOD = range(7)
+LEVEL_FIELDS = 7
+#: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
+#: (0 before the first) and whether the previous frame was a closing dip (0/1).
+LS_LO, LS_HI, LS_PREV, LS_PREV_DIP = range(4)
+LEVEL_STATE = 4
+#: Slots of its constants (streaming.py's D10 constants and the Params).
+(
+    LC_OPEN_LEVEL,
+    LC_ABS_FLOOR_DB,
+    LC_CLOSE_REL,
+    LC_DIP_SPREAD,
+    LC_PAUSE_REL,
+    LC_PAUSE_OVER_FLOOR,
+) = range(6)
+LEVEL_CONSTS = 6
+
+
+@_jit
+def level_keys(
+    fields: FloatArray,
+    first: int,
+    n_before: int,
+    next_t: int,
+    lookahead: int,
+    final: bool,
+    state: FloatArray,
+    consts: FloatArray,
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10) over one push.
+
+    ``fields`` (h, LEVEL_FIELDS): the ELT frames ``first .. first + h - 1`` (LV_*
+    columns), of which ``n_before ..`` arrive now, one after another; they must include
+    frame ``next_t - 2`` (or 0) onwards.  As each arrives it widens the running range
+    (if its height is finite and its power above the absolute floor), then every frame
+    ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none until
+    ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
+    from ``next_t`` on.
+    """
+    h = fields.shape[0]
+    n_total = first + h
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        fields.shape[1] < LEVEL_FIELDS
+        or state.shape[0] < LEVEL_STATE
+        or consts.shape[0] < LEVEL_CONSTS
+        or first < 0
+        or n_before < first
+        or n_before > n_total
+        or next_t > n_before
+        or max(0, next_t - 2) < first
+    ):
+        raise ValueError("level_keys: inconsistent shapes or indices")
+    open_level = consts[LC_OPEN_LEVEL]
+    abs_floor = consts[LC_ABS_FLOOR_DB]
+    m_max = n_total - next_t
+    keys = np.empty(m_max, np.int64)
+    lips = np.empty(m_max)
+    m = 0
+    t = next_t
+    a = n_before
+    flushed = False
+    while True:
+        if a < n_total:  # frame a arrives
+            fa = fields[a - first]
+            if math.isfinite(fa[LV_HEIGHT]) and fa[LV_POWER_DB] >= abs_floor:
+                state[LS_LO] = min(state[LS_LO], fa[LV_HEIGHT])
+                state[LS_HI] = max(state[LS_HI], fa[LV_HEIGHT])
+            a += 1
+            n = a
+            if lookahead < 0:
+                continue
+            last = n - 1 - lookahead  # decide t ≤ last
+        elif final and not flushed:
+            flushed = True
+            n = n_total
+            last = n - 1
+        else:
+            break
+        lo, hi = state[LS_LO], state[LS_HI]
+        span = max(hi - lo, 1e-9)
+        while t <= last:
+            f = fields[t - first]
+            pdb = f[LV_POWER_DB]
+            rel = pdb - f[LV_LEVEL_DB]
+            closure = f[LV_CLOSURE] != 0.0
+            db1 = fields[max(t - 1, 0) - first, LV_POWER_DB]
+            db2 = fields[max(t - 2, 0) - first, LV_POWER_DB]
+            nxt = t if lookahead == 0 else min(t + 1, n - 1)
+            dbn = fields[nxt - first, LV_POWER_DB]
+            low = db1  # min(db1, db2, dbn) as Python takes it (a NaN first stays)
+            if db2 < low:
+                low = db2
+            if dbn < low:
+                low = dbn
+            dip = closure and pdb <= low
+            closed = (
+                dip
+                or (closure and rel <= consts[LC_CLOSE_REL])
+                or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
+            )
+            state[LS_PREV_DIP] = 1.0 if dip else 0.0
+            below = not pdb >= abs_floor  # (NaN: below)
+            pause = (
+                f[LV_SILENCE] != 0.0
+                or f[LV_PERIOD] == 2.0
+                or rel <= consts[LC_PAUSE_REL]
+                or pdb - f[LV_FLOOR_DB] <= consts[LC_PAUSE_OVER_FLOOR]
+                or below
+            )
+            v = 0
+            if not (pause or closed):
+                v = 2 if (f[LV_HEIGHT] - lo) / span >= open_level else 1
+                prev = int(state[LS_PREV])
+                if lookahead != 0 and (prev == 1 or prev == 2) and v != prev and t + 1 < n:
+                    hn = fields[t + 1 - first, LV_HEIGHT]
+                    v_next = 2 if (hn - lo) / span >= open_level else 1
+                    if v_next != v:
+                        v = prev
+            state[LS_PREV] = v
+            keys[m] = v
+            lip = (f[LV_HEIGHT] - lo) / span  # clipped to 0..1 as min(1, max(0, .)) does
+            lips[m] = 0.0 if below or not lip > 0.0 else (lip if lip < 1.0 else 1.0)
+            m += 1
+            t += 1
+    return keys[:m], lips[:m]
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -860,6 +992,11 @@ def _warm_viseme_cues() -> None:
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
 
 
+def _warm_level_keys() -> None:
+    fields = np.zeros((1, LEVEL_FIELDS))
+    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
+
+
 def _warm_elt_decimate() -> None:
     one = np.ones(1)
     elt_decimate(one, one, one, 0, 0, 24, 100, 0, 0, 0, 1)
@@ -872,6 +1009,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
     "elt_decimate": (elt_decimate, _warm_elt_decimate),
+    "level_keys": (level_keys, _warm_level_keys),
 }
 
 

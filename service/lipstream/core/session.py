@@ -211,11 +211,14 @@ class Session:
         tr = self.tracker.push(feats)
         out: list[Frame] = []
         decided: list[tuple[lipheight.EltFrame, int, float]] = []
-        for ef in self.elt.push(tr, feats, final_total=n_out):
+        elt = self.elt.push(tr, feats, final_total=n_out)
+        for start in range(0, len(elt), LABEL_BATCH):  # bounded, even for a whole file
+            part = elt[start : start + LABEL_BATCH]
             if self.visemes is not None:
-                self.visemes.observe(ef)
-            decided.extend(self.filter.push(ef))
-            if len(decided) >= LABEL_BATCH:  # bounded, even for a whole file in one push
+                for ef in part:
+                    self.visemes.observe(ef)
+            decided.extend(self.filter.push_many(part))
+            if len(decided) >= LABEL_BATCH:
                 out.extend(self._frames(decided))
                 decided = []
         if final:

@@ -37,13 +37,20 @@ Departures that fix the closures (docs/METHOD.md; figures in bench/RESULTS.md):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-from lipstream.core.lipheight import EltFrame, Period
+import numpy as np
+import numpy.typing as npt
+
+from lipstream.core import kernels
+from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
 PRIOR_HI = 0.55
+FloatArray = npt.NDArray[np.float64]
+
 HISTORY_S = 1.0  # seconds: how far back a segment's min/max is looked for
 
 # D10, key images by level (``keys="levels"``, the default): what each drawing means.
@@ -90,7 +97,21 @@ class LimitedFilter:
         self._limit = 0  # decision horizon of the frame being decided
         self.levels = p.keys == "levels"
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
-        self._prev_dip = False  # levels: the previous frame was a closing dip
+        # levels (D10): the fields the rule reads of frames max(0, next_t - 2) .. (rows of
+        # kernels.LV_* columns, from frame _lv_base), its state and constants
+        self._lv: FloatArray = np.zeros((0, kernels.LEVEL_FIELDS))
+        self._lv_base = 0
+        self._lv_state = np.zeros(kernels.LEVEL_STATE)
+        self._lv_state[kernels.LS_LO] = PRIOR_LO
+        self._lv_state[kernels.LS_HI] = PRIOR_HI
+        c = np.zeros(kernels.LEVEL_CONSTS)
+        c[kernels.LC_OPEN_LEVEL] = p.open_level
+        c[kernels.LC_ABS_FLOOR_DB] = self._floor_db
+        c[kernels.LC_CLOSE_REL] = CLOSE_REL_DB
+        c[kernels.LC_DIP_SPREAD] = DIP_SPREAD_DB
+        c[kernels.LC_PAUSE_REL] = PAUSE_REL_DB
+        c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
+        self._lv_consts = c
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -221,55 +242,7 @@ class LimitedFilter:
             return self._key(k + 1).value
         return None
 
-    def _below_floor(self, f: EltFrame) -> bool:
-        return not f.power_db >= self._floor_db  # (NaN: below)
-
-    def _level_key(self, t: int) -> int:
-        """D10: the drawing of frame t from what the frame is, not from its ELT peak.
-
-        Closed (0): a pause (silence flag, D2's voiceless period, far below the speech
-        level or at the noise floor, under the absolute floor) or a closure (a D4-flagged
-        frame that is a power dip of its neighbourhood, follows one closely, or lies deep
-        below the speech level).  Otherwise open (2) from ``open_level`` of the normalised
-        height, partly open (1) below it, and a 1↔2 change that the next frame would undo
-        is held (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1 only with a
-        look-ahead; at the end of the stream the last frame stands in for it).
-        """
-        f = self.frames[t - self.base]
-        n = self._n()
-
-        def db(k: int) -> float:
-            return self.frames[min(max(k, self.base), n - 1) - self.base].power_db
-
-        nxt = t if self.L == 0 else t + 1
-        rel = f.power_db - f.level_db
-        dip = f.closure and f.power_db <= min(db(t - 1), db(t - 2), db(nxt))
-        closed = (
-            dip
-            or (f.closure and rel <= CLOSE_REL_DB)
-            or (f.closure and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
-        )
-        self._prev_dip = dip
-        pause = (
-            f.silence
-            or f.period == Period.VOICELESS
-            or rel <= PAUSE_REL_DB
-            or f.power_db - f.floor_db <= PAUSE_OVER_FLOOR_DB
-            or self._below_floor(f)
-        )
-        if pause or closed:
-            return 0
-        v = 2 if self._norm(t) >= self.p.open_level else 1
-        prev = self.out[-1] if self.out else 0
-        if self.L != 0 and prev in (1, 2) and v != prev and t + 1 < n:
-            v_next = 2 if self._norm(t + 1) >= self.p.open_level else 1
-            if v_next != v:
-                v = prev
-        return v
-
     def _decide(self, t: int) -> int:
-        if self.levels:
-            return self._level_key(t)
         # D9: dilation and erosion look at most `horizon` frames past t, so that the
         # offline form takes the same decisions as the default 1-frame look-ahead.
         self._limit = self._n() if self.p.horizon == 0 else t + self.p.horizon
@@ -318,11 +291,10 @@ class LimitedFilter:
     # -------------------------------------------------------------- stream API
     def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
         """Add one ELT frame; return the frames decided now as (frame, key, lip 0..1)."""
+        if self.levels:
+            return self._levels_step([f], final=False)
         self.frames.append(f)
-        # levels (D10): only voiced frames above the absolute floor set the range, so
-        # noise (unvoiced) and faint sounds never make the mouth's widest opening
-        learn = not self.levels or not self._below_floor(f)
-        if math.isfinite(f.height) and learn:
+        if math.isfinite(f.height):
             self.lo = min(self.lo, f.height)
             self.hi = max(self.hi, f.height)
         n = self._n()
@@ -335,13 +307,75 @@ class LimitedFilter:
         self._trim()
         return out
 
+    def push_many(self, frames: Sequence[EltFrame]) -> list[tuple[EltFrame, int, float]]:
+        """:meth:`push` for consecutive frames, in order (``keys="levels"``: one
+        ``kernels.level_keys`` call for all of them)."""
+        if self.levels:
+            return self._levels_step(frames, final=False)
+        return [d for f in frames for d in self.push(f)]
+
     def flush(self) -> list[tuple[EltFrame, int, float]]:
+        if self.levels:
+            return self._levels_step((), final=True)
         n = self._n()
         for k in range(max(0, n - 2), n):
             self._finalise(k)
         out = []
         while self.next_t < n:
             out.append(self._emit())
+        return out
+
+    def _levels_step(
+        self, frames: Sequence[EltFrame], final: bool
+    ) -> list[tuple[EltFrame, int, float]]:
+        """D10, key images by level (``keys="levels"``), compiled: ``kernels.level_keys``.
+
+        The drawing of frame t from what the frame is, not from its ELT peak.  Closed
+        (0): a pause (silence flag, D2's voiceless period, ``PAUSE_REL_DB`` below the
+        speech level or ``PAUSE_OVER_FLOOR_DB`` above the noise floor, under the absolute
+        floor) or a closure (a D4-flagged frame that is the power minimum of t-2 .. t+1,
+        follows such a dip within ``DIP_SPREAD_DB``, or lies ``CLOSE_REL_DB`` below the
+        speech level).  Otherwise open (2) from ``open_level`` of the normalised height,
+        partly open (1) below it, and a 1↔2 change that the next frame would undo is held
+        (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1 only with a look-ahead; at
+        the end of the stream the last frame stands in for it).  Only frames with a
+        finite height above the absolute floor widen the normalisation range, so noise
+        and faint sounds never make the mouth's widest opening.
+        """
+        n_before = self._n()
+        if frames:
+            self.frames.extend(frames)
+            rows = [
+                (f.height, f.power_db, f.level_db, f.floor_db, f.closure, f.silence, f.period)
+                for f in frames
+            ]
+            self._lv = np.concatenate((self._lv, np.array(rows, dtype=np.float64)))
+        st = self._lv_state
+        keys, lips = kernels.level_keys(
+            self._lv,
+            self._lv_base,
+            n_before,
+            self.next_t,
+            -1 if self.L is None else self.L,
+            final,
+            st,
+            self._lv_consts,
+        )
+        t0 = self.next_t
+        ks: list[int] = keys.tolist()
+        self.next_t += len(ks)
+        self.out.extend(ks)
+        self.lo, self.hi = float(st[kernels.LS_LO]), float(st[kernels.LS_HI])
+        fr, b = self.frames, self.base
+        out = [
+            (fr[t - b], k, lip)
+            for t, k, lip in zip(range(t0, self.next_t), ks, lips.tolist(), strict=True)
+        ]
+        self._trim()
+        keep = max(0, self.next_t - 2) - self._lv_base
+        if keep > 0:
+            self._lv = self._lv[keep:]
+            self._lv_base += keep
         return out
 
     def _emit(self) -> tuple[EltFrame, int, float]:
@@ -351,8 +385,6 @@ class LimitedFilter:
         self.next_t += 1
         f = self.frames[t - self.base]
         lip = min(1.0, max(0.0, (f.height - self.lo) / max(self.hi - self.lo, 1e-9)))
-        if self.levels and self._below_floor(f):
-            lip = 0.0
         return f, key, lip
 
     def _trim(self) -> None:

@@ -32,7 +32,10 @@ from typing import Any, TextIO
 #: Groups of :data:`lipstream.core.kernels.WARM_UP_STEPS` that can compile in separate
 #: processes: ``analyse_rows`` with its callees (about 5 s of CPU, cold) and the rest
 #: (about 3 s).
-PLAN: tuple[tuple[str, ...], ...] = (("analyse_rows",), ("track", "viseme_cues", "elt_decimate"))
+PLAN: tuple[tuple[str, ...], ...] = (
+    ("analyse_rows",),
+    ("track", "viseme_cues", "elt_decimate", "level_keys"),
+)
 
 
 def _cached(dispatcher: Any) -> bool | None:
