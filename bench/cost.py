@@ -72,7 +72,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("LipHeightTracker.push", "core/lipheight.py", "push"),
     ("  kernels.track (compiled)", "core/kernels.py", "track"),
     ("EltStage.push", "core/lipheight.py", "push"),
-    ("  kernels.elt_decimate (compiled)", "core/kernels.py", "elt_decimate"),
+    ("  kernels.elt_push (compiled)", "core/kernels.py", "elt_push"),
     ("LimitedFilter.push_many", "core/streaming.py", "push_many"),
     ("  kernels.level_keys (compiled)", "core/kernels.py", "level_keys"),
     ("VisemeStage.observe", "core/visemes.py", "observe"),

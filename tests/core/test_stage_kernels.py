@@ -1,6 +1,6 @@
 """The compiled per-frame stages equal the plain Python ones they replaced, on real audio.
 
-``ReferenceEltStage`` is ``lipheight.EltStage`` as it was before ``kernels.elt_decimate``
+``ReferenceEltStage`` is ``lipheight.EltStage`` as it was before ``kernels.elt_push``
 (lists per field, one frame at a time) and ``ReferenceLevelFilter`` the ``keys="levels"``
 rule of ``streaming.LimitedFilter`` before ``kernels.level_keys``, kept here as the
 references: the compiled stages must give the same frames, field for field and bit for
@@ -221,14 +221,37 @@ def test_numpy_summation_order() -> None:
     assert any(sum(a[lo : lo + 9].tolist()) != float(np.sum(a[lo : lo + 9])) for lo in range(200))
 
 
-def test_elt_decimate_checks_its_inputs() -> None:
-    one = np.ones(4)
+def test_elt_push_checks_its_inputs() -> None:
+    one, yes, per = np.ones(4), np.ones(4, np.bool_), np.ones(4, np.int64)
+    bands = np.ones((4, 2))
+    params = np.array([24, 100, 2, 2, 2], np.int64)
+
+    def push(buf_cap: int = 8, prm: np.ndarray = params, **kw: Any) -> None:
+        cols = [kw.get(name, one) for name in ("f1", "f2", "db", "lr", "hr", "f0", "vo", "lev")]
+        kernels.elt_push(
+            np.zeros((kernels.ELT_FIELDS, buf_cap)),
+            np.zeros((buf_cap, 2)),
+            np.zeros(kernels.ELT_STATE, np.int64),
+            prm,
+            -1,
+            one,
+            yes,
+            yes,
+            per,
+            *cols,
+            kw.get("flo", one),
+            kw.get("bands", bands),
+        )
+
+    push()  # consistent
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.elt_decimate(one, one[:3], one, 0, 0, 24, 100, 2, 2, 2, -1)
+        push(buf_cap=3)  # no room for the frames
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.elt_decimate(one, one, one, 0, 0, 24, 100, 100, 2, 100, -1)  # window > 128
-    with pytest.raises(ValueError, match="no longer held"):
-        kernels.elt_decimate(one, one, one, 50, 0, 24, 100, 2, 2, 2, 1)  # frame 0 dropped
+        push(f0=one[:3])
+    with pytest.raises(ValueError, match="inconsistent"):
+        push(bands=np.ones((4, 3)))  # bands wider than the buffer's
+    with pytest.raises(ValueError, match="inconsistent"):
+        push(prm=np.array([24, 100, 100, 2, 100], np.int64))  # window > 128 frames
 
 
 class ReferenceLevelFilter:
@@ -323,8 +346,11 @@ class ReferenceLevelFilter:
         return f, key, lip
 
 
-def elt_pushes(x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[list[EltFrame]]:
-    """The ELT frames of each push (the last: the flush), as a Session makes them."""
+def elt_pushes(
+    x: np.ndarray, sr: int, p: Params, sizes: list[int]
+) -> list[tuple[list[EltFrame], np.ndarray]]:
+    """The ELT frames and their fields of each push (the last: the flush), as a Session
+    makes them."""
     framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
     pushes = []
     pos = 0
@@ -332,11 +358,12 @@ def elt_pushes(x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[list
         if pos >= x.size:
             break
         feats = formants.analyse(framer.push(x[pos : pos + s]), sr, p.lpc_cutoff_hz, p.lpc_order)
-        pushes.append(elt.push(tracker.push(feats), feats))
+        pushes.append((elt.push(tracker.push(feats), feats), elt.fields))
         pos += s
     feats = formants.analyse(framer.flush(), sr, p.lpc_cutoff_hz, p.lpc_order)
     n_out = output_frames(framer.total, sr, p.fps)
-    pushes.append(elt.push(tracker.push(feats), feats, final_total=n_out))
+    pushes.append((elt.push(tracker.push(feats), feats, final_total=n_out), elt.fields))
+    assert all(lipheight.elt_fields(f).tobytes() == a.tobytes() for f, a in pushes)
     return pushes
 
 
@@ -353,10 +380,16 @@ def test_level_keys_equal_python(
         p = make_params(sample_rate=sr, fps=fps)
         assert p.keys == "levels"
         pushes = elt_pushes(x, sr, p, chunk_sizes(x.size, how, rng))
-        for la in (0, 1, p.lookahead_frames, 3, None):
+        for la, with_fields in (
+            (0, True),
+            (1, False),
+            (p.lookahead_frames, True),
+            (3, True),
+            (None, True),
+        ):
             got_f, ref_f = LimitedFilter(p, la), ReferenceLevelFilter(p, la)
-            for part in pushes:
-                got = got_f.push_many(part)
+            for part, cols in pushes:
+                got = got_f.push_many(part, cols if with_fields else None)
                 ref = [d for f in part for d in ref_f.push(f)]
                 assert [(f.index, k, repr(v)) for f, k, v in got] == [
                     (f.index, k, repr(v)) for f, k, v in ref
@@ -364,7 +397,7 @@ def test_level_keys_equal_python(
                 assert all(type(k) is int and type(v) is float for _, k, v in got)
             got, ref = got_f.flush(), ref_f.flush()
             assert [(f.index, k, v) for f, k, v in got] == [(f.index, k, v) for f, k, v in ref]
-            assert got_f.next_t == ref_f.next_t == sum(map(len, pushes))
+            assert got_f.next_t == ref_f.next_t == sum(len(part) for part, _ in pushes)
             assert (got_f.lo, got_f.hi) == (ref_f.lo, ref_f.hi)
             assert set(ref_f.out) == {0, 1, 2}  # every drawing occurs
 
@@ -373,7 +406,7 @@ def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) 
     """``push`` frame by frame gives what ``push_many`` gives."""
     x, sr = natural_speech
     p = make_params(sample_rate=sr)
-    frames = [f for part in elt_pushes(x, sr, p, [x.size]) for f in part]
+    frames = [f for part, _ in elt_pushes(x, sr, p, [x.size]) for f in part]
     a, b = LimitedFilter(p, 1), LimitedFilter(p, 1)
     one = [d for f in frames for d in a.push(f)] + a.flush()
     many = b.push_many(frames[:100]) + b.push_many(frames[100:]) + b.flush()
@@ -382,9 +415,9 @@ def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) 
 
 
 def test_level_keys_checks_its_inputs() -> None:
-    fields, st, c = np.zeros((3, kernels.LEVEL_FIELDS)), np.zeros(4), np.zeros(6)
+    fields, st, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(4), np.zeros(6)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields[:, :5], 0, 0, 0, 1, False, st, c)
+        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c)
     with pytest.raises(ValueError, match="inconsistent"):
         kernels.level_keys(fields, 5, 5, 5, 1, False, st, c)  # frame 3 not held
     with pytest.raises(ValueError, match="inconsistent"):

@@ -755,85 +755,175 @@ def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
     return res
 
 
-@_jit
-def elt_decimate(
-    height: FloatArray,
-    closure: FloatArray,
-    silence: FloatArray,
-    base: int,
-    next_out: int,
-    fps: int,
-    rate: int,
-    half: int,
-    cue: int,
-    reach: int,
-    final_total: int,
-) -> tuple[npt.NDArray[np.int64], FloatArray, BoolArray, BoolArray]:
-    """``lipheight.EltStage``'s output frames from the 100 Hz frames held.
+#: Columns of an ELT frame's fields (``elt_push``'s buffer and output, ``level_keys``'s
+#: input), in the order of ``lipheight.EltFrame``'s fields after ``index``: the smoothed
+#: height, closure and silence (0/1), Table 1 period, F1, F2, band power (dB), low and
+#: high band ratios, F0, voicing, speech level and noise floor (dB).
+(
+    E_HEIGHT,
+    E_CLOSURE,
+    E_SILENCE,
+    E_PERIOD,
+    E_F1,
+    E_F2,
+    E_POWER_DB,
+    E_LOW_RATIO,
+    E_HIGH_RATIO,
+    E_F0,
+    E_VOICING,
+    E_LEVEL_DB,
+    E_FLOOR_DB,
+) = range(13)
+ELT_FIELDS = 13
+#: Slots of ``elt_push``'s state: 100 Hz frames held in the buffer, the 100 Hz index of
+#: the first one, the next output frame.
+ES_HELD, ES_BASE, ES_NEXT_OUT = range(3)
+ELT_STATE = 3
 
-    ``height``, ``closure``, ``silence`` (h,): the held frames ``base .. base + h - 1``
-    (flags as 0/1).  Output frame ``i`` (from ``next_out``) reads 100 Hz frame
-    ``j = floor(rate · i / fps)``: the mean of the heights ``j ± half`` (in numpy's
-    summation order), whether any frame of ``j ± cue`` is closed and whether all of
-    them are silent.  Without ``final_total`` (< 0) it is emitted once frame
+
+@_jit
+def elt_push(
+    buf: FloatArray,
+    band_buf: FloatArray,
+    state: npt.NDArray[np.int64],
+    params: npt.NDArray[np.int64],
+    final_total: int,
+    height: FloatArray,
+    closure: BoolArray,
+    silence: BoolArray,
+    period: npt.NDArray[np.int64],
+    f1: FloatArray,
+    f2: FloatArray,
+    power_db: FloatArray,
+    low_ratio: FloatArray,
+    high_ratio: FloatArray,
+    f0: FloatArray,
+    voicing: FloatArray,
+    level_db: FloatArray,
+    floor_db: FloatArray,
+    bands: FloatArray,
+) -> tuple[FloatArray, npt.NDArray[np.float32]]:
+    """``lipheight.EltStage.push``: add ``m`` 100 Hz frames, return the output frames due.
+
+    ``buf`` (ELT_FIELDS, cap) and ``band_buf`` (cap, B) hold the frames ``base ..
+    base + held - 1`` (``state``: ES_* slots, updated in place; ``cap`` ≥ held + m).
+    ``params``: fps, the analysis rate (100), the smoothing half-width, the cue
+    half-width ``a`` and the reach ``max(half, a)``.  Output frame ``i`` (from
+    ``next_out``) reads 100 Hz frame ``j = floor(rate · i / fps)``: the mean of the
+    heights ``j ± half`` (in numpy's summation order, so it equals ``np.mean``), whether
+    any frame of ``j ± a`` is closed and whether all of them are silent, and frame
+    ``j``'s other fields.  Without ``final_total`` (< 0) it is due once frame
     ``j + reach`` is held; with it, every ``i < final_total``, ``j`` and the
-    neighbourhoods clipped to the frames there are.  Returns the position of ``j`` in
-    the held arrays, the height, closure and silence of each output frame (m,).
+    neighbourhoods clipped to the frames there are.  Frames no later output reads are
+    then dropped.  Returns the fields (n, ELT_FIELDS) and the bands (n, B, float32) of
+    the ``n`` output frames.
     """
-    h = height.shape[0]
+    m = height.shape[0]
+    nb = bands.shape[1]
+    held, base, next_out = state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT]
+    fps, rate, half, cue, reach = params[0], params[1], params[2], params[3], params[4]
     # numba does not check bounds: the shapes are checked here, once.
     if (
-        closure.shape[0] != h
-        or silence.shape[0] != h
-        or fps <= 0
+        buf.shape[0] != ELT_FIELDS
+        or held < 0
         or base < 0
         or next_out < 0
+        or buf.shape[1] < held + m
+        or band_buf.shape[0] < buf.shape[1]
+        or band_buf.shape[1] != nb
+        or bands.shape[0] != m
+        or closure.shape[0] != m
+        or silence.shape[0] != m
+        or period.shape[0] != m
+        or f1.shape[0] != m
+        or f2.shape[0] != m
+        or power_db.shape[0] != m
+        or low_ratio.shape[0] != m
+        or high_ratio.shape[0] != m
+        or f0.shape[0] != m
+        or voicing.shape[0] != m
+        or level_db.shape[0] != m
+        or floor_db.shape[0] != m
+        or params.shape[0] < 5
+        or fps <= 0
         or half < 0
         or cue < 0
         or reach < max(half, cue)
         or 2 * half + 1 > PAIRWISE_BLOCK
     ):
-        raise ValueError("elt_decimate: inconsistent shapes or parameters")
-    n = base + h
-    m = 0
+        raise ValueError("elt_push: inconsistent shapes or parameters")
+    for q in range(m):
+        c = held + q
+        buf[E_HEIGHT, c] = height[q]
+        buf[E_CLOSURE, c] = 1.0 if closure[q] else 0.0
+        buf[E_SILENCE, c] = 1.0 if silence[q] else 0.0
+        buf[E_PERIOD, c] = period[q]
+        buf[E_F1, c] = f1[q]
+        buf[E_F2, c] = f2[q]
+        buf[E_POWER_DB, c] = power_db[q]
+        buf[E_LOW_RATIO, c] = low_ratio[q]
+        buf[E_HIGH_RATIO, c] = high_ratio[q]
+        buf[E_F0, c] = f0[q]
+        buf[E_VOICING, c] = voicing[q]
+        buf[E_LEVEL_DB, c] = level_db[q]
+        buf[E_FLOOR_DB, c] = floor_db[q]
+        for k in range(nb):
+            band_buf[c, k] = bands[q, k]
+    held += m
+    n = base + held
+    n_out = 0
     while True:
-        i = next_out + m
+        i = next_out + n_out
         j = rate * i // fps
         if final_total < 0:
             if j + reach >= n:
                 break
         elif i >= final_total:
             break
-        m += 1
-    ks = np.empty(m, np.int64)
-    heights = np.empty(m)
-    closed = np.empty(m, np.bool_)
-    silent = np.empty(m, np.bool_)
-    for q in range(m):
+        n_out += 1
+    out = np.empty((n_out, ELT_FIELDS))
+    out_bands = np.empty((n_out, nb), np.float32)
+    hs = buf[E_HEIGHT]
+    for q in range(n_out):
         j = min(rate * (next_out + q) // fps, n - 1)
         lo = max(0, j - half) - base
         hi = min(n, j + half + 1) - base
         clo = max(0, j - cue) - base
         chi = min(n, j + cue + 1) - base
         if j < base or lo < 0 or clo < 0:
-            raise ValueError("elt_decimate: a frame it needs is no longer held")
-        heights[q] = _numpy_sum(height, lo, hi) / (hi - lo)
-        c = False
-        s = True
-        for k in range(clo, chi):
-            c = c or closure[k] != 0.0
-            s = s and silence[k] != 0.0
-        closed[q] = c
-        silent[q] = s
-        ks[q] = j - base
-    return ks, heights, closed, silent
+            raise ValueError("elt_push: a frame it needs is no longer held")
+        k = j - base
+        for col in range(ELT_FIELDS):
+            out[q, col] = buf[col, k]
+        out[q, E_HEIGHT] = _numpy_sum(hs, lo, hi) / (hi - lo)
+        closed = 0.0
+        silent = 1.0
+        for c in range(clo, chi):
+            if buf[E_CLOSURE, c] != 0.0:
+                closed = 1.0
+            if buf[E_SILENCE, c] == 0.0:
+                silent = 0.0
+        out[q, E_CLOSURE] = closed
+        out[q, E_SILENCE] = silent
+        for b in range(nb):
+            out_bands[q, b] = band_buf[k, b]  # (float64 → float32 as numpy rounds)
+    next_out += n_out
+    # drop what no later output frame reads: before floor(rate · next_out / fps) − reach
+    drop = max(0, rate * next_out // fps - reach) - base
+    if drop > 0:
+        drop = min(drop, held)
+        for c in range(held - drop):
+            for col in range(ELT_FIELDS):
+                buf[col, c] = buf[col, c + drop]
+            for b in range(nb):
+                band_buf[c, b] = band_buf[c + drop, b]
+        held -= drop
+        base += drop
+    state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT] = held, base, next_out
+    return out, out_bands
 
 
 # ------------------------------------------------------------ key images by level
-#: Columns of ``level_keys``'s ``fields``: an ELT frame's height, power, speech level and
-#: noise floor (dB), closure and silence flags (0/1) and Table 1 period.
-LV_HEIGHT, LV_POWER_DB, LV_LEVEL_DB, LV_FLOOR_DB, LV_CLOSURE, LV_SILENCE, LV_PERIOD = range(7)
-LEVEL_FIELDS = 7
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
 #: (0 before the first) and whether the previous frame was a closing dip (0/1).
 LS_LO, LS_HI, LS_PREV, LS_PREV_DIP = range(4)
@@ -863,12 +953,12 @@ def level_keys(
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10) over one push.
 
-    ``fields`` (h, LEVEL_FIELDS): the ELT frames ``first .. first + h - 1`` (LV_*
-    columns), of which ``n_before ..`` arrive now, one after another; they must include
-    frame ``next_t - 2`` (or 0) onwards.  As each arrives it widens the running range
-    (if its height is finite and its power above the absolute floor), then every frame
-    ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none until
-    ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    ``fields`` (h, ELT_FIELDS): the ELT frames ``first .. first + h - 1`` (E_* columns,
+    as ``elt_push`` gives them), of which ``n_before ..`` arrive now, one after another;
+    they must include frame ``next_t - 2`` (or 0) onwards.  As each arrives it widens the
+    running range (if its height is finite and its power above the absolute floor), then
+    every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
+    until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
@@ -876,7 +966,7 @@ def level_keys(
     n_total = first + h
     # numba does not check bounds: the shapes are checked here, once.
     if (
-        fields.shape[1] < LEVEL_FIELDS
+        fields.shape[1] < ELT_FIELDS
         or state.shape[0] < LEVEL_STATE
         or consts.shape[0] < LEVEL_CONSTS
         or first < 0
@@ -898,9 +988,9 @@ def level_keys(
     while True:
         if a < n_total:  # frame a arrives
             fa = fields[a - first]
-            if math.isfinite(fa[LV_HEIGHT]) and fa[LV_POWER_DB] >= abs_floor:
-                state[LS_LO] = min(state[LS_LO], fa[LV_HEIGHT])
-                state[LS_HI] = max(state[LS_HI], fa[LV_HEIGHT])
+            if math.isfinite(fa[E_HEIGHT]) and fa[E_POWER_DB] >= abs_floor:
+                state[LS_LO] = min(state[LS_LO], fa[E_HEIGHT])
+                state[LS_HI] = max(state[LS_HI], fa[E_HEIGHT])
             a += 1
             n = a
             if lookahead < 0:
@@ -916,13 +1006,13 @@ def level_keys(
         span = max(hi - lo, 1e-9)
         while t <= last:
             f = fields[t - first]
-            pdb = f[LV_POWER_DB]
-            rel = pdb - f[LV_LEVEL_DB]
-            closure = f[LV_CLOSURE] != 0.0
-            db1 = fields[max(t - 1, 0) - first, LV_POWER_DB]
-            db2 = fields[max(t - 2, 0) - first, LV_POWER_DB]
+            pdb = f[E_POWER_DB]
+            rel = pdb - f[E_LEVEL_DB]
+            closure = f[E_CLOSURE] != 0.0
+            db1 = fields[max(t - 1, 0) - first, E_POWER_DB]
+            db2 = fields[max(t - 2, 0) - first, E_POWER_DB]
             nxt = t if lookahead == 0 else min(t + 1, n - 1)
-            dbn = fields[nxt - first, LV_POWER_DB]
+            dbn = fields[nxt - first, E_POWER_DB]
             low = db1  # min(db1, db2, dbn) as Python takes it (a NaN first stays)
             if db2 < low:
                 low = db2
@@ -937,24 +1027,24 @@ def level_keys(
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
             below = not pdb >= abs_floor  # (NaN: below)
             pause = (
-                f[LV_SILENCE] != 0.0
-                or f[LV_PERIOD] == 2.0
+                f[E_SILENCE] != 0.0
+                or f[E_PERIOD] == 2.0
                 or rel <= consts[LC_PAUSE_REL]
-                or pdb - f[LV_FLOOR_DB] <= consts[LC_PAUSE_OVER_FLOOR]
+                or pdb - f[E_FLOOR_DB] <= consts[LC_PAUSE_OVER_FLOOR]
                 or below
             )
             v = 0
             if not (pause or closed):
-                v = 2 if (f[LV_HEIGHT] - lo) / span >= open_level else 1
+                v = 2 if (f[E_HEIGHT] - lo) / span >= open_level else 1
                 prev = int(state[LS_PREV])
                 if lookahead != 0 and (prev == 1 or prev == 2) and v != prev and t + 1 < n:
-                    hn = fields[t + 1 - first, LV_HEIGHT]
+                    hn = fields[t + 1 - first, E_HEIGHT]
                     v_next = 2 if (hn - lo) / span >= open_level else 1
                     if v_next != v:
                         v = prev
             state[LS_PREV] = v
             keys[m] = v
-            lip = (f[LV_HEIGHT] - lo) / span  # clipped to 0..1 as min(1, max(0, .)) does
+            lip = (f[E_HEIGHT] - lo) / span  # clipped to 0..1 as min(1, max(0, .)) does
             lips[m] = 0.0 if below or not lip > 0.0 else (lip if lip < 1.0 else 1.0)
             m += 1
             t += 1
@@ -993,13 +1083,18 @@ def _warm_viseme_cues() -> None:
 
 
 def _warm_level_keys() -> None:
-    fields = np.zeros((1, LEVEL_FIELDS))
+    fields = np.zeros((1, ELT_FIELDS))
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
 
 
-def _warm_elt_decimate() -> None:
-    one = np.ones(1)
-    elt_decimate(one, one, one, 0, 0, 24, 100, 0, 0, 0, 1)
+def _warm_elt_push() -> None:
+    one, yes, per = np.ones(1), np.ones(1, np.bool_), np.ones(1, np.int64)
+    buf, band_buf = np.zeros((ELT_FIELDS, 1)), np.zeros((1, 1))
+    st, params = np.zeros(ELT_STATE, np.int64), np.array([24, 100, 0, 0, 0], np.int64)
+    elt_push(
+        buf, band_buf, st, params, 1, one, yes, yes, per, one, one, one, one, one, one, one, one,
+        one, np.ones((1, 1)),
+    )  # fmt: skip
 
 
 #: Every kernel by name, with how to compile it (or load it from the cache): a call on
@@ -1008,7 +1103,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
-    "elt_decimate": (elt_decimate, _warm_elt_decimate),
+    "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
 }
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -320,10 +321,11 @@ class EltStage:
     Output frame ``i`` reads 100 Hz frame ``j = floor(100 i / fps)`` and the cue
     neighbourhood ``[j - a, j + a]`` with ``a = floor(50 / fps)``; it is emitted as
     soon as 100 Hz frame ``j + max(half, a)`` exists (``half = smoothing // 2``).
-    Keeps at most ``2 · max(half, a) + 1`` frames of history, as one array of columns
-    (:data:`_ELT_COLUMNS`) and one of bands; the loop over a push's output frames is
-    ``kernels.elt_decimate`` (the mean in numpy's summation order, so the heights are
-    those of ``np.mean``).
+    Keeps at most ``2 · max(half, a) + 1`` frames of history (plus a push's frames), in
+    one array of fields (``kernels.E_*`` rows) and one of bands; a push is one
+    ``kernels.elt_push`` call (the mean in numpy's summation order, so the heights are
+    ``np.mean``'s).  :attr:`fields` holds the fields of the frames the last push
+    returned, for stages that read them as an array (``LimitedFilter.push_many``).
     """
 
     def __init__(self, p: Params) -> None:
@@ -331,94 +333,97 @@ class EltStage:
         self.half = p.smoothing // 2
         self.a = ANALYSIS_RATE_HZ // (2 * p.fps)
         self.reach = max(self.half, self.a)
-        self.next_out = 0
-        self._base = 0  # 100 Hz index of the first frame held
-        self._cols: FloatArray = np.zeros((len(_ELT_COLUMNS), 0))  # held frames' fields
-        self._bands: FloatArray | None = None  # held frames' bands (None: none yet)
+        self._params = np.array(
+            [p.fps, ANALYSIS_RATE_HZ, self.half, self.a, self.reach], dtype=np.int64
+        )
+        self._state = np.zeros(kernels.ELT_STATE, dtype=np.int64)
+        #: the buffers' usual size (frames): the history and a few pushes of 100 ms
+        self._capacity = max(64, 4 * self.reach + 8)
+        self._buf: FloatArray = np.zeros((kernels.ELT_FIELDS, 0))
+        self._band_buf: FloatArray | None = None  # (capacity, bands), from the first push
+        #: ``(n, kernels.ELT_FIELDS)``: the fields of the frames the last push returned.
+        self.fields: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
 
     @property
-    def _n(self) -> int:
-        """100 Hz frames received."""
-        return self._base + int(self._cols.shape[1])
+    def next_out(self) -> int:
+        """The index of the next output frame."""
+        return int(self._state[kernels.ES_NEXT_OUT])
 
     def push(
         self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None
     ) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
-        new = np.vstack(
-            (
-                tr.height,
-                tr.closure,
-                tr.silence,
-                tr.period,
-                f.f1,
-                f.f2,
-                power_db(f.band_power),
-                f.low_ratio,
-                f.high_ratio,
-                f.f0,
-                f.voicing,
-                tr.level_db,
-                tr.floor_db,
-            )
-        )
-        cols = self._cols = np.concatenate((self._cols, new), axis=1)
-        fb = np.asarray(f.bands, dtype=np.float64)
-        self._bands = fb if self._bands is None else np.concatenate((self._bands, fb))
-        ks, heights, closure, silence = kernels.elt_decimate(
-            cols[0],
-            cols[1],
-            cols[2],
-            self._base,
-            self.next_out,
-            self.p.fps,
-            ANALYSIS_RATE_HZ,
-            self.half,
-            self.a,
-            self.reach,
-            -1 if final_total is None else final_total,
-        )
+        bands = f.bands
+        m = len(tr.height)
+        need = int(self._state[kernels.ES_HELD]) + m
+        cap = self._buf.shape[1]
+        if self._band_buf is None or cap < need:
+            self._grow(max(need, 2 * cap, self._capacity), bands.shape[1])
+        elif cap > 4 * self._capacity and need <= self._capacity:
+            self._grow(self._capacity, bands.shape[1])  # after a long push: give it back
+        assert self._band_buf is not None
         first = self.next_out
-        self.next_out += ks.shape[0]
-        if not ks.shape[0]:
-            self._trim()
+        fields, out_bands = kernels.elt_push(
+            self._buf,
+            self._band_buf,
+            self._state,
+            self._params,
+            -1 if final_total is None else final_total,
+            tr.height,
+            tr.closure,
+            tr.silence,
+            tr.period,
+            f.f1,
+            f.f2,
+            power_db(f.band_power),
+            f.low_ratio,
+            f.high_ratio,
+            f.f0,
+            f.voicing,
+            tr.level_db,
+            tr.floor_db,
+            bands,
+        )
+        self.fields = fields
+        if not fields.shape[0]:
             return []
-        per, f1, f2, db, lr, hr, f0, vo, lev, flo = cols[3:, ks].tolist()
-        bands = self._bands[ks].astype(np.float32)
-        out = [
-            EltFrame(i, h, c, s, int(pe), a1, a2, d, lr_, hr_, p0, v, le, fl, b)
-            for i, h, c, s, pe, a1, a2, d, lr_, hr_, p0, v, le, fl, b in zip(
-                range(first, self.next_out),
-                heights.tolist(),
-                closure.tolist(),
-                silence.tolist(),
-                per,
-                f1,
-                f2,
-                db,
-                lr,
-                hr,
-                f0,
-                vo,
-                lev,
-                flo,
-                bands,
-                strict=True,
+        return [
+            EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
+            for i, (h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl), b in zip(
+                range(first, first + fields.shape[0]), fields.tolist(), out_bands, strict=True
             )
         ]
-        self._trim()
-        return out
 
-    def _trim(self) -> None:
-        j_next = decimate_index(self.next_out, self.p.fps)
-        drop = max(0, j_next - self.reach) - self._base
-        if drop > 0:
-            self._cols = self._cols[:, drop:]
-            if self._bands is not None:
-                self._bands = self._bands[drop:]
-            self._base += drop
+    def _grow(self, capacity: int, n_bands: int) -> None:
+        """Room for ``capacity`` frames (the held ones kept)."""
+        held = int(self._state[kernels.ES_HELD])
+        buf = np.zeros((kernels.ELT_FIELDS, capacity))
+        buf[:, :held] = self._buf[:, :held]
+        band_buf = np.zeros((capacity, n_bands))
+        if self._band_buf is not None:
+            band_buf[:held] = self._band_buf[:held]
+        self._buf, self._band_buf = buf, band_buf
 
 
-#: The per-frame fields EltStage holds (TrackOut's and FrameFeatures'), in its columns.
-_ELT_COLUMNS = ("h", "cl", "si", "per", "f1", "f2", "db", "lr", "hr", "f0", "vo", "lev", "flo")
+def elt_fields(frames: Sequence[EltFrame]) -> FloatArray:
+    """The fields of ELT frames as ``EltStage.fields`` holds them: ``(n, kernels.ELT_FIELDS)``."""
+    rows = [
+        (
+            f.height,
+            f.closure,
+            f.silence,
+            f.period,
+            f.f1,
+            f.f2,
+            f.power_db,
+            f.low_ratio,
+            f.high_ratio,
+            f.f0,
+            f.voicing,
+            f.level_db,
+            f.floor_db,
+        )
+        for f in frames
+    ]
+    return np.array(rows, dtype=np.float64).reshape(len(rows), kernels.ELT_FIELDS)

@@ -217,7 +217,7 @@ class Session:
             if self.visemes is not None:
                 for ef in part:
                     self.visemes.observe(ef)
-            decided.extend(self.filter.push_many(part))
+            decided.extend(self.filter.push_many(part, self.elt.fields[start : start + len(part)]))
             if len(decided) >= LABEL_BATCH:
                 out.extend(self._frames(decided))
                 decided = []

@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import kernels
-from lipstream.core.lipheight import EltFrame
+from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import EMPH_MID, Params, scale_frames
 
 PRIOR_LO = 0.0
@@ -97,9 +97,9 @@ class LimitedFilter:
         self._limit = 0  # decision horizon of the frame being decided
         self.levels = p.keys == "levels"
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
-        # levels (D10): the fields the rule reads of frames max(0, next_t - 2) .. (rows of
-        # kernels.LV_* columns, from frame _lv_base), its state and constants
-        self._lv: FloatArray = np.zeros((0, kernels.LEVEL_FIELDS))
+        # levels (D10): the fields of frames max(0, next_t - 2) .. (rows of kernels.E_*
+        # columns, from frame _lv_base), the rule's state and constants
+        self._lv: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
         self._lv_base = 0
         self._lv_state = np.zeros(kernels.LEVEL_STATE)
         self._lv_state[kernels.LS_LO] = PRIOR_LO
@@ -307,11 +307,14 @@ class LimitedFilter:
         self._trim()
         return out
 
-    def push_many(self, frames: Sequence[EltFrame]) -> list[tuple[EltFrame, int, float]]:
+    def push_many(
+        self, frames: Sequence[EltFrame], fields: FloatArray | None = None
+    ) -> list[tuple[EltFrame, int, float]]:
         """:meth:`push` for consecutive frames, in order (``keys="levels"``: one
-        ``kernels.level_keys`` call for all of them)."""
+        ``kernels.level_keys`` call for all of them).  ``fields``: the frames' fields as
+        ``EltStage.fields`` holds them (else they are read from the frames)."""
         if self.levels:
-            return self._levels_step(frames, final=False)
+            return self._levels_step(frames, final=False, fields=fields)
         return [d for f in frames for d in self.push(f)]
 
     def flush(self) -> list[tuple[EltFrame, int, float]]:
@@ -326,7 +329,7 @@ class LimitedFilter:
         return out
 
     def _levels_step(
-        self, frames: Sequence[EltFrame], final: bool
+        self, frames: Sequence[EltFrame], final: bool, fields: FloatArray | None = None
     ) -> list[tuple[EltFrame, int, float]]:
         """D10, key images by level (``keys="levels"``), compiled: ``kernels.level_keys``.
 
@@ -342,14 +345,14 @@ class LimitedFilter:
         finite height above the absolute floor widen the normalisation range, so noise
         and faint sounds never make the mouth's widest opening.
         """
+        if not frames and not final:
+            return []
         n_before = self._n()
         if frames:
             self.frames.extend(frames)
-            rows = [
-                (f.height, f.power_db, f.level_db, f.floor_db, f.closure, f.silence, f.period)
-                for f in frames
-            ]
-            self._lv = np.concatenate((self._lv, np.array(rows, dtype=np.float64)))
+            if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
+                fields = elt_fields(frames)
+            self._lv = np.concatenate((self._lv, fields))
         st = self._lv_state
         keys, lips = kernels.level_keys(
             self._lv,

@@ -1,0 +1,225 @@
+"""Per-frame stages, compiled against the Python they replaced: µs per output frame.
+
+    python -m bench.stages [--base REV] [--seconds 60] [--repeats 7]
+                           [--out bench/out/stages.json]
+
+The stages of a base revision (default: where this branch left main) are loaded from git
+(``git show REV:service/lipstream/core/...``) next to today's, and both are timed in the
+same process, interleaved (old, new, old, new, ...), on the same inputs: 16 kHz natural
+corpus recordings (``bench.cost.long_audio``) in 100 ms and 20 ms chunks, default
+:class:`~lipstream.core.session.Session` settings (24 fps, streaming, ``keys="levels"``,
+the default look-ahead).  The machine is shared, so the ratios old / new of one run are
+the result; the absolute figures move with the load.
+
+* ``EltStage.push``: the tracker's output of each chunk in, the ELT frames out.
+* ``LimitedFilter``: the ELT frames of each chunk in (old: ``push`` per frame; new:
+  ``push_many`` with ``EltStage.fields``, as the Session calls it), the decided frames
+  out, then ``flush``.
+* ``Session.push``, all outputs: a whole stream (decode to frames with every output
+  set), old = today's Session with the base revision's EltStage and LimitedFilter put in.
+
+Timer: ``time.perf_counter_ns`` around the stage calls only, median over repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from functools import partial
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from bench.corpus import REPO_ROOT
+from bench.cost import SR, chunks, long_audio, machine
+from lipstream.core import formants, kernels, lipheight, streaming
+from lipstream.core.lipheight import EltFrame
+from lipstream.core.session import Session, SessionConfig, output_frames
+
+
+def base_rev() -> str:
+    out = subprocess.run(
+        ["git", "-C", str(REPO_ROOT), "merge-base", "HEAD", "main"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return out.stdout.strip()
+
+
+def old_module(rev: str, name: str) -> ModuleType:
+    """``lipstream/core/<name>.py`` at ``rev``, as a module of its own."""
+    src = subprocess.run(
+        ["git", "-C", str(REPO_ROOT), "show", f"{rev}:service/lipstream/core/{name}.py"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    spec = importlib.util.spec_from_loader(f"old_{name}", loader=None)
+    assert spec is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # (dataclasses look their module up)
+    exec(compile(src, f"{rev[:8]}:{name}.py", "exec"), mod.__dict__)
+    return mod
+
+
+def old_filter_class(old_streaming: ModuleType) -> type:
+    """The base revision's LimitedFilter, with ``push_many`` as a loop over ``push``
+    (what today's Session calls)."""
+
+    class Old(old_streaming.LimitedFilter):  # type: ignore[misc, name-defined]
+        def push_many(
+            self, frames: Sequence[EltFrame], fields: object = None
+        ) -> list[tuple[EltFrame, int, float]]:
+            return [d for f in frames for d in self.push(f)]
+
+    return Old
+
+
+def old_elt_class(old_lipheight: ModuleType) -> type:
+    """The base revision's EltStage, with an empty ``fields`` (today's Session passes it
+    on to the filter, which then reads the frames)."""
+
+    class Old(old_lipheight.EltStage):  # type: ignore[misc, name-defined]
+        fields = np.zeros((0, kernels.ELT_FIELDS))
+
+    return Old
+
+
+def tracker_pushes(pcm: bytes, chunk_ms: int) -> list[tuple[Any, Any, int | None]]:
+    """(TrackOut, FrameFeatures, final_total) of each chunk, then of the flush."""
+    s = Session(SessionConfig(sample_rate=SR))
+    p = s.params
+    out = []
+    for part in chunks(pcm, chunk_ms):
+        w = s.frame_audio(part)
+        f = formants.analyse(w, SR, p.lpc_cutoff_hz, p.lpc_order)
+        out.append((s.tracker.push(f), f, None))
+    f = formants.analyse(s.framer.flush(), SR, p.lpc_cutoff_hz, p.lpc_order)
+    out.append((s.tracker.push(f), f, output_frames(s.framer.total, SR, p.fps)))
+    return out
+
+
+def time_elt(cls: type, pushes: Sequence[tuple[Any, Any, int | None]]) -> tuple[int, int]:
+    p = Session(SessionConfig(sample_rate=SR)).params
+    st = cls(p)
+    ns = n = 0
+    for tr, f, final in pushes:
+        t = time.perf_counter_ns()
+        got = st.push(tr, f, final_total=final)
+        ns += time.perf_counter_ns() - t
+        n += len(got)
+    return ns, n
+
+
+def time_filter(cls: type, parts: Sequence[tuple[list[EltFrame], Any]]) -> tuple[int, int]:
+    s = Session(SessionConfig(sample_rate=SR))
+    filt = cls(s.params, s.filter.L)
+    ns = n = 0
+    for part, fields in parts:
+        t = time.perf_counter_ns()
+        got = filt.push_many(part, fields)
+        ns += time.perf_counter_ns() - t
+        n += len(got)
+    t = time.perf_counter_ns()
+    n += len(filt.flush())
+    return ns + time.perf_counter_ns() - t, n
+
+
+def time_session(
+    parts: Sequence[bytes], elt_cls: type | None, filt_cls: type | None
+) -> tuple[int, int]:
+    s = Session(SessionConfig(sample_rate=SR))
+    if elt_cls is not None:
+        s.elt = elt_cls(s.params)
+    if filt_cls is not None:
+        s.filter = filt_cls(s.params, s.filter.L)
+    t = time.perf_counter_ns()
+    n = sum(len(s.push(p)) for p in parts) + len(s.flush())
+    return time.perf_counter_ns() - t, n
+
+
+def compare(
+    label: str, old: Callable[[], tuple[int, int]], new: Callable[[], tuple[int, int]], reps: int
+) -> dict[str, Any]:
+    old(), new()  # warm-up
+    t_old, t_new = [], []
+    for _ in range(reps):
+        ns, n_old = old()
+        t_old.append(ns)
+        ns, n_new = new()
+        t_new.append(ns)
+    assert n_old == n_new, (label, n_old, n_new)
+    o = statistics.median(t_old) / 1000.0 / n_new
+    w = statistics.median(t_new) / 1000.0 / n_new
+    row = {"stage": label, "frames": n_new, "old_us": o, "new_us": w, "ratio": o / w}
+    print(f"{label:40s} {o:8.2f} → {w:8.2f} µs/frame  (× {o / w:.2f})", file=sys.stderr)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--base", default=None, help="revision to compare with (default: merge-base)")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "stages.json")
+    args = ap.parse_args(argv)
+    rev = args.base or base_rev()
+    kernels.warm_up()
+    old_elt = old_elt_class(old_module(rev, "lipheight"))
+    old_filter = old_filter_class(old_module(rev, "streaming"))
+    pcm = long_audio(args.seconds).tobytes()
+    seconds = len(pcm) / 2 / SR
+    rows = []
+    for ms in (100, 20):
+        pushes = tracker_pushes(pcm, ms)
+        rows.append(
+            compare(
+                f"EltStage.push, {ms} ms chunks",
+                partial(time_elt, old_elt, pushes),
+                partial(time_elt, lipheight.EltStage, pushes),
+                args.repeats,
+            )
+        )
+        parts = []
+        elt = lipheight.EltStage(Session(SessionConfig(sample_rate=SR)).params)
+        for tr, f, final in pushes:
+            parts.append((elt.push(tr, f, final_total=final), elt.fields))
+        rows.append(
+            compare(
+                f"LimitedFilter (levels), {ms} ms chunks",
+                partial(time_filter, old_filter, parts),
+                partial(time_filter, streaming.LimitedFilter, parts),
+                args.repeats,
+            )
+        )
+        audio = chunks(pcm, ms)
+        rows.append(
+            compare(
+                f"Session.push all outputs, {ms} ms chunks",
+                partial(time_session, audio, old_elt, old_filter),
+                partial(time_session, audio, None, None),
+                args.repeats,
+            )
+        )
+    for r in rows:
+        r["fps"] = 24
+        r["ms_per_audio_s_old"] = r["old_us"] * r["frames"] / 1000.0 / seconds
+        r["ms_per_audio_s_new"] = r["new_us"] * r["frames"] / 1000.0 / seconds
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
+        json.dumps({"machine": machine(), "base": rev, "seconds": seconds, "rows": rows}, indent=1)
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
