@@ -15,8 +15,12 @@ the result; the absolute figures move with the load.
 * ``LimitedFilter``: the ELT frames of each chunk in (old: ``push`` per frame; new:
   ``push_many`` with ``EltStage.fields``, as the Session calls it), the decided frames
   out, then ``flush``.
+* sets: the output-set fields of each push's frames, and of 8 and 100 frames per call
+  (old: ``sets.frame_fields`` per frame; new: ``sets.frame_fields_many``; the Session
+  takes the second from ``session.SETS_MANY_FROM`` frames at once).
 * ``Session.push``, all outputs: a whole stream (decode to frames with every output
-  set), old = today's Session with the base revision's EltStage and LimitedFilter put in.
+  set), old = today's Session with the base revision's EltStage and LimitedFilter put in
+  (the sets are today's in both).
 
 Timer: ``time.perf_counter_ns`` around the stage calls only, median over repeats.
 """
@@ -40,7 +44,7 @@ import numpy as np
 
 from bench.corpus import REPO_ROOT
 from bench.cost import SR, chunks, long_audio, machine
-from lipstream.core import formants, kernels, lipheight, streaming
+from lipstream.core import formants, kernels, lipheight, sets, streaming
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.session import Session, SessionConfig, output_frames
 
@@ -147,6 +151,29 @@ def time_session(
     return time.perf_counter_ns() - t, n
 
 
+def session_pushes(parts: Sequence[bytes]) -> list[list[tuple[str | None, int, float]]]:
+    """(viseme, key, lip height) of the frames of each push of a default Session."""
+    s = Session(SessionConfig(sample_rate=SR))
+    out = [s.push(p) for p in parts] + [s.flush()]
+    return [[(f.extra.get("viseme"), f.key, f.lip_height) for f in fr] for fr in out]
+
+
+def time_sets(
+    many: bool, pushes: Sequence[Sequence[tuple[str | None, int, float]]]
+) -> tuple[int, int]:
+    outputs = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
+    ns = n = 0
+    for items in pushes:
+        t = time.perf_counter_ns()
+        if many:
+            got = sets.frame_fields_many(items, outputs)
+        else:
+            got = [sets.frame_fields(v, k, h, outputs) for v, k, h in items]
+        ns += time.perf_counter_ns() - t
+        n += len(got)
+    return ns, n
+
+
 def compare(
     label: str, old: Callable[[], tuple[int, int]], new: Callable[[], tuple[int, int]], reps: int
 ) -> dict[str, Any]:
@@ -202,11 +229,32 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
         audio = chunks(pcm, ms)
+        decided = session_pushes(audio)
+        rows.append(
+            compare(
+                f"sets (frame_fields), {ms} ms chunks",
+                partial(time_sets, False, decided),
+                partial(time_sets, True, decided),
+                args.repeats,
+            )
+        )
         rows.append(
             compare(
                 f"Session.push all outputs, {ms} ms chunks",
                 partial(time_session, audio, old_elt, old_filter),
                 partial(time_session, audio, None, None),
+                args.repeats,
+            )
+        )
+    # the sets over many frames per call (a whole file, or many sessions' frames at once)
+    flat = [x for push in decided for x in push]
+    for size in (8, 100):
+        batches = [flat[i : i + size] for i in range(0, len(flat), size)]
+        rows.append(
+            compare(
+                f"sets (frame_fields), {size} frames per call",
+                partial(time_sets, False, batches),
+                partial(time_sets, True, batches),
                 args.repeats,
             )
         )

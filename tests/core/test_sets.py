@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
+import numpy as np
 import pytest
 
 from lipstream.core import sets
@@ -159,3 +161,36 @@ def test_a_broken_table_is_our_bug(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.undo()
         sets.tables.cache_clear()
     assert sets.tables().oculus  # the real tables load again
+
+
+def test_frame_fields_many_equals_frame_fields() -> None:
+    """The array form gives the same JSON, character for character, for every class
+    (and none), key and lip height on a 4-decimal grid (every third step: the rounding
+    halves of the weights included), and for a run of real-looking frames."""
+
+    outputs = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
+    lips = [round(i * 1e-4, 4) for i in range(0, 10001, 3)] + [1.0, 0.5, 0.0]
+    items = [(v, k, h) for v in (*sets.VISEMES, None) for k in sets.KEYS for h in lips]
+    got = sets.frame_fields_many(items, outputs)
+    ref = [sets.frame_fields(v, k, h, outputs) for v, k, h in items]
+    assert json.dumps(got) == json.dumps(ref)
+    for chosen in (frozenset({"oculus"}), frozenset({"arkit", "viseme"}), frozenset()):
+        assert sets.frame_fields_many(items[:500], chosen) == [
+            sets.frame_fields(v, k, h, chosen) for v, k, h in items[:500]
+        ]
+    assert sets.frame_fields_many([], outputs) == []
+    with pytest.raises(InvalidInput, match="key=3"):
+        sets.frame_fields_many([("closed", 0, 0.1), ("closed", 3, 0.1)], outputs)
+    with pytest.raises(InvalidInput, match="lip_height=nan"):
+        sets.frame_fields_many([("closed", 0, math.nan)], outputs)
+
+
+def test_round_many_is_pythons_round() -> None:
+    """Including the values numpy's rint(x · 10⁴) / 10⁴ rounds otherwise."""
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.random(100_000), np.arange(20001) / 20000.0, -rng.random(1000)])
+    want = [round(v, 4) for v in x.tolist()]
+    assert [repr(v) for v in sets._round_many(x).tolist()] == [repr(v) for v in want]
+    naive = (np.rint(x * 1e4) / 1e4).tolist()
+    assert naive != want  # the case the fallback is there for exists on these values

@@ -103,6 +103,10 @@ class SessionConfig:
 
 #: Decided frames labelled per viseme step (one model evaluation).
 LABEL_BATCH = 256
+#: From this many frames at once the output sets are computed as arrays
+#: (``sets.frame_fields_many``, the same fields); below, numpy's cost per call outweighs
+#: it (bench/stages.py: about 4× faster per frame at 100 frames, 3× slower at 1).
+SETS_MANY_FROM = 8
 
 
 def _round_lip(lip: float) -> float:
@@ -232,17 +236,24 @@ class Session:
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels = self.visemes.label_many(rounded)
+        items = [(viseme, key, lip) for (_, key, lip), viseme in zip(rounded, labels, strict=True)]
+        if len(items) >= SETS_MANY_FROM:
+            extras = sets.frame_fields_many(items, self._derived)
+        else:
+            extras = [sets.frame_fields(v, k, h, self._derived) for v, k, h in items]
         return [
-            self._frame(d.index, key, lip, viseme)
-            for (d, key, lip), viseme in zip(rounded, labels, strict=True)
+            self._frame(d.index, key, lip, extra)
+            for (d, key, lip), extra in zip(rounded, extras, strict=True)
         ]
 
-    def _frame(self, i: int, key: int, lip: float, viseme: str | None = None) -> Frame:
+    def _frame(self, i: int, key: int, lip: float, extra: dict[str, Any] | None = None) -> Frame:
         """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
-        its viseme (None where unknown: no viseme stage, or the paper's reference)."""
+        its derived fields (None: those of no viseme, as without a viseme stage or for the
+        paper's reference)."""
         p = self.params
         derived = self._derived
-        extra = sets.frame_fields(viseme, key, lip, derived) if derived else {}
+        if extra is None:
+            extra = sets.frame_fields(None, key, lip, derived) if derived else {}
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),

@@ -42,11 +42,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
 
 from lipstream.core.errors import InvalidInput, LipstreamError
 
@@ -124,6 +127,12 @@ class Tables:
     live2d_form: str
     #: row → mouth form, −1 .. +1.
     form: Mapping[str, float]
+    #: The tables as arrays, rows in ROWS order (for :func:`frame_fields_many`): Oculus
+    #: low and high profiles (rows, 15), ARKit base and gain (rows, names).
+    oculus_low: npt.NDArray[np.float64]
+    oculus_high: npt.NDArray[np.float64]
+    arkit_base: npt.NDArray[np.float64]
+    arkit_gain: npt.NDArray[np.float64]
 
 
 def _load(name: str) -> Any:
@@ -219,6 +228,10 @@ def tables() -> Tables:
         live2d_open=str(l2["open_parameter"]),
         live2d_form=str(l2["form_parameter"]),
         form=form,
+        oculus_low=np.array([oculus[r][0] for r in ROWS]),
+        oculus_high=np.array([oculus[r][1] for r in ROWS]),
+        arkit_base=np.array([[b for b, _ in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
+        arkit_gain=np.array([[g for _, g in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
     )
 
 
@@ -347,3 +360,88 @@ def frame_fields(
         t = tables()
         out["live2d"] = {t.live2d_open: round(h, WEIGHT_DECIMALS), t.live2d_form: t.form[row]}
     return out
+
+
+# ------------------------------------------------------------------ many frames at once
+#: ``x · 10^WEIGHT_DECIMALS`` this close to a half is rounded by Python's round() (see
+#: :func:`_round_many`); far above numpy's error in ``x · 10^4`` (a few ulps).
+_HALF_MARGIN = 1e-6
+_ROW_INDEX: Final[Mapping[str, int]] = {r: i for i, r in enumerate(ROWS)}
+
+
+def _round_many(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """``round(v, WEIGHT_DECIMALS)`` for every element, exactly as Python rounds.
+
+    numpy rounds ``rint(v · 10⁴) / 10⁴``; where ``v · 10⁴`` is not near a half, rint
+    gives the integer Python's correctly rounded result is made of, and the division
+    (correctly rounded) gives the same double.  Elements near a half, where the error of
+    ``v · 10⁴`` could flip the rounding, are rounded by Python itself.
+    """
+    scaled = x * 10.0**WEIGHT_DECIMALS
+    out: npt.NDArray[np.float64] = np.rint(scaled) / 10.0**WEIGHT_DECIMALS
+    near = np.abs(scaled - np.floor(scaled) - 0.5) < _HALF_MARGIN
+    if near.any():
+        for idx in zip(*np.nonzero(near), strict=True):
+            out[idx] = round(float(x[idx]), WEIGHT_DECIMALS)
+    return out
+
+
+def frame_fields_many(
+    frames: Sequence[tuple[str | None, int, float]], outputs: frozenset[str]
+) -> list[dict[str, Any]]:
+    """:func:`frame_fields` for many ``(viseme, key, lip_height)`` at once: the same
+    dicts (the same floats, bit for bit), with the Oculus and ARKit weights computed as
+    arrays over all the frames (tested against :func:`frame_fields`)."""
+    unknown = sorted(outputs - DEFAULT_OUTPUTS)
+    if unknown:
+        raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
+    checked = [_check(v, k, h) for v, k, h in frames]
+    if not checked:
+        return []
+    t = tables()
+    n = len(checked)
+    rows = np.array([_ROW_INDEX[r] for r, _ in checked], dtype=np.int64)
+    keys = np.array([k for _, k, _ in frames], dtype=np.float64)
+    hs = np.array([h for _, h in checked], dtype=np.float64)
+    # openness(): KEY_BLEND · key / 2 + (1 − KEY_BLEND) · h, in the same order of operations
+    o = (KEY_BLEND * keys / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * hs)[:, None]
+    cols: list[list[Any]] = []
+    names: list[str] = []
+    if "viseme" in outputs:
+        names.append("viseme")
+        cols.append([v for v, _, _ in frames])
+    if "oculus" in outputs:
+        r = _round_many((1.0 - o) * t.oculus_low[rows] + o * t.oculus_high[rows])
+        # _round_to_one: the residue of the (left-to-right) sum onto the first largest
+        top = np.argmax(r, axis=1)
+        at = np.arange(n)
+        r[at, top] = _round_many(r[at, top] + (1.0 - np.cumsum(r, axis=1)[:, -1]))
+        names.append("oculus")
+        cols.append([dict(zip(OCULUS_VISEMES, w, strict=True)) for w in r.tolist()])
+    if "rhubarb" in outputs:
+        names.append("rhubarb")
+        cols.append(
+            [_rhubarb(row, k, h) for (row, h), (_, k, _) in zip(checked, frames, strict=True)]
+        )
+    if "arkit" in outputs:
+        w = t.arkit_base[rows] + t.arkit_gain[rows] * o
+        w = np.where(w <= 0.0, 0.0, np.where(w > 1.0, 1.0, w))
+        if t.arkit_close_jaw is not None:
+            close, jaw = t.arkit_close_jaw
+            w[:, close] = np.where(w[:, jaw] < w[:, close], w[:, jaw], w[:, close])
+        names.append("arkit")
+        cols.append([dict(zip(t.arkit_names, v, strict=True)) for v in _round_many(w).tolist()])
+    if "mouth_form" in outputs:
+        names.append("mouth_form")
+        cols.append([t.form[row] for row, _ in checked])
+    if "live2d" in outputs:
+        names.append("live2d")
+        cols.append(
+            [
+                {t.live2d_open: v, t.live2d_form: t.form[row]}
+                for (row, _), v in zip(checked, _round_many(hs).tolist(), strict=True)
+            ]
+        )
+    if not names:
+        return [{} for _ in frames]
+    return [dict(zip(names, vals, strict=True)) for vals in zip(*cols, strict=True)]
