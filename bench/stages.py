@@ -205,59 +205,48 @@ def main(argv: list[str] | None = None) -> int:
     old_filter = old_filter_class(old_module(rev, "streaming"))
     pcm = long_audio(args.seconds).tobytes()
     seconds = len(pcm) / 2 / SR
-    rows = []
+    cases: list[tuple[str, Callable[[], tuple[int, int]], Callable[[], tuple[int, int]]]] = []
+    decided: list[list[tuple[str | None, int, float]]] = []
     for ms in (100, 20):
         pushes = tracker_pushes(pcm, ms)
-        rows.append(
-            compare(
+        elt = lipheight.EltStage(Session(SessionConfig(sample_rate=SR)).params)
+        parts = [(elt.push(tr, f, final_total=final), elt.fields) for tr, f, final in pushes]
+        audio = chunks(pcm, ms)
+        decided = session_pushes(audio)
+        cases += [
+            (
                 f"EltStage.push, {ms} ms chunks",
                 partial(time_elt, old_elt, pushes),
                 partial(time_elt, lipheight.EltStage, pushes),
-                args.repeats,
-            )
-        )
-        parts = []
-        elt = lipheight.EltStage(Session(SessionConfig(sample_rate=SR)).params)
-        for tr, f, final in pushes:
-            parts.append((elt.push(tr, f, final_total=final), elt.fields))
-        rows.append(
-            compare(
+            ),
+            (
                 f"LimitedFilter (levels), {ms} ms chunks",
                 partial(time_filter, old_filter, parts),
                 partial(time_filter, streaming.LimitedFilter, parts),
-                args.repeats,
-            )
-        )
-        audio = chunks(pcm, ms)
-        decided = session_pushes(audio)
-        rows.append(
-            compare(
+            ),
+            (
                 f"sets (frame_fields), {ms} ms chunks",
                 partial(time_sets, False, decided),
                 partial(time_sets, True, decided),
-                args.repeats,
-            )
-        )
-        rows.append(
-            compare(
+            ),
+            (
                 f"Session.push all outputs, {ms} ms chunks",
                 partial(time_session, audio, old_elt, old_filter),
                 partial(time_session, audio, None, None),
-                args.repeats,
-            )
-        )
+            ),
+        ]
     # the sets over many frames per call (a whole file, or many sessions' frames at once)
     flat = [x for push in decided for x in push]
     for size in (8, 100):
         batches = [flat[i : i + size] for i in range(0, len(flat), size)]
-        rows.append(
-            compare(
+        cases.append(
+            (
                 f"sets (frame_fields), {size} frames per call",
                 partial(time_sets, False, batches),
                 partial(time_sets, True, batches),
-                args.repeats,
             )
         )
+    rows = [compare(label, old, new, args.repeats) for label, old, new in cases]
     for r in rows:
         r["fps"] = 24
         r["ms_per_audio_s_old"] = r["old_us"] * r["frames"] / 1000.0 / seconds

@@ -230,7 +230,7 @@ def test_elt_push_checks_its_inputs() -> None:
         cols = [kw.get(name, one) for name in ("f1", "f2", "db", "lr", "hr", "f0", "vo", "lev")]
         kernels.elt_push(
             np.zeros((kernels.ELT_FIELDS, buf_cap)),
-            np.zeros((buf_cap, 2)),
+            np.zeros((buf_cap, 2), np.float32),
             np.zeros(kernels.ELT_STATE, np.int64),
             prm,
             -1,
@@ -422,3 +422,24 @@ def test_level_keys_checks_its_inputs() -> None:
         kernels.level_keys(fields, 5, 5, 5, 1, False, st, c)  # frame 3 not held
     with pytest.raises(ValueError, match="inconsistent"):
         kernels.level_keys(fields, 0, 1, 2, 1, False, st, c)  # deciding beyond arrivals
+
+
+def test_elt_stage_state_is_bounded(natural_speech: tuple[np.ndarray, int]) -> None:
+    """In 100 ms chunks the buffers never grow; after a long push they shrink back."""
+    x, sr = natural_speech
+    p = make_params(sample_rate=sr)
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
+
+    def feed(w: np.ndarray) -> None:
+        feats = formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
+        elt.push(tracker.push(feats), feats)
+
+    step = sr // 10
+    for i in range(0, x.size // 2, step):
+        feed(framer.push(x[i : i + step]))
+        assert elt._buf.shape[1] == elt._capacity < 30
+    feed(framer.push(np.concatenate([x, x])))  # a long push
+    assert elt._buf.shape[1] > 4 * elt._capacity
+    feed(framer.push(x[:step]))
+    assert elt._buf.shape[1] == elt._capacity
+    assert int(elt._state[kernels.ES_HELD]) <= 2 * elt.reach + 1

@@ -784,7 +784,7 @@ ELT_STATE = 3
 @_jit
 def elt_push(
     buf: FloatArray,
-    band_buf: FloatArray,
+    band_buf: npt.NDArray[np.float32],
     state: npt.NDArray[np.int64],
     params: npt.NDArray[np.int64],
     final_total: int,
@@ -805,7 +805,8 @@ def elt_push(
 ) -> tuple[FloatArray, npt.NDArray[np.float32]]:
     """``lipheight.EltStage.push``: add ``m`` 100 Hz frames, return the output frames due.
 
-    ``buf`` (ELT_FIELDS, cap) and ``band_buf`` (cap, B) hold the frames ``base ..
+    ``buf`` (ELT_FIELDS, cap) and ``band_buf`` (cap, B, float32: the bands are stored
+    rounded as numpy's ``astype(np.float32)`` rounds) hold the frames ``base ..
     base + held - 1`` (``state``: ES_* slots, updated in place; ``cap`` ≥ held + m).
     ``params``: fps, the analysis rate (100), the smoothing half-width, the cue
     half-width ``a`` and the reach ``max(half, a)``.  Output frame ``i`` (from
@@ -906,7 +907,7 @@ def elt_push(
         out[q, E_CLOSURE] = closed
         out[q, E_SILENCE] = silent
         for b in range(nb):
-            out_bands[q, b] = band_buf[k, b]  # (float64 → float32 as numpy rounds)
+            out_bands[q, b] = band_buf[k, b]
     next_out += n_out
     # drop what no later output frame reads: before floor(rate · next_out / fps) − reach
     drop = max(0, rate * next_out // fps - reach) - base
@@ -1089,7 +1090,7 @@ def _warm_level_keys() -> None:
 
 def _warm_elt_push() -> None:
     one, yes, per = np.ones(1), np.ones(1, np.bool_), np.ones(1, np.int64)
-    buf, band_buf = np.zeros((ELT_FIELDS, 1)), np.zeros((1, 1))
+    buf, band_buf = np.zeros((ELT_FIELDS, 1)), np.zeros((1, 1), np.float32)
     st, params = np.zeros(ELT_STATE, np.int64), np.array([24, 100, 0, 0, 0], np.int64)
     elt_push(
         buf, band_buf, st, params, 1, one, yes, yes, per, one, one, one, one, one, one, one, one,

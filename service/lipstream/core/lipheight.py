@@ -337,10 +337,11 @@ class EltStage:
             [p.fps, ANALYSIS_RATE_HZ, self.half, self.a, self.reach], dtype=np.int64
         )
         self._state = np.zeros(kernels.ELT_STATE, dtype=np.int64)
-        #: the buffers' usual size (frames): the history and a few pushes of 100 ms
-        self._capacity = max(64, 4 * self.reach + 8)
+        #: the buffers' usual size (frames): the history and a push of up to 120 ms
+        self._capacity = 2 * self.reach + 1 + 12
         self._buf: FloatArray = np.zeros((kernels.ELT_FIELDS, 0))
-        self._band_buf: FloatArray | None = None  # (capacity, bands), from the first push
+        # (capacity, bands) float32, as EltFrame.bands (from the first push)
+        self._band_buf: npt.NDArray[np.float32] | None = None
         #: ``(n, kernels.ELT_FIELDS)``: the fields of the frames the last push returned.
         self.fields: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
 
@@ -400,7 +401,7 @@ class EltStage:
         held = int(self._state[kernels.ES_HELD])
         buf = np.zeros((kernels.ELT_FIELDS, capacity))
         buf[:, :held] = self._buf[:, :held]
-        band_buf = np.zeros((capacity, n_bands))
+        band_buf = np.zeros((capacity, n_bands), np.float32)
         if self._band_buf is not None:
             band_buf[:held] = self._band_buf[:held]
         self._buf, self._band_buf = buf, band_buf
