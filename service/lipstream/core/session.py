@@ -105,7 +105,7 @@ class SessionConfig:
 LABEL_BATCH = 256
 #: From this many frames at once the output sets are computed as arrays
 #: (``sets.frame_fields_many``, the same fields); below, numpy's cost per call outweighs
-#: it (bench/stages.py: about 4× faster per frame at 100 frames, 3× slower at 1).
+#: it (bench/stages.py: about 3× faster per frame at 100 frames, 3× slower at 1).
 SETS_MANY_FROM = 8
 
 

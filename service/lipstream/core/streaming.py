@@ -47,10 +47,10 @@ from lipstream.core import kernels
 from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import EMPH_MID, Params, scale_frames
 
-PRIOR_LO = 0.0
-PRIOR_HI = 0.55
 FloatArray = npt.NDArray[np.float64]
 
+PRIOR_LO = 0.0
+PRIOR_HI = 0.55
 HISTORY_S = 1.0  # seconds: how far back a segment's min/max is looked for
 
 # D10, key images by level (``keys="levels"``, the default): what each drawing means.
