@@ -718,6 +718,340 @@ def viseme_cues(
     return out
 
 
+# ------------------------------------------------------------------ ELT stage
+#: numpy sums up to this many values with 8 accumulators, longer runs pairwise in halves;
+#: :func:`_numpy_sum` replicates the first case only (smoothing windows are ≤ 15 frames).
+PAIRWISE_BLOCK = 128
+
+
+@_jit
+def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
+    """``a[lo:hi].sum()`` added in numpy's order (its ``pairwise_sum`` for ``n ≤ 128``:
+    a plain loop below 8 values, else 8 interleaved partial sums, combined as a tree,
+    then the remainder), so that the floats are identical to ``np.mean``'s."""
+    n = hi - lo
+    res: float = 0.0
+    if n < 8:
+        for i in range(lo, hi):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+#: Columns of an ELT frame's fields (``elt_push``'s buffer and output, ``level_keys``'s
+#: input), in the order of ``lipheight.EltFrame``'s fields after ``index``: the smoothed
+#: height, closure and silence (0/1), Table 1 period, F1, F2, band power (dB), low and
+#: high band ratios, F0, voicing, speech level and noise floor (dB).
+(
+    E_HEIGHT,
+    E_CLOSURE,
+    E_SILENCE,
+    E_PERIOD,
+    E_F1,
+    E_F2,
+    E_POWER_DB,
+    E_LOW_RATIO,
+    E_HIGH_RATIO,
+    E_F0,
+    E_VOICING,
+    E_LEVEL_DB,
+    E_FLOOR_DB,
+) = range(13)
+ELT_FIELDS = 13
+#: Slots of ``elt_push``'s state: 100 Hz frames held in the buffer, the 100 Hz index of
+#: the first one, the next output frame.
+ES_HELD, ES_BASE, ES_NEXT_OUT = range(3)
+ELT_STATE = 3
+
+
+@_jit
+def elt_push(
+    buf: FloatArray,
+    band_buf: npt.NDArray[np.float32],
+    state: npt.NDArray[np.int64],
+    params: npt.NDArray[np.int64],
+    final_total: int,
+    height: FloatArray,
+    closure: BoolArray,
+    silence: BoolArray,
+    period: npt.NDArray[np.int64],
+    f1: FloatArray,
+    f2: FloatArray,
+    power_db: FloatArray,
+    low_ratio: FloatArray,
+    high_ratio: FloatArray,
+    f0: FloatArray,
+    voicing: FloatArray,
+    level_db: FloatArray,
+    floor_db: FloatArray,
+    bands: FloatArray,
+) -> tuple[FloatArray, npt.NDArray[np.float32]]:
+    """``lipheight.EltStage.push``: add ``m`` 100 Hz frames, return the output frames due.
+
+    ``buf`` (ELT_FIELDS, cap) and ``band_buf`` (cap, B, float32: the bands are stored
+    rounded as numpy's ``astype(np.float32)`` rounds) hold the frames ``base ..
+    base + held - 1`` (``state``: ES_* slots, updated in place; ``cap`` ≥ held + m).
+    ``params``: fps, the analysis rate (100), the smoothing half-width, the cue
+    half-width ``a`` and the reach ``max(half, a)``.  Output frame ``i`` (from
+    ``next_out``) reads 100 Hz frame ``j = floor(rate · i / fps)``: the mean of the
+    heights ``j ± half`` (in numpy's summation order, so it equals ``np.mean``), whether
+    any frame of ``j ± a`` is closed and whether all of them are silent, and frame
+    ``j``'s other fields.  Without ``final_total`` (< 0) it is due once frame
+    ``j + reach`` is held; with it, every ``i < final_total``, ``j`` and the
+    neighbourhoods clipped to the frames there are.  Frames no later output reads are
+    then dropped.  Returns the fields (n, ELT_FIELDS) and the bands (n, B, float32) of
+    the ``n`` output frames.
+    """
+    m = height.shape[0]
+    nb = bands.shape[1]
+    held, base, next_out = state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT]
+    fps, rate, half, cue, reach = params[0], params[1], params[2], params[3], params[4]
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        buf.shape[0] != ELT_FIELDS
+        or held < 0
+        or base < 0
+        or next_out < 0
+        or buf.shape[1] < held + m
+        or band_buf.shape[0] < buf.shape[1]
+        or band_buf.shape[1] != nb
+        or bands.shape[0] != m
+        or closure.shape[0] != m
+        or silence.shape[0] != m
+        or period.shape[0] != m
+        or f1.shape[0] != m
+        or f2.shape[0] != m
+        or power_db.shape[0] != m
+        or low_ratio.shape[0] != m
+        or high_ratio.shape[0] != m
+        or f0.shape[0] != m
+        or voicing.shape[0] != m
+        or level_db.shape[0] != m
+        or floor_db.shape[0] != m
+        or params.shape[0] < 5
+        or fps <= 0
+        or half < 0
+        or cue < 0
+        or reach < max(half, cue)
+        or 2 * half + 1 > PAIRWISE_BLOCK
+    ):
+        raise ValueError("elt_push: inconsistent shapes or parameters")
+    for q in range(m):
+        c = held + q
+        buf[E_HEIGHT, c] = height[q]
+        buf[E_CLOSURE, c] = 1.0 if closure[q] else 0.0
+        buf[E_SILENCE, c] = 1.0 if silence[q] else 0.0
+        buf[E_PERIOD, c] = period[q]
+        buf[E_F1, c] = f1[q]
+        buf[E_F2, c] = f2[q]
+        buf[E_POWER_DB, c] = power_db[q]
+        buf[E_LOW_RATIO, c] = low_ratio[q]
+        buf[E_HIGH_RATIO, c] = high_ratio[q]
+        buf[E_F0, c] = f0[q]
+        buf[E_VOICING, c] = voicing[q]
+        buf[E_LEVEL_DB, c] = level_db[q]
+        buf[E_FLOOR_DB, c] = floor_db[q]
+        for k in range(nb):
+            band_buf[c, k] = bands[q, k]
+    held += m
+    n = base + held
+    n_out = 0
+    while True:
+        i = next_out + n_out
+        j = rate * i // fps
+        if final_total < 0:
+            if j + reach >= n:
+                break
+        elif i >= final_total:
+            break
+        n_out += 1
+    out = np.empty((n_out, ELT_FIELDS))
+    out_bands = np.empty((n_out, nb), np.float32)
+    hs = buf[E_HEIGHT]
+    for q in range(n_out):
+        j = min(rate * (next_out + q) // fps, n - 1)
+        lo = max(0, j - half) - base
+        hi = min(n, j + half + 1) - base
+        clo = max(0, j - cue) - base
+        chi = min(n, j + cue + 1) - base
+        if j < base or lo < 0 or clo < 0:
+            raise ValueError("elt_push: a frame it needs is no longer held")
+        k = j - base
+        for col in range(ELT_FIELDS):
+            out[q, col] = buf[col, k]
+        out[q, E_HEIGHT] = _numpy_sum(hs, lo, hi) / (hi - lo)
+        closed = 0.0
+        silent = 1.0
+        for c in range(clo, chi):
+            if buf[E_CLOSURE, c] != 0.0:
+                closed = 1.0
+            if buf[E_SILENCE, c] == 0.0:
+                silent = 0.0
+        out[q, E_CLOSURE] = closed
+        out[q, E_SILENCE] = silent
+        for b in range(nb):
+            out_bands[q, b] = band_buf[k, b]
+    next_out += n_out
+    # drop what no later output frame reads: before floor(rate · next_out / fps) − reach
+    drop = max(0, rate * next_out // fps - reach) - base
+    if drop > 0:
+        drop = min(drop, held)
+        for c in range(held - drop):
+            for col in range(ELT_FIELDS):
+                buf[col, c] = buf[col, c + drop]
+            for b in range(nb):
+                band_buf[c, b] = band_buf[c + drop, b]
+        held -= drop
+        base += drop
+    state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT] = held, base, next_out
+    return out, out_bands
+
+
+# ------------------------------------------------------------ key images by level
+#: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
+#: (0 before the first) and whether the previous frame was a closing dip (0/1).
+LS_LO, LS_HI, LS_PREV, LS_PREV_DIP = range(4)
+LEVEL_STATE = 4
+#: Slots of its constants (streaming.py's D10 constants and the Params).
+(
+    LC_OPEN_LEVEL,
+    LC_ABS_FLOOR_DB,
+    LC_CLOSE_REL,
+    LC_DIP_SPREAD,
+    LC_PAUSE_REL,
+    LC_PAUSE_OVER_FLOOR,
+) = range(6)
+LEVEL_CONSTS = 6
+
+
+@_jit
+def level_keys(
+    fields: FloatArray,
+    first: int,
+    n_before: int,
+    next_t: int,
+    lookahead: int,
+    final: bool,
+    state: FloatArray,
+    consts: FloatArray,
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10) over one push.
+
+    ``fields`` (h, ELT_FIELDS): the ELT frames ``first .. first + h - 1`` (E_* columns,
+    as ``elt_push`` gives them), of which ``n_before ..`` arrive now, one after another;
+    they must include frame ``next_t - 2`` (or 0) onwards.  As each arrives it widens the
+    running range (if its height is finite and its power above the absolute floor), then
+    every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
+    until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
+    from ``next_t`` on.
+    """
+    h = fields.shape[0]
+    n_total = first + h
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        fields.shape[1] < ELT_FIELDS
+        or state.shape[0] < LEVEL_STATE
+        or consts.shape[0] < LEVEL_CONSTS
+        or first < 0
+        or n_before < first
+        or n_before > n_total
+        or next_t > n_before
+        or max(0, next_t - 2) < first
+    ):
+        raise ValueError("level_keys: inconsistent shapes or indices")
+    open_level = consts[LC_OPEN_LEVEL]
+    abs_floor = consts[LC_ABS_FLOOR_DB]
+    m_max = n_total - next_t
+    keys = np.empty(m_max, np.int64)
+    lips = np.empty(m_max)
+    m = 0
+    t = next_t
+    a = n_before
+    flushed = False
+    while True:
+        if a < n_total:  # frame a arrives
+            fa = fields[a - first]
+            if math.isfinite(fa[E_HEIGHT]) and fa[E_POWER_DB] >= abs_floor:
+                state[LS_LO] = min(state[LS_LO], fa[E_HEIGHT])
+                state[LS_HI] = max(state[LS_HI], fa[E_HEIGHT])
+            a += 1
+            n = a
+            if lookahead < 0:
+                continue
+            last = n - 1 - lookahead  # decide t ≤ last
+        elif final and not flushed:
+            flushed = True
+            n = n_total
+            last = n - 1
+        else:
+            break
+        lo, hi = state[LS_LO], state[LS_HI]
+        span = max(hi - lo, 1e-9)
+        while t <= last:
+            f = fields[t - first]
+            pdb = f[E_POWER_DB]
+            rel = pdb - f[E_LEVEL_DB]
+            closure = f[E_CLOSURE] != 0.0
+            db1 = fields[max(t - 1, 0) - first, E_POWER_DB]
+            db2 = fields[max(t - 2, 0) - first, E_POWER_DB]
+            nxt = t if lookahead == 0 else min(t + 1, n - 1)
+            dbn = fields[nxt - first, E_POWER_DB]
+            low = db1  # min(db1, db2, dbn) as Python takes it (a NaN first stays)
+            if db2 < low:
+                low = db2
+            if dbn < low:
+                low = dbn
+            dip = closure and pdb <= low
+            closed = (
+                dip
+                or (closure and rel <= consts[LC_CLOSE_REL])
+                or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
+            )
+            state[LS_PREV_DIP] = 1.0 if dip else 0.0
+            below = not pdb >= abs_floor  # (NaN: below)
+            pause = (
+                f[E_SILENCE] != 0.0
+                or f[E_PERIOD] == 2.0
+                or rel <= consts[LC_PAUSE_REL]
+                or pdb - f[E_FLOOR_DB] <= consts[LC_PAUSE_OVER_FLOOR]
+                or below
+            )
+            v = 0
+            if not (pause or closed):
+                v = 2 if (f[E_HEIGHT] - lo) / span >= open_level else 1
+                prev = int(state[LS_PREV])
+                if lookahead != 0 and (prev == 1 or prev == 2) and v != prev and t + 1 < n:
+                    hn = fields[t + 1 - first, E_HEIGHT]
+                    v_next = 2 if (hn - lo) / span >= open_level else 1
+                    if v_next != v:
+                        v = prev
+            state[LS_PREV] = v
+            keys[m] = v
+            lip = (f[E_HEIGHT] - lo) / span  # clipped to 0..1 as min(1, max(0, .)) does
+            lips[m] = 0.0 if below or not lip > 0.0 else (lip if lip < 1.0 else 1.0)
+            m += 1
+            t += 1
+    return keys[:m], lips[:m]
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -749,12 +1083,29 @@ def _warm_viseme_cues() -> None:
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
 
 
+def _warm_level_keys() -> None:
+    fields = np.zeros((1, ELT_FIELDS))
+    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
+
+
+def _warm_elt_push() -> None:
+    one, yes, per = np.ones(1), np.ones(1, np.bool_), np.ones(1, np.int64)
+    buf, band_buf = np.zeros((ELT_FIELDS, 1)), np.zeros((1, 1), np.float32)
+    st, params = np.zeros(ELT_STATE, np.int64), np.array([24, 100, 0, 0, 0], np.int64)
+    elt_push(
+        buf, band_buf, st, params, 1, one, yes, yes, per, one, one, one, one, one, one, one, one,
+        one, np.ones((1, 1)),
+    )  # fmt: skip
+
+
 #: Every kernel by name, with how to compile it (or load it from the cache): a call on
 #: tiny inputs (its callees, ``_levinson_row`` and the rest, compile with it).
 WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
+    "elt_push": (elt_push, _warm_elt_push),
+    "level_keys": (level_keys, _warm_level_keys),
 }
 
 

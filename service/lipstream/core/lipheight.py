@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -321,7 +321,11 @@ class EltStage:
     Output frame ``i`` reads 100 Hz frame ``j = floor(100 i / fps)`` and the cue
     neighbourhood ``[j - a, j + a]`` with ``a = floor(50 / fps)``; it is emitted as
     soon as 100 Hz frame ``j + max(half, a)`` exists (``half = smoothing // 2``).
-    Keeps at most ``2 · max(half, a) + 1`` frames of history.
+    Keeps at most ``2 · max(half, a) + 1`` frames of history (plus a push's frames), in
+    one array of fields (``kernels.E_*`` rows) and one of bands; a push is one
+    ``kernels.elt_push`` call (the mean in numpy's summation order, so the heights are
+    ``np.mean``'s).  :attr:`fields` holds the fields of the frames the last push
+    returned, for stages that read them as an array (``LimitedFilter.push_many``).
     """
 
     def __init__(self, p: Params) -> None:
@@ -329,92 +333,98 @@ class EltStage:
         self.half = p.smoothing // 2
         self.a = ANALYSIS_RATE_HZ // (2 * p.fps)
         self.reach = max(self.half, self.a)
-        self.next_out = 0
-        self._base = 0  # 100 Hz index of the first frame held
-        # The held 100 Hz frames, one plain list per field (indexing a list is what the
-        # per-frame reads below need; numpy pays per call for one element).
-        self._cols: dict[str, list[Any]] = {name: [] for name in _ELT_COLUMNS}
-        self._bands: list[npt.NDArray[np.float64]] = []
-        self._n = 0  # 100 Hz frames received
+        self._params = np.array(
+            [p.fps, ANALYSIS_RATE_HZ, self.half, self.a, self.reach], dtype=np.int64
+        )
+        self._state = np.zeros(kernels.ELT_STATE, dtype=np.int64)
+        #: the buffers' usual size (frames): the history and a push of up to 120 ms
+        self._capacity = 2 * self.reach + 1 + 12
+        self._buf: FloatArray = np.zeros((kernels.ELT_FIELDS, 0))
+        # (capacity, bands) float32, as EltFrame.bands (from the first push)
+        self._band_buf: npt.NDArray[np.float32] | None = None
+        #: ``(n, kernels.ELT_FIELDS)``: the fields of the frames the last push returned.
+        self.fields: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
+
+    @property
+    def next_out(self) -> int:
+        """The index of the next output frame."""
+        return int(self._state[kernels.ES_NEXT_OUT])
 
     def push(
         self, tr: TrackOut, f: FrameFeatures, final_total: int | None = None
     ) -> list[EltFrame]:
         """Add 100 Hz frames; with ``final_total`` set (flush), emit every output
         frame whose 100 Hz frame exists, shrinking the neighbourhoods at the end."""
-        cols = self._cols
-        for name, values in (
-            ("h", tr.height),
-            ("cl", tr.closure),
-            ("si", tr.silence),
-            ("per", tr.period),
-            ("lev", tr.level_db),
-            ("flo", tr.floor_db),
-            ("f1", f.f1),
-            ("f2", f.f2),
-            ("db", power_db(f.band_power)),
-            ("lr", f.low_ratio),
-            ("hr", f.high_ratio),
-            ("f0", f.f0),
-            ("vo", f.voicing),
-        ):
-            cols[name].extend(values.tolist())
-        self._bands.extend(f.bands)
-        self._n += len(tr.height)
-        out: list[EltFrame] = []
-        while True:
-            i = self.next_out
-            j = decimate_index(i, self.p.fps)
-            if final_total is None:
-                if j + self.reach >= self._n:
-                    break
-            elif i >= final_total:
-                break
-            j = min(j, self._n - 1)
-            out.append(self._frame(i, j))
-            self.next_out += 1
-        self._trim()
-        return out
-
-    def _frame(self, i: int, j: int) -> EltFrame:
-        b = self._base
-        c = self._cols
-        lo = max(0, j - self.half) - b
-        hi = min(self._n, j + self.half + 1) - b
-        hs = c["h"][lo:hi]
-        # The mean as numpy takes it (a plain left-to-right sum below 8 values).
-        height = sum(hs) / len(hs) if len(hs) < 8 else float(np.mean(hs))
-        clo = max(0, j - self.a) - b
-        chi = min(self._n, j + self.a + 1) - b
-        k = j - b
-        return EltFrame(
-            index=i,
-            height=height,
-            closure=any(c["cl"][clo:chi]),
-            silence=all(c["si"][clo:chi]),
-            period=c["per"][k],
-            f1=c["f1"][k],
-            f2=c["f2"][k],
-            power_db=c["db"][k],
-            low_ratio=c["lr"][k],
-            high_ratio=c["hr"][k],
-            f0=c["f0"][k],
-            voicing=c["vo"][k],
-            level_db=c["lev"][k],
-            floor_db=c["flo"][k],
-            bands=self._bands[k].astype(np.float32),
+        bands = f.bands
+        m = len(tr.height)
+        need = int(self._state[kernels.ES_HELD]) + m
+        cap = self._buf.shape[1]
+        if self._band_buf is None or cap < need:
+            self._grow(max(need, 2 * cap, self._capacity), bands.shape[1])
+        elif cap > 4 * self._capacity and need <= self._capacity:
+            self._grow(self._capacity, bands.shape[1])  # after a long push: give it back
+        assert self._band_buf is not None
+        first = self.next_out
+        fields, out_bands = kernels.elt_push(
+            self._buf,
+            self._band_buf,
+            self._state,
+            self._params,
+            -1 if final_total is None else final_total,
+            tr.height,
+            tr.closure,
+            tr.silence,
+            tr.period,
+            f.f1,
+            f.f2,
+            power_db(f.band_power),
+            f.low_ratio,
+            f.high_ratio,
+            f.f0,
+            f.voicing,
+            tr.level_db,
+            tr.floor_db,
+            bands,
         )
+        self.fields = fields
+        if not fields.shape[0]:
+            return []
+        return [
+            EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
+            for i, (h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl), b in zip(
+                range(first, first + fields.shape[0]), fields.tolist(), out_bands, strict=True
+            )
+        ]
 
-    def _trim(self) -> None:
-        j_next = decimate_index(self.next_out, self.p.fps)
-        keep_from = max(0, j_next - self.reach)
-        drop = keep_from - self._base
-        if drop > 0:
-            for col in self._cols.values():
-                del col[:drop]
-            del self._bands[:drop]
-            self._base = keep_from
+    def _grow(self, capacity: int, n_bands: int) -> None:
+        """Room for ``capacity`` frames (the held ones kept)."""
+        held = int(self._state[kernels.ES_HELD])
+        buf = np.zeros((kernels.ELT_FIELDS, capacity))
+        buf[:, :held] = self._buf[:, :held]
+        band_buf = np.zeros((capacity, n_bands), np.float32)
+        if self._band_buf is not None:
+            band_buf[:held] = self._band_buf[:held]
+        self._buf, self._band_buf = buf, band_buf
 
 
-#: The per-frame fields EltStage holds (TrackOut's and FrameFeatures').
-_ELT_COLUMNS = ("h", "cl", "si", "per", "lev", "flo", "f1", "f2", "db", "lr", "hr", "f0", "vo")
+def elt_fields(frames: Sequence[EltFrame]) -> FloatArray:
+    """The fields of ELT frames as ``EltStage.fields`` holds them: ``(n, kernels.ELT_FIELDS)``."""
+    rows = [
+        (
+            f.height,
+            f.closure,
+            f.silence,
+            f.period,
+            f.f1,
+            f.f2,
+            f.power_db,
+            f.low_ratio,
+            f.high_ratio,
+            f.f0,
+            f.voicing,
+            f.level_db,
+            f.floor_db,
+        )
+        for f in frames
+    ]
+    return np.array(rows, dtype=np.float64).reshape(len(rows), kernels.ELT_FIELDS)
