@@ -69,7 +69,7 @@ L2 = 1e-4
 LEARNING_RATE = 3e-3
 BATCH = 256
 EPOCHS = 20
-AUGMENT = 1
+AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
 STRIDE = 2
