@@ -55,16 +55,16 @@ FILTER_HELP = (
 #: What the frame fields mean when they seem to disagree (``analyze``, ``stream``,
 #: ``subscribe``; PROTOCOL.md says the same).
 FIELDS_EPILOG = (
-    "Frame fields: key is the drawing to show (0 closed, 1 partly open, 2 open). The "
-    "limited-animation filter picks it from the lip height of several frames (peaks, "
-    "holds, look-ahead), so it can stay 0 while lip_height already reads 0.7 (say on "
-    "frame 0, before the first key frame) and it holds a drawing through small changes. "
-    "lip_height is the continuous mouth opening (0..1) at that frame, the smoothed "
-    "measure the filter starts from. "
-    "viseme is the lip-shape class (spread, rounded, ...) from the formants: a shape, "
-    "not an opening; it is closed or silent when the filter closes the mouth at the "
-    "noise floor and never closed or silent while key is 2. Drive three drawings "
-    "from key, a jaw or blendshape from lip_height, the mouth shape from viseme."
+    "Frame fields: key is the drawing to show (0 closed, 1 partly open, 2 open), decided "
+    "by the key filter over several frames (by default by level: closed on pauses and on "
+    "closures heard in the audio, open from the open level, partly open otherwise, "
+    "one-frame changes held; the paper's per-peak filter with --set keys=peaks). So key "
+    "can be 0 while lip_height reads 0.7 (a closure heard, a drawing held). lip_height is "
+    "the continuous mouth opening (0..1) at that frame, the smoothed measure the key "
+    "filter starts from. viseme is the lip-shape class (spread, rounded, ...) from the "
+    "formants: a shape, not an opening; closed or silent where the mouth is closed at "
+    "the noise floor, never closed or silent while key is 2. Drive three drawings from "
+    "key, a jaw or blendshape from lip_height, the mouth shape from viseme."
 )
 
 
