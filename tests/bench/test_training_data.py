@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bench import corpus, training_data
+from lipstream.core.params import ALLOWED_RATES
 
 #: one voice of each family (and of each festival synthesis method), with a word to say
 WORDS: dict[str, tuple[str, str]] = {
@@ -39,6 +40,7 @@ def test_one_word_per_engine(family: str, tmp_path: Path) -> None:
     (utt,) = training_data.synthesise_voice(voice, [WORDS[family][1]], tmp_path)
     assert utt.family == family and utt.language == voice.language
     x, sr = utt.read()
+    assert sr in ALLOWED_RATES  # the engine takes it as it is
     ph = utt.phones
     # monotone, contiguous, from 0 to the end of the audio (within one sample)
     assert ph[0].start == 0.0
@@ -127,3 +129,76 @@ def test_no_mbrola_voice() -> None:
 def test_unknown_family_is_named() -> None:
     with pytest.raises(ValueError, match="festival-mbrola"):
         training_data.load_training(families=["festival-mbrola"])
+
+
+def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
+    """espeak-ng's event of a voiceless stop comes at its release; the closure before it
+    (zeros or a near-silent decay) is given to the stop, not left in the vowel before."""
+    voice = _voice("espeak")
+    text = "a papa, a tapa."
+    (utt,) = training_data.synthesise_voice(voice, [text], tmp_path)
+    x, sr = utt.read()
+    raw = corpus.espeak_phones(text, voice.name)[2]
+    assert [lab for _, _, lab in raw] == [p.label for p in utt.phones]
+    n = int(0.005 * sr)
+
+    def rms_db(a: float, b: float) -> float:
+        seg = x[int(a * sr) : int(b * sr)]
+        return float(10 * np.log10(np.mean(seg**2) + 1e-12))
+
+    checked = 0
+    for i, p in enumerate(utt.phones):
+        prev = utt.phones[i - 1]
+        if p.label in ("p", "t") and prev.cls.is_vowel:
+            moved = raw[i][0] - p.start
+            assert 0.02 <= moved <= corpus.CLOSURE_MAX_S, (p, moved)
+            loud = max(
+                rms_db(t, t + 0.005) for t in np.arange(prev.start, prev.end - 0.005, 0.0025)
+            )
+            assert rms_db(p.start, p.start + n / sr) < loud - 20  # the stop opens with its closure
+            assert rms_db(prev.end - 2 * n / sr, prev.end) > loud - 30  # the vowel ends voiced
+            checked += 1
+    assert checked == 4
+
+
+def test_load_training_reuses_its_cache(tmp_path: Path) -> None:
+    utts = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    texts = training_data.training_texts()["en"]
+    assert len(utts) == 3 * len(texts)  # awb, rms, slt
+    assert {u.family for u in utts} == {"flite-cg"} and {u.gender for u in utts} == {
+        "male",
+        "female",
+    }
+    stamps = {u.wav: u.wav.stat().st_mtime_ns for u in utts}
+    again = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    assert [u.id for u in again] == [u.id for u in utts]
+    assert {u.wav: u.wav.stat().st_mtime_ns for u in again} == stamps
+    natural = training_data.load_training(families=["natural"], languages=["ja"], root=tmp_path)
+    assert natural and all(u.source == "natural" and u.language == "ja" for u in natural)
+
+
+def test_espeak_mandarin_syllable_break_before_a_stop_is_its_closure() -> None:
+    text, voice = "wu3 ge4 ping2 guo3.", "cmn-latn-pinyin+m2"
+    samples, sr, raw = corpus.espeak_phones(text, voice)
+    fixed = corpus.espeak_closures(samples, sr, raw, "espeak-cmn")
+    labels = [lab for _, _, lab in raw]
+    breaks = [i for i in range(1, len(raw)) if labels[i - 1] == "_|" and labels[i] in ("k", "ph")]
+    assert len(breaks) >= 3, labels
+    assert len(fixed) == len(raw) - len(breaks)  # each `_|` before a stop joined the stop
+    for a, b in itertools.pairwise(fixed):
+        assert a[1] == b[0] and a[0] < a[1]
+    for i in breaks:
+        (stop,) = [p for p in fixed if p[1] == raw[i][1]]
+        assert stop[2] == labels[i] and stop[0] <= raw[i - 1][0]
+
+
+def test_closures_sit_inside_their_p(tmp_path: Path) -> None:
+    """The truth check of --closures: in every family's speech the silent closure of a p
+    between vowels lies inside the p phone (espeak's raw events put it in the vowel)."""
+    utts = []
+    for family in ("espeak", "festival-diphone", "flite-cg"):
+        utts += training_data.synthesise_voice(_voice(family), ["a papa, a happy puppy"], tmp_path)
+    table = training_data.closure_alignment(utts)
+    assert set(table) == {"espeak", "festival-diphone", "flite-cg"}
+    for fam, (n, _dur, start, end) in table.items():
+        assert n >= 2 and start >= -0.003 and end <= 0.0, (fam, table[fam])

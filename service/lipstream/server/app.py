@@ -18,9 +18,10 @@ Server states (``ServerState``)::
 
     STARTING --start()--> SERVING --shutdown()--> DRAINING --> STOPPED
 
-Shutdown (SIGTERM): stop accepting; tell every publisher to flush its session's last
-frames, send ``ended`` and close with 1001; then let subscribers send what is queued
-and close with 1001; whatever is still open at ``server.drain_timeout_s`` is aborted.
+Shutdown (SIGTERM): refuse new sessions (503; ``/readyz`` answers 503); tell every
+publisher to flush its session's last frames, send ``ended`` and close with 1001; then
+let subscribers send what is queued and close with 1001; stop listening; whatever is
+still open at ``server.drain_timeout_s`` is aborted.
 
 Errors: client mistakes become an ``error`` message plus a close code (see
 ``PROTOCOL.md`` §Errors). Our own bugs are logged with a traceback, counted as
@@ -165,6 +166,31 @@ class RealtimeGate:
         return ahead / self.ratio if ahead > 0 else 0.0
 
 
+class MessageRate:
+    """A token bucket of messages: ``rate`` per second on average, ``burst`` at once.
+
+    Audio is policed by :class:`RealtimeGate`; this bounds the messages themselves, since
+    a flood of tiny ones costs the server per message, not per sample. Pure: ``now`` is
+    passed in.
+    """
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate = rate
+        self.burst = burst
+        self._tokens = burst
+        self._t: float | None = None
+
+    def take(self, now: float) -> bool:
+        """One message at ``now``: True if allowed."""
+        if self._t is not None:
+            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+        self._t = now
+        if self._tokens < 1.0:
+            return False
+        self._tokens -= 1.0
+        return True
+
+
 class App:
     """One server process. Build, ``await start()``, ``await shutdown()``.
 
@@ -192,7 +218,8 @@ class App:
         self._audio = self.metrics.audio_seconds.values
         self._frames = self.metrics.frames_sent.values
         self._chunk = self.metrics.chunk_seconds
-        self.hub = Hub()
+        self.hub = Hub(config.limits.subscriber_max_lag_s)
+        self._trusted_proxies = auth.trusted_networks(config.server.trusted_proxies)
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
         self.session_factory = session_factory
         self.state = ServerState.STARTING
@@ -270,7 +297,8 @@ class App:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.config.server.drain_timeout_s
         log.info("shutting down: draining %d publisher session(s)", len(self._publishers))
-        self._server.close(close_connections=False)  # stop accepting
+        # Still listening while publishers drain: /readyz answers 503 (PROTOCOL.md) and
+        # new WebSockets get 503 ``capacity``, rather than a refused connection.
         for w in list(self._publishers):
             w.interrupt(Reason.SHUTDOWN)
         if self._publishers:
@@ -279,6 +307,7 @@ class App:
             )
         for w in list(self._subscribers):
             w.interrupt(Reason.SHUTDOWN)
+        self._server.close(close_connections=False)  # stop accepting
         try:
             await asyncio.wait_for(self._server.wait_closed(), max(0.01, deadline - loop.time()))
         except TimeoutError:
@@ -382,6 +411,8 @@ class App:
         def refuse(status: int, code: str, message: str) -> Awaitable[Response]:
             return self._analyzer.refuse(conn, request, status, code, message)
 
+        if self.state is not ServerState.SERVING:
+            return await refuse(503, "capacity", "server is shutting down")
         if getattr(request, "body_too_large", False):
             return await refuse(
                 413,
@@ -408,7 +439,11 @@ class App:
         assert ws.request is not None
         route = parse_route(ws.request.path, ws.request.headers.get("Authorization"))
         assert isinstance(route, Route), "checked in process_request"
-        addr = str(ws.remote_address[0]) if ws.remote_address else "?"
+        addr = auth.client_address(
+            str(ws.remote_address[0]) if ws.remote_address else "?",
+            list(ws.request.headers.raw_items()),
+            self._trusted_proxies,
+        )
         lim = self.config.limits
         if (
             self._sessions_total >= lim.max_sessions
@@ -480,6 +515,7 @@ class App:
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
         audio, chunk = self._audio, self._chunk
+        rate = MessageRate(lim.max_messages_per_s, lim.message_burst)
         waker = Waker(lim.idle_timeout_s)
         self._publishers.add(waker)
         client_open = True
@@ -497,6 +533,14 @@ class App:
                     ]
                 elif got is Reason.SHUTDOWN:
                     out = proto.finish(EndReason.SHUTDOWN)
+                elif not rate.take(time.monotonic()):
+                    out = [
+                        proto.fail(
+                            ErrorCode.RATE_LIMITED,
+                            f"more than max_messages_per_s={lim.max_messages_per_s:g} messages "
+                            f"a second (bursts of message_burst={lim.message_burst:g})",
+                        )
+                    ]
                 else:
                     assert isinstance(got, (str, bytes))
                     t0 = time.perf_counter()
@@ -523,6 +567,10 @@ class App:
                 # Subscribers still get the flushed tail and an ``ended``.
                 self._relay(route.room, proto.finish(EndReason.DISCONNECT))
         finally:
+            if proto.start is not None and proto.state is not State.ENDED:
+                # Failed (an error, the idle timeout, our bug): the room is told it ended.
+                end = Ended(sid, proto.frames, proto.samples, EndReason.ERROR.value)
+                self._relay(route.room, [end])
             waker.close()
             self._publishers.discard(waker)
             self.metrics.sessions_active.dec()
