@@ -22,12 +22,15 @@ from lipstream.server.auth import make_token
 SECRET = "s3cret-s3cret-s3cret-s3cret-s3cret"
 
 
-async def post_head(port: int, length: int, path: str = "/v1/analyze") -> asyncio.StreamWriter:
-    """Open a connection and send a POST's headers only (the body is up to the caller)."""
-    _, w = await asyncio.open_connection("127.0.0.1", port)
-    w.write(f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Length: {length}\r\n\r\n".encode("ascii"))
+async def post_partial(
+    port: int, body: bytes, upto: int
+) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    """POST ``body``'s headers and its first ``upto`` bytes; the rest is the caller's."""
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    head = f"POST /v1/analyze HTTP/1.1\r\nHost: x\r\nContent-Length: {len(body)}\r\n\r\n"
+    w.write(head.encode("ascii") + body[:upto])
     await w.drain()
-    return w
+    return r, w
 
 
 async def read_response(r: asyncio.StreamReader) -> tuple[int, dict[str, object]]:
@@ -53,13 +56,7 @@ async def test_admission_is_counted_before_the_body_is_read() -> None:
     limit bounds bodies in flight); the next request is refused at once with 503."""
     body = wav_bytes(speechlike(seconds=2.0), 16000)
     async with running(make_config(limits={"max_analyze_concurrent": 1})) as app:
-        r, w = await asyncio.open_connection("127.0.0.1", app.port)
-        w.write(
-            b"POST /v1/analyze HTTP/1.1\r\nHost: x\r\n"
-            + f"Content-Length: {len(body)}\r\n\r\n".encode()
-            + body[:-1]  # all but the last byte
-        )
-        await w.drain()
+        r, w = await post_partial(app.port, body, len(body) - 1)  # all but the last byte
         await until(lambda: app._analyzer.running == 1, "first admitted")
         status, text, _ = await ahttp(app, "/v1/analyze", method="POST", body=body)
         err = json.loads(text)["error"]
@@ -112,13 +109,7 @@ async def test_the_deadline_stops_a_stalled_upload_with_503() -> None:
     connection was aborted with no response before), and its slot is freed."""
     body = wav_bytes(speechlike(seconds=4.0), 16000)
     async with running(make_config(server={"http_timeout_s": 2.0})) as app:
-        r, w = await asyncio.open_connection("127.0.0.1", app.port)
-        w.write(
-            b"POST /v1/analyze HTTP/1.1\r\nHost: x\r\n"
-            + f"Content-Length: {len(body)}\r\n\r\n".encode()
-            + body[: len(body) // 2]
-        )
-        await w.drain()
+        r, w = await post_partial(app.port, body, len(body) // 2)
         status, doc = await read_response(r)
         w.close()
         assert status == 503, doc

@@ -95,6 +95,14 @@ def _origin(cfg: AuthConfig, origin: str | None) -> Refusal | None:
     return None
 
 
+def _admit(cfg: AuthConfig, origin: str | None, token: str | None) -> dict[str, object] | Refusal:
+    """The Origin check, then (auth on) the token's verified claims; ``{}`` if auth is off."""
+    refused = _origin(cfg, origin)
+    if refused is not None:
+        return refused
+    return {} if cfg.secret is None else _claims(cfg, token)
+
+
 def check(
     cfg: AuthConfig,
     *,
@@ -104,12 +112,9 @@ def check(
     role: Role,
 ) -> Refusal | None:
     """``None`` if the connection may go on, else the :class:`Refusal` to answer with."""
-    refused = _origin(cfg, origin)
-    if refused is not None or cfg.secret is None:
-        return refused
-    claims = _claims(cfg, token)
-    if isinstance(claims, Refusal):
-        return claims
+    claims = _admit(cfg, origin, token)
+    if isinstance(claims, Refusal) or cfg.secret is None:
+        return claims if isinstance(claims, Refusal) else None
     if claims.get("role") != role.value:
         return Refusal(403, "forbidden", f"token role does not allow {role.value}")
     if "room" not in claims:
@@ -121,12 +126,9 @@ def check(
 
 def check_analyze(cfg: AuthConfig, *, origin: str | None, token: str | None) -> Refusal | None:
     """As :func:`check`, for ``POST /v1/analyze``: role ``analyze`` or ``publish``."""
-    refused = _origin(cfg, origin)
-    if refused is not None or cfg.secret is None:
-        return refused
-    claims = _claims(cfg, token)
-    if isinstance(claims, Refusal):
-        return claims
+    claims = _admit(cfg, origin, token)
+    if isinstance(claims, Refusal) or cfg.secret is None:
+        return claims if isinstance(claims, Refusal) else None
     if claims.get("role") not in (Role.ANALYZE.value, Role.PUBLISH.value):
         return Refusal(403, "forbidden", "token role does not allow analyze")
     return None

@@ -139,18 +139,14 @@ class Hub:
 
     def deliver(self, room: str, message: ServerMessage) -> int:
         """Put ``message`` on every local subscriber's queue of ``room``; never blocks."""
-        subs = self._rooms.get(room)
-        if not subs:
-            return 0
+        subs = self._rooms.get(room, ())
         for s in subs:
             s.put(message)
         return len(subs)
 
     def deliver_gap(self, room: str, n: int) -> int:
         """Tell every local subscriber of ``room`` that ``n`` messages were lost upstream."""
-        subs = self._rooms.get(room)
-        if not subs:
-            return 0
+        subs = self._rooms.get(room, ())
         for s in subs:
             s.note_gap(n)
         return len(subs)
