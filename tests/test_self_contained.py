@@ -17,9 +17,6 @@ OUTSIDE = re.compile(
 )
 #: Text files of these kinds are searched, wherever git tracks them.
 SUFFIXES = {".py", ".md", ".json", ".js", ".mjs", ".gd", ".cs", ".yaml", ".yml", ".toml", ".txt"}
-#: Being rewritten to state the current results (its history is in git); take it off this
-#: list with that rewrite.
-PENDING = {"bench/RESULTS.md"}
 THIS = Path(__file__).relative_to(ROOT).as_posix()
 
 
@@ -32,7 +29,7 @@ def _tracked() -> list[str]:
         check=True,
         timeout=deadline(60),
     ).stdout.splitlines()
-    return [p for p in out if Path(p).suffix in SUFFIXES and p not in PENDING and p != THIS]
+    return [p for p in out if Path(p).suffix in SUFFIXES and p != THIS]
 
 
 def test_nothing_points_outside_the_repository() -> None:
