@@ -333,6 +333,9 @@ def generator_main() -> int:
     with asyncio.Runner(loop_factory=factory) as runner:
         res = runner.run(_generator(spec))
     res["loop"] = "asyncio" if factory is None else "uvloop"
+    # The event loop may have left stdout non-blocking: a result line longer than the pipe
+    # buffer (64 KiB, from a few hundred clients up) would then be cut short.
+    os.set_blocking(sys.stdout.fileno(), True)
     print("RESULT " + json.dumps(res), flush=True)
     return 0
 
