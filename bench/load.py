@@ -333,10 +333,12 @@ def generator_main() -> int:
     with asyncio.Runner(loop_factory=factory) as runner:
         res = runner.run(_generator(spec))
     res["loop"] = "asyncio" if factory is None else "uvloop"
-    # The event loop may have left stdout non-blocking: a result line longer than the pipe
-    # buffer (64 KiB, from a few hundred clients up) would then be cut short.
-    os.set_blocking(sys.stdout.fileno(), True)
-    print("RESULT " + json.dumps(res), flush=True)
+    # The result goes through a file: a line of it longer than the pipe buffer (64 KiB,
+    # from about 100 clients up) came through the pipe cut short.
+    fd, path = tempfile.mkstemp(prefix="lipstream-load-", suffix=".json")
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        json.dump(res, fh)
+    print("RESULT @" + path, flush=True)
     return 0
 
 
@@ -512,6 +514,17 @@ def spawn_helper(mode: str, payload: Any, env: dict[str, str]) -> subprocess.Pop
     return p
 
 
+def _result(text: str) -> Any:
+    """A generator's result: inline JSON, or ``@path`` of a file it wrote (then removed)."""
+    if not text.startswith("@"):
+        return json.loads(text)
+    path = Path(text[1:])
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    finally:
+        path.unlink(missing_ok=True)
+
+
 def run_step(
     n: int,
     chunk_ms: int,
@@ -624,7 +637,7 @@ def run_step(
             lines = [x for x in out.splitlines() if x.startswith("RESULT ")]
             if not lines:
                 raise RuntimeError(f"generator {p.pid} exited {p.returncode} without a result")
-            results.append(json.loads(lines[-1][len("RESULT ") :]))
+            results.append(_result(lines[-1][len("RESULT ") :]))
         m2 = scrape(base)
     finally:
         for p in reversed(procs):
