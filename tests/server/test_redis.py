@@ -309,3 +309,44 @@ async def test_broker_recovers_by_itself_and_reports_what_was_lost(
     # A new session afterwards crosses processes whole.
     got2, frames2 = await room_roundtrip(a, b, "after")
     assert [m for m in got2 if isinstance(m, Mouth)] == frames2 and isinstance(got2[-1], Ended)
+
+
+async def test_sessions_that_end_or_start_during_an_outage_still_end(
+    two_apps: tuple[App, App, RedisServer],
+) -> None:
+    """A session that ends while Redis pauses writes, and one that runs entirely inside
+    the pause: a subscriber on the other process gets a ``dropped`` notice for every
+    message it missed (the lost ``started`` included) and each session's ``ended``."""
+    a, b, redis = two_apps
+    await cross_ok(a, b)
+    got: list[object] = []
+
+    async def sub() -> None:
+        async for m in client.subscribe(ws_url(b), "edge", format="json"):
+            got.append(m)
+            if sum(isinstance(x, Ended) for x in got) == 2:
+                return
+
+    t = asyncio.create_task(sub())
+    await until(lambda: b.hub.subscribers() >= 1, "subscribed")
+    # X: 7 s of audio, 5 s at once and the rest paced (≈ 1.6 s): it ends inside the pause.
+    x = asyncio.create_task(
+        client.stream_samples(ws_url(a), speechlike(seconds=7.0), 16000, room="edge")
+    )
+    await until(lambda: any(isinstance(m, Started) for m in got), "X started across")
+    await asyncio.to_thread(redis_cli, redis, "CLIENT", "PAUSE", "6000", "WRITE")
+    rx = await asyncio.wait_for(x, WAIT)
+    await until(lambda: a.broker.status() == "down", "the pause seen")
+    # Y: a whole session inside the pause.
+    ry = await client.stream_samples(ws_url(a), speechlike(seconds=0.5), 16000, room="edge")
+    try:
+        async with asyncio.timeout(WAIT):
+            await t
+    except TimeoutError:
+        raise AssertionError(f"no ended for both: {[type(m).__name__ for m in got][-5:]}") from None
+    mouths = [m for m in got if isinstance(m, Mouth)]
+    dropped = sum(m.count for m in got if isinstance(m, Dropped))
+    ends = [m for m in got if isinstance(m, Ended)]
+    assert [e.session for e in ends] == [rx.started.session, ry.started.session]
+    assert len(mouths) + dropped == len(rx.frames) + len(ry.frames) + 1  # + Y's started
+    assert dropped > 0

@@ -24,6 +24,7 @@ import enum
 import logging
 import os
 import secrets
+import time
 from typing import Any, Protocol
 
 import msgpack
@@ -33,7 +34,13 @@ from redis.backoff import NoBackoff
 from redis.exceptions import RedisError
 
 from lipstream.config import BrokerConfig
-from lipstream.core.protocol import Ended, ProtocolError, ServerMessage, server_message_from_dict
+from lipstream.core.protocol import (
+    Ended,
+    ProtocolError,
+    ServerMessage,
+    Started,
+    server_message_from_dict,
+)
 from lipstream.server.metrics import Metrics
 from lipstream.server.rooms import Hub
 
@@ -53,6 +60,8 @@ HEARTBEAT_TIMEOUT_S = 2.5
 PUBLISH_TIMEOUT_S = 2.0
 #: Sessions of other processes whose sequence numbers are remembered (LRU).
 SEEN_SESSIONS = 4096
+#: ``ended`` messages kept through an outage (the oldest go first beyond this).
+HELD_ENDS = 1024
 
 
 class Broker(Protocol):
@@ -120,7 +129,14 @@ class RedisBroker:
         self.config = config
         self.metrics = metrics
         self.origin = f"{os.getpid()}-{secrets.token_hex(4)}"
-        self._out: asyncio.Queue[tuple[str, bytes]] = asyncio.Queue(OUTGOING_QUEUE)
+        #: (channel, data, is an ``ended``)
+        self._out: asyncio.Queue[tuple[str, bytes, bool]] = asyncio.Queue(OUTGOING_QUEUE)
+        #: ``ended`` messages an outage kept from other processes, sent once it is over
+        self._held_ends: collections.deque[tuple[str, bytes, bool]] = collections.deque(
+            maxlen=HELD_ENDS
+        )
+        #: wall-clock start of each publishing session of this process (its ``started``)
+        self._t0: dict[str, float] = {}
         self._tasks: list[asyncio.Task[None]] = []
         self._link = Link.DOWN
         self._ever_up = False
@@ -130,6 +146,7 @@ class RedisBroker:
         self._pub_ok = False
         self._subscribed = False
         self._hb_seen = -1e9  # loop time an own heartbeat last came back
+        self._pub_ok_since = -1e9  # loop time publishing last recovered
         self._hb_sent = 0
         #: next sequence number per publishing session of this process
         self._seq: dict[str, int] = {}
@@ -229,40 +246,53 @@ class RedisBroker:
     def publish(self, room: str, message: ServerMessage) -> None:
         self.hub.deliver(room, message)
         sid = getattr(message, "session", None)
-        seq = 0
+        seq, t0 = 0, None
         if isinstance(sid, str):
             seq = self._seq.get(sid, 0)
+            if isinstance(message, Started):
+                self._t0[sid] = time.time()
+            t0 = self._t0.get(sid)
             if isinstance(message, Ended):
                 self._seq.pop(sid, None)
+                self._t0.pop(sid, None)
             else:
                 self._seq[sid] = seq + 1
+        env = {"o": self.origin, "s": seq, "t": t0, "m": message.to_dict()}
+        is_end = isinstance(message, Ended)
         if not self._pub_ok:
             # Dropped for other processes (see the failure model above); the sequence
-            # number went on, so their subscribers are told of the gap.
+            # number went on, so their subscribers are told of the gap; an ``ended`` is
+            # kept and sent once Redis is back, so their sessions end too.
             self.metrics.broker_errors.labels(op="dropped").inc()
+            if is_end:
+                self._held_ends.append(self._item(room, env, True))
             return
-        env = {"o": self.origin, "s": seq, "m": message.to_dict()}
-        data: bytes = msgpack.packb(env, use_bin_type=True)
         try:
-            self._out.put_nowait((self.config.channel_prefix + room, data))
+            self._out.put_nowait(self._item(room, env, is_end))
         except asyncio.QueueFull:
             self.metrics.broker_errors.labels(op="queue_full").inc()
+            if is_end:
+                self._held_ends.append(self._item(room, env, True))
 
-    async def _execute(self, batch: list[tuple[str, bytes]]) -> None:
+    def _item(self, room: str, env: dict[str, Any], is_end: bool) -> tuple[str, bytes, bool]:
+        data: bytes = msgpack.packb(env, use_bin_type=True)
+        return self.config.channel_prefix + room, data, is_end
+
+    async def _execute(self, batch: list[tuple[str, bytes, bool]]) -> None:
         client = self._pub_client
         assert client is not None, "start() first"
         # The socket timeout covers a Redis that accepts the connection but not the
         # write (CLIENT PAUSE WRITE, failover); this covers everything else.
         async with asyncio.timeout(PUBLISH_TIMEOUT_S):
             async with client.pipeline(transaction=False) as pipe:
-                for ch, d in batch:
+                for ch, d, _ in batch:
                     pipe.publish(ch, d)
                 await pipe.execute()
 
-    def _heartbeat_message(self) -> tuple[str, bytes]:
+    def _heartbeat_message(self) -> tuple[str, bytes, bool]:
         self._hb_sent += 1
         data: bytes = msgpack.packb({"o": self.origin, "hb": self._hb_sent}, use_bin_type=True)
-        return self.heartbeat_channel, data
+        return self.heartbeat_channel, data, False
 
     async def _send(self) -> None:
         while True:
@@ -273,6 +303,7 @@ class RedisBroker:
             try:
                 await self._execute(batch)
             except (RedisError, OSError, TimeoutError) as exc:
+                self._held_ends.extend(item for item in batch if item[2])
                 await self._recover_publishing(exc)
 
     async def _recover_publishing(self, exc: BaseException) -> None:
@@ -281,8 +312,10 @@ class RedisBroker:
         self._failed("publish", exc)
         delay = 0.1
         while True:
-            while not self._out.empty():  # stale by the time Redis is back
-                self._out.get_nowait()
+            while not self._out.empty():  # stale by the time Redis is back (but ``ended``)
+                item = self._out.get_nowait()
+                if item[2]:
+                    self._held_ends.append(item)
                 self.metrics.broker_errors.labels(op="dropped").inc()
             old, self._pub_client = self._pub_client, self._new_client()
             if old is not None:
@@ -296,7 +329,12 @@ class RedisBroker:
                 delay = min(delay * 2, self.config.reconnect_max_s)
                 continue
             self._pub_ok = True
+            # Heartbeats missed while publishing was down say nothing of the subscription.
+            self._pub_ok_since = asyncio.get_running_loop().time()
             self._update()
+            while self._held_ends:
+                with contextlib.suppress(asyncio.QueueFull):
+                    self._out.put_nowait(self._held_ends.popleft())
             return
 
     async def _heartbeat(self) -> None:
@@ -335,7 +373,8 @@ class RedisBroker:
                     if msg is not None:
                         self._on_message(msg)
                     now = loop.time()
-                    if self._pub_ok and now - max(since, self._hb_seen) > HEARTBEAT_TIMEOUT_S:
+                    quiet = now - max(since, self._hb_seen, self._pub_ok_since)
+                    if self._pub_ok and quiet > HEARTBEAT_TIMEOUT_S:
                         # Publishing works, but our own heartbeats stopped arriving:
                         # this subscription is dead (a dropped connection, no RST).
                         raise ConnectionError("no heartbeat on the subscription")
@@ -387,6 +426,12 @@ class RedisBroker:
             last = self._seen.pop(sid, None)
             if last is not None and seq > last + 1:
                 self.hub.deliver_gap(room, seq - last - 1)
+            elif last is None and seq > 0:
+                # The session's start was lost here: a gap for the subscribers that were
+                # there when it started (not for those who joined later).
+                t0 = env.get("t")
+                if isinstance(t0, (int, float)) and not isinstance(t0, bool):
+                    self.hub.deliver_gap(room, seq, before=float(t0))
             if not isinstance(message, Ended):
                 self._seen[sid] = seq
                 while len(self._seen) > SEEN_SESSIONS:

@@ -56,6 +56,8 @@ class Subscription:
         #: drops over the whole subscription
         self.dropped_total = 0
         self.closed = False
+        #: wall-clock time of subscribing (compared with a publisher's session start)
+        self.created_at = time.time()
 
     def __len__(self) -> int:
         return len(self._queue)
@@ -144,12 +146,15 @@ class Hub:
             s.put(message)
         return len(subs)
 
-    def deliver_gap(self, room: str, n: int) -> int:
-        """Tell every local subscriber of ``room`` that ``n`` messages were lost upstream."""
-        subs = self._rooms.get(room, ())
-        for s in subs:
-            s.note_gap(n)
-        return len(subs)
+    def deliver_gap(self, room: str, n: int, before: float | None = None) -> int:
+        """Tell the local subscribers of ``room`` that ``n`` messages were lost upstream:
+        all of them, or (``before``, a ``time.time()``) those subscribed before then."""
+        told = 0
+        for s in self._rooms.get(room, ()):
+            if before is None or s.created_at < before:
+                s.note_gap(n)
+                told += 1
+        return told
 
     def rooms(self) -> int:
         return len(self._rooms)
