@@ -42,12 +42,13 @@ def test_the_null_engine_row_predicts_every_frame_too() -> None:
     assert row["errors"] == 0, row["error_examples"]
     assert row["frames_received"] > 0 and row["missing"] == 0
     assert row["generators"] == 2 and math.isfinite(row["generator_lag_p99_ms"])
+    assert row["generator_loop"] == ["uvloop"]  # the test extra installs it
     assert "| null (mouths) | 100 ms | 2 |" in markdown([row])
 
 
 def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
     """The server gets no LIPSTREAM_* of ours (it would read them as its config and
-    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA: issue 15)."""
+    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA reaches bench.corpus)."""
     monkeypatch.setenv("LIPSTREAM_NATURAL_DATA", "/somewhere/natural")
     monkeypatch.setenv("LIPSTREAM_AUTH_SECRET", "x" * 20)
     srv = server_environ(50, {"LIPSTREAM_SERVER_BATCH_WINDOW_MS": "5"})

@@ -1,16 +1,14 @@
-"""The truth table (bench/data/phones.json): Fig. 17 of seed 001 per language, and every label
-that an engine or a data set of this project emits is mapped."""
+"""The truth table (bench/data/phones.json): Fig. 17 of Loh & Shaharuddin (docs/METHOD.md)
+per language, and every label that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import tempfile
 from pathlib import Path
 
 import pytest
 
+import harness
 from bench import corpus, phones, training_data
 
 FESTIVAL_TIMEOUT_S = 120.0
@@ -74,18 +72,12 @@ def _festival_phone_sets() -> dict[str, list[str]]:
     with tempfile.TemporaryDirectory() as tmp:
         script = Path(tmp) / "sets.scm"
         script.write_text("\n".join(lines) + "\n", encoding="ascii")
-        proc = subprocess.Popen(
+        proc = harness.run(
             ["festival", "-b", str(script)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
+            timeout=harness.deadline(FESTIVAL_TIMEOUT_S),
+            capture_output=True,
         )
-        try:
-            out, _ = proc.communicate(timeout=FESTIVAL_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-            raise
+    out = proc.stdout + proc.stderr
     sets: dict[str, list[str]] = {}
     for line in out.decode("latin-1").splitlines():
         name, _, rest = line.partition(" ")
@@ -110,11 +102,13 @@ def test_every_espeak_and_flite_label_of_the_texts_is_mapped() -> None:
     from bench import espeak, flite
 
     texts = training_data.training_texts()
-    for lang in training_data.ESPEAK_LANGUAGES:
-        sentences = texts[lang] + list(corpus.SENTENCES[lang])
+    voices = {v.language: v.name.split("+")[0] for v in training_data.ESPEAK_VOICES}
+    assert set(voices) == set(training_data.ESPEAK_LANGUAGES)
+    for lang, voice in voices.items():
+        sentences = texts[lang] + list(corpus.SENTENCES.get(lang, ()))
         for text in sentences:
-            _, _, ph = corpus.espeak_phones(text, corpus.ESPEAK_VOICE[lang])
-            assert not training_data.unknown_labels(ph, corpus.ESPEAK_SCHEME[lang]), text
+            _, _, ph = corpus.espeak_phones(text, voice)
+            assert not training_data.unknown_labels(ph, f"espeak-{lang}"), (lang, text)
     assert espeak.synthesize("a", "en-us").sample_rate > 0
     for text in texts["en"] + list(corpus.SENTENCES["en"]):
         for voice in ("kal16", "slt"):

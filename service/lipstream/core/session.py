@@ -23,7 +23,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -36,6 +36,9 @@ from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
+
+if TYPE_CHECKING:
+    from lipstream.core.batch import AnalysisKey  # batch imports this module
 
 
 class SessionClosed(LipstreamError):
@@ -100,6 +103,10 @@ class SessionConfig:
 
 #: Decided frames labelled per viseme step (one model evaluation).
 LABEL_BATCH = 256
+#: From this many frames at once the output sets are computed as arrays
+#: (``sets.frame_fields_many``, the same fields); below, numpy's cost per call outweighs
+#: it (bench/stages.py: about 3× faster per frame at 100 frames, 3× slower at 1).
+SETS_MANY_FROM = 8
 
 
 def _round_lip(lip: float) -> float:
@@ -177,7 +184,7 @@ class Session:
         self.state = State.STREAMING
         return self.framer.push(x)
 
-    def analysis_key(self) -> tuple[int, int, float, int]:
+    def analysis_key(self) -> AnalysisKey:
         """Sessions with equal keys can share one ``formants.analyse`` call."""
         p = self.params
         return (p.sample_rate, self.framer.win, p.lpc_cutoff_hz, p.lpc_order)
@@ -208,11 +215,14 @@ class Session:
         tr = self.tracker.push(feats)
         out: list[Frame] = []
         decided: list[tuple[lipheight.EltFrame, int, float]] = []
-        for ef in self.elt.push(tr, feats, final_total=n_out):
+        elt = self.elt.push(tr, feats, final_total=n_out)
+        for start in range(0, len(elt), LABEL_BATCH):  # bounded, even for a whole file
+            part = elt[start : start + LABEL_BATCH]
             if self.visemes is not None:
-                self.visemes.observe(ef)
-            decided.extend(self.filter.push(ef))
-            if len(decided) >= LABEL_BATCH:  # bounded, even for a whole file in one push
+                for ef in part:
+                    self.visemes.observe(ef)
+            decided.extend(self.filter.push_many(part, self.elt.fields[start : start + len(part)]))
+            if len(decided) >= LABEL_BATCH:
                 out.extend(self._frames(decided))
                 decided = []
         if final:
@@ -226,17 +236,24 @@ class Session:
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels = self.visemes.label_many(rounded)
+        items = [(viseme, key, lip) for (_, key, lip), viseme in zip(rounded, labels, strict=True)]
+        if len(items) >= SETS_MANY_FROM:
+            extras = sets.frame_fields_many(items, self._derived)
+        else:
+            extras = [sets.frame_fields(v, k, h, self._derived) for v, k, h in items]
         return [
-            self._frame(d.index, key, lip, viseme)
-            for (d, key, lip), viseme in zip(rounded, labels, strict=True)
+            self._frame(d.index, key, lip, extra)
+            for (d, key, lip), extra in zip(rounded, extras, strict=True)
         ]
 
-    def _frame(self, i: int, key: int, lip: float, viseme: str | None = None) -> Frame:
+    def _frame(self, i: int, key: int, lip: float, extra: dict[str, Any] | None = None) -> Frame:
         """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
-        its viseme (None where unknown: no viseme stage, or the paper's reference)."""
+        its derived fields (None: those of no viseme, as without a viseme stage or for the
+        paper's reference)."""
         p = self.params
         derived = self._derived
-        extra = sets.frame_fields(viseme, key, lip, derived) if derived else {}
+        if extra is None:
+            extra = sets.frame_fields(None, key, lip, derived) if derived else {}
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),

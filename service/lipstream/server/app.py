@@ -214,8 +214,10 @@ class App:
         self.worker = worker
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = Metrics.create(self.registry)
-        #: the per-message metrics: plain numbers, read by the registry when scraped
-        self._hot = self.metrics.hot
+        # The per-message metrics: plain numbers, read by the registry when scraped.
+        self._audio = self.metrics.audio_seconds.values
+        self._frames = self.metrics.frames_sent.values
+        self._chunk = self.metrics.chunk_seconds
         self.hub = Hub(config.limits.subscriber_max_lag_s)
         self._trusted_proxies = auth.trusted_networks(config.server.trusted_proxies)
         self.broker: Broker = make_broker(config.broker, self.hub, self.metrics)
@@ -403,7 +405,7 @@ class App:
         return None
 
     def _count_analyzed(self, seconds: float) -> None:
-        self._hot.audio_analyze += seconds
+        self._audio["analyze"] += seconds
 
     async def _analyze(self, conn: ServerConnection, request: Request, query: str) -> Response:
         def refuse(status: int, code: str, message: str) -> Awaitable[Response]:
@@ -512,8 +514,8 @@ class App:
             session_factory=self.session_factory,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
+        audio, chunk = self._audio, self._chunk
         rate = MessageRate(lim.max_messages_per_s, lim.message_burst)
-        hot = self._hot
         waker = Waker(lim.idle_timeout_s)
         self._publishers.add(waker)
         client_open = True
@@ -545,8 +547,8 @@ class App:
                     before = proto.samples
                     out = await self._receive(proto, got)
                     if isinstance(got, bytes) and proto.start is not None:
-                        hot.observe_chunk(time.perf_counter() - t0)
-                        hot.audio_live += (proto.samples - before) / proto.start.sample_rate
+                        chunk.observe(time.perf_counter() - t0)
+                        audio["live"] += (proto.samples - before) / proto.start.sample_rate
                 await self._emit(ws, proto, route.room, out)
                 if proto.state in (State.ENDED, State.FAILED):
                     last = out[-1] if out else None
@@ -605,12 +607,12 @@ class App:
             return
         fmt = proto.start.format if proto.start is not None else "json"
         self._relay(room, out)
-        hot = self._hot
+        frames = self._frames
         for m in out:
             if isinstance(m, Mouth):
-                hot.frames_publish += 1
+                frames["publish"] += 1
             elif isinstance(m, Mouths):
-                hot.frames_publish += len(m.frames)
+                frames["publish"] += len(m.frames)
             elif isinstance(m, Error):
                 self.metrics.protocol_errors.labels(reason=m.code.value).inc()
                 log.info("session %s: %s: %s", proto.session_id, m.code.value, m.message)
@@ -652,7 +654,7 @@ class App:
 
     async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
         if isinstance(m, Mouth):
-            self._hot.frames_subscribe += 1
+            self._frames["subscribe"] += 1
         await ws.send(encode(m, fmt))
 
     async def _send_queued(self, ws: ServerConnection, sub: Subscription, fmt: str) -> None:

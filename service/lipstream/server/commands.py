@@ -256,13 +256,13 @@ def serve_process(
 async def _serve(
     cfg: config_mod.Config, worker: int | None, session_factory: SessionFactory | None = None
 ) -> None:
-    from lipstream.core import kernels
     from lipstream.core.protocol import default_session_factory
+    from lipstream.server import warmup
     from lipstream.server.app import App
 
     # Compile (or load from the cache) the engine's numba kernels before listening, so
-    # that no session waits for them.
-    kernels.warm_up()
+    # that no session waits for them; it says so on stderr, with the time it took.
+    warmup.prepare()
     app = App(
         cfg,
         worker=0 if worker is None else worker,
