@@ -155,22 +155,22 @@ async def subscriber(url: str, room: str, ident: int, until: float, st: Stats) -
         try:
             async with connect(f"{url}/v1/subscribe?room={room}", open_timeout=10) as ws:
                 await ws.recv()  # subscribed
-                current: str | None = None
+                # A ``dropped`` notice stands just before the next message: it counts for
+                # that message's session (whose messages, its ``started`` too, were lost).
+                pending = 0
                 while time.monotonic() < until + 40:
                     m = await asyncio.wait_for(ws.recv(), until + 40 - time.monotonic())
-                    if isinstance(m, bytes):
-                        d = msgpack.unpackb(m)
-                        current = d["session"]
-                        st.received.setdefault((ident, d["session"]), [0, 0, 0])[0] += 1
+                    d = msgpack.unpackb(m) if isinstance(m, bytes) else json.loads(m)
+                    if d["type"] == "dropped":
+                        pending += d["count"]
                         continue
-                    d = json.loads(m)
-                    if d["type"] == "started":
-                        current = d["session"]
-                        st.received.setdefault((ident, current), [0, 0, 0])
-                    elif d["type"] == "dropped" and current is not None:
-                        st.received.setdefault((ident, current), [0, 0, 0])[1] += d["count"]
+                    row = st.received.setdefault((ident, d["session"]), [0, 0, 0])
+                    row[1] += pending
+                    pending = 0
+                    if d["type"] == "mouth":
+                        row[0] += 1
                     elif d["type"] == "ended":
-                        st.received.setdefault((ident, d["session"]), [0, 0, 0])[2] = 1
+                        row[2] = 1
                         if time.monotonic() > until:
                             return
         except (OSError, ConnectionClosed, TimeoutError) as exc:
@@ -302,6 +302,7 @@ def summarise(st: Stats, stall_t: float) -> dict[str, Any]:
             continue  # joined mid-session or the run ended first
         checked += 1
         missing = st.published[sid] - got
+        # a notice counts messages: a lost ``started`` is one of them
         announced += min(dropped, max(missing, 0))
         lost += max(missing - dropped, 0)
         no_end += 1 - ended
