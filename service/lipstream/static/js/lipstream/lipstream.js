@@ -74,7 +74,7 @@ export function defaultUrl(path) {
 }
 
 /** Close codes after which reconnecting would fail the same way (client mistakes). */
-const NO_RETRY = new Set([4400, 4409, 4422, 4413, 1009]);
+const NO_RETRY = new Set([4400, 4409, 4422, 4413, 4429, 1009]);
 const WORKLET_URL = new URL("./capture-worklet.js", import.meta.url);
 
 function query(params) {
