@@ -350,3 +350,18 @@ async def test_sessions_that_end_or_start_during_an_outage_still_end(
     assert [e.session for e in ends] == [rx.started.session, ry.started.session]
     assert len(mouths) + dropped == len(rx.frames) + len(ry.frames) + 1  # + Y's started
     assert dropped > 0
+    # Each notice stands exactly where its gap is: before the next message of the
+    # session that lost them (X's ended for X's tail, Y's ended for Y), so each session
+    # is whole, counted on its own.
+    per: dict[str, list[int]] = {}
+    pending = 0
+    for m in got:
+        if isinstance(m, Dropped):
+            pending += m.count
+            continue
+        row = per.setdefault(getattr(m, "session", ""), [0, 0])
+        row[0] += isinstance(m, Mouth)
+        row[1] += pending
+        pending = 0
+    assert per[rx.started.session][0] + per[rx.started.session][1] == len(rx.frames), per
+    assert per[ry.started.session] == [0, len(ry.frames) + 1], per

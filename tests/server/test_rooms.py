@@ -236,3 +236,21 @@ async def test_a_subscriber_that_keeps_up_loses_nothing(
     assert [m for m in got if isinstance(m, Mouth)] == r.frames
     assert isinstance(got[-1], Ended)
     assert app.registry.get_sample_value("lipstream_dropped_frames_total") == 0
+
+
+async def test_a_gap_upstream_is_announced_where_it_is_not_before_what_is_queued() -> None:
+    """Messages still queued came before the gap: the ``dropped`` notice for messages
+    lost upstream goes after them, just before the next message (at a session boundary
+    the notice would otherwise count for the previous session)."""
+    sub = Subscription("r", maxlen=16)
+    a_end = Ended("A", 10, 1000, "end")
+    b_start = Mouth("B", 3, 2000, 0.125)
+    sub.put(a_end)
+    sub.note_gap(3)  # B's started and two frames never arrived
+    sub.put(b_start)
+    out = [sub.get_nowait() for _ in range(3)]
+    assert out == [a_end, Dropped(3, 3), b_start]
+    assert sub.get_nowait() is None
+    # With nothing queued the notice comes at once, and a trimmed gap joins the drop.
+    sub.note_gap(2)
+    assert sub.get_nowait() == Dropped(2, 5)

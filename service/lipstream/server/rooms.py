@@ -49,7 +49,10 @@ class Subscription:
         self.max_lag_s = max_lag_s
         self.hard_cap = maxlen * HARD_CAP_FACTOR
         self._clock = clock
-        self._queue: deque[tuple[float, ServerMessage]] = deque()
+        #: (put time, message, messages lost upstream just before it)
+        self._queue: deque[tuple[float, ServerMessage, int]] = deque()
+        #: lost upstream before the next message put (a gap behind what is queued)
+        self._gap_next = 0
         self._ready = asyncio.Event()
         self._on_drop = on_drop
         self._pending_drops = 0
@@ -65,9 +68,11 @@ class Subscription:
     def _trim(self, now: float) -> None:
         q = self._queue
         dropped = 0
+        gaps = 0
         while len(q) > self.hard_cap or (len(q) > self.maxlen and now - q[0][0] >= self.max_lag_s):
-            q.popleft()
+            gaps += q.popleft()[2]  # a gap before a dropped message joins the drop
             dropped += 1
+        self._pending_drops += gaps
         if dropped:
             self._pending_drops += dropped
             self.dropped_total += dropped
@@ -78,16 +83,22 @@ class Subscription:
         if self.closed:
             return
         now = self._clock()
-        self._queue.append((now, message))
+        self._queue.append((now, message, self._gap_next))
+        self._gap_next = 0
         self._trim(now)
         self._ready.set()
 
     def note_gap(self, n: int) -> None:
         """``n`` messages for this subscriber were lost upstream (the broker): report them
-        in-band, before the next message, as queue drops are."""
+        in-band, just before the next message put, behind what is already queued (the
+        messages before the gap are still to come: a notice in front of them would name
+        the wrong place, at a session boundary the wrong session)."""
         if self.closed or n <= 0:
             return
-        self._pending_drops += n
+        if self._queue:
+            self._gap_next += n
+        else:
+            self._pending_drops += n
         self.dropped_total += n
         self._on_drop(n)
         self._ready.set()
@@ -100,7 +111,14 @@ class Subscription:
             n, self._pending_drops = self._pending_drops, 0
             return Dropped(n, self.dropped_total)
         if self._queue:
+            t, m, gap = self._queue[0]
+            if gap:
+                self._queue[0] = (t, m, 0)
+                return Dropped(gap, self.dropped_total)
             return self._queue.popleft()[1]
+        if self._gap_next:  # a gap no message followed (yet)
+            n, self._gap_next = self._gap_next, 0
+            return Dropped(n, self.dropped_total)
         self._ready.clear()
         return None
 
