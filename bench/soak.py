@@ -97,6 +97,8 @@ class Stats:
     latencies: list[float] = field(default_factory=list)
     #: session id → frames the publisher got
     published: dict[str, int] = field(default_factory=dict)
+    #: session id → (room, monotonic time of its ``started``)
+    began: dict[str, tuple[str, float]] = field(default_factory=dict)
     #: (subscriber, session) → [frames received, frames announced dropped, ended seen]
     received: dict[tuple[int, str], list[int]] = field(default_factory=dict)
     bad_ok: int = 0
@@ -115,6 +117,7 @@ async def publisher(url: str, room: str, pcm: np.ndarray, until: float, st: Stat
                 started = json.loads(await ws.recv())
                 lat = int(started["latency_samples"])
                 sid = started["session"]
+                st.began[sid] = (room, time.monotonic())
                 sent_at: list[float] = []
                 frames = 0
 
@@ -291,13 +294,15 @@ async def run(args: argparse.Namespace, port: int, redis_port: int, pid: int) ->
     await asyncio.wait(tasks, timeout=args.minutes * 60 + 120)
     for t in tasks:
         t.cancel()
-    return summarise(st, stall_t)
+    return summarise(st, stall_t, t0)
 
 
-def summarise(st: Stats, stall_t: float) -> dict[str, Any]:
+def summarise(st: Stats, stall_t: float, t0: float = 0.0) -> dict[str, Any]:
     lost = announced = no_end = 0
     checked = 0
-    for (_, sid), (got, dropped, ended) in st.received.items():
+    #: where the unannounced losses are: subscriber, room, session start (s into the run)
+    lost_detail: list[dict[str, Any]] = []
+    for (ident, sid), (got, dropped, ended) in st.received.items():
         if sid not in st.published:
             continue  # joined mid-session or the run ended first
         checked += 1
@@ -305,6 +310,14 @@ def summarise(st: Stats, stall_t: float) -> dict[str, Any]:
         # a notice counts messages: a lost ``started`` is one of them
         announced += min(dropped, max(missing, 0))
         lost += max(missing - dropped, 0)
+        if missing > dropped:
+            room, began = st.began.get(sid, ("?", t0))
+            lost_detail.append(
+                {
+                    **{"subscriber": ident, "room": room, "session_start_s": round(began - t0, 1)},
+                    **{"published": st.published[sid], "received": got, "announced": dropped},
+                }
+            )
         no_end += 1 - ended
     rss = [(t, kib) for t, kib in st.rss if t >= 120.0] or st.rss
     slope = 0.0
@@ -320,6 +333,7 @@ def summarise(st: Stats, stall_t: float) -> dict[str, Any]:
         "frames_published": int(sum(st.published.values())),
         "frames_lost_unannounced": lost,
         "frames_announced_dropped": announced,
+        "lost_detail": lost_detail[:40],
         "ended_missing": no_end,
         "latency_ms_p50": round(float(np.percentile(lat, 50)), 2),
         "latency_ms_p99": round(float(np.percentile(lat, 99)), 2),
