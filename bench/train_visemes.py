@@ -55,7 +55,7 @@ from lipstream.core.visemes import (
     N_CUES,
     VisemeModel,
     VisemeStage,
-    apply_key_rules,
+    apply_key_rules_many,
 )
 
 FloatArray = npt.NDArray[np.float64]
@@ -229,19 +229,9 @@ def train(
 
 def predict(model: VisemeModel, f: Features, key_rules: bool = True) -> list[str]:
     """Labels as VisemeStage gives them (same scores, same key rules)."""
-    scores = model.logits(f.x)
-    rules = KEY_RULES if key_rules else {}
-    out = []
-    for i in range(len(f.y)):
-        ef = _FlagFrame(bool(f.closure[i]), bool(f.silence[i]))
-        out.append(apply_key_rules(scores[i], ef, int(f.key[i]), rules))  # type: ignore[arg-type]
-    return out
-
-
-@dataclass(frozen=True)
-class _FlagFrame:
-    closure: bool
-    silence: bool
+    return apply_key_rules_many(
+        model.logits(f.x), f.closure, f.silence, f.key, KEY_RULES if key_rules else {}
+    )
 
 
 def confusion(

@@ -233,20 +233,28 @@ _CUE_CONSTS[kernels.K_MEMORY] = SPEAKER_MEMORY_FRAMES
 
 
 def model_input(
-    cues: Mapping[int, FloatArray], t: int, offsets: Sequence[int], reach: int, key: int, lip: float
+    cues: FloatArray,
+    first: int,
+    ts: npt.NDArray[np.int64],
+    offsets: Sequence[int],
+    reach: int,
+    keys: npt.NDArray[np.int64],
+    lips: FloatArray,
 ) -> FloatArray:
-    """Stack the cues of frames ``t + o`` (clamped to ``[min(cues), t + reach]`` and to
-    the frames present) with the key (one-hot) and lip height of ``t``.
+    """The model inputs of decided frames ``ts`` ``(n,)``: the cues of frames ``t + o``
+    (clamped to the frames held and to ``t + reach``) stacked with the key (one-hot) and
+    lip height (NaN: 0) of ``t``.
 
-    Returns shape ``(len(offsets) · N_CUES + 4,)``.
+    ``cues`` ``(m, N_CUES)`` holds the cue vectors of frames ``first .. first + m - 1``.
+    Returns shape ``(n, len(offsets) · N_CUES + 4)``.
     """
-    lo = min(cues)
-    hi = min(t + reach, max(cues))
-    parts = [cues[min(max(t + o, lo), hi)] for o in offsets]
-    extra = np.zeros(len(EXTRA_NAMES))
-    extra[min(2, max(0, int(key)))] = 1.0
-    extra[3] = lip if math.isfinite(lip) else 0.0
-    return np.concatenate([*parts, extra])
+    last = first + len(cues) - 1
+    hi = np.minimum(ts + reach, last)[:, None]
+    rows = np.minimum(np.maximum(ts[:, None] + np.asarray(offsets)[None, :], first), hi) - first
+    extra = np.zeros((len(ts), len(EXTRA_NAMES)))
+    extra[np.arange(len(ts)), np.minimum(2, np.maximum(0, keys))] = 1.0
+    extra[:, 3] = np.where(np.isfinite(lips), lips, 0.0)
+    return np.concatenate([cues[rows].reshape(len(ts), -1), extra], axis=1)
 
 
 # ------------------------------------------------------------------------ the model
@@ -340,30 +348,59 @@ def default_model() -> VisemeModel:
 
 def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[str, bool]) -> str:
     """The class for one frame from its scores ``(9,)``, consistent with the key image."""
-    sc: list[float] = scores.tolist()
-    best = CLASSES[sc.index(max(sc))]
-    flagged = ef.silence or (ef.closure and rules.get("closure_key0", False))
-    if (
-        key == 0
-        and flagged
-        and (rules.get("closure_key0", False) or rules.get("silence_key0", False))
-    ):
-        ic, isl = CLASSES.index(CLOSED), CLASSES.index(SILENT)
-        return CLOSED if scores[ic] >= scores[isl] else SILENT
-    if rules.get("open_key2", False) and key == 2 and best not in OPEN_CLASSES:
-        return CLASSES[max(OPEN_INDICES, key=sc.__getitem__)]
-    return best
+    return apply_key_rules_many(
+        scores[None, :],
+        np.array([ef.closure]),
+        np.array([ef.silence]),
+        np.array([key]),
+        rules,
+    )[0]
+
+
+_IC, _ISL = CLASSES.index(CLOSED), CLASSES.index(SILENT)
+_OPEN = np.array(OPEN_INDICES)
+_IS_OPEN = np.isin(np.arange(len(CLASSES)), _OPEN)
+
+
+def apply_key_rules_many(
+    scores: FloatArray,
+    closure: npt.NDArray[np.bool_],
+    silence: npt.NDArray[np.bool_],
+    keys: npt.NDArray[np.int64],
+    rules: Mapping[str, bool],
+) -> list[str]:
+    """:func:`apply_key_rules` for ``n`` frames at once: scores ``(n, 9)``, the frames'
+    closure and silence flags and key images ``(n,)``.
+
+    Per frame: the best class (the first of equal maxima); a key-0 frame the rules flag
+    (the silence flag with ``silence_key0``, the closure flag with ``closure_key0``) is
+    ``closed`` or ``silent``, whichever scores higher (``closed`` on a tie); a key-2 frame
+    never shows a closed class with ``open_key2`` (the best open class instead).
+    """
+    best = np.argmax(scores, axis=1)
+    closure_rule = rules.get("closure_key0", False)
+    flagged = silence | (closure & closure_rule)
+    if closure_rule or rules.get("silence_key0", False):
+        shut = (keys == 0) & flagged
+        best = np.where(shut, np.where(scores[:, _IC] >= scores[:, _ISL], _IC, _ISL), best)
+    else:
+        shut = np.zeros(len(best), dtype=bool)
+    if rules.get("open_key2", False):
+        reopen = ~shut & (keys == 2) & ~_IS_OPEN[best]
+        best = np.where(reopen, _OPEN[np.argmax(scores[:, _OPEN], axis=1)], best)
+    return [CLASSES[i] for i in best.tolist()]
 
 
 # ------------------------------------------------------------------------ streaming
 class VisemeStage:
     """Per-frame viseme class, streaming, with the key images' look-ahead.
 
-    ``observe(ef)`` for every ELT frame in order; ``label(ef, key, lip)`` once per
-    decided frame in order.  State: the cue vectors of frames ``t - P .. t + R`` (and of
-    any frames observed beyond, until labelled), and one :class:`SpeakerNorm`; ``P`` and
-    ``R`` are the model's past and future context at this fps, so the state is bounded
-    by the context plus however far ``observe`` runs ahead of ``label``.
+    ``observe(ef)`` for every ELT frame in order; ``label(ef, key, lip)`` (or
+    :meth:`label_many`) once per decided frame in order.  State: the ELT frames observed
+    whose cues are not yet due, the cue vectors of frames ``t - P .. t + R`` in one array
+    (and of any frames observed beyond, until labelled), and the speaker state; ``P`` and
+    ``R`` are the model's past and future context at this fps, so the state is bounded by
+    the context plus however far ``observe`` runs ahead of ``label``.
     """
 
     def __init__(
@@ -380,8 +417,11 @@ class VisemeStage:
         #: R: how many frames past t a label may read (≤ the look-ahead).
         self.reach = future if lookahead is None else min(future, max(0, lookahead))
         self.past = max(0, -self.offsets[0])
-        self._frames: dict[int, EltFrame] = {}  # observed, cues not yet computed
-        self._cues: dict[int, FloatArray] = {}  # index → cue vector
+        self._pending: list[EltFrame] = []  # observed, cues not yet computed (in order)
+        self._observed = 0  # frames observed: the next index observe() takes
+        #: cue vectors of frames _first .. _first + len - 1
+        self._cues: FloatArray = np.zeros((0, N_CUES))
+        self._first = 0
         # The speaker state (SpeakerNorm's fields, kernels.N_* slots) and its mean band
         # vector, as kernels.viseme_cues updates them in place.
         nm = SpeakerNorm()
@@ -392,21 +432,27 @@ class VisemeStage:
     @property
     def held(self) -> int:
         """Frames currently held (for tests of bounded state)."""
-        return len(self._frames) + len(self._cues)
+        return len(self._pending) + len(self._cues)
 
     def observe(self, ef: EltFrame) -> None:
-        """Record one ELT frame (frames must come in index order, from 0)."""
-        self._frames[ef.index] = ef
+        """Record one ELT frame (frames must come in index order, from 0; a frame already
+        observed is ignored)."""
+        if ef.index == self._observed:
+            self._pending.append(ef)
+            self._observed += 1
+        elif ef.index > self._observed:
+            raise ValueError(f"observe: frame {ef.index} before frame {self._observed}")
 
     def _advance(self, upto: int) -> None:
         """Compute cues (and advance the speaker means) through frame ``upto``:
         kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled."""
-        run: list[EltFrame] = []
-        while self._next_cue <= upto and self._next_cue in self._frames:
-            run.append(self._frames.pop(self._next_cue))
-            self._next_cue += 1
-        if not run:
+        k = 0
+        while k < len(self._pending) and self._pending[k].index <= upto:
+            k += 1
+        if not k:
             return
+        run, self._pending = self._pending[:k], self._pending[k:]
+        self._next_cue = run[-1].index + 1
         cues = kernels.viseme_cues(
             np.array([_cue_fields(ef) for ef in run]),
             np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
@@ -415,8 +461,10 @@ class VisemeStage:
             _CUE_CONSTS,
             N_CUES,
         )
-        for ef, row in zip(run, cues, strict=True):
-            self._cues[ef.index] = row
+        if len(self._cues):
+            self._cues = np.concatenate([self._cues, cues])
+        else:
+            self._cues, self._first = cues, run[0].index
 
     @property
     def speaker(self) -> SpeakerNorm:
@@ -446,28 +494,38 @@ class VisemeStage:
         """:meth:`label` for consecutive decided frames ``(ef, key, lip)``, in order, with
         one model evaluation for all of them (the same classes as one at a time: each
         frame still reads frames up to its own index + reach only)."""
+        if not decided:
+            return []
         scores = self._scores_many(decided)
-        return [
-            apply_key_rules(sc, ef, key, self.rules)
-            for sc, (ef, key, _) in zip(scores, decided, strict=True)
-        ]
+        return apply_key_rules_many(
+            scores,
+            np.array([ef.closure for ef, _, _ in decided]),
+            np.array([ef.silence for ef, _, _ in decided]),
+            np.array([key for _, key, _ in decided], dtype=np.int64),
+            self.rules,
+        )
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
         """Class scores ``(n, 9)`` of consecutive decided frames, one model evaluation."""
         if not decided:
             return np.zeros((0, len(CLASSES)))
         for ef, _, _ in decided:
-            if ef.index not in self._frames and ef.index not in self._cues:
-                self.observe(ef)
+            self.observe(ef)
         self._advance(decided[-1][0].index + self.reach)
-        x = np.stack(
-            [
-                model_input(self._cues, ef.index, self.offsets, self.reach, key, lip)
-                for ef, key, lip in decided
-            ]
+        ts = np.array([ef.index for ef, _, _ in decided], dtype=np.int64)
+        x = model_input(
+            self._cues,
+            self._first,
+            ts,
+            self.offsets,
+            self.reach,
+            np.array([key for _, key, _ in decided], dtype=np.int64),
+            np.array([lip for _, _, lip in decided], dtype=np.float64),
         )
         scores: FloatArray = self.model.logits(x)
-        last = decided[-1][0].index
-        for k in [k for k in self._cues if k < last + 1 - self.past]:
-            del self._cues[k]
+        # keep the cues a later frame (> the last decided) can still read
+        drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
+        if drop:
+            self._cues = self._cues[drop:]
+            self._first += drop
         return scores
