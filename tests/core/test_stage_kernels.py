@@ -29,6 +29,7 @@ from lipstream.core.streaming import (
     DIP_SPREAD_DB,
     FULL_SCALE_SINE_DB,
     HISTORY_S,
+    OPEN_HYSTERESIS,
     PAUSE_OVER_FLOOR_DB,
     PAUSE_REL_DB,
     PRIOR_HI,
@@ -305,10 +306,15 @@ class ReferenceLevelFilter:
         )
         if pause or closed:
             return 0
-        v = 2 if self._norm(t) >= self.p.open_level else 1
         prev = self.out[-1] if self.out else 0
+
+        def opens(x: float, was_open: bool) -> bool:
+            h = -OPEN_HYSTERESIS if was_open else OPEN_HYSTERESIS
+            return x >= self.p.open_level + h
+
+        v = 2 if opens(self._norm(t), prev == 2) else 1
         if self.L != 0 and prev in (1, 2) and v != prev and t + 1 < n:
-            v_next = 2 if self._norm(t + 1) >= self.p.open_level else 1
+            v_next = 2 if opens(self._norm(t + 1), v == 2) else 1
             if v_next != v:
                 v = prev
         return v

@@ -937,8 +937,9 @@ LEVEL_STATE = 4
     LC_DIP_SPREAD,
     LC_PAUSE_REL,
     LC_PAUSE_OVER_FLOOR,
-) = range(6)
-LEVEL_CONSTS = 6
+    LC_OPEN_HYST,
+) = range(7)
+LEVEL_CONSTS = 7
 
 
 @_jit
@@ -978,6 +979,7 @@ def level_keys(
     ):
         raise ValueError("level_keys: inconsistent shapes or indices")
     open_level = consts[LC_OPEN_LEVEL]
+    hyst = consts[LC_OPEN_HYST]
     abs_floor = consts[LC_ABS_FLOOR_DB]
     m_max = n_total - next_t
     keys = np.empty(m_max, np.int64)
@@ -1036,11 +1038,14 @@ def level_keys(
             )
             v = 0
             if not (pause or closed):
-                v = 2 if (f[E_HEIGHT] - lo) / span >= open_level else 1
+                # open from open_level + hyst, open until it falls below open_level - hyst
                 prev = int(state[LS_PREV])
+                thr = open_level - hyst if prev == 2 else open_level + hyst
+                v = 2 if (f[E_HEIGHT] - lo) / span >= thr else 1
                 if lookahead != 0 and (prev == 1 or prev == 2) and v != prev and t + 1 < n:
                     hn = fields[t + 1 - first, E_HEIGHT]
-                    v_next = 2 if (hn - lo) / span >= open_level else 1
+                    thr_n = open_level - hyst if v == 2 else open_level + hyst
+                    v_next = 2 if (hn - lo) / span >= thr_n else 1
                     if v_next != v:
                         v = prev
             state[LS_PREV] = v

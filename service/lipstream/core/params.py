@@ -108,7 +108,7 @@ class Params:
     causal_emphasis: bool = True  # D6: Table 2 emphasis by hold length so far
     quantiser: str = "eq5"  # D7: "level" = Eq. 5 capped by absolute levels; "eq5"
     part_level: float = 0.25  # D7: normalised height from which the mouth is partly open
-    open_level: float = 0.5  # D7: normalised height from which it is open
+    open_level: float = 0.6  # D7/D10: normalised height from which it is open
     close_valley_depth: float = 0.25  # D7: a valley this deep below its peak closes
     disk: int = DISK_FRAMES  # key-frame spacing at 24 fps (§3.2's disk)
     horizon: int = 1  # D9: frames past t that dilation/erosion may use (0 = unbounded)

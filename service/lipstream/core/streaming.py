@@ -62,6 +62,9 @@ DIP_SPREAD_DB = 6.0
 #: Pause: this far (dB) below the speech level, or this close above the noise floor.
 PAUSE_REL_DB = -25.0
 PAUSE_OVER_FLOOR_DB = 6.0
+#: Hysteresis of ``open``: a frame opens from ``open_level`` + this (normalised height)
+#: and stays open down to ``open_level`` - this.
+OPEN_HYSTERESIS = 0.1
 #: Absolute floor (dBFS, band power against a full-scale sine): below it the mouth is
 #: closed and the frame neither opens the mouth nor widens the normalisation range, so a
 #: stream that starts after digital silence does not open fully on its first faint sound.
@@ -111,6 +114,7 @@ class LimitedFilter:
         c[kernels.LC_DIP_SPREAD] = DIP_SPREAD_DB
         c[kernels.LC_PAUSE_REL] = PAUSE_REL_DB
         c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
+        c[kernels.LC_OPEN_HYST] = OPEN_HYSTERESIS
         self._lv_consts = c
 
     # -------------------------------------------------------------- helpers
@@ -338,8 +342,10 @@ class LimitedFilter:
         speech level or ``PAUSE_OVER_FLOOR_DB`` above the noise floor, under the absolute
         floor) or a closure (a D4-flagged frame that is the power minimum of t-2 .. t+1,
         follows such a dip within ``DIP_SPREAD_DB``, or lies ``CLOSE_REL_DB`` below the
-        speech level).  Otherwise open (2) from ``open_level`` of the normalised height,
-        partly open (1) below it, and a 1↔2 change that the next frame would undo is held
+        speech level).  Otherwise open (2) from ``open_level`` + ``OPEN_HYSTERESIS`` of the
+        normalised height (an open mouth stays open down to ``open_level`` -
+        ``OPEN_HYSTERESIS``), partly open (1) below it, and a 1↔2 change that the next
+        frame would undo is held
         (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1 only with a look-ahead; at
         the end of the stream the last frame stands in for it).  Only frames with a
         finite height above the absolute floor widen the normalisation range, so noise
