@@ -46,16 +46,21 @@ import numpy.typing as npt
 
 from bench.corpus import REPO_ROOT, Utterance
 from bench.visemes import ABBR, SPEECH_CLASSES, EngineFrame, run_engine, summarise, truth_labels
-from lipstream.core.params import DEFAULT_FPS, Params
+from lipstream.core.params import DEFAULT_FPS, PAPER_FPS, Params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
     CUE_NAMES,
+    CUE_NORM_MEMORY_24,
+    CUE_NORM_PRIOR_24,
     KEY_RULES,
     N_CUES,
+    CueNorm,
     VisemeModel,
     VisemeStage,
     apply_key_rules_many,
+    context,
+    model_input,
 )
 
 FloatArray = npt.NDArray[np.float64]
@@ -82,10 +87,14 @@ DROP_CUES: tuple[str, ...] = tuple(
 
 # ------------------------------------------------------------------------ features
 class _Recorder:
-    """Stands in for the model inside VisemeStage: keeps each input, scores all zero."""
+    """Stands in for the model inside VisemeStage: keeps each input, scores all zero.
+
+    With no cue statistics (``cue_mean`` None) the stage gives it raw cues."""
 
     def __init__(self) -> None:
         self.context_24 = CONTEXT_24
+        self.cue_mean: FloatArray | None = None
+        self.cue_var: FloatArray | None = None
         self.inputs: list[FloatArray] = []
 
     def logits(self, x: FloatArray) -> FloatArray:
@@ -113,10 +122,12 @@ def _cache_key(u: Utterance, fps: int, lookahead_ms: float | None) -> str:
 
 @dataclass
 class Features:
-    """Per-frame arrays over many utterances (n frames)."""
+    """Per-frame arrays over many utterances (n frames; each utterance's frames
+    contiguous and in order, every frame the engine gave, y = -1 past its phones)."""
 
-    x: FloatArray  # (n, d) model inputs
-    y: npt.NDArray[np.int64]  # (n,) class index, -1 = no truth (noise)
+    raw: FloatArray  # (n, N_CUES) the frame's cues before CueNorm
+    lip: FloatArray  # (n,) lip height the stage was given
+    y: npt.NDArray[np.int64]  # (n,) class index, -1 = no truth (noise, past the phones)
     key: npt.NDArray[np.int64]
     closure: npt.NDArray[np.bool_]
     silence: npt.NDArray[np.bool_]
@@ -124,45 +135,81 @@ class Features:
     family: npt.NDArray[np.str_]
     voice: npt.NDArray[np.str_]
     lang: npt.NDArray[np.str_]
+    fps: int = DEFAULT_FPS
+    lookahead: int | None = None  # the stage's look-ahead (frames)
 
     def take(self, mask: npt.NDArray[np.bool_]) -> Features:
-        return Features(*(getattr(self, n)[mask] for n in self.__dataclass_fields__))
+        """The frames of ``mask``, which must select whole utterances."""
+        cols = {n: getattr(self, n) for n in self.__dataclass_fields__}
+        per_frame = {n: v[mask] for n, v in cols.items() if isinstance(v, np.ndarray)}
+        return Features(**per_frame, fps=self.fps, lookahead=self.lookahead)
+
+    def inputs(self, cue_mean: FloatArray, cue_var: FloatArray) -> FloatArray:
+        """The model inputs ``(n, d)`` VisemeStage builds for these frames with a model of
+        these cue statistics: CueNorm and model_input over each utterance in order."""
+        offsets, reach = context(CONTEXT_24, self.fps, self.lookahead)
+        k = self.fps / PAPER_FPS
+        out = []
+        starts = np.flatnonzero(np.r_[True, self.utt[1:] != self.utt[:-1]])
+        for a, b in zip(starts, [*starts[1:], len(self.utt)], strict=True):
+            norm = CueNorm(cue_mean, cue_var, CUE_NORM_PRIOR_24 * k, CUE_NORM_MEMORY_24 * k)
+            z = norm.push(self.raw[a:b], ~self.silence[a:b])
+            ts = np.arange(b - a, dtype=np.int64)
+            out.append(model_input(z, 0, ts, offsets, reach, self.key[a:b], self.lip[a:b]))
+        return np.concatenate(out) if out else np.zeros((0, len(offsets) * N_CUES + 4))
 
 
 def extract(
     utts: Sequence[Utterance], fps: int = DEFAULT_FPS, lookahead_ms: float | None = None
 ) -> Features:
-    """Model inputs and truth for every frame of `utts` (cached per utterance)."""
+    """Cues, keys and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)
+    offsets, _ = context(CONTEXT_24, fps, None)
+    i0 = offsets.index(0)
     parts: list[tuple[Any, ...]] = []
+    lookahead = None
     for u in utts:
         cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
         if cache_file.exists():
             z = np.load(cache_file)
-            x, y, k, c, s = z["x"], z["y"], z["key"], z["closure"], z["silence"]
+            raw, lip, y, k, c, s = (z[n] for n in ("raw", "lip", "y", "key", "closure", "silence"))
+            lookahead = int(z["lookahead"])
         else:
             rec = _Recorder()
+            got: list[int] = []
 
-            def make(p: Params, la: int | None, rec: _Recorder = rec) -> VisemeStage:
+            def make(
+                p: Params, la: int | None, rec: _Recorder = rec, got: list[int] = got
+            ) -> VisemeStage:
+                got.append(-1 if la is None else la)
                 return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
 
             samples, sr = u.read()
             frames: list[EngineFrame] = run_engine(
                 samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make
             )
-            n = sum(1 for f in frames if f.ef.index / fps < u.duration)
-            truth = truth_labels(u, n, fps)
-            x = np.array(rec.inputs[:n])
+            lookahead = got[0]
+            n = len(frames)
+            rows = np.array(rec.inputs)
+            raw = rows[:, i0 * N_CUES : (i0 + 1) * N_CUES]
+            lip = rows[:, -1]
+            n_truth = sum(1 for f in frames if f.ef.index / fps < u.duration)
+            truth = truth_labels(u, n_truth, fps) + [None] * (n - n_truth)
             y = np.array([-1 if t is None else CLASSES.index(t) for t in truth], dtype=np.int64)
-            k = np.array([f.key for f in frames[:n]], dtype=np.int64)
-            c = np.array([f.ef.closure for f in frames[:n]], dtype=bool)
-            s = np.array([f.ef.silence for f in frames[:n]], dtype=bool)
-            np.savez(cache_file, x=x, y=y, key=k, closure=c, silence=s)
+            k = np.array([f.key for f in frames], dtype=np.int64)
+            c = np.array([f.ef.closure for f in frames], dtype=bool)
+            s = np.array([f.ef.silence for f in frames], dtype=bool)
+            np.savez(
+                cache_file, raw=raw, lip=lip, y=y, key=k, closure=c, silence=s, lookahead=lookahead
+            )
         n = len(y)
         tags = tuple(np.full(n, v) for v in (u.id, u.family or u.source, u.voice, u.language))
-        parts.append((x, y, k, c, s, *tags))
+        parts.append((raw, lip, y, k, c, s, *tags))
     cols = list(zip(*parts, strict=True))
-    return Features(*(np.concatenate(col) for col in cols))
+    la = None if lookahead is None or lookahead < 0 else lookahead
+    if not parts:
+        raise ValueError("extract: no utterances")
+    return Features(*(np.concatenate(col) for col in cols), fps=fps, lookahead=la)
 
 
 # ------------------------------------------------------------------------ training
@@ -175,22 +222,30 @@ def class_weights(y: npt.NDArray[np.int64], balance: float) -> FloatArray:
     return cw
 
 
+def cue_statistics(f: Features) -> tuple[FloatArray, FloatArray]:
+    """Mean and variance of each raw cue over the speech frames (not flagged silence) of
+    `f`: where CueNorm starts a stream."""
+    speech = f.raw[~f.silence] if (~f.silence).any() else f.raw
+    return speech.mean(axis=0), speech.var(axis=0)
+
+
 def train(
-    x: FloatArray,
-    y: npt.NDArray[np.int64],
+    f: Features,
     *,
     hidden: int = HIDDEN,
     epochs: int = EPOCHS,
     seed: int = 0,
     balance: float = BALANCE,
 ) -> VisemeModel:
-    """Fit the MLP on frames with truth (y ≥ 0); the result as loaded from its JSON."""
+    """Fit the MLP on the frames of `f` with truth (y ≥ 0), on the inputs VisemeStage
+    builds with the cue statistics of `f`; the result as loaded from its JSON."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPClassifier
     from sklearn.utils._testing import ignore_warnings
 
-    ok = np.flatnonzero(y >= 0)[::STRIDE]
-    x, y = x[ok], y[ok]
+    cue_mean, cue_var = cue_statistics(f)
+    ok = np.flatnonzero(f.y >= 0)[::STRIDE]
+    x, y = f.inputs(cue_mean, cue_var)[ok], f.y[ok]
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-6, scale, 1.0)
@@ -223,14 +278,26 @@ def train(
     else:
         w2[:, present] = clf.coefs_[1]
         b2[present] = clf.intercepts_[1]
-    model = VisemeModel(mean, scale, clf.coefs_[0], clf.intercepts_[0], w2, b2, np.zeros(9))
+    model = VisemeModel(
+        mean,
+        scale,
+        clf.coefs_[0],
+        clf.intercepts_[0],
+        w2,
+        b2,
+        np.zeros(9),
+        cue_mean=cue_mean,
+        cue_var=cue_var,
+    )
     return VisemeModel.from_json(model.to_json())  # int8 weights, as served
 
 
 def predict(model: VisemeModel, f: Features, key_rules: bool = True) -> list[str]:
     """Labels as VisemeStage gives them (same scores, same key rules)."""
+    assert model.cue_mean is not None and model.cue_var is not None
+    x = f.inputs(model.cue_mean, model.cue_var)
     return apply_key_rules_many(
-        model.logits(f.x), f.closure, f.silence, f.key, KEY_RULES if key_rules else {}
+        model.logits(x), f.closure, f.silence, f.key, KEY_RULES if key_rules else {}
     )
 
 
@@ -305,9 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     trn = extract(utts)
     epochs = 3 if args.tiny else args.epochs
     print(f"[{len(utts)} utterances, {len(trn.y)} frames in {time.perf_counter() - t0:.0f} s]")
-    model = train(
-        trn.x, trn.y, hidden=args.hidden, epochs=epochs, seed=args.seed, balance=args.balance
-    )
+    model = train(trn, hidden=args.hidden, epochs=epochs, seed=args.seed, balance=args.balance)
     print(report("train (seen)", confusion(trn, predict(model, trn))))
     voices = sorted({(u.family or u.source, u.voice) for u in utts})
     meta = {
@@ -327,6 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "augment": 0 if args.tiny else args.augment,
             "fps": DEFAULT_FPS,
             "context_24": list(CONTEXT_24),
+            "cue_norm": {"prior_24": CUE_NORM_PRIOR_24, "memory_24": CUE_NORM_MEMORY_24},
         },
         "data": {
             "families": sorted({f for f, _ in voices}),

@@ -317,7 +317,7 @@ def loso(
         blocked = set().union(*(shared.get(v, {v}) for v in held_voices))
         train_mask = ~test & ~np.isin(feats.voice, sorted(blocked))
         t0 = time.perf_counter()
-        model = train(feats.x[train_mask], feats.y[train_mask], epochs=epochs or EPOCHS, seed=0)
+        model = train(feats.take(train_mask), epochs=epochs or EPOCHS, seed=0)
         sub = feats.take(test)
         conf: Confusion = {}
         add_confusion(

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bench.train_visemes import Features, class_weights, train
+from bench.train_visemes import Features, class_weights, cue_statistics, train
 from tests.harness import deadline, run
 
 from bench import visemes as bv
 from lipstream.core.analyze import analyze_samples
-from lipstream.core.visemes import CLASSES, VisemeModel
+from lipstream.core.params import Params
+from lipstream.core.visemes import CLASSES, N_CUES, VisemeModel, VisemeStage
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,13 +56,48 @@ def test_tiny_training_run_end_to_end(
 
 
 def _features(n: int, family: list[str], voice: list[str], rng: np.random.Generator) -> Features:
+    """Frames whose cues give their class away; one utterance per voice."""
     y = rng.integers(0, len(CLASSES), n)
-    x = np.eye(len(CLASSES))[y] + 0.1 * rng.normal(size=(n, len(CLASSES)))
+    raw = np.zeros((n, N_CUES))
+    raw[:, : len(CLASSES)] = np.eye(len(CLASSES))[y] + 0.1 * rng.normal(size=(n, len(CLASSES)))
     z = np.zeros(n, dtype=np.int64)
     b = np.zeros(n, dtype=bool)
     return Features(
-        x, y, z, b, b, np.array(["u"] * n), np.array(family), np.array(voice), np.array(["en"] * n)
+        raw,
+        np.zeros(n),
+        y,
+        z,
+        b,
+        b,
+        np.array(voice),
+        np.array(family),
+        np.array(voice),
+        np.array(["en"] * n),
     )
+
+
+def test_training_inputs_are_the_stage_inputs(natural_speech: tuple[np.ndarray, int]) -> None:
+    """What the model is trained on is what VisemeStage gives it when serving: the cues
+    of an utterance through CueNorm and the context stacking, frame for frame."""
+    from bench.corpus import load_natural
+    from bench.train_visemes import _Recorder, extract
+
+    utt = next(u for u in load_natural() if u.family == "praatio-mary")
+    f = extract([utt])
+    mean, var = cue_statistics(f)
+    rec = _Recorder()
+    rec.cue_mean, rec.cue_var = mean, var
+
+    def make(p: Params, la: int | None) -> VisemeStage:
+        return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
+
+    x, sr = utt.read()
+    frames = bv.run_engine(x, sr, make_stage=make, chunk=1234)
+    served = np.array(rec.inputs)
+    assert len(frames) == len(served) == len(f.y)
+    np.testing.assert_allclose(f.inputs(mean, var), served, rtol=0, atol=1e-12)
+    # and the normalisation is not the identity: the stream's statistics move the cues
+    assert not np.allclose(served[:, :N_CUES], f.raw[:, :N_CUES])
 
 
 def test_loso_holds_out_the_family_and_its_shared_speakers(
@@ -75,9 +111,9 @@ def test_loso_holds_out_the_family_and_its_shared_speakers(
     feats = _features(120, fam, voice, rng)
     calls = []
 
-    def fake_train(x: np.ndarray, y: np.ndarray, **kw: object) -> VisemeModel:
-        calls.append(len(y))
-        return train(x, y, hidden=4, epochs=2)
+    def fake_train(f: Features, **kw: object) -> VisemeModel:
+        calls.append(len(f.y))
+        return train(f, hidden=4, epochs=2)
 
     import bench.train_visemes as tv
 

@@ -204,6 +204,41 @@ def test_kernels_refuse_inconsistent_shapes() -> None:
         kernels.analyse_rows(windows, *args[1:6], np.ones((5, 13)), *args[7:])  # cos table
 
 
+def _raw_cue_model() -> object:
+    """The packaged model without its cue statistics: a stage that keeps raw cues."""
+    import dataclasses
+
+    from lipstream.core.visemes import default_model
+
+    return dataclasses.replace(default_model(), cue_mean=None, cue_var=None)
+
+
+def test_cue_z_equals_a_plain_running_mean_and_variance() -> None:
+    """kernels.cue_z (visemes.CueNorm) against the update written out in Python."""
+    from lipstream.core.visemes import CueNorm
+
+    rng = np.random.default_rng(1)
+    raw = rng.normal(3.0, 2.0, size=(40, 5))
+    speech = rng.random(40) > 0.3
+    m0, v0 = np.zeros(5), np.array([1.0, 4.0, 0.25, 1e-6, 2.0])
+    norm = CueNorm(m0, v0, prior=4.0, memory=10.0)
+    got = np.concatenate([norm.push(raw[:13], speech[:13]), norm.push(raw[13:], speech[13:])])
+    m, v, c = m0.copy(), v0.copy(), 4.0
+    want = []
+    for x, sp in zip(raw, speech, strict=True):
+        if sp:
+            c = min(c + 1.0, 10.0)
+            d = x - m
+            m = m + d / c
+            v = v + (d * d - v) / c
+        want.append((x - m) / np.sqrt(np.maximum(v, norm.floor)))
+    np.testing.assert_allclose(got, np.array(want), rtol=1e-12, atol=1e-12)
+    # after a few seconds of one voice its cues are centred and of unit spread
+    long = rng.normal(3.0, 2.0, size=(400, 5))
+    z = CueNorm(m0, v0, prior=4.0, memory=200.0).push(long, np.ones(400, bool))[200:]
+    assert np.all(np.abs(z.mean(axis=0)) < 0.3) and np.all(np.abs(z.std(axis=0) - 1.0) < 0.2)
+
+
 def test_viseme_cues_equal_the_python_cues(natural_speech: tuple[np.ndarray, int]) -> None:
     from lipstream.core.lipheight import EltStage, LipHeightTracker
     from lipstream.core.params import make_params
@@ -220,7 +255,7 @@ def test_viseme_cues_equal_the_python_cues(natural_speech: tuple[np.ndarray, int
     for ef in elt:
         norm.update(ef)
         ref.append(frame_cues(ef, norm))
-    stage = VisemeStage(p, 1)
+    stage = VisemeStage(p, 1, model=_raw_cue_model())
     for ef in elt:
         stage.observe(ef)
     stage._advance(len(elt))
@@ -282,7 +317,7 @@ def test_viseme_cues_without_band_energies_equal_the_python_cues() -> None:
         )
         for i in range(30)
     ]
-    stage = VisemeStage(Params(), 1)
+    stage = VisemeStage(Params(), 1, model=_raw_cue_model())
     for ef in frames:
         stage.observe(ef)
     stage._advance(len(frames))

@@ -21,6 +21,7 @@ from lipstream.core.visemes import (
     CLASSES,
     CLOSED,
     CUE_NAMES,
+    CUE_VAR_MIN,
     OPEN_CLASSES,
     SILENT,
     SpeakerNorm,
@@ -275,3 +276,39 @@ def test_cues_are_finite_for_odd_frames() -> None:
     )
     v = frame_cues(odd, SpeakerNorm())
     assert v.shape == (len(CUE_NAMES),) and np.all(np.isfinite(v))
+
+
+def _stage_cues(x: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
+    """(normalised cues as the model reads them, raw cues) of every frame of ``x``."""
+    frames = _elt_frames(x, sr)
+    p = make_params(sample_rate=sr)
+    served = VisemeStage(p, 1)
+    raw = VisemeStage(p, 1, model=dataclasses.replace(default_model(), cue_mean=None))
+    for st in (served, raw):
+        for f in frames:
+            st.observe(f)
+        st._advance(len(frames))
+    return served._cues, raw._cues
+
+
+def test_speaker_normalisation_brings_a_child_and_a_deep_voice_together() -> None:
+    """The same vowels said by a deep voice (F0 90 Hz) and a child (formants × 1.3, F0
+    260 Hz): after the first second their normalised formant cues nearly coincide, where
+    the raw ones stay a whole speaker apart."""
+    seq = [(700, 1200), (300, 2300), (320, 800), (450, 1900), (480, 900)] * 3
+
+    def say(scale: float, f0: float) -> np.ndarray:
+        parts = [(vowel(scale * f1, scale * f2, 0.25, f0=f0), gap(0.08)) for f1, f2 in seq]
+        return np.concatenate([x for pair in parts for x in pair])
+
+    (zd, rd), (zc, rc) = _stage_cues(say(1.0, 90.0), SR), _stage_cues(say(1.3, 260.0), SR)
+    n = min(len(zd), len(zc))
+    late = slice(24, n)  # after the first second
+    for name in ("lf1", "lf2"):
+        k = CUE_NAMES.index(name)
+        raw_gap = abs(np.mean(rc[late, k] - rd[late, k])) / np.std(rd[late, k])
+        z_gap = abs(np.mean(zc[late, k] - zd[late, k]))
+        assert raw_gap > 0.3 and z_gap < 0.25 * raw_gap, (name, z_gap, raw_gap)
+    # and nothing is blown up: every z-score finite and within the variance floor's bound
+    bound = 1.0 / np.sqrt(CUE_VAR_MIN) + 1.0
+    assert np.all(np.isfinite(zd)) and np.abs(np.concatenate([zd, zc])).max() < 2 * bound

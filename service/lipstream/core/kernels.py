@@ -924,6 +924,56 @@ def elt_push(
     return out, out_bands
 
 
+#: Slots of ``cue_z``'s constants: the memory (frames).
+Z_MEMORY = 0
+Z_CONSTS = 1
+
+
+@_jit
+def cue_z(
+    raw: FloatArray,
+    speech: npt.NDArray[np.bool_],
+    mean: FloatArray,
+    var: FloatArray,
+    count: FloatArray,
+    floor: FloatArray,
+    consts: FloatArray,
+) -> FloatArray:
+    """``visemes.CueNorm``: each frame's cues as z-scores of the stream's running speech
+    statistics, for ``n`` frames in order.
+
+    ``raw`` (n, d) cue vectors; ``speech`` (n,) whether a frame updates the statistics
+    (first, then the frame is scored with them).  The running ``mean`` and ``var`` (d,) and
+    ``count`` (1,: the frames they are worth, capped at ``consts[Z_MEMORY]``) are updated
+    in place.  Returns (n, d): ``(raw - mean) / sqrt(max(var, floor))``, ``floor`` (d,) > 0.
+    """
+    n, d = raw.shape
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        speech.shape[0] != n
+        or mean.shape[0] != d
+        or var.shape[0] != d
+        or floor.shape[0] != d
+        or count.shape[0] < 1
+        or consts.shape[0] < Z_CONSTS
+    ):
+        raise ValueError("cue_z: inconsistent shapes")
+    out = np.empty((n, d))
+    memory = consts[Z_MEMORY]
+    for i in range(n):
+        if speech[i]:
+            c = min(count[0] + 1.0, memory)
+            count[0] = c
+            w = 1.0 / c
+            for k in range(d):
+                dk = raw[i, k] - mean[k]
+                mean[k] += w * dk
+                var[k] += w * (dk * dk - var[k])
+        for k in range(d):
+            out[i, k] = (raw[i, k] - mean[k]) / math.sqrt(max(var[k], floor[k]))
+    return out
+
+
 # ------------------------------------------------------------ key images by level
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
 #: (0 before the first) and whether the previous frame was a closing dip (0/1).
@@ -1088,6 +1138,11 @@ def _warm_viseme_cues() -> None:
     viseme_cues(np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18)), np.ones(6), np.zeros(18), ones, 54)
 
 
+def _warm_cue_z() -> None:
+    yes, one = np.ones(1, np.bool_), np.ones(1)
+    cue_z(np.zeros((1, 1)), yes, np.zeros(1), one.copy(), one.copy(), one, np.ones(Z_CONSTS))
+
+
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
@@ -1109,6 +1164,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
+    "cue_z": (cue_z, _warm_cue_z),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
 }

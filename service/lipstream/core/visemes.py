@@ -16,15 +16,22 @@ core already computes (:func:`frame_cues`):
 * the 18 mel band energies as a spectral *shape* (dB below the loudest band), which
   separates s/z (energy above 4 kHz), ʃ/ʒ (2–4 kHz) and f/v (weak and flat).
 
-The cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (offsets at 24 fps,
-scaled to the stream's fps) are stacked with the key image and lip height of frame
-``t`` and classified by a tiny MLP (one hidden layer, weights in
-``lipstream/data/viseme_model.json``, trained by ``bench/train_visemes.py`` on espeak-ng
-speech of voices the benchmark does not use).
+Then the whole vector is normalised to the stream (:class:`CueNorm`): every cue becomes a
+z-score of its running mean and variance over the stream's speech frames, which start at
+the training speech's statistics worth ~0.4 s and forget in ~8 s.  A child, a deep voice, a
+hoarse one or a dull microphone is thus scored against itself within its first second
+(measured: bench/RESULTS.md "## Visemes"; the leave-one-source-out accuracy on natural
+speakers rose by 3 points with it, on English readers by 11).
+
+The normalised cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (offsets at
+24 fps, scaled to the stream's fps) are stacked with the key image and lip height of
+frame ``t`` and classified by a tiny MLP (one hidden layer, weights in
+``lipstream/data/viseme_model.json``, trained by ``python -m bench.train_visemes`` on
+several synthesisers' speech and natural recordings; its JSON records them).
 
 Look-ahead and chunk invariance: label(t) uses only frames with index ≤ t + R, where
-R = min(look-ahead, the model's largest future offset); the speaker averages are
-advanced lazily, in index order, to exactly t + R.  So the label of frame t depends
+R = min(look-ahead, the model's largest future offset); the speaker averages and the
+cue statistics are advanced lazily, in index order, to exactly t + R.  So the label of frame t depends
 on frames 0 .. t + R alone, however far :meth:`VisemeStage.observe` has run ahead.
 At the end of the stream missing future frames are replaced by the last one.
 
@@ -92,9 +99,20 @@ SPEAKER_MEMORY_FRAMES = 100.0  # ~4 s of vowels at 24 fps
 #: points of held-out accuracy; ``silence_key0`` and ``open_key2`` cost nothing.
 KEY_RULES: dict[str, bool] = {"closure_key0": False, "silence_key0": True, "open_key2": True}
 
+# Cue normalisation (CueNorm): every cue as a z-score of the stream's running statistics
+# over its speech frames, starting from the training speech's statistics (the model's
+# cue_mean / cue_var) worth CUE_NORM_PRIOR_24 frames, forgetting with a memory of
+# CUE_NORM_MEMORY_24 frames (both at 24 fps: ~0.4 s and ~8 s).
+CUE_NORM_PRIOR_24 = 10.0
+CUE_NORM_MEMORY_24 = 200.0
+#: A stream's variance of a cue is taken as at least this share of the training speech's
+#: (a monotone voice or a steady channel does not blow its small jitter up).
+CUE_VAR_FLOOR_SHARE = 0.1
+CUE_VAR_MIN = 0.01  # and at least this (cues are of unit range; flags constant in speech)
+
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "viseme_model.json")
-MODEL_VERSION = 2
+MODEL_VERSION = 3
 
 #: Names of the per-frame cues, in :func:`frame_cues` order.
 CUE_NAMES: tuple[str, ...] = (
@@ -159,6 +177,47 @@ class SpeakerNorm:
         if math.isfinite(ef.f0) and ef.f0 > 0:
             self.n_pitch = min(self.n_pitch + 1.0, SPEAKER_MEMORY_FRAMES)
             self.lf0 += (math.log(ef.f0) - self.lf0) / self.n_pitch
+
+
+class CueNorm:
+    """Running speaker/channel normalisation of whole cue vectors (``kernels.cue_z``).
+
+    Each frame's cues become z-scores of the stream's own statistics so far: a running
+    mean and variance per cue over its speech frames (not flagged ``silence``), which start
+    at the training speech's (``mean``, ``var``) worth ``prior`` frames and forget with a
+    memory of ``memory`` frames.  A child, a deep voice, a hoarse one or a dull microphone
+    is thus scored against itself after a fraction of a second.  Frames must come in order;
+    the result for a frame depends on that frame and the ones before it only.
+    """
+
+    def __init__(self, mean: FloatArray, var: FloatArray, prior: float, memory: float) -> None:
+        self.mean = np.array(mean, dtype=np.float64)
+        self.var = np.array(var, dtype=np.float64)
+        self.count = np.array([float(prior)])
+        self.floor = np.maximum(CUE_VAR_FLOOR_SHARE * self.var, CUE_VAR_MIN)
+        self._consts = np.zeros(kernels.Z_CONSTS)
+        self._consts[kernels.Z_MEMORY] = max(float(memory), 1.0)
+
+    @staticmethod
+    def for_model(model: VisemeModel, fps: int) -> CueNorm | None:
+        """The normaliser ``model`` was trained with at ``fps`` (None: raw cues)."""
+        if model.cue_mean is None or model.cue_var is None:
+            return None
+        k = fps / PAPER_FPS
+        return CueNorm(model.cue_mean, model.cue_var, CUE_NORM_PRIOR_24 * k, CUE_NORM_MEMORY_24 * k)
+
+    def push(self, raw: FloatArray, speech: npt.NDArray[np.bool_]) -> FloatArray:
+        """z-scores ``(n, N_CUES)`` of ``n`` consecutive frames' cues ``raw``."""
+        out: FloatArray = kernels.cue_z(
+            np.ascontiguousarray(raw, dtype=np.float64),
+            np.asarray(speech, dtype=np.bool_),
+            self.mean,
+            self.var,
+            self.count,
+            self.floor,
+            self._consts,
+        )
+        return out
 
 
 def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
@@ -232,6 +291,16 @@ _CUE_CONSTS[kernels.K_BAND_REL_MAX] = BAND_REL_MAX
 _CUE_CONSTS[kernels.K_MEMORY] = SPEAKER_MEMORY_FRAMES
 
 
+def context(
+    context_24: Sequence[int], fps: int, lookahead: int | None
+) -> tuple[tuple[int, ...], int]:
+    """The model's frame offsets at ``fps`` (from its offsets at 24 fps) and its reach:
+    how many frames past t a label may read (the largest offset, cut to the look-ahead)."""
+    offsets = tuple(sorted({round(o * fps / PAPER_FPS) for o in context_24}))
+    future = max(0, offsets[-1])
+    return offsets, future if lookahead is None else min(future, max(0, lookahead))
+
+
 def model_input(
     cues: FloatArray,
     first: int,
@@ -274,6 +343,10 @@ class VisemeModel:
     b2: FloatArray
     log_prior: FloatArray
     context_24: tuple[int, ...] = CONTEXT_24
+    #: the training speech's mean and variance of each cue (N_CUES,): CueNorm's start
+    #: (None: the model reads raw cues)
+    cue_mean: FloatArray | None = None
+    cue_var: FloatArray | None = None
 
     def logits(self, x: FloatArray) -> FloatArray:
         """Class scores for inputs ``x`` of shape ``(n, d)`` → ``(n, 9)``."""
@@ -309,16 +382,23 @@ class VisemeModel:
             "w2": q(self.w2),
             "b2": r(self.b2),
             "log_prior": r(self.log_prior),
+            "cue_mean": None if self.cue_mean is None else r(self.cue_mean),
+            "cue_var": None if self.cue_var is None else r(self.cue_var),
+            "cue_norm": {"prior_24": CUE_NORM_PRIOR_24, "memory_24": CUE_NORM_MEMORY_24},
             "meta": dict(meta or {}),
         }
 
     @staticmethod
     def from_json(d: Mapping[str, Any]) -> VisemeModel:
-        """Inverse of :meth:`to_json`; checks version, classes and cue names."""
+        """Inverse of :meth:`to_json`; checks version, classes, cue names and the cue
+        normalisation it was trained with."""
         if d.get("version") != MODEL_VERSION:
             raise ValueError(f"viseme model version={d.get('version')!r}, expected {MODEL_VERSION}")
         if tuple(d["classes"]) != CLASSES or tuple(d["cues"]) != CUE_NAMES:
             raise ValueError("viseme model was trained for other classes or cues")
+        norm = {"prior_24": CUE_NORM_PRIOR_24, "memory_24": CUE_NORM_MEMORY_24}
+        if d.get("cue_norm") != norm:
+            raise ValueError(f"viseme model cue_norm={d.get('cue_norm')!r}, expected {norm}")
 
         def dq(m: Mapping[str, Any]) -> FloatArray:
             raw = np.frombuffer(base64.b64decode(m["int8"]), dtype=np.int8).astype(np.float64)
@@ -336,6 +416,8 @@ class VisemeModel:
             b2=a(d["b2"]),
             log_prior=a(d["log_prior"]),
             context_24=tuple(int(o) for o in d["context_24"]),
+            cue_mean=None if d["cue_mean"] is None else a(d["cue_mean"]),
+            cue_var=None if d["cue_var"] is None else a(d["cue_var"]),
         )
 
 
@@ -412,10 +494,8 @@ class VisemeStage:
     ) -> None:
         self.model = model if model is not None else default_model()
         self.rules = dict(KEY_RULES if rules is None else rules)
-        self.offsets = tuple(sorted({round(o * p.fps / PAPER_FPS) for o in self.model.context_24}))
-        future = max(0, self.offsets[-1])
-        #: R: how many frames past t a label may read (≤ the look-ahead).
-        self.reach = future if lookahead is None else min(future, max(0, lookahead))
+        self.offsets, self.reach = context(self.model.context_24, p.fps, lookahead)
+        #: R (``reach``): how many frames past t a label may read (≤ the look-ahead).
         self.past = max(0, -self.offsets[0])
         self._pending: list[EltFrame] = []  # observed, cues not yet computed (in order)
         self._observed = 0  # frames observed: the next index observe() takes
@@ -428,6 +508,7 @@ class VisemeStage:
         self._speaker = np.array([nm.lf1, nm.lf2, nm.lf0, nm.n_formant, nm.n_pitch, nm.n_bands])
         self._speaker_bands = np.zeros(N_BANDS)
         self._next_cue = 0  # next frame index whose cues (and speaker update) are due
+        self._norm = CueNorm.for_model(self.model, p.fps)
 
     @property
     def held(self) -> int:
@@ -461,6 +542,8 @@ class VisemeStage:
             _CUE_CONSTS,
             N_CUES,
         )
+        if self._norm is not None:
+            cues = self._norm.push(cues, np.array([not ef.silence for ef in run]))
         if len(self._cues):
             self._cues = np.concatenate([self._cues, cues])
         else:
