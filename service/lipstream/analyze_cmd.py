@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from lipstream.core import sets
@@ -40,7 +41,8 @@ from lipstream.core.export import (
     enrich,
     render,
 )
-from lipstream.core.frames import Frame
+from lipstream.core.export.table import csv_body, csv_columns, csv_header, flatten
+from lipstream.core.frames import Frame, FrameTrack
 from lipstream.core.params import (
     ALLOWED_FPS,
     ALLOWED_RATES,
@@ -155,23 +157,35 @@ def parse_setting(text: str) -> tuple[str, Any]:
     return name, parse_tuning_value(value)
 
 
-#: Frames enriched and encoded at a time when the analyze JSON is written.
-JSON_CHUNK = 1024
+#: Frames enriched and encoded at a time when the analyze JSON or the CSV is written.
+JSON_CHUNK = 256
+
+
+def _frame_dicts(frames: Sequence[Frame], start: int, stop: int) -> list[dict[str, Any]]:
+    """``to_dict()`` of ``frames[start:stop]`` (a FrameTrack makes no Frame list)."""
+    if isinstance(frames, FrameTrack):
+        return frames.dicts(start, stop)
+    return [f.to_dict() for f in frames[start:stop]]
 
 
 class FileAnalysis:
     """A WAV file, fed in blocks of any size, → the engine's frames → one export.
 
     ``push(block)`` for each block of the file, then ``finish()`` → the result, then
-    ``render(result)`` → the bytes of ``format``. The settings are checked on
-    construction (InvalidInput naming the value), before any audio is read; audio
-    problems raise :class:`~lipstream.wavfile.BadAudio`.
+    ``chunks(result)`` → the bytes of ``format`` in pieces (or ``render(result)``, the
+    bytes whole). The settings are checked on construction (InvalidInput naming the
+    value), before any audio is read; audio problems raise
+    :class:`~lipstream.wavfile.BadAudio`.
 
-    Memory: frames are kept with the fields the engine decides (key, lip height and, if
-    any standard-set field is wanted, the viseme class); the set fields (oculus, arkit,
+    Memory: frames are kept in a :class:`~lipstream.core.frames.FrameTrack` (34 bytes
+    a frame) with the fields the engine decides (key, lip height and, if any
+    standard-set field is wanted, the viseme class); the set fields (oculus, arkit,
     ...) are derived from those when the output is written (the very function the
-    engine would call, so the bytes are the same), and the analyze JSON is written
-    :data:`JSON_CHUNK` frames at a time, so no whole-document copy of the frames exists.
+    engine would call, so the bytes are the same). The analyze JSON and the CSV are
+    written :data:`JSON_CHUNK` frames at a time, so no copy of all the frames as
+    objects or text exists; the formats made of cues (Rhubarb's, Moho's, the After
+    Effects script) are built whole from the key and the Rhubarb shape of each frame
+    (a small dict a frame while they are written; their text is a few bytes a cue).
     """
 
     def __init__(
@@ -206,7 +220,11 @@ class FileAnalysis:
         self.resampler: Resampler | None = None
         #: samples given to the engine (at the analysed rate)
         self.analysed = 0
-        self.frames: list[Frame] = []
+        self.frames = FrameTrack(sets.VISEMES)
+
+    @property
+    def media_type(self) -> str:
+        return MEDIA_TYPES[self.format]
 
     def _config(self, rate: int) -> SessionConfig:
         return SessionConfig(sample_rate=rate, encoding="f32le", **self._settings)
@@ -242,44 +260,95 @@ class FileAnalysis:
             self.analysed += tail.size
             self.frames.extend(s.push(tail))
         self.frames.extend(s.flush())
-        frames, self.frames = self.frames, []
+        frames, self.frames = self.frames, FrameTrack(sets.VISEMES)
         return AnalysisResult(frames, s.config.params, s.latency_ms, self.analysed)
+
+    def chunks(
+        self, result: AnalysisResult, sound_file: str | None = None, preston_blair: bool = False
+    ) -> Iterator[bytes]:
+        """The bytes of :func:`export.render` for ``result``, in pieces (settings errors,
+        InvalidInput, come with the first piece)."""
+        if preston_blair and self.format != "moho":
+            render({"frames": []}, self.format, None, preston_blair=True)  # its error
+        doc = dataclasses.replace(result, frames=[]).to_json()
+        assert list(doc)[-1] == "frames", "frames is the last key of the analyze JSON"
+        frames = result.frames
+        if self.format == "json":
+            yield from self._json_chunks(doc, frames)
+        elif self.format == "csv":
+            yield from self._csv_chunks(frames)
+        else:
+            # The cue formats read only each frame's number, key and Rhubarb shape
+            # (TIMELINE_OUTPUTS, derived by render from these fields).
+            doc["frames"] = [
+                {k: d[k] for k in ("frame", "key", "lip_height", "viseme") if k in d}
+                for i in range(0, len(frames), JSON_CHUNK)
+                for d in _frame_dicts(frames, i, i + JSON_CHUNK)
+            ]
+            text, _ = render(
+                doc, self.format, sound_file, outputs=self.outputs, preston_blair=preston_blair
+            )
+            yield text.encode("utf-8")
+
+    def _enriched(self, frames: Sequence[Frame]) -> Iterator[list[dict[str, Any]]]:
+        """The frames with their set fields (as render adds them), JSON_CHUNK at a time."""
+        for i in range(0, len(frames), JSON_CHUNK):
+            yield enrich({"frames": _frame_dicts(frames, i, i + JSON_CHUNK)}, self.outputs)[
+                "frames"
+            ]
+
+    def _json_chunks(self, doc: dict[str, Any], frames: Sequence[Frame]) -> Iterator[bytes]:
+        # table.write_json is json.dumps(doc, separators=(",", ":")) + "\n", and "frames"
+        # is the document's last key: the same bytes, a chunk of frames at a time.
+        del doc["frames"]
+        dumps = json.JSONEncoder(separators=(",", ":")).encode
+        yield dumps(doc)[:-1].encode() + b',"frames":['
+        sep = b""
+        for chunk in self._enriched(frames):
+            yield sep + ",".join(map(dumps, chunk)).encode()
+            sep = b","
+        yield b"]}\n"
+
+    def _csv_chunks(self, frames: Sequence[Frame]) -> Iterator[bytes]:
+        # table.write_csv: a header of every field in order of first appearance, then a
+        # row per frame. The engine's frames all have the same fields, so the first
+        # chunk names them all (checked on every chunk).
+        columns: list[str] | None = None
+        for chunk in self._enriched(frames):
+            rows = [flatten(f) for f in chunk]
+            if columns is None:
+                columns = csv_columns(rows)
+                yield csv_header(columns).encode()
+            elif not set(csv_columns(rows)) <= set(columns):
+                raise AssertionError(f"frames {rows[0].get('frame')}..: new CSV columns")
+            yield csv_body(rows, columns).encode()
+        if columns is None:
+            yield csv_header(csv_columns([])).encode()
 
     def render(
         self, result: AnalysisResult, sound_file: str | None = None, preston_blair: bool = False
     ) -> tuple[bytes, str]:
         """(the export's bytes, its media type): what :func:`export.render` gives."""
-        if self.format != "json":
-            doc = result.to_json()
-            text, media_type = render(
-                doc, self.format, sound_file, outputs=self.outputs, preston_blair=preston_blair
-            )
-            return text.encode("utf-8"), media_type
-        if preston_blair:
-            render({"frames": []}, "json", None, preston_blair=True)  # its error
-        # table.write_json is json.dumps(doc, separators=(",", ":")) + "\n", and "frames"
-        # is the document's last key: the same bytes, a chunk of frames at a time.
-        head = dataclasses.replace(result, frames=[]).to_json()
-        assert list(head)[-1] == "frames", "frames is the last key of the analyze JSON"
-        del head["frames"]
-        dumps = json.JSONEncoder(separators=(",", ":")).encode
-        parts = [dumps(head)[:-1].encode() + b',"frames":[']
-        frames = result.frames
-        for i in range(0, len(frames), JSON_CHUNK):
-            chunk = {"frames": [f.to_dict() for f in frames[i : i + JSON_CHUNK]]}
-            enriched = enrich(chunk, self.outputs)["frames"]
-            parts.append(("," if i else "").encode() + ",".join(map(dumps, enriched)).encode())
-        parts.append(b"]}\n")
-        return b"".join(parts), MEDIA_TYPES["json"]
+        return b"".join(self.chunks(result, sound_file, preston_blair)), self.media_type
 
 
-def analyze_file(path: str, *, preston_blair: bool = False, **settings: Any) -> bytes:
-    """The export of the WAV file at ``path`` (settings: :class:`FileAnalysis`'s)."""
+def analysis_chunks(path: str, *, preston_blair: bool = False, **settings: Any) -> Iterator[bytes]:
+    """The export of the WAV file at ``path`` in pieces (settings: :class:`FileAnalysis`'s).
+
+    The file is analysed, and the first piece made (so settings errors raise), before
+    this returns."""
     fa = FileAnalysis(path, **settings)
     for block in read_blocks(path):
         fa.push(block)
     # Rhubarb's soundFile is the absolute path
-    return fa.render(fa.finish(), os.path.abspath(path), preston_blair)[0]
+    chunks = fa.chunks(fa.finish(), os.path.abspath(path), preston_blair)
+    first = next(chunks)
+    return itertools.chain([first], chunks)
+
+
+def analyze_file(path: str, *, preston_blair: bool = False, **settings: Any) -> bytes:
+    """The export of the WAV file at ``path``, whole (settings: :class:`FileAnalysis`'s)."""
+    return b"".join(analysis_chunks(path, preston_blair=preston_blair, **settings))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -295,7 +364,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         tuning = dict(parse_setting(s) for s in args.set)
         outputs = sets.parse_outputs(args.outputs.split(","))
-        data = analyze_file(
+        data = analysis_chunks(
             args.audio,
             fps=args.fps,
             gender=args.gender,
@@ -309,12 +378,12 @@ def run(args: argparse.Namespace) -> int:
     except InvalidInput as exc:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
+    # bytes, a piece at a time: the text's own line ends (CRLF in CSV) go out unchanged
     if args.output:
-        # bytes: the text's own line ends (CRLF in CSV) go to the file unchanged
         with open(args.output, "wb") as fh:
-            fh.write(data)
+            fh.writelines(data)
     else:
         sys.stdout.flush()
-        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.writelines(data)
         sys.stdout.buffer.flush()
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +18,8 @@ JSON_VERSION = 1
 
 @dataclass(frozen=True)
 class AnalysisResult:
-    frames: list[Frame]
+    #: a list, or a :class:`~lipstream.core.frames.FrameTrack` (whole files)
+    frames: Sequence[Frame]
     params: Params
     latency_ms: float | None  # None for the offline filters (whole utterance)
     n_samples: int

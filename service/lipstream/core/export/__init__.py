@@ -60,6 +60,8 @@ EXTENSIONS: Final[Mapping[str, str]] = {
 }
 #: Formats whose content follows ``outputs``; the others have a fixed content.
 TABULAR: Final[frozenset[str]] = frozenset({"json", "csv"})
+#: The frame fields the other formats read (:mod:`.timeline`): all they are given.
+TIMELINE_OUTPUTS: Final[frozenset[str]] = frozenset({"key", "rhubarb"})
 
 _WRITERS: Final[Mapping[str, Writer]] = {
     "json": table.write_json,
@@ -139,7 +141,7 @@ def render(
     chosen = sets.parse_outputs(outputs)
     if preston_blair and fmt != "moho":
         raise InvalidInput(f"preston_blair applies to format 'moho' only, not {fmt!r}")
-    data = enrich(result_json, chosen if fmt in TABULAR else sets.OUTPUTS)
+    data = enrich(result_json, chosen if fmt in TABULAR else TIMELINE_OUTPUTS)
     if fmt == "moho":
         text = moho.write_moho(data, sound_file, preston_blair=preston_blair)
     else:
