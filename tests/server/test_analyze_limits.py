@@ -98,9 +98,9 @@ async def test_memory_of_an_analysis_does_not_follow_the_body() -> None:
     assert status == 200
     assert len(json.loads(text)["frames"]) == minutes * 60 * 24
     # Before: the body, its float64 samples (4x the body) and every analysis window
-    # (25x) at once. Now: one block's windows, plus the response, which does follow
-    # the length (its frames, their JSON dicts and text: about 1.2 MiB per minute with
-    # these two outputs, against 1.8 MiB per minute of body).
+    # (25x) at once. Now: one block's windows, the compact frames and one chunk of the
+    # response (tests/server/test_analyze_stream.py shows the peak flat in the length);
+    # the whole response is in this process too, as the test's client reads it.
     assert peak < len(body), f"peak {peak / 2**20:.1f} MiB for a {len(body) / 2**20:.1f} MiB body"
 
 

@@ -273,7 +273,7 @@ class App:
             ping_interval=20,
             ping_timeout=20,
             close_timeout=5,
-            server_header="lipstream",
+            server_header=http.SERVER_HEADER,
             **kwargs,
         )
         self.port = self._server.sockets[0].getsockname()[1]

@@ -23,8 +23,9 @@ import contextlib
 import dataclasses
 import http
 import json
+import logging
 import mimetypes
-from collections.abc import Callable, Generator, Mapping
+from collections.abc import Awaitable, Callable, Generator, Iterator, Mapping
 from pathlib import Path
 from typing import Any, Final, cast
 from urllib.parse import parse_qs
@@ -49,6 +50,8 @@ from lipstream.core.protocol import (
     parse_tuning_value,
 )
 from lipstream.wavfile import BadAudio
+
+log = logging.getLogger("lipstream.server")
 
 # --- a request parser that reads bodies -------------------------------------------------
 
@@ -220,6 +223,12 @@ def read_body(
         stream.fail()
 
 
+class WrittenResponse(Response):
+    """A response whose head and body are on the wire already (:meth:`Analyzer.handle`
+    streams its body): websockets treats it as any response (logs it, closes the
+    connection), but :class:`BodyServerProtocol` does not send it again."""
+
+
 class BodyServerProtocol(ServerProtocol):
     """websockets' server protocol, with :func:`parse_request` as the request parser."""
 
@@ -237,6 +246,12 @@ class BodyServerProtocol(ServerProtocol):
                 self.flow[1]()
 
         return BodyStream(length, pause, resume)
+
+    def send_response(self, response: Response) -> None:
+        n = len(self.writes)
+        super().send_response(response)
+        if isinstance(response, WrittenResponse):
+            del self.writes[n]  # the response's bytes; the end of file after them stays
 
     def parse(self) -> Generator[None]:
         if self.state is WsState.CONNECTING:
@@ -299,16 +314,37 @@ def connection_class(max_message: int, max_body: int) -> type[ServerConnection]:
             assert isinstance(self.protocol, BodyServerProtocol)
             self.protocol.flow = (t.pause_reading, t.resume_reading)
 
+        def connection_lost(self, exc: Exception | None) -> None:
+            # BodyServerProtocol.parse stops at the client's end of file without closing
+            # the protocol (a client that half-closes is still owed its response), and
+            # websockets requires it closed once the connection is gone (an assertion
+            # failed, logged as an asyncio callback error, when a client went away
+            # while its analysis ran or its response was sent).
+            self.protocol.receive_eof()
+            if self.protocol.state is WsState.CONNECTING:
+                self.protocol.state = WsState.CLOSED
+            super().connection_lost(exc)
+
     return Connection
 
 
 # --- responses --------------------------------------------------------------------------
 
 
+#: The ``Server`` header of every response (websockets adds it: ``serve(server_header=)``).
+SERVER_HEADER: Final = "lipstream"
+
+
 def response(
-    conn: ServerConnection, status: int, body: bytes | str, content_type: str = "text/plain"
+    conn: ServerConnection,
+    status: int,
+    body: bytes | str,
+    content_type: str = "text/plain",
+    length: int | None = None,
 ) -> Response:
-    """An HTTP response with ``body`` and ``content_type`` (closes the connection)."""
+    """An HTTP response with ``body`` and ``content_type`` (closes the connection).
+
+    ``length``: the Content-Length of a body sent apart (``body`` is then ``b""``)."""
     r = conn.respond(status, "")
     data = body.encode("utf-8") if isinstance(body, str) else body
     h = Headers(r.headers)
@@ -317,7 +353,7 @@ def response(
     h["Content-Type"] = content_type + (
         "; charset=utf-8" if content_type.startswith("text/") else ""
     )
-    h["Content-Length"] = str(len(data))
+    h["Content-Length"] = str(len(data) if length is None else length)
     return dataclasses.replace(r, headers=h, body=data)
 
 
@@ -441,7 +477,13 @@ class Analyzer:
       (before any body byte is read); others get 503 ``capacity`` at once.
     * The body is read in blocks (:class:`BodyStream`) and each block goes through one
       :class:`~lipstream.analyze_cmd.FileAnalysis` in a worker thread: memory is one
-      block plus one engine session and its frames, whatever the file's length.
+      block plus one engine session and its frames (34 bytes each, a
+      :class:`~lipstream.core.frames.FrameTrack`), whatever the file's length.
+    * The response (the formats of :mod:`lipstream.core.export`) is made twice, a
+      chunk of frames at a time: once to count its Content-Length, then again as it
+      is written on the socket (:func:`_send`), so it is never held whole. The cue
+      formats (Rhubarb's, Moho's, After Effects') are made whole, from a small dict a
+      frame; a format plugged into :data:`EXPORTERS` is made whole, as before.
     * The work stops at the deadline (``timeout_s`` after the connection opened, minus
       :data:`RESPONSE_MARGIN_S` to answer in): no block is started after it, the
       client gets 503 ``timeout``, and the admission slot is released only when the
@@ -535,6 +577,8 @@ class Analyzer:
             pending = loop.run_in_executor(None, fn, *args)
             return await asyncio.shield(pending)
 
+        data: bytes | None = None
+        written: WrittenResponse | None = None
         try:
             async with asyncio.timeout_at(self._budget(conn)):
                 counted = 0
@@ -546,9 +590,15 @@ class Analyzer:
                         counted = fa.samples
                 result = await run(fa.finish)
                 if q.format in export.FORMATS:
-                    data, ctype = await run(fa.render, result)
+                    # Made once to count its bytes (the Content-Length), then again as
+                    # it is sent: the same pieces, never all of them at once.
+                    length = await run(_length, fa.chunks(result))
                 else:
                     ctype, data = await run(EXPORTERS[q.format], result, q.outputs)
+            if data is None:
+                head = response(conn, 200, b"", fa.media_type, length)
+                self._on_done(200)  # counted as its head goes out (the status is sent)
+                written = await _send(conn, head, fa.chunks(result), length, run)
         except TimeoutError:
             message = (
                 f"the analysis did not finish within http_timeout_s={self.timeout_s:g}"
@@ -567,8 +617,57 @@ class Analyzer:
                 pending.add_done_callback(release)  # its thread is still in one step
             else:
                 release()
-        self._on_done(200)
-        return response(conn, 200, data, ctype)
+        if data is not None:
+            self._on_done(200)
+            return response(conn, 200, data, ctype)
+        assert written is not None
+        return written
+
+
+def _length(chunks: Iterator[bytes]) -> int:
+    return sum(map(len, chunks))
+
+
+async def _send(
+    conn: ServerConnection,
+    head: Response,
+    chunks: Iterator[bytes],
+    length: int,
+    run: Callable[..., Awaitable[Any]],
+) -> WrittenResponse:
+    """Write ``head`` (plus the Server header) and ``chunks`` on ``conn``'s transport,
+    each piece made by ``run`` (a worker thread) while the last one is sent, and
+    waiting while the transport's buffer is full (websockets' write_limit), so about
+    one piece is held at a time. Stops early, quietly, if the client goes away.
+
+    The caller's deadline holds: the whole exchange is bounded by websockets'
+    ``open_timeout`` (``http_timeout_s``), after which the connection is aborted and
+    the client sees fewer bytes than the Content-Length said.
+    """
+    transport = conn.transport
+    wire = dataclasses.replace(head, headers=Headers(head.headers))
+    wire.headers["Server"] = SERVER_HEADER
+    transport.write(wire.serialize())
+    sent = 0
+    try:
+        while (piece := await run(next, chunks, None)) is not None:
+            if transport.is_closing():
+                # The client went away (or closed its side, which asyncio takes as
+                # the end: such a client never got an analysis answered).
+                break
+            transport.write(piece)
+            sent += len(piece)
+            await conn.drain()
+        else:
+            if sent != length:
+                raise AssertionError(f"sent {sent} bytes, not the Content-Length {length}")
+    except OSError:
+        pass  # the client went away while its response was sent (a reset)
+    except Exception:
+        # Our mistake, after the head went out: no error response can follow it.
+        log.error("sending the /v1/analyze response failed", exc_info=True)
+        transport.abort()
+    return WrittenResponse(head.status_code, head.reason_phrase, head.headers)
 
 
 # --- static files -----------------------------------------------------------------------
