@@ -1,9 +1,10 @@
 """Peak RSS of ``lipstream serve`` during one ``POST /v1/analyze``, against file length.
 
     python -m bench.analyze_rss [--minutes 1 10 30] [--filter streaming offline]
-                                [--format json] [--out bench/out/analyze_rss.json]
+                                [--format json csv rhubarb-xml]
+                                [--out bench/out/analyze_rss.json]
 
-For each (filter, length) a fresh ``lipstream serve`` on a free loopback port
+For each (filter, format, length) a fresh ``lipstream serve`` on a free loopback port
 (``server.http_timeout_s`` raised so a 30-minute file has time; the body limit is the
 default 64 MiB, which a 30-minute 16 kHz s16le WAV, 55 MiB, fits). After one small
 warm-up request the idle RSS is read (``VmRSS``). Then the WAV (the looped natural
@@ -126,12 +127,15 @@ def step(minutes: float, filt: str, fmt: str) -> dict[str, Any]:
 
 
 def markdown(rows: Sequence[dict[str, Any]]) -> str:
-    head = "| filter | minutes | body MiB | response MiB | idle MiB | peak MiB | peak − idle MiB |"
-    lines = [head, "|" + " --- |" * 7]
+    head = (
+        "| filter | format | minutes | body MiB | response MiB | idle MiB | peak MiB "
+        "| peak − idle MiB |"
+    )
+    lines = [head, "|" + " --- |" * 8]
     for r in rows:
         lines.append(
-            f"| {r['filter']} | {r['minutes']:g} | {r['body_mib']} | {r['response_mib']} "
-            f"| {r['idle_mib']} | {r['peak_mib']} | {r['above_idle_mib']} |"
+            f"| {r['filter']} | {r['format']} | {r['minutes']:g} | {r['body_mib']} "
+            f"| {r['response_mib']} | {r['idle_mib']} | {r['peak_mib']} | {r['above_idle_mib']} |"
         )
     return "\n".join(lines)
 
@@ -140,18 +144,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[1, 10, 30])
     ap.add_argument("--filter", nargs="+", default=["streaming"])
-    ap.add_argument("--format", default="json")
+    ap.add_argument("--format", nargs="+", default=["json"])
     ap.add_argument("--out", default=str(REPO_ROOT / "bench" / "out" / "analyze_rss.json"))
     args = ap.parse_args(argv)
     rows = []
     for filt in args.filter:
-        for m in args.minutes:
-            r = step(m, filt, args.format)
-            print(json.dumps(r), flush=True)
-            if r["status"] != 200:
-                print(f"analysis failed with HTTP {r['status']}", file=sys.stderr)
-                return 1
-            rows.append(r)
+        for fmt in args.format:
+            for m in args.minutes:
+                r = step(m, filt, fmt)
+                print(json.dumps(r), flush=True)
+                if r["status"] != 200:
+                    print(f"analysis failed with HTTP {r['status']}", file=sys.stderr)
+                    return 1
+                rows.append(r)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(rows, indent=1))
     print(markdown(rows))
