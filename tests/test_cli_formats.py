@@ -11,7 +11,9 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from scipy.io import wavfile
 
 from lipstream.core import sets
 from lipstream.core.analyze import analyze_samples
@@ -125,3 +127,39 @@ def test_bad_options_exit_2_naming_the_value(
     r = analyze(speech_path, tmp_path / "x", *args)
     assert r.returncode == 2 and needle in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_the_file_path_in_pieces_equals_render_of_the_whole_json(fmt: str) -> None:
+    """FileAnalysis (compact frames; JSON and CSV a chunk at a time; the cue formats
+    from a timeline of shapes and keys) gives the bytes of export.render applied to the
+    whole analyze JSON of the same frames, for a file of many chunks, resampled."""
+    from lipstream.analyze_cmd import JSON_CHUNK, FileAnalysis
+    from lipstream.core.export import render
+
+    rng = np.random.default_rng(3)
+    sr = 22050
+    t = np.arange(int(sr * 50.0)) / sr  # 1200 frames: chunks of JSON_CHUNK, and a rest
+    gate = (np.sin(2 * np.pi * 2.3 * t) > 0).astype(np.float64)
+    x = gate * 0.5 * np.sin(2 * np.pi * 140 * t) * (1 + 0.6 * np.sin(2 * np.pi * 900 * t))
+    pcm = np.clip((x + 0.01 * rng.standard_normal(t.size)) * 20000, -32768, 32767)
+    buf = io.BytesIO()
+    wavfile.write(buf, sr, pcm.astype("<i2"))
+    body = buf.getvalue()
+    outputs = frozenset({"key", "viseme", "arkit"}) if fmt in ("json", "csv") else None
+    kw: dict[str, Any] = {} if outputs is None else {"outputs": outputs}
+    fa = FileAnalysis("x", format=fmt, fps=30, **kw)
+    for i in range(0, len(body), 5000):
+        fa.push(body[i : i + 5000])
+    result = fa.finish()
+    assert len(result.frames) > 4 * JSON_CHUNK and len(result.frames) % JSON_CHUNK
+    pieces = list(fa.chunks(result, "/a/b.wav", preston_blair=fmt == "moho"))
+    assert len(pieces) > 4 or fmt not in ("json", "csv")
+    want, _ = render(
+        result.to_json(),
+        fmt,
+        "/a/b.wav",
+        outputs=outputs or sets.OUTPUTS,
+        preston_blair=fmt == "moho",
+    )
+    assert b"".join(pieces) == want.encode("utf-8")

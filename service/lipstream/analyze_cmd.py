@@ -40,8 +40,10 @@ from lipstream.core.export import (
     check_format,
     enrich,
     render,
+    render_timeline,
 )
 from lipstream.core.export.table import csv_body, csv_columns, csv_header, flatten
+from lipstream.core.export.timeline import frames_inside, timeline
 from lipstream.core.frames import Frame, FrameTrack
 from lipstream.core.params import (
     ALLOWED_FPS,
@@ -278,16 +280,22 @@ class FileAnalysis:
         elif self.format == "csv":
             yield from self._csv_chunks(frames)
         else:
-            # The cue formats read only each frame's number, key and Rhubarb shape
-            # (TIMELINE_OUTPUTS, derived by render from these fields).
-            doc["frames"] = [
-                {k: d[k] for k in ("frame", "key", "lip_height", "viseme") if k in d}
-                for i in range(0, len(frames), JSON_CHUNK)
-                for d in _frame_dicts(frames, i, i + JSON_CHUNK)
-            ]
-            text, _ = render(
-                doc, self.format, sound_file, outputs=self.outputs, preston_blair=preston_blair
-            )
+            # The cue formats read only each frame's key and Rhubarb shape: a byte each.
+            tl = timeline(doc)  # fps and duration, checked as render checks them
+            n = frames_inside(len(frames), tl.fps, tl.duration_us)
+            shapes, keys = [], bytearray()
+            for i in range(0, n, JSON_CHUNK):
+                chunk = _frame_dicts(frames, i, min(n, i + JSON_CHUNK))
+                # what enrich adds as "rhubarb" (sets.frame_fields), and frame_shape reads
+                shapes.append(
+                    "".join(
+                        sets.rhubarb_shape(d.get("viseme"), d["key"], d["lip_height"])
+                        for d in chunk
+                    )
+                )
+                keys.extend(d["key"] for d in chunk)
+            tl = dataclasses.replace(tl, given_shapes="".join(shapes), given_keys=bytes(keys))
+            text, _ = render_timeline(tl, self.format, sound_file, preston_blair=preston_blair)
             yield text.encode("utf-8")
 
     def _enriched(self, frames: Sequence[Frame]) -> Iterator[list[dict[str, Any]]]:

@@ -26,6 +26,7 @@ from typing import Any, Final
 from lipstream.core import sets
 from lipstream.core.errors import InvalidInput
 from lipstream.core.export import aejsx, moho, rhubarb, table
+from lipstream.core.export.timeline import Timeline, timeline
 
 Writer = Callable[[Mapping[str, Any], "str | None"], str]
 
@@ -71,6 +72,15 @@ _WRITERS: Final[Mapping[str, Writer]] = {
     "moho": moho.write_moho,
     "aejsx": aejsx.write_aejsx,
     "csv": table.write_csv,
+}
+
+#: The cue formats' writers, from a timeline (``moho`` takes preston_blair too).
+_TIMELINE_WRITERS: Final[Mapping[str, Callable[[Timeline, str | None], str]]] = {
+    "rhubarb-tsv": rhubarb.tsv,
+    "rhubarb-json": rhubarb.json_text,
+    "rhubarb-xml": rhubarb.xml,
+    "moho": moho.moho,
+    "aejsx": aejsx.aejsx,
 }
 
 
@@ -139,13 +149,35 @@ def render(
     """
     check_format(fmt)
     chosen = sets.parse_outputs(outputs)
+    _check_preston_blair(fmt, preston_blair)
+    if fmt not in TABULAR:
+        data = enrich(result_json, TIMELINE_OUTPUTS)
+        return render_timeline(timeline(data), fmt, sound_file, preston_blair=preston_blair)
+    return _WRITERS[fmt](enrich(result_json, chosen), sound_file), MEDIA_TYPES[fmt]
+
+
+def _check_preston_blair(fmt: str, preston_blair: bool) -> None:
     if preston_blair and fmt != "moho":
         raise InvalidInput(f"preston_blair applies to format 'moho' only, not {fmt!r}")
-    data = enrich(result_json, chosen if fmt in TABULAR else TIMELINE_OUTPUTS)
+
+
+def render_timeline(
+    tl: Timeline, fmt: str, sound_file: str | None, *, preston_blair: bool = False
+) -> tuple[str, str]:
+    """A cue format (one of :data:`FORMATS` not :data:`TABULAR`) of a :class:`Timeline`:
+    what :func:`render` gives for the analyze JSON the timeline comes from.
+
+    Raises:
+        InvalidInput: unknown or tabular format, ``preston_blair`` with another format.
+    """
+    check_format(fmt)
+    if fmt in TABULAR:
+        raise InvalidInput(f"format {fmt!r} is made from frames, not from a timeline")
+    _check_preston_blair(fmt, preston_blair)
     if fmt == "moho":
-        text = moho.write_moho(data, sound_file, preston_blair=preston_blair)
+        text = moho.moho(tl, sound_file, preston_blair=preston_blair)
     else:
-        text = _WRITERS[fmt](data, sound_file)
+        text = _TIMELINE_WRITERS[fmt](tl, sound_file)
     return text, MEDIA_TYPES[fmt]
 
 
@@ -154,7 +186,9 @@ __all__ = [
     "EXTENSIONS",
     "FORMATS",
     "MEDIA_TYPES",
+    "Timeline",
     "check_format",
     "enrich",
     "render",
+    "render_timeline",
 ]

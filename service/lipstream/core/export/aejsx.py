@@ -26,7 +26,7 @@ import json
 from collections.abc import Mapping
 from typing import Any, Final
 
-from lipstream.core.export.timeline import frame_key, runs, timeline
+from lipstream.core.export.timeline import Timeline, runs, timeline
 
 TITLE: Final = "lipstream mouth keys"
 #: Key images per line of the KEYS array in the script (keeps lines short).
@@ -92,15 +92,19 @@ _TEMPLATE: Final = """\
 """
 
 
-def key_changes(result: Mapping[str, Any]) -> list[tuple[int, int]]:
+def key_changes(tl: Timeline) -> list[tuple[int, int]]:
     """(frame, key image) at frame 0 and at every frame whose key differs from the last."""
-    tl = timeline(result)
-    return [(c.first, int(c.value)) for c in runs([str(frame_key(f)) for f in tl.frames])]
+    return [(c.first, int(c.value)) for c in runs([str(k) for k in tl.key_images()])]
 
 
 def write_aejsx(result: Mapping[str, Any], sound_file: str | None = None) -> str:
     """The ExtendScript text."""
-    changes = key_changes(result)
+    return aejsx(timeline(result), sound_file)
+
+
+def aejsx(tl: Timeline, sound_file: str | None = None) -> str:
+    """:func:`write_aejsx` of a timeline."""
+    changes = key_changes(tl)
     rows = [
         ", ".join(f"[{f}, {k}]" for f, k in changes[i : i + PAIRS_PER_LINE])
         for i in range(0, len(changes), PAIRS_PER_LINE)
@@ -108,6 +112,6 @@ def write_aejsx(result: Mapping[str, Any], sound_file: str | None = None) -> str
     return _TEMPLATE.format(
         title=json.dumps(TITLE),
         sound=json.dumps(sound_file or "the analysed audio"),
-        fps=int(result["fps"]),
+        fps=tl.fps,
         keys=",\n".join("        " + r for r in rows),
     )

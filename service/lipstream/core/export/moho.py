@@ -24,7 +24,7 @@ from collections.abc import Mapping
 from typing import Any, Final
 
 from lipstream.core import sets
-from lipstream.core.export.timeline import US_PER_S, frame_shape, runs, timeline
+from lipstream.core.export.timeline import US_PER_S, Timeline, runs, timeline
 
 HEADER: Final = "MohoSwitch1"
 FIRST_FRAME: Final = 1
@@ -35,7 +35,11 @@ def write_moho(
     result: Mapping[str, Any], sound_file: str | None = None, *, preston_blair: bool = False
 ) -> str:
     """The switch data text (``\\n`` line ends, as Rhubarb writes)."""
-    tl = timeline(result)
+    return moho(timeline(result), sound_file, preston_blair=preston_blair)
+
+
+def moho(tl: Timeline, sound_file: str | None = None, *, preston_blair: bool = False) -> str:
+    """:func:`write_moho` of a timeline."""
     names = sets.tables().preston_blair if preston_blair else None
 
     def name(shape: str) -> str:
@@ -43,7 +47,7 @@ def write_moho(
 
     lines = [HEADER]
     last = 0  # Rhubarb's lastFrameNumber starts at 0, so frame 1 is always written
-    for cue in runs([frame_shape(f) for f in tl.frames]):
+    for cue in runs(tl.shapes()):
         frame = FIRST_FRAME + cue.first
         if frame == last:
             continue

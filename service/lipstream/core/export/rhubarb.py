@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from typing import Any, Final
 from xml.sax.saxutils import escape, quoteattr
 
-from lipstream.core.export.timeline import CS_PER_S, Timeline, frame_shape, runs, timeline
+from lipstream.core.export.timeline import CS_PER_S, Timeline, runs, timeline
 
 #: The closed mouth Rhubarb writes at the end (``convertToTargetShapeSet(Shape::X, ...)``).
 REST_SHAPE: Final = "X"
@@ -48,7 +48,7 @@ def cues(tl: Timeline) -> list[tuple[int, int, str]]:
     starts in the last centisecond of audio).
     """
     end = tl.duration_cs
-    starts = [(tl.frame_cs(c.first), c.value) for c in runs([frame_shape(f) for f in tl.frames])]
+    starts = [(tl.frame_cs(c.first), c.value) for c in runs(tl.shapes())]
     starts = [(s, v) for s, v in starts if s < end]
     merged: list[tuple[int, str]] = []
     for s, v in starts:
@@ -66,7 +66,11 @@ def _cues_or_dummy(tl: Timeline) -> list[tuple[int, int, str]]:
 
 def write_tsv(result: Mapping[str, Any], sound_file: str | None = None) -> str:
     """Rhubarb TSV: ``start\\tshape`` per cue, then ``end\\tX``."""
-    tl = timeline(result)
+    return tsv(timeline(result), sound_file)
+
+
+def tsv(tl: Timeline, sound_file: str | None = None) -> str:
+    """:func:`write_tsv` of a timeline."""
     lines = [f"{seconds(s)}\t{v}" for s, _, v in cues(tl)]
     lines.append(f"{seconds(tl.duration_cs)}\t{REST_SHAPE}")
     return "\n".join(lines) + "\n"
@@ -74,7 +78,11 @@ def write_tsv(result: Mapping[str, Any], sound_file: str | None = None) -> str:
 
 def write_json(result: Mapping[str, Any], sound_file: str | None = None) -> str:
     """Rhubarb JSON: ``metadata`` (soundFile, duration) and ``mouthCues``."""
-    tl = timeline(result)
+    return json_text(timeline(result), sound_file)
+
+
+def json_text(tl: Timeline, sound_file: str | None = None) -> str:
+    """:func:`write_json` of a timeline."""
     body = ",\n".join(
         f'    {{ "start": {seconds(s)}, "end": {seconds(e)}, "value": "{v}" }}'
         for s, e, v in _cues_or_dummy(tl)
@@ -100,7 +108,11 @@ def _xml_text(tag: str, text: str, indent: str) -> str:
 
 def write_xml(result: Mapping[str, Any], sound_file: str | None = None) -> str:
     """Rhubarb XML: ``<rhubarbResult>`` with ``<metadata>`` and ``<mouthCues>``."""
-    tl = timeline(result)
+    return xml(timeline(result), sound_file)
+
+
+def xml(tl: Timeline, sound_file: str | None = None) -> str:
+    """:func:`write_xml` of a timeline."""
     lines = [
         XML_HEADER,
         "<rhubarbResult>",

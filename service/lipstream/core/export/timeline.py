@@ -30,11 +30,29 @@ class Timeline:
         fps: frames per second of ``frames``.
         duration_us: length of the audio in microseconds.
         frames: the frame dicts inside the audio, in order (index = position).
+        given_shapes, given_keys: the Rhubarb shape and the key image of each frame
+            inside the audio, when known without frame dicts (a whole file's
+            analysis: :meth:`lipstream.analyze_cmd.FileAnalysis.chunks`); else they
+            are read from ``frames`` when asked for.
     """
 
     fps: int
     duration_us: int
-    frames: Sequence[Mapping[str, Any]]
+    frames: Sequence[Mapping[str, Any]] = ()
+    given_shapes: Sequence[str] | None = None
+    given_keys: Sequence[int] | None = None
+
+    def shapes(self) -> Sequence[str]:
+        """The Rhubarb shape of each frame inside the audio (:func:`frame_shape`)."""
+        if self.given_shapes is not None:
+            return self.given_shapes
+        return [frame_shape(f) for f in self.frames]
+
+    def key_images(self) -> Sequence[int]:
+        """The key image of each frame inside the audio (:func:`frame_key`)."""
+        if self.given_keys is not None:
+            return self.given_keys
+        return [frame_key(f) for f in self.frames]
 
     @property
     def duration_cs(self) -> int:
@@ -68,8 +86,13 @@ def timeline(result: Mapping[str, Any]) -> Timeline:
         duration_us = round(dur * US_PER_S)
     else:
         raise InvalidInput(f"duration_s={dur!r} is not a non-negative number")
-    inside = [f for f in frames if f["frame"] * US_PER_S < duration_us * fps]
-    return Timeline(fps, duration_us, inside)
+    return Timeline(fps, duration_us, frames[: frames_inside(len(frames), fps, duration_us)])
+
+
+def frames_inside(n_frames: int, fps: int, duration_us: int) -> int:
+    """How many of frames 0 .. ``n_frames`` − 1 start inside the audio
+    (``frame · 10⁶ < duration_us · fps``)."""
+    return max(0, min(n_frames, -(-duration_us * fps // US_PER_S)))
 
 
 def frame_key(f: Mapping[str, Any]) -> int:
