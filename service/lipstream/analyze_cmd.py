@@ -300,10 +300,21 @@ class FileAnalysis:
 
     def _enriched(self, frames: Sequence[Frame]) -> Iterator[list[dict[str, Any]]]:
         """The frames with their set fields (as render adds them), JSON_CHUNK at a time."""
+        dropped = frozenset(sets.OUTPUTS) - self.outputs
         for i in range(0, len(frames), JSON_CHUNK):
-            yield enrich({"frames": _frame_dicts(frames, i, i + JSON_CHUNK)}, self.outputs)[
-                "frames"
-            ]
+            chunk = _frame_dicts(frames, i, i + JSON_CHUNK)
+            if not isinstance(frames, FrameTrack):
+                yield enrich({"frames": chunk}, self.outputs)["frames"]
+                continue
+            # enrich(), with the set fields of the chunk's frames computed at once, as
+            # the engine computes them (frame_fields_many: frame_fields' values, bit for
+            # bit); a FrameTrack's frames all have the same fields.
+            missing = frozenset(o for o in self.outputs - sets.FRAME_OUTPUTS if o not in chunk[0])
+            if missing:
+                items = [(d.get("viseme"), d["key"], d["lip_height"]) for d in chunk]
+                for d, fields in zip(chunk, sets.frame_fields_many(items, missing), strict=True):
+                    d.update(fields)
+            yield [{k: v for k, v in d.items() if k not in dropped} for d in chunk]
 
     def _json_chunks(self, doc: dict[str, Any], frames: Sequence[Frame]) -> Iterator[bytes]:
         # table.write_json is json.dumps(doc, separators=(",", ":")) + "\n", and "frames"
