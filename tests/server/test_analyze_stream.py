@@ -134,21 +134,38 @@ async def test_a_client_that_goes_away_mid_response_costs_nothing(
     assert app.registry.get_sample_value("lipstream_analyze_requests_total", {"status": "200"}) == 3
 
 
+async def test_a_client_that_goes_away_during_its_analysis_costs_nothing(
+    app: App, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A client that resets the connection while its analysis runs: no error logged
+    (websockets' connection_lost asserted its protocol closed, and failed, before), the
+    slot freed, and the server still answers."""
+    caplog.set_level(logging.WARNING)
+    body = wav_bytes(speechlike(seconds=120.0), 16000)
+    _, w = await raw_post(app.port, "/v1/analyze", body)
+    await until(lambda: app._analyzer.running == 1, "admitted")
+    reset(w)
+    await until(lambda: app._analyzer.running == 0, "slot freed")
+    assert (await ahttp(app, "/healthz"))[0] == 200
+    assert errors(caplog) == []
+
+
 async def test_the_deadline_holds_for_a_client_that_stops_reading(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     """A client that never reads its (large) response: the connection is aborted at
-    ``http_timeout_s`` after it opened, and the slot is freed then."""
+    ``http_timeout_s`` after it opened, and its slot is held until then (before, the
+    slot was freed as soon as the response was handed to websockets, whole)."""
     caplog.set_level(logging.WARNING)
-    body = wav_bytes(speechlike(seconds=420.0), 16000)  # 7 MiB of JSON, > socket buffers
-    timeout = 20.0
+    body = wav_bytes(speechlike(seconds=180.0), 16000)  # at 60 fps: 7 MiB of JSON, more
+    timeout = 20.0  # than the socket buffers hold (4 MiB at most on the server's side)
     async with running(make_config(server={"http_timeout_s": timeout})) as app:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
-        r, w = await raw_post(app.port, "/v1/analyze", body, rcvbuf=4096)
+        r, w = await raw_post(app.port, "/v1/analyze?fps=60", body, rcvbuf=4096)
         try:
             status, headers = await read_head(r)
-            assert status == 200
+            assert status == 200 and int(dict(headers)["Content-Length"]) > 6 << 20
             await until(lambda: app._analyzer.running == 0, "slot freed")
             freed = loop.time() - t0
             assert freed >= timeout - 1.0, f"freed after {freed:.1f} s"
