@@ -31,8 +31,9 @@ several synthesisers' speech and natural recordings; its JSON records them).
 
 Look-ahead and chunk invariance: label(t) uses only frames with index ≤ t + R, where
 R = min(look-ahead, the model's largest future offset); the speaker averages and the
-cue statistics are advanced lazily, in index order, to exactly t + R.  So the label of frame t depends
-on frames 0 .. t + R alone, however far :meth:`VisemeStage.observe` has run ahead.
+cue statistics are advanced lazily, in index order, to exactly t + R.  So the label of
+frame t depends on frames 0 .. t + R alone, however far :meth:`VisemeStage.observe` has
+run ahead.
 At the end of the stream missing future frames are replaced by the last one.
 
 Consistency with the key image (:data:`KEY_RULES`): a frame the filter closed because

@@ -97,7 +97,7 @@ namespace Lipstream
         public double partLevel = 0.25;
         public bool overrideOpenLevel;
         /// <summary>open_level, 0..1.</summary>
-        public double openLevel = 0.5;
+        public double openLevel = 0.6;
         public bool overrideCloseValleyDepth;
         /// <summary>close_valley_depth, 0..1.</summary>
         public double closeValleyDepth = 0.25;
