@@ -974,6 +974,85 @@ def cue_z(
     return out
 
 
+@_jit
+def viseme_inputs(
+    cues: FloatArray,
+    first: int,
+    ts: npt.NDArray[np.int64],
+    offsets: npt.NDArray[np.int64],
+    reach: int,
+    keys: npt.NDArray[np.int64],
+    lips: FloatArray,
+) -> FloatArray:
+    """``visemes.model_input``: for each decided frame t of ``ts`` the cue rows of frames
+    ``t + o`` (``o`` in ``offsets``; clamped to ``first`` and to ``min(t + reach, last)``,
+    ``cues`` holding frames ``first .. last``), then the key one-hot (clipped to 0..2) and
+    the lip height (NaN: 0).  Returns (n, len(offsets) · d + 4)."""
+    m, d = cues.shape
+    n, k = ts.shape[0], offsets.shape[0]
+    if keys.shape[0] != n or lips.shape[0] != n or m == 0 or reach < 0:
+        raise ValueError("viseme_inputs: inconsistent shapes")
+    last = first + m - 1
+    out = np.zeros((n, k * d + 4))
+    for i in range(n):
+        t = ts[i]
+        hi = min(t + reach, last)
+        for j in range(k):
+            r = min(max(t + offsets[j], first), hi) - first
+            if r < 0 or r >= m:
+                raise ValueError("viseme_inputs: frame not held")
+            for c in range(d):
+                out[i, j * d + c] = cues[r, c]
+        out[i, k * d + min(2, max(0, keys[i]))] = 1.0
+        lip = lips[i]
+        out[i, k * d + 3] = lip if math.isfinite(lip) else 0.0
+    return out
+
+
+@_jit
+def viseme_rules(
+    scores: FloatArray,
+    closure: npt.NDArray[np.bool_],
+    silence: npt.NDArray[np.bool_],
+    keys: npt.NDArray[np.int64],
+    is_open: npt.NDArray[np.bool_],
+    closed: int,
+    silent: int,
+    closure_rule: bool,
+    silence_rule: bool,
+    open_rule: bool,
+) -> npt.NDArray[np.int64]:
+    """``visemes.apply_key_rules_many``: the class index of each frame from its scores
+    (n, C): the first best class; a key-0 frame flagged by a rule → ``closed`` or
+    ``silent``, whichever scores higher (``closed`` on a tie); with ``open_rule`` a key-2
+    frame whose best class is not open (``is_open`` (C,)) → the first best open class."""
+    n, nc = scores.shape
+    if (
+        closure.shape[0] != n
+        or silence.shape[0] != n
+        or keys.shape[0] != n
+        or is_open.shape[0] != nc
+    ):
+        raise ValueError("viseme_rules: inconsistent shapes")
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        best = 0
+        for c in range(1, nc):
+            if scores[i, c] > scores[i, best]:
+                best = c
+        flagged = silence[i] or (closure[i] and closure_rule)
+        if keys[i] == 0 and flagged and (closure_rule or silence_rule):
+            best = closed if scores[i, closed] >= scores[i, silent] else silent
+        elif open_rule and keys[i] == 2 and not is_open[best]:
+            bo = -1
+            for c in range(nc):
+                if is_open[c] and (bo < 0 or scores[i, c] > scores[i, bo]):
+                    bo = c
+            best = bo
+        out[i] = best
+    return out
+
+
 # ------------------------------------------------------------ key images by level
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
 #: (0 before the first) and whether the previous frame was a closing dip (0/1).
@@ -1143,6 +1222,13 @@ def _warm_cue_z() -> None:
     cue_z(np.zeros((1, 1)), yes, np.zeros(1), one.copy(), one.copy(), one, np.ones(Z_CONSTS))
 
 
+def _warm_viseme_stage() -> None:
+    ts, one = np.zeros(1, np.int64), np.ones(1)
+    viseme_inputs(np.zeros((1, 1)), 0, ts, ts, 0, ts, one)
+    yes = np.ones(1, np.bool_)
+    viseme_rules(np.zeros((1, 2)), yes, yes, ts, np.ones(2, np.bool_), 0, 1, True, True, True)
+
+
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
@@ -1165,6 +1251,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "track": (track, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
     "cue_z": (cue_z, _warm_cue_z),
+    "viseme_stage": (viseme_inputs, _warm_viseme_stage),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
 }

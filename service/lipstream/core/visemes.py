@@ -318,13 +318,16 @@ def model_input(
     ``cues`` ``(m, N_CUES)`` holds the cue vectors of frames ``first .. first + m - 1``.
     Returns shape ``(n, len(offsets) · N_CUES + 4)``.
     """
-    last = first + len(cues) - 1
-    hi = np.minimum(ts + reach, last)[:, None]
-    rows = np.minimum(np.maximum(ts[:, None] + np.asarray(offsets)[None, :], first), hi) - first
-    extra = np.zeros((len(ts), len(EXTRA_NAMES)))
-    extra[np.arange(len(ts)), np.minimum(2, np.maximum(0, keys))] = 1.0
-    extra[:, 3] = np.where(np.isfinite(lips), lips, 0.0)
-    return np.concatenate([cues[rows].reshape(len(ts), -1), extra], axis=1)
+    out: FloatArray = kernels.viseme_inputs(
+        np.ascontiguousarray(cues, dtype=np.float64),
+        int(first),
+        np.asarray(ts, dtype=np.int64),
+        np.asarray(offsets, dtype=np.int64),
+        int(reach),
+        np.asarray(keys, dtype=np.int64),
+        np.asarray(lips, dtype=np.float64),
+    )
+    return out
 
 
 # ------------------------------------------------------------------------ the model
@@ -441,8 +444,7 @@ def apply_key_rules(scores: FloatArray, ef: EltFrame, key: int, rules: Mapping[s
 
 
 _IC, _ISL = CLASSES.index(CLOSED), CLASSES.index(SILENT)
-_OPEN = np.array(OPEN_INDICES)
-_IS_OPEN = np.isin(np.arange(len(CLASSES)), _OPEN)
+_IS_OPEN = np.isin(np.arange(len(CLASSES)), np.array(OPEN_INDICES))
 
 
 def apply_key_rules_many(
@@ -460,17 +462,18 @@ def apply_key_rules_many(
     ``closed`` or ``silent``, whichever scores higher (``closed`` on a tie); a key-2 frame
     never shows a closed class with ``open_key2`` (the best open class instead).
     """
-    best = np.argmax(scores, axis=1)
-    closure_rule = rules.get("closure_key0", False)
-    flagged = silence | (closure & closure_rule)
-    if closure_rule or rules.get("silence_key0", False):
-        shut = (keys == 0) & flagged
-        best = np.where(shut, np.where(scores[:, _IC] >= scores[:, _ISL], _IC, _ISL), best)
-    else:
-        shut = np.zeros(len(best), dtype=bool)
-    if rules.get("open_key2", False):
-        reopen = ~shut & (keys == 2) & ~_IS_OPEN[best]
-        best = np.where(reopen, _OPEN[np.argmax(scores[:, _OPEN], axis=1)], best)
+    best = kernels.viseme_rules(
+        np.ascontiguousarray(scores, dtype=np.float64),
+        np.asarray(closure, dtype=np.bool_),
+        np.asarray(silence, dtype=np.bool_),
+        np.asarray(keys, dtype=np.int64),
+        _IS_OPEN,
+        _IC,
+        _ISL,
+        bool(rules.get("closure_key0", False)),
+        bool(rules.get("silence_key0", False)),
+        bool(rules.get("open_key2", False)),
+    )
     return [CLASSES[i] for i in best.tolist()]
 
 
