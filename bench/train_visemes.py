@@ -46,7 +46,7 @@ import numpy.typing as npt
 
 from bench.corpus import REPO_ROOT, Utterance
 from bench.visemes import ABBR, SPEECH_CLASSES, EngineFrame, run_engine, summarise, truth_labels
-from lipstream.core.params import DEFAULT_FPS, PAPER_FPS, Params
+from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
@@ -148,12 +148,10 @@ class Features:
         """The model inputs ``(n, d)`` VisemeStage builds for these frames with a model of
         these cue statistics: CueNorm and model_input over each utterance in order."""
         offsets, reach = context(CONTEXT_24, self.fps, self.lookahead)
-        k = self.fps / PAPER_FPS
         out = []
         starts = np.flatnonzero(np.r_[True, self.utt[1:] != self.utt[:-1]])
         for a, b in zip(starts, [*starts[1:], len(self.utt)], strict=True):
-            norm = CueNorm(cue_mean, cue_var, CUE_NORM_PRIOR_24 * k, CUE_NORM_MEMORY_24 * k)
-            z = norm.push(self.raw[a:b], ~self.silence[a:b])
+            z = CueNorm.at_fps(cue_mean, cue_var, self.fps).push(self.raw[a:b], ~self.silence[a:b])
             ts = np.arange(b - a, dtype=np.int64)
             out.append(model_input(z, 0, ts, offsets, reach, self.key[a:b], self.lip[a:b]))
         return np.concatenate(out) if out else np.zeros((0, len(offsets) * N_CUES + 4))
@@ -167,28 +165,23 @@ def extract(
     offsets, _ = context(CONTEXT_24, fps, None)
     i0 = offsets.index(0)
     parts: list[tuple[Any, ...]] = []
-    lookahead = None
+    # the look-ahead run_engine gives the stage (streaming: the filter's)
+    lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead_frames
     for u in utts:
         cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
         if cache_file.exists():
             z = np.load(cache_file)
             raw, lip, y, k, c, s = (z[n] for n in ("raw", "lip", "y", "key", "closure", "silence"))
-            lookahead = int(z["lookahead"])
         else:
             rec = _Recorder()
-            got: list[int] = []
 
-            def make(
-                p: Params, la: int | None, rec: _Recorder = rec, got: list[int] = got
-            ) -> VisemeStage:
-                got.append(-1 if la is None else la)
+            def make(p: Params, la: int | None, rec: _Recorder = rec) -> VisemeStage:
                 return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
 
             samples, sr = u.read()
             frames: list[EngineFrame] = run_engine(
                 samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make
             )
-            lookahead = got[0]
             n = len(frames)
             rows = np.array(rec.inputs)
             raw = rows[:, i0 * N_CUES : (i0 + 1) * N_CUES]
@@ -199,17 +192,14 @@ def extract(
             k = np.array([f.key for f in frames], dtype=np.int64)
             c = np.array([f.ef.closure for f in frames], dtype=bool)
             s = np.array([f.ef.silence for f in frames], dtype=bool)
-            np.savez(
-                cache_file, raw=raw, lip=lip, y=y, key=k, closure=c, silence=s, lookahead=lookahead
-            )
+            np.savez(cache_file, raw=raw, lip=lip, y=y, key=k, closure=c, silence=s)
         n = len(y)
         tags = tuple(np.full(n, v) for v in (u.id, u.family or u.source, u.voice, u.language))
         parts.append((raw, lip, y, k, c, s, *tags))
-    cols = list(zip(*parts, strict=True))
-    la = None if lookahead is None or lookahead < 0 else lookahead
     if not parts:
         raise ValueError("extract: no utterances")
-    return Features(*(np.concatenate(col) for col in cols), fps=fps, lookahead=la)
+    cols = list(zip(*parts, strict=True))
+    return Features(*(np.concatenate(col) for col in cols), fps=fps, lookahead=lookahead)
 
 
 # ------------------------------------------------------------------------ training

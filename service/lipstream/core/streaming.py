@@ -345,11 +345,10 @@ class LimitedFilter:
         speech level).  Otherwise open (2) from ``open_level`` + ``OPEN_HYSTERESIS`` of the
         normalised height (an open mouth stays open down to ``open_level`` -
         ``OPEN_HYSTERESIS``), partly open (1) below it, and a 1↔2 change that the next
-        frame would undo is held
-        (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1 only with a look-ahead; at
-        the end of the stream the last frame stands in for it).  Only frames with a
-        finite height above the absolute floor widen the normalisation range, so noise
-        and faint sounds never make the mouth's widest opening.
+        frame would undo is held (no one-frame flicker).  Reads frames t-2 .. t+1 (t+1
+        only with a look-ahead; at the end of the stream the last frame stands in for it).
+        Only frames with a finite height above the absolute floor widen the normalisation
+        range, so noise and faint sounds never make the mouth's widest opening.
         """
         if not frames and not final:
             return []

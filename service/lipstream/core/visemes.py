@@ -200,12 +200,19 @@ class CueNorm:
         self._consts[kernels.Z_MEMORY] = max(float(memory), 1.0)
 
     @staticmethod
+    def at_fps(mean: FloatArray, var: FloatArray, fps: int) -> CueNorm:
+        """The normaliser of a stream at ``fps`` starting from (``mean``, ``var``): the
+        prior and memory of :data:`CUE_NORM_PRIOR_24` / :data:`CUE_NORM_MEMORY_24` frames
+        at 24 fps, scaled to ``fps``."""
+        k = fps / PAPER_FPS
+        return CueNorm(mean, var, CUE_NORM_PRIOR_24 * k, CUE_NORM_MEMORY_24 * k)
+
+    @staticmethod
     def for_model(model: VisemeModel, fps: int) -> CueNorm | None:
         """The normaliser ``model`` was trained with at ``fps`` (None: raw cues)."""
         if model.cue_mean is None or model.cue_var is None:
             return None
-        k = fps / PAPER_FPS
-        return CueNorm(model.cue_mean, model.cue_var, CUE_NORM_PRIOR_24 * k, CUE_NORM_MEMORY_24 * k)
+        return CueNorm.at_fps(model.cue_mean, model.cue_var, fps)
 
     def push(self, raw: FloatArray, speech: npt.NDArray[np.bool_]) -> FloatArray:
         """z-scores ``(n, N_CUES)`` of ``n`` consecutive frames' cues ``raw``."""
@@ -511,7 +518,6 @@ class VisemeStage:
         nm = SpeakerNorm()
         self._speaker = np.array([nm.lf1, nm.lf2, nm.lf0, nm.n_formant, nm.n_pitch, nm.n_bands])
         self._speaker_bands = np.zeros(N_BANDS)
-        self._next_cue = 0  # next frame index whose cues (and speaker update) are due
         self._norm = CueNorm.for_model(self.model, p.fps)
 
     @property
@@ -537,7 +543,6 @@ class VisemeStage:
         if not k:
             return
         run, self._pending = self._pending[:k], self._pending[k:]
-        self._next_cue = run[-1].index + 1
         cues = kernels.viseme_cues(
             np.array([_cue_fields(ef) for ef in run]),
             np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
