@@ -17,9 +17,11 @@ bench/out/viseme_features/, keyed by a hash of the audio, the phone times, the f
 and look-ahead, and the source of the engine (every `lipstream/core/*.py`): a change to the
 engine re-extracts, nothing is keyed by hand.
 
-The model: standardised inputs → one tanh hidden layer → 9 softmax outputs
-(scikit-learn's MLPClassifier, Adam, L2), with class weights ∝ frequency^-BALANCE so rare
-classes (f/v, ʃ/ʒ) keep a usable recall; int8-quantised in the JSON.  Its hyper-parameters
+The model: standardised inputs → a product of experts, each one tanh hidden layer → 9
+softmax outputs (scikit-learn's MLPClassifier, Adam, L2), with class weights ∝
+frequency^-BALANCE so rare classes (f/v, ʃ/ʒ) keep a usable recall; one expert on all the
+training speech, one on each synthesiser family and one on the natural recordings; their
+log-probabilities are averaged; int8-quantised in the JSON.  Its hyper-parameters
 are fixed here, not selected on any test group.  The JSON's `meta` records the data
 (families, voices, utterances, frames), the code version (git commit and the engine
 digest) and the settings.
@@ -74,6 +76,10 @@ L2 = 1e-4
 LEARNING_RATE = 3e-3
 BATCH = 256
 EPOCHS = 20
+#: A group of the training speech (bench.train_visemes.expert_groups) gets an expert of its
+#: own from this many frames with truth (festival's cluster-unit Russian voice, about
+#: 1 300, has none; festival's HTS voices, about 3 100, the smallest that has one).
+MIN_EXPERT_FRAMES = 2000
 AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
@@ -219,30 +225,29 @@ def cue_statistics(f: Features) -> tuple[FloatArray, FloatArray]:
     return speech.mean(axis=0), speech.var(axis=0)
 
 
-def train(
-    f: Features,
+def expert_groups(f: Features) -> npt.NDArray[np.str_]:
+    """Which expert each frame trains besides the all-data one: its synthesiser family,
+    or ``natural`` for every natural recording."""
+    from bench.training_data import SYNTHETIC_FAMILIES
+
+    return np.where(np.isin(f.family, SYNTHETIC_FAMILIES), f.family, "natural")
+
+
+def _fit_mlp(
+    z: npt.NDArray[np.float32],
+    y: npt.NDArray[np.int64],
     *,
-    hidden: int = HIDDEN,
-    epochs: int = EPOCHS,
-    seed: int = 0,
-    balance: float = BALANCE,
-) -> VisemeModel:
-    """Fit the MLP on the frames of `f` with truth (y ≥ 0), on the inputs VisemeStage
-    builds with the cue statistics of `f`; the result as loaded from its JSON."""
+    hidden: int,
+    epochs: int,
+    seed: int,
+    balance: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One expert on standardised inputs: (w1 (d, h), b1 (h,), w2 (h, 9), b2 (9,)), with
+    a class sklearn did not see scored -30 (and marked unseen by the caller)."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPClassifier
     from sklearn.utils._testing import ignore_warnings
 
-    cue_mean, cue_var = cue_statistics(f)
-    ok = np.flatnonzero(f.y >= 0)[::STRIDE]
-    x, y = f.inputs(cue_mean, cue_var)[ok], f.y[ok]
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0)
-    scale = np.where(scale > 1e-6, scale, 1.0)
-    for name in DROP_CUES:
-        cols = [k * N_CUES + CUE_NAMES.index(name) for k in range(len(CONTEXT_24))]
-        mean[cols], scale[cols] = 0.0, 1e12  # standardised to 0: the cue is not seen
-    z = ((x - mean) / scale).astype(np.float32)  # float32: twice as fast, same model
     clf = MLPClassifier(
         hidden_layer_sizes=(hidden,),
         activation="tanh",
@@ -268,16 +273,61 @@ def train(
     else:
         w2[:, present] = clf.coefs_[1]
         b2[present] = clf.intercepts_[1]
+    return clf.coefs_[0], clf.intercepts_[0], w2, b2
+
+
+def train(
+    f: Features,
+    *,
+    hidden: int = HIDDEN,
+    epochs: int = EPOCHS,
+    seed: int = 0,
+    balance: float = BALANCE,
+) -> VisemeModel:
+    """Fit the experts on the frames of `f` with truth (y ≥ 0), on the inputs VisemeStage
+    builds with the cue statistics of `f`: one MLP on all of them, one per
+    :func:`expert_groups` group with at least MIN_EXPERT_FRAMES; the result as loaded from
+    its JSON."""
+    cue_mean, cue_var = cue_statistics(f)
+    ok = np.flatnonzero(f.y >= 0)
+    x_all = f.inputs(cue_mean, cue_var)
+    x = x_all[ok[::STRIDE]]
+    mean = x.mean(axis=0)
+    scale = x.std(axis=0)
+    scale = np.where(scale > 1e-6, scale, 1.0)
+    for name in DROP_CUES:
+        cols = [k * N_CUES + CUE_NAMES.index(name) for k in range(len(CONTEXT_24))]
+        mean[cols], scale[cols] = 0.0, 1e12  # standardised to 0: the cue is not seen
+    z_all = ((x_all - mean) / scale).astype(np.float32)  # float32: twice as fast, same model
+    group = expert_groups(f)
+    parts: list[tuple[str, npt.NDArray[np.intp]]] = [("all", ok)]
+    for g in sorted(set(group[ok].tolist())):
+        rows = ok[group[ok] == g]
+        if len(rows) >= MIN_EXPERT_FRAMES:
+            parts.append((g, rows))
+    fitted = [
+        _fit_mlp(
+            z_all[rows[::STRIDE]],
+            f.y[rows[::STRIDE]],
+            hidden=hidden,
+            epochs=epochs,
+            seed=seed,
+            balance=balance,
+        )
+        for _, rows in parts
+    ]
     model = VisemeModel(
         mean,
         scale,
-        clf.coefs_[0],
-        clf.intercepts_[0],
-        w2,
-        b2,
+        np.concatenate([w1 for w1, _, _, _ in fitted], axis=1),
+        np.concatenate([b1 for _, b1, _, _ in fitted]),
+        np.stack([w2 for _, _, w2, _ in fitted]),
+        np.stack([b2 for _, _, _, b2 in fitted]),
         np.zeros(9),
         cue_mean=cue_mean,
         cue_var=cue_var,
+        experts=tuple(name for name, _ in parts),
+        seen=np.array([np.isin(np.arange(len(CLASSES)), f.y[rows[::STRIDE]]) for _, rows in parts]),
     )
     return VisemeModel.from_json(model.to_json())  # int8 weights, as served
 
@@ -378,6 +428,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "learning_rate": LEARNING_RATE,
             "batch": BATCH,
             "stride": STRIDE,
+            "min_expert_frames": MIN_EXPERT_FRAMES,
+            "experts": list(model.experts),
             "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,
             "fps": DEFAULT_FPS,

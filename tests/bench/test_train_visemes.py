@@ -133,3 +133,39 @@ def test_grouped_accuracy_and_class_weights() -> None:
     y = np.array([0] * 90 + [1] * 10)
     w = class_weights(y, 0.5)
     assert w[1] > w[0] and abs(float(np.mean(w[y])) - 1.0) < 1e-9
+
+
+def test_training_makes_one_expert_per_family_and_one_for_natural(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Besides the all-data expert, each synthesiser family with enough frames and the
+    natural recordings (every speaker group together) get an expert of their own; a
+    family below MIN_EXPERT_FRAMES gets none.  The served scores are the mean of the
+    log-probabilities of the experts that saw each class."""
+    import bench.train_visemes as tv
+
+    monkeypatch.setattr(tv, "MIN_EXPERT_FRAMES", 50)
+    rng = np.random.default_rng(1)
+    fam = ["espeak"] * 80 + ["flite-cg"] * 60 + ["mfa-michael"] * 30 + ["objteach-ja"] * 30
+    fam += ["festival-clunits"] * 20
+    feats = _features(len(fam), fam, [f"{f}:v" for f in fam], rng)
+    model = train(feats, hidden=4, epochs=300)
+    assert model.experts == ("all", "espeak", "flite-cg", "natural")
+    assert model.w1.shape[1] == 4 * 4 and model.w2.shape == (4, 4, len(CLASSES))
+    # the product of experts, computed by hand from each expert's own layers
+    x = feats.inputs(model.cue_mean, model.cue_var)[:7]  # type: ignore[arg-type]
+    z = (x - model.mean) / model.scale
+    logps = []
+    for k in range(4):
+        h = np.tanh(z @ model.w1[:, 4 * k : 4 * k + 4] + model.b1[4 * k : 4 * k + 4])
+        lg = h @ model.w2[k] + model.b2[k]
+        logps.append(lg - np.log(np.exp(lg).sum(axis=1, keepdims=True)))
+    seen = np.asarray(model.seen)
+    assert seen[0].all()  # the all-data expert saw every class
+    by_hand = (np.array(logps) * seen[:, None, :]).sum(axis=0) / seen.sum(axis=0)
+    np.testing.assert_allclose(model.logits(x), by_hand, atol=1e-9)
+    # the frames give their class away: the product of experts finds it
+    assert (model.logits(x).argmax(axis=1) == feats.y[:7]).mean() >= 0.5
+    again = VisemeModel.from_json(json.loads(json.dumps(model.to_json())))
+    assert again.experts == model.experts
+    np.testing.assert_allclose(again.logits(x), model.logits(x), atol=1e-6)

@@ -25,9 +25,11 @@ speakers rose by 3 points with it, on English readers by 11).
 
 The normalised cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (offsets at
 24 fps, scaled to the stream's fps) are stacked with the key image and lip height of
-frame ``t`` and classified by a tiny MLP (one hidden layer, weights in
-``lipstream/data/viseme_model.json``, trained by ``python -m bench.train_visemes`` on
-several synthesisers' speech and natural recordings; its JSON records them).
+frame ``t`` and classified by a small product of experts (:class:`VisemeModel`: tiny
+one-hidden-layer MLPs, one per synthesiser family, one on the natural recordings, one on
+all of them, whose log-probabilities are averaged; weights in
+``lipstream/data/viseme_model.json``, trained by ``python -m bench.train_visemes``; its
+JSON records what each expert was trained on).
 
 Look-ahead and chunk invariance: label(t) uses only frames with index ≤ t + R, where
 R = min(look-ahead, the model's largest future offset); the speaker averages and the
@@ -113,7 +115,7 @@ CUE_VAR_MIN = 0.01  # and at least this (cues are of unit range; flags constant 
 
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "viseme_model.json")
-MODEL_VERSION = 3
+MODEL_VERSION = 4
 
 #: Names of the per-frame cues, in :func:`frame_cues` order.
 CUE_NAMES: tuple[str, ...] = (
@@ -340,10 +342,17 @@ def model_input(
 # ------------------------------------------------------------------------ the model
 @dataclass(frozen=True)
 class VisemeModel:
-    """Standardise → dense(tanh) → dense → softmax over :data:`CLASSES`.
+    """Standardise → E experts, each dense(tanh) → dense → log-softmax over :data:`CLASSES`
+    → per class, the mean of the log-probabilities of the experts that saw the class in
+    training (a product of experts; an expert has no say on a class it never saw).
 
-    ``mean``/``scale``: ``(d,)``; ``w1``: ``(d, h)``; ``b1``: ``(h,)``; ``w2``: ``(h, 9)``;
-    ``b2``: ``(9,)``; ``log_prior``: ``(9,)`` added to the logits (0 = as trained).
+    Each expert is a one-hidden-layer MLP trained on another part of the training speech
+    (one synthesiser family, the natural recordings, or all of it); averaging their
+    log-probabilities scored higher on every held-out family than the one all-data model
+    alone (bench/RESULTS.md "## Visemes").  ``mean``/``scale``: ``(d,)``, shared; ``w1``:
+    ``(d, E·h)``, the experts' hidden layers side by side; ``b1``: ``(E·h,)``; ``w2``:
+    ``(E, h, 9)``; ``b2``: ``(E, 9)``; ``seen``: ``(E, 9)`` bool; ``log_prior``: ``(9,)``
+    added to the result (0 = as trained); ``experts``: what each expert was trained on.
     """
 
     mean: FloatArray
@@ -358,15 +367,54 @@ class VisemeModel:
     #: (None: the model reads raw cues)
     cue_mean: FloatArray | None = None
     cue_var: FloatArray | None = None
+    experts: tuple[str, ...] = ("all",)
+    seen: npt.NDArray[np.bool_] | None = None  # None: every expert saw every class
+
+    def __post_init__(self) -> None:
+        e, h, c = self.w2.shape
+        seen = np.ones((e, c), dtype=bool) if self.seen is None else np.asarray(self.seen, bool)
+        if (
+            self.w1.shape != (self.mean.shape[0], e * h)
+            or self.b1.shape != (e * h,)
+            or self.b2.shape != (e, c)
+            or seen.shape != (e, c)
+            or len(self.experts) != e
+        ):
+            raise ValueError(
+                f"viseme model: inconsistent shapes w1={self.w1.shape} b1={self.b1.shape} "
+                f"w2={self.w2.shape} b2={self.b2.shape} seen={seen.shape} "
+                f"experts={len(self.experts)}"
+            )
+        object.__setattr__(self, "seen", seen)
+        # The same arithmetic folded into four matrix products (few numpy calls for the
+        # one or two frames of a streaming push): the standardisation into the hidden
+        # layer, the experts' output layers side by side (block-diagonal), and the mean
+        # over the experts that saw each class as a weight matrix.
+        w1 = self.w1 / self.scale[:, None]
+        b1 = self.b1 - (self.mean / self.scale) @ self.w1
+        w2 = np.zeros((e * h, e * c))
+        for k in range(e):
+            w2[k * h : (k + 1) * h, k * c : (k + 1) * c] = self.w2[k]
+        # (a class no expert saw, absent from the training speech: all of them, each
+        # scoring it as unlikely as it was trained to)
+        votes = seen | ~seen.any(axis=0)
+        share = votes / votes.sum(axis=0)  # (e, c): expert k's weight in class c's mean
+        avg = np.zeros((e * c, c))
+        for k in range(e):
+            avg[k * c : (k + 1) * c] = np.diag(share[k])
+        object.__setattr__(self, "_fold", (w1, b1, w2, self.b2.ravel(), avg, share))
 
     def logits(self, x: FloatArray) -> FloatArray:
-        """Class scores for inputs ``x`` of shape ``(n, d)`` → ``(n, 9)``."""
-        z = (x - self.mean) / self.scale
-        h = np.tanh(z @ self.w1 + self.b1)
-        out: FloatArray = h @ self.w2 + self.b2 + self.log_prior
+        """Class scores (mean log-probabilities) for inputs ``x`` ``(n, d)`` → ``(n, 9)``."""
+        w1, b1, w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
+        e, _, c = self.w2.shape
+        lg = np.tanh(x @ w1 + b1) @ w2 + b2  # (n, e·c): each expert's logits
+        # (tanh-bounded hidden units and int8 weights: exp cannot overflow here)
+        lse = np.log(np.exp(lg).reshape(len(x), e, c).sum(axis=2))  # (n, e)
+        out: FloatArray = lg @ avg - lse @ share + self.log_prior
         return out
 
-    # --- JSON form: int8-quantised weight matrices, base64 ----------------------
+    # --- JSON form: int8-quantised weight matrices (per expert), base64 -----------
     def to_json(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
         def q(a: FloatArray) -> dict[str, Any]:
             s = float(np.abs(a).max()) / 127.0 or 1.0
@@ -380,6 +428,19 @@ class VisemeModel:
         def r(a: FloatArray) -> list[float]:
             return [float(f"{x:.5g}") for x in np.asarray(a).ravel()]
 
+        h = self.w2.shape[1]
+        seen = self.seen if self.seen is not None else np.ones(self.b2.shape, dtype=bool)
+        experts = [
+            {
+                "trained_on": name,
+                "w1": q(self.w1[:, k * h : (k + 1) * h]),
+                "b1": r(self.b1[k * h : (k + 1) * h]),
+                "w2": q(self.w2[k]),
+                "b2": r(self.b2[k]),
+                "classes_seen": [cl for cl, ok in zip(CLASSES, seen[k], strict=True) if ok],
+            }
+            for k, name in enumerate(self.experts)
+        ]
         return {
             "version": MODEL_VERSION,
             "classes": list(CLASSES),
@@ -388,10 +449,7 @@ class VisemeModel:
             "context_24": list(self.context_24),
             "mean": r(self.mean),
             "scale": r(self.scale),
-            "w1": q(self.w1),
-            "b1": r(self.b1),
-            "w2": q(self.w2),
-            "b2": r(self.b2),
+            "experts": experts,
             "log_prior": r(self.log_prior),
             "cue_mean": None if self.cue_mean is None else r(self.cue_mean),
             "cue_var": None if self.cue_var is None else r(self.cue_var),
@@ -410,6 +468,8 @@ class VisemeModel:
         norm = {"prior_24": CUE_NORM_PRIOR_24, "memory_24": CUE_NORM_MEMORY_24}
         if d.get("cue_norm") != norm:
             raise ValueError(f"viseme model cue_norm={d.get('cue_norm')!r}, expected {norm}")
+        if not d.get("experts"):
+            raise ValueError("viseme model has no experts")
 
         def dq(m: Mapping[str, Any]) -> FloatArray:
             raw = np.frombuffer(base64.b64decode(m["int8"]), dtype=np.int8).astype(np.float64)
@@ -418,17 +478,20 @@ class VisemeModel:
         def a(x: Sequence[float]) -> FloatArray:
             return np.asarray(x, dtype=np.float64)
 
+        ex = d["experts"]
         return VisemeModel(
             mean=a(d["mean"]),
             scale=a(d["scale"]),
-            w1=dq(d["w1"]),
-            b1=a(d["b1"]),
-            w2=dq(d["w2"]),
-            b2=a(d["b2"]),
+            w1=np.concatenate([dq(e["w1"]) for e in ex], axis=1),
+            b1=np.concatenate([a(e["b1"]) for e in ex]),
+            w2=np.stack([dq(e["w2"]) for e in ex]),
+            b2=np.stack([a(e["b2"]) for e in ex]),
             log_prior=a(d["log_prior"]),
             context_24=tuple(int(o) for o in d["context_24"]),
             cue_mean=None if d["cue_mean"] is None else a(d["cue_mean"]),
             cue_var=None if d["cue_var"] is None else a(d["cue_var"]),
+            experts=tuple(str(e["trained_on"]) for e in ex),
+            seen=np.array([[cl in e["classes_seen"] for cl in CLASSES] for e in ex]),
         )
 
 
