@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -194,3 +195,105 @@ def test_round_many_is_pythons_round() -> None:
     assert [repr(v) for v in sets._round_many(x).tolist()] == [repr(v) for v in want]
     naive = (np.rint(x * 1e4) / 1e4).tolist()
     assert naive != want  # the case the fallback is there for exists on these values
+
+
+# ------------------------------------------------------------ against a plain reference
+def reference_fields(
+    viseme: str | None, key: int, lip_height: float, outputs: frozenset[str]
+) -> dict[str, Any]:
+    """frame_fields as first written: whole weight vectors, Python's round on each,
+    straight from the tables (what the sparse, remembered form must equal bit for bit)."""
+    t = sets.tables()
+    row = sets.UNCLASSIFIED if viseme is None else viseme
+    h = min(1.0, max(0.0, float(lip_height)))
+    o = sets.KEY_BLEND * key / (len(sets.KEYS) - 1) + (1.0 - sets.KEY_BLEND) * h
+    out: dict[str, Any] = {}
+    if "viseme" in outputs:
+        out["viseme"] = viseme
+    if "oculus" in outputs:
+        low, high = t.oculus[row]
+        r = [round((1.0 - o) * a + o * b, 4) for a, b in zip(low, high, strict=True)]
+        top = r.index(max(r))
+        r[top] = round(r[top] + (1.0 - sum(r)), 4)
+        out["oculus"] = dict(zip(sets.OCULUS_VISEMES, r, strict=True))
+    if "rhubarb" in outputs:
+        wide = key == 2 and h >= t.wide_lip_height and row in t.rhubarb_wide
+        out["rhubarb"] = t.rhubarb_wide[row] if wide else t.rhubarb_by_key[row][key]
+    if "arkit" in outputs:
+        w = [min(1.0, max(0.0, base + gain * o)) for base, gain in t.arkit[row]]
+        w = [0.0 if v == 0.0 else v for v in w]  # −0.0 → 0.0
+        close, jaw = t.arkit_names.index("mouthClose"), t.arkit_names.index("jawOpen")
+        w[close] = min(w[close], w[jaw])
+        out["arkit"] = dict(zip(t.arkit_names, [round(v, 4) for v in w], strict=True))
+    if "mouth_form" in outputs:
+        out["mouth_form"] = t.form[row]
+    if "live2d" in outputs:
+        out["live2d"] = {"ParamMouthOpenY": round(h, 4), "ParamMouthForm": t.form[row]}
+    return out
+
+
+def exact(x: object) -> str:
+    """A form that tells apart what == does not: 0.0 / −0.0, 1 / 1.0 / True, key order."""
+    return repr(x)
+
+
+SUBSETS = [
+    frozenset(c)
+    for n in range(len(sets.OUTPUTS) + 1)
+    for c in itertools.combinations(sets.OUTPUTS, n)
+]
+
+
+def test_frame_fields_equal_the_plain_reference() -> None:
+    """Every class (and none), key, lip height on the 4-decimal grid (every 7th step)
+    and off it, every subset of the outputs: the same dicts as the reference, key order
+    and float bits included; the second time (remembered) too."""
+    rng = np.random.default_rng(13)
+    grid = [round(i * 1e-4, 4) for i in range(0, 10001, 7)] + [1.0, 0.5, 0.0, -0.0]
+    off = [*rng.uniform(-0.3, 1.3, 300).tolist(), 1e-300, 0.99995, 0.00005, 2.0, -5.0]
+    everything = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
+    sets._memo.clear()
+    for _ in range(2):
+        for v in CLASSES:
+            for k in sets.KEYS:
+                for h in grid + off:
+                    got = sets.frame_fields(v, k, h, everything)
+                    assert exact(got) == exact(reference_fields(v, k, h, everything)), (v, k, h)
+    for chosen in SUBSETS:
+        for _ in range(40):
+            v, k = CLASSES[rng.integers(len(CLASSES))], int(rng.integers(3))
+            h = round(float(rng.random()), 4) if rng.random() < 0.7 else float(rng.random())
+            for _ in range(2):
+                got = sets.frame_fields(v, k, h, chosen)
+                assert exact(got) == exact(reference_fields(v, k, h, chosen)), (v, k, h, chosen)
+    assert len(sets._memo) <= sets.MEMO_SIZE
+
+
+def test_remembered_fields_are_the_callers_own() -> None:
+    """Changing a returned dict (or its weight dicts) changes no later result, and a
+    remembered result never answers arguments that differ only in type."""
+    everything = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
+    first = sets.frame_fields("rounded", 2, 0.5, everything)
+    want = exact(first)
+    first["oculus"]["oh"] = 7.0
+    first["arkit"].clear()
+    first["live2d"]["ParamMouthOpenY"] = -1.0
+    first["rhubarb"] = "Z"
+    assert exact(sets.frame_fields("rounded", 2, 0.5, everything)) == want
+    assert exact(sets.frame_fields("rounded", 2, 0.5, everything)) == want
+    with pytest.raises(InvalidInput, match="key=True"):
+        sets.frame_fields("rounded", True, 0.5, everything)  # == 1, remembered for 1
+    assert exact(sets.frame_fields("rounded", np.int64(2), 0.5, everything)) == want
+    assert exact(sets.frame_fields("rounded", 2, np.float64(0.5), everything)) == want
+    assert exact(sets.frame_fields("rounded", 2, 0.5, set(everything))) == want  # type: ignore[arg-type]
+    with pytest.raises(InvalidInput, match="outputs"):
+        sets.frame_fields("rounded", 2, 0.5, frozenset({"oculus", "bogus"}))
+    with pytest.raises(InvalidInput, match="viseme"):
+        sets.frame_fields(["rounded"], 2, 0.5, everything)  # type: ignore[arg-type]
+
+
+def test_the_memo_is_bounded() -> None:
+    everything = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
+    for i in range(sets.MEMO_SIZE + 10):
+        sets.frame_fields("neutral", 1, i / (sets.MEMO_SIZE + 10), everything)
+        assert len(sets._memo) <= sets.MEMO_SIZE

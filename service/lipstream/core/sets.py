@@ -133,6 +133,27 @@ class Tables:
     oculus_high: npt.NDArray[np.float64]
     arkit_base: npt.NDArray[np.float64]
     arkit_gain: npt.NDArray[np.float64]
+    #: The tables per row with their zero columns left out (for :func:`frame_fields`),
+    #: and every weight 0.0 (OCULUS_VISEMES, arkit_names): templates, copied, never
+    #: handed out.
+    sparse: Mapping[str, Sparse]
+    oculus_zero: dict[str, float]
+    arkit_zero: dict[str, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Sparse:
+    """One row's Oculus and ARKit tables without the columns that are 0 in both of
+    their profiles (an all-zero column's weight is 0.0 at every openness, exactly).
+
+    ``oculus``: (name, low, high) in OCULUS_VISEMES order; ``arkit``: (name, base, gain)
+    in ``arkit_names`` order, ``mouthClose`` and ``jawOpen`` always included, at the
+    positions ``arkit_close_jaw`` (None: the table has not both).
+    """
+
+    oculus: tuple[tuple[str, float, float], ...]
+    arkit: tuple[tuple[str, float, float], ...]
+    arkit_close_jaw: tuple[int, int] | None
 
 
 def _load(name: str) -> Any:
@@ -212,6 +233,11 @@ def tables() -> Tables:
     if any(not -1.0 <= v <= 1.0 for v in form.values()):
         raise _bad(f, f"mouth forms must be in [-1, 1], got {form}")
 
+    close_jaw = (
+        (names.index("mouthClose"), names.index("jawOpen"))
+        if "mouthClose" in names and "jawOpen" in names
+        else None
+    )
     return Tables(
         oculus=oculus,
         rhubarb_by_key=by_key,
@@ -220,11 +246,7 @@ def tables() -> Tables:
         preston_blair=pb,
         arkit_names=names,
         arkit=arkit,
-        arkit_close_jaw=(
-            (names.index("mouthClose"), names.index("jawOpen"))
-            if "mouthClose" in names and "jawOpen" in names
-            else None
-        ),
+        arkit_close_jaw=close_jaw,
         live2d_open=str(l2["open_parameter"]),
         live2d_form=str(l2["form_parameter"]),
         form=form,
@@ -232,7 +254,26 @@ def tables() -> Tables:
         oculus_high=np.array([oculus[r][1] for r in ROWS]),
         arkit_base=np.array([[b for b, _ in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
         arkit_gain=np.array([[g for _, g in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
+        sparse={r: _sparse(oculus[r], arkit[r], names, close_jaw) for r in ROWS},
+        oculus_zero=dict.fromkeys(OCULUS_VISEMES, 0.0),
+        arkit_zero=dict.fromkeys(names, 0.0),
     )
+
+
+def _sparse(
+    oculus: tuple[tuple[float, ...], tuple[float, ...]],
+    arkit: tuple[tuple[float, float], ...],
+    names: tuple[str, ...],
+    close_jaw: tuple[int, int] | None,
+) -> Sparse:
+    low, high = oculus
+    oc = tuple(
+        (n, a, b) for n, a, b in zip(OCULUS_VISEMES, low, high, strict=True) if a != 0 or b != 0
+    )
+    keep = [i for i, (b, g) in enumerate(arkit) if b != 0 or g != 0 or i in (close_jaw or ())]
+    ar = tuple((names[i], *arkit[i]) for i in keep)
+    cj = None if close_jaw is None else (keep.index(close_jaw[0]), keep.index(close_jaw[1]))
+    return Sparse(oculus=oc, arkit=ar, arkit_close_jaw=cj)
 
 
 def parse_outputs(names: Iterable[str]) -> frozenset[str]:
@@ -244,8 +285,9 @@ def parse_outputs(names: Iterable[str]) -> frozenset[str]:
     return chosen
 
 
-def _check(viseme: str | None, key: int, lip_height: float) -> tuple[str, float]:
-    """The table row and the lip height clipped to [0, 1]; bad values → InvalidInput."""
+def _check(viseme: str | None, key: int, lip_height: float) -> tuple[str, int, float]:
+    """The table row, the key (an int) and the lip height clipped to [0, 1]; bad values
+    → InvalidInput."""
     if viseme is not None and viseme not in VISEMES:
         raise InvalidInput(f"viseme={viseme!r} not in {VISEMES}")
     if isinstance(key, bool) or key not in KEYS:
@@ -253,7 +295,7 @@ def _check(viseme: str | None, key: int, lip_height: float) -> tuple[str, float]
     h = float(lip_height)
     if not math.isfinite(h):
         raise InvalidInput(f"lip_height={lip_height!r} is not finite")
-    return (viseme if viseme is not None else UNCLASSIFIED), min(1.0, max(0.0, h))
+    return (viseme if viseme is not None else UNCLASSIFIED), int(key), min(1.0, max(0.0, h))
 
 
 def openness(key: int, lip_height: float) -> float:
@@ -261,21 +303,33 @@ def openness(key: int, lip_height: float) -> float:
     return KEY_BLEND * key / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * lip_height
 
 
-def _round_to_one(weights: list[float]) -> list[float]:
-    """Round to WEIGHT_DECIMALS and move the rounding residue onto the largest weight."""
-    r = [round(w, WEIGHT_DECIMALS) for w in weights]
-    top = r.index(max(r))  # the first largest, as max(range(n), key=r.__getitem__)
-    r[top] = round(r[top] + (1.0 - sum(r)), WEIGHT_DECIMALS)
-    return r
+#: openness() of each key image without its lip-height term, and that term's factor: the
+#: same doubles openness() computes (KEY_BLEND · key / 2 and 1 − KEY_BLEND), so
+#: ``_KEY_OPEN[key] + _LIP_OPEN * h`` is openness(key, h) bit for bit.
+_KEY_OPEN: Final[tuple[float, ...]] = tuple(KEY_BLEND * k / (len(KEYS) - 1) for k in KEYS)
+_LIP_OPEN: Final = 1.0 - KEY_BLEND
 
 
-# The unchecked forms (row from _check, h clipped), shared by frame_fields, which checks
-# its arguments once for all the sets.
+# The unchecked forms (row and key from _check, h clipped), shared by frame_fields, which
+# checks its arguments once for all the sets.  They compute the weights of a row's nonzero
+# columns only (Tables.sparse) and start from dicts of 0.0 for the others; this gives
+# what the whole vectors give, exactly: an all-zero column's weight is
+# (1 − o) · 0 + o · 0 = 0.0 (o in [0, 1]), which rounds to 0.0, adds nothing to the sum of
+# the weights and is never the largest (the weights sum to 1).
 def _oculus(row: str, key: int, h: float) -> dict[str, float]:
-    o = openness(key, h)
-    low, high = tables().oculus[row]
-    w = _round_to_one([(1.0 - o) * a + o * b for a, b in zip(low, high, strict=True)])
-    return dict(zip(OCULUS_VISEMES, w, strict=True))
+    o = _KEY_OPEN[key] + _LIP_OPEN * h
+    c = 1.0 - o
+    t = tables()
+    cols = t.sparse[row].oculus
+    # Rounded to WEIGHT_DECIMALS, the rounding residue onto the (first) largest weight.
+    r = [round(c * a + o * b, WEIGHT_DECIMALS) for _, a, b in cols]
+    top = max(r)
+    i = r.index(top)
+    r[i] = round(top + (1.0 - sum(r)), WEIGHT_DECIMALS)
+    out = t.oculus_zero.copy()
+    for (name, _, _), w in zip(cols, r, strict=True):
+        out[name] = w
+    return out
 
 
 def _rhubarb(row: str, key: int, h: float) -> str:
@@ -286,39 +340,61 @@ def _rhubarb(row: str, key: int, h: float) -> str:
 
 
 def _arkit(row: str, key: int, h: float) -> dict[str, float]:
-    o = openness(key, h)
+    o = _KEY_OPEN[key] + _LIP_OPEN * h
     t = tables()
+    sp = t.sparse[row]
     # base + gain · o clipped to [0, 1] (≤ 0, −0.0 included, gives 0.0 as max(0.0, v)).
-    w = [base + gain * o for base, gain in t.arkit[row]]
+    w = [base + gain * o for _, base, gain in sp.arkit]
     w = [0.0 if v <= 0.0 else (1.0 if v > 1.0 else v) for v in w]
-    if t.arkit_close_jaw is not None:
-        close, jaw = t.arkit_close_jaw
+    if sp.arkit_close_jaw is not None:
+        close, jaw = sp.arkit_close_jaw
         w[close] = min(w[close], w[jaw])
-    return dict(zip(t.arkit_names, [round(v, WEIGHT_DECIMALS) for v in w], strict=True))
+    out = t.arkit_zero.copy()
+    for (name, _, _), v in zip(sp.arkit, w, strict=True):
+        out[name] = round(v, WEIGHT_DECIMALS)
+    return out
 
 
 def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
     """The 15 Oculus/OpenXR viseme weights (all names, in OCULUS_VISEMES order; sum 1)."""
-    row, h = _check(viseme, key, lip_height)
+    row, key, h = _check(viseme, key, lip_height)
     return _oculus(row, key, h)
 
 
 def rhubarb_shape(viseme: str | None, key: int, lip_height: float) -> str:
     """The Rhubarb / Preston Blair mouth shape letter, ``"A"`` .. ``"H"`` or ``"X"``."""
-    row, h = _check(viseme, key, lip_height)
+    row, key, h = _check(viseme, key, lip_height)
     return _rhubarb(row, key, h)
 
 
 def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
     """ARKit mouth blendshape weights 0..1, every name of the table, mouthClose ≤ jawOpen."""
-    row, h = _check(viseme, key, lip_height)
+    row, key, h = _check(viseme, key, lip_height)
     return _arkit(row, key, h)
 
 
 def mouth_form(viseme: str | None, key: int = 0, lip_height: float = 0.0) -> float:
     """−1 (most rounded) … +1 (most spread), Live2D ``ParamMouthForm``; 0 unclassified."""
-    row, _ = _check(viseme, key, lip_height)
+    row, _, _ = _check(viseme, key, lip_height)
     return tables().form[row]
+
+
+#: :func:`frame_fields`' results by (viseme, key, lip height, outputs).  Frames repeat (a
+#: pause is ``("silent", 0, 0.0)`` frame after frame, and the lip height has 4 decimals),
+#: so many a frame's fields are a copy.  Shared by every session (the tables are), and
+#: bounded: emptied when it holds MEMO_SIZE results (some 2.5 KB each with every output).
+_memo: dict[tuple[str | None, int, float, frozenset[str]], dict[str, Any]] = {}
+MEMO_SIZE: Final = 1024
+#: The fields whose values are dicts (copied too: a caller may change what it is given).
+_DICT_FIELDS: Final = ("oculus", "arkit", "live2d")
+
+
+def _copied(fields: dict[str, Any]) -> dict[str, Any]:
+    out = fields.copy()
+    for name in _DICT_FIELDS:
+        if name in out:
+            out[name] = out[name].copy()
+    return out
 
 
 def frame_fields(
@@ -341,10 +417,22 @@ def frame_fields(
     Raises:
         InvalidInput: an unknown output, viseme or key, or a non-finite lip height.
     """
-    unknown = sorted(outputs - DEFAULT_OUTPUTS)
-    if unknown:
-        raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
-    row, h = _check(viseme, key, lip_height)
+    # Remembered for arguments of exactly these types only, so that an equal memo key
+    # means equal arguments (True == 1 and 1 == 1.0; numpy scalars give numpy floats).
+    memo_key = None
+    if (
+        type(key) is int
+        and type(lip_height) is float
+        and type(outputs) is frozenset
+        and (viseme is None or type(viseme) is str)
+    ):
+        memo_key = (viseme, key, lip_height, outputs)
+        known = _memo.get(memo_key)
+        if known is not None:
+            return _copied(known)
+    if not outputs <= DEFAULT_OUTPUTS:
+        raise InvalidInput(f"outputs {sorted(outputs - DEFAULT_OUTPUTS)} not in {OUTPUTS}")
+    row, key, h = _check(viseme, key, lip_height)
     out: dict[str, Any] = {}
     if "viseme" in outputs:
         out["viseme"] = viseme
@@ -359,7 +447,12 @@ def frame_fields(
     if "live2d" in outputs:
         t = tables()
         out["live2d"] = {t.live2d_open: round(h, WEIGHT_DECIMALS), t.live2d_form: t.form[row]}
-    return out
+    if memo_key is None:
+        return out
+    if len(_memo) >= MEMO_SIZE:
+        _memo.clear()
+    _memo[memo_key] = out
+    return _copied(out)
 
 
 # ------------------------------------------------------------------ many frames at once
@@ -400,9 +493,9 @@ def frame_fields_many(
         return []
     t = tables()
     n = len(checked)
-    rows = np.array([_ROW_INDEX[r] for r, _ in checked], dtype=np.int64)
-    keys = np.array([k for _, k, _ in frames], dtype=np.float64)
-    hs = np.array([h for _, h in checked], dtype=np.float64)
+    rows = np.array([_ROW_INDEX[r] for r, _, _ in checked], dtype=np.int64)
+    keys = np.array([k for _, k, _ in checked], dtype=np.float64)
+    hs = np.array([h for _, _, h in checked], dtype=np.float64)
     # openness(): KEY_BLEND · key / 2 + (1 − KEY_BLEND) · h, in the same order of operations
     o = (KEY_BLEND * keys / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * hs)[:, None]
     cols: list[list[Any]] = []
@@ -420,9 +513,7 @@ def frame_fields_many(
         cols.append([dict(zip(OCULUS_VISEMES, w, strict=True)) for w in r.tolist()])
     if "rhubarb" in outputs:
         names.append("rhubarb")
-        cols.append(
-            [_rhubarb(row, k, h) for (row, h), (_, k, _) in zip(checked, frames, strict=True)]
-        )
+        cols.append([_rhubarb(row, k, h) for row, k, h in checked])
     if "arkit" in outputs:
         w = t.arkit_base[rows] + t.arkit_gain[rows] * o
         w = np.where(w <= 0.0, 0.0, np.where(w > 1.0, 1.0, w))
@@ -433,13 +524,13 @@ def frame_fields_many(
         cols.append([dict(zip(t.arkit_names, v, strict=True)) for v in _round_many(w).tolist()])
     if "mouth_form" in outputs:
         names.append("mouth_form")
-        cols.append([t.form[row] for row, _ in checked])
+        cols.append([t.form[row] for row, _, _ in checked])
     if "live2d" in outputs:
         names.append("live2d")
         cols.append(
             [
                 {t.live2d_open: v, t.live2d_form: t.form[row]}
-                for (row, _), v in zip(checked, _round_many(hs).tolist(), strict=True)
+                for (row, _, _), v in zip(checked, _round_many(hs).tolist(), strict=True)
             ]
         )
     if not names:
