@@ -12,6 +12,7 @@ import pytest
 
 from lipstream.core import sets
 from lipstream.core.errors import InvalidInput, LipstreamError
+from lipstream.core.session import SETS_MANY_FROM, Session, SessionConfig
 
 HEIGHTS = (0.0, 0.1, 0.25, 0.5, 0.74, 0.75, 0.9, 1.0)
 CLASSES = (*sets.VISEMES, None)
@@ -297,3 +298,38 @@ def test_the_memo_is_bounded() -> None:
     for i in range(sets.MEMO_SIZE + 10):
         sets.frame_fields("neutral", 1, i / (sets.MEMO_SIZE + 10), everything)
         assert len(sets._memo) <= sets.MEMO_SIZE
+
+
+def session_frames(x: np.ndarray, sr: int, step: int | None, outputs: frozenset[str]) -> list[str]:
+    s = Session(SessionConfig(sample_rate=sr, outputs=outputs))
+    pcm = np.round(x * 32767).astype("<i2").tobytes()
+    step = len(pcm) if step is None else 2 * step
+    frames = [f for i in range(0, len(pcm), step) for f in s.push(pcm[i : i + step])]
+    frames += s.flush()
+    for f in frames if "viseme" in outputs else ():
+        # the fields the plain reference derives from the frame's own label
+        want = reference_fields(f.extra["viseme"], f.key, f.lip_height, outputs)
+        assert exact(f.extra) == exact(want), f
+    return [exact(f.to_dict()) for f in frames]
+
+
+def test_session_frames_are_the_same_for_any_push_size(
+    natural_speech: tuple[np.ndarray, int],
+) -> None:
+    """A Session's frames, every field bit for bit, whatever the push size (one frame,
+    a few or hundreds at a time: both ways of computing the sets), cold or remembered,
+    and each frame's set fields are the plain reference's for its class, key and lip."""
+    x, sr = natural_speech
+    x = np.concatenate([x, x[::-1], x])  # frames enough for the arrays (SETS_MANY_FROM)
+    everything = sets.DEFAULT_OUTPUTS
+    sets._memo.clear()
+    whole = session_frames(x, sr, None, everything)
+    assert len(whole) > SETS_MANY_FROM
+    for step in (sr // 50, sr // 10, 4097, 7):
+        assert session_frames(x, sr, step, everything) == whole, step
+    sets._memo.clear()
+    assert session_frames(x, sr, sr // 50, everything) == whole
+    without_viseme = frozenset({"key", "oculus", "arkit", "lip_height"})
+    assert session_frames(x, sr, sr // 50, without_viseme) == session_frames(
+        x, sr, None, without_viseme
+    )

@@ -104,9 +104,10 @@ class SessionConfig:
 #: Decided frames labelled per viseme step (one model evaluation).
 LABEL_BATCH = 256
 #: From this many frames at once the output sets are computed as arrays
-#: (``sets.frame_fields_many``, the same fields); below, numpy's cost per call outweighs
-#: it (bench/stages.py: about 3× faster per frame at 100 frames, 3× slower at 1).
-SETS_MANY_FROM = 8
+#: (``sets.frame_fields_many``, the same fields); below, one ``sets.frame_fields`` a
+#: frame is cheaper (its sparse tables and memo: measured 10-13 µs a frame uncached,
+#: ~1 µs remembered, against the arrays' 11 µs at 24 frames, 7.6 at 100, 7.0 at 256).
+SETS_MANY_FROM = 64
 
 
 def _round_lip(lip: float) -> float:
@@ -232,17 +233,25 @@ class Session:
 
     def _frames(self, decided: list[tuple[lipheight.EltFrame, int, float]]) -> list[Frame]:
         """Frames for decided ``(ELT frame, key, lip)``, labelled in one viseme step."""
+        if not decided:
+            return []
         rounded = [(d, int(key), _round_lip(lip)) for d, key, lip in decided]
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels = self.visemes.label_many(rounded)
-        items = [(viseme, key, lip) for (_, key, lip), viseme in zip(rounded, labels, strict=True)]
-        if len(items) >= SETS_MANY_FROM:
-            extras = sets.frame_fields_many(items, self._derived)
+        derived = self._derived
+        if len(rounded) >= SETS_MANY_FROM:
+            items = [(v, key, lip) for (_, key, lip), v in zip(rounded, labels, strict=True)]
+            extras = sets.frame_fields_many(items, derived)
         else:
-            extras = [sets.frame_fields(v, k, h, self._derived) for v, k, h in items]
+            fields = sets.frame_fields
+            extras = [
+                fields(v, key, lip, derived)
+                for (_, key, lip), v in zip(rounded, labels, strict=True)
+            ]
+        sr, fps = self.params.sample_rate, self.params.fps
         return [
-            self._frame(d.index, key, lip, extra)
+            Frame(d.index, frame_sample(d.index, sr, fps), d.index / fps, key, lip, extra)
             for (d, key, lip), extra in zip(rounded, extras, strict=True)
         ]
 
