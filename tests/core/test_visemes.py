@@ -4,6 +4,7 @@ look-ahead-only use, chunk invariance, and the packaged model file."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from importlib import resources
 
@@ -28,8 +29,10 @@ from lipstream.core.visemes import (
     VisemeModel,
     VisemeStage,
     apply_key_rules,
+    apply_key_rules_many,
     default_model,
     frame_cues,
+    model_input,
 )
 
 SR = 16000
@@ -312,3 +315,56 @@ def test_speaker_normalisation_brings_a_child_and_a_deep_voice_together() -> Non
     # and nothing is blown up: every z-score finite and within the variance floor's bound
     bound = 1.0 / np.sqrt(CUE_VAR_MIN) + 1.0
     assert np.all(np.isfinite(zd)) and np.abs(np.concatenate([zd, zc])).max() < 2 * bound
+
+
+class PlainStage(VisemeStage):
+    """The stage's model step as first written: model_input, VisemeModel.logits and
+    apply_key_rules_many, one numpy operation at a time (the reference for the fused
+    kernels.viseme_z / viseme_labels path)."""
+
+    def plain(self, decided: list[tuple[EltFrame, int, float]]) -> tuple[list[str], np.ndarray]:
+        for ef, _, _ in decided:
+            self.observe(ef)
+        self._advance(decided[-1][0].index + self.reach)
+        ts = np.array([ef.index for ef, _, _ in decided], dtype=np.int64)
+        keys = np.array([k for _, k, _ in decided], dtype=np.int64)
+        x = model_input(
+            self._cues,
+            self._first,
+            ts,
+            self.offsets,
+            self.reach,
+            keys,
+            np.array([lip for _, _, lip in decided]),
+        )
+        scores = self.model.logits(x)
+        drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
+        self._cues, self._first = self._cues[drop:], self._first + drop
+        closure = np.array([ef.closure for ef, _, _ in decided])
+        silence = np.array([ef.silence for ef, _, _ in decided])
+        return apply_key_rules_many(scores, closure, silence, keys, self.rules), scores
+
+
+def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray, int]) -> None:
+    """Labels and scores of the fused path equal the plain numpy path's bit for bit, in
+    batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off."""
+    x, sr = natural_speech
+    decided = [(ef, k, round(lip, 4)) for ef, k, lip, _ in engine(np.concatenate([x, x]), sr)[0]]
+    p = make_params(sample_rate=sr)
+    la = p.lookahead_frames
+    for rules in (None, {"closure_key0": True, "silence_key0": False, "open_key2": False}):
+        fused, scored, plain = (
+            VisemeStage(p, la, rules=rules),
+            VisemeStage(p, la, rules=rules),
+            PlainStage(p, la, rules=rules),
+        )
+        sizes = itertools.cycle((1, 2, 3, 17, 256))
+        i, n_labels = 0, 0
+        while i < len(decided):
+            batch = decided[i : i + next(sizes)]
+            want, want_scores = plain.plain(batch)
+            assert fused.label_many(batch) == want
+            assert scored._scores_many(batch).tobytes() == want_scores.tobytes()
+            i += len(batch)
+            n_labels += len(set(want))
+        assert n_labels > len(decided) // 10

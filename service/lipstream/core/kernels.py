@@ -1053,6 +1053,76 @@ def viseme_rules(
     return out
 
 
+#: Columns of the per-frame integers of :func:`viseme_z` and :func:`viseme_labels`.
+M_INDEX, M_KEY, M_CLOSURE, M_SILENCE = range(4)
+VISEME_META = 4
+
+
+@_jit_numpy_errors
+def viseme_z(
+    cues: FloatArray,
+    first: int,
+    meta: npt.NDArray[np.int64],
+    lips: FloatArray,
+    offsets: npt.NDArray[np.int64],
+    reach: int,
+    mean: FloatArray,
+    scale: FloatArray,
+) -> FloatArray:
+    """``(viseme_inputs(...) - mean) / scale``, elementwise as numpy computes it: the
+    standardised model inputs of ``visemes.VisemeModel.logits``, for the decided frames
+    whose index and key are the ``M_INDEX`` and ``M_KEY`` columns of ``meta``
+    (n, VISEME_META) and whose lip heights are ``lips`` (n,).  Returns (n, d)."""
+    if meta.shape[1] < VISEME_META:
+        raise ValueError("viseme_z: inconsistent shapes")
+    x = viseme_inputs(cues, first, meta[:, M_INDEX], offsets, reach, meta[:, M_KEY], lips)
+    n, d = x.shape
+    if mean.shape[0] != d or scale.shape[0] != d:
+        raise ValueError("viseme_z: inconsistent shapes")
+    for i in range(n):
+        for j in range(d):
+            x[i, j] = (x[i, j] - mean[j]) / scale[j]
+    return x
+
+
+@_jit
+def viseme_labels(
+    out: FloatArray,
+    b2: FloatArray,
+    log_prior: FloatArray,
+    meta: npt.NDArray[np.int64],
+    is_open: npt.NDArray[np.bool_],
+    closed: int,
+    silent: int,
+    closure_rule: bool,
+    silence_rule: bool,
+    open_rule: bool,
+) -> npt.NDArray[np.int64]:
+    """The class indices of ``viseme_rules`` from the output layer's product ``out``
+    (n, C): its scores ``out + b2 + log_prior`` (in that order, numpy's) are written into
+    ``out``; the closure, silence and key of each frame are columns of ``meta``."""
+    n, nc = out.shape
+    if b2.shape[0] != nc or log_prior.shape[0] != nc or meta.shape[0] != n:
+        raise ValueError("viseme_labels: inconsistent shapes")
+    if meta.shape[1] < VISEME_META:
+        raise ValueError("viseme_labels: inconsistent shapes")
+    for i in range(n):
+        for c in range(nc):
+            out[i, c] = out[i, c] + b2[c] + log_prior[c]
+    return viseme_rules(
+        out,
+        meta[:, M_CLOSURE] != 0,
+        meta[:, M_SILENCE] != 0,
+        meta[:, M_KEY],
+        is_open,
+        closed,
+        silent,
+        closure_rule,
+        silence_rule,
+        open_rule,
+    )
+
+
 # ------------------------------------------------------------ key images by level
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
 #: (0 before the first) and whether the previous frame was a closing dip (0/1).
@@ -1229,6 +1299,13 @@ def _warm_viseme_stage() -> None:
     viseme_rules(np.zeros((1, 2)), yes, yes, ts, np.ones(2, np.bool_), 0, 1, True, True, True)
 
 
+def _warm_viseme_labels() -> None:
+    meta, one = np.zeros((1, VISEME_META), np.int64), np.ones(1)
+    viseme_z(np.zeros((1, 1)), 0, meta, one, meta[0, :1].copy(), 0, np.zeros(5), np.ones(5))
+    two = np.ones(2)
+    viseme_labels(np.zeros((1, 2)), two, two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)
+
+
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
@@ -1252,6 +1329,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
     "cue_z": (cue_z, _warm_cue_z),
     "viseme_stage": (viseme_inputs, _warm_viseme_stage),
+    "viseme_labels": (viseme_z, _warm_viseme_labels),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
 }

@@ -506,6 +506,10 @@ class VisemeStage:
         self.model = model if model is not None else default_model()
         self.rules = dict(KEY_RULES if rules is None else rules)
         self.offsets, self.reach = context(self.model.context_24, p.fps, lookahead)
+        self._offsets = np.array(self.offsets, dtype=np.int64)
+        # (as VisemeModel.logits reads them: (x - mean) / scale in float64)
+        self._mean = np.ascontiguousarray(self.model.mean, dtype=np.float64)
+        self._scale = np.ascontiguousarray(self.model.scale, dtype=np.float64)
         #: R (``reach``): how many frames past t a label may read (≤ the look-ahead).
         self.past = max(0, -self.offsets[0])
         self._pending: list[EltFrame] = []  # observed, cues not yet computed (in order)
@@ -588,36 +592,56 @@ class VisemeStage:
         frame still reads frames up to its own index + reach only)."""
         if not decided:
             return []
-        scores = self._scores_many(decided)
-        return apply_key_rules_many(
-            scores,
-            np.array([ef.closure for ef, _, _ in decided]),
-            np.array([ef.silence for ef, _, _ in decided]),
-            np.array([key for _, key, _ in decided], dtype=np.int64),
-            self.rules,
+        out, meta = self._output_layer(decided)
+        rules = self.rules
+        best = kernels.viseme_labels(
+            out,
+            self.model.b2,
+            self.model.log_prior,
+            meta,
+            _IS_OPEN,
+            _IC,
+            _ISL,
+            bool(rules.get("closure_key0", False)),
+            bool(rules.get("silence_key0", False)),
+            bool(rules.get("open_key2", False)),
         )
+        return [CLASSES[i] for i in best.tolist()]
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
         """Class scores ``(n, 9)`` of consecutive decided frames, one model evaluation."""
         if not decided:
             return np.zeros((0, len(CLASSES)))
+        out, _ = self._output_layer(decided)
+        scores: FloatArray = out + self.model.b2 + self.model.log_prior
+        return scores
+
+    def _output_layer(
+        self, decided: Sequence[tuple[EltFrame, int, float]]
+    ) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+        """:meth:`VisemeModel.logits` of consecutive decided frames (at least one) but
+        for its last two additions (``+ b2 + log_prior``), the same steps with fewer
+        calls: the inputs standardised in one kernel (``kernels.viseme_z``), the hidden
+        layer in place.  Also the frames' ``kernels.M_*`` columns, for the key rules."""
         for ef, _, _ in decided:
             self.observe(ef)
-        self._advance(decided[-1][0].index + self.reach)
-        ts = np.array([ef.index for ef, _, _ in decided], dtype=np.int64)
-        x = model_input(
-            self._cues,
-            self._first,
-            ts,
-            self.offsets,
-            self.reach,
-            np.array([key for _, key, _ in decided], dtype=np.int64),
-            np.array([lip for _, _, lip in decided], dtype=np.float64),
+        last = decided[-1][0].index
+        self._advance(last + self.reach)
+        meta = np.array(
+            [(ef.index, key, ef.closure, ef.silence) for ef, key, _ in decided], dtype=np.int64
         )
-        scores: FloatArray = self.model.logits(x)
+        lips = np.array([lip for _, _, lip in decided], dtype=np.float64)
+        m = self.model
+        z = kernels.viseme_z(
+            self._cues, self._first, meta, lips, self._offsets, self.reach, self._mean, self._scale
+        )
+        hidden = z @ m.w1
+        np.add(hidden, m.b1, out=hidden)
+        np.tanh(hidden, out=hidden)
+        out: FloatArray = hidden @ m.w2
         # keep the cues a later frame (> the last decided) can still read
-        drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
+        drop = min(len(self._cues), max(0, last + 1 - self.past - self._first))
         if drop:
             self._cues = self._cues[drop:]
             self._first += drop
-        return scores
+        return out, meta

@@ -34,7 +34,15 @@ from typing import Any, TextIO
 #: (about 3 s).
 PLAN: tuple[tuple[str, ...], ...] = (
     ("analyse_rows",),
-    ("track", "viseme_cues", "cue_z", "viseme_stage", "elt_push", "level_keys"),
+    (
+        "track",
+        "viseme_cues",
+        "cue_z",
+        "viseme_stage",
+        "viseme_labels",
+        "elt_push",
+        "level_keys",
+    ),
 )
 
 
