@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from scipy.signal import butter, lfilter
 
-from lipstream.core import formants, lipheight
+from lipstream.core import formants, kernels, lipheight
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import Params, make_params
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import (
+    _CUE_CONSTS,
     CLASSES,
     CLOSED,
     CUE_NAMES,
@@ -28,6 +29,7 @@ from lipstream.core.visemes import (
     SpeakerNorm,
     VisemeModel,
     VisemeStage,
+    _cue_fields,
     apply_key_rules,
     apply_key_rules_many,
     default_model,
@@ -318,9 +320,30 @@ def test_speaker_normalisation_brings_a_child_and_a_deep_voice_together() -> Non
 
 
 class PlainStage(VisemeStage):
-    """The stage's model step as first written: model_input, VisemeModel.logits and
-    apply_key_rules_many, one numpy operation at a time (the reference for the fused
-    kernels.viseme_z / viseme_labels path)."""
+    """The stage's cue and model steps as first written: viseme_cues, CueNorm.push and a
+    concatenation; model_input, VisemeModel.logits and apply_key_rules_many, one numpy
+    operation at a time (the reference for the fused kernels.viseme_cues_z, viseme_z and
+    viseme_labels path)."""
+
+    def _advance(self, upto: int) -> None:
+        run = [ef for ef in self._pending if ef.index <= upto]
+        if not run:
+            return
+        self._pending = self._pending[len(run) :]
+        cues = kernels.viseme_cues(
+            np.array([_cue_fields(ef) for ef in run]),
+            np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
+            self._speaker,
+            self._speaker_bands,
+            _CUE_CONSTS,
+            len(CUE_NAMES),
+        )
+        assert self._norm is not None
+        cues = self._norm.push(cues, np.array([not ef.silence for ef in run]))
+        if len(self._cues):
+            self._cues = np.concatenate([self._cues, cues])
+        else:
+            self._cues, self._first = cues, run[0].index
 
     def plain(self, decided: list[tuple[EltFrame, int, float]]) -> tuple[list[str], np.ndarray]:
         for ef, _, _ in decided:
@@ -347,9 +370,13 @@ class PlainStage(VisemeStage):
 
 def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray, int]) -> None:
     """Labels and scores of the fused path equal the plain numpy path's bit for bit, in
-    batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off."""
+    batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off; so do the
+    cue rows held and the speaker and cue statistics."""
     x, sr = natural_speech
-    decided = [(ef, k, round(lip, 4)) for ef, k, lip, _ in engine(np.concatenate([x, x]), sr)[0]]
+    pause = np.zeros(sr // 2)
+    speech = np.concatenate([pause, x, pause, x, pause])
+    decided = [(ef, k, round(lip, 4)) for ef, k, lip, _ in engine(speech, sr)[0]]
+    assert any(ef.silence for ef, _, _ in decided) and not all(ef.silence for ef, _, _ in decided)
     p = make_params(sample_rate=sr)
     la = p.lookahead_frames
     for rules in (None, {"closure_key0": True, "silence_key0": False, "open_key2": False}):
@@ -367,4 +394,10 @@ def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray
             assert scored._scores_many(batch).tobytes() == want_scores.tobytes()
             i += len(batch)
             n_labels += len(set(want))
+            for a in (fused, scored):
+                assert a._first == plain._first
+                assert a._cues.tobytes() == plain._cues.tobytes()
+                assert a._speaker.tobytes() == plain._speaker.tobytes()
+                assert a._norm is not None and plain._norm is not None
+                assert a._norm.var.tobytes() == plain._norm.var.tobytes()
         assert n_labels > len(decided) // 10

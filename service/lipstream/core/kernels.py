@@ -1053,6 +1053,35 @@ def viseme_rules(
     return out
 
 
+@_jit
+def viseme_cues_z(
+    held: FloatArray,
+    fields: FloatArray,
+    bands: FloatArray,
+    norm: FloatArray,
+    norm_bands: FloatArray,
+    consts: FloatArray,
+    normalise: bool,
+    mean: FloatArray,
+    var: FloatArray,
+    count: FloatArray,
+    floor: FloatArray,
+    z_consts: FloatArray,
+) -> FloatArray:
+    """``viseme_cues`` of ``n`` frames, then (``normalise``) ``cue_z`` of them with the
+    frames not flagged silent as speech, appended to the cue rows ``held`` (m, d): the
+    (m + n, d) rows of ``visemes.VisemeStage``, all its state updated as the two kernels
+    update it."""
+    m, d = held.shape
+    raw = viseme_cues(fields, bands, norm, norm_bands, consts, d)
+    if normalise:
+        raw = cue_z(raw, fields[:, V_SILENCE] == 0.0, mean, var, count, floor, z_consts)
+    out = np.empty((m + raw.shape[0], d))
+    out[:m] = held
+    out[m:] = raw
+    return out
+
+
 #: Columns of the per-frame integers of :func:`viseme_z` and :func:`viseme_labels`.
 M_INDEX, M_KEY, M_CLOSURE, M_SILENCE = range(4)
 VISEME_META = 4
@@ -1300,7 +1329,13 @@ def _warm_viseme_stage() -> None:
 
 
 def _warm_viseme_labels() -> None:
-    meta, one = np.zeros((1, VISEME_META), np.int64), np.ones(1)
+    held, consts, one = np.zeros((0, 54)), np.ones(VISEME_CONSTS), np.ones(1)
+    fields, bands = np.zeros((1, VISEME_FIELDS)), np.zeros((1, 18))
+    mean, var, floor = np.ones((3, 54))
+    viseme_cues_z(
+        held, fields, bands, np.ones(6), np.zeros(18), consts, True, mean, var, one, floor, one * 1
+    )  # fmt: skip
+    meta = np.zeros((1, VISEME_META), np.int64)
     viseme_z(np.zeros((1, 1)), 0, meta, one, meta[0, :1].copy(), 0, np.zeros(5), np.ones(5))
     two = np.ones(2)
     viseme_labels(np.zeros((1, 2)), two, two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)

@@ -287,6 +287,8 @@ def _cue_fields(ef: EltFrame) -> tuple[float, ...]:
     )
 
 
+#: Stands in for a CueNorm when the model reads raw cues (its arrays are not read then).
+_NO_NORM = CueNorm(np.zeros(N_CUES), np.ones(N_CUES), 1.0, 1.0)
 _CUE_CONSTS = np.zeros(kernels.VISEME_CONSTS)
 _CUE_CONSTS[kernels.K_REL_LEVEL_MIN] = REL_LEVEL_MIN_DB
 _CUE_CONSTS[kernels.K_DB_SCALE] = DB_SCALE
@@ -540,27 +542,31 @@ class VisemeStage:
 
     def _advance(self, upto: int) -> None:
         """Compute cues (and advance the speaker means) through frame ``upto``:
-        kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled."""
+        kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled,
+        then CueNorm's z-scores (kernels.cue_z), appended to the cues held, in one call."""
         k = 0
         while k < len(self._pending) and self._pending[k].index <= upto:
             k += 1
         if not k:
             return
         run, self._pending = self._pending[:k], self._pending[k:]
-        cues = kernels.viseme_cues(
+        if not len(self._cues):
+            self._first = run[0].index
+        zn = self._norm if self._norm is not None else _NO_NORM
+        self._cues = kernels.viseme_cues_z(
+            self._cues,
             np.array([_cue_fields(ef) for ef in run]),
             np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
             self._speaker,
             self._speaker_bands,
             _CUE_CONSTS,
-            N_CUES,
+            self._norm is not None,
+            zn.mean,
+            zn.var,
+            zn.count,
+            zn.floor,
+            zn._consts,
         )
-        if self._norm is not None:
-            cues = self._norm.push(cues, np.array([not ef.silence for ef in run]))
-        if len(self._cues):
-            self._cues = np.concatenate([self._cues, cues])
-        else:
-            self._cues, self._first = cues, run[0].index
 
     @property
     def speaker(self) -> SpeakerNorm:
