@@ -55,7 +55,7 @@ import numpy.typing as npt
 from scipy.io import wavfile
 
 from bench.corpus import REPO_ROOT, load_corpus
-from lipstream.core import kernels
+from lipstream.core import kernels, sets
 from lipstream.core.session import Session, SessionConfig
 
 SR = 16000
@@ -142,6 +142,9 @@ def chunks(pcm: bytes, chunk_ms: int | None) -> list[bytes]:
 
 
 def stream_once(parts: Sequence[bytes], cfg: SessionConfig) -> int:
+    # One stream from cold: without this, repeats of the same audio would find its set
+    # fields remembered by the run before (sets.frame_fields' memo).
+    sets.clear_memo()
     s = Session(cfg)
     n = 0
     for p in parts:

@@ -253,7 +253,7 @@ def test_frame_fields_equal_the_plain_reference() -> None:
     grid = [round(i * 1e-4, 4) for i in range(0, 10001, 7)] + [1.0, 0.5, 0.0, -0.0]
     off = [*rng.uniform(-0.3, 1.3, 300).tolist(), 1e-300, 0.99995, 0.00005, 2.0, -5.0]
     everything = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
-    sets._memo.clear()
+    sets.clear_memo()
     for _ in range(2):
         for v in CLASSES:
             for k in sets.KEYS:
@@ -322,12 +322,12 @@ def test_session_frames_are_the_same_for_any_push_size(
     x, sr = natural_speech
     x = np.concatenate([x, x[::-1], x])  # frames enough for the arrays (SETS_MANY_FROM)
     everything = sets.DEFAULT_OUTPUTS
-    sets._memo.clear()
+    sets.clear_memo()
     whole = session_frames(x, sr, None, everything)
     assert len(whole) > SETS_MANY_FROM
     for step in (sr // 50, sr // 10, 4097, 7):
         assert session_frames(x, sr, step, everything) == whole, step
-    sets._memo.clear()
+    sets.clear_memo()
     assert session_frames(x, sr, sr // 50, everything) == whole
     without_viseme = frozenset({"key", "oculus", "arkit", "lip_height"})
     assert session_frames(x, sr, sr // 50, without_viseme) == session_frames(

@@ -36,6 +36,9 @@ neutral (0).  A lip closure (p, b, m) and a pause cannot be told apart then: bot
 ``sil`` / ``X``.
 
 Everything here is pure and deterministic; the tables are read once and validated.
+:func:`frame_fields` computes a row's nonzero table columns only and remembers its
+results (a bounded memo shared by all sessions; the caller always gets its own dicts):
+the same floats, bit for bit, as the whole vectors (tests/core/test_sets.py).
 """
 
 from __future__ import annotations
@@ -382,11 +385,17 @@ def mouth_form(viseme: str | None, key: int = 0, lip_height: float = 0.0) -> flo
 #: :func:`frame_fields`' results by (viseme, key, lip height, outputs).  Frames repeat (a
 #: pause is ``("silent", 0, 0.0)`` frame after frame, and the lip height has 4 decimals),
 #: so many a frame's fields are a copy.  Shared by every session (the tables are), and
-#: bounded: emptied when it holds MEMO_SIZE results (some 2.5 KB each with every output).
+#: bounded: emptied when it holds MEMO_SIZE results (about 1.7 KB each with every output,
+#: measured with tracemalloc: under 2 MB a process).
 _memo: dict[tuple[str | None, int, float, frozenset[str]], dict[str, Any]] = {}
 MEMO_SIZE: Final = 1024
 #: The fields whose values are dicts (copied too: a caller may change what it is given).
 _DICT_FIELDS: Final = ("oculus", "arkit", "live2d")
+
+
+def clear_memo() -> None:
+    """Forget every remembered result (benchmarks measuring one stream from cold)."""
+    _memo.clear()
 
 
 def _copied(fields: dict[str, Any]) -> dict[str, Any]:
