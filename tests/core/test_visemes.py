@@ -29,7 +29,6 @@ from lipstream.core.visemes import (
     SpeakerNorm,
     VisemeModel,
     VisemeStage,
-    _cue_fields,
     apply_key_rules,
     apply_key_rules_many,
     default_model,
@@ -319,6 +318,14 @@ def test_speaker_normalisation_brings_a_child_and_a_deep_voice_together() -> Non
     assert np.all(np.isfinite(zd)) and np.abs(np.concatenate([zd, zc])).max() < 2 * bound
 
 
+def cue_fields(ef: EltFrame) -> tuple[float, ...]:
+    """One row of kernels.viseme_cues's per-frame input (its V_* columns)."""
+    return (
+        *(ef.power_db, ef.level_db, ef.floor_db, ef.f1, ef.f2, ef.low_ratio, ef.high_ratio),
+        *(ef.voicing, ef.f0, float(ef.closure), float(ef.silence), float(ef.period)),
+    )
+
+
 class PlainStage(VisemeStage):
     """The stage's cue and model steps as first written: viseme_cues, CueNorm.push and a
     concatenation; model_input, VisemeModel.logits and apply_key_rules_many, one numpy
@@ -331,7 +338,7 @@ class PlainStage(VisemeStage):
             return
         self._pending = self._pending[len(run) :]
         cues = kernels.viseme_cues(
-            np.array([_cue_fields(ef) for ef in run]),
+            np.array([cue_fields(ef) for ef in run]),
             np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
             self._speaker,
             self._speaker_bands,

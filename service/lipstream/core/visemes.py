@@ -269,22 +269,32 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
     return v
 
 
-def _cue_fields(ef: EltFrame) -> tuple[float, ...]:
-    """One row of kernels.viseme_cues's per-frame input (its V_* columns)."""
-    return (
-        ef.power_db,
-        ef.level_db,
-        ef.floor_db,
-        ef.f1,
-        ef.f2,
-        ef.low_ratio,
-        ef.high_ratio,
-        ef.voicing,
-        ef.f0,
-        float(ef.closure),
-        float(ef.silence),
-        float(ef.period),
+def _cue_rows(run: Sequence[EltFrame]) -> tuple[FloatArray, FloatArray]:
+    """kernels.viseme_cues's per-frame input of frames ``run``: their V_* columns
+    (closure, silence and period as 0/1 and 0/1/2) and their bands as float64 (n, B)."""
+    fields = np.array(
+        [
+            (
+                e.power_db,
+                e.level_db,
+                e.floor_db,
+                e.f1,
+                e.f2,
+                e.low_ratio,
+                e.high_ratio,
+                e.voicing,
+                e.f0,
+                e.closure,
+                e.silence,
+                e.period,
+            )
+            for e in run
+        ],
+        dtype=np.float64,
     )
+    if len(run) == 1:  # (the common case, at a fraction of np.array's cost)
+        return fields, np.asarray(run[0].bands, dtype=np.float64).reshape(1, -1)
+    return fields, np.array([e.bands for e in run], dtype=np.float64).reshape(len(run), -1)
 
 
 #: Stands in for a CueNorm when the model reads raw cues (its arrays are not read then).
@@ -553,10 +563,11 @@ class VisemeStage:
         if not len(self._cues):
             self._first = run[0].index
         zn = self._norm if self._norm is not None else _NO_NORM
+        fields, bands = _cue_rows(run)
         self._cues = kernels.viseme_cues_z(
             self._cues,
-            np.array([_cue_fields(ef) for ef in run]),
-            np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
+            fields,
+            bands,
             self._speaker,
             self._speaker_bands,
             _CUE_CONSTS,
