@@ -486,6 +486,16 @@ def apply_key_rules_many(
         np.asarray(closure, dtype=np.bool_),
         np.asarray(silence, dtype=np.bool_),
         np.asarray(keys, dtype=np.int64),
+        *_rule_args(rules),
+    )
+    return [CLASSES[i] for i in best.tolist()]
+
+
+def _rule_args(
+    rules: Mapping[str, bool],
+) -> tuple[npt.NDArray[np.bool_], int, int, bool, bool, bool]:
+    """The key-rule arguments of kernels.viseme_rules and viseme_labels."""
+    return (
         _IS_OPEN,
         _IC,
         _ISL,
@@ -493,7 +503,6 @@ def apply_key_rules_many(
         bool(rules.get("silence_key0", False)),
         bool(rules.get("open_key2", False)),
     )
-    return [CLASSES[i] for i in best.tolist()]
 
 
 # ------------------------------------------------------------------------ streaming
@@ -610,19 +619,8 @@ class VisemeStage:
         if not decided:
             return []
         out, meta = self._output_layer(decided)
-        rules = self.rules
-        best = kernels.viseme_labels(
-            out,
-            self.model.b2,
-            self.model.log_prior,
-            meta,
-            _IS_OPEN,
-            _IC,
-            _ISL,
-            bool(rules.get("closure_key0", False)),
-            bool(rules.get("silence_key0", False)),
-            bool(rules.get("open_key2", False)),
-        )
+        m = self.model
+        best = kernels.viseme_labels(out, m.b2, m.log_prior, meta, *_rule_args(self.rules))
         return [CLASSES[i] for i in best.tolist()]
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
