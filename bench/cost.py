@@ -78,8 +78,13 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("VisemeStage.observe", "core/visemes.py", "observe"),
     ("Session._frames (labels and fields)", "core/session.py", "_frames"),
     ("  VisemeStage.label_many", "core/visemes.py", "label_many"),
-    ("  Session._frame", "core/session.py", "_frame"),
-    ("    sets.frame_fields", "core/sets.py", "frame_fields"),
+    (
+        "    VisemeStage._advance (cues, compiled: kernels.viseme_cues_z)",
+        "core/visemes.py",
+        "_advance",
+    ),
+    ("  sets.frame_fields", "core/sets.py", "frame_fields"),
+    ("  sets.frame_fields_many", "core/sets.py", "frame_fields_many"),
 )
 
 
