@@ -95,17 +95,24 @@ DROP_CUES: tuple[str, ...] = tuple(
 class _Recorder:
     """Stands in for the model inside VisemeStage: keeps each input, scores all zero.
 
-    With no cue statistics (``cue_mean`` None) the stage gives it raw cues."""
+    With no cue statistics (``cue_mean`` None) the stage gives it raw cues, and with a
+    standardisation of mean 0 and scale 1 its inputs unchanged."""
 
     def __init__(self) -> None:
         self.context_24 = CONTEXT_24
         self.cue_mean: FloatArray | None = None
         self.cue_var: FloatArray | None = None
+        d = len(CONTEXT_24) * N_CUES + 4
+        self.mean, self.scale = np.zeros(d), np.ones(d)
+        self.log_prior = np.zeros(len(CLASSES))
         self.inputs: list[FloatArray] = []
 
     def logits(self, x: FloatArray) -> FloatArray:
-        self.inputs.extend(row.copy() for row in x)  # one row per frame, however batched
-        return np.zeros((len(x), len(CLASSES)))
+        return self.combine(x)
+
+    def combine(self, z: FloatArray) -> FloatArray:
+        self.inputs.extend(row.copy() for row in z)  # one row per frame, however batched
+        return np.zeros((len(z), len(CLASSES)))
 
 
 @cache

@@ -4,6 +4,7 @@ look-ahead-only use, chunk invariance, and the packaged model file."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from importlib import resources
 
@@ -11,13 +12,14 @@ import numpy as np
 import pytest
 from scipy.signal import butter, lfilter
 
-from lipstream.core import formants, lipheight
+from lipstream.core import formants, kernels, lipheight
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import Params, make_params
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import (
+    _CUE_CONSTS,
     CLASSES,
     CLOSED,
     CUE_NAMES,
@@ -28,8 +30,10 @@ from lipstream.core.visemes import (
     VisemeModel,
     VisemeStage,
     apply_key_rules,
+    apply_key_rules_many,
     default_model,
     frame_cues,
+    model_input,
 )
 
 SR = 16000
@@ -314,3 +318,95 @@ def test_speaker_normalisation_brings_a_child_and_a_deep_voice_together() -> Non
     # and nothing is blown up: every z-score finite and within the variance floor's bound
     bound = 1.0 / np.sqrt(CUE_VAR_MIN) + 1.0
     assert np.all(np.isfinite(zd)) and np.abs(np.concatenate([zd, zc])).max() < 2 * bound
+
+
+def cue_fields(ef: EltFrame) -> tuple[float, ...]:
+    """One row of kernels.viseme_cues's per-frame input (its V_* columns)."""
+    return (
+        *(ef.power_db, ef.level_db, ef.floor_db, ef.f1, ef.f2, ef.low_ratio, ef.high_ratio),
+        *(ef.voicing, ef.f0, float(ef.closure), float(ef.silence), float(ef.period)),
+    )
+
+
+class PlainStage(VisemeStage):
+    """The stage's cue and model steps as first written: viseme_cues, CueNorm.push and a
+    concatenation; model_input, VisemeModel.logits and apply_key_rules_many, one numpy
+    operation at a time (the reference for the fused kernels.viseme_cues_z, viseme_z and
+    viseme_labels path)."""
+
+    def _advance(self, upto: int) -> None:
+        run = [ef for ef in self._pending if ef.index <= upto]
+        if not run:
+            return
+        self._pending = self._pending[len(run) :]
+        cues = kernels.viseme_cues(
+            np.array([cue_fields(ef) for ef in run]),
+            np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
+            self._speaker,
+            self._speaker_bands,
+            _CUE_CONSTS,
+            len(CUE_NAMES),
+        )
+        assert self._norm is not None
+        cues = self._norm.push(cues, np.array([not ef.silence for ef in run]))
+        if len(self._cues):
+            self._cues = np.concatenate([self._cues, cues])
+        else:
+            self._cues, self._first = cues, run[0].index
+
+    def plain(self, decided: list[tuple[EltFrame, int, float]]) -> tuple[list[str], np.ndarray]:
+        for ef, _, _ in decided:
+            self.observe(ef)
+        self._advance(decided[-1][0].index + self.reach)
+        ts = np.array([ef.index for ef, _, _ in decided], dtype=np.int64)
+        keys = np.array([k for _, k, _ in decided], dtype=np.int64)
+        x = model_input(
+            self._cues,
+            self._first,
+            ts,
+            self.offsets,
+            self.reach,
+            keys,
+            np.array([lip for _, _, lip in decided]),
+        )
+        scores = self.model.logits(x)
+        drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
+        self._cues, self._first = self._cues[drop:], self._first + drop
+        closure = np.array([ef.closure for ef, _, _ in decided])
+        silence = np.array([ef.silence for ef, _, _ in decided])
+        return apply_key_rules_many(scores, closure, silence, keys, self.rules), scores
+
+
+def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray, int]) -> None:
+    """Labels and scores of the fused path equal the plain numpy path's bit for bit, in
+    batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off; so do the
+    cue rows held and the speaker and cue statistics."""
+    x, sr = natural_speech
+    pause = np.zeros(sr // 2)
+    speech = np.concatenate([pause, x, pause, x, pause])
+    decided = [(ef, k, round(lip, 4)) for ef, k, lip, _ in engine(speech, sr)[0]]
+    assert any(ef.silence for ef, _, _ in decided) and not all(ef.silence for ef, _, _ in decided)
+    p = make_params(sample_rate=sr)
+    la = p.lookahead_frames
+    for rules in (None, {"closure_key0": True, "silence_key0": False, "open_key2": False}):
+        fused, scored, plain = (
+            VisemeStage(p, la, rules=rules),
+            VisemeStage(p, la, rules=rules),
+            PlainStage(p, la, rules=rules),
+        )
+        sizes = itertools.cycle((1, 2, 3, 17, 256))
+        i, n_labels = 0, 0
+        while i < len(decided):
+            batch = decided[i : i + next(sizes)]
+            want, want_scores = plain.plain(batch)
+            assert fused.label_many(batch) == want
+            assert scored._scores_many(batch).tobytes() == want_scores.tobytes()
+            i += len(batch)
+            n_labels += len(set(want))
+            for a in (fused, scored):
+                assert a._first == plain._first
+                assert a._cues.tobytes() == plain._cues.tobytes()
+                assert a._speaker.tobytes() == plain._speaker.tobytes()
+                assert a._norm is not None and plain._norm is not None
+                assert a._norm.var.tobytes() == plain._norm.var.tobytes()
+        assert n_labels > len(decided) // 10

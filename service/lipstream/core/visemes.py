@@ -271,24 +271,38 @@ def frame_cues(ef: EltFrame, norm: SpeakerNorm) -> FloatArray:
     return v
 
 
-def _cue_fields(ef: EltFrame) -> tuple[float, ...]:
-    """One row of kernels.viseme_cues's per-frame input (its V_* columns)."""
-    return (
-        ef.power_db,
-        ef.level_db,
-        ef.floor_db,
-        ef.f1,
-        ef.f2,
-        ef.low_ratio,
-        ef.high_ratio,
-        ef.voicing,
-        ef.f0,
-        float(ef.closure),
-        float(ef.silence),
-        float(ef.period),
+def _cue_rows(run: Sequence[EltFrame]) -> tuple[FloatArray, FloatArray]:
+    """kernels.viseme_cues's per-frame input of frames ``run``: their V_* columns
+    (closure, silence and period as 0/1 and 0/1/2) and their bands as float64 (n, B)."""
+    fields = np.array(
+        [
+            (
+                e.power_db,
+                e.level_db,
+                e.floor_db,
+                e.f1,
+                e.f2,
+                e.low_ratio,
+                e.high_ratio,
+                e.voicing,
+                e.f0,
+                e.closure,
+                e.silence,
+                e.period,
+            )
+            for e in run
+        ],
+        dtype=np.float64,
     )
+    if len(run) == 1:  # (the common case, at a fraction of np.array's cost)
+        return fields, np.asarray(run[0].bands, dtype=np.float64).reshape(1, -1)
+    return fields, np.array([e.bands for e in run], dtype=np.float64).reshape(len(run), -1)
 
 
+#: kernels.viseme_labels's output bias: none (the experts' biases are in VisemeModel.combine).
+_NO_BIAS = np.zeros(len(CLASSES))
+#: Stands in for a CueNorm when the model reads raw cues (its arrays are not read then).
+_NO_NORM = CueNorm(np.zeros(N_CUES), np.ones(N_CUES), 1.0, 1.0)
 _CUE_CONSTS = np.zeros(kernels.VISEME_CONSTS)
 _CUE_CONSTS[kernels.K_REL_LEVEL_MIN] = REL_LEVEL_MIN_DB
 _CUE_CONSTS[kernels.K_DB_SCALE] = DB_SCALE
@@ -386,12 +400,9 @@ class VisemeModel:
                 f"experts={len(self.experts)}"
             )
         object.__setattr__(self, "seen", seen)
-        # The same arithmetic folded into four matrix products (few numpy calls for the
-        # one or two frames of a streaming push): the standardisation into the hidden
-        # layer, the experts' output layers side by side (block-diagonal), and the mean
-        # over the experts that saw each class as a weight matrix.
-        w1 = self.w1 / self.scale[:, None]
-        b1 = self.b1 - (self.mean / self.scale) @ self.w1
+        # The experts in a few matrix products (few numpy calls for the one or two frames
+        # of a streaming push): their output layers side by side (block-diagonal), and
+        # the mean over the experts that saw each class as a weight matrix.
         w2 = np.zeros((e * h, e * c))
         for k in range(e):
             w2[k * h : (k + 1) * h, k * c : (k + 1) * c] = self.w2[k]
@@ -402,16 +413,26 @@ class VisemeModel:
         avg = np.zeros((e * c, c))
         for k in range(e):
             avg[k * c : (k + 1) * c] = np.diag(share[k])
-        object.__setattr__(self, "_fold", (w1, b1, w2, self.b2.ravel(), avg, share))
+        object.__setattr__(self, "_fold", (w2, self.b2.ravel(), avg, share))
 
     def logits(self, x: FloatArray) -> FloatArray:
         """Class scores (mean log-probabilities) for inputs ``x`` ``(n, d)`` → ``(n, 9)``."""
-        w1, b1, w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
+        out: FloatArray = self.combine((x - self.mean) / self.scale) + self.log_prior
+        return out
+
+    def combine(self, z: FloatArray) -> FloatArray:
+        """The experts' mean log-probabilities ``(n, 9)`` for standardised inputs ``z``
+        ``(n, d)``, before ``log_prior``: :meth:`logits` but for its first and last step
+        (VisemeStage standardises in a kernel and adds the prior with its key rules)."""
+        w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
         e, _, c = self.w2.shape
-        lg = np.tanh(x @ w1 + b1) @ w2 + b2  # (n, e·c): each expert's logits
+        hidden = z @ self.w1
+        np.add(hidden, self.b1, out=hidden)
+        np.tanh(hidden, out=hidden)
+        lg = hidden @ w2 + b2  # (n, e·c): each expert's logits
         # (tanh-bounded hidden units and int8 weights: exp cannot overflow here)
-        lse = np.log(np.exp(lg).reshape(len(x), e, c).sum(axis=2))  # (n, e)
-        out: FloatArray = lg @ avg - lse @ share + self.log_prior
+        lse = np.log(np.exp(lg).reshape(len(z), e, c).sum(axis=2))  # (n, e)
+        out: FloatArray = lg @ avg - lse @ share
         return out
 
     # --- JSON form: int8-quantised weight matrices (per expert), base64 -----------
@@ -537,6 +558,16 @@ def apply_key_rules_many(
         np.asarray(closure, dtype=np.bool_),
         np.asarray(silence, dtype=np.bool_),
         np.asarray(keys, dtype=np.int64),
+        *_rule_args(rules),
+    )
+    return [CLASSES[i] for i in best.tolist()]
+
+
+def _rule_args(
+    rules: Mapping[str, bool],
+) -> tuple[npt.NDArray[np.bool_], int, int, bool, bool, bool]:
+    """The key-rule arguments of kernels.viseme_rules and viseme_labels."""
+    return (
         _IS_OPEN,
         _IC,
         _ISL,
@@ -544,7 +575,6 @@ def apply_key_rules_many(
         bool(rules.get("silence_key0", False)),
         bool(rules.get("open_key2", False)),
     )
-    return [CLASSES[i] for i in best.tolist()]
 
 
 # ------------------------------------------------------------------------ streaming
@@ -569,6 +599,10 @@ class VisemeStage:
         self.model = model if model is not None else default_model()
         self.rules = dict(KEY_RULES if rules is None else rules)
         self.offsets, self.reach = context(self.model.context_24, p.fps, lookahead)
+        self._offsets = np.array(self.offsets, dtype=np.int64)
+        # (as VisemeModel.logits reads them: (x - mean) / scale in float64)
+        self._mean = np.ascontiguousarray(self.model.mean, dtype=np.float64)
+        self._scale = np.ascontiguousarray(self.model.scale, dtype=np.float64)
         #: R (``reach``): how many frames past t a label may read (≤ the look-ahead).
         self.past = max(0, -self.offsets[0])
         self._pending: list[EltFrame] = []  # observed, cues not yet computed (in order)
@@ -599,27 +633,32 @@ class VisemeStage:
 
     def _advance(self, upto: int) -> None:
         """Compute cues (and advance the speaker means) through frame ``upto``:
-        kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled."""
+        kernels.viseme_cues, i.e. SpeakerNorm.update + frame_cues per frame, compiled,
+        then CueNorm's z-scores (kernels.cue_z), appended to the cues held, in one call."""
         k = 0
         while k < len(self._pending) and self._pending[k].index <= upto:
             k += 1
         if not k:
             return
         run, self._pending = self._pending[:k], self._pending[k:]
-        cues = kernels.viseme_cues(
-            np.array([_cue_fields(ef) for ef in run]),
-            np.array([ef.bands for ef in run], dtype=np.float64).reshape(len(run), -1),
+        if not len(self._cues):
+            self._first = run[0].index
+        zn = self._norm if self._norm is not None else _NO_NORM
+        fields, bands = _cue_rows(run)
+        self._cues = kernels.viseme_cues_z(
+            self._cues,
+            fields,
+            bands,
             self._speaker,
             self._speaker_bands,
             _CUE_CONSTS,
-            N_CUES,
+            self._norm is not None,
+            zn.mean,
+            zn.var,
+            zn.count,
+            zn.floor,
+            zn._consts,
         )
-        if self._norm is not None:
-            cues = self._norm.push(cues, np.array([not ef.silence for ef in run]))
-        if len(self._cues):
-            self._cues = np.concatenate([self._cues, cues])
-        else:
-            self._cues, self._first = cues, run[0].index
 
     @property
     def speaker(self) -> SpeakerNorm:
@@ -651,36 +690,43 @@ class VisemeStage:
         frame still reads frames up to its own index + reach only)."""
         if not decided:
             return []
-        scores = self._scores_many(decided)
-        return apply_key_rules_many(
-            scores,
-            np.array([ef.closure for ef, _, _ in decided]),
-            np.array([ef.silence for ef, _, _ in decided]),
-            np.array([key for _, key, _ in decided], dtype=np.int64),
-            self.rules,
-        )
+        out, meta = self._output_layer(decided)
+        m = self.model
+        best = kernels.viseme_labels(out, _NO_BIAS, m.log_prior, meta, *_rule_args(self.rules))
+        return [CLASSES[i] for i in best.tolist()]
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
         """Class scores ``(n, 9)`` of consecutive decided frames, one model evaluation."""
         if not decided:
             return np.zeros((0, len(CLASSES)))
+        out, _ = self._output_layer(decided)
+        scores: FloatArray = out + self.model.log_prior
+        return scores
+
+    def _output_layer(
+        self, decided: Sequence[tuple[EltFrame, int, float]]
+    ) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+        """:meth:`VisemeModel.logits` of consecutive decided frames (at least one) but
+        for its last addition (``+ log_prior``), the same steps with fewer calls: the
+        inputs standardised in one kernel (``kernels.viseme_z``), then
+        :meth:`VisemeModel.combine`.  Also the frames' ``kernels.M_*`` columns, for the
+        key rules."""
         for ef, _, _ in decided:
             self.observe(ef)
-        self._advance(decided[-1][0].index + self.reach)
-        ts = np.array([ef.index for ef, _, _ in decided], dtype=np.int64)
-        x = model_input(
-            self._cues,
-            self._first,
-            ts,
-            self.offsets,
-            self.reach,
-            np.array([key for _, key, _ in decided], dtype=np.int64),
-            np.array([lip for _, _, lip in decided], dtype=np.float64),
+        last = decided[-1][0].index
+        self._advance(last + self.reach)
+        meta = np.array(
+            [(ef.index, key, ef.closure, ef.silence) for ef, key, _ in decided], dtype=np.int64
         )
-        scores: FloatArray = self.model.logits(x)
+        lips = np.array([lip for _, _, lip in decided], dtype=np.float64)
+        m = self.model
+        z = kernels.viseme_z(
+            self._cues, self._first, meta, lips, self._offsets, self.reach, self._mean, self._scale
+        )
+        out = m.combine(z)
         # keep the cues a later frame (> the last decided) can still read
-        drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
+        drop = min(len(self._cues), max(0, last + 1 - self.past - self._first))
         if drop:
             self._cues = self._cues[drop:]
             self._first += drop
-        return scores
+        return out, meta
