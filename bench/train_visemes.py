@@ -17,11 +17,14 @@ bench/out/viseme_features/, keyed by a hash of the audio, the phone times, the f
 and look-ahead, and the source of the engine (every `lipstream/core/*.py`): a change to the
 engine re-extracts, nothing is keyed by hand.
 
-The model: standardised inputs → a product of experts, each one tanh hidden layer → 9
-softmax outputs (scikit-learn's MLPClassifier, Adam, L2), with class weights ∝
+The model: first a product of experts on standardised inputs, each one tanh hidden layer →
+9 softmax outputs (scikit-learn's MLPClassifier, Adam, L2), with class weights ∝
 frequency^-BALANCE so rare classes (f/v, ʃ/ʒ) keep a usable recall; one expert on all the
 training speech, one on each synthesiser family and one on the natural recordings; their
-log-probabilities are averaged; int8-quantised in the JSON.  Its hyper-parameters
+log-probabilities are averaged.  Then one MLP of the same size is distilled from it (an
+MLPRegressor on the product's centred scores over the training frames): it keeps most of
+what the product gains on held-out voices at the cost of one expert.  int8-quantised in
+the JSON.  Its hyper-parameters
 are fixed here, not selected on any test group.  The JSON's `meta` records the data
 (families, voices, utterances, frames), the code version (git commit and the engine
 digest) and the settings.
@@ -291,10 +294,73 @@ def train(
     seed: int = 0,
     balance: float = BALANCE,
 ) -> VisemeModel:
+    """The served model for the frames of `f`: one MLP of `hidden` units distilled from the
+    product of experts of :func:`train_experts` (it learns the experts' combined scores on
+    the training frames), so it costs one expert's evaluation."""
+    teacher = train_experts(f, hidden=hidden, epochs=epochs, seed=seed, balance=balance)
+    return distil(teacher, f, hidden=hidden, epochs=epochs, seed=seed)
+
+
+def distil(
+    teacher: VisemeModel, f: Features, *, hidden: int, epochs: int, seed: int
+) -> VisemeModel:
+    """One MLP (tanh hidden layer, linear outputs) regressed on the teacher's scores
+    (:meth:`VisemeModel.combine`, centred per frame) over the training frames of `f`, on the
+    teacher's standardised inputs; as loaded from its JSON."""
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.utils._testing import ignore_warnings
+
+    assert teacher.cue_mean is not None and teacher.cue_var is not None
+    ok = np.flatnonzero(f.y >= 0)[::STRIDE]
+    z = (f.inputs(teacher.cue_mean, teacher.cue_var)[ok] - teacher.mean) / teacher.scale
+    target = teacher.combine(z)
+    target -= target.mean(axis=1, keepdims=True)
+    reg = MLPRegressor(
+        hidden_layer_sizes=(hidden,),
+        activation="tanh",
+        solver="adam",
+        alpha=L2,
+        batch_size=BATCH,
+        learning_rate_init=LEARNING_RATE,
+        max_iter=epochs,
+        shuffle=True,
+        random_state=seed,
+        n_iter_no_change=epochs,
+    )
+    with ignore_warnings(category=ConvergenceWarning):
+        reg.fit(z.astype(np.float32), target)
+    seen = np.asarray(teacher.seen).any(axis=0)
+    b2 = np.where(seen, reg.intercepts_[1], -30.0)  # a class never seen stays unlikely
+    student = VisemeModel(
+        teacher.mean,
+        teacher.scale,
+        reg.coefs_[0],
+        reg.intercepts_[0],
+        reg.coefs_[1][None],
+        b2[None],
+        np.zeros(len(CLASSES)),
+        context_24=teacher.context_24,
+        cue_mean=teacher.cue_mean,
+        cue_var=teacher.cue_var,
+        experts=("student of " + " + ".join(teacher.experts),),
+        seen=seen[None],
+    )
+    return VisemeModel.from_json(student.to_json())  # int8 weights, as served
+
+
+def train_experts(
+    f: Features,
+    *,
+    hidden: int = HIDDEN,
+    epochs: int = EPOCHS,
+    seed: int = 0,
+    balance: float = BALANCE,
+) -> VisemeModel:
     """Fit the experts on the frames of `f` with truth (y ≥ 0), on the inputs VisemeStage
     builds with the cue statistics of `f`: one MLP on all of them, one per
-    :func:`expert_groups` group with at least MIN_EXPERT_FRAMES; the result as loaded from
-    its JSON."""
+    :func:`expert_groups` group with at least MIN_EXPERT_FRAMES; their product as loaded
+    from its JSON."""
     cue_mean, cue_var = cue_statistics(f)
     ok = np.flatnonzero(f.y >= 0)
     x_all = f.inputs(cue_mean, cue_var)
@@ -436,7 +502,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "batch": BATCH,
             "stride": STRIDE,
             "min_expert_frames": MIN_EXPERT_FRAMES,
-            "experts": list(model.experts),
+            "served": list(model.experts),
             "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,
             "fps": DEFAULT_FPS,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bench.train_visemes import Features, class_weights, cue_statistics, train
+from bench.train_visemes import Features, class_weights, cue_statistics, train, train_experts
 from tests.harness import deadline, run
 
 from bench import visemes as bv
@@ -149,7 +149,7 @@ def test_training_makes_one_expert_per_family_and_one_for_natural(
     fam = ["espeak"] * 80 + ["flite-cg"] * 60 + ["mfa-michael"] * 30 + ["objteach-ja"] * 30
     fam += ["festival-clunits"] * 20
     feats = _features(len(fam), fam, [f"{f}:v" for f in fam], rng)
-    model = train(feats, hidden=4, epochs=300)
+    model = train_experts(feats, hidden=4, epochs=300)
     assert model.experts == ("all", "espeak", "flite-cg", "natural")
     assert model.w1.shape[1] == 4 * 4 and model.w2.shape == (4, 4, len(CLASSES))
     # the product of experts, computed by hand from each expert's own layers
@@ -169,3 +169,25 @@ def test_training_makes_one_expert_per_family_and_one_for_natural(
     again = VisemeModel.from_json(json.loads(json.dumps(model.to_json())))
     assert again.experts == model.experts
     np.testing.assert_allclose(again.logits(x), model.logits(x), atol=1e-6)
+
+
+def test_the_served_model_is_one_mlp_distilled_from_the_experts(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """train() serves one expert's worth of weights that labels the training frames as the
+    product of experts does (nearly always)."""
+    import bench.train_visemes as tv
+
+    monkeypatch.setattr(tv, "MIN_EXPERT_FRAMES", 50)
+    rng = np.random.default_rng(2)
+    fam = ["espeak"] * 150 + ["flite-cg"] * 150 + ["mfa-michael"] * 100
+    feats = _features(len(fam), fam, [f"{f}:v" for f in fam], rng)
+    teacher = tv.train_experts(feats, hidden=6, epochs=300)
+    student = tv.distil(teacher, feats, hidden=6, epochs=300, seed=0)
+    assert len(teacher.experts) == 4 and student.experts == (
+        "student of all + espeak + flite-cg + natural",
+    )
+    assert student.w1.shape == (teacher.mean.size, 6) and student.w2.shape == (1, 6, len(CLASSES))
+    x = feats.inputs(teacher.cue_mean, teacher.cue_var)  # type: ignore[arg-type]
+    agree = (student.logits(x).argmax(axis=1) == teacher.logits(x).argmax(axis=1)).mean()
+    assert agree >= 0.9

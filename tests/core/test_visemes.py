@@ -106,14 +106,15 @@ def labels_between(out: list[tuple[EltFrame, int, float, str]], t0: float, t1: f
 def test_packaged_model_is_small_and_matches_cues() -> None:
     res = resources.files("lipstream").joinpath("data", "viseme_model.json")
     raw = res.read_text(encoding="utf-8")
-    assert len(raw.encode()) < 100_000  # seven experts of ~10 kB (int8, base64)
+    assert len(raw.encode()) < 40_000
     d = json.loads(raw)
     assert tuple(d["classes"]) == CLASSES and tuple(d["cues"]) == CUE_NAMES
     m = default_model()
     assert m.w1.shape[0] == m.mean.shape[0] == len(m.context_24) * len(CUE_NAMES) + 4
     assert m.w2.shape[0] == len(m.experts) == len(d["experts"]) and m.w2.shape[2] == len(CLASSES)
-    # one expert on all the training speech, the others on parts of it
-    assert m.experts[0] == "all" and "natural" in m.experts and len(m.experts) >= 3
+    # one MLP, distilled from the product of experts on all and on parts of the speech
+    assert len(m.experts) == 1 and m.experts[0].startswith("student of all + ")
+    assert "natural" in m.experts[0]
 
 
 def test_model_json_round_trip() -> None:
