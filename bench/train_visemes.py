@@ -243,6 +243,22 @@ def expert_groups(f: Features) -> npt.NDArray[np.str_]:
     return np.where(np.isin(f.family, SYNTHETIC_FAMILIES), f.family, "natural")
 
 
+def _mlp_settings(hidden: int, epochs: int, seed: int) -> dict[str, Any]:
+    """scikit-learn's MLP settings of every network here (experts and student)."""
+    return {
+        "hidden_layer_sizes": (hidden,),
+        "activation": "tanh",
+        "solver": "adam",
+        "alpha": L2,
+        "batch_size": BATCH,
+        "learning_rate_init": LEARNING_RATE,
+        "max_iter": epochs,
+        "shuffle": True,
+        "random_state": seed,
+        "n_iter_no_change": epochs,  # a fixed number of epochs: no early stop on noise
+    }
+
+
 def _fit_mlp(
     z: npt.NDArray[np.float32],
     y: npt.NDArray[np.int64],
@@ -258,18 +274,7 @@ def _fit_mlp(
     from sklearn.neural_network import MLPClassifier
     from sklearn.utils._testing import ignore_warnings
 
-    clf = MLPClassifier(
-        hidden_layer_sizes=(hidden,),
-        activation="tanh",
-        solver="adam",
-        alpha=L2,
-        batch_size=BATCH,
-        learning_rate_init=LEARNING_RATE,
-        max_iter=epochs,
-        shuffle=True,
-        random_state=seed,
-        n_iter_no_change=epochs,  # a fixed number of epochs: no early stop on noise
-    )
+    clf = MLPClassifier(**_mlp_settings(hidden, epochs, seed))
     with ignore_warnings(category=ConvergenceWarning):
         clf.fit(z, y, sample_weight=class_weights(y, balance)[y])
     # sklearn's classes_ are the labels present; the model scores all 9 (absent: -inf-like)
@@ -316,18 +321,7 @@ def distil(
     z = (f.inputs(teacher.cue_mean, teacher.cue_var)[ok] - teacher.mean) / teacher.scale
     target = teacher.combine(z)
     target -= target.mean(axis=1, keepdims=True)
-    reg = MLPRegressor(
-        hidden_layer_sizes=(hidden,),
-        activation="tanh",
-        solver="adam",
-        alpha=L2,
-        batch_size=BATCH,
-        learning_rate_init=LEARNING_RATE,
-        max_iter=epochs,
-        shuffle=True,
-        random_state=seed,
-        n_iter_no_change=epochs,
-    )
+    reg = MLPRegressor(**_mlp_settings(hidden, epochs, seed))
     with ignore_warnings(category=ConvergenceWarning):
         reg.fit(z.astype(np.float32), target)
     seen = np.asarray(teacher.seen).any(axis=0)
