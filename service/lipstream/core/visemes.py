@@ -423,12 +423,18 @@ class VisemeModel:
     def combine(self, z: FloatArray) -> FloatArray:
         """The experts' mean log-probabilities ``(n, 9)`` for standardised inputs ``z``
         ``(n, d)``, before ``log_prior``: :meth:`logits` but for its first and last step
-        (VisemeStage standardises in a kernel and adds the prior with its key rules)."""
+        (VisemeStage standardises in a kernel and adds the prior with its key rules).
+        With one expert (the served model), its logits: they differ from its
+        log-probabilities by a constant per frame, so every class choice is the same."""
         w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
         e, _, c = self.w2.shape
         hidden = z @ self.w1
         np.add(hidden, self.b1, out=hidden)
         np.tanh(hidden, out=hidden)
+        if e == 1:  # one expert (the served model): its logits, the same up to a constant
+            one: FloatArray = hidden @ self.w2[0]
+            np.add(one, self.b2[0], out=one)
+            return one
         lg = hidden @ w2 + b2  # (n, e·c): each expert's logits
         # (tanh-bounded hidden units and int8 weights: exp cannot overflow here)
         lse = np.log(np.exp(lg).reshape(len(z), e, c).sum(axis=2))  # (n, e)
