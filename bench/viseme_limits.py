@@ -18,12 +18,14 @@ streaming engine closes or flags as a D4 closure, from the festival/flite traini
 speech level over the same frames tells bilabial closures from the others (t, d, k, n, s
 ...); prints its ROC AUC.  Then the simple "labial dip" rule (energy above 1 kHz a local
 minimum at least D dB under its maximum over the previous 250 ms) added to the key
-images' closures: closure recall and wrongly closed frames, before and after.
+images' closures: closure recall and wrongly closed frames, before and after; and which
+phones today's wrongly closed frames are in.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 from collections.abc import Sequence
 
 import numpy as np
@@ -80,6 +82,7 @@ def _frames(utts: Sequence[Utterance]) -> dict[str, npt.NDArray[np.generic]]:
         k: [] for k in ("utt", "key", "closure", "silence", "f1", "f2", "rel", "bands")
     }
     kinds: list[str] = []
+    labels: list[str] = []
     events: list[int] = []
     for ui, u in enumerate(utts):
         x, sr = u.read()
@@ -103,9 +106,11 @@ def _frames(utts: Sequence[Utterance]) -> dict[str, npt.NDArray[np.generic]]:
             cols["rel"].append(e.power_db - e.level_db)
             cols["bands"].append(np.asarray(e.bands, dtype=np.float64))
             kinds.append("silence" if idx[j] < 0 else u.phones[int(idx[j])].cls.kind)
+            labels.append("" if idx[j] < 0 else u.phones[int(idx[j])].cls.canonical)
             events.append(int(ev[j]))
     out = {k: np.array(v) for k, v in cols.items()}
     out["kind"] = np.array(kinds)
+    out["label"] = np.array(labels)
     out["event"] = np.array(events)
     return out
 
@@ -212,6 +217,14 @@ def closures() -> None:
                 f"| {name} | {label} | {100 * len(hit) / len(events):.1f} |"
                 f" {100 * closed[wrong_base].mean():.1f} |"
             )
+    print()
+    print("| speech | wrongly closed frames today | the phones they are in (most frequent) |")
+    print("|---|---|---|")
+    for name, d in sets.items():
+        kind = d["kind"]
+        wrong = (kind != "silence") & (kind != "noise") & (kind != "bilabial") & (d["key"] == 0)
+        top = Counter(d["label"][wrong].tolist()).most_common(6)
+        print(f"| {name} | {int(wrong.sum())} | " + ", ".join(f"{p} {k}" for p, k in top) + " |")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
