@@ -21,7 +21,9 @@ until ≥ ``--seconds`` (default 60 s), written to ``bench/out/cost_long.wav`` (
 4. Memory per session: tracemalloc (numpy reports its buffers to it) snapshot before
    and after creating ``--sessions`` sessions and feeding each 10 s in 100 ms chunks
    (frames discarded, ``gc.collect()`` before each snapshot), size difference / N.
-   Module-level caches are warmed by one session before the first snapshot.
+   Module-level caches are warmed by one session before the first snapshot; the set-field
+   memo (one bounded cache of the process, shared by all sessions) is emptied before the
+   second and its size reported apart.
 5. Profile: cProfile of one 100 ms-chunk stream over the long file: per-stage cumulative
    time and the top functions by own time.  Profiler overhead inflates Python-heavy
    stages; shares are indicative.
@@ -314,8 +316,14 @@ def memory_per_session(pcm: bytes, n: int, feed_s: float = 10.0) -> dict[str, An
             s.push(p)
         sessions.append(s)
     gc.collect()
+    with_memo = tracemalloc.take_snapshot()
+    # The set-field memo (sets.frame_fields) is one bounded cache of the process, shared by
+    # every session: reported on its own, not divided among the sessions.
+    sets.clear_memo()
+    gc.collect()
     after = tracemalloc.take_snapshot()
     tracemalloc.stop()
+    memo = sum(st.size_diff for st in with_memo.compare_to(after, "lineno"))
     stats = after.compare_to(before, "lineno")
     total = sum(st.size_diff for st in stats)
     top = [
@@ -326,7 +334,13 @@ def memory_per_session(pcm: bytes, n: int, feed_s: float = 10.0) -> dict[str, An
         for st in stats[:10]
     ]
     del sessions
-    return {"sessions": n, "fed_s": feed_s, "kib_per_session": total / n / 1024, "top": top}
+    return {
+        "sessions": n,
+        "fed_s": feed_s,
+        "kib_per_session": total / n / 1024,
+        "memo_kib": memo / 1024,
+        "top": top,
+    }
 
 
 def profile(pcm: bytes, seconds: float, top_n: int = 15) -> dict[str, Any]:
@@ -442,8 +456,8 @@ def markdown(res: dict[str, Any]) -> str:
         f"### Memory per session (tracemalloc, {mem['sessions']} sessions "
         f"after {mem['fed_s']:.0f} s each)",
         "",
-        f"**{mem['kib_per_session']:.1f} KiB per session.**  "
-        "Largest allocation sites (KiB per session):",
+        f"**{mem['kib_per_session']:.1f} KiB per session**, plus the set-field memo "
+        f"shared by all ({mem['memo_kib']:.0f} KiB).  Largest allocation sites (KiB per session):",
         "",
         "| where | KiB |",
         "|---|---|",
@@ -454,7 +468,7 @@ def markdown(res: dict[str, Any]) -> str:
         out += [
             "",
             f"After {m60['fed_s']:.0f} s ({m60['sessions']} sessions): "
-            f"{m60['kib_per_session']:.1f} KiB per session.",
+            f"{m60['kib_per_session']:.1f} KiB per session, the memo {m60['memo_kib']:.0f} KiB.",
         ]
     pr = res["profile"]
     out += [
