@@ -83,6 +83,9 @@ EPOCHS = 20
 #: own from this many frames with truth (festival's cluster-unit Russian voice, about
 #: 1 300, has none; festival's HTS voices, about 3 100, the smallest that has one).
 MIN_EXPERT_FRAMES = 2000
+#: The distilled network's fewest gradient steps: what the whole training speech gives it
+#: in EPOCHS epochs (about 4 000).
+MIN_DISTIL_STEPS = 4000
 AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
@@ -321,7 +324,10 @@ def distil(
     z = (f.inputs(teacher.cue_mean, teacher.cue_var)[ok] - teacher.mean) / teacher.scale
     target = teacher.combine(z)
     target -= target.mean(axis=1, keepdims=True)
-    reg = MLPRegressor(**_mlp_settings(hidden, epochs, seed))
+    # at least MIN_DISTIL_STEPS gradient steps (a small training set, one family's, would
+    # otherwise leave the student far from its teacher)
+    batches = -(-len(ok) // BATCH)
+    reg = MLPRegressor(**_mlp_settings(hidden, max(epochs, -(-MIN_DISTIL_STEPS // batches)), seed))
     with ignore_warnings(category=ConvergenceWarning):
         reg.fit(z.astype(np.float32), target)
     seen = np.asarray(teacher.seen).any(axis=0)
