@@ -502,6 +502,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "batch": BATCH,
             "stride": STRIDE,
             "min_expert_frames": MIN_EXPERT_FRAMES,
+            "min_distil_steps": MIN_DISTIL_STEPS,
             "served": list(model.experts),
             "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,
