@@ -1117,7 +1117,6 @@ def viseme_z(
 @_jit
 def viseme_labels(
     out: FloatArray,
-    b2: FloatArray,
     log_prior: FloatArray,
     meta: npt.NDArray[np.int64],
     is_open: npt.NDArray[np.bool_],
@@ -1127,17 +1126,17 @@ def viseme_labels(
     silence_rule: bool,
     open_rule: bool,
 ) -> npt.NDArray[np.int64]:
-    """The class indices of ``viseme_rules`` from the output layer's product ``out``
-    (n, C): its scores ``out + b2 + log_prior`` (in that order, numpy's) are written into
-    ``out``; the closure, silence and key of each frame are columns of ``meta``."""
+    """The class indices of ``viseme_rules`` from the model's scores before its prior,
+    ``out`` (n, C) (``VisemeModel.combine``): its scores ``out + log_prior`` are written
+    into ``out``; the closure, silence and key of each frame are columns of ``meta``."""
     n, nc = out.shape
-    if b2.shape[0] != nc or log_prior.shape[0] != nc or meta.shape[0] != n:
+    if log_prior.shape[0] != nc or meta.shape[0] != n:
         raise ValueError("viseme_labels: inconsistent shapes")
     if meta.shape[1] < VISEME_META:
         raise ValueError("viseme_labels: inconsistent shapes")
     for i in range(n):
         for c in range(nc):
-            out[i, c] = out[i, c] + b2[c] + log_prior[c]
+            out[i, c] = out[i, c] + log_prior[c]
     return viseme_rules(
         out,
         meta[:, M_CLOSURE] != 0,
@@ -1338,7 +1337,7 @@ def _warm_viseme_labels() -> None:
     meta = np.zeros((1, VISEME_META), np.int64)
     viseme_z(np.zeros((1, 1)), 0, meta, one, meta[0, :1].copy(), 0, np.zeros(5), np.ones(5))
     two = np.ones(2)
-    viseme_labels(np.zeros((1, 2)), two, two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)
+    viseme_labels(np.zeros((1, 2)), two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)
 
 
 def _warm_level_keys() -> None:

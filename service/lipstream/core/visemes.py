@@ -299,8 +299,6 @@ def _cue_rows(run: Sequence[EltFrame]) -> tuple[FloatArray, FloatArray]:
     return fields, np.array([e.bands for e in run], dtype=np.float64).reshape(len(run), -1)
 
 
-#: kernels.viseme_labels's output bias: none (the experts' biases are in VisemeModel.combine).
-_NO_BIAS = np.zeros(len(CLASSES))
 #: Stands in for a CueNorm when the model reads raw cues (its arrays are not read then).
 _NO_NORM = CueNorm(np.zeros(N_CUES), np.ones(N_CUES), 1.0, 1.0)
 _CUE_CONSTS = np.zeros(kernels.VISEME_CONSTS)
@@ -698,7 +696,7 @@ class VisemeStage:
             return []
         out, meta = self._output_layer(decided)
         m = self.model
-        best = kernels.viseme_labels(out, _NO_BIAS, m.log_prior, meta, *_rule_args(self.rules))
+        best = kernels.viseme_labels(out, m.log_prior, meta, *_rule_args(self.rules))
         return [CLASSES[i] for i in best.tolist()]
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
