@@ -125,13 +125,9 @@ def _shift(a: FloatArray, k: int, utt: npt.NDArray[np.int64]) -> FloatArray:
 
 
 def _band_sums(d: dict[str, npt.NDArray[np.generic]]) -> dict[str, FloatArray]:
-    from lipstream.core.formants import BANDS_HZ, N_BANDS
+    from lipstream.core.formants import band_edges
 
-    def mel(f: FloatArray) -> FloatArray:
-        return 2595.0 * np.log10(1.0 + f / 700.0)
-
-    em = np.linspace(mel(np.array(BANDS_HZ[0])), mel(np.array(BANDS_HZ[1])), N_BANDS + 2)
-    centre = (700.0 * (10 ** (em / 2595.0) - 1.0))[1:-1]
+    centre = band_edges()[1:-1]  # each band's peak frequency
     b = np.asarray(d["bands"], dtype=np.float64)
 
     def band(lo: float, hi: float) -> FloatArray:

@@ -42,15 +42,22 @@ N_BANDS = 18
 BANDS_HZ = (100.0, 7600.0)
 
 
-@lru_cache(maxsize=32)
-def _mel_matrix(nfft: int, sample_rate: int) -> FloatArray:
-    """Triangular mel filters, shape ``(nfft // 2 + 1, N_BANDS)``."""
+def band_edges() -> FloatArray:
+    """The mel bands' corner frequencies (Hz), ``(N_BANDS + 2,)``: band ``b`` rises from
+    ``edges[b]`` to its peak at ``edges[b + 1]`` and falls to ``edges[b + 2]``."""
 
     def mel(f: FloatArray | float) -> FloatArray:
         return np.asarray(2595.0 * np.log10(1.0 + np.asarray(f) / 700.0))
 
     edges_mel = np.linspace(mel(BANDS_HZ[0]), mel(BANDS_HZ[1]), N_BANDS + 2)
-    edges = 700.0 * (10 ** (edges_mel / 2595.0) - 1.0)
+    edges: FloatArray = 700.0 * (10 ** (edges_mel / 2595.0) - 1.0)
+    return edges
+
+
+@lru_cache(maxsize=32)
+def _mel_matrix(nfft: int, sample_rate: int) -> FloatArray:
+    """Triangular mel filters, shape ``(nfft // 2 + 1, N_BANDS)``."""
+    edges = band_edges()
     freqs = np.arange(nfft // 2 + 1) * sample_rate / nfft
     m = np.zeros((freqs.size, N_BANDS))
     for b in range(N_BANDS):
