@@ -1,0 +1,214 @@
+"""Mouth-form truth and its scores: how wide or rounded the lips should be at each frame.
+
+The width dimension of the mouth, −1 rounded … +1 spread (the ``mouth_form`` field), is
+scored against a truth built from each utterance's phone alignment (docs/METHOD.md,
+"Mouth form"):
+
+1. every vowel and every consonant with a lip shape of its own (w, ʃ ʒ tʃ dʒ, the
+   retroflex sibilants, ɹ, f/v) takes its value from the per-phone table
+   (``bench/data/phones.json`` "form"; a diphthong moves linearly from its first value
+   to its second); silence is 0;
+2. every other consonant (t d n s z k g l h j …, and p b m, whose lips are free to take
+   the shape of the next vowel) takes the form of the vowels around it within the same
+   stretch of speech: linear in time between the end of the vowel before and the start
+   of the vowel after, at the consonant's midpoint; one vowel in reach → its value; none → 0;
+3. the 1 ms step curve is smoothed with a centred 60 ms moving average and sampled at
+   each frame's time.
+
+Scores (speech frames only, :func:`score`): Pearson r per utterance, averaged over
+utterances; clearly rounded frames (truth ≤ −0.5) shown ≤ −0.25; clearly spread
+(truth ≥ +0.5) shown ≥ +0.25; clearly shaped (|truth| ≥ 0.5) shown the other way
+(|form| ≥ 0.25, opposite sign).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cache
+
+import numpy as np
+import numpy.typing as npt
+
+from bench.corpus import Phone
+from bench.phones import TABLE_PATH
+
+FloatArray = npt.NDArray[np.float64]
+
+GRID_S = 0.001
+SMOOTH_S = 0.060
+CLEAR = 0.5  # |truth| at least this: a clearly rounded / spread frame
+SHOWN = 0.25  # |form| at least this: shown rounded / spread
+
+
+@cache
+def form_table() -> dict[str, tuple[float, float]]:
+    """Canonical phone → (form at its start, form at its end); coarticulated phones absent."""
+    with TABLE_PATH.open(encoding="utf-8") as fh:
+        raw = json.load(fh)["form"]
+    out: dict[str, tuple[float, float]] = {}
+    for k, v in raw.items():
+        if k.startswith("_"):
+            continue
+        a, b = (v, v) if isinstance(v, int | float) else v
+        out[k] = (float(a), float(b))
+    return out
+
+
+def _phone_values(phones: Sequence[Phone]) -> list[tuple[float, float] | None]:
+    """(start, end) form of every phone; None for noise (no truth)."""
+    table = form_table()
+    own: list[tuple[float, float] | str | None] = []
+    for p in phones:
+        if p.cls.is_noise:
+            own.append(None)
+        elif p.cls.is_silence:
+            own.append((0.0, 0.0))
+        elif p.cls.canonical in table:
+            own.append(table[p.cls.canonical])
+        else:
+            own.append("coart")
+    out: list[tuple[float, float] | None] = []
+    for i, v in enumerate(own):
+        if not isinstance(v, str):
+            out.append(v)
+            continue
+        p = phones[i]
+        mid = 0.5 * (p.start + p.end)
+        before = after = None
+        for j in range(i - 1, -1, -1):  # the vowel before, within this stretch of speech
+            q = phones[j]
+            if q.cls.is_silence or q.cls.is_noise:
+                break
+            if q.cls.is_vowel and isinstance(own[j], tuple):
+                before = (q.end, own[j][1])  # type: ignore[index]
+                break
+        for j in range(i + 1, len(phones)):
+            q = phones[j]
+            if q.cls.is_silence or q.cls.is_noise:
+                break
+            if q.cls.is_vowel and isinstance(own[j], tuple):
+                after = (q.start, own[j][0])  # type: ignore[index]
+                break
+        if before and after:
+            (t0, v0), (t1, v1) = before, after
+            w = 0.0 if t1 <= t0 else min(1.0, max(0.0, (mid - t0) / (t1 - t0)))
+            val = v0 + w * (v1 - v0)
+        elif before or after:
+            val = (before or after)[1]  # type: ignore[index]
+        else:
+            val = 0.0
+        out.append((val, val))
+    return out
+
+
+def truth_curve(phones: Sequence[Phone]) -> tuple[FloatArray, FloatArray]:
+    """The form truth on a 1 ms grid, smoothed (60 ms centred mean): (times, values; NaN
+    inside noise phones and outside the alignment)."""
+    end = phones[-1].end if phones else 0.0
+    grid = np.arange(0.0, end + GRID_S, GRID_S)
+    raw = np.zeros(len(grid))
+    valid = np.ones(len(grid), dtype=bool)
+    for p, v in zip(phones, _phone_values(phones), strict=True):
+        a = round(p.start / GRID_S)
+        b = max(a, round(p.end / GRID_S))
+        if v is None:
+            valid[a:b] = False
+        elif v[0] == v[1] or b - a < 2:
+            raw[a:b] = v[0]
+        else:
+            raw[a:b] = np.linspace(v[0], v[1], b - a)
+    half = round(SMOOTH_S / GRID_S / 2)
+    kernel = np.ones(2 * half + 1)
+    num = np.convolve(np.where(valid, raw, 0.0), kernel, mode="same")
+    den = np.convolve(valid.astype(np.float64), kernel, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(valid & (den > 0), num / den, np.nan)
+    return grid, out
+
+
+def frame_truth(phones: Sequence[Phone], n: int, fps: float) -> FloatArray:
+    """The form truth at frames ``0 .. n-1`` (time i / fps); NaN outside speech phones."""
+    grid, curve = truth_curve(phones)
+    t = np.arange(n) / fps
+    i = np.rint(t / GRID_S).astype(np.int64)
+    out = np.full(n, np.nan)
+    ok = (i >= 0) & (i < len(grid))
+    out[ok] = curve[i[ok]]
+    starts = np.array([p.start for p in phones])
+    ends = np.array([p.end for p in phones])
+    idx = np.searchsorted(starts, t, side="right") - 1
+    inside = (idx >= 0) & (t < ends[np.clip(idx, 0, None)])
+    speech = np.array(
+        [
+            bool(ok_) and not (phones[j].cls.is_silence or phones[j].cls.is_noise)
+            for ok_, j in zip(inside, idx, strict=True)
+        ]
+    )
+    out[~speech] = np.nan
+    return out
+
+
+@dataclass
+class FormScore:
+    """Accumulated form scores over utterances (speech frames only)."""
+
+    rs: list[float] = field(default_factory=list)
+    rounded: int = 0
+    rounded_shown: int = 0
+    spread: int = 0
+    spread_shown: int = 0
+    wrong: int = 0
+    frames: int = 0
+
+    def add(self, truth: FloatArray, form: FloatArray) -> None:
+        ok = np.isfinite(truth) & np.isfinite(form)
+        t, f = truth[ok], form[ok]
+        self.frames += int(ok.sum())
+        if len(t) >= 3 and np.std(t) > 1e-6 and np.std(f) > 1e-6:
+            self.rs.append(float(np.corrcoef(t, f)[0, 1]))
+        r, s = t <= -CLEAR, t >= CLEAR
+        self.rounded += int(r.sum())
+        self.rounded_shown += int((f[r] <= -SHOWN).sum())
+        self.spread += int(s.sum())
+        self.spread_shown += int((f[s] >= SHOWN).sum())
+        self.wrong += int((f[r] >= SHOWN).sum() + (f[s] <= -SHOWN).sum())
+
+    def merge(self, other: FormScore) -> None:
+        self.rs += other.rs
+        for k in ("rounded", "rounded_shown", "spread", "spread_shown", "wrong", "frames"):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+    def summary(self) -> dict[str, float | int | None]:
+        def share(a: int, b: int) -> float | None:
+            return a / b if b else None
+
+        return {
+            "r": float(np.mean(self.rs)) if self.rs else None,
+            "rounded_shown": share(self.rounded_shown, self.rounded),
+            "spread_shown": share(self.spread_shown, self.spread),
+            "wrong_way": share(self.wrong, self.rounded + self.spread),
+            "frames": self.frames,
+        }
+
+
+def row(name: str, s: FormScore) -> str:
+    """One markdown row: name | frames | r | rounded shown % | spread shown % | wrong way %."""
+    d = s.summary()
+
+    def pct(x: float | int | None) -> str:
+        return "-" if x is None else f"{100 * float(x):.0f}"
+
+    r = d["r"]
+    return (
+        f"| {name} | {d['frames']} | {'-' if r is None else f'{float(r):.2f}'} |"
+        f" {pct(d['rounded_shown'])} | {pct(d['spread_shown'])} | {pct(d['wrong_way'])} |"
+    )
+
+
+HEADER = (
+    "| held out | speech frames | r | rounded shown rounded % | spread shown spread % |"
+    " shown the other way % |\n|---|---|---|---|---|---|"
+)
+__all__ = ["HEADER", "FormScore", "form_table", "frame_truth", "row", "truth_curve"]
