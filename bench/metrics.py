@@ -208,6 +208,25 @@ def closure_recall(frames: Sequence[Frame], phones: Sequence[Phone], fps: float)
     return hits, len(events)
 
 
+def closure_recall_by_phone(
+    frames: Sequence[Frame], phones: Sequence[Phone], fps: float
+) -> dict[str, tuple[int, int]]:
+    """:func:`closure_recall` per bilabial phone: ``{"p": (hits, events), "b": ..., "m": ...}``;
+    a merged event counts for its first bilabial phone."""
+    t, key, _ = _arrays(frames)
+    period = 1.0 / fps
+    out: dict[str, tuple[int, int]] = {}
+    for a, b in merge_runs(phones, "is_bilabial"):
+        first = next(p for p in phones if p.cls.is_bilabial and p.end > a and p.start < b)
+        if b - a < period:
+            mid = 0.5 * (a + b)
+            a, b = mid - period / 2, mid + period / 2
+        hit = bool(np.any(_in_span(t, a, b) & (key == 0)))
+        h, n = out.get(first.cls.canonical, (0, 0))
+        out[first.cls.canonical] = (h + hit, n + 1)
+    return out
+
+
 def silence_closed(frames: Sequence[Frame], phones: Sequence[Phone]) -> tuple[int, int]:
     """(key-0 frames, frames) inside pauses >= 300 ms, trimmed by 50 ms each side."""
     t, key, _ = _arrays(frames)

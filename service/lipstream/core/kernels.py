@@ -1165,8 +1165,11 @@ LEVEL_STATE = 4
     LC_PAUSE_REL,
     LC_PAUSE_OVER_FLOOR,
     LC_OPEN_HYST,
-) = range(7)
-LEVEL_CONSTS = 7
+    LC_LABIAL_ON,
+    LC_LABIAL_REOPEN,
+    LC_LABIAL_LOW_MIN,
+) = range(10)
+LEVEL_CONSTS = 10
 
 
 @_jit
@@ -1179,8 +1182,9 @@ def level_keys(
     final: bool,
     state: FloatArray,
     consts: FloatArray,
+    labial: FloatArray,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
-    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10) over one push.
+    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10, with D11) over one push.
 
     ``fields`` (h, ELT_FIELDS): the ELT frames ``first .. first + h - 1`` (E_* columns,
     as ``elt_push`` gives them), of which ``n_before ..`` arrive now, one after another;
@@ -1188,6 +1192,8 @@ def level_keys(
     running range (if its height is finite and its power above the absolute floor), then
     every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
     until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    ``labial`` (h,): each frame's probability of closed lips (``labial.LabialStage``; NaN:
+    none), known for every frame decided and the one before it.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
@@ -1255,6 +1261,19 @@ def level_keys(
                 or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
             )
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
+            # D11: a closure the lips do not make stays open; a run of likely closed lips
+            # closes on its first frame (NaN compares false: no probability, no change)
+            p_here = labial[t - first]
+            p_prev = labial[max(t - 1, first) - first] if t > 0 else math.nan
+            if closed and p_here < consts[LC_LABIAL_REOPEN]:
+                closed = False
+            if (
+                p_here >= consts[LC_LABIAL_ON]
+                and not p_prev >= consts[LC_LABIAL_ON]
+                and f[E_SILENCE] == 0.0
+                and f[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
+            ):
+                closed = True
             below = not pdb >= abs_floor  # (NaN: below)
             pause = (
                 f[E_SILENCE] != 0.0
@@ -1342,7 +1361,7 @@ def _warm_viseme_labels() -> None:
 
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
-    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
+    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
 
 
 def _warm_elt_push() -> None:

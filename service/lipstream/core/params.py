@@ -102,6 +102,7 @@ class Params:
     # departures of lipstream's filter (each switchable)
     keys: str = "levels"  # D10: key images by level ("peaks": §3.2's per-peak Eq. 3–5)
     closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
+    labial_closure: bool = True  # D11: closed lips heard (core/labial.py) close / reopen keys
     valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
     valley_close_below: float = 1.0  # D5: only valleys below this (0..1) close
@@ -218,6 +219,6 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"horizon={p.horizon!r} must be an integer in 0..12")
     if not _is_int(p.disk) or not 1 <= p.disk <= 12:
         raise InvalidInput(f"disk={p.disk!r} must be an integer in 1..12")
-    for name in ("closure_detect", "valley_keys", "causal_emphasis"):
+    for name in ("closure_detect", "labial_closure", "valley_keys", "causal_emphasis"):
         if not isinstance(getattr(p, name), bool):
             raise InvalidInput(f"{name}={getattr(p, name)!r} must be true or false")

@@ -44,6 +44,8 @@ import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import kernels
+from lipstream.core.labial import LabialModel, LabialStage
+from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import EMPH_MID, Params, scale_frames
 
@@ -79,9 +81,13 @@ class _Key:
 
 
 class LimitedFilter:
-    """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline)."""
+    """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline).
 
-    def __init__(self, p: Params, lookahead: int | None) -> None:
+    ``labial``: the lip-closure model of D11 (``keys="levels"`` with ``labial_closure``
+    only; default: the packaged one).
+    """
+
+    def __init__(self, p: Params, lookahead: int | None, labial: LabialModel | None = None) -> None:
         self.p = p
         self.L = lookahead
         self.disk = scale_frames(p.disk, p.fps)
@@ -115,7 +121,15 @@ class LimitedFilter:
         c[kernels.LC_PAUSE_REL] = PAUSE_REL_DB
         c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
         c[kernels.LC_OPEN_HYST] = OPEN_HYSTERESIS
+        #: D11: the lip-closure probabilities of the frames in _lv (NaN: not yet known)
+        self._labial: LabialStage | None = None
+        if self.levels and p.labial_closure:
+            model = labial if labial is not None else default_labial_model()
+            self._labial = LabialStage(model, lookahead, p.fps)
+            c[kernels.LC_LABIAL_ON], c[kernels.LC_LABIAL_REOPEN] = model.on, model.reopen
+            c[kernels.LC_LABIAL_LOW_MIN] = model.low_min
         self._lv_consts = c
+        self._lv_p: FloatArray = np.zeros(0)
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -357,10 +371,19 @@ class LimitedFilter:
             self.frames.extend(frames)
             if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
+            if self._labial is not None:
+                self._labial.push(fields, np.array([f.bands for f in frames], np.float64))
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
                 fields = fields.copy()
                 fields[:, kernels.E_CLOSURE] = 0.0
             self._lv = np.concatenate((self._lv, fields))
+            self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
+        if self._labial is not None:
+            # D11: the probabilities of every frame whose t + reach has arrived
+            start = self._labial.next
+            known = self._labial.probabilities(self._n() - 1, final)
+            at = start - self._lv_base
+            self._lv_p[at : at + len(known)] = known
         st = self._lv_state
         keys, lips = kernels.level_keys(
             self._lv,
@@ -371,6 +394,7 @@ class LimitedFilter:
             final,
             st,
             self._lv_consts,
+            self._lv_p,
         )
         t0 = self.next_t
         ks: list[int] = keys.tolist()
@@ -386,6 +410,7 @@ class LimitedFilter:
         keep = max(0, self.next_t - 2) - self._lv_base
         if keep > 0:
             self._lv = self._lv[keep:]
+            self._lv_p = self._lv_p[keep:]
             self._lv_base += keep
         return out
 
