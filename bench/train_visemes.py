@@ -35,6 +35,7 @@ digest) and the settings.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -50,6 +51,8 @@ import numpy as np
 import numpy.typing as npt
 
 from bench.corpus import REPO_ROOT, Utterance
+from bench.form import GRID_S as FORM_GRID_S
+from bench.form import truth_curve as form_curve
 from bench.visemes import ABBR, SPEECH_CLASSES, EngineFrame, run_engine, summarise, truth_labels
 from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.visemes import (
@@ -58,6 +61,7 @@ from lipstream.core.visemes import (
     CUE_NAMES,
     CUE_NORM_MEMORY_24,
     CUE_NORM_PRIOR_24,
+    FORM_DECIMALS,
     KEY_RULES,
     N_CUES,
     CueNorm,
@@ -65,6 +69,7 @@ from lipstream.core.visemes import (
     VisemeStage,
     apply_key_rules_many,
     context,
+    geometry_mask,
     model_input,
 )
 
@@ -72,6 +77,7 @@ FloatArray = npt.NDArray[np.float64]
 MODEL_PATH = REPO_ROOT / "service" / "lipstream" / "data" / "viseme_model.json"
 FEATURE_CACHE = REPO_ROOT / "bench" / "out" / "viseme_features"
 CORE_DIR = REPO_ROOT / "service" / "lipstream" / "core"
+LABIAL_MODEL = REPO_ROOT / "service" / "lipstream" / "data" / "labial_model.json"
 
 HIDDEN = 24
 BALANCE = 0.5  # class weight ∝ frequency^-BALANCE (0 = none, 1 = fully balanced)
@@ -86,6 +92,9 @@ MIN_EXPERT_FRAMES = 2000
 #: The distilled network's fewest gradient steps: what the whole training speech gives it
 #: in EPOCHS epochs (about 4 000).
 MIN_DISTIL_STEPS = 4000
+#: The form head's output is scaled by this (a regression shrinks towards the mean on
+#: voices it never heard; chosen on the synthetic folds of bench.visemes only).
+FORM_GAIN = 1.5
 AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
@@ -117,17 +126,22 @@ class _Recorder:
         return self.combine(x)
 
     def combine(self, z: FloatArray) -> FloatArray:
+        return self.combine_with_form(z)[0]
+
+    def combine_with_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         self.inputs.extend(row.copy() for row in z)  # one row per frame, however batched
-        return np.zeros((len(z), len(CLASSES)))
+        return np.zeros((len(z), len(CLASSES))), np.full(len(z), np.nan)
 
 
 @cache
 def engine_digest() -> str:
-    """Hash of the engine's source (every lipstream/core/*.py): the feature cache's key."""
+    """Hash of the engine's source (every lipstream/core/*.py) and of the lip-closure model
+    its key images use: the feature cache's key."""
     h = hashlib.sha256()
     for p in sorted(CORE_DIR.glob("*.py")):
         h.update(p.name.encode())
         h.update(p.read_bytes())
+    h.update(LABIAL_MODEL.read_bytes())  # the key images the features carry depend on it
     return h.hexdigest()[:16]
 
 
@@ -154,6 +168,8 @@ class Features:
     family: npt.NDArray[np.str_]
     voice: npt.NDArray[np.str_]
     lang: npt.NDArray[np.str_]
+    #: (n,) the mouth-form truth at the frame (bench.form; silence 0, NaN: no truth)
+    form: FloatArray
     fps: int = DEFAULT_FPS
     lookahead: int | None = None  # the stage's look-ahead (frames)
 
@@ -214,11 +230,22 @@ def extract(
             np.savez(cache_file, raw=raw, lip=lip, y=y, key=k, closure=c, silence=s)
         n = len(y)
         tags = tuple(np.full(n, v) for v in (u.id, u.family or u.source, u.voice, u.language))
-        parts.append((raw, lip, y, k, c, s, *tags))
+        parts.append((raw, lip, y, k, c, s, *tags, form_truth(u, n, fps)))
     if not parts:
         raise ValueError("extract: no utterances")
     cols = list(zip(*parts, strict=True))
     return Features(*(np.concatenate(col) for col in cols), fps=fps, lookahead=lookahead)
+
+
+def form_truth(u: Utterance, n: int, fps: int) -> FloatArray:
+    """The form truth the model is trained on at frames ``0 .. n-1``: bench.form's curve
+    (silence 0), NaN in noise and past the alignment."""
+    grid, curve = form_curve(u.phones)
+    i = np.rint(np.arange(n) / fps / FORM_GRID_S).astype(np.int64)
+    out = np.full(n, np.nan)
+    ok = i < len(grid)
+    out[ok] = curve[i[ok]]
+    return out
 
 
 # ------------------------------------------------------------------------ training
@@ -306,7 +333,38 @@ def train(
     product of experts of :func:`train_experts` (it learns the experts' combined scores on
     the training frames), so it costs one expert's evaluation."""
     teacher = train_experts(f, hidden=hidden, epochs=epochs, seed=seed, balance=balance)
-    return distil(teacher, f, hidden=hidden, epochs=epochs, seed=seed)
+    student = distil(teacher, f, hidden=hidden, epochs=epochs, seed=seed)
+    return with_form(student, f, hidden=hidden, epochs=epochs, seed=seed)
+
+
+def with_form(
+    model: VisemeModel, f: Features, *, hidden: int, epochs: int, seed: int
+) -> VisemeModel:
+    """``model`` with a mouth-form head (D12): one tanh layer of ``hidden`` units on the
+    model's standardised inputs, regressed on the form truth of the training frames of `f`
+    (scikit-learn's MLPRegressor, the experts' settings, at least MIN_DISTIL_STEPS steps),
+    its output times FORM_GAIN; as loaded from its JSON."""
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.utils._testing import ignore_warnings
+
+    assert model.cue_mean is not None and model.cue_var is not None
+    ok = np.flatnonzero((f.y >= 0) & np.isfinite(f.form))[::STRIDE]
+    z = (f.inputs(model.cue_mean, model.cue_var)[ok] - model.mean) / model.scale
+    batches = -(-len(ok) // BATCH)
+    settings = _mlp_settings(hidden, max(epochs, -(-MIN_DISTIL_STEPS // batches)), seed)
+    reg = MLPRegressor(**settings)
+    with ignore_warnings(category=ConvergenceWarning):
+        reg.fit(z.astype(np.float32), f.form[ok])
+    out = dataclasses.replace(
+        model,
+        form_w1=reg.coefs_[0].astype(np.float64),
+        form_b1=reg.intercepts_[0].astype(np.float64),
+        form_w2=reg.coefs_[1][:, 0].astype(np.float64),
+        form_b2=float(reg.intercepts_[1][0]),
+        form_gain=FORM_GAIN,
+    )
+    return VisemeModel.from_json(out.to_json())  # int8 weights, as served
 
 
 def distil(
@@ -406,12 +464,21 @@ def train_experts(
 
 
 def predict(model: VisemeModel, f: Features, key_rules: bool = True) -> list[str]:
-    """Labels as VisemeStage gives them (same scores, same key rules)."""
+    """Labels as VisemeStage gives them (same scores, same key and geometry rules)."""
+    return predict_with_form(model, f, key_rules)[0]
+
+
+def predict_with_form(
+    model: VisemeModel, f: Features, key_rules: bool = True
+) -> tuple[list[str], FloatArray]:
+    """Labels and mouth forms as VisemeStage gives them."""
     assert model.cue_mean is not None and model.cue_var is not None
     x = f.inputs(model.cue_mean, model.cue_var)
-    return apply_key_rules_many(
-        model.logits(x), f.closure, f.silence, f.key, KEY_RULES if key_rules else {}
-    )
+    scores, form = model.combine_with_form((x - model.mean) / model.scale)
+    form = np.round(form, FORM_DECIMALS)
+    scores = scores + model.log_prior + geometry_mask(form, f.key)
+    rules = KEY_RULES if key_rules else {}
+    return apply_key_rules_many(scores, f.closure, f.silence, f.key, rules), form
 
 
 def confusion(
@@ -503,6 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "stride": STRIDE,
             "min_expert_frames": MIN_EXPERT_FRAMES,
             "min_distil_steps": MIN_DISTIL_STEPS,
+            "form_gain": FORM_GAIN,
             "served": list(model.experts),
             "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,

@@ -28,6 +28,10 @@ import numpy as np
 import numpy.typing as npt
 
 from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
+from bench.form import HEADER as FORM_HEADER
+from bench.form import FormScore
+from bench.form import frame_truth as form_frame_truth
+from bench.form import row as form_row
 from bench.metrics import _phone_index  # the same phone-at-time rule as viseme_confusion
 
 try:
@@ -35,6 +39,7 @@ try:
 except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(REPO_ROOT / "service"))
     from lipstream.core import formants, lipheight
+from lipstream.core.labial import LabialModel
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import DEFAULT_FPS, Params, make_params
 from lipstream.core.pcm import Framer
@@ -51,12 +56,14 @@ GOAL_MIN_RECALL = 0.35
 
 @dataclass(frozen=True)
 class EngineFrame:
-    """One decided frame: the ELT frame, key image, lip height (0..1), viseme label."""
+    """One decided frame: the ELT frame, key image, lip height (0..1), viseme label and
+    mouth form (−1 rounded … +1 spread; NaN when the model hears none)."""
 
     ef: EltFrame
     key: int
     lip: float
     viseme: str
+    form: float = float("nan")
 
 
 StageFactory = Callable[[Params, int | None], VisemeStage]
@@ -72,19 +79,23 @@ def run_engine(
     offline: bool = False,
     make_stage: StageFactory | None = None,
     chunk: int | None = None,
+    labial: LabialModel | None = None,
+    **tuning: Any,
 ) -> list[EngineFrame]:
     """The streaming engine of `Session._feed` with a VisemeStage beside the filter.
 
     `samples` are floats in [-1, 1); `chunk` (samples) feeds the audio in pieces (None: at
     once).  The stage observes every ELT frame before the filter sees it and labels each
     frame the filter decides, immediately (so observe runs at most the look-ahead ahead).
+    `labial`: the filter's lip-closure model (default: the packaged one); `tuning`: more
+    engine settings (Params fields).
     """
-    p = make_params(sample_rate=sr, fps=fps, gender=gender, lookahead_ms=lookahead_ms)
+    p = make_params(sample_rate=sr, fps=fps, gender=gender, lookahead_ms=lookahead_ms, **tuning)
     framer = Framer(sr)
     tracker = lipheight.LipHeightTracker(p)
     elt = lipheight.EltStage(p)
     lookahead = None if offline else p.lookahead_frames
-    filt = LimitedFilter(p, lookahead)
+    filt = LimitedFilter(p, lookahead, labial=labial)
     stage = (make_stage or VisemeStage)(p, lookahead)
     out: list[EngineFrame] = []
 
@@ -96,11 +107,15 @@ def run_engine(
         for ef in elt.push(tr, feats, final_total=n_out):
             stage.observe(ef)
             for d_ef, key, lip in filt.push(ef):
-                out.append(EngineFrame(d_ef, key, lip, stage.label(d_ef, key, lip)))
+                out.append(labelled(d_ef, key, lip))
         if final:
             decided.extend(filt.flush())
         for d_ef, key, lip in decided:
-            out.append(EngineFrame(d_ef, key, lip, stage.label(d_ef, key, lip)))
+            out.append(labelled(d_ef, key, lip))
+
+    def labelled(d_ef: EltFrame, key: int, lip: float) -> EngineFrame:
+        labels, form = stage.label_form_many([(d_ef, key, lip)])
+        return EngineFrame(d_ef, key, lip, labels[0], float(form[0]))
 
     x = np.asarray(samples, dtype=np.float64)
     step = x.size if chunk is None else max(1, chunk)
@@ -177,8 +192,10 @@ def evaluate(
     fps: int = DEFAULT_FPS,
     lookahead_ms: float | None = None,
     make_stage: StageFactory | None = None,
+    forms: dict[tuple[str, str, str], FormScore] | None = None,
 ) -> dict[tuple[str, str, str], Confusion]:
-    """Confusions per group (see :func:`group_keys`) over `utts`."""
+    """Confusions per group (see :func:`group_keys`) over `utts`; with `forms`, the mouth
+    form's scores per group are put there."""
     groups: dict[tuple[str, str, str], Confusion] = {}
     for u in utts:
         samples, sr = u.read()
@@ -188,6 +205,13 @@ def evaluate(
         pred = [f.viseme for f in frames]
         for g in group_keys(u):
             add_confusion(groups.setdefault(g, {}), truth, pred)
+        if forms is not None:
+            one = FormScore()
+            one.add(
+                form_frame_truth(u.phones, len(frames), fps), np.array([f.form for f in frames])
+            )
+            for g in group_keys(u):
+                forms.setdefault(g, FormScore()).merge(one)
     return groups
 
 
@@ -295,14 +319,33 @@ def held_out_groups(families: Sequence[str], natural: set[str]) -> list[tuple[st
     return folds
 
 
+def form_score(f: Any, form: npt.NDArray[np.float64]) -> FormScore:
+    """Form scores of predicted forms ``form`` against the truth of `f`'s speech frames
+    (bench.form), per utterance."""
+    sil = CLASSES.index("silent")
+    speech = (f.y >= 0) & (f.y != sil)
+    truth = np.where(speech, f.form, np.nan)
+    s = FormScore()
+    starts = np.flatnonzero(np.r_[True, f.utt[1:] != f.utt[:-1]])
+    for a, b in zip(starts, [*starts[1:], len(f.utt)], strict=True):
+        s.add(truth[a:b], form[a:b])
+    return s
+
+
 def loso(
-    feats: Any, natural_families: set[str], *, epochs: int | None = None, augment_tag: str = ""
+    feats: Any,
+    natural_families: set[str],
+    *,
+    epochs: int | None = None,
+    augment_tag: str = "",
+    forms: dict[str, FormScore] | None = None,
 ) -> dict[str, Confusion]:
     """Leave-one-source-out: for each family, a model trained on all others (and on no
     voice that shares a speaker with it), scored on it.  `feats` is a
     bench.train_visemes.Features over the training speech; returns confusions by family
-    plus "natural (by speaker)" pooled over the natural groups."""
-    from bench.train_visemes import EPOCHS, predict, train
+    plus "natural (by speaker)" pooled over the natural groups.  With `forms`, the mouth
+    form's scores of each fold (and of the natural groups pooled) are put there."""
+    from bench.train_visemes import EPOCHS, predict_with_form, train
     from bench.training_data import SHARED_SPEAKERS
 
     shared: dict[str, set[str]] = {}
@@ -320,10 +363,13 @@ def loso(
         model = train(feats.take(train_mask), epochs=epochs or EPOCHS, seed=0)
         sub = feats.take(test)
         conf: Confusion = {}
-        add_confusion(
-            conf, [None if y < 0 else CLASSES[int(y)] for y in sub.y], predict(model, sub)
-        )
+        labels, form = predict_with_form(model, sub)
+        add_confusion(conf, [None if y < 0 else CLASSES[int(y)] for y in sub.y], labels)
         out[name] = conf
+        if forms is not None:
+            forms[name] = form_score(sub, form)
+            if set(held) <= natural_families:
+                forms.setdefault("natural (by speaker)", FormScore()).merge(forms[name])
         if set(held) <= natural_families:
             for t, row in conf.items():
                 dst = pooled.setdefault(t, {})
@@ -396,10 +442,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         utts = load_training(augment=args.loso)
         natural = {u.family for u in utts if u.source == "natural"}
         feats = extract(utts, fps=args.fps, lookahead_ms=args.lookahead)
-        folds = loso(feats, natural, epochs=args.epochs)
+        form_folds: dict[str, FormScore] = {}
+        folds = loso(feats, natural, epochs=args.epochs, forms=form_folds)
         print(f"[leave-one-source-out in {time.perf_counter() - t0:.0f} s]", file=sys.stderr)
         print("## Leave one source out (speech frames)\n")
         print("\n".join(loso_rows(folds)))
+        print("\n## Mouth form, leave one source out (speech frames)\n")
+        print(FORM_HEADER)
+        print("\n".join(form_row(name, s) for name, s in form_folds.items()))
         print()
         loso_out = {
             name: {**summarise(c), "grouped_accuracy": grouped_accuracy(c), "confusion": matrix(c)}
@@ -413,14 +463,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.language:
         utts = [u for u in utts if u.language == args.language]
     t0 = time.perf_counter()
+    form_groups: dict[tuple[str, str, str], FormScore] = {}
     groups = evaluate(
         utts,
         fps=args.fps,
         lookahead_ms=args.lookahead,
         make_stage=stage_factory(model, not args.no_key_rules),
+        forms=form_groups,
     )
     print(f"[{len(utts)} utterances in {time.perf_counter() - t0:.1f} s]", file=sys.stderr)
     print("\n".join(table_rows(groups)))
+    print("\nmouth form (the packaged model)\n")
+    print(FORM_HEADER.replace("held out", "group"))
+    print("\n".join(form_row("/".join(g), form_groups[g]) for g in sorted(form_groups)))
     for g in sorted(k for k in groups if k[1] == "*" and k[2] == "*"):
         print(f"\nconfusion {g[0]} (rows truth, columns predicted)")
         print("\n".join(confusion_rows(groups[g])))

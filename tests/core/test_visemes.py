@@ -24,6 +24,7 @@ from lipstream.core.visemes import (
     CLOSED,
     CUE_NAMES,
     CUE_VAR_MIN,
+    FORM_DECIMALS,
     OPEN_CLASSES,
     SILENT,
     SpeakerNorm,
@@ -33,6 +34,7 @@ from lipstream.core.visemes import (
     apply_key_rules_many,
     default_model,
     frame_cues,
+    geometry_mask,
     model_input,
 )
 
@@ -371,11 +373,13 @@ class PlainStage(VisemeStage):
             np.array([lip for _, _, lip in decided]),
         )
         scores = self.model.logits(x)
+        _, form = self.model.combine_with_form((x - self.model.mean) / self.model.scale)
         drop = min(len(self._cues), max(0, int(ts[-1]) + 1 - self.past - self._first))
         self._cues, self._first = self._cues[drop:], self._first + drop
         closure = np.array([ef.closure for ef, _, _ in decided])
         silence = np.array([ef.silence for ef, _, _ in decided])
-        return apply_key_rules_many(scores, closure, silence, keys, self.rules), scores
+        ruled = scores + geometry_mask(np.round(form, FORM_DECIMALS), keys)
+        return apply_key_rules_many(ruled, closure, silence, keys, self.rules), scores
 
 
 def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray, int]) -> None:

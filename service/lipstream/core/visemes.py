@@ -381,6 +381,14 @@ class VisemeModel:
     cue_var: FloatArray | None = None
     experts: tuple[str, ...] = ("all",)
     seen: npt.NDArray[np.bool_] | None = None  # None: every expert saw every class
+    #: the mouth-form head (D12): a tanh layer ``form_w1`` ``(d, k)`` + ``form_b1`` on the
+    #: same standardised inputs, then ``form_w2`` ``(k,)`` + ``form_b2``, times
+    #: ``form_gain``, clipped to −1 … +1 (None: no heard form; the class table's is used)
+    form_w1: FloatArray | None = None
+    form_b1: FloatArray | None = None
+    form_w2: FloatArray | None = None
+    form_b2: float = 0.0
+    form_gain: float = 1.0
 
     def __post_init__(self) -> None:
         e, h, c = self.w2.shape
@@ -412,6 +420,20 @@ class VisemeModel:
         for k in range(e):
             avg[k * c : (k + 1) * c] = np.diag(share[k])
         object.__setattr__(self, "_fold", (w2, self.b2.ravel(), avg, share))
+        # The form head's hidden layer beside the experts' (one matrix product for both).
+        w1, b1 = self.w1, self.b1
+        if self.form_w1 is not None:
+            if (
+                self.form_b1 is None
+                or self.form_w2 is None
+                or self.form_w1.shape[0] != self.w1.shape[0]
+                or self.form_b1.shape != (self.form_w1.shape[1],)
+                or self.form_w2.shape != (self.form_w1.shape[1],)
+            ):
+                raise ValueError("viseme model: inconsistent shapes of the form head")
+            w1 = np.concatenate((self.w1, self.form_w1), axis=1)
+            b1 = np.concatenate((self.b1, self.form_b1))
+        object.__setattr__(self, "_hidden", (np.ascontiguousarray(w1), b1))
 
     def logits(self, x: FloatArray) -> FloatArray:
         """Class scores (mean log-probabilities) for inputs ``x`` ``(n, d)`` → ``(n, 9)``."""
@@ -424,18 +446,49 @@ class VisemeModel:
         (VisemeStage standardises in a kernel and adds the prior with its key rules).
         With one expert (the served model), its logits: they differ from its
         log-probabilities by a constant per frame, so every class choice is the same."""
+        return self.combine_with_form(z)[0]
+
+    @property
+    def has_form(self) -> bool:
+        """Whether the model hears the mouth form (a form head)."""
+        return self.form_w1 is not None
+
+    def combine_with_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`combine` and the mouth form ``(n,)`` (−1 rounded … +1 spread; NaN
+        without a form head) of standardised inputs ``z``, from one hidden-layer product."""
         w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
-        e, _, c = self.w2.shape
-        hidden = z @ self.w1
-        np.add(hidden, self.b1, out=hidden)
-        np.tanh(hidden, out=hidden)
+        w1, b1 = self._hidden  # type: ignore[attr-defined]
+        e, h, c = self.w2.shape
+        both = z @ w1
+        np.add(both, b1, out=both)
+        np.tanh(both, out=both)
+        hidden = both[:, : e * h]
+        if self.form_w2 is not None:
+            form = both[:, e * h :] @ self.form_w2
+            form += self.form_b2
+            form *= self.form_gain
+            np.clip(form, -1.0, 1.0, out=form)
+        else:
+            form = np.full(len(z), np.nan)
+        return self._scores(hidden, e, c, w2, b2, avg, share), form
+
+    def _scores(
+        self,
+        hidden: FloatArray,
+        e: int,
+        c: int,
+        w2: FloatArray,
+        b2: FloatArray,
+        avg: FloatArray,
+        share: FloatArray,
+    ) -> FloatArray:
         if e == 1:  # one expert (the served model): its logits, the same up to a constant
             one: FloatArray = hidden @ self.w2[0]
             np.add(one, self.b2[0], out=one)
             return one
         lg = hidden @ w2 + b2  # (n, e·c): each expert's logits
         # (tanh-bounded hidden units and int8 weights: exp cannot overflow here)
-        lse = np.log(np.exp(lg).reshape(len(z), e, c).sum(axis=2))  # (n, e)
+        lse = np.log(np.exp(lg).reshape(len(hidden), e, c).sum(axis=2))  # (n, e)
         out: FloatArray = lg @ avg - lse @ share
         return out
 
@@ -479,6 +532,15 @@ class VisemeModel:
             "cue_mean": None if self.cue_mean is None else r(self.cue_mean),
             "cue_var": None if self.cue_var is None else r(self.cue_var),
             "cue_norm": {"prior_24": CUE_NORM_PRIOR_24, "memory_24": CUE_NORM_MEMORY_24},
+            "form": None
+            if self.form_w1 is None or self.form_b1 is None or self.form_w2 is None
+            else {
+                "w1": q(self.form_w1),
+                "b1": r(self.form_b1),
+                "w2": r(self.form_w2),
+                "b2": float(f"{self.form_b2:.5g}"),
+                "gain": self.form_gain,
+            },
             "meta": dict(meta or {}),
         }
 
@@ -504,6 +566,7 @@ class VisemeModel:
             return np.asarray(x, dtype=np.float64)
 
         ex = d["experts"]
+        fm = d.get("form")
         return VisemeModel(
             mean=a(d["mean"]),
             scale=a(d["scale"]),
@@ -517,6 +580,11 @@ class VisemeModel:
             cue_var=None if d["cue_var"] is None else a(d["cue_var"]),
             experts=tuple(str(e["trained_on"]) for e in ex),
             seen=np.array([[cl in e["classes_seen"] for cl in CLASSES] for e in ex]),
+            form_w1=None if fm is None else dq(fm["w1"]),
+            form_b1=None if fm is None else a(fm["b1"]),
+            form_w2=None if fm is None else a(fm["w2"]),
+            form_b2=0.0 if fm is None else float(fm["b2"]),
+            form_gain=1.0 if fm is None else float(fm["gain"]),
         )
 
 
@@ -579,6 +647,33 @@ def _rule_args(
         bool(rules.get("silence_key0", False)),
         bool(rules.get("open_key2", False)),
     )
+
+
+#: Decimals of the mouth form in a frame (as the weights of the sets).
+FORM_DECIMALS = 4
+#: A frame whose form is at least this far from 0 is heard spread (> 0) or rounded (< 0):
+#: the classes of the other side are not given to it.
+FORM_SIDE = 0.25
+ROUNDED_CLASSES: frozenset[str] = frozenset({"strongly_rounded", "rounded", "tightly_rounded"})
+SPREAD_CLASSES: frozenset[str] = frozenset({"strongly_spread", "spread", "tightly_spread"})
+_ROUNDED = np.array([c in ROUNDED_CLASSES for c in CLASSES])
+_SPREAD = np.array([c in SPREAD_CLASSES for c in CLASSES])
+_CLOSED_ONLY = np.array([c in (CLOSED, SILENT) for c in CLASSES])
+#: Added to a class score the geometry rules out (the rules choose among the others).
+_RULED_OUT = -1.0e6
+
+
+def geometry_mask(form: FloatArray, keys: npt.NDArray[np.int64]) -> FloatArray:
+    """``(n, 9)`` score offsets that keep each frame's class consistent with its mouth:
+    no rounded class where ``form >= FORM_SIDE``, no spread class where ``form <=
+    -FORM_SIDE`` (a NaN form rules nothing out), no ``closed`` or ``silent`` where the key
+    image shows the mouth open (1 or 2)."""
+    f = np.asarray(form, dtype=np.float64)[:, None]
+    k = np.asarray(keys)[:, None]
+    out = np.where((f >= FORM_SIDE) & _ROUNDED, _RULED_OUT, 0.0)
+    out = np.where((f <= -FORM_SIDE) & _SPREAD, _RULED_OUT, out)
+    out = np.where((k != 0) & _CLOSED_ONLY, _RULED_OUT, out)
+    return out
 
 
 # ------------------------------------------------------------------------ streaming
@@ -692,29 +787,42 @@ class VisemeStage:
         """:meth:`label` for consecutive decided frames ``(ef, key, lip)``, in order, with
         one model evaluation for all of them (the same classes as one at a time: each
         frame still reads frames up to its own index + reach only)."""
+        return self.label_form_many(decided)[0]
+
+    def label_form_many(
+        self, decided: Sequence[tuple[EltFrame, int, float]]
+    ) -> tuple[list[str], FloatArray]:
+        """:meth:`label_many` and each frame's mouth form ``(n,)`` (−1 rounded … +1
+        spread, 4 decimals; NaN when the model has no form head).
+
+        The class agrees with the geometry (:func:`geometry_mask`): a frame heard
+        spread never gets a rounded class nor one heard rounded a spread class, and
+        ``closed`` and ``silent`` only come with key 0."""
         if not decided:
-            return []
-        out, meta = self._output_layer(decided)
+            return [], np.zeros(0)
+        out, meta, form = self._output_layer(decided)
+        form = np.round(form, FORM_DECIMALS)
+        out = out + geometry_mask(form, meta[:, kernels.M_KEY])
         m = self.model
         best = kernels.viseme_labels(out, m.log_prior, meta, *_rule_args(self.rules))
-        return [CLASSES[i] for i in best.tolist()]
+        return [CLASSES[i] for i in best.tolist()], form
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
         """Class scores ``(n, 9)`` of consecutive decided frames, one model evaluation."""
         if not decided:
             return np.zeros((0, len(CLASSES)))
-        out, _ = self._output_layer(decided)
+        out, _, _ = self._output_layer(decided)
         scores: FloatArray = out + self.model.log_prior
         return scores
 
     def _output_layer(
         self, decided: Sequence[tuple[EltFrame, int, float]]
-    ) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+    ) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray]:
         """:meth:`VisemeModel.logits` of consecutive decided frames (at least one) but
         for its last addition (``+ log_prior``), the same steps with fewer calls: the
         inputs standardised in one kernel (``kernels.viseme_z``), then
         :meth:`VisemeModel.combine`.  Also the frames' ``kernels.M_*`` columns, for the
-        key rules."""
+        key rules, and their mouth form (:meth:`VisemeModel.combine_with_form`)."""
         for ef, _, _ in decided:
             self.observe(ef)
         last = decided[-1][0].index
@@ -727,10 +835,10 @@ class VisemeStage:
         z = kernels.viseme_z(
             self._cues, self._first, meta, lips, self._offsets, self.reach, self._mean, self._scale
         )
-        out = m.combine(z)
+        out, form = m.combine_with_form(z)
         # keep the cues a later frame (> the last decided) can still read
         drop = min(len(self._cues), max(0, last + 1 - self.past - self._first))
         if drop:
             self._cues = self._cues[drop:]
             self._first += drop
-        return out, meta
+        return out, meta, form
