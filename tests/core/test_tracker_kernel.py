@@ -14,9 +14,11 @@ from lipstream.core.lipheight import (
     CLOSURE_DIP_DB,
     CLOSURE_LOW_RATIO,
     CLOSURE_MAX_F1,
+    DIGITAL_SILENCE_POWER,
     FLOOR_WINDOW,
     GENDER_F0_SPLIT_HZ,
     LEVEL_DECAY_DB,
+    PARTIAL_FRAMES,
     RECENT_PEAK_FRAMES,
     SILENCE_OVER_FLOOR_DB,
     SILENCE_UNDER_LEVEL_DB,
@@ -36,7 +38,8 @@ from lipstream.core.pcm import Framer
 FloatArray = npt.NDArray[np.float64]
 
 
-# The tracker as it was before kernels.track (session 1), kept as the reference.
+# The tracker as it was before kernels.track (session 1), kept as the reference; its
+# noise floor since issue 20 (D2: measured on the background only).
 class ReferenceTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
 
@@ -47,7 +50,10 @@ class ReferenceTracker:
 
     def __init__(self, p: Params) -> None:
         self.p = p
+        # dB of the last FLOOR_WINDOW frames where they are background, +inf elsewhere
         self._hist_db: FloatArray = np.zeros(0)
+        self._frames = 0  # frames so far (only whether it exceeds PARTIAL_FRAMES matters)
+        self._since_zero = FLOOR_WINDOW  # frames since digital silence, up to FLOOR_WINDOW
         self._level = -math.inf
         self._recent_vowel_db: list[float] = []  # dB of recent vowel frames (≤ 25)
         self._low_run = 0
@@ -75,13 +81,32 @@ class ReferenceTracker:
         closure = np.zeros(m, dtype=bool)
         silence = np.zeros(m, dtype=bool)
         levels = np.zeros(m)
-        hist = np.concatenate([self._hist_db, db])
         if m == 0:
             return per, closure, silence, levels, np.zeros(0)
+        voiced = np.isfinite(f.f0)
+        # Background: unvoiced frames whose window is all sound (not digital silence,
+        # nor within PARTIAL_FRAMES of it or of the stream start).
+        digital_window = np.zeros(m, dtype=bool)  # digital silence within FLOOR_WINDOW
+        background = np.zeros(m, dtype=bool)
+        for j, silent in enumerate((f.power <= DIGITAL_SILENCE_POWER).tolist()):
+            self._since_zero = 0 if silent else min(self._since_zero + 1, FLOOR_WINDOW)
+            self._frames += 1
+            digital_window[j] = self._since_zero < FLOOR_WINDOW
+            background[j] = (
+                self._since_zero > PARTIAL_FRAMES
+                and self._frames > PARTIAL_FRAMES
+                and not voiced[j]
+            )
+        hist = np.concatenate([self._hist_db, np.where(background, db, np.inf)])
         nh = self._hist_db.size
         padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), hist])
         windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
         floors = windows[nh : nh + m].min(axis=1)
+        # A voiced frame's floor is 0 dB (digital silence) while digital silence is in
+        # the window or no background has been heard; an unvoiced frame with no
+        # background heard is its own floor.
+        floors = np.where(voiced & (digital_window | ~np.isfinite(floors)), 0.0, floors)
+        floors = np.where(np.isfinite(floors), floors, db)
         # The rest is a recursion over frames; plain floats are faster than numpy scalars.
         db_l, floor_l = db.tolist(), floors.tolist()
         power_l, lr_l, f1_l = f.power.tolist(), f.low_ratio.tolist(), f.f1.tolist()
@@ -176,7 +201,12 @@ def test_compiled_tracker_equals_the_python_one(
     natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], settings: dict
 ) -> None:
     parts = []
-    for x, sr in (natural_speech, speech):
+    # and digital silence, noise after it and speech after that (the floor's cases)
+    x0, sr0 = natural_speech
+    noise = np.random.default_rng(5).normal(size=sr0 // 2) * 0.003
+    silent = np.zeros(sr0 // 4)
+    mixed = np.concatenate([silent, noise, silent[:800], noise, x0[: sr0 // 2], silent])
+    for x, sr in (natural_speech, speech, (mixed, sr0)):
         fr = Framer(sr)
         w = np.concatenate([fr.push(x), fr.flush()])
         parts.append(formants.analyse(w, sr, 5000.0, 12))

@@ -394,8 +394,9 @@ def analyse_rows(
     ST_N_RECENT,
     ST_N_HIST,
     ST_HIST_POS,
-) = range(9)
-TRACK_STATE = 9
+    ST_SINCE_ZERO,
+) = range(10)
+TRACK_STATE = 10
 #: Slots of ``track``'s ``consts``.
 (
     C_LEVEL_DECAY,
@@ -421,8 +422,10 @@ TRACK_STATE = 9
     C_HEIGHT_SCALE,
     C_SIN,
     C_COS,
-) = range(23)
-TRACK_CONSTS = 23
+    C_DIGITAL_SILENCE,
+    C_PARTIAL_FRAMES,
+) = range(25)
+TRACK_CONSTS = 25
 
 
 @_jit
@@ -452,9 +455,16 @@ def track(
     F1, F2, F0 (Hz, NaN if none).  State, updated in place: ``state`` (TRACK_STATE,),
     ``recent`` (the dB of recent vowel frames, oldest first, ``state[ST_N_RECENT]`` in
     use) and ``hist`` (a ring of the last ``len(hist)`` frames' dB for the noise floor,
-    ``state[ST_N_HIST]`` filled, next write at ``state[ST_HIST_POS]``).  ``consts``: the
-    C_* values (lipheight.py's constants and the Params); ``flags``: fixed power (0/1),
-    closure detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
+    ``state[ST_N_HIST]`` filled, next write at ``state[ST_HIST_POS]``; +inf for a frame
+    that is no evidence of the background: digital silence, the ``C_PARTIAL_FRAMES``
+    frames after it or after the stream start, whose window straddles it, and voiced
+    frames; ``state[ST_SINCE_ZERO]`` counts the frames since the last digitally silent
+    one, up to ``len(hist)``).  An unvoiced frame's floor is the minimum of that
+    background, or the frame itself while none has been heard; a voiced frame's is 0 dB
+    (digital silence) while digital silence is in the window or no background has been
+    heard, else the background's minimum (D2).  ``consts``: the C_* values
+    (lipheight.py's constants and the Params); ``flags``: fixed power (0/1), closure
+    detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
 
     Returns heights, closure flags, silence flags, periods (0 vowel, 1 consonant,
     2 voiceless), the speech level and the noise floor (dB), each (m,).
@@ -491,14 +501,28 @@ def track(
     n_recent = int(state[ST_N_RECENT])
     n_hist = int(state[ST_N_HIST])
     pos = int(state[ST_HIST_POS])
+    since_zero = int(state[ST_SINCE_ZERO])
+    partial_frames = int(consts[C_PARTIAL_FRAMES])
     for j in range(m):
         x = 10.0 * math.log10(band_power[j] + 1.0)
-        hist[pos] = x
-        pos = (pos + 1) % width
+        voiced = math.isfinite(f0[j])
+        if power[j] <= consts[C_DIGITAL_SILENCE]:
+            since_zero = 0
+        elif since_zero < width:
+            since_zero += 1
         n_hist = min(n_hist + 1, width)
+        # background: an unvoiced frame whose window is all sound
+        evidence = since_zero > partial_frames and n_hist > partial_frames and not voiced
+        hist[pos] = x if evidence else math.inf
+        pos = (pos + 1) % width
         floor = hist[0]
         for k in range(1, n_hist):
             floor = min(floor, hist[k])
+        if voiced:  # digital silence in the window: nothing under the voice
+            if since_zero < width or not math.isfinite(floor):
+                floor = 0.0
+        elif not math.isfinite(floor):  # no background heard yet: this is it
+            floor = x
         floors[j] = floor
         level = max(x, level - consts[C_LEVEL_DECAY])
         levels[j] = level
@@ -583,6 +607,7 @@ def track(
     state[ST_N_RECENT] = n_recent
     state[ST_N_HIST] = n_hist
     state[ST_HIST_POS] = pos
+    state[ST_SINCE_ZERO] = since_zero
     return heights, closure, silence, periods, levels, floors
 
 

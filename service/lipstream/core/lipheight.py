@@ -11,6 +11,13 @@ Two forms share the per-frame formulas:
   D2  the power threshold follows the noise floor and the speech level (dB), so the
       same speech at −20 dB or in 20 dB SNR noise is classified alike; frames at the
       noise floor are voiceless at once (the paper needs 0.2 s of look-ahead to know).
+      The floor is the background's: the minimum over unvoiced frames whose window is
+      all sound (digital silence, the frames straddling it and voiced frames are no
+      evidence of it).  An unvoiced frame while no background has been heard is its
+      own floor, so steady noise after digital silence or at a stream start is the
+      floor from its first frame, whatever its level; a voiced frame is measured
+      against digital silence (0 dB) while digital silence is within the window, so
+      clean speech after digital silence opens as it did.
   D3  smoothing over 5 frames instead of 9, so that 40–80 ms closures survive.
   D4  an acoustic closure detector (power dips with a low-band voice bar or nasal
       murmur, and silence) flags frames the filter must show closed.
@@ -36,8 +43,10 @@ from lipstream.core.params import (
     ANALYSIS_RATE_HZ,
     CENTRE_FORMANTS,
     HEIGHT_SCALE,
+    HOP_S,
     ROTATION_DEG,
     VOICELESS_S,
+    WINDOW_S,
     Params,
 )
 
@@ -52,6 +61,15 @@ GENDER_F0_SPLIT_HZ = 165.0
 
 # D2, adaptive power classification (dB of the paper's int16 mean square).
 FLOOR_WINDOW = 200  # frames (2 s) of minimum statistics for the noise floor
+#: A frame whose mean square (int16²) is at most this is digital silence (exact zeros:
+#: one ±1 LSB sample in a window is already 0.002).  It is no evidence of the
+#: background, so a steady noise that follows it is the floor from its first frame
+#: instead of reading 40–60 dB above a floor of nothing (issue 20).
+DIGITAL_SILENCE_POWER = 1e-4
+#: Frames after a digitally silent one (or the stream start) whose 32 ms window still
+#: holds some of it (floor(WINDOW_S / HOP_S)): weaker than the sound that follows, they
+#: are no evidence of the floor either.
+PARTIAL_FRAMES = int(WINDOW_S / HOP_S)
 LEVEL_DECAY_DB = 0.05  # per frame: the speech-level peak tracker falls 5 dB/s
 VOWEL_OVER_FLOOR_DB = 10.0
 VOWEL_UNDER_LEVEL_DB = 20.0
@@ -212,7 +230,8 @@ class TrackOut:
 class LipHeightTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
 
-    State (all O(1) or bounded): the last 2 s of frame power for the noise floor,
+    State (all O(1) or bounded): the last 2 s of frame power for the noise floor
+    (+inf where a frame is no evidence of it), the frames since digital silence,
     the speech-level tracker, the last vowel height, the previous height, the length
     of the current low-power run, pitch votes for gender=auto.
     """
@@ -226,6 +245,7 @@ class LipHeightTracker:
         self._state[kernels.ST_LEVEL] = -math.inf
         self._recent = np.zeros(RECENT_PEAK_FRAMES)
         self._hist = np.zeros(FLOOR_WINDOW)
+        self._state[kernels.ST_SINCE_ZERO] = FLOOR_WINDOW  # no digital silence yet
         c = np.zeros(kernels.TRACK_CONSTS)
         c[kernels.C_LEVEL_DECAY] = LEVEL_DECAY_DB
         c[kernels.C_VOWEL_OVER_FLOOR] = VOWEL_OVER_FLOOR_DB
@@ -247,6 +267,8 @@ class LipHeightTracker:
         )
         c[kernels.C_HEIGHT_SCALE] = HEIGHT_SCALE
         c[kernels.C_SIN], c[kernels.C_COS] = _SIN, _COS
+        c[kernels.C_DIGITAL_SILENCE] = DIGITAL_SILENCE_POWER
+        c[kernels.C_PARTIAL_FRAMES] = PARTIAL_FRAMES
         self._consts = c
         self._flags = np.array(
             [
@@ -269,11 +291,14 @@ class LipHeightTracker:
         """Raw heights, closure/silence flags, periods, level and floor of these frames.
 
         The recursion over frames is ``kernels.track``: the noise floor is the minimum
-        of the last FLOOR_WINDOW frames; a frame is a vowel when its band power is above
-        both the floor + 10 dB and the speech level − 20 dB (D2); low frames at the floor
-        or in a run of 0.2 s are voiceless; D4 flags power dips with a voice bar or
-        nasal murmur; gender=auto uses the pitch votes up to each frame (so the result
-        does not depend on how the audio was split into chunks).
+        of the last FLOOR_WINDOW frames that are background (unvoiced, not digital
+        silence nor within PARTIAL_FRAMES after it; with none, an unvoiced frame is its
+        own floor; a voiced frame's is 0 dB while digital silence is in the window); a
+        frame is a vowel when its band power is above both the floor + 10 dB and the
+        speech level − 20 dB (D2); low frames at the floor or in a run of 0.2 s are
+        voiceless; D4 flags power dips with a voice bar or nasal murmur; gender=auto
+        uses the pitch votes up to each frame (so the result does not depend on how the
+        audio was split into chunks).
         """
         c = np.ascontiguousarray
         heights, closure, silence, per, levels, floors = kernels.track(
