@@ -14,6 +14,7 @@ from lipstream.core.lipheight import (
     CLOSURE_DIP_DB,
     CLOSURE_LOW_RATIO,
     CLOSURE_MAX_F1,
+    CONFIRM_FRAMES,
     DIGITAL_SILENCE_POWER,
     FLOOR_WINDOW,
     GENDER_F0_SPLIT_HZ,
@@ -54,6 +55,8 @@ class ReferenceTracker:
         self._hist_db: FloatArray = np.zeros(0)
         self._frames = 0  # frames so far (only whether it exceeds PARTIAL_FRAMES matters)
         self._since_zero = FLOOR_WINDOW  # frames since digital silence, up to FLOOR_WINDOW
+        self._voice_seen = False  # a voiced frame since digital silence
+        self._pre_voice = 0  # background frames before it, up to CONFIRM_FRAMES
         self._level = -math.inf
         self._recent_vowel_db: list[float] = []  # dB of recent vowel frames (≤ 25)
         self._low_run = 0
@@ -86,26 +89,37 @@ class ReferenceTracker:
         voiced = np.isfinite(f.f0)
         # Background: unvoiced frames whose window is all sound (not digital silence,
         # nor within PARTIAL_FRAMES of it or of the stream start).
-        digital_window = np.zeros(m, dtype=bool)  # digital silence within FLOOR_WINDOW
+        # Digital silence is the floor while it is within FLOOR_WINDOW and no background
+        # was confirmed (CONFIRM_FRAMES of it heard before any voice) since it.
+        clean = np.zeros(m, dtype=bool)
+        voice_seen = np.zeros(m, dtype=bool)
         background = np.zeros(m, dtype=bool)
         for j, silent in enumerate((f.power <= DIGITAL_SILENCE_POWER).tolist()):
-            self._since_zero = 0 if silent else min(self._since_zero + 1, FLOOR_WINDOW)
+            if silent:
+                self._since_zero, self._voice_seen, self._pre_voice = 0, False, 0
+            else:
+                self._since_zero = min(self._since_zero + 1, FLOOR_WINDOW)
             self._frames += 1
-            digital_window[j] = self._since_zero < FLOOR_WINDOW
             background[j] = (
                 self._since_zero > PARTIAL_FRAMES
                 and self._frames > PARTIAL_FRAMES
                 and not voiced[j]
             )
+            if background[j] and not self._voice_seen:
+                self._pre_voice = min(self._pre_voice + 1, CONFIRM_FRAMES)
+            self._voice_seen = self._voice_seen or bool(voiced[j])
+            voice_seen[j] = self._voice_seen
+            clean[j] = self._since_zero < FLOOR_WINDOW and self._pre_voice < CONFIRM_FRAMES
         hist = np.concatenate([self._hist_db, np.where(background, db, np.inf)])
         nh = self._hist_db.size
         padded = np.concatenate([np.full(FLOOR_WINDOW - 1, np.inf), hist])
         windows = np.lib.stride_tricks.sliding_window_view(padded, FLOOR_WINDOW)
         floors = windows[nh : nh + m].min(axis=1)
-        # A voiced frame's floor is 0 dB (digital silence) while digital silence is in
-        # the window or no background has been heard; an unvoiced frame with no
-        # background heard is its own floor.
-        floors = np.where(voiced & (digital_window | ~np.isfinite(floors)), 0.0, floors)
+        # A voiced frame's floor is 0 dB (digital silence) while it is clean or no
+        # background has been heard; so is an unvoiced one's while it is clean after a
+        # voice; an unvoiced frame with no background heard is its own floor.
+        zero = (voiced & (clean | ~np.isfinite(floors))) | (~voiced & clean & voice_seen)
+        floors = np.where(zero, 0.0, floors)
         floors = np.where(np.isfinite(floors), floors, db)
         # The rest is a recursion over frames; plain floats are faster than numpy scalars.
         db_l, floor_l = db.tolist(), floors.tolist()
@@ -201,11 +215,14 @@ def test_compiled_tracker_equals_the_python_one(
     natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], settings: dict
 ) -> None:
     parts = []
-    # and digital silence, noise after it and speech after that (the floor's cases)
+    # and digital silence, noise after it and speech after that, and speech right after
+    # digital silence (the floor's cases)
     x0, sr0 = natural_speech
     noise = np.random.default_rng(5).normal(size=sr0 // 2) * 0.003
     silent = np.zeros(sr0 // 4)
-    mixed = np.concatenate([silent, noise, silent[:800], noise, x0[: sr0 // 2], silent])
+    mixed = np.concatenate(
+        [silent, noise, silent[:800], noise, x0[: sr0 // 2], silent, x0, silent[:800], x0]
+    )
     for x, sr in (natural_speech, speech, (mixed, sr0)):
         fr = Framer(sr)
         w = np.concatenate([fr.push(x), fr.flush()])

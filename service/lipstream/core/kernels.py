@@ -395,8 +395,10 @@ def analyse_rows(
     ST_N_HIST,
     ST_HIST_POS,
     ST_SINCE_ZERO,
-) = range(10)
-TRACK_STATE = 10
+    ST_VOICE_SEEN,
+    ST_PRE_VOICE,
+) = range(12)
+TRACK_STATE = 12
 #: Slots of ``track``'s ``consts``.
 (
     C_LEVEL_DECAY,
@@ -424,8 +426,9 @@ TRACK_STATE = 10
     C_COS,
     C_DIGITAL_SILENCE,
     C_PARTIAL_FRAMES,
-) = range(25)
-TRACK_CONSTS = 25
+    C_CONFIRM_FRAMES,
+) = range(26)
+TRACK_CONSTS = 26
 
 
 @_jit
@@ -459,10 +462,14 @@ def track(
     that is no evidence of the background: digital silence, the ``C_PARTIAL_FRAMES``
     frames after it or after the stream start, whose window straddles it, and voiced
     frames; ``state[ST_SINCE_ZERO]`` counts the frames since the last digitally silent
-    one, up to ``len(hist)``).  An unvoiced frame's floor is the minimum of that
-    background, or the frame itself while none has been heard; a voiced frame's is 0 dB
-    (digital silence) while digital silence is in the window or no background has been
-    heard, else the background's minimum (D2).  ``consts``: the C_* values
+    one, up to ``len(hist)``, ``state[ST_VOICE_SEEN]`` whether a voiced frame came
+    since, ``state[ST_PRE_VOICE]`` the background frames before it, up to
+    ``C_CONFIRM_FRAMES``).  The floor is the minimum of that background, or for an
+    unvoiced frame while none has been heard the frame itself; it is 0 dB (digital
+    silence) while digital silence is in the window and no background was confirmed
+    after it (``C_CONFIRM_FRAMES`` of it before any voice): for a voiced frame then, and
+    for an unvoiced one once a voice came since the silence; a voiced frame with no
+    background heard has 0 dB too (D2).  ``consts``: the C_* values
     (lipheight.py's constants and the Params); ``flags``: fixed power (0/1), closure
     detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
 
@@ -502,25 +509,37 @@ def track(
     n_hist = int(state[ST_N_HIST])
     pos = int(state[ST_HIST_POS])
     since_zero = int(state[ST_SINCE_ZERO])
+    voice_seen = state[ST_VOICE_SEEN] != 0.0
+    pre_voice = int(state[ST_PRE_VOICE])
     partial_frames = int(consts[C_PARTIAL_FRAMES])
+    confirm = int(consts[C_CONFIRM_FRAMES])
     for j in range(m):
         x = 10.0 * math.log10(band_power[j] + 1.0)
         voiced = math.isfinite(f0[j])
         if power[j] <= consts[C_DIGITAL_SILENCE]:
             since_zero = 0
+            voice_seen = False
+            pre_voice = 0
         elif since_zero < width:
             since_zero += 1
         n_hist = min(n_hist + 1, width)
         # background: an unvoiced frame whose window is all sound
         evidence = since_zero > partial_frames and n_hist > partial_frames and not voiced
+        if evidence and not voice_seen and pre_voice < confirm:
+            pre_voice += 1
+        voice_seen = voice_seen or voiced
         hist[pos] = x if evidence else math.inf
         pos = (pos + 1) % width
         floor = hist[0]
         for k in range(1, n_hist):
             floor = min(floor, hist[k])
-        if voiced:  # digital silence in the window: nothing under the voice
-            if since_zero < width or not math.isfinite(floor):
+        # digital silence in the window and no background confirmed since: it is the floor
+        clean = since_zero < width and pre_voice < confirm
+        if voiced:
+            if clean or not math.isfinite(floor):
                 floor = 0.0
+        elif clean and voice_seen:  # between voices after digital silence
+            floor = 0.0
         elif not math.isfinite(floor):  # no background heard yet: this is it
             floor = x
         floors[j] = floor
@@ -608,6 +627,8 @@ def track(
     state[ST_N_HIST] = n_hist
     state[ST_HIST_POS] = pos
     state[ST_SINCE_ZERO] = since_zero
+    state[ST_VOICE_SEEN] = 1.0 if voice_seen else 0.0
+    state[ST_PRE_VOICE] = pre_voice
     return heights, closure, silence, periods, levels, floors
 
 

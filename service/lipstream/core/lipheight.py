@@ -15,9 +15,10 @@ Two forms share the per-frame formulas:
       all sound (digital silence, the frames straddling it and voiced frames are no
       evidence of it).  An unvoiced frame while no background has been heard is its
       own floor, so steady noise after digital silence or at a stream start is the
-      floor from its first frame, whatever its level; a voiced frame is measured
-      against digital silence (0 dB) while digital silence is within the window, so
-      clean speech after digital silence opens as it did.
+      floor from its first frame, whatever its level.  Digital silence (0 dB) stays
+      the floor while it is within the window unless a background was heard after it
+      for CONFIRM_FRAMES before any voice: clean speech after digital silence is
+      classified as it was.
   D3  smoothing over 5 frames instead of 9, so that 40–80 ms closures survive.
   D4  an acoustic closure detector (power dips with a low-band voice bar or nasal
       murmur, and silence) flags frames the filter must show closed.
@@ -70,6 +71,10 @@ DIGITAL_SILENCE_POWER = 1e-4
 #: holds some of it (floor(WINDOW_S / HOP_S)): weaker than the sound that follows, they
 #: are no evidence of the floor either.
 PARTIAL_FRAMES = int(WINDOW_S / HOP_S)
+#: After digital silence, an unvoiced sound heard for this many frames (0.2 s) before
+#: any voice is a background (a noise, not the fricative or aspiration a word may start
+#: with); until then, and once a voice has come first, digital silence stays the floor.
+CONFIRM_FRAMES = 20
 LEVEL_DECAY_DB = 0.05  # per frame: the speech-level peak tracker falls 5 dB/s
 VOWEL_OVER_FLOOR_DB = 10.0
 VOWEL_UNDER_LEVEL_DB = 20.0
@@ -231,7 +236,8 @@ class LipHeightTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
 
     State (all O(1) or bounded): the last 2 s of frame power for the noise floor
-    (+inf where a frame is no evidence of it), the frames since digital silence,
+    (+inf where a frame is no evidence of it), the frames since digital silence and
+    whether a voice or a background came first after it,
     the speech-level tracker, the last vowel height, the previous height, the length
     of the current low-power run, pitch votes for gender=auto.
     """
@@ -269,6 +275,7 @@ class LipHeightTracker:
         c[kernels.C_SIN], c[kernels.C_COS] = _SIN, _COS
         c[kernels.C_DIGITAL_SILENCE] = DIGITAL_SILENCE_POWER
         c[kernels.C_PARTIAL_FRAMES] = PARTIAL_FRAMES
+        c[kernels.C_CONFIRM_FRAMES] = CONFIRM_FRAMES
         self._consts = c
         self._flags = np.array(
             [
@@ -293,12 +300,13 @@ class LipHeightTracker:
         The recursion over frames is ``kernels.track``: the noise floor is the minimum
         of the last FLOOR_WINDOW frames that are background (unvoiced, not digital
         silence nor within PARTIAL_FRAMES after it; with none, an unvoiced frame is its
-        own floor; a voiced frame's is 0 dB while digital silence is in the window); a
-        frame is a vowel when its band power is above both the floor + 10 dB and the
-        speech level − 20 dB (D2); low frames at the floor or in a run of 0.2 s are
-        voiceless; D4 flags power dips with a voice bar or nasal murmur; gender=auto
-        uses the pitch votes up to each frame (so the result does not depend on how the
-        audio was split into chunks).
+        own floor), or 0 dB while digital silence is in the window and no background
+        was confirmed after it (CONFIRM_FRAMES before a voice; for an unvoiced frame,
+        once a voice has been heard since the silence); a frame is a vowel when its
+        band power is above both the floor + 10 dB and the speech level − 20 dB (D2);
+        low frames at the floor or in a run of 0.2 s are voiceless; D4 flags power dips
+        with a voice bar or nasal murmur; gender=auto uses the pitch votes up to each
+        frame (so the result does not depend on how the audio was split into chunks).
         """
         c = np.ascontiguousarray
         heights, closure, silence, per, levels, floors = kernels.track(
