@@ -123,3 +123,25 @@ def test_steady_noise_keeps_the_mouth_closed_and_speech_opens_it(
     first = next(f.index for f in frames if f.sample >= vowel)
     opens = [f.index for f in frames if f.sample >= start and f.key > 0 and f.lip_height > 0]
     assert opens and opens[0] <= first + OPEN_WITHIN, (first, opens[:3])
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("dbfs", (-60.0, -40.0), ids=lambda d: f"{d:g}dBFS")
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_short_noise_after_silence_and_the_noise_after_the_speech_stay_closed(
+    kind: str, dbfs: float, speech_at_level: tuple[FloatArray, int]
+) -> None:
+    """The issue's own case: 1 s of zeros, 0.5 s of noise, speech (the zeros still
+    inside the floor's 2 s window when it starts), then 1 s more of the noise."""
+    x, sr = speech_at_level
+    zeros = np.zeros(sr)
+    noise = steady_noise(kind, sr // 2, sr, dbfs)
+    under = steady_noise(kind, x.size, sr, dbfs, seed=1)
+    tail = steady_noise(kind, sr, sr, dbfs, seed=2)
+    sig = np.concatenate([zeros, noise, x + under, tail])
+    frames = analyze_samples(sig, sr, fps=FPS, outputs=frozenset()).frames
+    start, end = zeros.size + noise.size, zeros.size + noise.size + x.size
+    quiet = [f for f in frames if zeros.size <= f.sample < start or f.sample >= end + sr // 10]
+    opened = [(f.index, f.key, round(f.lip_height, 3)) for f in quiet if f.key or f.lip_height]
+    assert not opened, f"the noise opened the mouth: (frame, key, lip) {opened[:8]}"
+    assert any(f.key == 2 for f in frames if start <= f.sample < end)
