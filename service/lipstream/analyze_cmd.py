@@ -289,7 +289,9 @@ class FileAnalysis:
                 # what enrich adds as "rhubarb" (sets.frame_fields), and frame_shape reads
                 shapes.append(
                     "".join(
-                        sets.rhubarb_shape(d.get("viseme"), d["key"], d["lip_height"])
+                        sets.rhubarb_shape(
+                            d.get("viseme"), d["key"], d["lip_height"], d.get("mouth_form")
+                        )
                         for d in chunk
                     )
                 )
@@ -311,7 +313,9 @@ class FileAnalysis:
             # bit); a FrameTrack's frames all have the same fields.
             missing = frozenset(o for o in self.outputs - sets.FRAME_OUTPUTS if o not in chunk[0])
             if missing:
-                items = [(d.get("viseme"), d["key"], d["lip_height"]) for d in chunk]
+                items = [
+                    (d.get("viseme"), d["key"], d["lip_height"], d.get("mouth_form")) for d in chunk
+                ]
                 for d, fields in zip(chunk, sets.frame_fields_many(items, missing), strict=True):
                     d.update(fields)
             yield [{k: v for k, v in d.items() if k not in dropped} for d in chunk]

@@ -240,13 +240,15 @@ class Session:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels = self.visemes.label_many(rounded)
         derived = self._derived
+        # The heard mouth form of each frame (None: the sets take the class's form).
+        form: float | None = None
         if len(rounded) >= SETS_MANY_FROM:
-            items = [(v, key, lip) for (_, key, lip), v in zip(rounded, labels, strict=True)]
+            items = [(v, key, lip, form) for (_, key, lip), v in zip(rounded, labels, strict=True)]
             extras = sets.frame_fields_many(items, derived)
         else:
             fields = sets.frame_fields
             extras = [
-                fields(v, key, lip, derived)
+                fields(v, key, lip, derived, form)
                 for (_, key, lip), v in zip(rounded, labels, strict=True)
             ]
         sr, fps = self.params.sample_rate, self.params.fps
@@ -255,14 +257,21 @@ class Session:
             for (d, key, lip), extra in zip(rounded, extras, strict=True)
         ]
 
-    def _frame(self, i: int, key: int, lip: float, extra: dict[str, Any] | None = None) -> Frame:
+    def _frame(
+        self,
+        i: int,
+        key: int,
+        lip: float,
+        extra: dict[str, Any] | None = None,
+        form: float | None = None,
+    ) -> Frame:
         """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
         its derived fields (None: those of no viseme, as without a viseme stage or for the
-        paper's reference)."""
+        paper's reference, with the mouth form ``form``; None: the unclassified form)."""
         p = self.params
         derived = self._derived
         if extra is None:
-            extra = sets.frame_fields(None, key, lip, derived) if derived else {}
+            extra = sets.frame_fields(None, key, lip, derived, form) if derived else {}
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),

@@ -1,12 +1,14 @@
-"""Standard mouth-shape sets, derived per frame from (viseme class, key image, lip height).
+"""Standard mouth-shape sets, derived per frame from (viseme class, key image, lip height,
+mouth form).
 
 Theory of operation
 -------------------
 A frame's mouth is known to the core as a lip-shape class (one of :data:`VISEMES`,
 Loh & Shaharuddin's Fig. 17, or ``None`` when no classifier ran), the key image (0 closed,
-1 partly open, 2 open) and the continuous lip height (0..1).  Avatars and animation
-tools want the same mouth in their own vocabularies; :func:`frame_fields` gives them
-all, as JSON fields to add to a frame of the ``lipstream analyze`` JSON:
+1 partly open, 2 open), the continuous lip height (0..1) and the mouth form, −1 rounded …
++1 spread, heard in the audio (or ``None`` when the frame has none).  Avatars and
+animation tools want the same mouth in their own vocabularies; :func:`frame_fields`
+gives them all, as JSON fields to add to a frame of the ``lipstream analyze`` JSON:
 
 ==============  ====================================================================
 output          field and meaning
@@ -15,36 +17,59 @@ output          field and meaning
 ``oculus``      ``"oculus"``: the 15 Oculus/OpenXR viseme weights, summing to 1
 ``rhubarb``     ``"rhubarb"``: a Rhubarb / Preston Blair shape, ``"A"`` .. ``"H"``, ``"X"``
 ``arkit``       ``"arkit"``: ARKit mouth blendshape weights 0..1 (:data:`ARKIT_BLENDSHAPES`)
-``mouth_form``  ``"mouth_form"``: −1 rounded … +1 spread (Live2D ``ParamMouthForm``)
+``mouth_form``  ``"mouth_form"``: the form, −1 rounded … +1 spread (Live2D ``ParamMouthForm``)
 ``live2d``      ``"live2d"``: ``{"ParamMouthOpenY": lip height, "ParamMouthForm": form}``
 ``key``,        already fields of every frame (:meth:`Frame.to_dict`); listed here so
 ``lip_height``  that ``--outputs`` can select or drop them
 ==============  ====================================================================
 
-The mapping tables are data: ``lipstream/data/sets_{oculus,rhubarb,arkit,live2d}.json``,
-one row per class plus ``unclassified``.  Continuous sets are blended by the frame's
-*openness* ``o`` (:func:`openness`), so a spoken vowel fades between its nearly closed
-and its open profile (``aa`` against ``sil`` for the neutral class); the discrete
-Rhubarb shape is looked up by key image, and a key-2 frame whose lip height reaches
-``wide_lip_height`` may take the class's wide shape (C → D).
+The width of the mouth comes from the form, its opening from the frame's *openness*
+``o`` (:func:`openness`: the key image and the lip height), and the class adds only
+what is neither: the consonant's own articulation.  The form is clipped to [−1, 1] and
+rounded to :data:`WEIGHT_DECIMALS`; without one (``form=None``: an analyze JSON without
+``mouth_form``, the reference filter) it is the class's form in ``sets_live2d.json``
+(0 without a class), so a class alone still gives a whole mouth.
+
+* ``mouth_form`` and Live2D's ``ParamMouthForm`` are the form; ``ParamMouthOpenY`` is
+  the lip height.
+* Oculus: ``sil`` and the consonant visemes (PP FF TH DD kk CH SS nn RR) are the
+  class's, blended between its nearly closed and its open profile by ``o``; so is the
+  class's *vowel mass*, which the form and ``o`` share among aa E ih oh ou (spread →
+  ih, opening to E; rounded → ou, opening to oh; neutral → aa; ``vowels`` in
+  ``sets_oculus.json``).  A rounded form never weighs E or ih, a spread one never oh or
+  ou.
+* ARKit: ``jawOpen`` and ``mouthLowerDown`` follow ``o`` (the same for every class, but
+  a closure, an F/V and silence keep the jaw nearly shut); the width shapes follow the
+  form alone (funnel and pucker for a rounded form, smile and stretch for a spread one,
+  never both kinds); the class adds its own non-width shapes (the closure's
+  ``mouthClose``/``mouthPress``, the F/V ``mouthRollLower`` and ``mouthUpperUp``).
+* Rhubarb: the class's shape for the key image (a key-2 frame whose lip height reaches
+  ``wide_lip_height`` may take the class's wide shape, C → D); closed (A), F/V (G) and
+  idle (X) shapes stay; any other becomes F (puckered) for a clearly rounded form
+  (≤ −0.5) and E for a rounded one (≤ −0.25), and a rounded class shape with a form
+  that is not rounded becomes the neutral class's shape.
 
 Without a viseme class (``viseme=None``: the classifier is not wired, or the
 reference filter) every set uses the ``unclassified`` row, which knows only how open
-the mouth is: Oculus blends ``sil`` into an ``aa``-dominated open vowel, Rhubarb shows
-X / B / C (D when wide) for keys 0 / 1 / 2, ARKit opens the jaw, and the mouth form is
-neutral (0).  A lip closure (p, b, m) and a pause cannot be told apart then: both are
-``sil`` / ``X``.
+the mouth is (and the form, if given): Oculus blends ``sil`` into the vowels, Rhubarb
+shows X / B / C (D when wide) for keys 0 / 1 / 2, ARKit opens the jaw.  A lip closure
+(p, b, m) and a pause cannot be told apart then: both are ``sil`` / ``X``.
 
-Everything here is pure and deterministic; the tables are read once and validated.
-:func:`frame_fields` computes a row's nonzero table columns only and remembers its
-results (a bounded memo shared by all sessions; the caller always gets its own dicts):
-the same floats, bit for bit, as the whole vectors (tests/core/test_sets.py).
+The mapping tables are data: ``lipstream/data/sets_{oculus,rhubarb,arkit,live2d}.json``,
+one row per class plus ``unclassified``, and each set's form section.  Everything here
+is pure and deterministic; the tables are read once and validated.  :func:`frame_fields`
+computes a row's nonzero table columns only and remembers its results (a bounded memo
+shared by all sessions; the caller always gets its own dicts): the same floats, bit for
+bit, as the whole vectors of :func:`frame_fields_many` (tests/core/test_sets.py).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import numbers
+from bisect import bisect_right
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -90,11 +115,21 @@ KEYS: Final[tuple[int, ...]] = (0, 1, 2)
 OCULUS_VISEMES: Final[tuple[str, ...]] = (
     "sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou",
 )  # fmt: skip
+#: The vowel visemes, shared by the form (the last five of OCULUS_VISEMES).
+OCULUS_VOWELS: Final[tuple[str, ...]] = OCULUS_VISEMES[-5:]
+#: ``sil`` and the consonant visemes: the class's (the first ten of OCULUS_VISEMES).
+OCULUS_CONSONANTS: Final[tuple[str, ...]] = OCULUS_VISEMES[:-5]
+#: The column of a class profile that holds the class's vowel mass.
+VOWEL: Final = "vowel"
+#: Vowel visemes an anchor at a rounded form (≤ 0) may not weigh, and at a spread one (≥ 0).
+SPREAD_VOWELS: Final[frozenset[str]] = frozenset({"E", "ih"})
+ROUNDED_VOWELS: Final[frozenset[str]] = frozenset({"oh", "ou"})
 RHUBARB_SHAPES: Final[tuple[str, ...]] = ("A", "B", "C", "D", "E", "F", "G", "H", "X")
 #: Openness = KEY_BLEND · key/2 + (1 − KEY_BLEND) · lip_height: the key image (the
 #: drawing the filter chose) and the continuous height count equally.
 KEY_BLEND: Final = 0.5
-#: Decimals of every weight in the JSON (the lip height has 4 too, Frame.to_dict).
+#: Decimals of every weight in the JSON (the lip height has 4 too, Frame.to_dict), and of
+#: the form the sets are computed from.
 WEIGHT_DECIMALS: Final = 4
 #: Tolerance when checking that a table profile sums to 1.
 PROFILE_SUM_TOL: Final = 1e-6
@@ -105,25 +140,57 @@ DATA_FILES: Final[Mapping[str, str]] = {
     "live2d": "sets_live2d.json",
 }
 ROWS: Final[tuple[str, ...]] = (*VISEMES, UNCLASSIFIED)
+#: The ARKit form sides: the amount of a shape is max(0, side · form).
+ARKIT_SIDES: Final[Mapping[str, int]] = {"rounded": -1, "spread": 1}
+
+
+@dataclass(frozen=True, slots=True)
+class Width:
+    """One ARKit width shape: ``clip(ramp · (base + gain · o), 0, 1)``, ramp =
+    ``max(0, (side · form − start) / span)`` (``span = 1 − start``)."""
+
+    name: str
+    side: int
+    start: float
+    span: float
+    base: float
+    gain: float
 
 
 @dataclass(frozen=True, slots=True)
 class Tables:
     """The validated mapping tables (one entry per row of :data:`ROWS`)."""
 
-    #: row → (low profile, high profile), each a full weight vector in OCULUS_VISEMES order.
+    #: row → (low profile, high profile), each a weight vector over OCULUS_CONSONANTS
+    #: and then the vowel mass (11 columns).
     oculus: Mapping[str, tuple[tuple[float, ...], tuple[float, ...]]]
+    #: The vowel anchors: their forms (−1 .. +1, increasing), the form to the next
+    #: anchor, and per anchor the low and high profiles over OCULUS_VOWELS.
+    vowel_forms: tuple[float, ...]
+    vowel_span: tuple[float, ...]
+    vowel_low: tuple[tuple[float, ...], ...]
+    vowel_high: tuple[tuple[float, ...], ...]
     #: row → shape for key 0, 1, 2.
     rhubarb_by_key: Mapping[str, tuple[str, str, str]]
     #: row → shape replacing the key-2 shape when lip_height ≥ wide_lip_height.
     rhubarb_wide: Mapping[str, str]
     wide_lip_height: float
+    #: Shapes the form never changes; (at_most, shape) in increasing at_most; the
+    #: rounded shapes a form above every at_most replaces, by the shape of this row.
+    rhubarb_keep: frozenset[str]
+    rhubarb_rounded: tuple[tuple[float, str], ...]
+    rhubarb_unrounded: frozenset[str]
+    rhubarb_unrounded_row: str
     #: Rhubarb letter → Preston Blair name (Rhubarb's ``--datUsePrestonBlair``).
     preston_blair: Mapping[str, str]
     #: ARKit blendshape names, in output order.
     arkit_names: tuple[str, ...]
-    #: row → (base, gain) per name of arkit_names.
+    #: row → (base, gain) per name of arkit_names (the opening's where the row lists
+    #: none; (0, 0) for the width shapes).
     arkit: Mapping[str, tuple[tuple[float, float], ...]]
+    #: The width shapes, rounded ones and spread ones, in arkit_names order.
+    arkit_rounded: tuple[Width, ...]
+    arkit_spread: tuple[Width, ...]
     #: Indices of mouthClose and jawOpen in arkit_names (mouthClose ≤ jawOpen), if both.
     arkit_close_jaw: tuple[int, int] | None
     live2d_open: str
@@ -131,11 +198,24 @@ class Tables:
     #: row → mouth form, −1 .. +1.
     form: Mapping[str, float]
     #: The tables as arrays, rows in ROWS order (for :func:`frame_fields_many`): Oculus
-    #: low and high profiles (rows, 15), ARKit base and gain (rows, names).
+    #: low and high profiles (rows, 10) and vowel masses (rows,), the vowel anchors
+    #: (anchors,) and (anchors, 5), ARKit base and gain (rows, names) and the width
+    #: shapes per name (names,): side (0 for the others), start, span, base, gain.
     oculus_low: npt.NDArray[np.float64]
     oculus_high: npt.NDArray[np.float64]
+    vowel_mass_low: npt.NDArray[np.float64]
+    vowel_mass_high: npt.NDArray[np.float64]
+    vowel_forms_array: npt.NDArray[np.float64]
+    vowel_span_array: npt.NDArray[np.float64]
+    vowel_low_array: npt.NDArray[np.float64]
+    vowel_high_array: npt.NDArray[np.float64]
     arkit_base: npt.NDArray[np.float64]
     arkit_gain: npt.NDArray[np.float64]
+    arkit_side: npt.NDArray[np.float64]
+    arkit_start: npt.NDArray[np.float64]
+    arkit_span: npt.NDArray[np.float64]
+    arkit_wbase: npt.NDArray[np.float64]
+    arkit_wgain: npt.NDArray[np.float64]
     #: The tables per row with their zero columns left out (for :func:`frame_fields`),
     #: and every weight 0.0 (OCULUS_VISEMES, arkit_names): templates, copied, never
     #: handed out.
@@ -149,12 +229,14 @@ class Sparse:
     """One row's Oculus and ARKit tables without the columns that are 0 in both of
     their profiles (an all-zero column's weight is 0.0 at every openness, exactly).
 
-    ``oculus``: (name, low, high) in OCULUS_VISEMES order; ``arkit``: (name, base, gain)
-    in ``arkit_names`` order, ``mouthClose`` and ``jawOpen`` always included, at the
-    positions ``arkit_close_jaw`` (None: the table has not both).
+    ``oculus``: (name, low, high) of OCULUS_CONSONANTS; ``vowel``: the vowel mass's
+    (low, high), None if both are 0; ``arkit``: (name, base, gain) of the non-width
+    shapes in ``arkit_names`` order, ``mouthClose`` and ``jawOpen`` always included, at
+    the positions ``arkit_close_jaw`` (None: the table has not both).
     """
 
     oculus: tuple[tuple[str, float, float], ...]
+    vowel: tuple[float, float] | None
     arkit: tuple[tuple[str, float, float], ...]
     arkit_close_jaw: tuple[int, int] | None
 
@@ -175,14 +257,66 @@ def _rows(name: str, classes: Mapping[str, Any]) -> None:
         raise _bad(name, f"rows missing {missing}, unknown {extra}")
 
 
-def _profile(name: str, row: str, prof: Mapping[str, float]) -> tuple[float, ...]:
-    unknown = [v for v in prof if v not in OCULUS_VISEMES]
+def _profile(
+    name: str, row: str, prof: Mapping[str, float], columns: tuple[str, ...]
+) -> tuple[float, ...]:
+    unknown = [v for v in prof if v not in columns]
     if unknown:
-        raise _bad(name, f"{row}: unknown visemes {unknown}")
-    vec = tuple(float(prof.get(v, 0.0)) for v in OCULUS_VISEMES)
+        raise _bad(name, f"{row}: unknown columns {unknown}, not in {columns}")
+    vec = tuple(float(prof.get(v, 0.0)) for v in columns)
     if min(vec) < 0 or abs(sum(vec) - 1.0) > PROFILE_SUM_TOL:
         raise _bad(name, f"{row}: weights must be ≥ 0 and sum to 1, got {dict(prof)}")
     return vec
+
+
+def _vowel_anchors(
+    f: str, vw: Mapping[str, Any]
+) -> tuple[tuple[float, ...], tuple[tuple[float, ...], ...], tuple[tuple[float, ...], ...]]:
+    if tuple(vw["visemes"]) != OCULUS_VOWELS:
+        raise _bad(f, f"vowels.visemes {vw['visemes']} != {OCULUS_VOWELS}")
+    anchors = vw["anchors"]
+    forms = tuple(float(a["form"]) for a in anchors)
+    if (
+        len(forms) < 2
+        or forms[0] != -1.0
+        or forms[-1] != 1.0
+        or 0.0 not in forms
+        or any(b <= a for a, b in itertools.pairwise(forms))
+    ):
+        raise _bad(f, f"vowel anchor forms must rise from -1 through 0 to 1, got {forms}")
+    low, high = [], []
+    for a in anchors:
+        where = f"vowels at form {a['form']}"
+        for prof in (a["low"], a["high"]):
+            shown = {v for v, w in prof.items() if w}
+            spread_shown = a["form"] <= 0 and shown & SPREAD_VOWELS
+            if spread_shown or (a["form"] >= 0 and shown & ROUNDED_VOWELS):
+                raise _bad(f, f"{where}: a rounded form weighs no E/ih, a spread one no oh/ou")
+        low.append(_profile(f, where, a["low"], OCULUS_VOWELS))
+        high.append(_profile(f, where, a["high"], OCULUS_VOWELS))
+    return forms, tuple(low), tuple(high)
+
+
+def _arkit_entries(
+    f: str, row: str, entries: Mapping[str, Any], names: tuple[str, ...], symmetric: set[str]
+) -> dict[str, Any]:
+    """``entries`` with the symmetric names given as their Left and Right shapes."""
+    out: dict[str, Any] = {}
+    for k, v in entries.items():
+        targets = [k + "Left", k + "Right"] if k in symmetric else [k]
+        if any(t not in names for t in targets):
+            raise _bad(f, f"{row}: unknown blendshape {k!r}")
+        for t in targets:
+            out[t] = v
+    return out
+
+
+def _form_table(f: str, l2: Mapping[str, Any]) -> dict[str, float]:
+    _rows(f, l2["classes"])
+    form = {r: float(v) for r, v in l2["classes"].items()}
+    if any(not -1.0 <= v <= 1.0 or round(v, WEIGHT_DECIMALS) != v for v in form.values()):
+        raise _bad(f, f"mouth forms must be in [-1, 1] with {WEIGHT_DECIMALS} decimals, got {form}")
+    return form
 
 
 @cache
@@ -193,9 +327,13 @@ def tables() -> Tables:
     if tuple(oc["visemes"]) != OCULUS_VISEMES:
         raise _bad(f, f"visemes {oc['visemes']} != {OCULUS_VISEMES}")
     _rows(f, oc["classes"])
+    columns = (*OCULUS_CONSONANTS, VOWEL)
     oculus = {
-        r: (_profile(f, r, c["low"]), _profile(f, r, c["high"])) for r, c in oc["classes"].items()
+        r: (_profile(f, r, c["low"], columns), _profile(f, r, c["high"], columns))
+        for r, c in oc["classes"].items()
     }
+    vowel_forms, vowel_low, vowel_high = _vowel_anchors(f, oc["vowels"])
+    vowel_span = tuple(b - a for a, b in itertools.pairwise(vowel_forms))
 
     f = DATA_FILES["rhubarb"]
     rh = _load(f)
@@ -212,51 +350,93 @@ def tables() -> Tables:
     pb = dict(rh["preston_blair"]["names"])
     if sorted(pb) != sorted(RHUBARB_SHAPES):
         raise _bad(f, f"preston_blair names must cover {RHUBARB_SHAPES}")
+    rf = rh["form"]
+    keep = frozenset(rf["keep"])
+    rounded = tuple((float(e["at_most"]), str(e["shape"])) for e in rf["rounded"])
+    unrounded = frozenset(rf["unrounded"]["shapes"])
+    unrounded_row = str(rf["unrounded"]["row"])
+    used = {s for _, s in rounded} | keep | unrounded
+    if (
+        not used <= set(RHUBARB_SHAPES)
+        or [a for a, _ in rounded] != sorted({a for a, _ in rounded})
+        or any(a >= 0 for a, _ in rounded)
+        or unrounded_row not in by_key
+        or {*by_key[unrounded_row], wide.get(unrounded_row, "X")} & unrounded
+    ):
+        raise _bad(f, f"form: shapes of {RHUBARB_SHAPES}, at_most rising below 0, got {rf}")
 
     f = DATA_FILES["arkit"]
     ar = _load(f)
     names = tuple(ar["blendshapes"])
     symmetric = set(ar["symmetric"])
     _rows(f, ar["classes"])
+    opening = _arkit_entries(f, "opening", ar["opening"], names, symmetric)
+    width: dict[str, Width] = {}
+    for side, sign in ARKIT_SIDES.items():
+        for name, e in _arkit_entries(f, side, ar["form"][side], names, symmetric).items():
+            start, (base, gain) = float(e["from"]), e["weight"]
+            if not 0.0 <= start < 1.0 or name in width:
+                raise _bad(f, f"form.{side}.{name}: from in [0, 1), one side only, got {e}")
+            width[name] = Width(name, sign, start, 1.0 - start, float(base), float(gain))
     arkit: dict[str, tuple[tuple[float, float], ...]] = {}
     for r, c in ar["classes"].items():
-        entries: dict[str, tuple[float, float]] = {}
-        for k, (base, gain) in c.items():
-            targets = [k + "Left", k + "Right"] if k in symmetric else [k]
-            if any(t not in names for t in targets):
-                raise _bad(f, f"{r}: unknown blendshape {k!r}")
-            for t in targets:
-                entries[t] = (float(base), float(gain))
-        arkit[r] = tuple(entries.get(n, (0.0, 0.0)) for n in names)
+        entries = {**opening, **_arkit_entries(f, r, c, names, symmetric)}
+        if set(entries) & set(width):
+            both = sorted(set(entries) & set(width))
+            raise _bad(f, f"{r}: the width shapes {both} come from the form, not the class")
+        arkit[r] = tuple(
+            (float(entries[n][0]), float(entries[n][1])) if n in entries else (0.0, 0.0)
+            for n in names
+        )
 
-    f = DATA_FILES["live2d"]
-    l2 = _load(f)
-    _rows(f, l2["classes"])
-    form = {r: float(v) for r, v in l2["classes"].items()}
-    if any(not -1.0 <= v <= 1.0 for v in form.values()):
-        raise _bad(f, f"mouth forms must be in [-1, 1], got {form}")
+    form = _form_table(DATA_FILES["live2d"], l2 := _load(DATA_FILES["live2d"]))
 
     close_jaw = (
         (names.index("mouthClose"), names.index("jawOpen"))
         if "mouthClose" in names and "jawOpen" in names
         else None
     )
+    if close_jaw is not None and {names[i] for i in close_jaw} & set(width):
+        raise _bad(DATA_FILES["arkit"], "mouthClose and jawOpen are not width shapes")
+    no_width = Width("", 0, 0.0, 1.0, 0.0, 0.0)
+    per_name = [width.get(n, no_width) for n in names]
     return Tables(
         oculus=oculus,
+        vowel_forms=vowel_forms,
+        vowel_span=vowel_span,
+        vowel_low=vowel_low,
+        vowel_high=vowel_high,
         rhubarb_by_key=by_key,
         rhubarb_wide=wide,
         wide_lip_height=float(rh["wide_lip_height"]),
+        rhubarb_keep=keep,
+        rhubarb_rounded=rounded,
+        rhubarb_unrounded=unrounded,
+        rhubarb_unrounded_row=unrounded_row,
         preston_blair=pb,
         arkit_names=names,
         arkit=arkit,
+        arkit_rounded=tuple(width[n] for n in names if n in width and width[n].side < 0),
+        arkit_spread=tuple(width[n] for n in names if n in width and width[n].side > 0),
         arkit_close_jaw=close_jaw,
         live2d_open=str(l2["open_parameter"]),
         live2d_form=str(l2["form_parameter"]),
         form=form,
-        oculus_low=np.array([oculus[r][0] for r in ROWS]),
-        oculus_high=np.array([oculus[r][1] for r in ROWS]),
+        oculus_low=np.array([oculus[r][0][:-1] for r in ROWS]),
+        oculus_high=np.array([oculus[r][1][:-1] for r in ROWS]),
+        vowel_mass_low=np.array([oculus[r][0][-1] for r in ROWS]),
+        vowel_mass_high=np.array([oculus[r][1][-1] for r in ROWS]),
+        vowel_forms_array=np.array(vowel_forms),
+        vowel_span_array=np.array(vowel_span),
+        vowel_low_array=np.array(vowel_low),
+        vowel_high_array=np.array(vowel_high),
         arkit_base=np.array([[b for b, _ in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
         arkit_gain=np.array([[g for _, g in arkit[r]] for r in ROWS]).reshape(len(ROWS), -1),
+        arkit_side=np.array([w.side for w in per_name], dtype=np.float64),
+        arkit_start=np.array([w.start for w in per_name]),
+        arkit_span=np.array([w.span for w in per_name]),
+        arkit_wbase=np.array([w.base for w in per_name]),
+        arkit_wgain=np.array([w.gain for w in per_name]),
         sparse={r: _sparse(oculus[r], arkit[r], names, close_jaw) for r in ROWS},
         oculus_zero=dict.fromkeys(OCULUS_VISEMES, 0.0),
         arkit_zero=dict.fromkeys(names, 0.0),
@@ -271,12 +451,15 @@ def _sparse(
 ) -> Sparse:
     low, high = oculus
     oc = tuple(
-        (n, a, b) for n, a, b in zip(OCULUS_VISEMES, low, high, strict=True) if a != 0 or b != 0
+        (n, a, b)
+        for n, a, b in zip(OCULUS_CONSONANTS, low[:-1], high[:-1], strict=True)
+        if a != 0 or b != 0
     )
+    vowel = (low[-1], high[-1]) if low[-1] != 0 or high[-1] != 0 else None
     keep = [i for i, (b, g) in enumerate(arkit) if b != 0 or g != 0 or i in (close_jaw or ())]
     ar = tuple((names[i], *arkit[i]) for i in keep)
     cj = None if close_jaw is None else (keep.index(close_jaw[0]), keep.index(close_jaw[1]))
-    return Sparse(oculus=oc, arkit=ar, arkit_close_jaw=cj)
+    return Sparse(oculus=oc, vowel=vowel, arkit=ar, arkit_close_jaw=cj)
 
 
 def parse_outputs(names: Iterable[str]) -> frozenset[str]:
@@ -301,6 +484,19 @@ def _check(viseme: str | None, key: int, lip_height: float) -> tuple[str, int, f
     return (viseme if viseme is not None else UNCLASSIFIED), int(key), min(1.0, max(0.0, h))
 
 
+def check_form(form: float | None) -> float | None:
+    """The form the sets use: clipped to [−1, 1], rounded to :data:`WEIGHT_DECIMALS`
+    (−0.0 as 0.0), or None; a value that is not a finite number → InvalidInput naming it."""
+    if form is None:
+        return None
+    if type(form) is not float and (isinstance(form, bool) or not isinstance(form, numbers.Real)):
+        raise InvalidInput(f"mouth_form={form!r} is not a number")
+    x = float(form)
+    if not math.isfinite(x):
+        raise InvalidInput(f"mouth_form={form!r} is not finite")
+    return round(min(1.0, max(-1.0, x)), WEIGHT_DECIMALS) + 0.0
+
+
 def openness(key: int, lip_height: float) -> float:
     """How open the mouth is, 0..1: the key image and the lip height blended (:data:`KEY_BLEND`)."""
     return KEY_BLEND * key / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * lip_height
@@ -313,36 +509,67 @@ _KEY_OPEN: Final[tuple[float, ...]] = tuple(KEY_BLEND * k / (len(KEYS) - 1) for 
 _LIP_OPEN: Final = 1.0 - KEY_BLEND
 
 
-# The unchecked forms (row and key from _check, h clipped), shared by frame_fields, which
-# checks its arguments once for all the sets.  They compute the weights of a row's nonzero
-# columns only (Tables.sparse) and start from dicts of 0.0 for the others; this gives
-# what the whole vectors give, exactly: an all-zero column's weight is
-# (1 − o) · 0 + o · 0 = 0.0 (o in [0, 1]), which rounds to 0.0, adds nothing to the sum of
-# the weights and is never the largest (the weights sum to 1).
-def _oculus(row: str, key: int, h: float) -> dict[str, float]:
+# The unchecked forms (row and key from _check, h clipped, f from check_form or the
+# row's), shared by frame_fields, which checks its arguments once for all the sets.  They
+# compute the weights of a row's nonzero columns only (Tables.sparse) and start from
+# dicts of 0.0 for the others; this gives what the whole vectors of frame_fields_many
+# give, exactly: an all-zero column's weight is (1 − o) · 0 + o · 0 = 0.0 (o in [0, 1]),
+# which rounds to 0.0, adds nothing to the sum of the weights and is never the largest
+# (the weights sum to 1).  Each float is computed by the same operations, in the same
+# order, as there.
+def _vowel_profile(o: float, f: float) -> list[float]:
+    """The share of each vowel viseme (OCULUS_VOWELS) at openness ``o`` and form ``f``."""
+    t = tables()
+    forms = t.vowel_forms
+    i = min(max(bisect_right(forms, f) - 1, 0), len(forms) - 2)
+    x = (f - forms[i]) / t.vowel_span[i]
+    u = 1.0 - x
+    c = 1.0 - o
+    la, ha, lb, hb = t.vowel_low[i], t.vowel_high[i], t.vowel_low[i + 1], t.vowel_high[i + 1]
+    return [
+        u * (c * a + o * b) + x * (c * a2 + o * b2)
+        for a, b, a2, b2 in zip(la, ha, lb, hb, strict=True)
+    ]
+
+
+def _oculus(row: str, key: int, h: float, f: float) -> dict[str, float]:
     o = _KEY_OPEN[key] + _LIP_OPEN * h
     c = 1.0 - o
     t = tables()
-    cols = t.sparse[row].oculus
+    sp = t.sparse[row]
     # Rounded to WEIGHT_DECIMALS, the rounding residue onto the (first) largest weight.
-    r = [round(c * a + o * b, WEIGHT_DECIMALS) for _, a, b in cols]
+    names = [name for name, _, _ in sp.oculus]
+    r = [round(c * a + o * b, WEIGHT_DECIMALS) for _, a, b in sp.oculus]
+    if sp.vowel is not None:
+        mass = c * sp.vowel[0] + o * sp.vowel[1]
+        names += OCULUS_VOWELS
+        r += [round(mass * p, WEIGHT_DECIMALS) for p in _vowel_profile(o, f)]
     top = max(r)
     i = r.index(top)
     r[i] = round(top + (1.0 - sum(r)), WEIGHT_DECIMALS)
     out = t.oculus_zero.copy()
-    for (name, _, _), w in zip(cols, r, strict=True):
+    for name, w in zip(names, r, strict=True):
         out[name] = w
     return out
 
 
-def _rhubarb(row: str, key: int, h: float) -> str:
+def _rhubarb(row: str, key: int, h: float, f: float) -> str:
     t = tables()
     if key == KEYS[-1] and h >= t.wide_lip_height and row in t.rhubarb_wide:
-        return t.rhubarb_wide[row]
-    return t.rhubarb_by_key[row][key]
+        shape = t.rhubarb_wide[row]
+    else:
+        shape = t.rhubarb_by_key[row][key]
+    if shape in t.rhubarb_keep:
+        return shape
+    for at_most, rounded in t.rhubarb_rounded:
+        if f <= at_most:
+            return rounded
+    if shape in t.rhubarb_unrounded:
+        return _rhubarb(t.rhubarb_unrounded_row, key, h, 0.0)
+    return shape
 
 
-def _arkit(row: str, key: int, h: float) -> dict[str, float]:
+def _arkit(row: str, key: int, h: float, f: float) -> dict[str, float]:
     o = _KEY_OPEN[key] + _LIP_OPEN * h
     t = tables()
     sp = t.sparse[row]
@@ -355,39 +582,64 @@ def _arkit(row: str, key: int, h: float) -> dict[str, float]:
     out = t.arkit_zero.copy()
     for (name, _, _), v in zip(sp.arkit, w, strict=True):
         out[name] = round(v, WEIGHT_DECIMALS)
+    # The width: one side's shapes (the other side's are 0), ramped by the form's amount.
+    amount, width = (-f, t.arkit_rounded) if f < 0.0 else (f, t.arkit_spread)
+    for s in width:
+        ramp = (amount - s.start) / s.span
+        if ramp > 0.0:
+            v = ramp * (s.base + s.gain * o)
+            out[s.name] = round(0.0 if v <= 0.0 else (1.0 if v > 1.0 else v), WEIGHT_DECIMALS)
     return out
 
 
-def oculus_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+def _row_form(row: str, form: float | None) -> float:
+    return tables().form[row] if form is None else form
+
+
+def oculus_weights(
+    viseme: str | None, key: int, lip_height: float, form: float | None = None
+) -> dict[str, float]:
     """The 15 Oculus/OpenXR viseme weights (all names, in OCULUS_VISEMES order; sum 1)."""
+    fq = check_form(form)
     row, key, h = _check(viseme, key, lip_height)
-    return _oculus(row, key, h)
+    return _oculus(row, key, h, _row_form(row, fq))
 
 
-def rhubarb_shape(viseme: str | None, key: int, lip_height: float) -> str:
+def rhubarb_shape(
+    viseme: str | None, key: int, lip_height: float, form: float | None = None
+) -> str:
     """The Rhubarb / Preston Blair mouth shape letter, ``"A"`` .. ``"H"`` or ``"X"``."""
+    fq = check_form(form)
     row, key, h = _check(viseme, key, lip_height)
-    return _rhubarb(row, key, h)
+    return _rhubarb(row, key, h, _row_form(row, fq))
 
 
-def arkit_weights(viseme: str | None, key: int, lip_height: float) -> dict[str, float]:
+def arkit_weights(
+    viseme: str | None, key: int, lip_height: float, form: float | None = None
+) -> dict[str, float]:
     """ARKit mouth blendshape weights 0..1, every name of the table, mouthClose ≤ jawOpen."""
+    fq = check_form(form)
     row, key, h = _check(viseme, key, lip_height)
-    return _arkit(row, key, h)
+    return _arkit(row, key, h, _row_form(row, fq))
 
 
-def mouth_form(viseme: str | None, key: int = 0, lip_height: float = 0.0) -> float:
-    """−1 (most rounded) … +1 (most spread), Live2D ``ParamMouthForm``; 0 unclassified."""
+def mouth_form(
+    viseme: str | None, key: int = 0, lip_height: float = 0.0, form: float | None = None
+) -> float:
+    """−1 (most rounded) … +1 (most spread), Live2D ``ParamMouthForm``: ``form`` (checked,
+    clipped, rounded), or without one the class's (0 unclassified)."""
+    fq = check_form(form)
     row, _, _ = _check(viseme, key, lip_height)
-    return tables().form[row]
+    return _row_form(row, fq)
 
 
-#: :func:`frame_fields`' results by (viseme, key, lip height, outputs).  Frames repeat (a
-#: pause is ``("silent", 0, 0.0)`` frame after frame, and the lip height has 4 decimals),
-#: so many a frame's fields are a copy.  Shared by every session (the tables are), and
-#: bounded: emptied when it holds MEMO_SIZE results (about 1.7 KB each with every output,
-#: measured with tracemalloc: under 2 MB a process).
-_memo: dict[tuple[str | None, int, float, frozenset[str]], dict[str, Any]] = {}
+#: :func:`frame_fields`' results by (viseme, key, lip height, form, outputs), the form as
+#: :func:`check_form` gives it (the sets are computed from that).  Frames repeat (a pause
+#: is ``("silent", 0, 0.0, None)`` frame after frame, and the lip height and the form
+#: have 4 decimals), so many a frame's fields are a copy.  Shared by every session (the
+#: tables are), and bounded: emptied when it holds MEMO_SIZE results (about 1.7 KB each
+#: with every output, measured with tracemalloc: under 2 MB a process).
+_memo: dict[tuple[str | None, int, float, float | None, frozenset[str]], dict[str, Any]] = {}
 MEMO_SIZE: Final = 1024
 #: The fields whose values are dicts (copied too: a caller may change what it is given).
 _DICT_FIELDS: Final = ("oculus", "arkit", "live2d")
@@ -407,7 +659,11 @@ def _copied(fields: dict[str, Any]) -> dict[str, Any]:
 
 
 def frame_fields(
-    viseme: str | None, key: int, lip_height: float, outputs: frozenset[str]
+    viseme: str | None,
+    key: int,
+    lip_height: float,
+    outputs: frozenset[str],
+    form: float | None = None,
 ) -> dict[str, Any]:
     """The JSON fields to add to one frame for the requested ``outputs``.
 
@@ -417,6 +673,8 @@ def frame_fields(
         lip_height: 0..1 (clipped; must be finite).
         outputs: a subset of :data:`OUTPUTS`; ``key`` and ``lip_height`` add nothing
             (they are frame fields already).
+        form: the heard mouth form, −1 rounded … +1 spread (clipped, rounded to
+            :data:`WEIGHT_DECIMALS`; must be finite), or ``None``: the class's form.
 
     Returns:
         ``{"viseme": ..., "oculus": {...}, "rhubarb": "A", "arkit": {...},
@@ -424,8 +682,10 @@ def frame_fields(
         The caller merges it into the frame dict.
 
     Raises:
-        InvalidInput: an unknown output, viseme or key, or a non-finite lip height.
+        InvalidInput: an unknown output, viseme or key, a non-finite lip height or a
+        form that is not a finite number.
     """
+    fq = check_form(form)
     # Remembered for arguments of exactly these types only, so that an equal memo key
     # means equal arguments (True == 1 and 1 == 1.0; numpy scalars give numpy floats).
     memo_key = None
@@ -435,27 +695,28 @@ def frame_fields(
         and type(outputs) is frozenset
         and (viseme is None or type(viseme) is str)
     ):
-        memo_key = (viseme, key, lip_height, outputs)
+        memo_key = (viseme, key, lip_height, fq, outputs)
         known = _memo.get(memo_key)
         if known is not None:
             return _copied(known)
     if not outputs <= DEFAULT_OUTPUTS:
         raise InvalidInput(f"outputs {sorted(outputs - DEFAULT_OUTPUTS)} not in {OUTPUTS}")
     row, key, h = _check(viseme, key, lip_height)
+    t = tables()
+    f = t.form[row] if fq is None else fq
     out: dict[str, Any] = {}
     if "viseme" in outputs:
         out["viseme"] = viseme
     if "oculus" in outputs:
-        out["oculus"] = _oculus(row, key, h)
+        out["oculus"] = _oculus(row, key, h, f)
     if "rhubarb" in outputs:
-        out["rhubarb"] = _rhubarb(row, key, h)
+        out["rhubarb"] = _rhubarb(row, key, h, f)
     if "arkit" in outputs:
-        out["arkit"] = _arkit(row, key, h)
+        out["arkit"] = _arkit(row, key, h, f)
     if "mouth_form" in outputs:
-        out["mouth_form"] = tables().form[row]
+        out["mouth_form"] = f
     if "live2d" in outputs:
-        t = tables()
-        out["live2d"] = {t.live2d_open: round(h, WEIGHT_DECIMALS), t.live2d_form: t.form[row]}
+        out["live2d"] = {t.live2d_open: round(h, WEIGHT_DECIMALS), t.live2d_form: f}
     if memo_key is None:
         return out
     if len(_memo) >= MEMO_SIZE:
@@ -488,33 +749,64 @@ def _round_many(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return out
 
 
+def _frame_item(item: Sequence[Any]) -> tuple[str, int, float, float | None]:
+    """One item of :func:`frame_fields_many` checked: (row, key, lip height, form)."""
+    if len(item) == 3:
+        v, k, h = item
+        fq = None
+    elif len(item) == 4:
+        v, k, h, form = item
+        fq = check_form(form)
+    else:
+        raise InvalidInput(f"a frame is (viseme, key, lip_height[, form]), got {item!r:.80}")
+    row, k, h = _check(v, k, h)
+    return row, k, h, fq
+
+
 def frame_fields_many(
-    frames: Sequence[tuple[str | None, int, float]], outputs: frozenset[str]
+    frames: Sequence[tuple[str | None, int, float] | tuple[str | None, int, float, float | None]],
+    outputs: frozenset[str],
 ) -> list[dict[str, Any]]:
-    """:func:`frame_fields` for many ``(viseme, key, lip_height)`` at once: the same
-    dicts (the same floats, bit for bit), with the Oculus and ARKit weights computed as
-    arrays over all the frames (tested against :func:`frame_fields`)."""
+    """:func:`frame_fields` for many ``(viseme, key, lip_height)`` or ``(viseme, key,
+    lip_height, form)`` at once: the same dicts (the same floats, bit for bit), with the
+    Oculus and ARKit weights computed as arrays over all the frames (tested against
+    :func:`frame_fields`)."""
     unknown = sorted(outputs - DEFAULT_OUTPUTS)
     if unknown:
         raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
-    checked = [_check(v, k, h) for v, k, h in frames]
+    checked = [_frame_item(item) for item in frames]
     if not checked:
         return []
     t = tables()
     n = len(checked)
-    rows = np.array([_ROW_INDEX[r] for r, _, _ in checked], dtype=np.int64)
-    keys = np.array([k for _, k, _ in checked], dtype=np.float64)
-    hs = np.array([h for _, _, h in checked], dtype=np.float64)
+    rows = np.array([_ROW_INDEX[r] for r, _, _, _ in checked], dtype=np.int64)
+    keys = np.array([k for _, k, _, _ in checked], dtype=np.float64)
+    hs = np.array([h for _, _, h, _ in checked], dtype=np.float64)
+    forms = [t.form[r] if fq is None else fq for r, _, _, fq in checked]
+    fs = np.array(forms, dtype=np.float64)[:, None]
     # openness(): KEY_BLEND · key / 2 + (1 − KEY_BLEND) · h, in the same order of operations
     o = (KEY_BLEND * keys / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * hs)[:, None]
+    c = 1.0 - o
     cols: list[list[Any]] = []
     names: list[str] = []
     if "viseme" in outputs:
         names.append("viseme")
-        cols.append([v for v, _, _ in frames])
+        cols.append([item[0] for item in frames])
     if "oculus" in outputs:
-        r = _round_many((1.0 - o) * t.oculus_low[rows] + o * t.oculus_high[rows])
-        # _round_to_one: the residue of the (left-to-right) sum onto the first largest
+        # _vowel_profile: the anchor segment of each form, its position in it, the blend
+        vf = t.vowel_forms_array
+        seg = np.clip(np.searchsorted(vf, fs[:, 0], side="right") - 1, 0, len(vf) - 2)
+        x = ((fs[:, 0] - vf[seg]) / t.vowel_span_array[seg])[:, None]
+        u = 1.0 - x
+        lo, hi = t.vowel_low_array, t.vowel_high_array
+        share = u * (c * lo[seg] + o * hi[seg]) + x * (c * lo[seg + 1] + o * hi[seg + 1])
+        mass = c[:, 0] * t.vowel_mass_low[rows] + o[:, 0] * t.vowel_mass_high[rows]
+        r = _round_many(
+            np.concatenate(
+                [c * t.oculus_low[rows] + o * t.oculus_high[rows], mass[:, None] * share], axis=1
+            )
+        )
+        # the residue of the (left-to-right) sum onto the first largest
         top = np.argmax(r, axis=1)
         at = np.arange(n)
         r[at, top] = _round_many(r[at, top] + (1.0 - np.cumsum(r, axis=1)[:, -1]))
@@ -522,24 +814,37 @@ def frame_fields_many(
         cols.append([dict(zip(OCULUS_VISEMES, w, strict=True)) for w in r.tolist()])
     if "rhubarb" in outputs:
         names.append("rhubarb")
-        cols.append([_rhubarb(row, k, h) for row, k, h in checked])
+        cols.append(
+            [_rhubarb(row, k, h, f) for (row, k, h, _), f in zip(checked, forms, strict=True)]
+        )
     if "arkit" in outputs:
         w = t.arkit_base[rows] + t.arkit_gain[rows] * o
         w = np.where(w <= 0.0, 0.0, np.where(w > 1.0, 1.0, w))
         if t.arkit_close_jaw is not None:
             close, jaw = t.arkit_close_jaw
             w[:, close] = np.where(w[:, jaw] < w[:, close], w[:, jaw], w[:, close])
+        # _arkit's width: the amount of each shape's side (0 for the other side's and
+        # the non-width shapes), ramped, times its weight at this openness, clipped
+        side = t.arkit_side
+        amount = np.where(
+            side < 0, np.where(fs < 0.0, -fs, 0.0), np.where((side > 0) & (fs > 0.0), fs, 0.0)
+        )
+        ramp = (amount - t.arkit_start) / t.arkit_span
+        ramp = np.where(ramp > 0.0, ramp, 0.0)
+        v = ramp * (t.arkit_wbase + t.arkit_wgain * o)
+        v = np.where(v <= 0.0, 0.0, np.where(v > 1.0, 1.0, v))
+        w = np.where(side != 0, v, w)
         names.append("arkit")
         cols.append([dict(zip(t.arkit_names, v, strict=True)) for v in _round_many(w).tolist()])
     if "mouth_form" in outputs:
         names.append("mouth_form")
-        cols.append([t.form[row] for row, _, _ in checked])
+        cols.append(forms)
     if "live2d" in outputs:
         names.append("live2d")
         cols.append(
             [
-                {t.live2d_open: v, t.live2d_form: t.form[row]}
-                for (row, _, _), v in zip(checked, _round_many(hs).tolist(), strict=True)
+                {t.live2d_open: v, t.live2d_form: f}
+                for f, v in zip(forms, _round_many(hs).tolist(), strict=True)
             ]
         )
     if not names:

@@ -13,9 +13,15 @@ VOICE_CLASSES = [v for v in sets.VISEMES if v != "silent"]
 
 
 def make_result(
-    n: int = 120, fps: int = 24, seed: int = 1, classes: bool = True, extra_s: float = 0.013
+    n: int = 120,
+    fps: int = 24,
+    seed: int = 1,
+    classes: bool = True,
+    extra_s: float = 0.013,
+    forms: bool = False,
 ) -> dict[str, Any]:
-    """An analyze JSON (as AnalysisResult.to_json makes it) with runs of random states."""
+    """An analyze JSON (as AnalysisResult.to_json makes it) with runs of random states;
+    with ``forms`` each frame has a heard ``mouth_form`` too (−1 .. 1, or null: none)."""
     rng = random.Random(seed)
     rate = 16000
     frames: list[dict[str, Any]] = []
@@ -38,6 +44,9 @@ def make_result(
                 f["viseme"] = viseme
             frames.append(f)
     frames = frames[:n]
+    if forms:  # drawn after the frames, so that the frames are those without forms
+        for f in frames:
+            f["mouth_form"] = None if rng.random() < 0.1 else round(rng.uniform(-1.0, 1.0), 4)
     duration = n / fps + extra_s
     return {
         "version": 1,
@@ -52,10 +61,20 @@ def make_result(
     }
 
 
-@pytest.fixture(params=[(24, True), (30, False), (60, True), (12, True)], ids=lambda p: f"{p}")
+@pytest.fixture(
+    params=[
+        (24, True, False),
+        (30, False, False),
+        (60, True, False),
+        (12, True, False),
+        (24, True, True),
+        (30, False, True),
+    ],
+    ids=lambda p: f"{p}",
+)
 def result(request: pytest.FixtureRequest) -> dict[str, Any]:
-    fps, classes = request.param
-    return make_result(n=3 * fps, fps=fps, seed=fps, classes=classes)
+    fps, classes, forms = request.param
+    return make_result(n=3 * fps, fps=fps, seed=fps, classes=classes, forms=forms)
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """Every export read back by an independent parser: the frames and cues survive.
 
 Expected values are derived from the input frames (frame i starts at i/fps s, its
-Rhubarb shape is :func:`sets.rhubarb_shape` of its class, key and lip height), never
+Rhubarb shape is :func:`sets.rhubarb_shape` of its class, key, lip height and mouth form), never
 copied from a writer's output.
 """
 
@@ -31,7 +31,7 @@ TRICKY_PATH = '/tmp/dïalog "take" 2 & <b>\\\'s\tfile\u2028.wav'
 
 
 def shape_of(f: dict[str, Any]) -> str:
-    return sets.rhubarb_shape(f.get("viseme"), f["key"], f["lip_height"])
+    return sets.rhubarb_shape(f.get("viseme"), f["key"], f["lip_height"], f.get("mouth_form"))
 
 
 def inside(result: dict[str, Any]) -> list[dict[str, Any]]:
@@ -311,10 +311,40 @@ def test_json_is_the_analyze_json_with_the_sets(result: dict[str, Any]) -> None:
         k: v for k, v in result.items() if k != "frames"
     }
     for got, f in zip(doc["frames"], result["frames"], strict=True):
-        assert {k: got[k] for k in f} == f  # kept as they were
-        fields = sets.frame_fields(f.get("viseme"), f["key"], f["lip_height"], sets.DEFAULT_OUTPUTS)
+        # kept as they were (a null mouth_form, no heard form, becomes the class's)
+        assert {k: got[k] for k in f if f[k] is not None or k != "mouth_form"} == {
+            k: v for k, v in f.items() if v is not None or k != "mouth_form"
+        }
+        form = f.get("mouth_form")
+        fields = sets.frame_fields(
+            f.get("viseme"), f["key"], f["lip_height"], sets.DEFAULT_OUTPUTS, form
+        )
         assert {k: got[k] for k in fields} == fields
+        if form is not None:
+            assert got["mouth_form"] == got["live2d"]["ParamMouthForm"] == form
     assert enrich(doc) == doc  # enriching twice changes nothing
+
+
+def test_the_sets_take_the_width_from_the_frames_mouth_form(make: Any) -> None:
+    """A frame's heard mouth_form, not its class, decides the width of every set
+    derived from it, in the JSON and in the cue formats (Rhubarb's shapes)."""
+    r = make(n=48, fps=24, seed=5)
+    rounded = dict(r, frames=[dict(f, mouth_form=-0.9) for f in r["frames"]])
+    spread = dict(r, frames=[dict(f, mouth_form=0.9) for f in r["frames"]])
+    for doc, gone in ((rounded, "mouthSmileLeft"), (spread, "mouthPucker")):
+        frames = json.loads(render(doc, "json", None)[0])["frames"]
+        assert all(f["arkit"][gone] == 0.0 for f in frames)
+        assert all(f["live2d"]["ParamMouthForm"] == doc["frames"][0]["mouth_form"] for f in frames)
+    tsv = render(rounded, "rhubarb-tsv", None)[0]
+    opened = [
+        f for f in r["frames"] if sets.rhubarb_shape(f["viseme"], f["key"], 0.5, 0.0) not in "AGX"
+    ]
+    assert opened and "F" in tsv and "E" not in tsv.split()
+    bad = dict(r, frames=[dict(f, mouth_form="round") for f in r["frames"]])
+    with pytest.raises(InvalidInput, match="mouth_form='round'"):
+        render(bad, "json", None)
+    with pytest.raises(InvalidInput, match="mouth_form='round'"):
+        render(bad, "rhubarb-tsv", None)
 
 
 def test_every_format_has_a_type_and_an_extension() -> None:

@@ -97,8 +97,9 @@ def enrich(result: Mapping[str, Any], outputs: Iterable[str] = sets.OUTPUTS) -> 
     Each frame keeps ``frame``, ``time``, ``sample`` and whatever else it has, except
     that ``key``, ``lip_height`` and ``viseme`` are kept only if in ``outputs``; the
     set fields the frame lacks are derived from its ``viseme`` (``None`` if absent),
-    ``key`` and ``lip_height``; fields it has are kept, so enriching twice changes
-    nothing.  The input is
+    ``key``, ``lip_height`` and ``mouth_form`` (the heard form; absent or ``None``: the
+    class's); fields it has are kept (a null ``mouth_form`` is derived), so enriching
+    twice changes nothing.  The input is
     not modified.
     """
     chosen = sets.parse_outputs(outputs)
@@ -110,10 +111,19 @@ def enrich(result: Mapping[str, Any], outputs: Iterable[str] = sets.OUTPUTS) -> 
         # Fields the engine already computed stay as they are (it derived them from
         # its own viseme label, which may not be in the frame); missing ones are
         # derived here from what the frame has.
-        missing = frozenset(o for o in chosen - sets.FRAME_OUTPUTS if o not in f)
+        # (a null mouth_form is no heard form: derived, the class's, like a missing one)
+        missing = frozenset(
+            o
+            for o in chosen - sets.FRAME_OUTPUTS
+            if o not in f or (o == "mouth_form" and f[o] is None)
+        )
         d = dict(f)
         if missing:
-            d.update(sets.frame_fields(f.get("viseme"), f["key"], f["lip_height"], missing))
+            d.update(
+                sets.frame_fields(
+                    f.get("viseme"), f["key"], f["lip_height"], missing, f.get("mouth_form")
+                )
+            )
         d = {k: v for k, v in d.items() if k not in dropped}
         frames.append(d)
     out = dict(result)

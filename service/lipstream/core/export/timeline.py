@@ -104,10 +104,13 @@ def frame_key(f: Mapping[str, Any]) -> int:
 
 
 def frame_shape(f: Mapping[str, Any]) -> str:
-    """The frame's Rhubarb shape: its ``rhubarb`` field, else derived by :mod:`sets`."""
+    """The frame's Rhubarb shape: its ``rhubarb`` field, else derived by :mod:`sets` (from
+    its class, key, lip height and mouth form)."""
     shape = f.get("rhubarb")
     if shape is None:
-        return sets.rhubarb_shape(f.get("viseme"), frame_key(f), f.get("lip_height", 0.0))
+        return sets.rhubarb_shape(
+            f.get("viseme"), frame_key(f), f.get("lip_height", 0.0), f.get("mouth_form")
+        )
     if shape not in sets.RHUBARB_SHAPES:
         raise InvalidInput(
             f"frames[{f.get('frame')}].rhubarb={shape!r} not in {sets.RHUBARB_SHAPES}"
