@@ -5,7 +5,7 @@
     <duration>1.01</duration>
   </metadata>
   <mouthCues>
-    <mouthCue start="0.00" end="0.13">E</mouthCue>
+    <mouthCue start="0.00" end="0.13">F</mouthCue>
     <mouthCue start="0.13" end="0.33">X</mouthCue>
     <mouthCue start="0.33" end="0.54">C</mouthCue>
     <mouthCue start="0.54" end="0.63">A</mouthCue>
