@@ -170,6 +170,10 @@ class Tables:
     vowel_span: tuple[float, ...]
     vowel_low: tuple[tuple[float, ...], ...]
     vowel_high: tuple[tuple[float, ...], ...]
+    #: The vowels weighed between anchor i and i + 1, and at anchor i alone (a form on
+    #: the anchor): the only ones :func:`frame_fields` computes.
+    vowel_between: tuple[tuple[VowelColumn, ...], ...]
+    vowel_at: tuple[tuple[VowelColumn, ...], ...]
     #: row → shape for key 0, 1, 2.
     rhubarb_by_key: Mapping[str, tuple[str, str, str]]
     #: row → shape replacing the key-2 shape when lip_height ≥ wide_lip_height.
@@ -191,6 +195,9 @@ class Tables:
     #: The width shapes, rounded ones and spread ones, in arkit_names order.
     arkit_rounded: tuple[Width, ...]
     arkit_spread: tuple[Width, ...]
+    #: The same as groups of one weight (a symmetric shape's Left and Right).
+    arkit_rounded_groups: tuple[WidthGroup, ...]
+    arkit_spread_groups: tuple[WidthGroup, ...]
     #: Indices of mouthClose and jawOpen in arkit_names (mouthClose ≤ jawOpen), if both.
     arkit_close_jaw: tuple[int, int] | None
     live2d_open: str
@@ -230,15 +237,23 @@ class Sparse:
     their profiles (an all-zero column's weight is 0.0 at every openness, exactly).
 
     ``oculus``: (name, low, high) of OCULUS_CONSONANTS; ``vowel``: the vowel mass's
-    (low, high), None if both are 0; ``arkit``: (name, base, gain) of the non-width
-    shapes in ``arkit_names`` order, ``mouthClose`` and ``jawOpen`` always included, at
-    the positions ``arkit_close_jaw`` (None: the table has not both).
+    (low, high), None if both are 0; ``arkit``: (names, base, gain) of the non-width
+    shapes, the names of one (base, gain) together (a symmetric shape's Left and Right
+    are one weight), ``mouthClose`` and ``jawOpen`` always included, each alone, at the
+    positions ``arkit_close_jaw`` (None: the table has not both).
     """
 
     oculus: tuple[tuple[str, float, float], ...]
     vowel: tuple[float, float] | None
-    arkit: tuple[tuple[str, float, float], ...]
+    arkit: tuple[tuple[tuple[str, ...], float, float], ...]
     arkit_close_jaw: tuple[int, int] | None
+
+
+#: A group of ARKit width shapes with one weight: (names, start, span, base, gain).
+WidthGroup = tuple[tuple[str, ...], float, float, float, float]
+#: The nonzero vowels of a span of the vowel anchors: (index in OCULUS_VOWELS, name, low
+#: and high at its first anchor, low and high at its last).
+VowelColumn = tuple[int, str, float, float, float, float]
 
 
 def _load(name: str) -> Any:
@@ -406,6 +421,12 @@ def tables() -> Tables:
         vowel_span=vowel_span,
         vowel_low=vowel_low,
         vowel_high=vowel_high,
+        vowel_between=tuple(
+            _vowel_columns(vowel_low, vowel_high, i, i + 1) for i in range(len(vowel_forms) - 1)
+        ),
+        vowel_at=tuple(
+            _vowel_columns(vowel_low, vowel_high, i, i) for i in range(len(vowel_forms))
+        ),
         rhubarb_by_key=by_key,
         rhubarb_wide=wide,
         wide_lip_height=float(rh["wide_lip_height"]),
@@ -418,6 +439,8 @@ def tables() -> Tables:
         arkit=arkit,
         arkit_rounded=tuple(width[n] for n in names if n in width and width[n].side < 0),
         arkit_spread=tuple(width[n] for n in names if n in width and width[n].side > 0),
+        arkit_rounded_groups=_width_groups(w for w in width.values() if w.side < 0),
+        arkit_spread_groups=_width_groups(w for w in width.values() if w.side > 0),
         arkit_close_jaw=close_jaw,
         live2d_open=str(l2["open_parameter"]),
         live2d_form=str(l2["form_parameter"]),
@@ -456,10 +479,35 @@ def _sparse(
         if a != 0 or b != 0
     )
     vowel = (low[-1], high[-1]) if low[-1] != 0 or high[-1] != 0 else None
-    keep = [i for i, (b, g) in enumerate(arkit) if b != 0 or g != 0 or i in (close_jaw or ())]
-    ar = tuple((names[i], *arkit[i]) for i in keep)
-    cj = None if close_jaw is None else (keep.index(close_jaw[0]), keep.index(close_jaw[1]))
+    alone = close_jaw or ()
+    groups: dict[tuple[Any, ...], list[str]] = {}
+    for i, (b, g) in enumerate(arkit):
+        if b != 0 or g != 0 or i in alone:
+            groups.setdefault((i,) if i in alone else (b, g), []).append(names[i])
+    ar = tuple((tuple(ns), *arkit[names.index(ns[0])]) for ns in groups.values())
+    cj = None
+    if close_jaw is not None:
+        cj = (list(groups).index((close_jaw[0],)), list(groups).index((close_jaw[1],)))
     return Sparse(oculus=oc, vowel=vowel, arkit=ar, arkit_close_jaw=cj)
+
+
+def _width_groups(width: Iterable[Width]) -> tuple[WidthGroup, ...]:
+    """The width shapes with the same side and parameters as one weight (Left, Right)."""
+    groups: dict[tuple[float, ...], list[str]] = {}
+    for w in width:
+        groups.setdefault((w.start, w.span, w.base, w.gain), []).append(w.name)
+    return tuple((tuple(ns), k[0], k[1], k[2], k[3]) for k, ns in groups.items())
+
+
+def _vowel_columns(
+    low: tuple[tuple[float, ...], ...], high: tuple[tuple[float, ...], ...], i: int, j: int
+) -> tuple[VowelColumn, ...]:
+    """The vowels weighed at anchor ``i`` or ``j`` (the others are 0.0 between them)."""
+    return tuple(
+        (k, v, low[i][k], high[i][k], low[j][k], high[j][k])
+        for k, v in enumerate(OCULUS_VOWELS)
+        if low[i][k] or high[i][k] or low[j][k] or high[j][k]
+    )
 
 
 def parse_outputs(names: Iterable[str]) -> frozenset[str]:
@@ -517,21 +565,6 @@ _LIP_OPEN: Final = 1.0 - KEY_BLEND
 # which rounds to 0.0, adds nothing to the sum of the weights and is never the largest
 # (the weights sum to 1).  Each float is computed by the same operations, in the same
 # order, as there.
-def _vowel_profile(o: float, f: float) -> list[float]:
-    """The share of each vowel viseme (OCULUS_VOWELS) at openness ``o`` and form ``f``."""
-    t = tables()
-    forms = t.vowel_forms
-    i = min(max(bisect_right(forms, f) - 1, 0), len(forms) - 2)
-    x = (f - forms[i]) / t.vowel_span[i]
-    u = 1.0 - x
-    c = 1.0 - o
-    la, ha, lb, hb = t.vowel_low[i], t.vowel_high[i], t.vowel_low[i + 1], t.vowel_high[i + 1]
-    return [
-        u * (c * a + o * b) + x * (c * a2 + o * b2)
-        for a, b, a2, b2 in zip(la, ha, lb, hb, strict=True)
-    ]
-
-
 def _oculus(row: str, key: int, h: float, f: float) -> dict[str, float]:
     o = _KEY_OPEN[key] + _LIP_OPEN * h
     c = 1.0 - o
@@ -542,8 +575,24 @@ def _oculus(row: str, key: int, h: float, f: float) -> dict[str, float]:
     r = [round(c * a + o * b, WEIGHT_DECIMALS) for _, a, b in sp.oculus]
     if sp.vowel is not None:
         mass = c * sp.vowel[0] + o * sp.vowel[1]
-        names += OCULUS_VOWELS
-        r += [round(mass * p, WEIGHT_DECIMALS) for p in _vowel_profile(o, f)]
+        # The vowel share at form f: between anchors i and i + 1, at x of the way,
+        # (1 − x) · (c · low_i + o · high_i) + x · (c · low_i+1 + o · high_i+1); on an
+        # anchor (x = 0) that is c · low_i + o · high_i exactly.  Vowels weighed at
+        # neither anchor are 0.0 (frame_fields_many computes them: 0.0 too).
+        forms = t.vowel_forms
+        i = min(max(bisect_right(forms, f) - 1, 0), len(forms) - 2)
+        x = (f - forms[i]) / t.vowel_span[i]
+        if x == 0.0:
+            for _, v, a, b, _, _ in t.vowel_at[i]:
+                names.append(v)
+                r.append(round(mass * (c * a + o * b), WEIGHT_DECIMALS))
+        else:
+            u = 1.0 - x
+            for _, v, a, b, a2, b2 in t.vowel_between[i]:
+                names.append(v)
+                r.append(
+                    round(mass * (u * (c * a + o * b) + x * (c * a2 + o * b2)), WEIGHT_DECIMALS)
+                )
     top = max(r)
     i = r.index(top)
     r[i] = round(top + (1.0 - sum(r)), WEIGHT_DECIMALS)
@@ -580,15 +629,21 @@ def _arkit(row: str, key: int, h: float, f: float) -> dict[str, float]:
         close, jaw = sp.arkit_close_jaw
         w[close] = min(w[close], w[jaw])
     out = t.arkit_zero.copy()
-    for (name, _, _), v in zip(sp.arkit, w, strict=True):
-        out[name] = round(v, WEIGHT_DECIMALS)
+    for (names, _, _), v in zip(sp.arkit, w, strict=True):
+        v = round(v, WEIGHT_DECIMALS)
+        for name in names:
+            out[name] = v
     # The width: one side's shapes (the other side's are 0), ramped by the form's amount.
-    amount, width = (-f, t.arkit_rounded) if f < 0.0 else (f, t.arkit_spread)
-    for s in width:
-        ramp = (amount - s.start) / s.span
+    if f == 0.0:
+        return out
+    amount, width = (-f, t.arkit_rounded_groups) if f < 0.0 else (f, t.arkit_spread_groups)
+    for names, start, span, base, gain in width:
+        ramp = (amount - start) / span
         if ramp > 0.0:
-            v = ramp * (s.base + s.gain * o)
-            out[s.name] = round(0.0 if v <= 0.0 else (1.0 if v > 1.0 else v), WEIGHT_DECIMALS)
+            v = ramp * (base + gain * o)
+            v = round(0.0 if v <= 0.0 else (1.0 if v > 1.0 else v), WEIGHT_DECIMALS)
+            for name in names:
+                out[name] = v
     return out
 
 
@@ -685,7 +740,7 @@ def frame_fields(
         InvalidInput: an unknown output, viseme or key, a non-finite lip height or a
         form that is not a finite number.
     """
-    fq = check_form(form)
+    fq = None if form is None else check_form(form)
     # Remembered for arguments of exactly these types only, so that an equal memo key
     # means equal arguments (True == 1 and 1 == 1.0; numpy scalars give numpy floats).
     memo_key = None
@@ -793,7 +848,7 @@ def frame_fields_many(
         names.append("viseme")
         cols.append([item[0] for item in frames])
     if "oculus" in outputs:
-        # _vowel_profile: the anchor segment of each form, its position in it, the blend
+        # _oculus's vowel share: the anchor span of each form, the position in it, the blend
         vf = t.vowel_forms_array
         seg = np.clip(np.searchsorted(vf, fs[:, 0], side="right") - 1, 0, len(vf) - 2)
         x = ((fs[:, 0] - vf[seg]) / t.vowel_span_array[seg])[:, None]
