@@ -27,7 +27,7 @@ import json
 import os
 import sys
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, Final
 
 from lipstream.core import sets
 from lipstream.core.analyze import AnalysisResult
@@ -52,6 +52,8 @@ from lipstream.core.params import (
     DEFAULT_LOOKAHEAD_MS,
     FILTERS,
     GENDERS,
+    TOP_LEVEL_PARAMS,
+    TUNING_PARAMS,
 )
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.core.session import Session, SessionConfig
@@ -151,11 +153,36 @@ def register(sub: Any) -> None:
     a.set_defaults(func=run)
 
 
+#: The settings that are options of their own, not tuning (``--set fps=30`` names these).
+OWN_OPTIONS: Final[Mapping[str, str]] = {
+    "fps": "--fps",
+    "gender": "--gender",
+    "filter": "--filter",
+    "lookahead_ms": "--lookahead-ms",
+}
+assert set(OWN_OPTIONS) | {"sample_rate"} == set(TOP_LEVEL_PARAMS), "an option per setting"
+
+
 def parse_setting(text: str) -> tuple[str, Any]:
-    """``NAME=VALUE`` → (name, value); values parse as in ``/v1/analyze`` query parameters."""
+    """``NAME=VALUE`` → (name, value); values parse as in ``/v1/analyze`` query parameters.
+
+    The name must be a tuning name (:data:`~lipstream.core.params.TUNING_PARAMS`); a
+    setting with an option of its own is refused with that option named."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise InvalidInput(f"--set {text!r}: expected NAME=VALUE")
+    if name in OWN_OPTIONS:
+        raise InvalidInput(
+            f"--set {text!r}: {name} is not a tuning setting; use {OWN_OPTIONS[name]} {value}"
+        )
+    if name == "sample_rate":
+        raise InvalidInput(
+            f"--set {text!r}: sample_rate is not a tuning setting; it is the WAV file's own"
+        )
+    if name not in TUNING_PARAMS:
+        raise InvalidInput(
+            f"--set {text!r}: unknown tuning setting {name!r}; known: {list(TUNING_PARAMS)}"
+        )
     return name, parse_tuning_value(value)
 
 
@@ -398,11 +425,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
     # bytes, a piece at a time: the text's own line ends (CRLF in CSV) go out unchanged
-    if args.output:
-        with open(args.output, "wb") as fh:
-            fh.writelines(data)
-    else:
-        sys.stdout.flush()
-        sys.stdout.buffer.writelines(data)
-        sys.stdout.buffer.flush()
-    return 0
+    from lipstream.cli import write_output
+
+    return write_output(args.output, data, "analyze")

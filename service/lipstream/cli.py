@@ -7,13 +7,16 @@ next to it, so this file stays a thin argument parser:
 * ``serve``, ``stream``, ``subscribe``, ``healthcheck`` — :mod:`lipstream.server.commands`
 
 Exit codes: 0 success, 2 bad input or usage (one clear line on stderr), 1 other failure.
+A reader that closes the output pipe early (``lipstream analyze a.wav | head -1``) ends
+the command quietly, with 1, as Unix tools end (no traceback, nothing on stderr).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from lipstream import __version__
 
@@ -25,7 +28,7 @@ DESCRIPTION = (
 EPILOG = (
     "`lipstream COMMAND --help` explains a command and its options. Exit codes: 0 "
     "success, 2 bad input or usage (one line on stderr), 1 other failure (service "
-    "unreachable, unhealthy)."
+    "unreachable, unhealthy; the output pipe closed by its reader, quietly)."
 )
 
 
@@ -46,10 +49,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def write_output(path: str | None, chunks: Iterable[bytes], command: str) -> int:
+    """Write ``chunks`` to the file ``path`` (``-o``), or to stdout; the exit code.
+
+    A path that cannot be opened for writing is bad input (one line naming it, 2); a
+    write that fails later (a full disk) is 1. A closed stdout pipe raises
+    BrokenPipeError, which :func:`main` ends quietly."""
+    if not path:
+        sys.stdout.flush()
+        sys.stdout.buffer.writelines(chunks)
+        sys.stdout.buffer.flush()
+        return 0
+    try:
+        fh = open(path, "wb")  # noqa: SIM115 (closed below, apart from the open's errors)
+    except OSError as exc:
+        print(f"lipstream {command}: -o {path}: cannot write ({exc.strerror})", file=sys.stderr)
+        return 2
+    try:
+        with fh:
+            fh.writelines(chunks)
+    except OSError as exc:
+        print(f"lipstream {command}: -o {path}: write failed ({exc.strerror})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush of what is still
+    buffered for the closed pipe does not print "Exception ignored ... BrokenPipeError"."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no file descriptor behind sys.stdout (tests)
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    code: int = args.func(args)
+    try:
+        code: int = args.func(args)
+    except BrokenPipeError:
+        # The reader of our stdout went away (`| head -1`): stop, quietly, as Unix tools do.
+        _silence_stdout()
+        return 1
     return code
 
 

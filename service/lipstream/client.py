@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import time
 from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from urllib.parse import urlencode, urlsplit, urlunsplit
 import numpy as np
 import numpy.typing as npt
 from websockets.asyncio.client import ClientConnection, connect
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import LipstreamError
@@ -78,13 +79,46 @@ def to_wire(samples: npt.NDArray[np.generic]) -> tuple[str, bytes]:
 
 
 class ClientError(LipstreamError):
-    """The server refused or ended the session with an error (``code`` from PROTOCOL.md)."""
+    """The server refused or ended the session with an error (``code`` from PROTOCOL.md).
 
-    def __init__(self, code: str, message: str, close_code: int | None = None) -> None:
-        super().__init__(f"{code}: {message}")
+    ``status`` is the HTTP status when the server refused the WebSocket handshake
+    (PROTOCOL.md §Refusals before the WebSocket opens), None for an in-band ``error``."""
+
+    def __init__(
+        self,
+        code: str,
+        message: str,
+        close_code: int | None = None,
+        *,
+        status: int | None = None,
+    ) -> None:
+        shown = f"{code}: {message}" if status is None else f"HTTP {status} {code}: {message}"
+        super().__init__(shown)
         self.code = code
         self.message = message
         self.close_code = close_code
+        self.status = status
+
+
+def refusal(exc: InvalidStatus) -> ClientError:
+    """A refused handshake (HTTP status + ``{"error": {"code", "message"}}`` body) → the
+    :class:`ClientError` naming the server's reason (the status alone if the body is not
+    that JSON: a proxy's page, say)."""
+    r = exc.response
+    try:
+        err = json.loads(r.body)["error"]
+        code, message = str(err["code"]), str(err["message"])
+    except (ValueError, TypeError, KeyError):
+        code, message = "refused", (r.reason_phrase or "no reason given")
+    return ClientError(code, message[:300], status=r.status_code)
+
+
+async def _connect(url: str, **kw: Any) -> ClientConnection:
+    """websockets' ``connect``, with a refused handshake raised as :func:`refusal`."""
+    try:
+        return await connect(url, **kw)
+    except InvalidStatus as exc:
+        raise refusal(exc) from None
 
 
 @dataclass
@@ -175,7 +209,7 @@ async def stream_samples(
     )
     width = 2 if start.encoding == "s16le" else 4
     step = chunk_samples * width
-    async with connect(
+    async with await _connect(
         endpoint(url, "/v1/publish", {"room": room, "token": token}),
         open_timeout=open_timeout,
         max_size=1 << 22,
@@ -248,13 +282,15 @@ async def subscribe(
     format: str = "msgpack",
     token: str | None = None,
     open_timeout: float = 10.0,
+    subscribed: bool = False,
 ) -> AsyncIterator[ServerMessage]:
     """Yield the room's messages (Started, Mouth, Dropped, Ended) until the server closes.
 
-    The first message, ``subscribed``, is consumed here. Raises :class:`ClientError` on
-    an ``error`` message.
+    The first message, ``subscribed``, is consumed here, or yielded first with
+    ``subscribed=True``. Raises :class:`ClientError` on an ``error`` message or a
+    refused handshake (its ``status`` and the server's reason).
     """
-    async with connect(
+    async with await _connect(
         endpoint(url, "/v1/subscribe", {"room": room, "format": format, "token": token}),
         open_timeout=open_timeout,
         compression=None,
@@ -262,6 +298,8 @@ async def subscribe(
         first = _decode(await ws.recv())
         if isinstance(first, Error):
             raise ClientError(first.code.value, first.message, ws.close_code)
+        if subscribed:
+            yield first
         while True:
             try:
                 data = await ws.recv()

@@ -11,6 +11,12 @@ Supported: PCM 8/16/24/32-bit and IEEE float 32/64-bit, plain or
 scaling is scipy's: int16 / 2**15, 24- and 32-bit as left-justified int32 / 2**31,
 uint8 (x − 128) / 128, floats unchanged.
 
+A WAV written to a pipe cannot go back to fill in its sizes, so its writer puts a
+placeholder in the data chunk's size: 0xFFFFFFFF, or 0x7FFFF000 (espeak-ng ``--stdout``,
+sox). Either means "until the end": the audio is read to the end of the file, however
+much it holds (:attr:`WavReader.until_end` says so), and a file that holds less than
+the placeholder is not an error.
+
 Anything else (not RIFF/WAVE, a header with 0 channels, 0 bits or a block size that
 does not match, an oversized ``fmt`` chunk, a data chunk cut short, non-finite floats)
 raises :class:`BadAudio` with one line naming the values. No text of any other
@@ -42,6 +48,10 @@ MIN_RATE: Final = 1000
 MAX_RATE: Final = 384_000
 #: A data chunk size that writers of unbounded streams use for "until the end".
 UNKNOWN_SIZE: Final = 0xFFFFFFFF
+#: Data chunk sizes that mean "until the end" (the audio is read to the end of the file):
+#: 0xFFFFFFFF, and 0x7FFFF000 (2 GiB − 4 KiB, the largest size that stays clear of
+#: signed 32-bit overflow in the RIFF size; espeak-ng and sox write it to pipes).
+UNTIL_END_SIZES: Final = frozenset({UNKNOWN_SIZE, 0x7FFFF000})
 #: Block size for reading files from disk.
 FILE_BLOCK: Final = 1 << 18
 
@@ -145,6 +155,8 @@ class WavReader:
         #: the data chunk's declared size in bytes (None before it, or "until the end")
         self.data_declared: int | None = None
         self.data_seen = 0
+        #: the data chunk's size is a placeholder (:data:`UNTIL_END_SIZES`): read to the end
+        self.until_end = False
         self.samples_out = 0
         self._buf = bytearray()
         self._state = "riff"
@@ -196,7 +208,7 @@ class WavReader:
         if self._state not in ("data", "after"):
             raise BadAudio(f"{name}: no data chunk before the end of the file")
         fmt = self.format
-        if self._data_left:
+        if self._data_left and not self.until_end:
             declared = self.data_declared or 0
             raise BadAudio(
                 f"{name}: the WAV header declares {declared} bytes of audio "
@@ -234,6 +246,9 @@ class WavReader:
                 if self.format is None:
                     raise BadAudio(f"{name}: data chunk before the fmt chunk")
                 self.data_declared = None if size == UNKNOWN_SIZE else size
+                # 0x7FFFF000 still bounds the chunk (a file that holds more has other
+                # chunks after it), but the file may end before it.
+                self.until_end = size in UNTIL_END_SIZES
                 self._data_left = self.data_declared
                 self._state = "data"
             else:

@@ -150,6 +150,16 @@ class Params:
 #: curve in bench/RESULTS.md ("Streaming vs offline").
 DEFAULT_LOOKAHEAD_MS = 42.0
 
+#: The :class:`Params` fields that are settings of their own (``start`` fields, query
+#: parameters and command-line options of their own), hence not tuning.
+TOP_LEVEL_PARAMS: tuple[str, ...] = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
+#: The names tuning may set (``start.tuning``, ``/v1/analyze`` query parameters,
+#: ``--set NAME=VALUE``): every :class:`Params` field but :data:`TOP_LEVEL_PARAMS`, taken
+#: from Params itself so that a new engine setting is tunable without a protocol change.
+TUNING_PARAMS: tuple[str, ...] = tuple(
+    f.name for f in fields(Params) if f.name not in TOP_LEVEL_PARAMS
+)
+
 
 def make_params(**kw: Any) -> Params:
     """Validated :class:`Params`; raises :class:`InvalidInput` naming the bad value."""

@@ -32,7 +32,13 @@ from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.frames import Frame
-from lipstream.core.params import DEFAULT_FPS, Params, make_params
+from lipstream.core.params import (
+    DEFAULT_FPS,
+    TOP_LEVEL_PARAMS,
+    TUNING_PARAMS,
+    Params,
+    make_params,
+)
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
@@ -80,9 +86,11 @@ class SessionConfig:
         base: dict[str, Any] = {}
         if self.filter in ("reference", "eq2"):
             base = Params.paper().as_dict()
-        for k in ("sample_rate", "fps", "lookahead_ms", "gender", "filter"):
-            if k in self.tuning:
-                raise InvalidInput(f"tuning may not set {k!r}; it is a field of its own")
+        for k in self.tuning:
+            if k in TOP_LEVEL_PARAMS:
+                raise InvalidInput(f"tuning may not set {k!r}; it is a setting of its own")
+            if k not in TUNING_PARAMS:
+                raise InvalidInput(f"unknown tuning setting {k!r}; known: {list(TUNING_PARAMS)}")
         return make_params(
             **{
                 **base,

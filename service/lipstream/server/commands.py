@@ -177,6 +177,38 @@ def _fail(message: str, code: int = 2) -> int:
     return code
 
 
+def _bad_url(url: str) -> str | None:
+    """Why ``--url`` is not a WebSocket URL the client can open, or None."""
+    from urllib.parse import urlsplit
+
+    try:
+        u = urlsplit(url)
+        u.port  # noqa: B018 (raises ValueError on a bad port)
+    except ValueError as exc:
+        return f"--url {url!r} is not a URL ({exc})"
+    if u.scheme not in ("ws", "wss"):
+        hint = f"; did you mean {'ws' + url[4:]!r}?" if u.scheme in ("http", "https") else ""
+        return f"--url {url!r} must be a ws:// or wss:// URL{hint}"
+    if not u.hostname:
+        return f"--url {url!r} names no host"
+    return None
+
+
+#: Refusals that are the user's input (a setting, the room, the token), hence exit code 2.
+_BAD_INPUT_CODES = ("bad_settings", "bad_audio", "malformed", "unauthorized", "forbidden")
+
+
+def _refusal_exit(exc: Exception) -> int:
+    """Exit code of a :class:`~lipstream.client.ClientError`: 2 for the user's input (an
+    HTTP 4xx refusal of the handshake, or a bad-input error code), else 1."""
+    from lipstream import client
+
+    assert isinstance(exc, client.ClientError)
+    if exc.status is not None:
+        return 2 if 400 <= exc.status < 500 else 1
+    return 2 if exc.code in _BAD_INPUT_CODES else 1
+
+
 # --------------------------------------------------------------------------- serve
 
 
@@ -300,6 +332,8 @@ def run_stream(args: argparse.Namespace) -> int:
 
     if args.chunk_ms <= 0:
         return _fail(f"--chunk-ms={args.chunk_ms!r} must be > 0")
+    if (why := _bad_url(args.url)) is not None:
+        return _fail(why)
     from lipstream.analyze_cmd import parse_setting
     from lipstream.wavfile import read_wav
 
@@ -327,26 +361,16 @@ def run_stream(args: argparse.Namespace) -> int:
             )
         )
     except client.ClientError as exc:
-        bad_input = exc.code in (
-            "bad_settings",
-            "bad_audio",
-            "malformed",
-            "unauthorized",
-            "forbidden",
-        )
-        return _fail(f"server refused the stream: {exc}", 2 if bad_input else 1)
+        return _fail(f"server refused the stream: {exc}", _refusal_exit(exc))
     except (OSError, TimeoutError) as exc:
         return _fail(f"cannot reach {args.url}: {exc}", 1)
-    except Exception as exc:  # websockets InvalidStatus etc.: the handshake was refused
+    except Exception as exc:  # websockets' other handshake failures
         return _fail(f"cannot stream to {args.url}: {exc}", 1)
     # Byte for byte what `lipstream analyze` writes.
+    from lipstream.cli import write_output
+
     text = json.dumps(result.analyze_json(), separators=(",", ":")) + "\n"
-    if args.output:
-        with open(args.output, "w", encoding="utf-8") as fh:
-            fh.write(text)
-    else:
-        sys.stdout.write(text)
-    return 0
+    return write_output(args.output, [text.encode("utf-8")], "stream")
 
 
 # --------------------------------------------------------------------------- subscribe
@@ -356,9 +380,15 @@ def run_subscribe(args: argparse.Namespace) -> int:
     from lipstream import client
     from lipstream.core.protocol import Mouth
 
+    if (why := _bad_url(args.url)) is not None:
+        return _fail(why)
+
     async def go() -> None:
         n = 0
-        async for m in client.subscribe(args.url, args.room, format="json", token=args.token):
+        # `subscribed` first (the subscription is open), then the room's messages.
+        async for m in client.subscribe(
+            args.url, args.room, format="json", token=args.token, subscribed=True
+        ):
             sys.stdout.write(json.dumps(m.to_dict(), separators=(",", ":")) + "\n")
             sys.stdout.flush()
             if isinstance(m, Mouth):
@@ -370,7 +400,9 @@ def run_subscribe(args: argparse.Namespace) -> int:
         with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(go())
     except client.ClientError as exc:
-        return _fail(f"subscription refused: {exc}", 2)
+        return _fail(f"subscription refused: {exc}", _refusal_exit(exc))
+    except BrokenPipeError:
+        raise  # stdout's reader went away: lipstream.cli.main ends quietly
     except (OSError, TimeoutError) as exc:
         return _fail(f"cannot reach {args.url}: {exc}", 1)
     except Exception as exc:

@@ -15,14 +15,14 @@ import enum
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Final, TypeAlias
 
 import numpy as np
 
 from lipstream.core import sets
 from lipstream.core.frames import Frame
-from lipstream.core.params import DEFAULT_FPS, Params
+from lipstream.core.params import DEFAULT_FPS, TOP_LEVEL_PARAMS, TUNING_PARAMS
 from lipstream.core.pcm import ENCODINGS, SAMPLE_WIDTH
 from lipstream.core.protocol.errors import (
     CLOSE_CODES,
@@ -47,14 +47,12 @@ OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
 #: in wire order.
 DEFAULT_OUTPUTS: Final[tuple[str, ...]] = tuple(o for o in OUTPUTS if o in sets.DEFAULT_OUTPUTS)
 #: Fields of :class:`~lipstream.core.params.Params` that are top-level ``start`` fields,
-#: hence not tuning.
-_TOP_LEVEL_PARAMS: Final = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
-#: Names ``start.tuning`` (and ``POST /v1/analyze`` query parameters) may set: every
-#: :class:`Params` field but the top-level ones, taken from Params itself so that a new
-#: engine setting is tunable without a protocol change (§Start, ``tuning``).
-TUNING_FIELDS: Final[tuple[str, ...]] = tuple(
-    f.name for f in fields(Params) if f.name not in _TOP_LEVEL_PARAMS
-)
+#: hence not tuning (:data:`lipstream.core.params.TOP_LEVEL_PARAMS`).
+_TOP_LEVEL_PARAMS: Final = TOP_LEVEL_PARAMS
+#: Names ``start.tuning`` (and ``POST /v1/analyze`` query parameters) may set
+#: (:data:`lipstream.core.params.TUNING_PARAMS`: every Params field but the top-level
+#: ones, so that a new engine setting is tunable without a protocol change; §Start).
+TUNING_FIELDS: Final[tuple[str, ...]] = TUNING_PARAMS
 #: Most keys one ``tuning`` object may hold (there are fewer tunable fields than this).
 MAX_TUNING_KEYS: Final = 32
 #: A tuning value: a JSON scalar (the engine checks the type and range of each).
