@@ -11,12 +11,13 @@ import signal
 from pathlib import Path
 
 import pytest
-from srvutil import WAIT, run_cli, speechlike, start_server, wav_bytes
+from srvutil import WAIT, run_cli, speechlike, start_server, wav_bytes, ws_url
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
-from harness import astop
+from harness import LIPSTREAM, START, aspawn, astop, await_line
 from lipstream import __version__, cli
+from lipstream.server.app import App
 
 SECRET = "a test secret of at least thirty-two bytes"
 
@@ -80,9 +81,10 @@ async def test_token_is_accepted_by_a_server_with_auth_on(tmp_path: Path) -> Non
         args = ["stream", str(wav), "--url", url, "--room", "stage"]
         code, out, err = await run_cli(*args, "--token", token, **pipes)
         assert code == 0 and out is not None and json.loads(out)["frames"], err
-        # Without it, or with a subscriber's token, publishing is refused.
+        # Without it, or with a subscriber's token, publishing is refused: the user's
+        # input (no --token), so rc 2, with the server's reason.
         code, _, err = await run_cli(*args, **pipes)
-        assert code == 1 and err is not None and b"401" in err, err
+        assert code == 2 and err is not None and b"HTTP 401 unauthorized: " in err, err
         code, sub, _ = await run_cli(
             "token", "--room", "stage", "--role", "subscribe", env={**_env(), **env}, **pipes
         )
@@ -126,3 +128,66 @@ async def test_token_without_a_secret_says_where_to_set_it() -> None:
         stderr=asyncio.subprocess.PIPE,
     )
     assert code == 2 and err is not None and b"--ttl=-5.0" in err
+
+
+# --- what a new user trips over (issue 24) ------------------------------------------------
+
+
+async def test_subscribe_prints_subscribed_while_it_waits(app: App) -> None:
+    """The help says "every message": the server's ``subscribed`` is the first line, so a
+    user sees the subscription is open before anyone publishes."""
+    p = await aspawn(
+        *LIPSTREAM,
+        "subscribe",
+        "--url",
+        ws_url(app),
+        "--room",
+        "waiting",
+        stdout=asyncio.subprocess.PIPE,
+    )
+    try:
+        assert p.stdout is not None
+        m, _ = await await_line(p.stdout, r"^\{.*\}$", START)
+        first = json.loads(m.group(0))
+        assert first["type"] == "subscribed" and first["room"] == "waiting", first
+        assert first["format"] == "json" and first["v"] == 1
+    finally:
+        await astop(p)
+
+
+_PIPES = {"stdout": asyncio.subprocess.PIPE, "stderr": asyncio.subprocess.PIPE}
+
+
+@pytest.mark.parametrize("command", ["stream", "subscribe"])
+async def test_a_refused_handshake_shows_the_servers_reason(
+    app: App, command: str, tmp_path: Path
+) -> None:
+    wav = tmp_path / "a.wav"
+    wav.write_bytes(wav_bytes(speechlike(seconds=0.2), 16000))
+    first = [str(wav)] if command == "stream" else []
+    code, out, err = await run_cli(
+        command, *first, "--url", ws_url(app), "--room", "bad room!", **_PIPES
+    )
+    assert err is not None
+    text = err.decode()
+    assert code == 2, text
+    assert out == b"" and "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+    # The status, the code and the server's message, which names the bad value.
+    assert "HTTP 400" in text and "malformed" in text and "room='bad room!'" in text, text
+
+
+@pytest.mark.parametrize("command", ["stream", "subscribe"])
+@pytest.mark.parametrize("url", ["http://127.0.0.1:8765", "https://example.org", "127.0.0.1:1"])
+async def test_a_url_that_is_not_a_websocket_url_is_a_usage_error(
+    command: str, url: str, tmp_path: Path
+) -> None:
+    wav = tmp_path / "a.wav"
+    wav.write_bytes(wav_bytes(speechlike(seconds=0.2), 16000))
+    first = [str(wav)] if command == "stream" else []
+    code, _, err = await run_cli(command, *first, "--url", url, "--room", "r", **_PIPES)
+    assert err is not None
+    text = err.decode()
+    assert code == 2, text
+    assert len(text.strip().splitlines()) == 1 and repr(url) in text and "ws://" in text, text
+    if url.startswith("http"):
+        assert "did you mean 'ws" in text, text

@@ -93,8 +93,9 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "subscribe",
         help="print a room's mouth states as JSON lines",
-        description="Subscribe to a room and print every message (started, mouth, ended, "
-        "...) as one JSON line, until the service closes or --count mouth states.",
+        description="Subscribe to a room and print every message as one JSON line "
+        "(subscribed first, once the subscription is open; then the room's started, mouth, "
+        "dropped, ended ...), until the service closes or --count mouth states.",
         epilog=FIELDS_EPILOG,
     )
     p.add_argument("--url", default=DEFAULT_URL, help=f"service URL (default {DEFAULT_URL})")
