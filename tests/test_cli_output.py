@@ -147,7 +147,12 @@ def test_espeak_ng_written_to_a_pipe_is_analysed(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("name", "flag"),
-    [("fps", "--fps"), ("gender", "--gender"), ("filter", "--filter"), ("lookahead_ms", "--lookahead-ms")],
+    [
+        ("fps", "--fps"),
+        ("gender", "--gender"),
+        ("filter", "--filter"),
+        ("lookahead_ms", "--lookahead-ms"),
+    ],
 )
 def test_set_of_a_setting_with_its_own_option_names_that_option(
     speech_path: Path, name: str, flag: str

@@ -41,6 +41,10 @@ from lipstream.core.protocol import Limits as ProtocolLimits
 ENV_PREFIX: Final = "LIPSTREAM_"
 
 
+#: Shortest ``auth.secret``, in UTF-8 bytes: an HS256 key must be at least as long as the
+#: hash (RFC 7518 §3.2, 256 bits); PyJWT warns (InsecureKeyLengthWarning) below it.
+MIN_SECRET_BYTES: Final = 32
+
 #: Values of ``server.event_loop``.
 EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
 
@@ -118,7 +122,7 @@ class LimitsConfig:
 
 @dataclass(frozen=True, slots=True)
 class AuthConfig:
-    secret: str | None = None  #: HS256 key; setting it turns token auth on
+    secret: str | None = None  #: HS256 key (≥ 32 bytes); setting it turns token auth on
     origins: tuple[str, ...] = ()  #: allowed Origin headers for WebSockets; empty = any
     leeway_s: float = 5.0  #: clock skew tolerated on token expiry
     #: if set, ``GET /metrics`` needs ``Authorization: Bearer <metrics_token>``
@@ -211,7 +215,12 @@ def _validate(c: Config) -> None:
     except ValueError as exc:
         raise ConfigError(f"limits: {exc}") from None
     if a.secret is not None:
-        need(len(a.secret) >= 16, "auth.secret", "<hidden>", "must be at least 16 characters")
+        need(
+            len(a.secret.encode("utf-8")) >= MIN_SECRET_BYTES,
+            "auth.secret",
+            "<hidden>",
+            f"must be at least {MIN_SECRET_BYTES} bytes (HS256 keys: RFC 7518 §3.2)",
+        )
     need(a.leeway_s >= 0, "auth.leeway_s", a.leeway_s, "must be >= 0")
     if a.metrics_token is not None:
         need(

@@ -12,7 +12,7 @@ from lipstream import client
 from lipstream.server.app import running
 from lipstream.server.auth import make_token
 
-SECRET = "0123456789abcdef-test-secret"
+SECRET = "0123456789abcdef-test-secret-of-32+bytes"
 
 
 async def _status(url: str, **kw: object) -> int:
@@ -28,7 +28,7 @@ async def test_refusals_and_a_valid_token() -> None:
         pub = make_token(SECRET, "r1", "publish")
         sub = make_token(SECRET, "r1", "subscribe")
         expired = make_token(SECRET, "r1", "publish", ttl_s=-3600)
-        forged = make_token("another-secret-of-16+chars", "r1", "publish")
+        forged = make_token("another-secret-of-32-bytes-or-more", "r1", "publish")
         no_exp = jwt.encode({"room": "r1", "role": "publish"}, SECRET, "HS256")
         cases = [
             (ws_url(app, "/v1/publish?room=r1"), {}, 401),  # no token

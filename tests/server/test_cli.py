@@ -191,3 +191,21 @@ async def test_a_url_that_is_not_a_websocket_url_is_a_usage_error(
     assert len(text.strip().splitlines()) == 1 and repr(url) in text and "ws://" in text, text
     if url.startswith("http"):
         assert "did you mean 'ws" in text, text
+
+
+async def test_token_never_shows_pyjwts_short_key_warning() -> None:
+    """A 20-character secret (allowed before: 16+) is refused in one line, rc 2; the
+    shortest allowed one signs without PyJWT's InsecureKeyLengthWarning."""
+    args = ("token", "--room", "r", "--role", "publish")
+    code, out, err = await run_cli(
+        *args, env={**_env(), "LIPSTREAM_AUTH_SECRET": "x" * 20}, **_PIPES
+    )
+    assert err is not None and code == 2 and out == b"", err
+    assert b"auth.secret" in err and b"32 bytes" in err and b"Warning" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    code, out, err = await run_cli(
+        *args,
+        env={**_env(), "LIPSTREAM_AUTH_SECRET": "x" * 32, "PYTHONWARNINGS": "always"},
+        **_PIPES,
+    )
+    assert code == 0 and out and err == b"", err

@@ -50,7 +50,7 @@ def test_bad_values_are_named(env: dict[str, str], needle: str) -> None:
 
 
 def test_secret_is_never_shown() -> None:
-    c = load(env={"LIPSTREAM_AUTH_SECRET": "s" * 20})
+    c = load(env={"LIPSTREAM_AUTH_SECRET": "s" * 32})
     assert c.auth.enabled and describe(c)["auth"]["secret"] == "<hidden>"
     with pytest.raises(ConfigError) as ei:
         load(env={"LIPSTREAM_AUTH_SECRET": "tiny"})
@@ -64,3 +64,14 @@ def test_bad_file(tmp_path: Path) -> None:
         load(file=f, env={})
     with pytest.raises(ConfigError, match="no_such"):
         load(file=tmp_path / "no_such.toml", env={})
+
+
+def test_the_secret_is_at_least_32_bytes_as_hs256_asks() -> None:
+    """RFC 7518 §3.2: an HS256 key at least as long as the hash; PyJWT warns below it."""
+    assert load(env={"LIPSTREAM_AUTH_SECRET": "k" * 32}).auth.enabled
+    assert load(env={"LIPSTREAM_AUTH_SECRET": "é" * 16}).auth.enabled  # 32 bytes in UTF-8
+    for short in ("k" * 20, "k" * 31, "é" * 15):
+        with pytest.raises(ConfigError) as ei:
+            load(env={"LIPSTREAM_AUTH_SECRET": short})
+        assert "auth.secret" in str(ei.value) and "32 bytes" in str(ei.value)
+        assert short not in str(ei.value)
