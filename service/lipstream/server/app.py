@@ -82,6 +82,25 @@ from lipstream.server.rooms import Hub, Subscription
 
 log = logging.getLogger("lipstream.server")
 
+
+class _WebsocketsLog(logging.LoggerAdapter):  # type: ignore[type-arg]
+    """websockets' server logger with its per-connection lines at debug.
+
+    websockets logs "connection open" and "connection closed" for every WebSocket and
+    "HTTP response sent" for every plain HTTP answer (static files, ``/healthz`` probes, ``/metrics`` scrapes) at
+    info: most of a server's log, saying nothing an operator acts on. The sessions log
+    their own start and end at info (:meth:`App._publish`); refused handshakes
+    ("connection rejected") and everything else keep websockets' levels."""
+
+    DEMOTED: Final = ("connection open", "connection closed", "HTTP response sent (%d %s)")
+
+    def log(self, level: int, msg: object, *args: Any, **kwargs: Any) -> None:
+        if level == logging.INFO and msg in self.DEMOTED:
+            level = logging.DEBUG
+        kwargs.setdefault("stacklevel", 2)  # the line in websockets, not this one
+        super().log(level, msg, *args, **kwargs)
+
+
 #: How often the event loop's lateness is sampled (lipstream_event_loop_lag_seconds).
 LOOP_LAG_PERIOD_S = 0.1
 #: Kernel send buffer of a subscriber's socket (SO_SNDBUF; Linux doubles it). Left to
@@ -274,6 +293,7 @@ class App:
             ping_timeout=20,
             close_timeout=5,
             server_header=http.SERVER_HEADER,
+            logger=_WebsocketsLog(logging.getLogger("websockets.server")),
             **kwargs,
         )
         self.port = self._server.sockets[0].getsockname()[1]
@@ -431,7 +451,10 @@ class App:
         if refusal is not None:
             self.metrics.protocol_errors.labels(reason=refusal.code).inc()
             return await refuse(refusal.status, refusal.code, refusal.message)
-        return await self._analyzer.handle(conn, request, q)
+        resp = await self._analyzer.handle(conn, request, q)
+        # One line per analysis, as per session (websockets' own line is at debug).
+        log.info("analyze: HTTP %d, format=%s", resp.status_code, q.format)
+        return resp
 
     # ------------------------------------------------------------------ WebSockets
 
@@ -519,6 +542,8 @@ class App:
         waker = Waker(lim.idle_timeout_s)
         self._publishers.add(waker)
         client_open = True
+        #: why the session ended, for its last log line
+        outcome = "closed"
         self.metrics.sessions_active.inc()
         log.debug("session %s open (room=%s)", sid, route.room)
         try:
@@ -550,6 +575,20 @@ class App:
                         chunk.observe(time.perf_counter() - t0)
                         audio["live"] += (proto.samples - before) / proto.start.sample_rate
                 await self._emit(ws, proto, route.room, out)
+                for m in out:
+                    if isinstance(m, Started):
+                        log.info(
+                            "session %s started: room=%s sample_rate=%d fps=%d filter=%s",
+                            sid,
+                            route.room,
+                            m.sample_rate,
+                            m.fps,
+                            m.filter,
+                        )
+                    elif isinstance(m, Ended):
+                        outcome = m.reason
+                    elif isinstance(m, Error):
+                        outcome = m.code.value
                 if proto.state in (State.ENDED, State.FAILED):
                     last = out[-1] if out else None
                     code = 1001 if last is None or got is Reason.SHUTDOWN else close_code(last)
@@ -563,6 +602,7 @@ class App:
                         await waker.wait(asyncio.sleep(wait))
         except ConnectionClosed:
             client_open = False
+            outcome = "disconnect"
             if proto.state is State.STREAMING:
                 # Subscribers still get the flushed tail and an ``ended``.
                 self._relay(route.room, proto.finish(EndReason.DISCONNECT))
@@ -574,6 +614,14 @@ class App:
             waker.close()
             self._publishers.discard(waker)
             self.metrics.sessions_active.dec()
+            if proto.start is not None:
+                log.info(
+                    "session %s ended: %s, %d frames, %.2f s of audio",
+                    sid,
+                    outcome,
+                    proto.frames,
+                    proto.samples / proto.start.sample_rate,
+                )
             log.debug("session %s closed (%s, open=%s)", sid, proto.state.value, client_open)
 
     async def _receive(self, proto: PublishProtocol, data: str | bytes) -> list[ServerMessage]:
@@ -634,6 +682,7 @@ class App:
         # it sends, or its going away, ends the subscription.
         reader = asyncio.ensure_future(self._watch_subscriber(ws, waker))
         fmt = route.format
+        log.info("subscriber joined room %s (format=%s)", route.room, fmt)
         try:
             await ws.send(encode_json(Subscribed(route.room, fmt, worker=self.worker)))
             while (m := await waker.wait(sub.get())) is not None:
@@ -651,6 +700,7 @@ class App:
             self._subscribers.discard(waker)
             self.hub.unsubscribe(sub)
             self.metrics.subscribers_active.dec()
+            log.info("subscriber left room %s", route.room)
 
     async def _send_sub(self, ws: ServerConnection, m: ServerMessage, fmt: str) -> None:
         if isinstance(m, Mouth):
