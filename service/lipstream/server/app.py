@@ -87,10 +87,11 @@ class _WebsocketsLog(logging.LoggerAdapter):  # type: ignore[type-arg]
     """websockets' server logger with its per-connection lines at debug.
 
     websockets logs "connection open" and "connection closed" for every WebSocket and
-    "HTTP response sent" for every plain HTTP answer (static files, ``/healthz`` probes, ``/metrics`` scrapes) at
-    info: most of a server's log, saying nothing an operator acts on. The sessions log
-    their own start and end at info (:meth:`App._publish`); refused handshakes
-    ("connection rejected") and everything else keep websockets' levels."""
+    "HTTP response sent" for every plain HTTP answer (static files, ``/healthz``
+    probes, ``/metrics`` scrapes) at info: most of a server's log, saying nothing an
+    operator acts on. The sessions log their own start and end at info
+    (:meth:`App._publish`); refused handshakes ("connection rejected") and everything
+    else keep websockets' levels."""
 
     DEMOTED: Final = ("connection open", "connection closed", "HTTP response sent (%d %s)")
 
