@@ -27,6 +27,11 @@ from dockerfile_parse import DockerfileParser
 from harness import START, WAIT, spawn, stop, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
+#: Where the image's NUMBA_CACHE_DIR (``/tmp/numba-cache``, the container's writable
+#: tmpfs) points when the tests run the image's commands here: inside the clone and
+#: ignored by git, so that the tests leave nothing in the machine's /tmp (and later runs
+#: load the kernels from it instead of compiling them again).
+NUMBA_CACHE = ROOT / ".numba-cache"
 DEPLOY = ROOT / "deploy"
 K8S = DEPLOY / "k8s"
 
@@ -166,8 +171,12 @@ def base_env() -> dict[str, str]:
 
 
 def image_env(df: Dockerfile) -> dict[str, str]:
-    """The Dockerfile's ENV minus PATH (the image's venv is this interpreter's env here)."""
-    return {k: v for k, v in df.env.items() if k != "PATH"}
+    """The Dockerfile's ENV minus PATH (the image's venv is this interpreter's env here),
+    with NUMBA_CACHE_DIR moved into the clone (:data:`NUMBA_CACHE`)."""
+    env = {k: v for k, v in df.env.items() if k != "PATH"}
+    if "NUMBA_CACHE_DIR" in env:
+        env["NUMBA_CACHE_DIR"] = str(NUMBA_CACHE)
+    return env
 
 
 def free_port() -> int:

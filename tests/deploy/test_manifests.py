@@ -407,6 +407,17 @@ def test_dockerfile_is_multi_stage_slim_non_root_and_signal_ready() -> None:
     assert "lipstream healthcheck" in " ".join(health)
 
 
+def test_the_image_commands_run_here_keep_the_numba_cache_inside_the_clone() -> None:
+    """The image caches the kernels in /tmp/numba-cache (its writable tmpfs); the tests
+    that run its commands on this machine must not leave that directory in its /tmp."""
+    df = dockerfile()
+    assert df.env["NUMBA_CACHE_DIR"].startswith("/tmp/"), df.env  # the image's own
+    here = Path(image_env(df)["NUMBA_CACHE_DIR"])
+    assert here.is_relative_to(ROOT), here
+    ignored = run(["git", "check-ignore", "-q", str(here / "x")], cwd=ROOT, timeout=deadline(30))
+    assert ignored.returncode == 0, f"{here} is not ignored by git"
+
+
 def test_build_context_has_what_the_dockerfile_copies() -> None:
     import tomllib
 

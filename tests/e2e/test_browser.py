@@ -38,10 +38,12 @@ import csv
 import io
 import itertools
 import json
+import os
 import re
 import shutil
 import socket
 import subprocess
+import tempfile
 import urllib.request
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
@@ -198,6 +200,56 @@ def test_js_unit_tests() -> None:
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "# fail 0" in proc.stdout
+
+
+#: Launches Chromium as the e2e scripts do, closes it, and prints where its profile was.
+LAUNCH_AND_CLOSE = """
+import { existsSync } from "node:fs";
+import { launch } from "./test/e2e/browser.mjs";
+const [wav, parent] = process.argv.slice(1);
+const ctx = await launch(wav, parent ? { profileParent: parent } : undefined);
+const page = await ctx.newPage();
+await page.goto("about:blank");
+const dir = ctx.userDataDir ?? null;
+const during = dir !== null && existsSync(dir);
+await ctx.close();
+console.log(JSON.stringify({ dir, during, after: dir !== null && existsSync(dir) }));
+"""
+
+
+@pytest.mark.parametrize("parent", ["default", "given"])
+def test_the_browser_profile_is_removed_when_the_browser_closes(
+    tmp_path: Path, parent: str
+) -> None:
+    """The e2e scripts' Chromium profile (``launch`` in browser.mjs) is a fresh directory
+    that ``close()`` removes: nothing is left in the system's temporary directory or
+    where the caller put the profile. TMPDIR is a directory of this test's (so that
+    other runs on the machine do not count), short: Chromium puts a Unix socket in it."""
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} missing: apt-get install -y chromium"
+    assert (JS / "node_modules" / "playwright-core").is_dir(), "run: npm ci --prefix clients/js"
+    given = tmp_path / "artifacts"
+    with tempfile.TemporaryDirectory(prefix="lipstream-t-") as tmp_dir:
+        tmp = Path(tmp_dir)
+        argv = [node(), "--input-type=module", "-e", LAUNCH_AND_CLOSE, str(tmp_path / "x.wav")]
+        if parent == "given":
+            argv.append(str(given))
+        proc = harness.run(
+            argv,
+            cwd=JS,
+            env={**os.environ, "TMPDIR": str(tmp)},
+            capture_output=True,
+            text=True,
+            timeout=harness.deadline(SCRIPT_TIMEOUT_S),
+        )
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        seen = json.loads(proc.stdout.strip().splitlines()[-1])
+        left = sorted(p.name for p in tmp.iterdir())
+    assert not left, left  # nothing of the browser's in the temporary directory
+    where = tmp if parent == "default" else given
+    assert seen["dir"] and Path(seen["dir"]).parent == where and seen["during"], seen
+    assert not seen["after"], seen
+    if parent == "given":
+        assert not list(given.iterdir()), list(given.iterdir())
 
 
 def test_static_files_served(server: str) -> None:

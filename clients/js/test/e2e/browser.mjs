@@ -1,7 +1,7 @@
 // Shared by the browser tests: launch Debian's Chromium (never a downloaded browser) with a
 // WAV file as its microphone. The scripts here are driven by tests/e2e/ (pytest), which
 // starts `lipstream serve`, makes the WAV and checks the results they write.
-import { mkdtempSync, mkdirSync, writeFileSync } from "node:fs";
+import { mkdtempSync, mkdirSync, rmSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { join } from "node:path";
 
@@ -14,15 +14,42 @@ export function args() {
   return out;
 }
 
-export async function launch(wav, executablePath = "/usr/bin/chromium") {
+/**
+ * Chromium with `wav` as its microphone: a persistent context whose profile is a fresh
+ * directory under `profileParent` (default: the system's temporary directory; the tests
+ * pass their artifacts/ directory, inside the clone), removed again by `close()`.
+ */
+export async function launch(wav, { executablePath = "/usr/bin/chromium", profileParent = tmpdir() } = {}) {
   let chromium;
   try {
     ({ chromium } = await import("playwright-core"));
   } catch {
     throw new Error("playwright-core is not installed: run npm ci --prefix clients/js");
   }
-  const userDataDir = mkdtempSync(join(tmpdir(), "lipstream-chromium-"));
-  return chromium.launchPersistentContext(userDataDir, {
+  mkdirSync(profileParent, { recursive: true });
+  const userDataDir = mkdtempSync(join(profileParent, "lipstream-chromium-"));
+  const remove = () => rmSync(userDataDir, { recursive: true, force: true, maxRetries: 5 });
+  let ctx;
+  try {
+    ctx = await chromium.launchPersistentContext(userDataDir, options(wav, executablePath));
+  } catch (err) {
+    remove();
+    throw err;
+  }
+  const close = ctx.close.bind(ctx);
+  ctx.close = async (...a) => {
+    try {
+      await close(...a);
+    } finally {
+      remove(); // the browser has exited: nothing writes to its profile any more
+    }
+  };
+  ctx.userDataDir = userDataDir;
+  return ctx;
+}
+
+function options(wav, executablePath) {
+  return {
     executablePath,
     headless: true,
     acceptDownloads: true,
@@ -42,7 +69,7 @@ export async function launch(wav, executablePath = "/usr/bin/chromium") {
       `--use-file-for-fake-audio-capture=${wav}%noloop`,
       "--autoplay-policy=no-user-gesture-required",
     ],
-  });
+  };
 }
 
 /** Log page errors and console errors; they are collected into the results. */

@@ -21,7 +21,7 @@ if (!a) {
 }
 const duration = Number(a.duration);
 const log = [];
-const ctx = await launch(a.wav);
+const ctx = await launch(a.wav, { profileParent: a.artifacts });
 try {
   const watcher = await ctx.newPage();
   watchPage(watcher, "watcher", log);

@@ -73,7 +73,7 @@ function readPlot(page) {
 
 const text = (page, id) => page.evaluate((i) => document.getElementById(i)?.innerText ?? null, id);
 
-const ctx = await launch(a.wav);
+const ctx = await launch(a.wav, { profileParent: a.artifacts });
 try {
   const page = await ctx.newPage();
   watchPage(page, "director", log);
