@@ -372,6 +372,40 @@ def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -
         assert "strongly rounded" in captions and "silent" in captions, captions
 
 
+# --- the session tables -------------------------------------------------------------------
+
+
+def test_session_table_names_fit_on_one_line(server: str, tmp_path: Path) -> None:
+    """The session table (``started``'s fields) of the demo and the director at 1280 and
+    390 px: every field name on one line (``lookahead_frames`` wrapped at both widths),
+    nothing clipped, no horizontal scrolling. A real ``started``, from a real session."""
+    import asyncio
+
+    from lipstream import client
+
+    port = int(server.rsplit(":", 1)[1])
+    x = np.zeros(1600, np.int16)
+    result = asyncio.run(
+        asyncio.wait_for(
+            client.stream_samples(f"ws://127.0.0.1:{port}", x, 16000, room="tables"),
+            harness.WAIT,
+        )
+    )
+    started = result.started.to_dict()
+    assert "lookahead_frames" in started and "latency_samples" in started, started
+    path = tmp_path / "started.json"
+    path.write_text(json.dumps(started))
+    res = run_script("tables.mjs", base=server, started=path)
+    assert set(res) == {f"{p}-{w}" for p in ("demo", "director") for w in (1280, 390)}
+    for name, lay in res.items():
+        assert lay["scrollWidth"] <= lay["width"], (name, lay["scrollWidth"], lay["width"])
+        keys = {r["key"]: r for r in lay["rows"]}
+        assert set(keys) == set(started) - {"type", "v"}, (name, sorted(keys))
+        wrapped = {k: r["keyLines"] for k, r in keys.items() if r["keyLines"] != 1}
+        assert not wrapped, (name, wrapped)
+        assert not [k for k, r in keys.items() if r["clipped"]], (name, lay["rows"])
+
+
 # --- the director console -----------------------------------------------------------------
 
 
