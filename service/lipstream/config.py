@@ -61,7 +61,9 @@ class ServerConfig:
     workers: int = 1  #: processes sharing the port (SO_REUSEPORT); >1 wants a redis broker
     # Timeouts
     drain_timeout_s: float = 10.0  #: SIGTERM: time to flush sessions before closing
-    http_timeout_s: float = 30.0  #: opening handshake, including a whole /v1/analyze request
+    #: from a connection's opening: its WebSocket handshake, or a whole HTTP exchange (a
+    #: /v1/analyze body, analysis and response together; PROTOCOL.md §HTTP)
+    http_timeout_s: float = 30.0
     # Static files: served at / from this directory (default: the package's static/, if any)
     static_dir: str | None = None
     log_level: str = "info"

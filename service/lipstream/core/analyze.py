@@ -27,6 +27,10 @@ class AnalysisResult:
     def to_json(self) -> dict[str, Any]:
         """The ``lipstream analyze`` JSON (contract: fields are only ever added)."""
         p = self.params
+        # The whole-file filters (offline, reference, eq2) decide every frame once the
+        # file has ended: frame 0 waited for all of it, so their latency, the most audio
+        # a frame needed after its instant, is the file's length (PROTOCOL.md §The
+        # analyze JSON). A number for every filter: the field has always been one.
         duration_ms = 1000.0 * self.n_samples / p.sample_rate
         return {
             "version": JSON_VERSION,
