@@ -34,6 +34,8 @@ async def test_info_log_is_one_line_per_session_start_and_end(
         while app.hub.subscribers() < 1:
             await asyncio.sleep(0.01)
     r = await client.stream_samples(ws_url(app), speechlike(seconds=0.5), 16000, room="logged")
+    with pytest.raises(client.ClientError):
+        await client.stream_samples(ws_url(app), speechlike(seconds=0.1), 16000, room="bad room!")
     await asyncio.wait_for(sub, WAIT)
     async with asyncio.timeout(WAIT):  # the server sees the subscriber go
         while app.hub.subscribers() > 0:
@@ -54,8 +56,14 @@ async def test_info_log_is_one_line_per_session_start_and_end(
         "subscriber left room logged",
     ], info
     assert [m for m in info if m.startswith("analyze:")] == ["analyze: HTTP 200, format=json"]
-    # Eight HTTP answers and two WebSockets: the lines above and nothing per request.
-    assert len(info) <= 6, info
+    # A refused handshake: one line with the server's reason (websockets' own line for
+    # it, "HTTP response sent (400 ...)", is at debug with the rest).
+    assert [m for m in info if m.startswith("handshake refused")] == [
+        "handshake refused: HTTP 400 malformed: room='bad room!' must match "
+        r"[A-Za-z0-9_.:\-]{1,64}"
+    ], info
+    # Eight HTTP answers and three WebSockets: the lines above and nothing per request.
+    assert len(info) == 6, info
 
 
 async def _one_subscription(app: App) -> None:

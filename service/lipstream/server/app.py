@@ -412,6 +412,7 @@ class App:
         if not isinstance(route, Route):
             status, code, message = route
             self.metrics.protocol_errors.labels(reason=code).inc()
+            log.info("handshake refused: HTTP %d %s: %s", status, code, message)
             return http.error_response(conn, status, code, message)
         refusal = auth.check(
             self.config.auth,
@@ -422,6 +423,9 @@ class App:
         )
         if refusal is not None:
             self.metrics.protocol_errors.labels(reason=refusal.code).inc()
+            log.info(
+                "handshake refused: HTTP %d %s: %s", refusal.status, refusal.code, refusal.message
+            )
             return http.error_response(conn, refusal.status, refusal.code, refusal.message)
         return None
 
@@ -430,6 +434,7 @@ class App:
 
     async def _analyze(self, conn: ServerConnection, request: Request, query: str) -> Response:
         def refuse(status: int, code: str, message: str) -> Awaitable[Response]:
+            log.info("analyze refused: HTTP %d %s: %s", status, code, message)
             return self._analyzer.refuse(conn, request, status, code, message)
 
         if self.state is not ServerState.SERVING:
