@@ -1,4 +1,4 @@
-"""What a new user trips over at the command line (issue 24): where the output goes (a bad
+"""What a new user trips over at the command line: where the output goes (a bad
 ``-o``, a closed pipe), WAVs written to a pipe, and ``--set`` names that are not tuning."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""PROTOCOL.md and docs/SETTINGS.md say what the code does (issue 24): the filters the
+"""PROTOCOL.md and docs/SETTINGS.md say what the code does: the filters the
 server takes, what ``started`` sends (its example and the list of additions to version 1),
 every field of the analyze JSON and what ``latency_ms`` is for each filter, and what
 ``server.http_timeout_s`` covers."""

@@ -130,7 +130,7 @@ async def test_token_without_a_secret_says_where_to_set_it() -> None:
     assert code == 2 and err is not None and b"--ttl=-5.0" in err
 
 
-# --- what a new user trips over (issue 24) ------------------------------------------------
+# --- what a new user trips over ------------------------------------------------
 
 
 async def test_subscribe_prints_subscribed_while_it_waits(app: App) -> None:

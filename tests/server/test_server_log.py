@@ -1,4 +1,4 @@
-"""What the server logs at info (issue 24): a line per session start and end, not a line
+"""What the server logs at info: a line per session start and end, not a line
 per static file, probe or scrape (websockets' "HTTP response sent", kept at debug)."""
 
 from __future__ import annotations
