@@ -221,8 +221,8 @@ async def bridge(
                 log(f"subscription failed ({exc}); retrying in {wait:.1f} s")
             except InvalidStatus as exc:
                 status = exc.response.status_code
-                if 400 <= status < 500:
-                    raise client.ClientError("refused", f"HTTP {status} from {url}") from None
+                if 400 <= status < 500:  # the request is wrong: say why (the server's reason)
+                    raise client.refusal(exc) from None
                 log(f"handshake refused with HTTP {status}; retrying in {wait:.1f} s")
             except (OSError, TimeoutError, WebSocketException) as exc:
                 log(f"cannot reach {url} ({exc}); retrying in {wait:.1f} s")

@@ -176,6 +176,16 @@ async def test_a_refused_handshake_shows_the_servers_reason(
     assert "HTTP 400" in text and "malformed" in text and "room='bad room!'" in text, text
 
 
+async def test_vmc_shows_the_servers_reason_for_a_refused_subscription(app: App) -> None:
+    code, _, err = await run_cli(
+        "vmc", "--url", ws_url(app), "--room", "bad room!", "--to", "127.0.0.1:39539", **_PIPES
+    )
+    assert err is not None
+    text = err.decode()
+    assert code == 2 and "Traceback" not in text, text
+    assert "HTTP 400 malformed: room='bad room!' must match" in text, text
+
+
 @pytest.mark.parametrize("command", ["stream", "subscribe"])
 @pytest.mark.parametrize("url", ["http://127.0.0.1:8765", "https://example.org", "127.0.0.1:1"])
 async def test_a_url_that_is_not_a_websocket_url_is_a_usage_error(
