@@ -197,6 +197,10 @@ def _frame_dicts(frames: Sequence[Frame], start: int, stop: int) -> list[dict[st
     return [f.to_dict() for f in frames[start:stop]]
 
 
+#: The fields of a frame that sets.frame_fields makes.
+_SET_FIELDS: frozenset[str] = frozenset(sets.OUTPUTS) - sets.FRAME_OUTPUTS
+
+
 class FileAnalysis:
     """A WAV file, fed in blocks of any size, → the engine's frames → one export.
 
@@ -206,9 +210,9 @@ class FileAnalysis:
     value), before any audio is read; audio problems raise
     :class:`~lipstream.wavfile.BadAudio`.
 
-    Memory: frames are kept in a :class:`~lipstream.core.frames.FrameTrack` (34 bytes
+    Memory: frames are kept in a :class:`~lipstream.core.frames.FrameTrack` (42 bytes
     a frame) with the fields the engine decides (key, lip height and, if any
-    standard-set field is wanted, the viseme class); the set fields (oculus, arkit,
+    standard-set field is wanted, the viseme class and mouth form); the set fields (oculus, arkit,
     ...) are derived from those when the output is written (the very function the
     engine would call, so the bytes are the same). The analyze JSON and the CSV are
     written :data:`JSON_CHUNK` frames at a time, so no copy of all the frames as
@@ -233,7 +237,10 @@ class FileAnalysis:
         self.format = check_format(format)
         self.outputs = sets.parse_outputs(outputs)
         wanted = self.outputs if format in TABULAR else frozenset(sets.OUTPUTS)
-        kept = sets.FRAME_OUTPUTS | ({"viseme"} if wanted - sets.FRAME_OUTPUTS else set())
+        # key and lip height, and what the other sets are made from: the class and the form
+        kept = sets.FRAME_OUTPUTS | (
+            {"viseme", "mouth_form"} if wanted - sets.FRAME_OUTPUTS else set()
+        )
         self._settings: dict[str, Any] = {
             "fps": fps,
             "gender": gender,
@@ -338,13 +345,18 @@ class FileAnalysis:
             # enrich(), with the set fields of the chunk's frames computed at once, as
             # the engine computes them (frame_fields_many: frame_fields' values, bit for
             # bit); a FrameTrack's frames all have the same fields.
-            missing = frozenset(o for o in self.outputs - sets.FRAME_OUTPUTS if o not in chunk[0])
-            if missing:
+            wanted = self.outputs - sets.FRAME_OUTPUTS
+            if wanted - chunk[0].keys():
+                # every set field made again, in the order the engine writes them (the
+                # class and the form kept are what it made them from: the same values)
                 items = [
                     (d.get("viseme"), d["key"], d["lip_height"], d.get("mouth_form")) for d in chunk
                 ]
-                for d, fields in zip(chunk, sets.frame_fields_many(items, missing), strict=True):
-                    d.update(fields)
+                made = sets.frame_fields_many(items, wanted)
+                for i, (d, fields) in enumerate(zip(chunk, made, strict=True)):
+                    base = {k: v for k, v in d.items() if k not in _SET_FIELDS}
+                    base.update(fields)
+                    chunk[i] = base
             yield [{k: v for k, v in d.items() if k not in dropped} for d in chunk]
 
     def _json_chunks(self, doc: dict[str, Any], frames: Sequence[Frame]) -> Iterator[bytes]:

@@ -12,7 +12,12 @@ from lipstream.core.frames import Frame, FrameTrack
 
 @pytest.mark.parametrize(
     ("filt", "outputs"),
-    [("streaming", frozenset({"viseme"})), ("reference", frozenset({"viseme"})), ("eq2", None)],
+    [
+        ("streaming", frozenset({"viseme"})),
+        ("streaming", frozenset({"viseme", "mouth_form"})),
+        ("reference", frozenset({"viseme", "mouth_form"})),
+        ("eq2", None),
+    ],
 )
 def test_a_track_gives_back_the_engines_frames(
     natural_speech: tuple[np.ndarray, int], filt: str, outputs: frozenset[str] | None
@@ -38,6 +43,11 @@ def test_a_track_refuses_fields_it_would_lose() -> None:
     with pytest.raises(ValueError, match="oculus"):
         track.extend([Frame(0, 0, 0.0, 1, 0.5, {"viseme": "spread", "oculus": {}})])
     track.extend([Frame(0, 0, 0.0, 1, 0.5, {"viseme": None})])
-    with pytest.raises(ValueError, match="on every frame or on none"):
+    with pytest.raises(ValueError, match="every frame of a FrameTrack has the fields"):
         track.extend([Frame(1, 666, 1 / 24, 0, 0.0, {})])
+    with pytest.raises(ValueError, match="every frame of a FrameTrack has the fields"):
+        track.extend([Frame(1, 666, 1 / 24, 0, 0.0, {"viseme": None, "mouth_form": 0.5})])
     assert track[0].extra == {"viseme": None}
+    forms = FrameTrack(sets.VISEMES)
+    forms.extend([Frame(0, 0, 0.0, 1, 0.5, {"viseme": "rounded", "mouth_form": -0.6123})])
+    assert forms[0].extra == {"viseme": "rounded", "mouth_form": -0.6123}

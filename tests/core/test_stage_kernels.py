@@ -19,6 +19,8 @@ import pytest
 
 from lipstream.core import formants, kernels, lipheight
 from lipstream.core.formants import FrameFeatures
+from lipstream.core.labial import LabialStage
+from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, Period, TrackOut, decimate_index, power_db
 from lipstream.core.params import Params, make_params, scale_frames
 from lipstream.core.pcm import Framer
@@ -271,6 +273,9 @@ class ReferenceLevelFilter:
         self.out: list[int] = []
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
         self._prev_dip = False
+        # D11: the lip-closure probability of each frame, by index
+        self._labial = LabialStage(default_labial_model(), lookahead, p.fps)
+        self._p: dict[int, float] = {}
 
     def _n(self) -> int:
         return self.base + len(self.frames)
@@ -297,6 +302,17 @@ class ReferenceLevelFilter:
             or (f.closure and self._prev_dip and f.power_db - db(t - 1) <= DIP_SPREAD_DB)
         )
         self._prev_dip = dip
+        model = self._labial.model
+        p_here, p_prev = self._p.get(t, math.nan), self._p.get(t - 1, math.nan)
+        if closed and p_here < model.reopen:
+            closed = False  # a closure the lips do not make
+        if (
+            p_here >= model.on
+            and not p_prev >= model.on
+            and not f.silence
+            and f.low_ratio >= model.low_min
+        ):
+            closed = True  # the first frame of a run of likely closed lips
         pause = (
             f.silence
             or f.period == Period.VOICELESS
@@ -319,8 +335,15 @@ class ReferenceLevelFilter:
                 v = prev
         return v
 
+    def _probabilities(self, final: bool) -> None:
+        start = self._labial.next
+        for k, v in enumerate(self._labial.probabilities(self._n() - 1, final).tolist()):
+            self._p[start + k] = v
+
     def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
         self.frames.append(f)
+        self._labial.push(lipheight.elt_fields([f]), np.asarray(f.bands, np.float64)[None, :])
+        self._probabilities(final=False)
         if math.isfinite(f.height) and not self._below_floor(f):
             self.lo = min(self.lo, f.height)
             self.hi = max(self.hi, f.height)
@@ -335,6 +358,7 @@ class ReferenceLevelFilter:
         return out
 
     def flush(self) -> list[tuple[EltFrame, int, float]]:
+        self._probabilities(final=True)
         out = []
         while self.next_t < self._n():
             out.append(self._emit())
@@ -421,13 +445,16 @@ def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) 
 
 
 def test_level_keys_checks_its_inputs() -> None:
-    fields, st, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(4), np.zeros(6)
+    fields, st, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(4), np.zeros(kernels.LEVEL_CONSTS)
+    lab = np.full(3, np.nan)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c)
+        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c, lab)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c)  # frame 3 not held
+        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c, lab)  # frame 3 not held
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c)  # deciding beyond arrivals
+        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c, lab)  # deciding beyond arrivals
+    with pytest.raises(ValueError, match="inconsistent"):
+        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab[:2])  # a probability short
 
 
 def test_elt_stage_state_is_bounded(natural_speech: tuple[np.ndarray, int]) -> None:

@@ -46,18 +46,21 @@ class Frame:
 
 #: ``FrameTrack``'s code for a frame whose ``viseme`` is ``None`` (no class known).
 _NO_VISEME: Final = -1
+#: The ``extra`` fields a FrameTrack keeps (in the order the engine gives them).
+_KEPT: Final = ((), ("viseme",), ("viseme", "mouth_form"))
 
 
 class FrameTrack(Sequence[Frame]):
-    """Frames kept compactly: 34 bytes a frame in typed arrays, not a Python object each.
+    """Frames kept compactly: 34 bytes a frame in typed arrays (42 with the mouth form),
+    not a Python object each.
 
     For a whole file's frames (``lipstream analyze``, ``POST /v1/analyze``): a
-    30-minute file at 24 fps is 43 200 frames, 1.4 MiB here against some 20 MiB as
-    :class:`Frame` objects. Holds frames whose ``extra`` is empty or only the
-    ``viseme`` class (what the engine gives when no standard-set field is asked of it;
-    those are derived when the output is written), all frames alike. Indexing gives
-    :class:`Frame` objects equal to those appended; :meth:`dicts` gives their
-    :meth:`Frame.to_dict` without making them.
+    30-minute file at 24 fps is 43 200 frames, 1.8 MiB here against some 20 MiB as
+    :class:`Frame` objects. Holds frames whose ``extra`` is empty, only the ``viseme``
+    class, or the ``viseme`` and the ``mouth_form`` (what the engine gives when no other
+    standard-set field is asked of it; those are derived from these when the output is
+    written), all frames alike. Indexing gives :class:`Frame` objects equal to those
+    appended; :meth:`dicts` gives their :meth:`Frame.to_dict` without making them.
     """
 
     def __init__(self, visemes: Sequence[str]) -> None:
@@ -70,18 +73,24 @@ class FrameTrack(Sequence[Frame]):
         self._key = array("b")
         self._lip = array("d")
         self._viseme = array("b")
-        #: whether frames carry a ``viseme`` field (None until the first frame)
-        self._has_viseme: bool | None = None
+        self._form = array("d")
+        #: the ``extra`` fields every frame carries (None until the first frame)
+        self._fields: tuple[str, ...] | None = None
 
     def extend(self, frames: Iterable[Frame]) -> None:
         for f in frames:
-            has = "viseme" in f.extra
-            if self._has_viseme is None:
-                self._has_viseme = has
-            if has != self._has_viseme or len(f.extra) != has:
+            names = tuple(f.extra)
+            if self._fields is None:
+                if names not in _KEPT:
+                    raise ValueError(
+                        f"frame {f.index}: extra={sorted(f.extra)}; a FrameTrack keeps "
+                        f"one of {_KEPT}"
+                    )
+                self._fields = names
+            if names != self._fields:
                 raise ValueError(
-                    f"frame {f.index}: extra={sorted(f.extra)}; a FrameTrack keeps only "
-                    f"the viseme, on every frame or on none"
+                    f"frame {f.index}: extra={sorted(f.extra)}; every frame of a FrameTrack "
+                    f"has the fields {list(self._fields)}"
                 )
             self._index.append(f.index)
             self._sample.append(f.sample)
@@ -90,15 +99,20 @@ class FrameTrack(Sequence[Frame]):
             self._lip.append(f.lip_height)
             v = f.extra.get("viseme")
             self._viseme.append(_NO_VISEME if v is None else self._code[v])
+            if "mouth_form" in f.extra:
+                self._form.append(f.extra["mouth_form"])
 
     def __len__(self) -> int:
         return len(self._index)
 
     def _extra(self, i: int) -> dict[str, Any]:
-        if not self._has_viseme:
+        if not self._fields:
             return {}
         code = self._viseme[i]
-        return {"viseme": None if code == _NO_VISEME else self._classes[code]}
+        out: dict[str, Any] = {"viseme": None if code == _NO_VISEME else self._classes[code]}
+        if len(self._fields) == 2:
+            out["mouth_form"] = self._form[i]
+        return out
 
     @overload
     def __getitem__(self, i: int) -> Frame: ...

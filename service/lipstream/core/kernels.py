@@ -1248,6 +1248,7 @@ def level_keys(
     # numba does not check bounds: the shapes are checked here, once.
     if (
         fields.shape[1] < ELT_FIELDS
+        or labial.shape[0] != h
         or state.shape[0] < LEVEL_STATE
         or consts.shape[0] < LEVEL_CONSTS
         or first < 0

@@ -108,10 +108,13 @@ def _db_sum(power: FloatArray, mask: npt.NDArray[np.bool_]) -> FloatArray:
 def row_cues(fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> FloatArray:
     """Per-frame cues ``(n, N_ROW)`` of ELT frames: ``fields`` ``(n, kernels.ELT_FIELDS)``
     as ``EltStage.fields`` holds them, ``bands`` ``(n, N_BANDS)`` log10 band energies."""
-    b = np.asarray(bands, dtype=np.float64).reshape(len(fields), -1)[:, :N_BANDS]
     n = len(fields)
+    b = np.asarray(bands, dtype=np.float64).reshape(n, -1)[:, :N_BANDS]
     out = np.zeros((n, N_ROW))
     if not n:
+        return out
+    if b.shape[1] < N_BANDS:  # frames without bands (made by hand): no cues, no probability
+        out[:] = np.nan
         return out
     with np.errstate(over="ignore", invalid="ignore"):
         power = 10.0**b
@@ -296,7 +299,8 @@ class LabialStage:
         return self._next
 
     def push(self, fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> None:
-        """Add consecutive ELT frames (their fields and bands, in order)."""
+        """Add consecutive ELT frames (their fields and bands, in order; frames without
+        bands get no probability, NaN)."""
         if len(fields):
             speech = fields[:, kernels.E_SILENCE] == 0.0
             rows, self._mean, self._count = normalise_rows(
@@ -314,6 +318,7 @@ class LabialStage:
             return np.zeros(0)
         ts = np.arange(self._next, upto + 1, dtype=np.int64)
         p = self.model.probability(features(self._rows, self._first, ts, self.reach))
+        p[~np.isfinite(self._rows[ts - self._first, len(SCALARS)])] = np.nan  # no bands
         self._next = upto + 1
         keep = max(0, self._next - HISTORY - self._first)
         if keep:

@@ -246,18 +246,22 @@ class Session:
         rounded = [(d, int(key), _round_lip(lip)) for d, key, lip in decided]
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
-        labels = self.visemes.label_many(rounded)
+        labels, heard = self.visemes.label_form_many(rounded)
         derived = self._derived
-        # The heard mouth form of each frame (None: the sets take the class's form).
-        form: float | None = None
+        # The heard mouth form of each frame (None: the model hears none, and the sets take
+        # the class's form).
+        forms: list[float | None] = [None if math.isnan(f) else f for f in heard.tolist()]
         if len(rounded) >= SETS_MANY_FROM:
-            items = [(v, key, lip, form) for (_, key, lip), v in zip(rounded, labels, strict=True)]
+            items = [
+                (v, key, lip, form)
+                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
+            ]
             extras = sets.frame_fields_many(items, derived)
         else:
             fields = sets.frame_fields
             extras = [
                 fields(v, key, lip, derived, form)
-                for (_, key, lip), v in zip(rounded, labels, strict=True)
+                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
             ]
         sr, fps = self.params.sample_rate, self.params.fps
         return [

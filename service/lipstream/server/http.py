@@ -477,7 +477,7 @@ class Analyzer:
       (before any body byte is read); others get 503 ``capacity`` at once.
     * The body is read in blocks (:class:`BodyStream`) and each block goes through one
       :class:`~lipstream.analyze_cmd.FileAnalysis` in a worker thread: memory is one
-      block plus one engine session and its frames (34 bytes each, a
+      block plus one engine session and its frames (42 bytes each, a
       :class:`~lipstream.core.frames.FrameTrack`), whatever the file's length.
     * The response (the formats of :mod:`lipstream.core.export`) is made twice, a
       chunk of frames at a time: once to count its Content-Length, then again as it
