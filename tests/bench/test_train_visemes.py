@@ -73,6 +73,8 @@ def _features(n: int, family: list[str], voice: list[str], rng: np.random.Genera
         np.array(family),
         np.array(voice),
         np.array(["en"] * n),
+        # a form that the class gives away too (rounded classes −, spread +)
+        np.where(y >= 5, -0.8, np.where((y >= 1) & (y <= 3), 0.8, 0.0)),
     )
 
 

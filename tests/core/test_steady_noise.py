@@ -1,4 +1,4 @@
-"""Stream starts and steady noise never open the mouth (issue 20, point 4; D2).
+"""Stream starts and steady noise never open the mouth (D2).
 
 Every combination of a steady noise (white, pink, brown, 50 and 60 Hz mains hum with
 harmonics, a fan: band noise with a blade-rate tone), a level (−70, −60, −50, −40 dBFS

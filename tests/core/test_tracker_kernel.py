@@ -40,7 +40,7 @@ FloatArray = npt.NDArray[np.float64]
 
 
 # The tracker as it was before kernels.track (session 1), kept as the reference; its
-# noise floor since issue 20 (D2: measured on the background only).
+# noise floor (D2: measured on the background only).
 class ReferenceTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
 

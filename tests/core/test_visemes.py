@@ -13,6 +13,7 @@ import pytest
 from scipy.signal import butter, lfilter
 
 from lipstream.core import formants, kernels, lipheight
+from lipstream.core.analyze import analyze_samples
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.params import Params, make_params
 from lipstream.core.pcm import Framer
@@ -415,3 +416,63 @@ def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray
                 assert a._norm is not None and plain._norm is not None
                 assert a._norm.var.tobytes() == plain._norm.var.tobytes()
         assert n_labels > len(decided) // 10
+
+
+@pytest.fixture(scope="module")
+def ee_oo(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, int, int]:
+    """Spread vowels, then rounded ones, in one stream (espeak-ng): the samples, the rate
+    and where the rounded words start."""
+    from conftest import espeak_wav
+    from lipstream.wavfile import read_wav
+
+    tmp = tmp_path_factory.mktemp("ee_oo")
+    ee, sr = read_wav(espeak_wav(tmp, "see, we, key, tea, me, bee, he, knee"))
+    oo, _ = read_wav(espeak_wav(tmp, "two, who, coo, do, moo, shoe, you, new"))
+    return np.concatenate([ee, oo]), sr, ee.size
+
+
+def test_the_heard_form_is_spread_on_ee_and_rounded_on_oo(
+    ee_oo: tuple[np.ndarray, int, int],
+) -> None:
+    """The mouth form follows the vowels of the stream: spread on [i], rounded on [u]."""
+    x, sr, split = ee_oo
+    frames = analyze_samples(x, sr).frames
+    form = np.array([f.extra["mouth_form"] for f in frames])
+    key = np.array([f.key for f in frames])
+    sample = np.array([f.sample for f in frames])
+    spoken = key > 0
+    assert float(form[spoken & (sample < split)].mean()) >= 0.4
+    assert float(form[spoken & (sample >= split)].mean()) <= -0.25
+    assert np.all(np.abs(form) <= 1.0)
+
+
+def test_class_form_and_key_describe_one_mouth(
+    ee_oo: tuple[np.ndarray, int, int], natural_speech: tuple[np.ndarray, int]
+) -> None:
+    """No rounded class on a spread form, no spread class on a rounded one, closed and
+    silent only with key 0; and the sets take their width from the form."""
+    x, sr, _ = ee_oo
+    for xs, rate in ((x, sr), natural_speech):
+        for f in analyze_samples(xs, rate).frames:
+            v, form = f.extra["viseme"], f.extra["mouth_form"]
+            if form >= 0.25:
+                assert v not in ROUND_CLASSES, (f.index, v, form)
+            if form <= -0.25:
+                assert v not in SPREAD_CLASSES, (f.index, v, form)
+            if v in (CLOSED, SILENT):
+                assert f.key == 0, (f.index, v, f.key)
+            assert f.extra["live2d"]["ParamMouthForm"] == form
+            if form <= -0.25:
+                arkit = f.extra["arkit"]
+                assert arkit["mouthSmileLeft"] == arkit["mouthStretchLeft"] == 0.0
+
+
+def test_geometry_mask_rules_out_the_other_side() -> None:
+    form = np.array([0.6, -0.6, 0.0, np.nan, 0.1])
+    keys = np.array([1, 2, 0, 1, 0])
+    m = geometry_mask(form, keys)
+    ruled = [{CLASSES[j] for j in range(len(CLASSES)) if m[i, j] < 0} for i in range(5)]
+    assert ruled[0] == ROUND_CLASSES | {CLOSED, SILENT}
+    assert ruled[1] == SPREAD_CLASSES | {CLOSED, SILENT}
+    assert ruled[2] == set() and ruled[4] == set()
+    assert ruled[3] == {CLOSED, SILENT}

@@ -96,18 +96,20 @@ def _band_masks() -> dict[str, npt.NDArray[np.bool_]]:
 
 
 _MASKS = _band_masks()
+_MASK_LIST = (_MASKS["low"], _MASKS["high"], _MASKS["anti_m"], _MASKS["anti_n"])
 
 
-def _db_sum(power: FloatArray, mask: npt.NDArray[np.bool_]) -> FloatArray:
-    """10·log10 of the summed band power of ``mask`` per row (−inf for none)."""
-    with np.errstate(divide="ignore"):
-        out: FloatArray = 10.0 * np.log10(power[:, mask].sum(axis=1))
-    return out
+def _db(x: float) -> float:
+    return 10.0 * math.log10(x) if x > 0.0 else -math.inf
 
 
 def row_cues(fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> FloatArray:
     """Per-frame cues ``(n, N_ROW)`` of ELT frames: ``fields`` ``(n, kernels.ELT_FIELDS)``
-    as ``EltStage.fields`` holds them, ``bands`` ``(n, N_BANDS)`` log10 band energies."""
+    as ``EltStage.fields`` holds them, ``bands`` ``(n, N_BANDS)`` log10 band energies.
+
+    The logarithms and powers are taken one frame at a time (numpy's vector loops may
+    round a lane differently from their scalar tail, so a frame's cues would otherwise
+    depend on where in a push it falls)."""
     n = len(fields)
     b = np.asarray(bands, dtype=np.float64).reshape(n, -1)[:, :N_BANDS]
     out = np.zeros((n, N_ROW))
@@ -116,22 +118,24 @@ def row_cues(fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> FloatA
     if b.shape[1] < N_BANDS:  # frames without bands (made by hand): no cues, no probability
         out[:] = np.nan
         return out
+    sums = np.zeros((n, 4))
     with np.errstate(over="ignore", invalid="ignore"):
-        power = 10.0**b
-        low, high = _db_sum(power, _MASKS["low"]), _db_sum(power, _MASKS["high"])
-        anti = _db_sum(power, _MASKS["anti_m"]) - _db_sum(power, _MASKS["anti_n"])
+        for i in range(n):
+            power = 10.0 ** b[i]
+            for j, mask in enumerate(_MASK_LIST):
+                sums[i, j] = _db(float(power[mask].sum()))
         pdb = fields[:, kernels.E_POWER_DB]
         rel = np.clip(pdb - fields[:, kernels.E_LEVEL_DB], REL_MIN_DB, 0.0)
-        f1 = np.nan_to_num(fields[:, kernels.E_F1], nan=F1_MISSING_HZ)
-        out[:, 0] = low - high
-        out[:, 1] = anti
+        f1 = np.clip(np.nan_to_num(fields[:, kernels.E_F1], nan=F1_MISSING_HZ), *F1_RANGE_HZ)
+        out[:, 0] = sums[:, 0] - sums[:, 1]
+        out[:, 1] = sums[:, 2] - sums[:, 3]
         out[:, 2] = rel
         out[:, 3] = np.nan_to_num(fields[:, kernels.E_LOW_RATIO])
         out[:, 4] = np.nan_to_num(fields[:, kernels.E_VOICING])
-        out[:, 5] = np.log(np.clip(f1, *F1_RANGE_HZ))
+        out[:, 5] = [math.log(v) for v in f1.tolist()]
         top = b.max(axis=1, keepdims=True)
         out[:, len(SCALARS) : len(SCALARS) + N_BANDS] = np.clip(b - top, SHAPE_MIN, 0.0)
-        out[:, _HI] = high
+        out[:, _HI] = sums[:, 1]
         out[:, _PDB] = pdb
     return out
 
@@ -217,8 +221,9 @@ class LabialModel:
         same floats however many rows)."""
         z = (x - self.mean) / self.scale
         logit = (z * self.weights).sum(axis=1) + self.bias
-        out: FloatArray = 1.0 / (1.0 + np.exp(-np.clip(logit, -50.0, 50.0)))
-        return out
+        # (math.exp per frame: the same float wherever the frame falls in a push)
+        lg = np.clip(logit, -50.0, 50.0).tolist()
+        return np.array([1.0 / (1.0 + math.exp(-v)) for v in lg], dtype=np.float64)
 
     def to_json(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
         def r(a: FloatArray) -> list[float]:

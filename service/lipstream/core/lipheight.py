@@ -65,7 +65,7 @@ FLOOR_WINDOW = 200  # frames (2 s) of minimum statistics for the noise floor
 #: A frame whose mean square (int16²) is at most this is digital silence (exact zeros:
 #: one ±1 LSB sample in a window is already 0.002).  It is no evidence of the
 #: background, so a steady noise that follows it is the floor from its first frame
-#: instead of reading 40–60 dB above a floor of nothing (issue 20).
+#: instead of reading 40–60 dB above a floor of nothing.
 DIGITAL_SILENCE_POWER = 1e-4
 #: Frames after a digitally silent one (or the stream start) whose 32 ms window still
 #: holds some of it (floor(WINDOW_S / HOP_S)): weaker than the sound that follows, they

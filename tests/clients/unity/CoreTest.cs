@@ -114,7 +114,7 @@ static class CoreTest
             overrideLpcCutoffHz = true, overrideLpcOrder = true, overridePower = true,
             overridePowerThreshold = true, overrideAlpha = true, overrideDecay = true,
             overrideSmoothing = true, overrideTau1 = true, overrideTau2 = true,
-            overrideClosureDetect = true, overrideValleyKeys = true, overrideMinValleyDepth = true,
+            overrideClosureDetect = true, overrideLabialClosure = true, overrideValleyKeys = true, overrideMinValleyDepth = true,
             overrideValleyCloseBelow = true, overrideCausalEmphasis = true, overrideKeys = true,
             overrideQuantiser = true,
             overridePartLevel = true, overrideOpenLevel = true, overrideCloseValleyDepth = true,

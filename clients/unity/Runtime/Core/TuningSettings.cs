@@ -78,6 +78,9 @@ namespace Lipstream
         // Departures of lipstream's filter (D4..D9).
         public bool overrideClosureDetect;
         public bool closureDetect = true;
+        // D11: closures heard in the audio close (and keep open) key images.
+        public bool overrideLabialClosure;
+        public bool labialClosure = true;
         public bool overrideValleyKeys;
         public bool valleyKeys = true;
         public bool overrideMinValleyDepth;
@@ -129,6 +132,7 @@ namespace Lipstream
             if (overrideTau1) d["tau1"] = tau1;
             if (overrideTau2) d["tau2"] = tau2;
             if (overrideClosureDetect) d["closure_detect"] = closureDetect;
+            if (overrideLabialClosure) d["labial_closure"] = labialClosure;
             if (overrideValleyKeys) d["valley_keys"] = valleyKeys;
             if (overrideMinValleyDepth) d["min_valley_depth"] = minValleyDepth;
             if (overrideValleyCloseBelow) d["valley_close_below"] = valleyCloseBelow;
