@@ -25,6 +25,7 @@ VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("D2 off: fixed power threshold 1e4", {"power": "fixed"}),
     ("D3 off: 9-frame smoothing", {"smoothing": 9}),
     ("D4 off: no closure detector", {"closure_detect": False}),
+    ("D11 off: no lip closures heard", {"labial_closure": False}),
     ("D10 off: per-peak key images (keys=peaks)", {"keys": "peaks"}),
     ("peaks, D5 off: valleys not key frames", {"keys": "peaks", "valley_keys": False}),
     ("peaks, D6 off: no emphasis of holds", {"keys": "peaks", "causal_emphasis": False}),
