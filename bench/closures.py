@@ -62,37 +62,45 @@ def frame_dicts(frames: Sequence[EngineFrame], fps: int = FPS) -> list[dict[str,
 
 
 def utterance_rows(u: Utterance) -> dict[str, npt.NDArray[Any]]:
-    """One utterance's per-frame cues before normalisation (``rows``), its frames'
-    silence flags, which frames are inside p/b/m (``y``) and which are speech."""
+    """One utterance's ELT fields and bands, its frames' silence flags, which frames are
+    inside p/b/m (``y``) and which are speech."""
     x, sr = u.read()
     efs = [f.ef for f in run_engine(x, sr, labial_closure=False)]
     fields = elt_fields(efs)
-    rows = labial.row_cues(fields, np.array([e.bands for e in efs], np.float64))
+    bands = np.array([e.bands for e in efs], np.float64)
     idx = metrics._phone_index(u.phones, np.arange(len(efs)) / FPS)
     kind = np.array(["silence" if i < 0 else u.phones[int(i)].cls.kind for i in idx])
     silence = fields[:, kernels.E_SILENCE] != 0.0
     speech = (kind != "silence") & (kind != "noise") & ~silence
-    return {"rows": rows, "silence": silence, "y": kind == "bilabial", "speech": speech}
+    return {
+        "fields": fields,
+        "bands": bands,
+        "silence": silence,
+        "y": kind == "bilabial",
+        "speech": speech,
+    }
 
 
 def row_mean(parts: Sequence[dict[str, npt.NDArray[Any]]]) -> FloatArray:
-    """The mean per-frame cues over the speech frames (not flagged silence) of `parts`:
-    where a stream's running mean starts."""
-    rows = np.concatenate([p["rows"][~p["silence"], : labial.N_NORM] for p in parts])
-    rows = rows[np.isfinite(rows).all(axis=1)]
-    out: FloatArray = rows.mean(axis=0)
+    """The mean per-frame cues (before normalisation) over the speech frames (not flagged
+    silence) of `parts`: where a stream's running mean starts."""
+    rows = [
+        row[: labial.N_NORM]
+        for p in parts
+        for f, b, sil in zip(p["fields"].tolist(), p["bands"].tolist(), p["silence"], strict=True)
+        if not sil and (row := labial.frame_row(f, b)) is not None
+    ]
+    arr = np.array(rows)
+    arr = arr[np.isfinite(arr).all(axis=1)]
+    out: FloatArray = arr.mean(axis=0)
     return out
 
 
 def features(part: dict[str, npt.NDArray[Any]], mean: FloatArray) -> FloatArray:
     """The features the engine's LabialStage computes for one utterance (default
     look-ahead, 24 fps), its running mean starting at `mean`."""
-    k = FPS / 24
-    rows, _, _ = labial.normalise_rows(
-        part["rows"], ~part["silence"], mean, labial.NORM_PRIOR_24 * k, labial.NORM_MEMORY_24 * k
-    )
     reach = min(1, make_params().lookahead_frames)  # LabialStage's reach at the default
-    return labial.features(rows, 0, np.arange(len(rows), dtype=np.int64), reach)
+    return labial.utterance_features(part["fields"], part["bands"], mean, reach, FPS)
 
 
 def fit(parts: Sequence[dict[str, npt.NDArray[Any]]]) -> labial.LabialModel:

@@ -16,11 +16,11 @@ that the lips are closed (D11), from the cues that tell a bilabial:
 * how far the energy above 1 kHz and the whole power fell from their maxima over the
   previous 6 frames (the transition out of the vowel before).
 
-Each frame's cues (:func:`row_cues`, ``N_ROW`` numbers) are taken relative to the stream's
-own running mean over its speech frames (:func:`normalise_rows`: a synthesiser, a voice or
+Each frame's cues (:func:`frame_row`, ``N_ROW`` numbers) are taken relative to the stream's
+own running mean over its speech frames (:func:`normalise`: a synthesiser, a voice or
 a microphone is compared with itself, as the viseme cues are; the mean starts at the
 training speech's, worth 0.4 s, and forgets in 8 s), kept for the 6 frames before ``t``,
-and the stacked vector (:func:`features`) goes through a logistic regression whose
+and the stacked vector (:func:`frame_features`) goes through a logistic regression whose
 weights are data (``lipstream/data/labial_model.json``, trained by ``python -m
 bench.closures train`` on the synthesiser families and natural recordings; MBROLA never).
 
@@ -32,18 +32,20 @@ closure is not shown as closed lips).  Pauses are unaffected.
 
 Look-ahead and chunk invariance: ``p(t)`` reads frames ``t - 6 .. t + R`` with ``R =
 min(1, look-ahead)`` (offline: 1); a frame past the last one stands for it only at the end
-of the stream.  Every step is element-wise or a reduction along one row, so the
-probabilities do not depend on how many frames a push brings.
+of the stream.  The stage works frame by frame in plain floats (a push brings one to five
+frames, for which numpy's calls cost more than the arithmetic), so the probabilities are
+the same bits however the audio is split.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -89,100 +91,132 @@ MODEL_RESOURCE = ("data", "labial_model.json")
 MODEL_VERSION = 1
 
 
-def _band_masks() -> dict[str, npt.NDArray[np.bool_]]:
+def _band_ranges() -> tuple[tuple[int, int], ...]:
+    """The (first, end) band indices of the low, high, anti-m and anti-n sums (each a run
+    of neighbouring bands)."""
     centre = band_edges()[1:-1]
-    spans = {"low": LOW_HZ, "high": HIGH_HZ, "anti_m": ANTI_M_HZ, "anti_n": ANTI_N_HZ}
-    return {k: (centre >= lo) & (centre < hi) for k, (lo, hi) in spans.items()}
+    out = []
+    for lo, hi in (LOW_HZ, HIGH_HZ, ANTI_M_HZ, ANTI_N_HZ):
+        idx = np.flatnonzero((centre >= lo) & (centre < hi))
+        out.append((int(idx[0]), int(idx[-1]) + 1))
+    return tuple(out)
 
 
-_MASKS = _band_masks()
-_MASK_LIST = (_MASKS["low"], _MASKS["high"], _MASKS["anti_m"], _MASKS["anti_n"])
+_RANGES = _band_ranges()
 
 
 def _db(x: float) -> float:
     return 10.0 * math.log10(x) if x > 0.0 else -math.inf
 
 
-def row_cues(fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> FloatArray:
-    """Per-frame cues ``(n, N_ROW)`` of ELT frames: ``fields`` ``(n, kernels.ELT_FIELDS)``
-    as ``EltStage.fields`` holds them, ``bands`` ``(n, N_BANDS)`` log10 band energies.
+def _balances(row: list[float]) -> tuple[float, float, float]:
+    """(low − high, anti-m − anti-n, high) in dB of one frame's log10 band energies, in
+    scalar floating point (numpy's vector logarithms may round a value differently from
+    their scalar tail, so a frame's cues would depend on where in a push it falls)."""
+    power = [10.0**v for v in row]
+    low, high, am, an = (_db(math.fsum(power[a:b])) for a, b in _RANGES)
+    with np.errstate(invalid="ignore"):
+        return low - high, am - an, high
 
-    The logarithms and powers are taken one frame at a time (numpy's vector loops may
-    round a lane differently from their scalar tail, so a frame's cues would otherwise
-    depend on where in a push it falls)."""
-    n = len(fields)
-    b = np.asarray(bands, dtype=np.float64).reshape(n, -1)[:, :N_BANDS]
-    out = np.zeros((n, N_ROW))
-    if not n:
-        return out
-    if b.shape[1] < N_BANDS:  # frames without bands (made by hand): no cues, no probability
-        out[:] = np.nan
-        return out
-    sums = np.zeros((n, 4))
-    with np.errstate(over="ignore", invalid="ignore"):
-        for i in range(n):
-            power = 10.0 ** b[i]
-            for j, mask in enumerate(_MASK_LIST):
-                sums[i, j] = _db(float(power[mask].sum()))
-        pdb = fields[:, kernels.E_POWER_DB]
-        rel = np.clip(pdb - fields[:, kernels.E_LEVEL_DB], REL_MIN_DB, 0.0)
-        f1 = np.clip(np.nan_to_num(fields[:, kernels.E_F1], nan=F1_MISSING_HZ), *F1_RANGE_HZ)
-        out[:, 0] = sums[:, 0] - sums[:, 1]
-        out[:, 1] = sums[:, 2] - sums[:, 3]
-        out[:, 2] = rel
-        out[:, 3] = np.nan_to_num(fields[:, kernels.E_LOW_RATIO])
-        out[:, 4] = np.nan_to_num(fields[:, kernels.E_VOICING])
-        out[:, 5] = [math.log(v) for v in f1.tolist()]
-        top = b.max(axis=1, keepdims=True)
-        out[:, len(SCALARS) : len(SCALARS) + N_BANDS] = np.clip(b - top, SHAPE_MIN, 0.0)
-        out[:, _HI] = sums[:, 1]
-        out[:, _PDB] = pdb
+
+def frame_row(fields: Sequence[float], bands: Sequence[float]) -> list[float] | None:
+    """One ELT frame's cues (``N_ROW`` floats, :data:`SCALARS`, the band shape, the energy
+    above 1 kHz and the power in dB) from its fields (``kernels.E_*`` order) and its
+    ``N_BANDS`` log10 band energies; None without bands (a frame made by hand).
+
+    In plain floats, frame by frame: a frame's cues are the same bits wherever it falls
+    in a push (numpy's vector logarithms can round a value differently from their scalar
+    tail), and for the one or two frames of a push this is cheaper than numpy's calls."""
+    if len(bands) < N_BANDS:
+        return None
+    b = list(bands[:N_BANDS])
+    power = [10.0**v for v in b]
+    low, high, am, an = (_db(sum(power[i:j])) for i, j in _RANGES)
+    pdb = fields[kernels.E_POWER_DB]
+    rel = pdb - fields[kernels.E_LEVEL_DB]
+    rel = 0.0 if math.isnan(rel) else min(0.0, max(REL_MIN_DB, rel))
+    f1 = fields[kernels.E_F1]
+    f1 = min(F1_RANGE_HZ[1], max(F1_RANGE_HZ[0], F1_MISSING_HZ if math.isnan(f1) else f1))
+    lr, vo = fields[kernels.E_LOW_RATIO], fields[kernels.E_VOICING]
+    top = max(b)
+    with np.errstate(invalid="ignore"):
+        balance = low - high, am - an
+    return [
+        *balance,
+        rel,
+        lr if math.isfinite(lr) else 0.0,
+        vo if math.isfinite(vo) else 0.0,
+        math.log(f1),
+        *(min(0.0, max(SHAPE_MIN, v - top)) for v in b),
+        high,
+        pdb,
+    ]
+
+
+def normalise(
+    row: list[float], speech: bool, mean: list[float], count: float, memory: float
+) -> tuple[list[float], float]:
+    """``row`` with its first :data:`N_NORM` cues taken relative to the running ``mean``
+    (the mean over earlier speech frames); a speech frame then moves ``mean`` (in place,
+    weight ``1 / count``, the count growing to ``memory``).  Returns the row and the new
+    count."""
+    head = row[:N_NORM]
+    out = list(map(sub, head, mean))
+    finite = all(map(math.isfinite, out))
+    if speech and finite:
+        count = min(count + 1.0, memory)
+        w = 1.0 / count
+        mean[:] = [m + (x - m) * w for x, m in zip(head, mean, strict=True)]
+    if not finite:  # (a frame of digital silence: −inf balances)
+        out = [x if math.isfinite(x) else 0.0 for x in out]
+    return out + row[N_NORM:], count
+
+
+def frame_features(rows: Sequence[list[float]], i: int, reach: int) -> list[float]:
+    """The stacked features (``N_FEATURES`` floats) of frame ``rows[i]`` from the
+    normalised rows around it (:func:`normalise`: finite): the cues of ``i + o`` for ``o``
+    in :data:`OFFSETS` (future offsets cut to ``reach``; indices clamped to the rows
+    given), then how far the energy above 1 kHz and the power fell from their maxima over
+    the :data:`HISTORY` rows before (0 where not finite)."""
+    last = len(rows) - 1
+    per = len(SCALARS) + N_BANDS
+    out: list[float] = []
+    for o in OFFSETS:
+        out += rows[min(last, max(0, i + min(o, reach)))][:per]
+    back = [rows[min(last, max(0, i - k))] for k in range(1, HISTORY + 1)]
+    here = rows[min(last, max(0, i))]
+    drops = (
+        max(r[_HI] for r in back) - here[_HI],
+        max(r[_PDB] for r in back) - here[_PDB],
+    )
+    out += [d if math.isfinite(d) else 0.0 for d in drops]
     return out
 
 
-def normalise_rows(
-    rows: FloatArray,
-    speech: npt.NDArray[np.bool_],
-    mean: FloatArray,
-    count: float,
-    memory: float,
-) -> tuple[FloatArray, FloatArray, float]:
-    """Each row's first :data:`N_NORM` cues minus the running mean *before* it (the mean
-    over earlier speech frames, starting at ``mean`` worth ``count`` frames, forgetting
-    with ``memory``); a speech frame then moves the mean.  Returns the normalised rows and
-    the mean and count after them (for the next call: the same floats however the frames
-    are split)."""
-    out = rows.copy()
-    m = np.array(mean, dtype=np.float64)
-    c = float(count)
-    for i in range(len(rows)):  # a recursion over frames: one small vector step each
-        x = rows[i, :N_NORM]
-        out[i, :N_NORM] = x - m
-        if speech[i] and np.isfinite(x).all():
-            c = min(c + 1.0, memory)
-            m = m + (x - m) / c
-    return out, m, c
-
-
-def features(rows: FloatArray, first: int, ts: npt.NDArray[np.int64], reach: int) -> FloatArray:
-    """Stacked features ``(len(ts), N_FEATURES)`` of frames ``ts``, from the per-frame cues
-    ``rows`` of frames ``first .. first + len(rows) - 1``: the cues of ``t + o`` for ``o`` in
-    :data:`OFFSETS` (future offsets cut to ``reach``; indices clamped to the rows held),
-    then the drops of the energy above 1 kHz and of the power from their maxima over
-    ``t - HISTORY .. t - 1``.  Non-finite values become 0."""
-    last = first + len(rows) - 1
-    cols = []
-    per = len(SCALARS) + N_BANDS
-    for o in OFFSETS:
-        idx = np.clip(ts + min(o, reach), first, last) - first
-        cols.append(rows[idx, :per])
-    back = np.stack([np.clip(ts - k, first, last) - first for k in range(1, HISTORY + 1)])
-    with np.errstate(invalid="ignore"):
-        here = np.clip(ts, first, last) - first
-        drop_hi = rows[back, _HI].max(axis=0) - rows[here, _HI]
-        drop_p = rows[back, _PDB].max(axis=0) - rows[here, _PDB]
-    out = np.concatenate([*cols, drop_hi[:, None], drop_p[:, None]], axis=1)
-    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+def utterance_features(
+    fields: FloatArray,
+    bands: npt.NDArray[np.floating[Any]],
+    row_mean: FloatArray,
+    reach: int,
+    fps: int,
+) -> FloatArray:
+    """The features ``(n, N_FEATURES)`` a :class:`LabialStage` computes for a whole
+    utterance's ELT frames (its running mean starting at ``row_mean``), for training;
+    rows of frames without bands are NaN."""
+    mean = [float(v) for v in row_mean]
+    k = fps / PAPER_FPS
+    count, memory = NORM_PRIOR_24 * k, NORM_MEMORY_24 * k
+    rows: list[list[float]] = []
+    for f, b in zip(fields.tolist(), np.asarray(bands, np.float64).tolist(), strict=True):
+        row = frame_row(f, b)
+        if row is None:
+            row = [0.0] * N_ROW
+        else:
+            row, count = normalise(row, f[kernels.E_SILENCE] == 0.0, mean, count, memory)
+        rows.append(row)
+    if not rows:
+        return np.zeros((0, N_FEATURES))
+    return np.array([frame_features(rows, i, reach) for i in range(len(rows))])
 
 
 @dataclass(frozen=True)
@@ -216,14 +250,19 @@ class LabialModel:
         if not (0.0 <= self.reopen <= self.on <= 1.0) or not 0.0 <= self.low_min <= 1.0:
             raise ValueError(f"labial model: need 0 <= reopen={self.reopen} <= on={self.on} <= 1")
 
-    def probability(self, x: FloatArray) -> FloatArray:
-        """``(n,)`` probabilities for features ``x`` ``(n, N_FEATURES)`` (row by row: the
-        same floats however many rows)."""
-        z = (x - self.mean) / self.scale
-        logit = (z * self.weights).sum(axis=1) + self.bias
-        # (math.exp per frame: the same float wherever the frame falls in a push)
-        lg = np.clip(logit, -50.0, 50.0).tolist()
-        return np.array([1.0 / (1.0 + math.exp(-v)) for v in lg], dtype=np.float64)
+        # the standardisation folded into the weights: logit = x · w / scale + bias − ...
+        w = self.weights / self.scale
+        object.__setattr__(self, "_w", w.tolist())
+        object.__setattr__(self, "_b", float(self.bias - float((self.mean * w).sum())))
+
+    def probability(self, x: Sequence[float]) -> float:
+        """The probability for one frame's features ``x`` (``N_FEATURES`` floats)."""
+        logit = sum(map(mul, x, self._w)) + self._b  # type: ignore[attr-defined]
+        return 1.0 / (1.0 + math.exp(-min(50.0, max(-50.0, logit))))
+
+    def probabilities(self, x: FloatArray) -> FloatArray:
+        """:meth:`probability` of each row of ``x`` ``(n, N_FEATURES)``."""
+        return np.array([self.probability(row) for row in np.asarray(x).tolist()])
 
     def to_json(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
         def r(a: FloatArray) -> list[float]:
@@ -278,19 +317,20 @@ class LabialStage:
     """Streaming :class:`LabialModel`: ``push`` each push's ELT fields and bands, then
     ``probabilities(upto, final)`` for the frames up to ``upto``.
 
-    State: the per-frame cues of frames ``t - HISTORY ..`` onwards (bounded by the history,
-    the reach and how far pushes run ahead of the decisions).
+    State: the normalised cues of frames ``t - HISTORY ..`` onwards (bounded by the
+    history, the reach and how far pushes run ahead of the decisions) and the running
+    mean of the cues.
     """
 
     def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
         self.model = model
         self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
         k = fps / PAPER_FPS
-        self._mean = np.array(model.row_mean, dtype=np.float64)
+        self._mean = [float(v) for v in model.row_mean]
         self._count = NORM_PRIOR_24 * k
         self._memory = NORM_MEMORY_24 * k
-        self._rows = np.zeros((0, N_ROW))
-        self._first = 0  # frame index of _rows[0]
+        self._rows: list[list[float] | None] = []  # frames _first .. (None: no bands)
+        self._first = 0
         self._next = 0  # the next frame whose probability is computed
 
     @property
@@ -306,12 +346,15 @@ class LabialStage:
     def push(self, fields: FloatArray, bands: npt.NDArray[np.floating[Any]]) -> None:
         """Add consecutive ELT frames (their fields and bands, in order; frames without
         bands get no probability, NaN)."""
-        if len(fields):
-            speech = fields[:, kernels.E_SILENCE] == 0.0
-            rows, self._mean, self._count = normalise_rows(
-                row_cues(fields, bands), speech, self._mean, self._count, self._memory
-            )
-            self._rows = np.concatenate((self._rows, rows))
+        if not len(fields):
+            return
+        b = np.asarray(bands, dtype=np.float64).reshape(len(fields), -1).tolist()
+        for f, fb in zip(fields.tolist(), b, strict=True):
+            row = frame_row(f, fb)
+            if row is not None:
+                speech = f[kernels.E_SILENCE] == 0.0
+                row, self._count = normalise(row, speech, self._mean, self._count, self._memory)
+            self._rows.append(row)
 
     def probabilities(self, upto: int, final: bool) -> FloatArray:
         """Probabilities of frames ``next .. upto`` (inclusive), in order; without
@@ -321,12 +364,18 @@ class LabialStage:
         upto = min(upto, last)
         if upto < self._next:
             return np.zeros(0)
-        ts = np.arange(self._next, upto + 1, dtype=np.int64)
-        p = self.model.probability(features(self._rows, self._first, ts, self.reach))
-        p[~np.isfinite(self._rows[ts - self._first, len(SCALARS)])] = np.nan  # no bands
+        nan = [0.0] * N_ROW  # (a frame without bands: no deviation known)
+        rows = [nan if r is None else r for r in self._rows]
+        out = []
+        for t in range(self._next, upto + 1):
+            i = t - self._first
+            if self._rows[i] is None:
+                out.append(math.nan)
+            else:
+                out.append(self.model.probability(frame_features(rows, i, self.reach)))
         self._next = upto + 1
         keep = max(0, self._next - HISTORY - self._first)
         if keep:
-            self._rows = self._rows[keep:]
+            del self._rows[:keep]
             self._first += keep
-        return p
+        return np.array(out, dtype=np.float64)
