@@ -55,6 +55,7 @@ from lipstream.config import Config
 from lipstream.core.errors import InvalidInput
 from lipstream.core.protocol import (
     FORMATS,
+    AudioDecoder,
     Ended,
     EndReason,
     Error,
@@ -65,6 +66,7 @@ from lipstream.core.protocol import (
     ServerMessage,
     SessionFactory,
     Staged,
+    Start,
     Started,
     State,
     Subscribed,
@@ -94,6 +96,17 @@ PUBLISH_PATH: Final = "/v1/publish"
 SUBSCRIBE_PATH: Final = "/v1/subscribe"
 #: Room names: short, and safe as Redis channel suffixes and in logs.
 ROOM_RE: Final = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
+
+
+def _opus_decoder(start: Start) -> AudioDecoder:
+    """``"encoding": "opus"``: libopus through PyAV, imported by the first Opus stream."""
+    from lipstream.server.opus import make_decoder
+
+    return make_decoder(start)
+
+
+#: The coded encodings' decoders, given to every publisher's protocol.
+DECODERS: Final = {"opus": _opus_decoder}
 
 
 class ServerState(enum.Enum):
@@ -512,6 +525,7 @@ class App:
             room=route.room,
             worker=self.worker,
             session_factory=self.session_factory,
+            decoders=DECODERS,
         )
         gate = RealtimeGate(lim.realtime_ratio, lim.realtime_burst_s)
         audio, chunk = self._audio, self._chunk

@@ -55,6 +55,14 @@ _TOP_LEVEL_PARAMS: Final = ("sample_rate", "fps", "gender", "filter", "lookahead
 TUNING_FIELDS: Final[tuple[str, ...]] = tuple(
     f.name for f in fields(Params) if f.name not in _TOP_LEVEL_PARAMS
 )
+#: Compressed encodings ``start.encoding`` may name besides the PCM ones (§Audio): one
+#: packet per binary message, decoded by the I/O layer (the core stays free of codecs).
+CODED_ENCODINGS: Final[tuple[str, ...]] = ("opus",)
+#: Every ``start.encoding``: the engine's PCM encodings, then the coded ones.
+WIRE_ENCODINGS: Final[tuple[str, ...]] = ENCODINGS + CODED_ENCODINGS
+#: ``sample_rate`` values allowed with ``"encoding": "opus"``: libopus decodes at 48 kHz,
+#: or at 16 kHz for the cheaper analysis (§Audio, Opus).
+OPUS_RATES: Final[tuple[int, ...]] = (48000, 16000)
 #: Most keys one ``tuning`` object may hold (there are fewer tunable fields than this).
 MAX_TUNING_KEYS: Final = 32
 #: A tuning value: a JSON scalar (the engine checks the type and range of each).
@@ -450,9 +458,18 @@ def start_from_dict(d: Mapping[str, Any]) -> Start:
     for o in outputs:
         _choice(o, "outputs", OUTPUTS)
     la = _get(d, "lookahead_ms", "num?", None, what="start")
+    sample_rate = _get(d, "sample_rate", "int", what="start")
+    encoding = _choice(
+        _get(d, "encoding", "str", "s16le", what="start"), "encoding", WIRE_ENCODINGS
+    )
+    if encoding == "opus" and sample_rate not in OPUS_RATES:
+        raise ProtocolError(
+            ErrorCode.BAD_SETTINGS,
+            f"sample_rate={sample_rate!r} with encoding 'opus' not in {OPUS_RATES}",
+        )
     return Start(
-        sample_rate=_get(d, "sample_rate", "int", what="start"),
-        encoding=_choice(_get(d, "encoding", "str", "s16le", what="start"), "encoding", ENCODINGS),
+        sample_rate=sample_rate,
+        encoding=encoding,
         fps=_get(d, "fps", "int", DEFAULT_FPS, what="start"),
         lookahead_ms=None if la is None else float(la),
         gender=_get(d, "gender", "str", "auto", what="start"),

@@ -17,6 +17,10 @@ States (one place owns the transitions: :meth:`PublishProtocol._transition`)::
          |                     |
          +------ bad input ----+----> FAILED  (sticky)
 
+Coded audio (``"encoding": "opus"``) is decoded by an :class:`AudioDecoder` that the
+I/O layer passes in (``decoders``, by encoding name): this package imports no codec, and
+the engine session only ever sees PCM (``s16le`` at the ``start``'s rate).
+
 The engine session is built by a ``session_factory`` (by default
 :func:`~lipstream.core.protocol.session_factory.default_session_factory`); this module
 never imports the engine itself.
@@ -24,9 +28,10 @@ never imports the engine itself.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, TypeAlias, runtime_checkable
 
@@ -40,6 +45,7 @@ from lipstream.core.protocol.codec import WebSocketData, decode_client
 from lipstream.core.protocol.errors import ErrorCode, InvalidState, ProtocolError
 from lipstream.core.protocol.limits import DEFAULT_LIMITS, Limits
 from lipstream.core.protocol.messages import (
+    CODED_ENCODINGS,
     TUNING_FIELDS,
     Audio,
     ClientMessage,
@@ -104,6 +110,22 @@ class Staged:
 SessionFactory: TypeAlias = Callable[[Start], SessionLike]
 
 
+class AudioDecoder(Protocol):
+    """One stream's decoder of coded audio messages (an Opus packet each) into PCM.
+
+    ``decode(packet)`` returns the packet's samples as mono ``s16le`` bytes at the
+    stream's ``sample_rate`` (possibly none yet, for a decoder with a delay); it raises
+    :class:`~lipstream.core.errors.InvalidInput` naming the packet when it cannot be
+    decoded. It keeps its state between packets (Opus does).
+    """
+
+    def decode(self, packet: bytes) -> bytes: ...
+
+
+#: Builds the decoder of a validated ``start`` whose encoding is coded (``"opus"``).
+DecoderFactory: TypeAlias = Callable[[Start], AudioDecoder]
+
+
 def effective_tuning(params: Params) -> dict[str, TuningValue]:
     """Every :data:`TUNING_FIELDS` value of ``params``, as echoed in ``started``."""
     out: dict[str, TuningValue] = {k: getattr(params, k) for k in TUNING_FIELDS}
@@ -126,6 +148,8 @@ class PublishProtocol:
         room: room the publisher streams into, if any (echoed in ``started``).
         worker: index of the server process (echoed in ``started``), if known.
         session_factory: builds the engine session from a validated ``start``.
+        decoders: decoder factories by coded encoding (``{"opus": ...}``); a ``start``
+            naming a coded encoding that is not here gets ``bad_settings``.
 
     After each :meth:`receive` the caller sends the returned messages in order; if the
     state is then ENDED or FAILED it closes with ``close_code(last message)``.
@@ -139,12 +163,16 @@ class PublishProtocol:
         room: str | None = None,
         worker: int | None = None,
         session_factory: SessionFactory = default_session_factory,
+        decoders: Mapping[str, DecoderFactory] | None = None,
     ) -> None:
         self.session_id = session_id
         self.limits = limits
         self.room = room
         self.worker = worker
         self._factory = session_factory
+        self._decoders: Mapping[str, DecoderFactory] = decoders or {}
+        #: this stream's decoder, when its encoding is coded
+        self._decoder: AudioDecoder | None = None
         self._state = State.AWAIT_START
         self._session: SessionLike | None = None
         #: the same session, if it can take part in a batched analysis (see stage())
@@ -219,11 +247,26 @@ class PublishProtocol:
         if isinstance(msg, Start):
             if self._state is not State.AWAIT_START:
                 raise ProtocolError(ErrorCode.BAD_STATE, "start sent twice")
+            decoder: AudioDecoder | None = None
+            make: DecoderFactory | None = None
+            pcm_start = msg
+            if msg.encoding in CODED_ENCODINGS:
+                make = self._decoders.get(msg.encoding)
+                if make is None:
+                    raise ProtocolError(
+                        ErrorCode.BAD_SETTINGS,
+                        f"encoding={msg.encoding!r} is not available on this server",
+                    )
+                # The engine gets the decoder's PCM.
+                pcm_start = dataclasses.replace(msg, encoding="s16le")
             try:
-                session = self._factory(msg)
+                session = self._factory(pcm_start)
+                if make is not None:
+                    decoder = make(msg)
             except InvalidInput as exc:
                 raise ProtocolError(ErrorCode.BAD_SETTINGS, str(exc)) from None
             self._session = session
+            self._decoder = decoder
             if isinstance(session, BatchableSession):  # checked once: it reads properties
                 self._batchable = session
             self.start = msg
@@ -256,23 +299,39 @@ class PublishProtocol:
             if self._state is not State.STREAMING:
                 raise ProtocolError(ErrorCode.BAD_STATE, "end before start")
             return self.finish(EndReason.END)
-        n = self._check_audio(msg)
+        pcm = self._pcm(msg)
+        n = self._check_audio(pcm)
         if n == 0:
             return []
         assert self._session is not None
         try:
-            frames = self._session.push(msg.data)
+            frames = self._session.push(pcm)
         except InvalidInput as exc:
             raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
         self.samples += n
         return self._out(frames)
 
-    def _check_audio(self, msg: Audio) -> int:
-        """Samples in an audio message allowed now; raises ProtocolError otherwise."""
+    def _pcm(self, msg: Audio) -> bytes:
+        """An audio message's PCM: its bytes, or its packet decoded (coded encodings).
+
+        An empty message is no packet: it does nothing, and the decoder never sees it.
+        """
+        if self._state is not State.STREAMING:
+            raise ProtocolError(ErrorCode.BAD_STATE, "audio before start")
+        if self._decoder is None or not msg.data:
+            return msg.data
+        try:
+            return self._decoder.decode(msg.data)
+        except InvalidInput as exc:
+            raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
+
+    def _check_audio(self, pcm: bytes) -> int:
+        """Samples of PCM allowed now; raises ProtocolError otherwise."""
         if self._state is not State.STREAMING:
             raise ProtocolError(ErrorCode.BAD_STATE, "audio before start")
         assert self._session is not None and self.start is not None
-        n = check_audio(msg.data, self.start.encoding)
+        encoding = "s16le" if self._decoder is not None else self.start.encoding
+        n = check_audio(pcm, encoding)
         if self.samples + n > self._max_samples:
             raise ProtocolError(
                 ErrorCode.SESSION_TOO_LONG,
@@ -300,11 +359,12 @@ class PublishProtocol:
             msg = decode_client(data, self.limits)
             if not isinstance(msg, Audio):
                 return self._handle(msg)
-            n = self._check_audio(msg)
+            pcm = self._pcm(msg)
+            n = self._check_audio(pcm)
             if n == 0:
                 return []
             try:
-                windows = session.frame_audio(msg.data)
+                windows = session.frame_audio(pcm)
             except InvalidInput as exc:
                 raise ProtocolError(ErrorCode.BAD_AUDIO, str(exc)) from None
         except ProtocolError as exc:
