@@ -141,11 +141,34 @@ class BrokerConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class WebRTCConfig:
+    """WHIP ingest (``POST /v1/whip``, server/whip.py): where its peers listen."""
+
+    enabled: bool = True  #: false: /v1/whip answers 404 and no UDP port is ever opened
+    #: IP addresses that ICE gathers host candidates on, one UDP port each per peer
+    #: (ephemeral, opened for the peer and closed with it); empty: ``server.host``, or
+    #: every interface's address when that is 0.0.0.0 / ::
+    host_addresses: tuple[str, ...] = ()
+    #: the address clients reach the host candidates at, when a 1:1 NAT sits in front
+    #: (a cloud VM's public IP): every host candidate in the answer names it instead
+    public_address: str | None = None
+    #: STUN/TURN servers (``turn:turn.example:3478?transport=udp``); empty: none is used
+    ice_servers: tuple[str, ...] = ()
+    turn_username: str | None = None
+    turn_password: str | None = None
+    max_sdp_bytes: int = 16384  #: largest SDP offer; beyond it: 413
+    #: a peer whose ICE and DTLS are not connected this many seconds after its answer
+    #: is closed (the idle timeout runs from then on)
+    connect_timeout_s: float = 15.0
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     server: ServerConfig = field(default_factory=ServerConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     auth: AuthConfig = field(default_factory=AuthConfig)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
+    webrtc: WebRTCConfig = field(default_factory=WebRTCConfig)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -164,7 +187,7 @@ class Config:
         return p if p.is_dir() else None
 
 
-_GROUPS: Final = ("server", "limits", "auth", "broker")
+_GROUPS: Final = ("server", "limits", "auth", "broker", "webrtc")
 
 
 def _validate(c: Config) -> None:
@@ -232,6 +255,39 @@ def _validate(c: Config) -> None:
         "must be 'memory' or a redis:// / rediss:// / unix:// URL",
     )
     need(b.reconnect_max_s > 0, "broker.reconnect_max_s", b.reconnect_max_s, "must be > 0")
+    w = c.webrtc
+    for name, addrs in (
+        ("webrtc.host_addresses", w.host_addresses),
+        ("webrtc.public_address", () if w.public_address is None else (w.public_address,)),
+    ):
+        for addr in addrs:
+            try:
+                ipaddress.ip_address(addr)
+            except ValueError:
+                need(False, name, addr, "is not an IP address")
+    for url in w.ice_servers:
+        need(
+            url.startswith(("stun:", "stuns:", "turn:", "turns:")),
+            "webrtc.ice_servers",
+            url,
+            "must be a stun:, stuns:, turn: or turns: URL",
+        )
+    need(
+        1024 <= w.max_sdp_bytes <= 1 << 20,
+        "webrtc.max_sdp_bytes",
+        w.max_sdp_bytes,
+        "must be in 1024..1048576",
+    )
+    need(
+        math.isfinite(w.connect_timeout_s) and 0 < w.connect_timeout_s <= 300,
+        "webrtc.connect_timeout_s",
+        w.connect_timeout_s,
+        "must be in (0, 300]",
+    )
+
+
+#: Settings whose values are never shown (errors, ``describe``).
+_SECRETS: Final = ("secret", "metrics_token", "turn_password")
 
 
 def _coerce(group: str, name: str, typ: Any, raw: Any, source: str) -> Any:
@@ -278,7 +334,7 @@ def _coerce(group: str, name: str, typ: Any, raw: Any, source: str) -> Any:
                 return tuple(raw)
             raise ValueError
     except ValueError:
-        shown = "<hidden>" if name in ("secret", "metrics_token") else repr(raw)
+        shown = "<hidden>" if name in _SECRETS else repr(raw)
         raise ConfigError(f"{label}={shown} (from {source}) is not a valid {typ}") from None
     raise AssertionError(f"unhandled config type {typ!r} for {label}")  # our bug
 
@@ -366,4 +422,6 @@ def describe(cfg: Config) -> dict[str, Any]:
     for key in ("secret", "metrics_token"):
         if d["auth"][key] is not None:
             d["auth"][key] = "<hidden>"
+    if d["webrtc"]["turn_password"] is not None:
+        d["webrtc"]["turn_password"] = "<hidden>"
     return d

@@ -37,13 +37,12 @@ import dataclasses
 import enum
 import logging
 import os
-import re
 import secrets
 import socket
 import time
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 from urllib.parse import parse_qs, urlsplit
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
@@ -82,6 +81,9 @@ from lipstream.server.interrupt import Reason, Waker
 from lipstream.server.metrics import Metrics
 from lipstream.server.rooms import Hub, Subscription
 
+if TYPE_CHECKING:
+    from lipstream.server.whip import WhipIngest
+
 log = logging.getLogger("lipstream.server")
 
 #: How often the event loop's lateness is sampled (lipstream_event_loop_lag_seconds).
@@ -93,9 +95,11 @@ LOOP_LAG_PERIOD_S = 0.1
 SUBSCRIBER_SNDBUF = 64 * 1024
 
 PUBLISH_PATH: Final = "/v1/publish"
+#: WHIP ingest (server/whip.py; the path is repeated there, which imports aiortc).
+WHIP_PATH: Final = "/v1/whip"
 SUBSCRIBE_PATH: Final = "/v1/subscribe"
-#: Room names: short, and safe as Redis channel suffixes and in logs.
-ROOM_RE: Final = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
+#: Room names (auth.ROOM_RE): short, and safe as Redis channel suffixes and in logs.
+ROOM_RE: Final = auth.ROOM_RE
 
 
 def _opus_decoder(start: Start) -> AudioDecoder:
@@ -254,7 +258,56 @@ class App:
             if config.server.batch_analysis
             else None
         )
+        #: POST /v1/whip and its sessions (None when webrtc.enabled is false)
+        self.whip: WhipIngest | None = None
+        if config.webrtc.enabled:
+            from lipstream.server.whip import WhipIngest
+
+            self.whip = WhipIngest(self)
         self.port = 0
+
+    # ------------------------------------------------------------------ for server/whip.py
+
+    @property
+    def serving(self) -> bool:
+        return self.state is ServerState.SERVING
+
+    @property
+    def publishers(self) -> set[Waker]:
+        """The publisher handlers' wakers (WebSocket and WHIP), interrupted by shutdown."""
+        return self._publishers
+
+    def client_address(self, conn: ServerConnection, request: Request) -> str:
+        """The address the per-client session limit counts (trusted proxies applied)."""
+        return auth.client_address(
+            str(conn.remote_address[0]) if conn.remote_address else "?",
+            list(request.headers.raw_items()),
+            self._trusted_proxies,
+        )
+
+    def admit(self, addr: str) -> str | None:
+        """Count a new session of ``addr``; or which limit refuses it (``"server"``, ...)."""
+        lim = self.config.limits
+        if self._sessions_total >= lim.max_sessions:
+            return "server"
+        if self._sessions_by_addr[addr] >= lim.max_sessions_per_client:
+            return "client address"
+        self._sessions_total += 1
+        self._sessions_by_addr[addr] += 1
+        return None
+
+    def release(self, addr: str) -> None:
+        """A session admitted by :meth:`admit` is over."""
+        self._sessions_total -= 1
+        self._sessions_by_addr[addr] -= 1
+        if self._sessions_by_addr[addr] <= 0:
+            del self._sessions_by_addr[addr]
+
+    def relay(self, room: str | None, out: list[ServerMessage]) -> None:
+        self._relay(room, out)
+
+    async def receive(self, proto: PublishProtocol, data: str | bytes) -> list[ServerMessage]:
+        return await self._receive(proto, data)
 
     def _batch_step(self, sessions: int, rows: int) -> None:
         self.metrics.analysis_step_sessions.observe(sessions)
@@ -360,6 +413,12 @@ class App:
                     conn, 405, "malformed", f"use GET (a WebSocket upgrade), not {method}"
                 )
             return self._check_ws(conn, request)
+        if url.path == WHIP_PATH or url.path.startswith(WHIP_PATH + "/"):
+            if self.whip is None:
+                return http.error_response(
+                    conn, 404, "not_found", "WHIP ingest is off here (webrtc.enabled = false)"
+                )
+            return await self.whip.route(conn, request, url.path, url.query)
         if url.path == "/v1/analyze":
             if method != "POST":
                 return http.error_response(
@@ -452,23 +511,13 @@ class App:
         assert ws.request is not None
         route = parse_route(ws.request.path, ws.request.headers.get("Authorization"))
         assert isinstance(route, Route), "checked in process_request"
-        addr = auth.client_address(
-            str(ws.remote_address[0]) if ws.remote_address else "?",
-            list(ws.request.headers.raw_items()),
-            self._trusted_proxies,
-        )
-        lim = self.config.limits
-        if (
-            self._sessions_total >= lim.max_sessions
-            or self._sessions_by_addr[addr] >= lim.max_sessions_per_client
-        ):
-            which = "server" if self._sessions_total >= lim.max_sessions else "client address"
+        addr = self.client_address(ws, ws.request)
+        which = self.admit(addr)
+        if which is not None:
             await self._send_error(
                 ws, Error(ErrorCode.CAPACITY, f"session limit of this {which} reached")
             )
             return
-        self._sessions_total += 1
-        self._sessions_by_addr[addr] += 1
         try:
             if route.role is auth.Role.PUBLISH:
                 await self._publish(ws, route)
@@ -481,10 +530,7 @@ class App:
             # Don't include exception details, which may be security-sensitive.
             await self._send_error(ws, Error(ErrorCode.INTERNAL, "internal error"))
         finally:
-            self._sessions_total -= 1
-            self._sessions_by_addr[addr] -= 1
-            if self._sessions_by_addr[addr] <= 0:
-                del self._sessions_by_addr[addr]
+            self.release(addr)
 
     async def _send_error(self, ws: ServerConnection, err: Error) -> None:
         self.metrics.protocol_errors.labels(reason=err.code.value).inc()

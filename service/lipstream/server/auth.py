@@ -21,9 +21,11 @@ from __future__ import annotations
 import enum
 import hmac
 import ipaddress
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
 import jwt
 
@@ -53,6 +55,10 @@ def make_token(secret: str, room: str, role: Role | str, ttl_s: float = 3600.0) 
     """A signed token for ``room`` and ``role`` expiring in ``ttl_s`` seconds."""
     r = Role(role).value
     return jwt.encode({"room": room, "role": r, "exp": int(time.time() + ttl_s)}, secret, "HS256")
+
+
+#: Room names: short, and safe as Redis channel suffixes and in logs.
+ROOM_RE: Final = re.compile(r"[A-Za-z0-9_.:\-]{1,64}")
 
 
 def bearer(authorization: str | None) -> str | None:

@@ -202,8 +202,9 @@ def parse_request(
     if length < 0:
         raise ValueError("negative Content-Length")
     req = HttpRequest(path, headers, method, raw_protocol.decode("ascii"))
-    if length and method != "POST":
-        raise ValueError("body on a non-POST request")
+    if length and method not in ("POST", "PATCH"):
+        # PATCH: a WHIP client's trickle ICE, answered 405 (its body is read and dropped).
+        raise ValueError("body on a request that is not POST or PATCH")
     if length > max_body:
         req.body_too_large = True
     elif length:

@@ -37,7 +37,8 @@ class Reason(enum.Enum):
     SHUTDOWN = "shutdown"  #: the server is draining
     IDLE = "idle"  #: a publisher received nothing for ``idle_s``
     INPUT = "input"  #: a subscriber sent a message (not allowed)
-    DISCONNECT = "disconnect"  #: a subscriber's peer went away
+    DISCONNECT = "disconnect"  #: a subscriber's (or a WHIP publisher's) peer went away
+    END = "end"  #: a WHIP publisher's session was ended by its client (DELETE)
 
 
 class Waker:

@@ -129,15 +129,21 @@ class Metrics:
     throttled_seconds: Counter
     analysis_step_sessions: Histogram
     loop_lag_seconds: Histogram
+    #: WHIP (WebRTC) publisher sessions open; they are in sessions_active as well
+    webrtc_sessions_active: Gauge
+    #: POST /v1/whip answers by HTTP status
+    whip_requests: Counter
+    #: WHIP sessions ended, by how (``end``: DELETE, ``idle``, ``disconnect``, ...)
+    webrtc_sessions_ended: Counter
 
     @classmethod
     def create(cls, registry: CollectorRegistry) -> Metrics:
         # The three that change on every audio message or frame (see the module).
         audio = FastCounter(
             "lipstream_audio_seconds",
-            "Seconds of audio analysed (live sessions and /v1/analyze)",
+            "Seconds of audio analysed (live WebSocket sessions, /v1/analyze, WHIP sessions)",
             "source",
-            ("live", "analyze"),
+            ("live", "analyze", "webrtc"),
         )
         frames = FastCounter(
             "lipstream_frames_sent", "Mouth-state messages sent", "role", ("publish", "subscribe")
@@ -192,6 +198,23 @@ class Metrics:
                 "How late the event loop woke a 100 ms timer: time every connection waited "
                 "for the loop",
                 buckets=LAG_BUCKETS,
+                registry=registry,
+            ),
+            webrtc_sessions_active=Gauge(
+                "lipstream_webrtc_sessions_active",
+                "WHIP (WebRTC) publisher sessions open (counted in lipstream_sessions_active too)",
+                registry=registry,
+            ),
+            whip_requests=Counter(
+                "lipstream_whip_requests",
+                "POST /v1/whip offers by HTTP status of the answer",
+                ["status"],
+                registry=registry,
+            ),
+            webrtc_sessions_ended=Counter(
+                "lipstream_webrtc_sessions_ended",
+                "WHIP sessions ended, by reason (end, shutdown, disconnect, error)",
+                ["reason"],
                 registry=registry,
             ),
             analysis_step_sessions=Histogram(

@@ -1,0 +1,254 @@
+"""The reference WHIP client: a file's audio as Opus over WebRTC (aiortc), mouth states
+back on the data channel (``lipstream stream FILE --whip URL``; PROTOCOL.md §WHIP).
+
+The audio is encoded here (libopus through PyAV, at ``bitrate``) and handed to aiortc's
+sender as ready packets, one per 20 ms, paced at real time: aiortc's own encoder has a
+fixed 96 kbit/s, and the bitrate is what a caller compares against.
+
+Order of a publication: offer (one sendonly audio track, one data channel) → ``POST``
+→ answer → the channel opens (``started`` first) → the packets → once the frames for all
+the audio have come back (or a deadline), ``DELETE`` → the server flushes the last frames
+and sends ``ended`` on the channel → the peer connection is closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import fractions
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+from urllib.parse import urlencode, urljoin, urlsplit
+
+import av
+import numpy as np
+import numpy.typing as npt
+from aiortc import MediaStreamTrack, RTCPeerConnection, RTCSessionDescription
+from aiortc.mediastreams import MediaStreamError
+
+from lipstream import rtc
+from lipstream.core.errors import LipstreamError
+from lipstream.core.protocol import (
+    Ended,
+    Error,
+    Mouth,
+    Mouths,
+    ServerMessage,
+    Started,
+    decode_server,
+)
+
+#: Opus's clock and the packet duration the client sends.
+RATE: Final = 48000
+PACKET: Final = 960
+#: Packets of silence sent after the audio: they push the last real packets through the
+#: receiver's jitter buffer (it hands a packet on once it has seen the next ones).
+TAIL_PACKETS: Final = 5
+
+
+class WhipError(LipstreamError):
+    """The server refused the offer, or the session failed: the server's code and message."""
+
+    def __init__(self, status: int, code: str, message: str) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status, self.code, self.message = status, code, message
+
+
+def encode_opus(x48: npt.NDArray[np.int16], bitrate: int) -> list[bytes]:
+    """int16 mono 48 kHz → 20 ms Opus packets (libopus through PyAV), one per 960 samples."""
+    enc = av.CodecContext.create("libopus", "w")
+    assert isinstance(enc, av.AudioCodecContext)
+    enc.sample_rate = RATE
+    enc.layout = "mono"
+    enc.format = "s16"
+    enc.bit_rate = bitrate
+    enc.time_base = fractions.Fraction(1, RATE)
+    enc.open()
+    x = np.concatenate([x48, np.zeros((-len(x48)) % PACKET, np.int16)])
+    out: list[bytes] = []
+    for i in range(0, len(x), PACKET):
+        f = av.AudioFrame.from_ndarray(x[None, i : i + PACKET], format="s16", layout="mono")
+        f.sample_rate = RATE
+        f.pts = i
+        out += [bytes(p) for p in enc.encode(f)]
+    out += [bytes(p) for p in enc.encode(None)]
+    return out
+
+
+class PacketTrack(MediaStreamTrack):
+    """An audio track of ready Opus packets, one every 20 ms of wall time."""
+
+    kind = "audio"
+
+    def __init__(self, packets: Sequence[bytes], realtime: bool = True) -> None:
+        super().__init__()
+        self._packets = packets
+        self._i = 0
+        self._t0: float | None = None
+        self._realtime = realtime
+        self.done = asyncio.Event()
+        #: wall time (time.monotonic) each packet was handed to the sender
+        self.sent_at: list[float] = []
+
+    async def recv(self) -> av.Packet[Any]:
+        if self._i >= len(self._packets):
+            self.done.set()
+            self.stop()
+            raise MediaStreamError
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        due = self._t0 + self._i * PACKET / RATE
+        if self._realtime and due > now:
+            await asyncio.sleep(due - now)
+        p = av.Packet(self._packets[self._i])
+        p.pts = self._i * PACKET
+        p.time_base = fractions.Fraction(1, RATE)
+        self._i += 1
+        self.sent_at.append(time.monotonic())
+        return p
+
+
+@dataclass
+class WhipResult:
+    started: Started | None = None
+    frames: list[Mouth] = field(default_factory=list)
+    ended: Ended | None = None
+    location: str | None = None
+    #: wall time (time.monotonic) each frame arrived on the data channel
+    arrived: list[float] = field(default_factory=list)
+
+
+def _http(
+    url: str, method: str, body: bytes | None, headers: dict[str, str], timeout: float
+) -> tuple[int, bytes, dict[str, str]]:
+    req = urllib.request.Request(url, data=body, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return r.status, r.read(), dict(r.headers)
+    except urllib.error.HTTPError as e:
+        return e.code, e.read(), dict(e.headers)
+
+
+def _refusal(status: int, body: bytes) -> WhipError:
+    import json
+
+    try:
+        err = json.loads(body)["error"]
+        return WhipError(status, str(err["code"]), str(err["message"]))
+    except (ValueError, KeyError, TypeError):
+        return WhipError(status, "http", body[:200].decode("utf-8", "replace"))
+
+
+def ice_addresses(url: str) -> tuple[str, ...] | None:
+    """Host addresses for a server at ``url``: loopback for a loopback server (aioice
+    leaves loopback out by itself), else aioice's own choice (None)."""
+    host = urlsplit(url).hostname or ""
+    return ("127.0.0.1",) if host in ("127.0.0.1", "localhost") else None
+
+
+async def publish(
+    url: str,
+    samples: npt.NDArray[np.int16],
+    *,
+    bitrate: int = 32000,
+    settings: dict[str, str] | None = None,
+    token: str | None = None,
+    realtime: bool = True,
+    timeout: float = 20.0,
+    on_message: Callable[[ServerMessage], None] | None = None,
+) -> WhipResult:
+    """Publish int16 mono 48 kHz ``samples`` to the WHIP endpoint ``url``.
+
+    Args:
+        url: ``http://host:port/v1/whip``.
+        settings: query parameters (``start``'s names: ``fps``, ``outputs`` …, ``room``).
+        timeout: bound of each wait (the answer, the channel, the last frames).
+    """
+    packets = encode_opus(samples, bitrate)
+    # Silence after the audio (see TAIL_PACKETS), encoded by the same encoder's state
+    # would be best; a separate one's silence decodes to silence all the same.
+    packets += encode_opus(np.zeros(PACKET * TAIL_PACKETS, np.int16), bitrate)[:TAIL_PACKETS]
+    track = PacketTrack(packets, realtime)
+    pc = RTCPeerConnection(rtc.ice_servers(()))
+    result = WhipResult()
+    opened = asyncio.Event()
+    finished = asyncio.Event()
+    failure: list[WhipError] = []
+
+    pc.addTransceiver(track, direction="sendonly")
+    channel = pc.createDataChannel("lipstream")
+
+    @channel.on("open")
+    def _open() -> None:
+        opened.set()
+
+    @channel.on("message")
+    def _message(data: str | bytes) -> None:
+        m = decode_server(data)
+        if on_message is not None:
+            on_message(m)
+        if isinstance(m, Started):
+            result.started = m
+        elif isinstance(m, Mouth):
+            result.frames.append(m)
+            result.arrived.append(time.monotonic())
+        elif isinstance(m, Mouths):
+            result.frames.extend(m.frames)
+            result.arrived.extend([time.monotonic()] * len(m.frames))
+        elif isinstance(m, Ended):
+            result.ended = m
+            finished.set()
+        elif isinstance(m, Error):
+            failure.append(WhipError(0, m.code.value, m.message))
+            finished.set()
+
+    headers = {"Content-Type": "application/sdp"}
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    target = url + ("?" + urlencode(settings) if settings else "")
+    try:
+        addrs = ice_addresses(url)
+        if addrs is None:
+            await pc.setLocalDescription(await pc.createOffer())
+        else:
+            with rtc.host_addresses(addrs):
+                await pc.setLocalDescription(await pc.createOffer())
+        status, body, rh = await asyncio.to_thread(
+            _http, target, "POST", pc.localDescription.sdp.encode(), headers, timeout
+        )
+        if status != 201:
+            raise _refusal(status, body)
+        location = urljoin(url, rh.get("Location", ""))
+        result.location = location
+        await pc.setRemoteDescription(RTCSessionDescription(body.decode(), "answer"))
+        async with asyncio.timeout(timeout):
+            await opened.wait()
+            await track.done.wait()
+            # The frames of all the audio: those the server decided before the tail.
+            want = _frames_for(len(samples), result)
+            while len(result.frames) < want and not finished.is_set():
+                await asyncio.sleep(0.02)
+        dh = {"Authorization": f"Bearer {token}"} if token else {}
+        status, body, _ = await asyncio.to_thread(_http, location, "DELETE", None, dh, timeout)
+        if status != 200:
+            raise _refusal(status, body)
+        async with asyncio.timeout(timeout):
+            await finished.wait()
+        if failure:
+            raise failure[0]
+        return result
+    finally:
+        await pc.close()
+
+
+def _frames_for(n48: int, result: WhipResult) -> int:
+    """Frames the server decides for ``n48`` samples at 48 kHz before it is told the end."""
+    s = result.started
+    if s is None or s.latency_samples is None:
+        return 0
+    n = n48 * s.sample_rate // RATE - s.latency_samples
+    return max(0, n * s.fps // s.sample_rate)
