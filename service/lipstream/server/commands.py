@@ -12,6 +12,7 @@ import contextlib
 import gc
 import json
 import logging
+import math
 import signal
 import sys
 import urllib.error
@@ -87,6 +88,20 @@ def register(sub: Any) -> None:
         "--mouths",
         action="store_true",
         help="ask for one 'mouths' message per audio message (PROTOCOL.md §Mouths)",
+    )
+    p.add_argument(
+        "--whip",
+        metavar="URL",
+        help="publish over WebRTC instead, to this WHIP endpoint "
+        "(http://127.0.0.1:8765/v1/whip): the audio as Opus at --bitrate, in real time, "
+        "the frames back on a data channel (PROTOCOL.md §WHIP); --url, --chunk-ms and "
+        "--realtime do not apply",
+    )
+    p.add_argument(
+        "--bitrate",
+        type=int,
+        default=32000,
+        help="Opus bitrate of --whip, in bit/s (default 32000)",
     )
     p.set_defaults(func=run_stream)
 
@@ -308,6 +323,8 @@ def run_stream(args: argparse.Namespace) -> int:
         samples, sr = read_wav(args.audio)
     except InvalidInput as exc:
         return _fail(str(exc))
+    if args.whip:
+        return _stream_whip(args, samples, sr, tuning)
     try:
         result = asyncio.run(
             client.stream_samples(
@@ -341,6 +358,59 @@ def run_stream(args: argparse.Namespace) -> int:
         return _fail(f"cannot stream to {args.url}: {exc}", 1)
     # Byte for byte what `lipstream analyze` writes.
     text = json.dumps(result.analyze_json(), separators=(",", ":")) + "\n"
+    if args.output:
+        with open(args.output, "w", encoding="utf-8") as fh:
+            fh.write(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, tuning: dict[str, Any]) -> int:
+    """``stream --whip URL``: the file as Opus over WebRTC; the analyze JSON of what came back."""
+    import numpy as np
+    from scipy.signal import resample_poly
+
+    from lipstream import client, whip_client
+    from lipstream.core.protocol import Start
+
+    g = math.gcd(48000, sr)
+    x = resample_poly(samples, 48000 // g, sr // g) if sr != 48000 else samples
+    x48 = (np.clip(x, -1.0, 1.0) * 32767).astype(np.int16)
+    settings: dict[str, str] = {
+        "fps": str(args.fps),
+        "gender": args.gender,
+        "filter": args.filter,
+        **{k: json.dumps(v) if not isinstance(v, str) else v for k, v in tuning.items()},
+    }
+    if args.lookahead_ms is not None:
+        settings["lookahead_ms"] = str(args.lookahead_ms)
+    if args.room:
+        settings["room"] = args.room
+    try:
+        result = asyncio.run(
+            whip_client.publish(
+                args.whip, x48, bitrate=args.bitrate, settings=settings, token=args.token
+            )
+        )
+    except whip_client.WhipError as exc:
+        return _fail(f"server refused the stream: {exc}", 2 if 400 <= exc.status < 500 else 1)
+    except (OSError, TimeoutError) as exc:
+        return _fail(f"cannot publish to {args.whip}: {exc!r}", 1)
+    started = result.started
+    assert started is not None and result.ended is not None
+    start = Start(
+        sample_rate=started.sample_rate,
+        fps=started.fps,
+        lookahead_ms=started.lookahead_ms,
+        gender=started.gender,
+        filter=started.filter,
+        tuning=tuning,
+    )
+    doc = client.StreamResult(
+        start, started, result.frames, result.ended, result.ended.samples
+    ).analyze_json()
+    text = json.dumps(doc, separators=(",", ":")) + "\n"
     if args.output:
         with open(args.output, "w", encoding="utf-8") as fh:
             fh.write(text)
