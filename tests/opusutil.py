@@ -15,6 +15,7 @@ import json
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import av
 import numpy as np
@@ -63,7 +64,14 @@ def opus_packets(x48: np.ndarray, bitrate: int) -> list[bytes]:
 def reference_keys(
     x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
 ) -> np.ndarray:
-    """``key`` of every frame of ``lipstream analyze`` on ``x48`` through opusenc/opusdec at
+    """The ``key`` of each frame of :func:`reference_frames`."""
+    return np.array([f["key"] for f in reference_frames(x48, bitrate, rate, tmp, fps)])
+
+
+def reference_frames(
+    x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
+) -> list[dict[str, Any]]:
+    """Every frame of ``lipstream analyze`` on ``x48`` through opusenc/opusdec at
     ``bitrate`` bit/s, decoded at ``rate``, with the encoder's look-ahead kept in front."""
     for tool in ("opusenc", "opusdec"):
         assert shutil.which(tool), f"{tool} is required by the tests (apt-get install opus-tools)"
@@ -82,8 +90,8 @@ def reference_keys(
     assert sr == rate, (sr, rate)
     y = np.concatenate([np.zeros(PRE_SKIP_48K * rate // 48000, np.int16), y])
     wavfile.write(dec, rate, y)
-    frames = json.loads(analyze_file(str(dec), fps=fps))["frames"]
-    return np.array([f["key"] for f in frames])
+    frames: list[dict[str, Any]] = json.loads(analyze_file(str(dec), fps=fps))["frames"]
+    return frames
 
 
 def agreement(keys: list[int] | np.ndarray, ref: np.ndarray, max_lag: int = 0) -> tuple[float, int]:

@@ -3,6 +3,7 @@
 //   import { LipstreamClient } from "/js/lipstream/lipstream.js";   // no build step
 //   const client = new LipstreamClient({ onMouth: (m, t) => draw(m.key, t.playTime) });
 //   await client.startMicrophone();          // or streamFile(file) / streamNode(anyNode)
+//   // or WebRTC (WHIP): const pub = await publishWebRTC(micStream, { room, onMouth });
 //
 // Theory of operation
 // -------------------
@@ -95,8 +96,13 @@ function backoffMs(attempt, maxMs) {
  * Options (all optional):
  *   url            publish endpoint (default: this page's host, /v1/publish)
  *   room, token    room to publish into; JWT when auth is on (sent as ?token=)
- *   sampleRate     session rate, one of the protocol's (default 16000)
- *   encoding       "s16le" (default) or "f32le"
+ *   sampleRate     session rate, one of the protocol's (default 16000; with "opus":
+ *                  48000 or 16000, the rate the server decodes to)
+ *   encoding       "s16le" (default), "f32le", or "opus": the audio encoded by WebCodecs'
+ *                  AudioEncoder (20 ms packets at `bitrate`, default 32000), one packet per
+ *                  message (PROTOCOL.md §Audio, Opus); where the browser has no
+ *                  AudioEncoder for Opus, the client falls back to "s16le" (`encoding`
+ *                  then says which it uses: see opusSupported())
  *   fps, lookaheadMs, gender, filter, outputs    the `start` settings (server defaults)
  *   tuning         extra object sent as `start.tuning` (only if the server accepts it)
  *   mouths         true: ask for one `mouths` message per audio message instead of one
@@ -128,6 +134,7 @@ export class LipstreamClient {
       mouths: undefined,
       ...pick(options, ["sampleRate", "encoding", "fps", "lookaheadMs", "gender", "filter", "outputs", "tuning", "mouths"]),
     };
+    this.bitrate = options.bitrate ?? 32000;
     this.chunkFrames = options.chunkFrames ?? 1024;
     this.playbackDelayOn = options.playbackDelay ?? true;
     this.extraDelayMs = options.extraDelayMs ?? 40;
@@ -244,6 +251,7 @@ export class LipstreamClient {
   }
 
   _newSession() {
+    if (this.settings.encoding === "opus" && !opusEncoderAvailable()) this.settings.encoding = "s16le";
     const o = this.options;
     const url = (o.url ?? defaultUrl("/v1/publish")) + query({ room: o.room, token: o.token });
     const ws = new WebSocket(url);
@@ -256,6 +264,8 @@ export class LipstreamClient {
       resampler: null,
       sampleRate: this.settings.sampleRate,
       encoding: this.settings.encoding,
+      opus: null, // the session's AudioEncoder (encoding "opus")
+      opusFrames: 0, // samples given to it (at the context rate)
       ending: false,
       ended: false,
     };
@@ -276,12 +286,48 @@ export class LipstreamClient {
     if (!sess || sess.ending) return;
     const ws = sess.ws;
     if (ws.readyState > WebSocket.OPEN) return; // closing: live audio is dropped
+    if (sess.encoding === "opus") {
+      this._sendOpus(sess, samples, frame);
+      return;
+    }
     if (!sess.resampler) {
       sess.resampler = new Resampler(Math.round(this.ctx.sampleRate), sess.sampleRate);
       sess.t0 = frame / this.ctx.sampleRate;
     }
     const out = sess.resampler.push(samples);
     this._send(sess, out);
+  }
+
+  /** Opus over the WebSocket: the context-rate chunk through WebCodecs' AudioEncoder. */
+  _sendOpus(sess, samples, frame) {
+    const rate = Math.round(this.ctx.sampleRate);
+    if (!sess.opus) {
+      sess.t0 = frame / this.ctx.sampleRate;
+      sess.opus = new AudioEncoder({
+        output: (chunk) => {
+          const bytes = new Uint8Array(chunk.byteLength);
+          chunk.copyTo(bytes);
+          if (sess.ws.readyState === WebSocket.OPEN) sess.ws.send(bytes);
+          else if (sess.queue.length < 256) sess.queue.push(bytes);
+        },
+        error: (e) => this._error({ type: "error", code: "client", message: `Opus encoder: ${e.message}` }),
+      });
+      sess.opus.configure({ codec: "opus", sampleRate: rate, numberOfChannels: 1, bitrate: this.bitrate, opus: { frameDuration: 20000 } });
+    }
+    if (sess.opus.state !== "configured") return;
+    if (this.options.onAudio) this.options.onAudio(samples, sess.opusFrames, sess);
+    const data = new AudioData({
+      format: "f32",
+      sampleRate: rate,
+      numberOfFrames: samples.length,
+      numberOfChannels: 1,
+      timestamp: Math.round((sess.opusFrames * 1e6) / rate),
+      data: samples,
+    });
+    sess.opusFrames += samples.length;
+    sess.sent = Math.floor((sess.opusFrames * sess.sampleRate) / rate);
+    sess.opus.encode(data);
+    data.close();
   }
 
   _send(sess, out) {
@@ -370,7 +416,11 @@ export class LipstreamClient {
     if (!sess || sess.ending) return;
     sess.ending = true;
     if (sess.resampler) this._send(sess, sess.resampler.flush());
-    const finish = () => {
+    const finish = async () => {
+      if (sess.opus && sess.opus.state === "configured") {
+        await sess.opus.flush().catch(() => {}); // its last packets go out before `end`
+        sess.opus.close();
+      }
       if (sess.ws.readyState === WebSocket.OPEN) sess.ws.send(JSON.stringify({ type: "end" }));
     };
     if (sess.ws.readyState === WebSocket.CONNECTING) sess.ws.addEventListener("open", finish);
@@ -527,6 +577,152 @@ export class MouthScheduler {
     this.pending = [];
     this.currentFrame = null;
   }
+}
+
+/** True where WebCodecs can encode Opus (checked by the client before an "opus" session). */
+export function opusEncoderAvailable() {
+  return typeof globalThis.AudioEncoder === "function" && typeof globalThis.AudioData === "function";
+}
+
+/** Resolves once ICE gathering is complete (WHIP sends every candidate in the offer). */
+function gathered(pc, timeoutMs) {
+  if (pc.iceGatheringState === "complete") return Promise.resolve();
+  return new Promise((resolve) => {
+    const done = () => {
+      if (pc.iceGatheringState !== "complete") return;
+      pc.removeEventListener("icegatheringstatechange", done);
+      clearTimeout(timer);
+      resolve();
+    };
+    const timer = setTimeout(() => {
+      pc.removeEventListener("icegatheringstatechange", done);
+      resolve(); // send what was gathered
+    }, timeoutMs);
+    pc.addEventListener("icegatheringstatechange", done);
+  });
+}
+
+/** The WHIP query of a publisher's settings: `start`'s names (PROTOCOL.md §WHIP). */
+function whipQuery(o) {
+  const q = {
+    room: o.room,
+    token: undefined, // sent as Authorization: Bearer
+    sample_rate: o.sampleRate,
+    fps: o.fps,
+    lookahead_ms: o.lookaheadMs,
+    gender: o.gender,
+    filter: o.filter,
+    outputs: Array.isArray(o.outputs) ? o.outputs.join(",") : o.outputs,
+    format: "json",
+    mouths: o.mouths ? "true" : undefined,
+    ...(o.tuning ?? {}),
+  };
+  return query(q);
+}
+
+/**
+ * Publish a MediaStream's audio over WebRTC to the service's WHIP endpoint (PROTOCOL.md
+ * §WHIP): the browser's own audio pipeline and Opus encoder, its jitter-free RTP, the
+ * mouth frames back on a data channel of the same peer connection.
+ *
+ * Options: url (default this page's origin + /v1/whip), room, token (sent as
+ * `Authorization: Bearer`), sampleRate (48000 default, or 16000), fps, lookaheadMs,
+ * gender, filter, outputs, tuning, mouths (the `start` settings), bitrate (Opus, bit/s,
+ * default 32000), iceServers (default none: the service's host candidates), gatherTimeoutMs.
+ * Callbacks as LipstreamClient's: onStarted, onMouth(frame, {arrival, session}), onEnded,
+ * onError, onStatus. `arrival` is performance.now() when the frame came.
+ *
+ * Resolves, once the peer connection is up, to {pc, channel, location, ended, stop()}:
+ * `stop()` DELETEs the session (the server flushes its last frames and sends `ended`),
+ * waits for `ended` (at most 3 s) and closes the peer connection; `ended` is a promise
+ * of the `ended` (or `error`) message. Rejects with an Error whose `status` and `code`
+ * are the server's when the offer is refused.
+ */
+export async function publishWebRTC(mediaStream, options = {}) {
+  const track = mediaStream.getAudioTracks()[0];
+  if (!track) throw new Error("the MediaStream has no audio track");
+  const status = (t) => options.onStatus?.(t);
+  const pc = new RTCPeerConnection({ iceServers: options.iceServers ?? [] });
+  const sender = pc.addTransceiver(track, { direction: "sendonly", streams: [mediaStream] }).sender;
+  const channel = pc.createDataChannel("lipstream");
+  let resolveEnded;
+  const ended = new Promise((r) => {
+    resolveEnded = r;
+  });
+  channel.onmessage = (e) => {
+    let msg;
+    try {
+      msg = JSON.parse(typeof e.data === "string" ? e.data : new TextDecoder().decode(e.data));
+    } catch {
+      return;
+    }
+    const arrival = performance.now();
+    if (msg.type === "started") {
+      status("streaming");
+      options.onStarted?.(msg);
+    } else if (msg.type === "mouth") options.onMouth?.(msg, { arrival, session: msg.session });
+    else if (msg.type === "mouths") {
+      for (const f of msg.frames ?? []) options.onMouth?.({ type: "mouth", session: msg.session, ...f }, { arrival, session: msg.session });
+    } else if (msg.type === "ended") {
+      options.onEnded?.(msg);
+      resolveEnded(msg);
+    } else if (msg.type === "error") {
+      options.onError?.(msg);
+      resolveEnded(msg);
+    }
+  };
+  status("connecting (WebRTC)");
+  await pc.setLocalDescription(await pc.createOffer());
+  await gathered(pc, options.gatherTimeoutMs ?? 3000);
+  const base = options.url ?? `${globalThis.location.origin}/v1/whip`;
+  const headers = { "Content-Type": "application/sdp" };
+  if (options.token) headers.Authorization = `Bearer ${options.token}`;
+  let res;
+  try {
+    res = await fetch(base + whipQuery(options), { method: "POST", headers, body: pc.localDescription.sdp });
+  } catch (err) {
+    pc.close();
+    throw err;
+  }
+  if (res.status !== 201) {
+    let e = { code: "http", message: `HTTP ${res.status}` };
+    try {
+      e = (await res.json()).error;
+    } catch {
+      /* not JSON */
+    }
+    pc.close();
+    throw Object.assign(new Error(`${res.status} ${e.code}: ${e.message}`), { status: res.status, code: e.code });
+  }
+  const location = new URL(res.headers.get("Location"), base).href;
+  await pc.setRemoteDescription({ type: "answer", sdp: await res.text() });
+  const bitrate = options.bitrate ?? 32000;
+  try {
+    const p = sender.getParameters();
+    if (p.encodings && p.encodings.length) {
+      p.encodings[0].maxBitrate = bitrate;
+      await sender.setParameters(p);
+    }
+  } catch {
+    /* the browser keeps its own bitrate */
+  }
+  const del = { method: "DELETE", headers: options.token ? { Authorization: `Bearer ${options.token}` } : {} };
+  return {
+    pc,
+    channel,
+    location,
+    ended,
+    async stop() {
+      try {
+        await fetch(location, del);
+      } catch {
+        /* gone already */
+      }
+      await Promise.race([ended, new Promise((r) => setTimeout(r, 3000))]);
+      pc.close();
+      status("closed");
+    },
+  };
 }
 
 function pick(obj, keys) {

@@ -41,6 +41,8 @@ export async function launch(wav, executablePath = "/usr/bin/chromium") {
       // %noloop: play the file once, then silence (the trailing-silence check needs it).
       `--use-file-for-fake-audio-capture=${wav}%noloop`,
       "--autoplay-policy=no-user-gesture-required",
+      // WebRTC to the service on 127.0.0.1 (its host candidates are loopback only).
+      "--allow-loopback-in-peer-connection",
     ],
   });
 }

@@ -30,7 +30,8 @@ try {
 
   const page = await ctx.newPage();
   watchPage(page, "speaker", log);
-  await page.goto(`${a.base}/?room=e2e&record=1`);
+  // The PCM path (the demo's default is WebRTC where the browser has it: webrtc.mjs).
+  await page.goto(`${a.base}/?room=e2e&record=1&path=pcm`);
   await page.click("#mic-start");
   await until(page, () => window.lipstreamDemo.started !== null, null, "started");
 

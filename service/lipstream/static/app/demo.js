@@ -6,6 +6,8 @@ import {
   LipstreamSubscriber,
   MouthScheduler,
   VISEMES,
+  opusEncoderAvailable,
+  publishWebRTC,
   visemeFromKey,
   visemeOf,
 } from "/js/lipstream/lipstream.js";
@@ -21,6 +23,9 @@ const state = {
   status: "idle",
   observedMs: null,
   visemesSeen: false,
+  path: null, // "webrtc", "opus" or "pcm": how this page's audio reaches the service
+  onsets: [], // ?measure=1: performance.now() of each speech onset captured (after ≥ 0.5 s quiet)
+  openArrivals: [], // ... and of each first open frame (after ≥ 12 closed ones) that came back
 };
 window.lipstreamDemo = state;
 
@@ -133,11 +138,113 @@ function showLatency() {
   $("latency").textContent = parts.join(" · ");
 }
 
+/** The path this page takes: ?path= or the selector; "auto" is the best the browser has. */
+function choosePath() {
+  const want = params.get("path") ?? $("path-choice").value;
+  if (want !== "auto") return want;
+  if (typeof RTCPeerConnection === "function") return "webrtc";
+  return opusEncoderAvailable() ? "opus" : "pcm";
+}
+
+const PATH_TEXT = {
+  webrtc: "WebRTC (WHIP: the browser's Opus over RTP, frames on a data channel)",
+  opus: "Opus over the WebSocket (WebCodecs' AudioEncoder)",
+  pcm: "PCM over the WebSocket (16 kHz s16le)",
+};
+
+/** ?measure=1: stamp speech onsets as captured (for the capture → frame latency). */
+async function watchOnsets(ctx, stream) {
+  await ctx.audioWorklet.addModule("/js/lipstream/capture-worklet.js");
+  const node = new AudioWorkletNode(ctx, "lipstream-capture", { processorOptions: { chunkFrames: 128 } });
+  let quiet = 0;
+  const rate = ctx.sampleRate;
+  node.port.onmessage = (e) => {
+    const x = e.data.samples;
+    const now = performance.now();
+    for (let i = 0; i < x.length; i++) {
+      if (Math.abs(x[i]) > 0.02) {
+        if (quiet >= 0.5 * rate) state.onsets.push(now - ((x.length - i) / rate) * 1000);
+        quiet = 0;
+      } else quiet++;
+    }
+  };
+  ctx.createMediaStreamSource(stream).connect(node);
+  node.connect(ctx.destination);
+}
+
+let closedRun = 0;
+function noteFrame(m, arrival) {
+  if (m.key > 0 && closedRun >= 12) state.openArrivals.push(arrival);
+  closedRun = m.key > 0 ? 0 : closedRun + 1;
+}
+
+async function micStream() {
+  return navigator.mediaDevices.getUserMedia({
+    audio: { echoCancellation: false, noiseSuppression: false, autoGainControl: false },
+  });
+}
+
+async function startWebRTC() {
+  const ctx = new AudioContext();
+  const stream = await micStream();
+  if (params.has("measure")) await watchOnsets(ctx, stream);
+  client = { ctx, stop: () => {}, mediaStream: stream };
+  state.client = client;
+  const pub = await publishWebRTC(stream, {
+    room: $("room").value.trim() || undefined,
+    bitrate: params.has("bitrate") ? Number(params.get("bitrate")) : 32000,
+    onStatus: (s) => {
+      state.status = s;
+      $("status").textContent = s;
+    },
+    onStarted: (m) => {
+      state.started = m;
+      const { type, v, ...settings } = m;
+      kv($("settings"), settings);
+      showLatency();
+    },
+    onMouth: (m, t) => {
+      noteFrame(m, t.arrival);
+      state.frames.push({ ...m, arrival: t.arrival });
+      if (visemeOf(m)) state.visemesSeen = true;
+      scheduler.push(m, -Infinity); // shown as it comes: RTP has no capture clock here
+    },
+    onEnded: (m) => {
+      state.ended = m;
+    },
+    onError: (e) => {
+      state.error = e;
+      $("status").textContent = `error ${e.code}: ${e.message}`;
+    },
+  });
+  state.publisher = pub;
+  client.stop = () => {
+    pub.stop();
+    for (const t of stream.getTracks()) t.stop();
+  };
+}
+
 async function startMic() {
   $("mic-start").disabled = true;
+  const path = choosePath();
+  state.path = path;
+  $("path").textContent = `path: ${PATH_TEXT[path] ?? path}`;
+  if (path === "webrtc") {
+    try {
+      await startWebRTC();
+      $("mic-stop").disabled = false;
+    } catch (err) {
+      $("status").textContent = `WebRTC: ${err.message}`;
+      $("mic-start").disabled = false;
+    }
+    return;
+  }
   const monitor = $("monitor").checked;
   client = new LipstreamClient({
     room: $("room").value.trim() || undefined,
+    encoding: path === "opus" ? "opus" : "s16le",
+    sampleRate: path === "opus" ? 48000 : 16000,
+    bitrate: params.has("bitrate") ? Number(params.get("bitrate")) : 32000,
     playbackDelay: true,
     onStatus: (s) => {
       state.status = s;
@@ -150,6 +257,7 @@ async function startMic() {
       showLatency();
     },
     onMouth: (m, t) => {
+      noteFrame(m, performance.now());
       const now = client.ctx.currentTime;
       const observed = (now - t.audioTime) * 1000;
       state.observedMs = state.observedMs == null ? observed : 0.9 * state.observedMs + 0.1 * observed;
@@ -165,13 +273,28 @@ async function startMic() {
           if (sess === state.sentSession) (state.sent ??= []).push(samples.slice());
         }
       : undefined,
+    onEnded: (m) => {
+      state.ended = m;
+    },
     onError: (e) => {
       $("status").textContent = `error ${e.code}: ${e.message}`;
     },
   });
   state.client = client;
   try {
-    const stream = await client.startMicrophone();
+    let stream;
+    if (params.has("measure")) {
+      // One microphone stream, read by the client and by the onset stamps alike.
+      stream = await micStream();
+      const ctx = await client.audioContext();
+      await watchOnsets(ctx, stream);
+      client.mediaStream = stream;
+      await client.streamNode(ctx.createMediaStreamSource(stream));
+    } else stream = await client.startMicrophone();
+    if (client.settings.encoding !== (path === "opus" ? "opus" : "s16le")) {
+      $("path").textContent = `path: ${PATH_TEXT.pcm} (no WebCodecs Opus encoder here)`;
+      state.path = "pcm";
+    }
     if (monitor) client.ctx.createMediaStreamSource(stream).connect(client.output);
     $("mic-stop").disabled = false;
   } catch (err) {
