@@ -6,8 +6,9 @@ sender as ready packets, one per 20 ms, paced at real time: aiortc's own encoder
 fixed 96 kbit/s, and the bitrate is what a caller compares against.
 
 Order of a publication: offer (one sendonly audio track, one data channel) → ``POST``
-→ answer → the channel opens (``started`` first) → the packets → once the frames for all
-the audio have come back (or a deadline), ``DELETE`` → the server flushes the last frames
+→ answer → the channel opens (``started`` first) → the packets, then
+:data:`TAIL_PACKETS` of silence → once the frames for all but the last packet have come
+back (or a deadline), ``DELETE`` → the server flushes the last frames
 and sends ``ended`` on the channel → the peer connection is closed.
 """
 
@@ -120,6 +121,9 @@ class WhipResult:
     location: str | None = None
     #: wall time (time.monotonic) each frame arrived on the data channel
     arrived: list[float] = field(default_factory=list)
+    #: UDP payload bytes and datagrams this peer sent and received on its selected ICE
+    #: pair (SRTP, SRTCP, DTLS/SCTP, STUN consent checks), read just before it closed
+    udp: dict[str, int] = field(default_factory=dict)
 
 
 def _http(
@@ -228,8 +232,12 @@ async def publish(
         async with asyncio.timeout(timeout):
             await opened.wait()
             await track.done.wait()
-            # The frames of all the audio: those the server decided before the tail.
-            want = _frames_for(len(samples), result)
+            # Every packet is sent; the server decodes all but the last (its jitter buffer
+            # hands a packet on when the next one is in): wait for the frames of those.
+            # (Frames come 2000 samples apart at 48 kHz and 24 fps, so the last packet or
+            # two of the silence tail may still be on their way: `ended.samples` can vary
+            # by a packet from run to run; the file's own frames do not.)
+            want = _frames_for((len(packets) - 1) * PACKET, result)
             while len(result.frames) < want and not finished.is_set():
                 await asyncio.sleep(0.02)
         dh = {"Authorization": f"Bearer {token}"} if token else {}
@@ -240,9 +248,26 @@ async def publish(
             await finished.wait()
         if failure:
             raise failure[0]
+        result.udp = _udp_stats(pc)
         return result
     finally:
         await pc.close()
+
+
+def _udp_stats(pc: RTCPeerConnection) -> dict[str, int]:
+    """Every ICE pair's counters (aioice's statistics; with BUNDLE one pair carries the
+    media, the others at most a few checks)."""
+    out = {"bytes_sent": 0, "packets_sent": 0, "bytes_received": 0, "packets_received": 0}
+    seen: set[int] = set()
+    for t in pc.getTransceivers():
+        ice = t.sender.transport.transport if t.sender.transport is not None else None
+        if ice is None or id(ice) in seen:
+            continue
+        seen.add(id(ice))
+        for st in ice.iceGatherer._connection.get_statistics():
+            for k in out:
+                out[k] += int(getattr(st, k))
+    return out
 
 
 def _frames_for(n48: int, result: WhipResult) -> int:
@@ -251,4 +276,5 @@ def _frames_for(n48: int, result: WhipResult) -> int:
     if s is None or s.latency_samples is None:
         return 0
     n = n48 * s.sample_rate // RATE - s.latency_samples
-    return max(0, n * s.fps // s.sample_rate)
+    # Frame f (at sample floor(f·rate/fps)) is decided once the latency after it is in.
+    return 0 if n < 0 else n * s.fps // s.sample_rate + 1
