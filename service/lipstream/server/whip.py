@@ -319,6 +319,7 @@ class WhipIngest:
             )
             if refusal is not None:
                 raise Refusal(refusal.status, refusal.code, refusal.message)
+            check_offer(sdp)  # before the engine session is built: it is cheaper
             sid = secrets.token_hex(8)
             proto = PublishProtocol(
                 sid,
@@ -332,7 +333,6 @@ class WhipIngest:
                 err = started[-1]
                 assert isinstance(err, Error)
                 raise Refusal(400, err.code.value, err.message)
-            check_offer(sdp)
             addr = app.client_address(conn, request)
             which = app.admit(addr)
             if which is not None:
