@@ -1,4 +1,4 @@
-"""core/ stays pure: no asyncio, sockets, environment or metrics."""
+"""core/ stays pure: no asyncio, sockets, environment, metrics, codecs or WebRTC."""
 
 from __future__ import annotations
 
@@ -16,6 +16,11 @@ FORBIDDEN = {
     "os",
     "threading",
     "jwt",
+    # codecs and WebRTC are I/O-layer concerns (server/opus.py, server/whip.py): the
+    # core takes coded audio through an injected decoder and the session sees PCM
+    "av",
+    "aiortc",
+    "aioice",
 }
 
 
