@@ -170,7 +170,8 @@ async def publish(
     Args:
         url: ``http://host:port/v1/whip``.
         settings: query parameters (``start``'s names: ``fps``, ``outputs`` …, ``room``).
-        timeout: bound of each wait (the answer, the channel, the last frames).
+        timeout: bound of each wait (the answer, the channel, the last frames; the
+            packets get their own duration on top).
     """
     packets = encode_opus(samples, bitrate)
     # Silence after the audio (see TAIL_PACKETS), encoded by the same encoder's state
@@ -231,7 +232,11 @@ async def publish(
         await pc.setRemoteDescription(RTCSessionDescription(body.decode(), "answer"))
         async with asyncio.timeout(timeout):
             await opened.wait()
+        # The audio plays in real time: its own length, and the usual bound after it.
+        playing = len(packets) * PACKET / RATE if realtime else 0.0
+        async with asyncio.timeout(playing + timeout):
             await track.done.wait()
+        async with asyncio.timeout(timeout):
             # Every packet is sent; the server decodes all but the last (its jitter buffer
             # hands a packet on when the next one is in): wait for the frames of those.
             # (Frames come 2000 samples apart at 48 kHz and 24 fps, so the last packet or
