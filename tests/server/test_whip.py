@@ -496,3 +496,50 @@ def test_whip_error_names_the_status() -> None:
 
 
 _ = (MediaStreamTrack,)
+
+
+# ------------------------------------------------------------------ pieces
+
+
+def test_gaps_in_the_rtp_timestamps_become_silence_and_shed_audio_does_not() -> None:
+    import fractions
+
+    import av
+
+    from lipstream.server.whip import MonoPcm
+
+    def frame(pts: int) -> av.AudioFrame:
+        f = av.AudioFrame.from_ndarray(
+            np.full((1, 1920), 1000, np.int16), format="s16", layout="stereo"
+        )
+        f.sample_rate = 48000
+        f.pts = pts
+        f.time_base = fractions.Fraction(1, 48000)
+        return f
+
+    pcm = MonoPcm(48000)
+    n0 = len(pcm.push(frame(0)))
+    n1 = len(pcm.push(frame(960)))
+    gap = len(pcm.push(frame(960 * 3)))  # one 20 ms packet missing
+    assert gap - n1 == 2 * 960, (n0, n1, gap)
+    pcm.resync()
+    assert len(pcm.push(frame(960 * 10))) == n1  # dropped on purpose: not filled
+
+
+def test_shed_drops_the_oldest_and_keeps_the_end_marker() -> None:
+    from lipstream.server.whip import shed
+
+    class Track:
+        def __init__(self) -> None:
+            self._queue: asyncio.Queue[Any] = asyncio.Queue()
+
+    t = Track()
+    for i in range(80):
+        t._queue.put_nowait(i)
+    assert shed(t, 50) == 30 and t._queue.qsize() == 50 and t._queue.get_nowait() == 30
+    t2 = Track()
+    for i in range(3):
+        t2._queue.put_nowait(i)
+    t2._queue.put_nowait(None)
+    assert shed(t2, 0) == 3 and t2._queue.get_nowait() is None
+    assert shed(object(), 0) == 0

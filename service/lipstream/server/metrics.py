@@ -135,6 +135,8 @@ class Metrics:
     whip_requests: Counter
     #: WHIP sessions ended, by how (``end``: DELETE, ``idle``, ``disconnect``, ...)
     webrtc_sessions_ended: Counter
+    #: seconds of WHIP audio dropped because a session fell behind (server overloaded)
+    webrtc_dropped_seconds: Counter
 
     @classmethod
     def create(cls, registry: CollectorRegistry) -> Metrics:
@@ -215,6 +217,11 @@ class Metrics:
                 "lipstream_webrtc_sessions_ended",
                 "WHIP sessions ended, by reason (end, shutdown, disconnect, error)",
                 ["reason"],
+                registry=registry,
+            ),
+            webrtc_dropped_seconds=Counter(
+                "lipstream_webrtc_dropped_seconds",
+                "Seconds of WHIP audio dropped because its session fell over 1 s behind",
                 registry=registry,
             ),
             analysis_step_sessions=Histogram(

@@ -29,6 +29,9 @@ then the peer connection is closed, which closes its UDP ports.
 The sample clock follows RTP timestamps: a gap (packets lost, or never sent while the
 sender was muted) up to :data:`MAX_GAP_S` is filled with silence, so later frames keep
 their place on the sender's timeline; a longer jump is taken as a new start and not filled.
+A session that falls more than :data:`MAX_BEHIND_S` behind its audio (the server
+overloaded) drops the oldest decoded audio (``lipstream_webrtc_dropped_seconds``); its
+clock then skips what was dropped.
 """
 
 from __future__ import annotations
@@ -101,6 +104,12 @@ DEFAULT_RATE: Final = 48000
 OPUS_CLOCK: Final = 48000
 #: Longest gap in the RTP timestamps filled with silence (a longer one is a new start).
 MAX_GAP_S: Final = 2.0
+#: Decoded audio a session may have waiting in aiortc's track queue; beyond it the oldest
+#: is dropped: UDP has no back-pressure, so a server that falls behind sheds load rather
+#: than holding ever more audio (aiortc's queue is unbounded).
+MAX_BEHIND_S: Final = 1.0
+#: Opus packet duration aiortc's decoder hands out per frame (20 ms: what clients send).
+FRAME_S: Final = 0.02
 #: Messages held for a data channel that is not open yet (the oldest are dropped).
 MAX_PENDING: Final = 256
 #: How long DELETE waits for the session's last frames and ``ended`` to go out.
@@ -224,6 +233,27 @@ class MonoPcm:
         for f in self._resampler.resample(frame):
             out += f.to_ndarray().astype("<i2").tobytes()
         return out
+
+    def resync(self) -> None:
+        """Take the next frame's timestamp as is: audio dropped on purpose is not filled."""
+        self._next_pts = None
+
+
+def shed(track: Any, keep: int) -> int:
+    """Drop the oldest decoded frames from aiortc's track queue beyond ``keep``; how many.
+
+    The queue's end-of-track marker (``None``) is kept."""
+    q = getattr(track, "_queue", None)
+    if not isinstance(q, asyncio.Queue):
+        return 0
+    n = 0
+    while q.qsize() > keep:
+        item = q.get_nowait()
+        if item is None:
+            q.put_nowait(None)
+            break
+        n += 1
+    return n
 
 
 @dataclass(eq=False)
@@ -530,6 +560,10 @@ class WhipIngest:
                     got = await waker.wait(recv, idle=True)
                 if got is None:
                     break
+                dropped = shed(track, round(MAX_BEHIND_S / FRAME_S))
+                if dropped:
+                    pcm.resync()  # the sample clock skips what was dropped
+                    app.metrics.webrtc_dropped_seconds.inc(dropped * FRAME_S)
                 assert isinstance(got, av.AudioFrame)
                 before = proto.samples
                 out = await app.receive(proto, pcm.push(got))
