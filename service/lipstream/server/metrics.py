@@ -221,7 +221,7 @@ class Metrics:
             ),
             webrtc_dropped_seconds=Counter(
                 "lipstream_webrtc_dropped_seconds",
-                "Seconds of WHIP audio dropped because its session fell over 1 s behind",
+                "Seconds of WHIP audio dropped because its session fell over 2 s behind",
                 registry=registry,
             ),
             analysis_step_sessions=Histogram(

@@ -107,7 +107,7 @@ MAX_GAP_S: Final = 2.0
 #: Decoded audio a session may have waiting in aiortc's track queue; beyond it the oldest
 #: is dropped: UDP has no back-pressure, so a server that falls behind sheds load rather
 #: than holding ever more audio (aiortc's queue is unbounded).
-MAX_BEHIND_S: Final = 1.0
+MAX_BEHIND_S: Final = 2.0
 #: Opus packet duration aiortc's decoder hands out per frame (20 ms: what clients send).
 FRAME_S: Final = 0.02
 #: Messages held for a data channel that is not open yet (the oldest are dropped).
