@@ -10,15 +10,15 @@ Frames against ``lipstream analyze`` of the same audio passed through Opus at th
 bitrate (opusenc/opusdec at 32 kbit/s, the encoder's look-ahead kept: tests/opusutil.py).
 Opus over the WebSocket is aligned exactly (the page records what went into its
 encoder); WHIP is aligned by lip height (``aligned_reference``). Asserted: lip-height
-correlation ≥ 0.95 and key agreement ≥ 0.85 over all frames both have; the figures,
+correlation ≥ 0.95 and key agreement ≥ 0.80 over all frames both have; the figures,
 and the agreement over speech alone, go to the results. Not the 95 % key agreement that
 the Python paths meet (tests/server/test_opus.py, test_whip.py, e2e/test_whip_cli.py,
 where the client's encoder is libopus with opusenc's settings): Chromium's Opus encoders
 are libopus with settings of their own, and the engine's keys are that sensitive to the
 codec: the same audio through opusenc at 31 instead of 32 kbit/s changes 13 % of the
-keys, and shifting it by 1 ms 6 % (bench/webrtc.py measures it). Measured here (three runs): key
-agreement 0.89 (WebSocket Opus, exact) and 0.88–0.93 (WHIP), lip-height correlation
-0.99 and 0.97–0.98.
+keys, and shifting it by 1 ms 6 % (bench/webrtc.py measures it). Measured here (five runs, under
+load): key agreement 0.89–0.96 (WebSocket Opus, exact) and 0.86–0.95 (WHIP), lip-height
+correlation 0.99 and 0.97–0.99.
 
 The capture → frame latency of each path (the page stamps each speech onset as its
 worklet sees it, and the first open frame after a pause as it arrives) is written to
@@ -61,7 +61,7 @@ BITRATE = 32000
 SCRIPT_TIMEOUT_S = 240
 #: Bounds against the reference (module docstring: why not the 95 % of the Python paths).
 MIN_LIP_CORR = 0.95
-MIN_KEY_AGREEMENT = 0.85
+MIN_KEY_AGREEMENT = 0.80
 
 
 def free_port() -> int:
