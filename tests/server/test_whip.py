@@ -177,6 +177,30 @@ async def test_msgpack_and_16k_and_tuning_from_the_query(
     assert set(result.frames[0].fields) == {"key", "viseme"}
 
 
+async def test_a_video_track_beside_the_audio_is_declined(
+    app: App, speech: tuple[np.ndarray, int]
+) -> None:
+    """OBS Studio's WHIP output offers video too: the answer declines it (inactive)."""
+    x, sr = speech
+    pc = RTCPeerConnection(rtc.ice_servers(()))
+    track = HoldingTrack(encode_opus(to_48k(x[: sr // 2], sr), 32000))
+    pc.addTransceiver(track, direction="sendonly")
+    pc.addTransceiver("video", direction="sendonly")
+    got: list[str | bytes] = []
+    pc.createDataChannel("lipstream").on("message", got.append)
+    with rtc.host_addresses(("127.0.0.1",)):
+        await pc.setLocalDescription(await pc.createOffer())
+    status, answer, headers = await post(app, pc.localDescription.sdp, "?format=json")
+    assert status == 201 and isinstance(answer, str), answer
+    video = answer.split("m=video", 1)[1].split("m=", 1)[0]
+    assert "a=inactive" in video, video
+    await pc.setRemoteDescription(RTCSessionDescription(answer, "answer"))
+    await until(lambda: any('"mouth"' in str(m) for m in got), "frames on the channel")
+    assert (await ahttp(app, headers["Location"], method="DELETE"))[0] == 200
+    await until(lambda: any('"ended"' in str(m) for m in got), "ended on the channel")
+    await pc.close()
+
+
 # ------------------------------------------------------------------ refusals
 
 
@@ -199,9 +223,10 @@ def strip_opus(sdp: str) -> str:
     [
         ("no audio", 400, "bad_offer", "no audio track"),
         ("video only", 400, "bad_offer", "no audio track (its m= sections: ['video'"),
-        ("audio and video", 400, "bad_offer", "a video track is not accepted"),
+        ("2 videos", 400, "bad_offer", "has 2 video tracks; at most one"),
         ("no opus", 400, "bad_offer", "offers no Opus (it offers ['G722', 'PCMU', 'PCMA'])"),
         ("10 tracks", 400, "bad_offer", "has 11 m= sections"),
+        ("text", 400, "bad_offer", "a text m= section is not accepted"),
         ("1 MB", 413, "too_big", "at most max_sdp_bytes=16384"),
         ("not sdp", 400, "bad_offer", "no m= section"),
         ("not utf-8", 400, "bad_offer", "not UTF-8"),
@@ -215,7 +240,7 @@ async def test_a_bad_offer_is_refused_and_nothing_stays_allocated(
     kinds = {
         "no audio": (),
         "video only": ("video",),
-        "audio and video": ("audio", "video"),
+        "2 videos": ("audio", "video", "video"),
         "10 tracks": ("audio",) * 10,
     }.get(case, ("audio",))
     pc, sdp = await offer(*kinds)
@@ -225,6 +250,8 @@ async def test_a_bad_offer_is_refused_and_nothing_stays_allocated(
     headers: dict[str, str] = {}
     if case == "no opus":
         body = strip_opus(sdp)
+    elif case == "text":
+        body = sdp + "m=text 9 UDP/TLS/RTP/SAVPF 100\r\na=mid:9\r\n"
     elif case == "1 MB":
         body = sdp + "a=x-padding:" + "x" * (1 << 20) + "\r\n"
     elif case == "not sdp":

@@ -83,8 +83,9 @@ log = logging.getLogger("lipstream.server.whip")
 WHIP_PATH: Final = "/v1/whip"
 #: A session's resource (the ``Location`` of the answer).
 RESOURCE_RE: Final = re.compile(r"/v1/whip/([0-9a-f]{32})")
-#: m= sections an offer may have: one audio, one data channel.
-MAX_M_SECTIONS: Final = 2
+#: m= sections an offer may have: one audio, one data channel, and one video track, which
+#: is answered ``inactive`` (OBS Studio's WHIP output always offers video).
+MAX_M_SECTIONS: Final = 3
 #: ``start`` fields a query parameter may set (besides the tuning names, as ``?tau1=``).
 START_PARAMS: Final = (
     "sample_rate",
@@ -168,7 +169,7 @@ def parse_query(query: str) -> WhipQuery:
 
 def check_offer(sdp: str) -> None:
     """:class:`Refusal` (400) unless ``sdp`` is an offer of one Opus audio track, sent
-    by the client, and at most a data channel besides."""
+    by the client, and at most a data channel and one video track (declined) besides."""
     try:
         desc = SessionDescription.parse(sdp)
     except Exception:  # aiortc's parser raises whatever the text trips it on
@@ -183,16 +184,21 @@ def check_offer(sdp: str) -> None:
             400, "bad_offer", f"the offer has no audio track (its m= sections: {kinds}); send one"
         )
     for m in media:
-        if m.kind not in ("audio", "application"):
+        if m.kind not in ("audio", "video", "application"):
             raise Refusal(
-                400, "bad_offer", f"a {m.kind} track is not accepted; offer one audio track only"
+                400, "bad_offer", f"a {m.kind} m= section is not accepted; offer one audio track"
             )
+    n_video = kinds.count("video")
+    if n_video > 1:
+        raise Refusal(
+            400, "bad_offer", f"the offer has {n_video} video tracks; at most one (it is declined)"
+        )
     if len(media) > MAX_M_SECTIONS:
         raise Refusal(
             400,
             "bad_offer",
             f"the offer has {len(media)} m= sections {kinds[:12]}; at most "
-            f"{MAX_M_SECTIONS}: one audio track and one data channel",
+            f"{MAX_M_SECTIONS}: one audio track, one data channel, one video track",
         )
     if len(audio) > 1:
         raise Refusal(400, "bad_offer", f"the offer has {len(audio)} audio tracks; send one")
@@ -464,6 +470,9 @@ class WhipIngest:
         try:
             with rtc.host_addresses(self._addresses):
                 await pc.setRemoteDescription(RTCSessionDescription(sdp, "offer"))
+                for t in pc.getTransceivers():
+                    if t.kind == "video":
+                        t.direction = "inactive"  # declined: nothing is sent or received
                 await pc.setLocalDescription(await pc.createAnswer())
         except ValueError as exc:
             await pc.close()
