@@ -17,6 +17,8 @@ The TOML file has one table per group::
     origins = ["https://studio.example"]
     [broker]
     url = "redis://redis:6379/0"
+    [webrtc]
+    host_addresses = ["10.0.0.5"]   # WHIP's host candidates (docs/SETTINGS.md)
 
 Every value is checked when the config is built; a bad one raises :class:`ConfigError`
 naming it (``limits.max_sessions=-1 must be >= 1``).
