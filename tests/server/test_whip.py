@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from aiortc import RTCPeerConnection, RTCSessionDescription
-from aiortc.mediastreams import MediaStreamError, MediaStreamTrack
+from aiortc.mediastreams import MediaStreamError
 from srvutil import ahttp, make_config, open_publisher, ws_url
 from websockets.asyncio.client import connect
 
@@ -520,9 +520,6 @@ async def test_an_open_websocket_session_is_untouched_by_refused_offers(app: App
 def test_whip_error_names_the_status() -> None:
     e = WhipError(400, "bad_offer", "x")
     assert str(e) == "400 bad_offer: x"
-
-
-_ = (MediaStreamTrack,)
 
 
 # ------------------------------------------------------------------ pieces
