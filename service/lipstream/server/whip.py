@@ -2,15 +2,15 @@
 
 Theory of operation
 -------------------
-``POST /v1/whip?room=R&outputs=key,viseme&...`` carries an SDP offer. Before anything is allocated
-the request is checked, in this order: the service is serving; the body is
-``application/sdp`` and at most ``webrtc.max_sdp_bytes``; the query parameters (named as
-``start``'s fields, :func:`start_text`) make a valid ``start`` for the same
+``POST /v1/whip?room=R&outputs=key,viseme&...`` carries an SDP offer. Before anything
+is allocated the request is checked, in this order: the service is serving; the body is
+``application/sdp`` and at most ``webrtc.max_sdp_bytes``; the query parameters are known
+(:func:`parse_query`) and the room name is valid; the token (``Authorization: Bearer``,
+or ``?token=``) allows publishing into the room; the offer has one audio track with Opus
+(:func:`check_offer`); the query makes a valid ``start`` for the same
 :class:`~lipstream.core.protocol.PublishProtocol` a WebSocket publisher gets (so the
-settings are parsed and checked by the protocol's own code: one settings type); the
-token (``Authorization: Bearer``, or ``?token=``) allows publishing into the room; the
-session limits have room; and the offer has one audio track with Opus (:func:`check_offer`).
-Any refusal is a 4xx/503 JSON error naming the bad value; only then is an aiortc
+settings are parsed and checked by the protocol's own code: one settings type); and the
+session limits have room. Any refusal is a 4xx/503 JSON error naming the bad value; only then is an aiortc
 ``RTCPeerConnection`` made, which gathers host candidates on the configured addresses
 only (:mod:`lipstream.rtc`). The answer is ``201 Created`` with the SDP answer and a
 ``Location`` (``/v1/whip/<id>``, unguessable).
