@@ -10,10 +10,10 @@ or ``?token=``) allows publishing into the room; the offer has one audio track w
 (:func:`check_offer`); the query makes a valid ``start`` for the same
 :class:`~lipstream.core.protocol.PublishProtocol` a WebSocket publisher gets (so the
 settings are parsed and checked by the protocol's own code: one settings type); and the
-session limits have room. Any refusal is a 4xx/503 JSON error naming the bad value; only then is an aiortc
-``RTCPeerConnection`` made, which gathers host candidates on the configured addresses
-only (:mod:`lipstream.rtc`). The answer is ``201 Created`` with the SDP answer and a
-``Location`` (``/v1/whip/<id>``, unguessable).
+session limits have room. Any refusal is a 4xx/503 JSON error naming the bad value;
+only then is an aiortc ``RTCPeerConnection`` made, which gathers host candidates on
+the configured addresses only (:mod:`lipstream.rtc`). The answer is ``201 Created``
+with the SDP answer and a ``Location`` (``/v1/whip/<id>``, unguessable).
 
 One task per session (:meth:`WhipIngest._run`) then receives the decoded audio frames
 from aiortc (Opus decoded by aiortc, with PyAV's libopus), mixes them to mono ``s16le``
