@@ -67,3 +67,13 @@ def female_speech(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray,
 @pytest.fixture(scope="session")
 def natural_speech() -> tuple[np.ndarray, int]:
     return read_wav(DATA / "mfa_michael.wav")
+
+
+@pytest.fixture(scope="session")
+def ee_oo(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, int, int]:
+    """Spread vowels, then rounded ones, in one stream (espeak-ng): the samples, the rate
+    and where the rounded words start."""
+    tmp = tmp_path_factory.mktemp("ee_oo")
+    ee, sr = read_wav(espeak_wav(tmp, "see, we, key, tea, me, bee, he, knee"))
+    oo, _ = read_wav(espeak_wav(tmp, "two, who, coo, do, moo, shoe, you, new"))
+    return np.concatenate([ee, oo]), sr, ee.size

@@ -418,19 +418,6 @@ def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray
         assert n_labels > len(decided) // 10
 
 
-@pytest.fixture(scope="module")
-def ee_oo(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, int, int]:
-    """Spread vowels, then rounded ones, in one stream (espeak-ng): the samples, the rate
-    and where the rounded words start."""
-    from conftest import espeak_wav
-    from lipstream.wavfile import read_wav
-
-    tmp = tmp_path_factory.mktemp("ee_oo")
-    ee, sr = read_wav(espeak_wav(tmp, "see, we, key, tea, me, bee, he, knee"))
-    oo, _ = read_wav(espeak_wav(tmp, "two, who, coo, do, moo, shoe, you, new"))
-    return np.concatenate([ee, oo]), sr, ee.size
-
-
 def test_the_heard_form_is_spread_on_ee_and_rounded_on_oo(
     ee_oo: tuple[np.ndarray, int, int],
 ) -> None:

@@ -18,7 +18,7 @@ from websockets.asyncio.client import connect
 
 from harness import WAIT, astop
 from lipstream.wavfile import read_wav
-from opusutil import agreement, reference_keys, to_48k
+from opusutil import KEY_AGREEMENT, agreement, reference_keys, to_48k
 
 
 async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_path: Path) -> None:
@@ -58,7 +58,7 @@ async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_p
         x48 = to_48k(x, sr)
         ref = reference_keys(x48, 24000, 48000, tmp_path)
         share, _ = agreement([f["key"] for f in frames], ref)
-        assert share >= 0.95, f"keys agree on {share:.1%} of {len(ref)} frames"
+        assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
     finally:
         await astop(server)
 

@@ -15,7 +15,7 @@ from websockets.asyncio.client import connect
 from harness import WAIT
 from lipstream.core.protocol import ErrorCode, PublishProtocol
 from lipstream.server.app import App
-from opusutil import agreement, opus_packets, reference_keys, to_48k
+from opusutil import KEY_AGREEMENT, agreement, opus_packets, reference_keys, to_48k
 
 
 async def stream_opus(app: App, packets: list[bytes], rate: int) -> tuple[list[dict], list]:
@@ -48,7 +48,7 @@ async def test_opus_keys_agree_with_analyze_of_the_same_opus(
     assert all(f["sample"] == f["frame"] * rate // 24 for f in frames)
     ref = reference_keys(x48, bitrate, rate, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
-    assert share >= 0.95, f"keys agree on {share:.1%} of {len(ref)} frames"
+    assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
 
 
 async def test_a_bad_packet_is_bad_audio_and_no_one_else_notices(

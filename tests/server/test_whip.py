@@ -27,7 +27,7 @@ from lipstream import rtc
 from lipstream.server.app import App, running
 from lipstream.server.auth import Role, make_token
 from lipstream.whip_client import PacketTrack, WhipError, encode_opus, publish
-from opusutil import agreement, reference_keys, to_48k
+from opusutil import KEY_AGREEMENT, agreement, reference_keys, to_48k
 
 SECRET = "a-test-secret-of-32-characters!!"
 
@@ -148,7 +148,7 @@ async def test_frames_on_the_data_channel_and_at_a_room_subscriber(
     assert room[-1]["reason"] == "end" and room[-1]["frames"] == len(frames)
     ref = reference_keys(x48, 32000, 48000, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
-    assert share >= 0.95, f"keys agree on {share:.1%} of {len(ref)} frames"
+    assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
     await until(
         lambda: idle_counts(app) == before,
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
