@@ -728,13 +728,18 @@ PAIRWISE_BLOCK = 128
 def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
     """``a[lo:hi].sum()`` added in numpy's order (its ``pairwise_sum`` for ``n ≤ 128``:
     a plain loop below 8 values, else 8 interleaved partial sums, combined as a tree,
-    then the remainder), so that the floats are identical to ``np.mean``'s."""
+    then the remainder), so that the floats are identical to ``np.mean``'s.
+
+    Both returns go through ``float()``: numpy's stubs (2.4) type an element of a
+    float64 array as ``Any``, and mypy (2.5) lets an ``Any`` assigned to ``res`` replace
+    its declared ``float``, so the type is stated where the value leaves, whatever the
+    versions; compiled, ``float()`` of a float64 is that float64 (no rounding)."""
     n = hi - lo
     res: float = 0.0
     if n < 8:
         for i in range(lo, hi):
             res += a[i]
-        return res
+        return float(res)
     r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
     r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
     i = 8
@@ -752,7 +757,7 @@ def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
     while i < n:
         res += a[lo + i]
         i += 1
-    return res
+    return float(res)
 
 
 #: Columns of an ELT frame's fields (``elt_push``'s buffer and output, ``level_keys``'s
