@@ -3,6 +3,7 @@ suite's deadlines (pytest-timeout's limit scaled as every other wait, see ``harn
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import subprocess
 from pathlib import Path
@@ -24,6 +25,21 @@ SENTENCES = {
 def pytest_configure(config: pytest.Config) -> None:
     if not config.pluginmanager.hasplugin("timeout"):
         raise pytest.UsageError("pytest-timeout is required: pip install -e '.[test]'")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the engine's numba kernels into their cache once, before any test (and
+    before pytest-xdist starts its workers, in the main process only): on a fresh clone
+    the first test of each worker, and each ``lipstream serve`` started meanwhile, would
+    otherwise compile them at the same time. Tests of a cold start use caches of their
+    own (``NUMBA_CACHE_DIR`` in a temporary directory). With the cache full this only
+    reads numba's cache index. A failure here is left to the tests to show."""
+    if hasattr(session.config, "workerinput"):
+        return  # an xdist worker: the main process did it
+    from lipstream.server import warmup
+
+    with contextlib.suppress(Exception):
+        warmup.fill_cache()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

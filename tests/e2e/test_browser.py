@@ -61,6 +61,10 @@ E2E = JS / "test" / "e2e"
 ARTIFACTS = ROOT / "artifacts" / "e2e"
 CHROMIUM = "/usr/bin/chromium"
 
+# One pytest-xdist worker runs this module: one server fixture, and ARTIFACTS (the server's
+# log, the scripts' results) written by one process.
+pytestmark = pytest.mark.xdist_group("browser")
+
 SENTENCE = "Bob made a map of the bay. Please, pass me the paper plates."
 RATE = 48000  # the fake microphone's file; Chromium captures at 48 kHz
 LEAD_S = 1.5  # silence before the speech
