@@ -16,6 +16,7 @@ import jwt
 import pytest
 from srvutil import WAIT, ahttp, make_config, speechlike, wav_bytes
 
+from harness import deadline
 from lipstream.server.app import App, running
 from lipstream.server.auth import make_token
 
@@ -84,7 +85,8 @@ async def test_memory_of_an_analysis_does_not_follow_the_body() -> None:
     Python's allocations of this process (the App runs in it)."""
     minutes = 8
     body = wav_bytes(speechlike(seconds=60.0 * minutes), 16000)
-    async with running(make_config()) as app:
+    # test_analyze_stream.SLOW_ANALYSIS: the request's deadline, scaled as the suite's.
+    async with running(make_config(server={"http_timeout_s": deadline(120.0)})) as app:
         # Warm up (engine kernels, first-call caches) outside the measured window.
         await ahttp(app, "/v1/analyze", method="POST", body=body[: 1 << 16])
         tracemalloc.start()

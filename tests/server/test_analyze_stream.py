@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 from srvutil import WAIT, ahttp, make_config, run_cli, speechlike, wav_bytes
 
+from harness import deadline
 from lipstream.analyze_cmd import JSON_CHUNK
 from lipstream.server.app import App, running
 from lipstream.server.http import BODY_BLOCK
@@ -176,6 +177,13 @@ async def test_the_deadline_holds_for_a_client_that_stops_reading(
     assert errors(caplog) == []
 
 
+#: The server's deadline on a whole request (``http_timeout_s``, 30 s by default) is a
+#: wall-clock one: an 8-minute analysis under tracemalloc on a busy machine passed it (the
+#: response cut at 3 of 8 MiB, 41 s in, two test processes and a load average of 9 on two
+#: cores). The memory tests give it the suite's deadline instead.
+SLOW_ANALYSIS = {"http_timeout_s": deadline(120.0)}
+
+
 async def post_and_count(port: int, body: bytes) -> tuple[int, int, int]:
     """POST ``body``; (status, Content-Length, body bytes received), the body read and
     dropped 64 KiB at a time (so this client holds no copy of it)."""
@@ -198,7 +206,7 @@ async def test_memory_of_an_analysis_does_not_follow_the_length() -> None:
     body (1.8 MiB a minute). tracemalloc sees the App's allocations (it runs in this
     process, beside a client that keeps nothing)."""
     peaks, sizes = {}, {}
-    async with running(make_config()) as app:
+    async with running(make_config(server=SLOW_ANALYSIS)) as app:
         await post_and_count(app.port, wav_bytes(speechlike(seconds=5), 16000))  # warm-up
         for minutes in (1, 8):
             body = wav_bytes(speechlike(seconds=60.0 * minutes), 16000)
