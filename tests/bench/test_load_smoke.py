@@ -20,6 +20,7 @@ from bench.load import (
 )
 
 
+@pytest.mark.soak
 def test_two_clients_produce_a_clean_row() -> None:
     row = run_step(n=2, chunk_ms=100, seconds=2.5, warmup=0.5, generators=2)
     assert row["errors"] == 0, row["error_examples"]
@@ -32,6 +33,7 @@ def test_two_clients_produce_a_clean_row() -> None:
     assert "| 100 ms | 2 |" in markdown([row])
 
 
+@pytest.mark.soak
 def test_the_null_engine_row_predicts_every_frame_too() -> None:
     """The do-nothing engine (transport only) goes through the same harness, here with
     clients that ask for mouths messages."""

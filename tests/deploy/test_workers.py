@@ -21,6 +21,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+import pytest
 from deployutil import WAIT, Server, base_env, redis_server, tone
 from websockets.sync.client import ClientConnection, connect
 
@@ -78,6 +79,7 @@ def received(sub: ClientConnection, session: str) -> list[dict[str, object]]:
     raise AssertionError("subscriber never got the session's ended")
 
 
+@pytest.mark.soak
 def test_publisher_on_one_worker_reaches_subscriber_on_the_other(tmp_path: Path) -> None:
     redis, redis_port = redis_server(tmp_path)
     srv = None

@@ -79,6 +79,7 @@ async def _status_only(r: asyncio.StreamReader) -> tuple[int, bytes]:
     return int(raw.split()[1]), raw
 
 
+@pytest.mark.soak
 async def test_memory_of_an_analysis_does_not_follow_the_body() -> None:
     """An 8-minute upload is analysed block by block: the server never holds the body
     (15 MiB), let alone its samples as floats (61 MiB). tracemalloc sees numpy's and

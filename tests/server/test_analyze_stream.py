@@ -151,6 +151,7 @@ async def test_a_client_that_goes_away_during_its_analysis_costs_nothing(
     assert errors(caplog) == []
 
 
+@pytest.mark.soak
 async def test_the_deadline_holds_for_a_client_that_stops_reading(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
@@ -199,6 +200,7 @@ async def post_and_count(port: int, body: bytes) -> tuple[int, int, int]:
     return status, int(dict(headers)["Content-Length"]), n
 
 
+@pytest.mark.soak
 async def test_memory_of_an_analysis_does_not_follow_the_length() -> None:
     """The same analysis (every output, the JSON) of a 1- and an 8-minute upload: the
     8-minute one peaks no higher than the 1-minute one plus its compact frames (34

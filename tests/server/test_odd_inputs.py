@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from srvutil import WAIT, ahttp, make_config, open_publisher, speechlike, wav_bytes
@@ -188,6 +189,7 @@ async def test_head_sends_headers_only(tmp_path: Path) -> None:
             assert length and int(length[0].split(b":")[1]) > 0, head
 
 
+@pytest.mark.soak
 async def test_readyz_answers_503_while_draining() -> None:
     """During the drain the server still answers: ``/readyz`` 503 (as PROTOCOL.md says),
     new WebSockets and analyses 503 ``capacity`` (before, the connection was refused)."""

@@ -256,6 +256,7 @@ async def _disrupt(how: str, redis: RedisServer) -> None:
         raise AssertionError(how)
 
 
+@pytest.mark.soak
 @pytest.mark.parametrize("how", ["pause", "kill_restart", "kill_pubsub", "kill_normal"])
 async def test_broker_recovers_by_itself_and_reports_what_was_lost(
     how: str, two_apps: tuple[App, App, RedisServer]
@@ -311,6 +312,7 @@ async def test_broker_recovers_by_itself_and_reports_what_was_lost(
     assert [m for m in got2 if isinstance(m, Mouth)] == frames2 and isinstance(got2[-1], Ended)
 
 
+@pytest.mark.soak
 async def test_sessions_that_end_or_start_during_an_outage_still_end(
     two_apps: tuple[App, App, RedisServer],
 ) -> None:

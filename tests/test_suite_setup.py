@@ -1,0 +1,30 @@
+"""How pytest runs this suite (pyproject.toml's [tool.pytest.ini_options]): the README's
+test command runs every test, the marked ``soak`` ones included."""
+
+from __future__ import annotations
+
+import shlex
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ini() -> dict[str, object]:
+    doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    options: dict[str, object] = doc["tool"]["pytest"]["ini_options"]
+    return options
+
+
+def test_the_test_command_selects_every_test() -> None:
+    """Markers only ever narrow a run on request (``-m 'not soak'``): no ``-m``, ``-k``
+    or ``--deselect`` in addopts, so CI and the README command run the soak tests too."""
+    args = shlex.split(str(ini()["addopts"]))
+    chosen = [a for a in args if a.split("=")[0] in ("-m", "-k", "--deselect", "--ignore")]
+    assert not chosen, args
+    assert "--strict-markers" in args  # a misspelt marker is an error, not a new marker
+
+
+def test_soak_is_a_registered_marker() -> None:
+    markers = [str(m).split(":")[0] for m in ini()["markers"]]  # type: ignore[attr-defined]
+    assert "soak" in markers
