@@ -731,9 +731,9 @@ def _numpy_sum(a: FloatArray, lo: int, hi: int) -> float:
     then the remainder), so that the floats are identical to ``np.mean``'s.
 
     Both returns go through ``float()``: numpy's stubs (2.4) type an element of a
-    float64 array as ``Any``, and mypy (2.5) lets an ``Any`` assigned to ``res`` replace
-    its declared ``float``, so the type is stated where the value leaves, whatever the
-    versions; compiled, ``float()`` of a float64 is that float64 (no rounding)."""
+    float64 array as ``Any``, and mypy from 2.5 on lets an ``Any`` assigned to ``res``
+    replace its declared ``float`` (2.4.1 kept it), so the type is stated where the value
+    leaves; compiled, ``float()`` of a float64 is that float64 (no rounding)."""
     n = hi - lo
     res: float = 0.0
     if n < 8:
