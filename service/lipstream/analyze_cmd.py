@@ -27,7 +27,7 @@ import json
 import os
 import sys
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
+from typing import Any, Final
 
 from lipstream.core import sets
 from lipstream.core.analyze import AnalysisResult
@@ -52,6 +52,8 @@ from lipstream.core.params import (
     DEFAULT_LOOKAHEAD_MS,
     FILTERS,
     GENDERS,
+    TOP_LEVEL_PARAMS,
+    TUNING_PARAMS,
 )
 from lipstream.core.protocol import parse_tuning_value
 from lipstream.core.session import Session, SessionConfig
@@ -151,11 +153,36 @@ def register(sub: Any) -> None:
     a.set_defaults(func=run)
 
 
+#: The settings that are options of their own, not tuning (``--set fps=30`` names these).
+OWN_OPTIONS: Final[Mapping[str, str]] = {
+    "fps": "--fps",
+    "gender": "--gender",
+    "filter": "--filter",
+    "lookahead_ms": "--lookahead-ms",
+}
+assert set(OWN_OPTIONS) | {"sample_rate"} == set(TOP_LEVEL_PARAMS), "an option per setting"
+
+
 def parse_setting(text: str) -> tuple[str, Any]:
-    """``NAME=VALUE`` → (name, value); values parse as in ``/v1/analyze`` query parameters."""
+    """``NAME=VALUE`` → (name, value); values parse as in ``/v1/analyze`` query parameters.
+
+    The name must be a tuning name (:data:`~lipstream.core.params.TUNING_PARAMS`); a
+    setting with an option of its own is refused with that option named."""
     name, sep, value = text.partition("=")
     if not sep or not name:
         raise InvalidInput(f"--set {text!r}: expected NAME=VALUE")
+    if name in OWN_OPTIONS:
+        raise InvalidInput(
+            f"--set {text!r}: {name} is not a tuning setting; use {OWN_OPTIONS[name]} {value}"
+        )
+    if name == "sample_rate":
+        raise InvalidInput(
+            f"--set {text!r}: sample_rate is not a tuning setting; it is the WAV file's own"
+        )
+    if name not in TUNING_PARAMS:
+        raise InvalidInput(
+            f"--set {text!r}: unknown tuning setting {name!r}; known: {list(TUNING_PARAMS)}"
+        )
     return name, parse_tuning_value(value)
 
 
@@ -170,6 +197,10 @@ def _frame_dicts(frames: Sequence[Frame], start: int, stop: int) -> list[dict[st
     return [f.to_dict() for f in frames[start:stop]]
 
 
+#: The fields of a frame that sets.frame_fields makes.
+_SET_FIELDS: frozenset[str] = frozenset(sets.OUTPUTS) - sets.FRAME_OUTPUTS
+
+
 class FileAnalysis:
     """A WAV file, fed in blocks of any size, → the engine's frames → one export.
 
@@ -179,9 +210,9 @@ class FileAnalysis:
     value), before any audio is read; audio problems raise
     :class:`~lipstream.wavfile.BadAudio`.
 
-    Memory: frames are kept in a :class:`~lipstream.core.frames.FrameTrack` (34 bytes
+    Memory: frames are kept in a :class:`~lipstream.core.frames.FrameTrack` (42 bytes
     a frame) with the fields the engine decides (key, lip height and, if any
-    standard-set field is wanted, the viseme class); the set fields (oculus, arkit,
+    standard-set field is wanted, the viseme class and mouth form); the set fields (oculus, arkit,
     ...) are derived from those when the output is written (the very function the
     engine would call, so the bytes are the same). The analyze JSON and the CSV are
     written :data:`JSON_CHUNK` frames at a time, so no copy of all the frames as
@@ -206,7 +237,10 @@ class FileAnalysis:
         self.format = check_format(format)
         self.outputs = sets.parse_outputs(outputs)
         wanted = self.outputs if format in TABULAR else frozenset(sets.OUTPUTS)
-        kept = sets.FRAME_OUTPUTS | ({"viseme"} if wanted - sets.FRAME_OUTPUTS else set())
+        # key and lip height, and what the other sets are made from: the class and the form
+        kept = sets.FRAME_OUTPUTS | (
+            {"viseme", "mouth_form"} if wanted - sets.FRAME_OUTPUTS else set()
+        )
         self._settings: dict[str, Any] = {
             "fps": fps,
             "gender": gender,
@@ -289,7 +323,9 @@ class FileAnalysis:
                 # what enrich adds as "rhubarb" (sets.frame_fields), and frame_shape reads
                 shapes.append(
                     "".join(
-                        sets.rhubarb_shape(d.get("viseme"), d["key"], d["lip_height"])
+                        sets.rhubarb_shape(
+                            d.get("viseme"), d["key"], d["lip_height"], d.get("mouth_form")
+                        )
                         for d in chunk
                     )
                 )
@@ -309,11 +345,18 @@ class FileAnalysis:
             # enrich(), with the set fields of the chunk's frames computed at once, as
             # the engine computes them (frame_fields_many: frame_fields' values, bit for
             # bit); a FrameTrack's frames all have the same fields.
-            missing = frozenset(o for o in self.outputs - sets.FRAME_OUTPUTS if o not in chunk[0])
-            if missing:
-                items = [(d.get("viseme"), d["key"], d["lip_height"]) for d in chunk]
-                for d, fields in zip(chunk, sets.frame_fields_many(items, missing), strict=True):
-                    d.update(fields)
+            wanted = self.outputs - sets.FRAME_OUTPUTS
+            if wanted - chunk[0].keys():
+                # every set field made again, in the order the engine writes them (the
+                # class and the form kept are what it made them from: the same values)
+                items = [
+                    (d.get("viseme"), d["key"], d["lip_height"], d.get("mouth_form")) for d in chunk
+                ]
+                made = sets.frame_fields_many(items, wanted)
+                for i, (d, fields) in enumerate(zip(chunk, made, strict=True)):
+                    base = {k: v for k, v in d.items() if k not in _SET_FIELDS}
+                    base.update(fields)
+                    chunk[i] = base
             yield [{k: v for k, v in d.items() if k not in dropped} for d in chunk]
 
     def _json_chunks(self, doc: dict[str, Any], frames: Sequence[Frame]) -> Iterator[bytes]:
@@ -398,11 +441,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
     # bytes, a piece at a time: the text's own line ends (CRLF in CSV) go out unchanged
-    if args.output:
-        with open(args.output, "wb") as fh:
-            fh.writelines(data)
-    else:
-        sys.stdout.flush()
-        sys.stdout.buffer.writelines(data)
-        sys.stdout.buffer.flush()
-    return 0
+    from lipstream.cli import write_output
+
+    return write_output(args.output, data, "analyze")

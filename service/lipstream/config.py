@@ -41,6 +41,10 @@ from lipstream.core.protocol import Limits as ProtocolLimits
 ENV_PREFIX: Final = "LIPSTREAM_"
 
 
+#: Shortest ``auth.secret``, in UTF-8 bytes: an HS256 key must be at least as long as the
+#: hash (RFC 7518 §3.2, 256 bits); PyJWT warns (InsecureKeyLengthWarning) below it.
+MIN_SECRET_BYTES: Final = 32
+
 #: Values of ``server.event_loop``.
 EVENT_LOOPS: Final = ("auto", "asyncio", "uvloop")
 
@@ -57,7 +61,9 @@ class ServerConfig:
     workers: int = 1  #: processes sharing the port (SO_REUSEPORT); >1 wants a redis broker
     # Timeouts
     drain_timeout_s: float = 10.0  #: SIGTERM: time to flush sessions before closing
-    http_timeout_s: float = 30.0  #: opening handshake, including a whole /v1/analyze request
+    #: from a connection's opening: its WebSocket handshake, or a whole HTTP exchange (a
+    #: /v1/analyze body, analysis and response together; PROTOCOL.md §HTTP)
+    http_timeout_s: float = 30.0
     # Static files: served at / from this directory (default: the package's static/, if any)
     static_dir: str | None = None
     log_level: str = "info"
@@ -118,7 +124,7 @@ class LimitsConfig:
 
 @dataclass(frozen=True, slots=True)
 class AuthConfig:
-    secret: str | None = None  #: HS256 key; setting it turns token auth on
+    secret: str | None = None  #: HS256 key (≥ 32 bytes); setting it turns token auth on
     origins: tuple[str, ...] = ()  #: allowed Origin headers for WebSockets; empty = any
     leeway_s: float = 5.0  #: clock skew tolerated on token expiry
     #: if set, ``GET /metrics`` needs ``Authorization: Bearer <metrics_token>``
@@ -211,7 +217,12 @@ def _validate(c: Config) -> None:
     except ValueError as exc:
         raise ConfigError(f"limits: {exc}") from None
     if a.secret is not None:
-        need(len(a.secret) >= 16, "auth.secret", "<hidden>", "must be at least 16 characters")
+        need(
+            len(a.secret.encode("utf-8")) >= MIN_SECRET_BYTES,
+            "auth.secret",
+            "<hidden>",
+            f"must be at least {MIN_SECRET_BYTES} bytes (HS256 keys: RFC 7518 §3.2)",
+        )
     need(a.leeway_s >= 0, "auth.leeway_s", a.leeway_s, "must be >= 0")
     if a.metrics_token is not None:
         need(

@@ -394,8 +394,11 @@ def analyse_rows(
     ST_N_RECENT,
     ST_N_HIST,
     ST_HIST_POS,
-) = range(9)
-TRACK_STATE = 9
+    ST_SINCE_ZERO,
+    ST_VOICE_SEEN,
+    ST_PRE_VOICE,
+) = range(12)
+TRACK_STATE = 12
 #: Slots of ``track``'s ``consts``.
 (
     C_LEVEL_DECAY,
@@ -421,8 +424,11 @@ TRACK_STATE = 9
     C_HEIGHT_SCALE,
     C_SIN,
     C_COS,
-) = range(23)
-TRACK_CONSTS = 23
+    C_DIGITAL_SILENCE,
+    C_PARTIAL_FRAMES,
+    C_CONFIRM_FRAMES,
+) = range(26)
+TRACK_CONSTS = 26
 
 
 @_jit
@@ -452,9 +458,20 @@ def track(
     F1, F2, F0 (Hz, NaN if none).  State, updated in place: ``state`` (TRACK_STATE,),
     ``recent`` (the dB of recent vowel frames, oldest first, ``state[ST_N_RECENT]`` in
     use) and ``hist`` (a ring of the last ``len(hist)`` frames' dB for the noise floor,
-    ``state[ST_N_HIST]`` filled, next write at ``state[ST_HIST_POS]``).  ``consts``: the
-    C_* values (lipheight.py's constants and the Params); ``flags``: fixed power (0/1),
-    closure detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
+    ``state[ST_N_HIST]`` filled, next write at ``state[ST_HIST_POS]``; +inf for a frame
+    that is no evidence of the background: digital silence, the ``C_PARTIAL_FRAMES``
+    frames after it or after the stream start, whose window straddles it, and voiced
+    frames; ``state[ST_SINCE_ZERO]`` counts the frames since the last digitally silent
+    one, up to ``len(hist)``, ``state[ST_VOICE_SEEN]`` whether a voiced frame came
+    since, ``state[ST_PRE_VOICE]`` the background frames before it, up to
+    ``C_CONFIRM_FRAMES``).  The floor is the minimum of that background, or for an
+    unvoiced frame while none has been heard the frame itself; it is 0 dB (digital
+    silence) while digital silence is in the window and no background was confirmed
+    after it (``C_CONFIRM_FRAMES`` of it before any voice): for a voiced frame then, and
+    for an unvoiced one once a voice came since the silence; a voiced frame with no
+    background heard has 0 dB too (D2).  ``consts``: the C_* values
+    (lipheight.py's constants and the Params); ``flags``: fixed power (0/1), closure
+    detection (0/1), gender (0 auto, 1 male, 2 female), voiceless run (frames).
 
     Returns heights, closure flags, silence flags, periods (0 vowel, 1 consonant,
     2 voiceless), the speech level and the noise floor (dB), each (m,).
@@ -491,14 +508,40 @@ def track(
     n_recent = int(state[ST_N_RECENT])
     n_hist = int(state[ST_N_HIST])
     pos = int(state[ST_HIST_POS])
+    since_zero = int(state[ST_SINCE_ZERO])
+    voice_seen = state[ST_VOICE_SEEN] != 0.0
+    pre_voice = int(state[ST_PRE_VOICE])
+    partial_frames = int(consts[C_PARTIAL_FRAMES])
+    confirm = int(consts[C_CONFIRM_FRAMES])
     for j in range(m):
         x = 10.0 * math.log10(band_power[j] + 1.0)
-        hist[pos] = x
-        pos = (pos + 1) % width
+        voiced = math.isfinite(f0[j])
+        if power[j] <= consts[C_DIGITAL_SILENCE]:
+            since_zero = 0
+            voice_seen = False
+            pre_voice = 0
+        elif since_zero < width:
+            since_zero += 1
         n_hist = min(n_hist + 1, width)
+        # background: an unvoiced frame whose window is all sound
+        evidence = since_zero > partial_frames and n_hist > partial_frames and not voiced
+        if evidence and not voice_seen and pre_voice < confirm:
+            pre_voice += 1
+        voice_seen = voice_seen or voiced
+        hist[pos] = x if evidence else math.inf
+        pos = (pos + 1) % width
         floor = hist[0]
         for k in range(1, n_hist):
             floor = min(floor, hist[k])
+        # digital silence in the window and no background confirmed since: it is the floor
+        clean = since_zero < width and pre_voice < confirm
+        if voiced:
+            if clean or not math.isfinite(floor):
+                floor = 0.0
+        elif clean and voice_seen:  # between voices after digital silence
+            floor = 0.0
+        elif not math.isfinite(floor):  # no background heard yet: this is it
+            floor = x
         floors[j] = floor
         level = max(x, level - consts[C_LEVEL_DECAY])
         levels[j] = level
@@ -583,6 +626,9 @@ def track(
     state[ST_N_RECENT] = n_recent
     state[ST_N_HIST] = n_hist
     state[ST_HIST_POS] = pos
+    state[ST_SINCE_ZERO] = since_zero
+    state[ST_VOICE_SEEN] = 1.0 if voice_seen else 0.0
+    state[ST_PRE_VOICE] = pre_voice
     return heights, closure, silence, periods, levels, floors
 
 
@@ -1170,8 +1216,11 @@ LEVEL_STATE = 4
     LC_PAUSE_REL,
     LC_PAUSE_OVER_FLOOR,
     LC_OPEN_HYST,
-) = range(7)
-LEVEL_CONSTS = 7
+    LC_LABIAL_ON,
+    LC_LABIAL_REOPEN,
+    LC_LABIAL_LOW_MIN,
+) = range(10)
+LEVEL_CONSTS = 10
 
 
 @_jit
@@ -1184,8 +1233,9 @@ def level_keys(
     final: bool,
     state: FloatArray,
     consts: FloatArray,
+    labial: FloatArray,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
-    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10) over one push.
+    """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10, with D11) over one push.
 
     ``fields`` (h, ELT_FIELDS): the ELT frames ``first .. first + h - 1`` (E_* columns,
     as ``elt_push`` gives them), of which ``n_before ..`` arrive now, one after another;
@@ -1193,6 +1243,8 @@ def level_keys(
     running range (if its height is finite and its power above the absolute floor), then
     every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
     until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    ``labial`` (h,): each frame's probability of closed lips (``labial.LabialStage``; NaN:
+    none), known for every frame decided and the one before it.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
@@ -1201,6 +1253,7 @@ def level_keys(
     # numba does not check bounds: the shapes are checked here, once.
     if (
         fields.shape[1] < ELT_FIELDS
+        or labial.shape[0] != h
         or state.shape[0] < LEVEL_STATE
         or consts.shape[0] < LEVEL_CONSTS
         or first < 0
@@ -1260,6 +1313,19 @@ def level_keys(
                 or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
             )
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
+            # D11: a closure the lips do not make stays open; a run of likely closed lips
+            # closes on its first frame (NaN compares false: no probability, no change)
+            p_here = labial[t - first]
+            p_prev = labial[max(t - 1, first) - first] if t > 0 else math.nan
+            if closed and p_here < consts[LC_LABIAL_REOPEN]:
+                closed = False
+            if (
+                p_here >= consts[LC_LABIAL_ON]
+                and not p_prev >= consts[LC_LABIAL_ON]
+                and f[E_SILENCE] == 0.0
+                and f[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
+            ):
+                closed = True
             below = not pdb >= abs_floor  # (NaN: below)
             pause = (
                 f[E_SILENCE] != 0.0
@@ -1347,7 +1413,7 @@ def _warm_viseme_labels() -> None:
 
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
-    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS))
+    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
 
 
 def _warm_elt_push() -> None:

@@ -102,6 +102,7 @@ class Params:
     # departures of lipstream's filter (each switchable)
     keys: str = "levels"  # D10: key images by level ("peaks": §3.2's per-peak Eq. 3–5)
     closure_detect: bool = True  # D4: acoustic closure / nasal-murmur / silence detector
+    labial_closure: bool = True  # D11: closed lips heard (core/labial.py) close / reopen keys
     valley_keys: bool = True  # D5: ELT valleys are key frames, protected from dilation
     min_valley_depth: float = 0.08  # D5: shallower valleys stay partly open
     valley_close_below: float = 1.0  # D5: only valleys below this (0..1) close
@@ -149,6 +150,16 @@ class Params:
 #: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
 #: curve in bench/RESULTS.md ("Streaming vs offline").
 DEFAULT_LOOKAHEAD_MS = 42.0
+
+#: The :class:`Params` fields that are settings of their own (``start`` fields, query
+#: parameters and command-line options of their own), hence not tuning.
+TOP_LEVEL_PARAMS: tuple[str, ...] = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
+#: The names tuning may set (``start.tuning``, ``/v1/analyze`` query parameters,
+#: ``--set NAME=VALUE``): every :class:`Params` field but :data:`TOP_LEVEL_PARAMS`, taken
+#: from Params itself so that a new engine setting is tunable without a protocol change.
+TUNING_PARAMS: tuple[str, ...] = tuple(
+    f.name for f in fields(Params) if f.name not in TOP_LEVEL_PARAMS
+)
 
 
 def make_params(**kw: Any) -> Params:
@@ -218,6 +229,6 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"horizon={p.horizon!r} must be an integer in 0..12")
     if not _is_int(p.disk) or not 1 <= p.disk <= 12:
         raise InvalidInput(f"disk={p.disk!r} must be an integer in 1..12")
-    for name in ("closure_detect", "valley_keys", "causal_emphasis"):
+    for name in ("closure_detect", "labial_closure", "valley_keys", "causal_emphasis"):
         if not isinstance(getattr(p, name), bool):
             raise InvalidInput(f"{name}={getattr(p, name)!r} must be true or false")

@@ -32,7 +32,13 @@ from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.frames import Frame
-from lipstream.core.params import DEFAULT_FPS, Params, make_params
+from lipstream.core.params import (
+    DEFAULT_FPS,
+    TOP_LEVEL_PARAMS,
+    TUNING_PARAMS,
+    Params,
+    make_params,
+)
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
@@ -80,9 +86,11 @@ class SessionConfig:
         base: dict[str, Any] = {}
         if self.filter in ("reference", "eq2"):
             base = Params.paper().as_dict()
-        for k in ("sample_rate", "fps", "lookahead_ms", "gender", "filter"):
-            if k in self.tuning:
-                raise InvalidInput(f"tuning may not set {k!r}; it is a field of its own")
+        for k in self.tuning:
+            if k in TOP_LEVEL_PARAMS:
+                raise InvalidInput(f"tuning may not set {k!r}; it is a setting of its own")
+            if k not in TUNING_PARAMS:
+                raise InvalidInput(f"unknown tuning setting {k!r}; known: {list(TUNING_PARAMS)}")
         return make_params(
             **{
                 **base,
@@ -238,16 +246,22 @@ class Session:
         rounded = [(d, int(key), _round_lip(lip)) for d, key, lip in decided]
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
-        labels = self.visemes.label_many(rounded)
+        labels, heard = self.visemes.label_form_many(rounded)
         derived = self._derived
+        # The heard mouth form of each frame (None: the model hears none, and the sets take
+        # the class's form).
+        forms: list[float | None] = [None if math.isnan(f) else f for f in heard.tolist()]
         if len(rounded) >= SETS_MANY_FROM:
-            items = [(v, key, lip) for (_, key, lip), v in zip(rounded, labels, strict=True)]
+            items = [
+                (v, key, lip, form)
+                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
+            ]
             extras = sets.frame_fields_many(items, derived)
         else:
             fields = sets.frame_fields
             extras = [
-                fields(v, key, lip, derived)
-                for (_, key, lip), v in zip(rounded, labels, strict=True)
+                fields(v, key, lip, derived, form)
+                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
             ]
         sr, fps = self.params.sample_rate, self.params.fps
         return [
@@ -255,14 +269,21 @@ class Session:
             for (d, key, lip), extra in zip(rounded, extras, strict=True)
         ]
 
-    def _frame(self, i: int, key: int, lip: float, extra: dict[str, Any] | None = None) -> Frame:
+    def _frame(
+        self,
+        i: int,
+        key: int,
+        lip: float,
+        extra: dict[str, Any] | None = None,
+        form: float | None = None,
+    ) -> Frame:
         """Frame ``i`` from its key, its lip height (already rounded: ``_round_lip``) and
         its derived fields (None: those of no viseme, as without a viseme stage or for the
-        paper's reference)."""
+        paper's reference, with the mouth form ``form``; None: the unclassified form)."""
         p = self.params
         derived = self._derived
         if extra is None:
-            extra = sets.frame_fields(None, key, lip, derived) if derived else {}
+            extra = sets.frame_fields(None, key, lip, derived, form) if derived else {}
         return Frame(
             index=i,
             sample=frame_sample(i, p.sample_rate, p.fps),
