@@ -4,14 +4,13 @@ suite's deadlines (pytest-timeout's limit scaled as every other wait, see ``harn
 from __future__ import annotations
 
 import contextlib
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import harness
+from harness import espeak_wav
 from lipstream.wavfile import read_wav
 
 DATA = Path(__file__).parent / "data"
@@ -52,17 +51,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         own = item.get_closest_marker("timeout")
         seconds = float(own.args[0]) if own is not None and own.args else base
         item.add_marker(pytest.mark.timeout(harness.deadline(seconds)), append=False)
-
-
-def espeak_wav(tmp: Path, text: str, voice: str = "en-us") -> Path:
-    """Synthesise ``text`` with espeak-ng; fails (never skips) if it is missing."""
-    exe = shutil.which("espeak-ng")
-    assert exe, "espeak-ng is required by the tests (apt-get install espeak-ng)"
-    out = tmp / f"{abs(hash((text, voice)))}.wav"
-    subprocess.run(
-        [exe, "-v", voice, "-w", str(out), text], check=True, timeout=harness.deadline(60)
-    )
-    return out
 
 
 @pytest.fixture(scope="session")

@@ -22,11 +22,13 @@ import asyncio
 import contextlib
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 #: The environment variable holding the one factor every test deadline is multiplied by.
@@ -207,3 +209,17 @@ async def await_line(
                     return m, seen
     except TimeoutError:
         raise AssertionError(f"no line matching {pattern!r} within {limit} s: {seen}") from None
+
+
+# --- test speech --------------------------------------------------------------------------
+
+
+def espeak_wav(tmp: Path, text: str, voice: str = "en-us") -> Path:
+    """Synthesise ``text`` with espeak-ng into ``tmp``; fails (never skips) if it is
+    missing. Here, not in conftest.py: ``from conftest import`` gets whichever conftest
+    module was imported last (tests/server/conftest.py in a whole-suite run)."""
+    exe = shutil.which("espeak-ng")
+    assert exe, "espeak-ng is required by the tests (apt-get install espeak-ng)"
+    out = tmp / f"{abs(hash((text, voice)))}.wav"
+    subprocess.run([exe, "-v", voice, "-w", str(out), text], check=True, timeout=deadline(60))
+    return out

@@ -422,7 +422,7 @@ def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray
 def ee_oo(tmp_path_factory: pytest.TempPathFactory) -> tuple[np.ndarray, int, int]:
     """Spread vowels, then rounded ones, in one stream (espeak-ng): the samples, the rate
     and where the rounded words start."""
-    from conftest import espeak_wav
+    from harness import espeak_wav
     from lipstream.wavfile import read_wav
 
     tmp = tmp_path_factory.mktemp("ee_oo")
