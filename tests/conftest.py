@@ -3,14 +3,14 @@ suite's deadlines (pytest-timeout's limit scaled as every other wait, see ``harn
 
 from __future__ import annotations
 
-import shutil
-import subprocess
+import contextlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import harness
+from harness import espeak_wav
 from lipstream.wavfile import read_wav
 
 DATA = Path(__file__).parent / "data"
@@ -26,6 +26,21 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError("pytest-timeout is required: pip install -e '.[test]'")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the engine's numba kernels into their cache once, before any test (and
+    before pytest-xdist starts its workers, in the main process only): on a fresh clone
+    the first test of each worker, and each ``lipstream serve`` started meanwhile, would
+    otherwise compile them at the same time. Tests of a cold start use caches of their
+    own (``NUMBA_CACHE_DIR`` in a temporary directory). With the cache full this only
+    reads numba's cache index. A failure here is left to the tests to show."""
+    if hasattr(session.config, "workerinput"):
+        return  # an xdist worker: the main process did it
+    from lipstream.server import warmup
+
+    with contextlib.suppress(Exception):
+        warmup.fill_cache()
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Scale the suite-wide timeout (``timeout`` in pyproject.toml) by the deadline scale,
     unless ``--timeout`` was given; a test's own ``@pytest.mark.timeout`` is scaled too."""
@@ -36,17 +51,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         own = item.get_closest_marker("timeout")
         seconds = float(own.args[0]) if own is not None and own.args else base
         item.add_marker(pytest.mark.timeout(harness.deadline(seconds)), append=False)
-
-
-def espeak_wav(tmp: Path, text: str, voice: str = "en-us") -> Path:
-    """Synthesise ``text`` with espeak-ng; fails (never skips) if it is missing."""
-    exe = shutil.which("espeak-ng")
-    assert exe, "espeak-ng is required by the tests (apt-get install espeak-ng)"
-    out = tmp / f"{abs(hash((text, voice)))}.wav"
-    subprocess.run(
-        [exe, "-v", voice, "-w", str(out), text], check=True, timeout=harness.deadline(60)
-    )
-    return out
 
 
 @pytest.fixture(scope="session")
