@@ -69,6 +69,13 @@ def idle_counts(app: App) -> tuple[int, int, int, int]:
     return (len(app.whip.sessions), app._sessions_total, udp_sockets(), len(asyncio.all_tasks()))
 
 
+def back_to_idle(app: App, before: tuple[int, int, int, int]) -> bool:
+    """No WHIP session left, the same sessions counted, and no more UDP sockets or tasks
+    than before (a task still finishing when ``before`` was taken may be gone since)."""
+    now = idle_counts(app)
+    return now[:2] == before[:2] and now[2] <= before[2] and now[3] <= before[3]
+
+
 def _tasks() -> list[str]:
     return sorted(str(t.get_coro()).split(" at ")[0] for t in asyncio.all_tasks())
 
@@ -150,7 +157,7 @@ async def test_frames_on_the_data_channel_and_at_a_room_subscriber(
     share, _ = agreement([f["key"] for f in frames], ref)
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
     await until(
-        lambda: idle_counts(app) == before,
+        lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
     )
     assert app.registry.get_sample_value("lipstream_whip_requests_total", {"status": "201"}) == 1.0
@@ -268,7 +275,7 @@ async def test_a_bad_offer_is_refused_and_nothing_stays_allocated(
     assert says in err["error"]["message"], err
     assert "Traceback" not in err["error"]["message"]
     # (The HTTP connection's own task may take a moment to go.)
-    await until(lambda: idle_counts(app) == before, lambda: f"idle {before}: {_tasks()}")
+    await until(lambda: back_to_idle(app, before), lambda: f"idle {before}: {_tasks()}")
     assert (
         app.registry.get_sample_value("lipstream_whip_requests_total", {"status": str(status)})
         == 1.0
@@ -297,7 +304,7 @@ async def test_bad_settings_in_the_query_are_refused_by_starts_own_checks(
     status, err, _ = await post(app, sdp, query)
     assert status == 400 and isinstance(err, dict), (status, err)
     assert err["error"]["code"] == code and says in err["error"]["message"], err
-    await until(lambda: idle_counts(app) == before, lambda: f"idle {before}: {_tasks()}")
+    await until(lambda: back_to_idle(app, before), lambda: f"idle {before}: {_tasks()}")
 
 
 async def test_the_same_tokens_and_session_limits_as_the_websocket() -> None:
@@ -371,7 +378,7 @@ async def test_delete_ends_the_session_and_patch_is_not_supported(
     assert (await ahttp(app, location, method="DELETE"))[0] == 404
     await pc.close()
     await until(
-        lambda: idle_counts(app) == before,
+        lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
     )
 
@@ -428,7 +435,7 @@ async def test_a_peer_that_goes_silent_is_ended_by_the_idle_timeout(
     assert "idle_timeout_s=1" in errors[0]["message"]
     await pc.close()
     await until(
-        lambda: idle_counts(app) == before,
+        lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
     )
     assert (
@@ -462,7 +469,7 @@ async def test_a_peer_that_vanishes_without_delete_leaks_nothing(
     await until(lambda: idle_counts(app)[:2] == before[:2], "the session is gone")
     await pc.close()
     await until(
-        lambda: idle_counts(app) == before,
+        lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
     )
 
@@ -476,7 +483,7 @@ async def test_a_peer_that_never_connects_is_closed(small_app: App) -> None:
     await pc.close()  # never applies the answer: no ICE, no DTLS
     assert app.whip is not None and len(app.whip.sessions) == 1
     await until(
-        lambda: idle_counts(app) == before,
+        lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
     )
 
