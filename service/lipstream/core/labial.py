@@ -109,16 +109,6 @@ def _db(x: float) -> float:
     return 10.0 * math.log10(x) if x > 0.0 else -math.inf
 
 
-def _balances(row: list[float]) -> tuple[float, float, float]:
-    """(low − high, anti-m − anti-n, high) in dB of one frame's log10 band energies, in
-    scalar floating point (numpy's vector logarithms may round a value differently from
-    their scalar tail, so a frame's cues would depend on where in a push it falls)."""
-    power = [10.0**v for v in row]
-    low, high, am, an = (_db(math.fsum(power[a:b])) for a, b in _RANGES)
-    with np.errstate(invalid="ignore"):
-        return low - high, am - an, high
-
-
 def frame_row(fields: Sequence[float], bands: Sequence[float]) -> list[float] | None:
     """One ELT frame's cues (``N_ROW`` floats, :data:`SCALARS`, the band shape, the energy
     above 1 kHz and the power in dB) from its fields (``kernels.E_*`` order) and its
@@ -139,10 +129,9 @@ def frame_row(fields: Sequence[float], bands: Sequence[float]) -> list[float] | 
     f1 = min(F1_RANGE_HZ[1], max(F1_RANGE_HZ[0], F1_MISSING_HZ if math.isnan(f1) else f1))
     lr, vo = fields[kernels.E_LOW_RATIO], fields[kernels.E_VOICING]
     top = max(b)
-    with np.errstate(invalid="ignore"):
-        balance = low - high, am - an
     return [
-        *balance,
+        low - high,  # (−inf − −inf: NaN, for a frame of digital silence; normalise zeroes it)
+        am - an,
         rel,
         lr if math.isfinite(lr) else 0.0,
         vo if math.isfinite(vo) else 0.0,
@@ -259,10 +248,6 @@ class LabialModel:
         """The probability for one frame's features ``x`` (``N_FEATURES`` floats)."""
         logit = sum(map(mul, x, self._w)) + self._b  # type: ignore[attr-defined]
         return 1.0 / (1.0 + math.exp(-min(50.0, max(-50.0, logit))))
-
-    def probabilities(self, x: FloatArray) -> FloatArray:
-        """:meth:`probability` of each row of ``x`` ``(n, N_FEATURES)``."""
-        return np.array([self.probability(row) for row in np.asarray(x).tolist()])
 
     def to_json(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
         def r(a: FloatArray) -> list[float]:
