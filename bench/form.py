@@ -56,6 +56,24 @@ def form_table() -> dict[str, tuple[float, float]]:
     return out
 
 
+def _vowel_near(
+    phones: Sequence[Phone],
+    own: Sequence[tuple[float, float] | str | None],
+    order: range,
+    *,
+    last: bool,
+) -> tuple[float, float] | None:
+    """The first vowel met walking ``order`` within the same stretch of speech (silence or
+    noise ends it): (its end and end form, ``last``) or (its start and start form)."""
+    for j in order:
+        q, v = phones[j], own[j]
+        if q.cls.is_silence or q.cls.is_noise:
+            return None
+        if q.cls.is_vowel and isinstance(v, tuple):
+            return (q.end, v[1]) if last else (q.start, v[0])
+    return None
+
+
 def _phone_values(phones: Sequence[Phone]) -> list[tuple[float, float] | None]:
     """(start, end) form of every phone; None for noise (no truth)."""
     table = form_table()
@@ -76,21 +94,8 @@ def _phone_values(phones: Sequence[Phone]) -> list[tuple[float, float] | None]:
             continue
         p = phones[i]
         mid = 0.5 * (p.start + p.end)
-        before = after = None
-        for j in range(i - 1, -1, -1):  # the vowel before, within this stretch of speech
-            q = phones[j]
-            if q.cls.is_silence or q.cls.is_noise:
-                break
-            if q.cls.is_vowel and isinstance(own[j], tuple):
-                before = (q.end, own[j][1])  # type: ignore[index]
-                break
-        for j in range(i + 1, len(phones)):
-            q = phones[j]
-            if q.cls.is_silence or q.cls.is_noise:
-                break
-            if q.cls.is_vowel and isinstance(own[j], tuple):
-                after = (q.start, own[j][0])  # type: ignore[index]
-                break
+        before = _vowel_near(phones, own, range(i - 1, -1, -1), last=True)
+        after = _vowel_near(phones, own, range(i + 1, len(phones)), last=False)
         if before and after:
             (t0, v0), (t1, v1) = before, after
             w = 0.0 if t1 <= t0 else min(1.0, max(0.0, (mid - t0) / (t1 - t0)))
