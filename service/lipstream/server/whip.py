@@ -58,6 +58,7 @@ from websockets.http11 import Request, Response
 from lipstream import rtc
 from lipstream.core.protocol import (
     OPUS_RATES,
+    START_FIELDS,
     TUNING_FIELDS,
     Ended,
     EndReason,
@@ -86,17 +87,9 @@ RESOURCE_RE: Final = re.compile(r"/v1/whip/([0-9a-f]{32})")
 #: m= sections an offer may have: one audio, one data channel, and one video track, which
 #: is answered ``inactive`` (OBS Studio's WHIP output always offers video).
 MAX_M_SECTIONS: Final = 3
-#: ``start`` fields a query parameter may set (besides the tuning names, as ``?tau1=``).
-START_PARAMS: Final = (
-    "sample_rate",
-    "fps",
-    "lookahead_ms",
-    "gender",
-    "filter",
-    "outputs",
-    "format",
-    "mouths",
-)
+#: ``start`` fields a query parameter may set (besides the tuning names, as ``?tau1=``):
+#: all but the message's own, the encoding (Opus, by the offer) and the tuning object.
+START_PARAMS: Final = tuple(f for f in START_FIELDS if f not in ("type", "v", "encoding", "tuning"))
 #: Every query parameter ``POST /v1/whip`` knows.
 QUERY_PARAMS: Final = (*START_PARAMS, "room", "token", *TUNING_FIELDS)
 #: The sample rate of a WHIP session when the query names none: Opus's own.

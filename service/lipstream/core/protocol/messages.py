@@ -377,7 +377,8 @@ def _choice(value: str, key: str, allowed: Sequence[str]) -> str:
     return value
 
 
-_START_FIELDS: Final = (
+#: The fields a ``start`` message may have (§Start).
+START_FIELDS: Final = (
     "type",
     "v",
     "sample_rate",
@@ -446,7 +447,7 @@ def parse_tuning_value(text: str) -> TuningValue:
 
 
 def start_from_dict(d: Mapping[str, Any]) -> Start:
-    _check_fields(d, _START_FIELDS, "start")
+    _check_fields(d, START_FIELDS, "start")
     v = _get(d, "v", "int", what="start")
     if v not in SUPPORTED_VERSIONS:
         raise ProtocolError(
