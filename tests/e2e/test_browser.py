@@ -22,12 +22,15 @@ offset into the file (10 ms here). Three checks, from exact to loose:
    offset (found by cross-correlating the sent audio with it): lip-height correlation
    ≥ 0.999 and key agreement ≥ 0.95 over the speech span (measured: 0.9999998 and 1.0):
    what the browser's audio path and our resampler change;
-3. loose: against the file exactly as given (48 kHz, not shifted), frames matched at the
-   best lag: correlation ≥ 0.80 and key agreement ≥ 0.70 (measured over runs: 0.84–0.92
-   and 0.81–0.90; the capture starts at a random point, so the framing differs each
-   run). The engine itself differs that much between 16 and 48 kHz input of the same
-   speech and between framings 10 ms apart, so this bound is about the engine, not the
-   client;
+3. loose: against the file exactly as given (48 kHz, from the same capture offset, so the
+   framing is the page's): lip-height correlation ≥ 0.88 and key agreement ≥ 0.65. The
+   engine analyses 48 kHz input at its own rate (formants.py, D1), so it differs that much
+   from its analysis of the same speech resampled to 16 kHz: measured with
+   ``analyze_samples`` on this sentence at 46 capture offsets spread over two frames, over
+   the speech span, correlation ≥ 0.922 (median 0.967) and key agreement ≥ 0.747 (median
+   0.885). The key images are peaks and holds of the lip height, so a small change of the
+   height moves a hold by a frame. This bound is about the engine, not the client; check 2 is the client's. (Not
+   aligned, the framings differ by up to a frame and the agreement fell to 0.62 once.)
 
 and every frame of the leading and trailing silence is closed.
 """
@@ -73,7 +76,7 @@ LEAD_S = 1.5  # silence before the speech
 TAIL_S = 3.0  # silence after it
 #: (min lip-height correlation, min key agreement) vs the 16 kHz and the 48 kHz analysis.
 TOL_16K = (0.999, 0.95)
-TOL_48K = (0.80, 0.70)
+TOL_48K = (0.88, 0.65)
 #: Hang guard for one node script (not a timing assertion).
 SCRIPT_TIMEOUT_S = 180
 
@@ -309,12 +312,19 @@ def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -
     shifted = x16[d:] if d >= 0 else np.concatenate([np.zeros(-d), x16])
     wav16 = wav.with_name("speech-16k-aligned.wav")
     wavfile.write(wav16, 16000, np.clip(np.round(shifted), -32768, 32767).astype(np.int16))
+    # The file as given, at 48 kHz, from the capture offset on (the page's framing).
+    x48_int = wavfile.read(wav)[1]
+    shifted48 = (
+        x48_int[3 * d :] if d >= 0 else np.concatenate([np.zeros(-3 * d, np.int16), x48_int])
+    )
+    wav48 = wav.with_name("speech-48k-aligned.wav")
+    wavfile.write(wav48, RATE, shifted48)
     page_lip = np.array([f["lip_height"] for f in frames])
     page_key = np.array([f["key"] for f in frames])
     report: dict[str, Any] = {"capture_offset_samples_16k": d}
     for name, ref_json, (min_corr, min_agree) in [
         ("16k", json.loads(analyze(server, wav16)), TOL_16K),
-        ("48k", ref, TOL_48K),
+        ("48k", json.loads(analyze(server, wav48)), TOL_48K),
     ]:
         ref_lip = np.array([f["lip_height"] for f in ref_json["frames"]])
         ref_key = np.array([f["key"] for f in ref_json["frames"]])
