@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import fractions
+import math
 import time
 import urllib.error
 import urllib.request
@@ -79,6 +80,27 @@ def encode_opus(x48: npt.NDArray[np.int16], bitrate: int) -> list[bytes]:
     return out
 
 
+def stream_packets(x48: npt.NDArray[np.int16], bitrate: int) -> list[bytes]:
+    """What :func:`publish` sends for ``x48``: its packets (:func:`encode_opus`), then
+    :data:`TAIL_PACKETS` of silence. libopus is deterministic: the same samples and
+    bitrate give the same bytes (a test's reference decodes them: tests/opusutil.py)."""
+    packets = encode_opus(x48, bitrate)
+    # Silence after the audio (see TAIL_PACKETS), encoded by the same encoder's state
+    # would be best; a separate one's silence decodes to silence all the same.
+    packets += encode_opus(np.zeros(PACKET * TAIL_PACKETS, np.int16), bitrate)[:TAIL_PACKETS]
+    return packets
+
+
+def file_samples(samples: npt.NDArray[np.float64], sr: int) -> npt.NDArray[np.int16]:
+    """A file's samples (float in [-1, 1] at ``sr``, as :func:`lipstream.wavfile.read_wav`
+    gives them) → int16 at Opus's 48 kHz (``resample_poly``), as ``stream --whip`` sends."""
+    from scipy.signal import resample_poly
+
+    g = math.gcd(RATE, sr)
+    x = resample_poly(samples, RATE // g, sr // g) if sr != RATE else samples
+    return (np.clip(x, -1.0, 1.0) * 32767).astype(np.int16)
+
+
 class PacketTrack(MediaStreamTrack):
     """An audio track of ready Opus packets, one every 20 ms of wall time."""
 
@@ -121,6 +143,9 @@ class WhipResult:
     location: str | None = None
     #: wall time (time.monotonic) each frame arrived on the data channel
     arrived: list[float] = field(default_factory=list)
+    #: the Opus packets handed to the sender, in order (the audio's, then the silence
+    #: tail): the bitstream the server decoded, for a comparison on the same encoding
+    packets: list[bytes] = field(default_factory=list)
     #: UDP payload bytes and datagrams this peer sent and received on its selected ICE
     #: pair (SRTP, SRTCP, DTLS/SCTP, STUN consent checks), read just before it closed
     udp: dict[str, int] = field(default_factory=dict)
@@ -173,13 +198,10 @@ async def publish(
         timeout: bound of each wait (the answer, the channel, the last frames; the
             packets get their own duration on top).
     """
-    packets = encode_opus(samples, bitrate)
-    # Silence after the audio (see TAIL_PACKETS), encoded by the same encoder's state
-    # would be best; a separate one's silence decodes to silence all the same.
-    packets += encode_opus(np.zeros(PACKET * TAIL_PACKETS, np.int16), bitrate)[:TAIL_PACKETS]
+    packets = stream_packets(samples, bitrate)
     track = PacketTrack(packets, realtime)
     pc = RTCPeerConnection(rtc.ice_servers(()))
-    result = WhipResult()
+    result = WhipResult(packets=packets)
     opened = asyncio.Event()
     finished = asyncio.Event()
     failure: list[WhipError] = []

@@ -12,7 +12,6 @@ import contextlib
 import gc
 import json
 import logging
-import math
 import signal
 import sys
 import urllib.error
@@ -393,15 +392,10 @@ def run_stream(args: argparse.Namespace) -> int:
 
 def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, tuning: dict[str, Any]) -> int:
     """``stream --whip URL``: the file as Opus over WebRTC; the analyze JSON of what came back."""
-    import numpy as np
-    from scipy.signal import resample_poly
-
     from lipstream import client, whip_client
     from lipstream.core.protocol import Start
 
-    g = math.gcd(48000, sr)
-    x = resample_poly(samples, 48000 // g, sr // g) if sr != 48000 else samples
-    x48 = (np.clip(x, -1.0, 1.0) * 32767).astype(np.int16)
+    x48 = whip_client.file_samples(samples, sr)
     settings: dict[str, str] = {
         "fps": str(args.fps),
         "gender": args.gender,
