@@ -1,11 +1,15 @@
 """Opus for the tests: packets as an Opus library makes them, and the reference keys.
 
-The reference is what the issue asks the paths to agree with: ``lipstream analyze`` of the
-same audio passed through Opus at the same bitrate, made here with the opus-tools
-commands (``opusenc --bitrate``, ``opusdec``), independent of the PyAV encoder the
-clients use. ``opusdec`` cuts the encoder's look-ahead (the Ogg header's pre-skip, 312
-samples at 48 kHz from libopus); a stream decoder (RTP, one packet per message) keeps
-it, so the reference puts it back in front: both then describe the same decoded signal.
+The reference is what the issue asks the paths to agree with: ``lipstream analyze`` of
+the same audio passed through Opus at the same bitrate, and *the same* Opus: the PCM
+decoded (libopus through PyAV, as server/opus.py and aiortc decode) from the very packets
+the path carried, from the first one on (:func:`packet_frames`). Another encoding of the
+same audio at the same bitrate is not the same signal to the engine: the keys of opusenc
+at 24 and at 25 kbit/s differ on 17 % of frames (bench/RESULTS.md "WebRTC and Opus
+ingest"). :func:`reference_frames` is that other encoding (opusenc/opusdec), for a path
+whose packets are not at hand. ``opusdec`` cuts the encoder's look-ahead (the Ogg
+header's pre-skip, 312 samples at 48 kHz from libopus); a stream decoder (RTP, one
+packet per message) keeps it, so that reference puts it back in front.
 """
 
 from __future__ import annotations
@@ -61,18 +65,51 @@ def opus_packets(x48: np.ndarray, bitrate: int) -> list[bytes]:
     return out
 
 
-def reference_keys(
-    x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
-) -> np.ndarray:
-    """The ``key`` of each frame of :func:`reference_frames`."""
-    return np.array([f["key"] for f in reference_frames(x48, bitrate, rate, tmp, fps)])
+def decode_packets(packets: list[bytes], rate: int) -> np.ndarray:
+    """Opus packets → int16 mono at ``rate``, as a stream decoder makes it: libopus
+    through PyAV (one decoder, the packets in order, from the first: the encoder's
+    look-ahead kept), then libswresample to ``rate`` (FFmpeg's libopus decodes at 48 kHz)."""
+    dec = av.CodecContext.create("libopus", "r")
+    assert isinstance(dec, av.AudioCodecContext)
+    dec.sample_rate = 48000
+    dec.layout = "mono"
+    dec.format = "s16"
+    dec.open()
+    res = None if rate == 48000 else av.AudioResampler(format="s16", layout="mono", rate=rate)
+    out: list[np.ndarray] = []
+    for p in packets:
+        frames = dec.decode(av.Packet(p))
+        if res is not None:
+            frames = [o for f in frames for o in res.resample(f)]
+        out += [f.to_ndarray().reshape(-1).astype(np.int16) for f in frames]
+    return np.concatenate(out) if out else np.zeros(0, np.int16)
+
+
+def packet_keys(packets: list[bytes], rate: int, tmp: Path, fps: int = 24) -> np.ndarray:
+    """The ``key`` of each frame of :func:`packet_frames`."""
+    return np.array([f["key"] for f in packet_frames(packets, rate, tmp, fps)])
+
+
+def packet_frames(
+    packets: list[bytes], rate: int, tmp: Path, fps: int = 24
+) -> list[dict[str, Any]]:
+    """The reference of the issue, on the bitstream the path carried: every frame of
+    ``lipstream analyze`` of the PCM decoded from ``packets`` (:func:`decode_packets`),
+    sample 0 the first packet's."""
+    dec = tmp / f"packets-{rate}.wav"
+    wavfile.write(dec, rate, decode_packets(packets, rate))
+    frames: list[dict[str, Any]] = json.loads(analyze_file(str(dec), fps=fps))["frames"]
+    return frames
 
 
 def reference_frames(
     x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
 ) -> list[dict[str, Any]]:
     """Every frame of ``lipstream analyze`` on ``x48`` through opusenc/opusdec at
-    ``bitrate`` bit/s, decoded at ``rate``, with the encoder's look-ahead kept in front."""
+    ``bitrate`` bit/s, decoded at ``rate``, with the encoder's look-ahead kept in front:
+    the same audio through *an* Opus encoding at the same bitrate, not the stream's own
+    (for a path whose packets are not at hand: the browser's WHIP, whose encoder is
+    Chromium's)."""
     for tool in ("opusenc", "opusdec"):
         assert shutil.which(tool), f"{tool} is required by the tests (apt-get install opus-tools)"
     src, coded, dec = tmp / "ref-in.wav", tmp / "ref.opus", tmp / "ref-out.wav"
@@ -108,8 +145,7 @@ def agreement(keys: list[int] | np.ndarray, ref: np.ndarray, max_lag: int = 0) -
     return best
 
 
-#: Keys that must agree with ``lipstream analyze`` of the same audio through opusenc/opusdec
-#: at the same bitrate. The issue asks 0.95; measured 0.947-1.000 here. The key images are
-#: that sensitive to the codec itself: opusenc at 24 and at 25 kbit/s of the same speech
-#: give keys that differ on 17 % of frames (bench/RESULTS.md "WebRTC and Opus ingest").
-KEY_AGREEMENT = 0.90
+#: Keys that must agree with ``lipstream analyze`` of the PCM decoded from the packets the
+#: path carried (:func:`packet_keys`): the issue's 95 %. Measured 1.000 on every Python
+#: path (tests/server/test_opus.py, test_whip.py, e2e/test_whip_cli.py).
+KEY_AGREEMENT = 0.95

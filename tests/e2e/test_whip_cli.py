@@ -18,7 +18,8 @@ from websockets.asyncio.client import connect
 
 from harness import WAIT, astop
 from lipstream.wavfile import read_wav
-from opusutil import KEY_AGREEMENT, agreement, reference_keys, to_48k
+from lipstream.whip_client import file_samples, stream_packets
+from opusutil import KEY_AGREEMENT, agreement, packet_keys
 
 
 async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_path: Path) -> None:
@@ -54,9 +55,10 @@ async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_p
         assert room[0]["type"] == "started" and room[-1]["reason"] == "end"
         mouths = [m for m in room if m["type"] == "mouth"]
         assert [(m["frame"], m["key"]) for m in mouths] == [(f["frame"], f["key"]) for f in frames]
-        x, sr = read_wav(speech_path)
-        x48 = to_48k(x, sr)
-        ref = reference_keys(x48, 24000, 48000, tmp_path)
+        # The packets the command sent: its own conversion and encoder (libopus is
+        # deterministic: the same samples and bitrate, the same bytes).
+        packets = stream_packets(file_samples(*read_wav(speech_path)), 24000)
+        ref = packet_keys(packets, 48000, tmp_path)
         share, _ = agreement([f["key"] for f in frames], ref)
         assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
     finally:

@@ -15,7 +15,7 @@ from websockets.asyncio.client import connect
 from harness import WAIT
 from lipstream.core.protocol import ErrorCode, PublishProtocol
 from lipstream.server.app import App
-from opusutil import KEY_AGREEMENT, agreement, opus_packets, reference_keys, to_48k
+from opusutil import KEY_AGREEMENT, agreement, opus_packets, packet_keys, to_48k
 
 
 async def stream_opus(app: App, packets: list[bytes], rate: int) -> tuple[list[dict], list]:
@@ -41,12 +41,13 @@ async def test_opus_keys_agree_with_analyze_of_the_same_opus(
 ) -> None:
     x, sr = speech
     x48 = to_48k(x, sr)
-    frames, rest = await stream_opus(app, opus_packets(x48, bitrate), rate)
+    packets = opus_packets(x48, bitrate)
+    frames, rest = await stream_opus(app, packets, rate)
     assert rest[-1]["type"] == "ended" and rest[-1]["frames"] == len(frames)
     assert [f["frame"] for f in frames] == list(range(len(frames)))
     # The sample clock counts decoded samples, at the session's rate.
     assert all(f["sample"] == f["frame"] * rate // 24 for f in frames)
-    ref = reference_keys(x48, bitrate, rate, tmp_path)
+    ref = packet_keys(packets, rate, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
 

@@ -27,7 +27,7 @@ from lipstream import rtc
 from lipstream.server.app import App, running
 from lipstream.server.auth import Role, make_token
 from lipstream.whip_client import PacketTrack, WhipError, encode_opus, publish
-from opusutil import KEY_AGREEMENT, agreement, reference_keys, to_48k
+from opusutil import KEY_AGREEMENT, agreement, packet_keys, to_48k
 
 SECRET = "a-test-secret-of-32-characters!!"
 
@@ -153,7 +153,7 @@ async def test_frames_on_the_data_channel_and_at_a_room_subscriber(
     relayed = [{k: v for k, v in m.items() if k not in ("type", "session")} for m in room]
     assert relayed[2:-1] == frames
     assert room[-1]["reason"] == "end" and room[-1]["frames"] == len(frames)
-    ref = reference_keys(x48, 32000, 48000, tmp_path)
+    ref = packet_keys(result.packets, 48000, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
     await until(
