@@ -117,7 +117,9 @@ function backoffMs(attempt, maxMs) {
  * Callbacks: onMouth(frame, {audioTime, playTime, session}), onStarted(msg),
  *   onEnded(msg), onError(msg), onStatus(text), onAudio(samples, sample, session)
  *   — the last gets what was sent: Float32Array at the session rate and its first
- *   sample's position.
+ *   sample's position — and, with "opus", onPacket(bytes, timestamp, session): each
+ *   Opus packet as it goes to the socket (or its queue while connecting), in order, and
+ *   its AudioEncoder timestamp (µs): the bitstream the server decodes.
  */
 export class LipstreamClient {
   constructor(options = {}) {
@@ -309,6 +311,8 @@ export class LipstreamClient {
           chunk.copyTo(bytes);
           if (sess.ws.readyState === WebSocket.OPEN) sess.ws.send(bytes);
           else if (sess.queue.length < 256) sess.queue.push(bytes);
+          else return; // dropped: not part of the stream
+          this.options.onPacket?.(bytes, chunk.timestamp, sess);
         },
         error: (e) => this._error({ type: "error", code: "client", message: `Opus encoder: ${e.message}` }),
       });
@@ -630,7 +634,10 @@ function whipQuery(o) {
  * gender, filter, outputs, tuning, mouths (the `start` settings), bitrate (Opus, bit/s,
  * default 32000), iceServers (default none: the service's host candidates), gatherTimeoutMs.
  * Callbacks as LipstreamClient's: onStarted, onMouth(frame, {arrival, session}), onEnded,
- * onError, onStatus. `arrival` is performance.now() when the frame came.
+ * onError, onStatus. `arrival` is performance.now() when the frame came. onPacket(bytes,
+ * {rtpTimestamp}): each Opus packet the browser's encoder hands to RTP, in order, where the
+ * browser has RTCRtpScriptTransform (the packets pass through it unchanged; `tapped` in
+ * the result says whether it is on): what the server decodes, for a test to compare with.
  *
  * Resolves, once the peer connection is up, to {pc, channel, location, ended, stop()}:
  * `stop()` DELETEs the session (the server flushes its last frames and sends `ended`),
@@ -644,6 +651,7 @@ export async function publishWebRTC(mediaStream, options = {}) {
   const status = (t) => options.onStatus?.(t);
   const pc = new RTCPeerConnection({ iceServers: options.iceServers ?? [] });
   const sender = pc.addTransceiver(track, { direction: "sendonly", streams: [mediaStream] }).sender;
+  const tap = options.onPacket ? tapPackets(sender, options.onPacket) : null;
   const channel = pc.createDataChannel("lipstream");
   let resolveEnded;
   const ended = new Promise((r) => {
@@ -682,6 +690,7 @@ export async function publishWebRTC(mediaStream, options = {}) {
     res = await fetch(base + whipQuery(options), { method: "POST", headers, body: pc.localDescription.sdp });
   } catch (err) {
     pc.close();
+    tap?.terminate();
     throw err;
   }
   if (res.status !== 201) {
@@ -692,6 +701,7 @@ export async function publishWebRTC(mediaStream, options = {}) {
       /* not JSON */
     }
     pc.close();
+    tap?.terminate();
     throw Object.assign(new Error(`${res.status} ${e.code}: ${e.message}`), { status: res.status, code: e.code });
   }
   const location = new URL(res.headers.get("Location"), base).href;
@@ -712,6 +722,7 @@ export async function publishWebRTC(mediaStream, options = {}) {
     channel,
     location,
     ended,
+    tapped: tap !== null,
     async stop() {
       try {
         await fetch(location, del);
@@ -720,9 +731,35 @@ export async function publishWebRTC(mediaStream, options = {}) {
       }
       await Promise.race([ended, new Promise((r) => setTimeout(r, 3000))]);
       pc.close();
+      tap?.terminate();
       status("closed");
     },
   };
+}
+
+// The sender's encoded frames (Opus packets), copied to the page and passed on unchanged.
+const TAP_WORKER = `onrtctransform = (e) => {
+  const t = e.transformer;
+  t.readable
+    .pipeThrough(new TransformStream({
+      transform(frame, out) {
+        const m = frame.getMetadata();
+        self.postMessage({ data: frame.data.slice(0), rtpTimestamp: m.rtpTimestamp ?? frame.timestamp });
+        out.enqueue(frame);
+      },
+    }))
+    .pipeTo(t.writable);
+};`;
+
+/** An RTCRtpScriptTransform on `sender` handing each packet to `onPacket`; its worker,
+ * or null where the browser has no RTCRtpScriptTransform. */
+function tapPackets(sender, onPacket) {
+  if (typeof globalThis.RTCRtpScriptTransform !== "function") return null;
+  const url = URL.createObjectURL(new Blob([TAP_WORKER], { type: "text/javascript" }));
+  const worker = new Worker(url);
+  worker.onmessage = (e) => onPacket(new Uint8Array(e.data.data), { rtpTimestamp: e.data.rtpTimestamp });
+  sender.transform = new RTCRtpScriptTransform(worker, {});
+  return worker;
 }
 
 function pick(obj, keys) {

@@ -7,7 +7,9 @@
 // pcm: PCM over the WebSocket) and ?measure=1 (speech onsets stamped as captured, and
 // the first open frame after each pause stamped as it arrives), starts the fake
 // microphone (the WAV once, then silence), waits for the frames of the whole file, then
-// clicks Stop (WHIP: DELETE) and waits for `ended`. Writes DIR/webrtc-PATH.json.
+// clicks Stop (WHIP: DELETE) and waits for `ended`. Writes DIR/webrtc-PATH.json, the audio
+// sent (the page's ?record=1: webrtc-PATH-sent.wav, WebSocket paths) and, with --packets 1
+// (?packets=1), the Opus packets sent (webrtc-PATH-packets.json, Opus and WHIP).
 import { mkdirSync, writeFileSync } from "node:fs";
 import { join } from "node:path";
 
@@ -32,7 +34,10 @@ try {
 
   const page = await ctx.newPage();
   watchPage(page, "speaker", log);
-  await page.goto(`${a.base}/?room=${room}&path=${a.path}&measure=1&record=1&bitrate=${a.bitrate ?? 32000}`);
+  // --packets 1: the page keeps the Opus packets it sends (WHIP: through an
+  // RTCRtpScriptTransform on the sender; off by default, so the latency is the plain path's).
+  const keep = a.packets === "1" ? "&packets=1" : "";
+  await page.goto(`${a.base}/?room=${room}&path=${a.path}&measure=1&record=1${keep}&bitrate=${a.bitrate ?? 32000}`);
   await page.click("#mic-start");
   await until(page, () => window.lipstreamDemo.started !== null, null, "started", 60000);
   await until(
@@ -74,7 +79,22 @@ try {
     const rate = a.path === "opus" ? await page.evaluate(() => window.lipstreamDemo.client.ctx.sampleRate) : 16000;
     writeFileSync(join(a.out, `webrtc-${a.path}-sent.wav`), Buffer.from(encodeWav(Float32Array.from(sent), rate)));
   }
-  writeResults(a.out, `webrtc-${a.path}.json`, { ...res, watchFrames, sent: sent.length, log });
+  // The Opus packets the page sent, in order (WebSocket: what its AudioEncoder handed to
+  // the socket; WHIP: what Chromium's encoder handed to RTP, through the sender's
+  // RTCRtpScriptTransform), base64, with their timestamps: the bitstream the server decoded.
+  const packets = await page.evaluate(() =>
+    (window.lipstreamDemo.packets ?? []).map(({ data, ...m }) => {
+      let bin = "";
+      for (const b of data) bin += String.fromCharCode(b);
+      return { data: btoa(bin), ...m };
+    }),
+  );
+  const tapped = await page.evaluate(() => window.lipstreamDemo.tapped ?? null);
+  if (packets.length) {
+    mkdirSync(a.out, { recursive: true });
+    writeFileSync(join(a.out, `webrtc-${a.path}-packets.json`), JSON.stringify(packets));
+  }
+  writeResults(a.out, `webrtc-${a.path}.json`, { ...res, watchFrames, sent: sent.length, packets: packets.length, tapped, log });
 } finally {
   await ctx.close();
 }

@@ -193,6 +193,9 @@ async function startWebRTC() {
   const pub = await publishWebRTC(stream, {
     room: $("room").value.trim() || undefined,
     bitrate: params.has("bitrate") ? Number(params.get("bitrate")) : 32000,
+    // ?packets=1 keeps the Opus packets the browser sent (tests decode them as the server
+    // did); it puts an RTCRtpScriptTransform on the sender, so it is off unless asked for.
+    onPacket: params.has("packets") ? (data, m) => (state.packets ??= []).push({ data, ...m }) : undefined,
     onStatus: (s) => {
       state.status = s;
       $("status").textContent = s;
@@ -218,6 +221,7 @@ async function startWebRTC() {
     },
   });
   state.publisher = pub;
+  state.tapped = pub.tapped;
   client.stop = () => {
     pub.stop();
     for (const t of stream.getTracks()) t.stop();
@@ -271,6 +275,13 @@ async function startMic() {
       ? (samples, _sample, sess) => {
           state.sentSession ??= sess;
           if (sess === state.sentSession) (state.sent ??= []).push(samples.slice());
+        }
+      : undefined,
+    // ?packets=1: with Opus, its packets (tests decode them as the server did).
+    onPacket: params.has("packets")
+      ? (data, timestamp, sess) => {
+          state.sentSession ??= sess;
+          if (sess === state.sentSession) (state.packets ??= []).push({ data, timestamp });
         }
       : undefined,
     onEnded: (m) => {
