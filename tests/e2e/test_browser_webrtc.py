@@ -7,18 +7,27 @@ drives one path per browser: the page publishes, frames come back (on the WHIP d
 channel, or the WebSocket) and reach a room subscriber in a second tab.
 
 Frames against ``lipstream analyze`` of the same audio passed through Opus at the same
-bitrate (opusenc/opusdec at 32 kbit/s, the encoder's look-ahead kept: tests/opusutil.py).
-Opus over the WebSocket is aligned exactly (the page records what went into its
-encoder); WHIP is aligned by lip height (``aligned_reference``). Asserted: lip-height
-correlation ≥ 0.95 and key agreement ≥ 0.80 over all frames both have; the figures,
-and the agreement over speech alone, go to the results. Not the 95 % key agreement that
-the Python paths meet (tests/server/test_opus.py, test_whip.py, e2e/test_whip_cli.py,
-where the client's encoder is libopus with opusenc's settings): Chromium's Opus encoders
-are libopus with settings of their own, and the engine's keys are that sensitive to the
-codec: the same audio through opusenc at 31 instead of 32 kbit/s changes 13 % of the
-keys, and shifting it by 1 ms 6 % (bench/webrtc.py measures it). Measured here (five runs, under
-load): key agreement 0.89–0.96 (WebSocket Opus, exact) and 0.86–0.95 (WHIP), lip-height
-correlation 0.99 and 0.97–0.99.
+bitrate, and the same Opus: the page (``?packets=1``) keeps the packets it sent (Opus over
+the WebSocket: what its WebCodecs ``AudioEncoder`` handed to the socket; WHIP: what
+Chromium's encoder handed to RTP, copied by an ``RTCRtpScriptTransform`` on the sender
+that passes them on unchanged), and the reference is ``lipstream analyze`` of the PCM
+decoded from them (libopus through PyAV, as the server and aiortc decode:
+tests/opusutil.py ``packet_frames``), from the first packet the server decoded
+(``packet_reference``). Asserted: key agreement ≥ ``KEY_AGREEMENT`` (0.95, the issue's)
+over every frame both have. Measured: 1.000 on both paths in every run (WHIP 13 runs,
+Opus over the WebSocket 10), the lip heights identical on every frame, and the first
+packet the server decoded the first the page kept (WebSocket: by construction; WHIP: in
+every run, ``start_packet`` 0; the RTP timestamps one packet apart throughout, asserted).
+
+Also measured, and asserted with the bounds they had before: the same frames against
+another Opus encoding of the same audio, opusenc/opusdec at the page's 32 kbit/s
+(``reference_frames``): of the PCM the page fed its encoder (Opus over the WebSocket,
+aligned exactly) and of the file (WHIP, aligned by lip height: ``aligned_reference``):
+lip-height correlation ≥ 0.95, key agreement ≥ 0.80. Measured in the same runs: key
+agreement 0.887–0.957 (WebSocket) and 0.857–0.947 (WHIP), lip-height correlation
+0.973–0.991. That is the engine's key images' sensitivity to the codec (opusenc at 31
+instead of 32 kbit/s changes 13 % of the keys: bench/webrtc.py), not the path: on the
+path's own bitstream no frame differs.
 
 The capture → frame latency of each path (the page stamps each speech onset as its
 worklet sees it, and the first open frame after a pause as it arrives) is written to
@@ -27,6 +36,7 @@ worklet sees it, and the first open frame after a pause as it arrives) is writte
 
 from __future__ import annotations
 
+import base64
 import json
 import shutil
 import socket
@@ -45,7 +55,7 @@ from scipy.signal import resample_poly
 import harness
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from opusutil import reference_frames, to_48k
+from opusutil import KEY_AGREEMENT, packet_frames, reference_frames, to_48k
 
 ROOT = Path(__file__).resolve().parents[2]
 JS = ROOT / "clients" / "js"
@@ -59,9 +69,12 @@ GAP_S = 1.5
 REPEATS = 3
 BITRATE = 32000
 SCRIPT_TIMEOUT_S = 240
-#: Bounds against the reference (module docstring: why not the 95 % of the Python paths).
+#: Bounds against another Opus encoding of the same audio (opusenc: module docstring).
 MIN_LIP_CORR = 0.95
 MIN_KEY_AGREEMENT = 0.80
+#: WHIP: the first packet the server decoded is searched among the page's first this many
+#: (measured: always its first).
+MAX_START_PACKETS = 25
 
 
 def free_port() -> int:
@@ -125,9 +138,10 @@ def run_path(server: str, wav: Path, duration: float, path: str) -> dict[str, An
     node = shutil.which("node")
     assert node, "node is required by the browser tests (apt-get install nodejs)"
     out = ARTIFACTS / "results"
+    (out / f"webrtc-{path}-packets.json").unlink(missing_ok=True)  # not an earlier run's
     cmd = [node, str(E2E / "webrtc.mjs"), "--out", str(out), "--artifacts", str(ARTIFACTS)]
     cmd += ["--base", server, "--wav", str(wav), "--duration", f"{duration:.2f}"]
-    cmd += ["--path", path, "--bitrate", str(BITRATE)]
+    cmd += ["--path", path, "--bitrate", str(BITRATE), "--packets", "1"]
     proc = harness.run(
         cmd, cwd=JS, capture_output=True, text=True, timeout=harness.deadline(SCRIPT_TIMEOUT_S)
     )
@@ -178,6 +192,36 @@ def aligned_reference(frames: list[dict[str, Any]], x48: np.ndarray, tmp: Path) 
     return {**best, **compare(frames, ref, best["lag"])}
 
 
+def sent_packets(path: str) -> list[dict[str, Any]]:
+    """The Opus packets the page sent on ``path``, in order (webrtc.mjs writes them): each
+    its ``data`` (bytes) and its timestamp (``rtpTimestamp`` for WHIP, the encoder's
+    ``timestamp`` in µs for the WebSocket)."""
+    rows = json.loads((ARTIFACTS / "results" / f"webrtc-{path}-packets.json").read_text())
+    return [{**r, "data": base64.b64decode(r["data"])} for r in rows]
+
+
+def packet_reference(
+    frames: list[dict[str, Any]], packets: list[bytes], tmp: Path, max_start: int
+) -> dict[str, Any]:
+    """The frames against ``lipstream analyze`` of the PCM decoded from ``packets[k:]``
+    (a fresh decoder from packet k, as the server's starts at the first packet it gets),
+    k in ``0..max_start``: the k whose lip heights are identical on most frames (stopping
+    at the first identical on ≥ 99 %), chosen by lip height, not by the key agreement
+    asserted."""
+    lips = np.array([f["lip_height"] for f in frames])
+    best: dict[str, Any] = {"lip_identical": -1.0}
+    for k in range(max_start + 1):
+        ref = packet_frames(packets[k:], RATE, tmp)
+        a, b = _at(lips, np.array([f["lip_height"] for f in ref]), 0)
+        same = float(np.mean(a == b))
+        if same > best["lip_identical"]:
+            best = {"lip_identical": same, "start_packet": k, "ref": ref}
+        if same >= 0.99:
+            break
+    ref = best.pop("ref")
+    return {**best, **compare(frames, ref, 0)}
+
+
 def latency(res: dict[str, Any]) -> list[float]:
     """Capture → frame latency (ms) of each speech onset the page saw both ends of."""
     on, arr = res["onsets"], res["openArrivals"]
@@ -213,10 +257,28 @@ def test_the_demo_publishes_over_each_path(
     lat = latency(res)
     assert lat, ("no onset measured", res["onsets"], res["openArrivals"])
     report: dict[str, Any] = {"path": path, "latency_ms": lat, "frames": len(frames)}
+    if path == "webrtc":
+        assert res["tapped"] is True, "no RTCRtpScriptTransform: the page kept no packets"
+    if path != "pcm":
+        # The reference on the path's own bitstream (module docstring).
+        sent_pk = sent_packets(path)
+        assert len(sent_pk) == res["packets"] > 0, (len(sent_pk), res["packets"])
+        if path == "webrtc":
+            # One packet every 20 ms of RTP time, none left out (no DTX): the server's
+            # decoder saw no timestamp gap to fill, and the reference fills none.
+            steps = np.diff([p["rtpTimestamp"] for p in sent_pk]) % 2**32
+            assert set(steps.tolist()) == {960}, np.unique(steps, return_counts=True)
+        report["packets"] = len(sent_pk)
+        report["same_bitstream"] = packet_reference(
+            frames,
+            [p["data"] for p in sent_pk],
+            tmp_path,
+            MAX_START_PACKETS if path == "webrtc" else 0,
+        )
     if path == "opus":
-        # Exact: the audio that went into the page's encoder, sample 0 the session's.
-        # (At the context's rate, 44.1 kHz in headless Chromium: brought to 48 kHz first,
-        # as the encoder did.)
+        # Another encoding, aligned exactly: the audio that went into the page's encoder,
+        # sample 0 the session's. (At the context's rate, 44.1 kHz in headless Chromium:
+        # brought to 48 kHz first, as the encoder did.)
         sr, sent = wavfile.read(ARTIFACTS / "results" / "webrtc-opus-sent.wav")
         ref = reference_frames(to_48k(sent, sr), BITRATE, RATE, tmp_path)
         report.update(compare(frames, ref, 0), context_rate=sr)
@@ -224,5 +286,7 @@ def test_the_demo_publishes_over_each_path(
         report.update(aligned_reference(frames, x48, tmp_path))
     (ARTIFACTS / "results" / f"latency-{path}.json").write_text(json.dumps(report))
     if path != "pcm":
+        same = report["same_bitstream"]
+        assert same["key_agreement"] >= KEY_AGREEMENT, report
         assert report["lip_corr"] >= MIN_LIP_CORR, report
         assert report["key_agreement"] >= MIN_KEY_AGREEMENT, report
