@@ -102,6 +102,13 @@ def packet_frames(
     return frames
 
 
+def reference_keys(
+    x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
+) -> np.ndarray:
+    """The ``key`` of each frame of :func:`reference_frames`."""
+    return np.array([f["key"] for f in reference_frames(x48, bitrate, rate, tmp, fps)])
+
+
 def reference_frames(
     x48: np.ndarray, bitrate: int, rate: int, tmp: Path, fps: int = 24
 ) -> list[dict[str, Any]]:
@@ -149,3 +156,9 @@ def agreement(keys: list[int] | np.ndarray, ref: np.ndarray, max_lag: int = 0) -
 #: path carried (:func:`packet_keys`): the issue's 95 %. Measured 1.000 on every Python
 #: path (tests/server/test_opus.py, test_whip.py, e2e/test_whip_cli.py).
 KEY_AGREEMENT = 0.95
+#: Keys that must agree with ``lipstream analyze`` of the same audio through *another*
+#: Opus encoding at the same bitrate (opusenc/opusdec: :func:`reference_keys`): that the
+#: packets carry the speech given, which a reference decoded from them cannot tell. The
+#: bound these tests had before; measured 0.947-0.979 (bench/RESULTS.md "WebRTC and Opus
+#: ingest": the engine's keys move that much between encodings of the same speech).
+OTHER_ENCODING_AGREEMENT = 0.90

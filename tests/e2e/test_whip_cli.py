@@ -19,7 +19,14 @@ from websockets.asyncio.client import connect
 from harness import WAIT, astop
 from lipstream.wavfile import read_wav
 from lipstream.whip_client import file_samples, stream_packets
-from opusutil import KEY_AGREEMENT, agreement, packet_keys
+from opusutil import (
+    KEY_AGREEMENT,
+    OTHER_ENCODING_AGREEMENT,
+    agreement,
+    packet_keys,
+    reference_keys,
+    to_48k,
+)
 
 
 async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_path: Path) -> None:
@@ -57,10 +64,16 @@ async def test_stream_whip_publishes_a_file_over_webrtc(speech_path: Path, tmp_p
         assert [(m["frame"], m["key"]) for m in mouths] == [(f["frame"], f["key"]) for f in frames]
         # The packets the command sent: its own conversion and encoder (libopus is
         # deterministic: the same samples and bitrate, the same bytes).
-        packets = stream_packets(file_samples(*read_wav(speech_path)), 24000)
+        x, sr = read_wav(speech_path)
+        packets = stream_packets(file_samples(x, sr), 24000)
         ref = packet_keys(packets, 48000, tmp_path)
         share, _ = agreement([f["key"] for f in frames], ref)
         assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
+        # The packets carry this speech: against another encoding of it (opusenc).
+        other, _ = agreement(
+            [f["key"] for f in frames], reference_keys(to_48k(x, sr), 24000, 48000, tmp_path)
+        )
+        assert other >= OTHER_ENCODING_AGREEMENT, f"keys agree with opusenc's on {other:.1%}"
     finally:
         await astop(server)
 

@@ -15,7 +15,15 @@ from websockets.asyncio.client import connect
 from harness import WAIT
 from lipstream.core.protocol import ErrorCode, PublishProtocol
 from lipstream.server.app import App
-from opusutil import KEY_AGREEMENT, agreement, opus_packets, packet_keys, to_48k
+from opusutil import (
+    KEY_AGREEMENT,
+    OTHER_ENCODING_AGREEMENT,
+    agreement,
+    opus_packets,
+    packet_keys,
+    reference_keys,
+    to_48k,
+)
 
 
 async def stream_opus(app: App, packets: list[bytes], rate: int) -> tuple[list[dict], list]:
@@ -47,9 +55,13 @@ async def test_opus_keys_agree_with_analyze_of_the_same_opus(
     assert [f["frame"] for f in frames] == list(range(len(frames)))
     # The sample clock counts decoded samples, at the session's rate.
     assert all(f["sample"] == f["frame"] * rate // 24 for f in frames)
+    # The same bitstream: the PCM decoded from these packets.
     ref = packet_keys(packets, rate, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
+    # The packets carry this speech: against another encoding of it (opusenc).
+    other, _ = agreement([f["key"] for f in frames], reference_keys(x48, bitrate, rate, tmp_path))
+    assert other >= OTHER_ENCODING_AGREEMENT, f"keys agree with opusenc's on {other:.1%}"
 
 
 async def test_a_bad_packet_is_bad_audio_and_no_one_else_notices(

@@ -27,7 +27,14 @@ from lipstream import rtc
 from lipstream.server.app import App, running
 from lipstream.server.auth import Role, make_token
 from lipstream.whip_client import PacketTrack, WhipError, encode_opus, publish
-from opusutil import KEY_AGREEMENT, agreement, packet_keys, to_48k
+from opusutil import (
+    KEY_AGREEMENT,
+    OTHER_ENCODING_AGREEMENT,
+    agreement,
+    packet_keys,
+    reference_keys,
+    to_48k,
+)
 
 SECRET = "a-test-secret-of-32-characters!!"
 
@@ -153,9 +160,13 @@ async def test_frames_on_the_data_channel_and_at_a_room_subscriber(
     relayed = [{k: v for k, v in m.items() if k not in ("type", "session")} for m in room]
     assert relayed[2:-1] == frames
     assert room[-1]["reason"] == "end" and room[-1]["frames"] == len(frames)
+    # The same bitstream: the PCM decoded from the packets the client sent.
     ref = packet_keys(result.packets, 48000, tmp_path)
     share, _ = agreement([f["key"] for f in frames], ref)
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(ref)} frames"
+    # The packets carry this speech: against another encoding of it (opusenc).
+    other, _ = agreement([f["key"] for f in frames], reference_keys(x48, 32000, 48000, tmp_path))
+    assert other >= OTHER_ENCODING_AGREEMENT, f"keys agree with opusenc's on {other:.1%}"
     await until(
         lambda: back_to_idle(app, before),
         lambda: f"back to idle {before}: {idle_counts(app)} {_tasks()}",
