@@ -20,16 +20,11 @@ import numpy.typing as npt
 
 from lipstream.core import formants
 from lipstream.core.errors import LipstreamError
-from lipstream.core.formants import FrameFeatures
+from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
 from lipstream.core.session import Session
 
 Chunk = bytes | bytearray | memoryview | npt.NDArray[np.generic]
-
-
-#: The plan a batch of windows is analysed with: (sample rate, window length, LPC
-#: cut-off Hz, LPC order). Windows of one key can be stacked into one analysis.
-AnalysisKey = tuple[int, int, float, int]
 
 
 def analyse_many(

@@ -224,6 +224,12 @@ def formants_from_lpc(a: FloatArray, rate: float) -> tuple[FloatArray, FloatArra
     return f1, f2
 
 
+#: The plan a batch of windows is analysed with: (sample rate, window length, LPC
+#: cut-off Hz, LPC order), :func:`analyse`'s arguments and the windows' width. Windows of
+#: one key can be stacked into one call (``lipstream.core.batch``).
+AnalysisKey = tuple[int, int, float, int]
+
+
 def analyse(windows: FloatArray, sample_rate: int, cutoff: float, order: int) -> FrameFeatures:
     """Features of each window row; see :class:`FrameFeatures`.
 

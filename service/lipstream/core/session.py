@@ -23,14 +23,14 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
-from lipstream.core.formants import FrameFeatures
+from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
 from lipstream.core.params import (
     DEFAULT_FPS,
@@ -42,9 +42,6 @@ from lipstream.core.params import (
 from lipstream.core.pcm import ENCODINGS, Framer, decode, frame_centre
 from lipstream.core.streaming import LimitedFilter
 from lipstream.core.visemes import VisemeStage
-
-if TYPE_CHECKING:
-    from lipstream.core.batch import AnalysisKey  # batch imports this module
 
 
 class SessionClosed(LipstreamError):

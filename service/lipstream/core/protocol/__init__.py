@@ -11,7 +11,8 @@ websockets split theirs, one concern a module:
 - :mod:`~lipstream.core.protocol.codec`: JSON and msgpack wire forms, both ways.
 - :mod:`~lipstream.core.protocol.publisher`: :class:`PublishProtocol`, the publisher
   state machine (its docstring is the theory of operation).
-- :mod:`~lipstream.core.protocol.session_factory`: the one door to the engine.
+- :mod:`~lipstream.core.protocol.session_factory`: what the protocol needs of a session,
+  and the one door to the engine.
 
 None of them imports the engine at import time, so a client that only decodes messages
 never loads numba (``tests/core/test_protocol_split.py`` checks it). This module
@@ -81,16 +82,16 @@ from lipstream.core.protocol.messages import (
 )
 from lipstream.core.protocol.publisher import (
     AudioDecoder,
-    BatchableSession,
     DecoderFactory,
     PublishProtocol,
-    SessionFactory,
-    SessionLike,
     Staged,
     State,
     effective_tuning,
 )
 from lipstream.core.protocol.session_factory import (
+    BatchableSession,
+    SessionFactory,
+    SessionLike,
     default_session_factory,
 )
 

@@ -33,7 +33,7 @@ import enum
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, TypeAlias, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -61,40 +61,16 @@ from lipstream.core.protocol.messages import (
     TuningValue,
     check_audio,
 )
-from lipstream.core.protocol.session_factory import default_session_factory
+from lipstream.core.protocol.session_factory import (
+    BatchableSession,
+    SessionFactory,
+    SessionLike,
+    default_session_factory,
+)
 
 if TYPE_CHECKING:
-    # Both import the kernels (numba): for annotations only.
-    from lipstream.core.batch import AnalysisKey
-    from lipstream.core.formants import FrameFeatures
-
-
-class SessionLike(Protocol):
-    """What :class:`PublishProtocol` needs of :class:`lipstream.core.session.Session`."""
-
-    @property
-    def latency_ms(self) -> float | None: ...
-
-    @property
-    def latency_samples(self) -> int | None: ...
-
-    @property
-    def params(self) -> Params: ...
-
-    def push(self, pcm: bytes) -> list[Frame]: ...
-
-    def flush(self) -> list[Frame]: ...
-
-
-@runtime_checkable
-class BatchableSession(SessionLike, Protocol):
-    """A session whose analysis can join other sessions' (:meth:`PublishProtocol.stage`)."""
-
-    def frame_audio(self, data: bytes) -> npt.NDArray[np.float64]: ...
-
-    def analysis_key(self) -> AnalysisKey: ...
-
-    def features_in(self, features: FrameFeatures) -> list[Frame]: ...
+    # formants imports the kernels (numba): for annotations only.
+    from lipstream.core.formants import AnalysisKey, FrameFeatures
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,9 +81,6 @@ class Staged:
 
     key: AnalysisKey
     windows: npt.NDArray[np.float64]
-
-
-SessionFactory: TypeAlias = Callable[[Start], SessionLike]
 
 
 class AudioDecoder(Protocol):
