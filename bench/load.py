@@ -326,7 +326,7 @@ def generator_main() -> int:
         os.sched_setaffinity(0, set(spec["cpus"]))
     if spec.get("nice"):
         os.nice(spec["nice"])
-    from lipstream.server.commands import loop_factory
+    from lipstream.server.process import loop_factory
 
     # The server's own choice (uvloop when installed): a cheaper loop for the generator.
     factory = loop_factory("auto")

@@ -89,7 +89,7 @@ def null_session_factory(start: Start) -> SessionLike:
 def serve(port: int) -> int:
     """``lipstream serve --host 127.0.0.1 --port PORT`` with the do-nothing engine."""
     from lipstream import config
-    from lipstream.server.commands import serve_process
+    from lipstream.server.process import serve_process
 
     cfg = config.load(env=os.environ).with_(
         server={"host": "127.0.0.1", "port": port, "log_level": "warning"}

@@ -54,7 +54,7 @@ def test_stream_output_path_that_cannot_be_written_is_checked_the_same_way(
 ) -> None:
     """``stream -o`` writes through the same function; with no server it fails (rc 1) at
     the connection, so the file path is checked by a unit call of that function."""
-    from lipstream.cli import write_output
+    from lipstream.output import write_output
 
     bad = tmp_path / "missing" / "x.json"
     assert write_output(str(bad), [b"{}\n"], "stream") == 2

@@ -441,6 +441,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"lipstream analyze: {exc}", file=sys.stderr)
         return 2
     # bytes, a piece at a time: the text's own line ends (CRLF in CSV) go out unchanged
-    from lipstream.cli import write_output
+    from lipstream.output import write_output
 
     return write_output(args.output, data, "analyze")

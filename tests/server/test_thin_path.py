@@ -17,8 +17,8 @@ from harness import LIPSTREAM, START, aspawn, astop, await_line
 from lipstream import client
 from lipstream.core.analyze import analyze_samples
 from lipstream.server.app import App, running
-from lipstream.server.commands import loop_factory
 from lipstream.server.interrupt import Reason, Waker
+from lipstream.server.process import loop_factory
 
 # --- Waker -------------------------------------------------------------------------------
 

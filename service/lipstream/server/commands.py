@@ -9,25 +9,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import gc
 import json
 import logging
 import math
-import signal
 import sys
 import urllib.error
 import urllib.request
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from lipstream import config as config_mod
 from lipstream.analyze_cmd import FIELDS_EPILOG, FILTER_HELP
 from lipstream.core.errors import InvalidInput
 from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
 from lipstream.server.auth import Role, make_token
-
-if TYPE_CHECKING:
-    from lipstream.core.protocol import SessionFactory
 
 log = logging.getLogger("lipstream")
 
@@ -256,88 +250,9 @@ def run_serve(args: argparse.Namespace) -> int:
         from lipstream.server.workers import supervise
 
         return supervise(cfg)
+    from lipstream.server.process import serve_process
+
     return serve_process(cfg)
-
-
-def loop_factory(choice: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
-    """``server.event_loop`` → the event loop factory (None: asyncio's default loop).
-
-    ``auto`` takes uvloop when it is importable; ``uvloop`` insists on it.
-    """
-    if choice == "asyncio":
-        return None
-    try:
-        import uvloop
-    except ImportError:
-        if choice == "uvloop":
-            raise config_mod.ConfigError(
-                "server.event_loop='uvloop' but uvloop is not installed "
-                "(pip install 'lipstream[uvloop]')"
-            ) from None
-        return None
-    factory: Callable[[], asyncio.AbstractEventLoop] = uvloop.new_event_loop
-    return factory
-
-
-def serve_process(
-    cfg: config_mod.Config,
-    worker: int | None = None,
-    *,
-    session_factory: SessionFactory | None = None,
-) -> int:
-    """Run one server process until SIGTERM/SIGINT; returns the exit code.
-
-    ``session_factory`` replaces the engine (``bench/load.py``'s do-nothing engine).
-    """
-    try:
-        factory = loop_factory(cfg.server.event_loop)
-    except config_mod.ConfigError as exc:
-        return _fail(str(exc))
-    try:
-        with asyncio.Runner(loop_factory=factory) as runner:
-            runner.run(_serve(cfg, worker, session_factory))
-    except OSError as exc:
-        return _fail(f"cannot listen on {cfg.server.host}:{cfg.server.port}: {exc.strerror}", 1)
-    return 0
-
-
-async def _serve(
-    cfg: config_mod.Config, worker: int | None, session_factory: SessionFactory | None = None
-) -> None:
-    from lipstream.core.protocol import default_session_factory
-    from lipstream.server import warmup
-    from lipstream.server.app import App
-
-    # Compile (or load from the cache) the engine's numba kernels before listening, so
-    # that no session waits for them; it says so on stderr, with the time it took.
-    warmup.prepare()
-    app = App(
-        cfg,
-        worker=0 if worker is None else worker,
-        session_factory=session_factory or default_session_factory,
-    )
-    await app.start()
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    # SIGTERM: orchestrators' "please stop"; SIGINT: Ctrl-C. Both drain gracefully.
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
-    who = "" if worker is None else f" (worker {worker})"
-    # Everything allocated so far (modules, numpy, tables, the app) lives as long as the
-    # process: move it out of the collector's reach, so a full collection, which would
-    # land inside some chunk's processing, walks only the sessions' own objects.
-    gc.collect()
-    gc.freeze()
-    # Tests and scripts read this line to learn the port when --port 0.
-    loop_name = type(loop).__module__.split(".")[0]  # "asyncio" or "uvloop"
-    print(
-        f"lipstream: listening on http://{cfg.server.host}:{app.port}{who} "
-        f"broker={cfg.broker.kind} loop={loop_name}",
-        file=sys.stderr,
-        flush=True,
-    )
-    await stop.wait()
-    await app.shutdown()
 
 
 # --------------------------------------------------------------------------- stream
@@ -385,7 +300,7 @@ def run_stream(args: argparse.Namespace) -> int:
     except Exception as exc:  # websockets' other handshake failures
         return _fail(f"cannot stream to {args.url}: {exc}", 1)
     # Byte for byte what `lipstream analyze` writes.
-    from lipstream.cli import write_output
+    from lipstream.output import write_output
 
     text = json.dumps(result.analyze_json(), separators=(",", ":")) + "\n"
     return write_output(args.output, [text.encode("utf-8")], "stream")

@@ -44,7 +44,7 @@ import re
 import secrets
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, Protocol
 from urllib.parse import parse_qs
 
 import av
@@ -77,7 +77,9 @@ from lipstream.server import auth, http
 from lipstream.server.interrupt import Reason, Waker
 
 if TYPE_CHECKING:
-    from lipstream.server.app import App
+    from lipstream.config import Config
+    from lipstream.core.protocol import SessionFactory
+    from lipstream.server.metrics import Metrics
 
 log = logging.getLogger("lipstream.server.whip")
 
@@ -280,10 +282,38 @@ def wire(m: ServerMessage, fmt: str) -> str | bytes:
     return encode(m, fmt) if isinstance(m, Mouth | Mouths) else encode_json(m)
 
 
-class WhipIngest:
-    """``/v1/whip`` and its sessions, for one :class:`~lipstream.server.app.App`."""
+class Host(Protocol):
+    """What :class:`WhipIngest` needs of the server it is part of (the
+    :class:`~lipstream.server.app.App`, which builds it): the settings, the metrics and
+    the engine of the server's sessions, the admission of a session, and the relay of its
+    messages to its room, as for a WebSocket publisher."""
 
-    def __init__(self, app: App) -> None:
+    config: Config
+    metrics: Metrics
+    worker: int
+    session_factory: SessionFactory
+
+    @property
+    def serving(self) -> bool: ...
+
+    @property
+    def publishers(self) -> set[Waker]: ...
+
+    def client_address(self, conn: ServerConnection, request: Request) -> str: ...
+
+    def admit(self, addr: str) -> str | None: ...
+
+    def release(self, addr: str) -> None: ...
+
+    def relay(self, room: str | None, out: list[ServerMessage]) -> None: ...
+
+    async def receive(self, proto: PublishProtocol, data: str | bytes) -> list[ServerMessage]: ...
+
+
+class WhipIngest:
+    """``/v1/whip`` and its sessions, for one :class:`Host` (the server's App)."""
+
+    def __init__(self, app: Host) -> None:
         self.app = app
         self.sessions: dict[str, WhipSession] = {}
         w = app.config.webrtc

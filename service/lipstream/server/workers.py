@@ -30,6 +30,7 @@ import time
 from types import FrameType
 
 from lipstream.config import Config
+from lipstream.server.process import serve_process
 
 log = logging.getLogger("lipstream.workers")
 
@@ -84,8 +85,6 @@ def _fill_cache(cfg: Config) -> None:
 
 
 def _worker(cfg: Config, index: int) -> None:
-    from lipstream.server.commands import serve_process
-
     logging.basicConfig(
         level=cfg.server.log_level.upper(),
         format=f"%(asctime)s %(levelname)s %(name)s[w{index}]: %(message)s",
