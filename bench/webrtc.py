@@ -271,7 +271,7 @@ def latency_runs(runs: int, tmp: Path) -> dict[str, Any]:
 
 
 def sensitivity(x48: np.ndarray, tmp: Path) -> dict[str, float]:
-    from lipstream.analyze_cmd import analyze_file
+    from lipstream.files import analyze_file
 
     def keys(x: np.ndarray, kbit: int) -> np.ndarray:
         src, coded, dec = tmp / "k.wav", tmp / "k.opus", tmp / "kd.wav"

@@ -23,7 +23,7 @@ from scipy.io import wavfile
 from scipy.signal import resample_poly
 
 import harness
-from lipstream.analyze_cmd import analyze_file
+from lipstream.files import analyze_file
 
 #: libopus's encoder look-ahead at 48 kHz (the pre-skip ``opusenc`` writes).
 PRE_SKIP_48K = 312

@@ -134,8 +134,8 @@ def test_the_file_path_in_pieces_equals_render_of_the_whole_json(fmt: str) -> No
     """FileAnalysis (compact frames; JSON and CSV a chunk at a time; the cue formats
     from a timeline of shapes and keys) gives the bytes of export.render applied to the
     whole analyze JSON of the same frames, for a file of many chunks, resampled."""
-    from lipstream.analyze_cmd import JSON_CHUNK, FileAnalysis
     from lipstream.core.export import render
+    from lipstream.files import JSON_CHUNK, FileAnalysis
 
     rng = np.random.default_rng(3)
     sr = 22050

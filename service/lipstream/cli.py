@@ -3,8 +3,13 @@
 Sub-commands register themselves here; each one's work lives in the module named
 next to it, so this file stays a thin argument parser:
 
-* ``analyze``   — :mod:`lipstream.analyze_cmd` (file → JSON / export formats)
+* ``analyze``   — :mod:`lipstream.analyze_cmd` (file → JSON / export formats; the file
+  path itself is :mod:`lipstream.files`)
 * ``serve``, ``stream``, ``subscribe``, ``healthcheck`` — :mod:`lipstream.server.commands`
+* ``vmc`` — :mod:`lipstream.vmc`
+
+Building the parser loads no engine (each command imports what it runs when it runs), so
+the client commands do not wait for the engine's compiled stages (``tests/test_layers.py``).
 
 Exit codes: 0 success, 2 bad input or usage (one clear line on stderr), 1 other failure.
 A reader that closes the output pipe early (``lipstream analyze a.wav | head -1``) ends

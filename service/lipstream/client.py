@@ -26,8 +26,8 @@ import numpy.typing as npt
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import LipstreamError
+from lipstream.core.frames import AnalysisResult
 from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.protocol import (
     DEFAULT_OUTPUTS,
@@ -45,7 +45,7 @@ from lipstream.core.protocol import (
     decode_server,
     encode_json,
 )
-from lipstream.core.session import SessionConfig
+from lipstream.core.settings import SessionConfig
 from lipstream.wavfile import read_wav
 
 #: Default audio per message: 100 ms at 16 kHz.

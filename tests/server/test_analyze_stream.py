@@ -20,7 +20,7 @@ import pytest
 from srvutil import WAIT, ahttp, make_config, run_cli, speechlike, wav_bytes
 
 from harness import deadline
-from lipstream.analyze_cmd import JSON_CHUNK
+from lipstream.files import JSON_CHUNK
 from lipstream.server.app import App, running
 from lipstream.server.http import BODY_BLOCK
 

@@ -1,4 +1,6 @@
-"""The mouth-state frame: what every stage downstream of the filter passes on."""
+"""The mouth-state frame: what every stage downstream of the filter passes on; a compact
+track of many (:class:`FrameTrack`), and the analyze JSON of a stream's frames
+(:class:`AnalysisResult`)."""
 
 from __future__ import annotations
 
@@ -6,6 +8,8 @@ from array import array
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, overload
+
+from lipstream.core.params import Params
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,3 +141,39 @@ class FrameTrack(Sequence[Frame]):
     def dicts(self, start: int, stop: int) -> list[dict[str, Any]]:
         """``[f.to_dict() for f in self[start:stop]]``, without the Frame objects."""
         return [self[i].to_dict() for i in range(*slice(start, stop).indices(len(self)))]
+
+
+#: The analyze JSON's ``version``.
+JSON_VERSION = 1
+
+
+@dataclass(frozen=True)
+class AnalysisResult:
+    """A stream's frames with what the analyze JSON says of them (:meth:`to_json`): the
+    settings that made them, the latency and the audio's length (samples)."""
+
+    #: a list, or a :class:`~lipstream.core.frames.FrameTrack` (whole files)
+    frames: Sequence[Frame]
+    params: Params
+    latency_ms: float | None  # None for the offline filters (whole utterance)
+    n_samples: int
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``lipstream analyze`` JSON (contract: fields are only ever added)."""
+        p = self.params
+        # The whole-file filters (offline, reference, eq2) decide every frame once the
+        # file has ended: frame 0 waited for all of it, so their latency, the most audio
+        # a frame needed after its instant, is the file's length (PROTOCOL.md §The
+        # analyze JSON). A number for every filter: the field has always been one.
+        duration_ms = 1000.0 * self.n_samples / p.sample_rate
+        return {
+            "version": JSON_VERSION,
+            "fps": p.fps,
+            "sample_rate": p.sample_rate,
+            "latency_ms": round(self.latency_ms if self.latency_ms is not None else duration_ms, 3),
+            "filter": p.filter,
+            "lookahead_frames": p.lookahead_frames if p.filter == "streaming" else None,
+            "gender": p.gender,
+            "duration_s": round(self.n_samples / p.sample_rate, 6),
+            "frames": [f.to_dict() for f in self.frames],
+        }

@@ -37,10 +37,9 @@ from websockets.http11 import Request, Response, parse_headers, parse_line
 from websockets.protocol import State as WsState
 from websockets.server import ServerProtocol
 
-from lipstream.analyze_cmd import FileAnalysis
 from lipstream.core import export, sets
-from lipstream.core.analyze import AnalysisResult
 from lipstream.core.errors import InvalidInput
+from lipstream.core.frames import AnalysisResult
 from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.protocol import (
     TUNING_FIELDS,
@@ -49,6 +48,7 @@ from lipstream.core.protocol import (
     check_tuning,
     parse_tuning_value,
 )
+from lipstream.files import FileAnalysis
 from lipstream.wavfile import BadAudio
 
 log = logging.getLogger("lipstream.server")
@@ -477,7 +477,7 @@ class Analyzer:
     * At most ``max_concurrent`` requests are admitted, counted when the headers arrive
       (before any body byte is read); others get 503 ``capacity`` at once.
     * The body is read in blocks (:class:`BodyStream`) and each block goes through one
-      :class:`~lipstream.analyze_cmd.FileAnalysis` in a worker thread: memory is one
+      :class:`~lipstream.files.FileAnalysis` in a worker thread: memory is one
       block plus one engine session and its frames (42 bytes each, a
       :class:`~lipstream.core.frames.FrameTrack`), whatever the file's length.
     * The response (the formats of :mod:`lipstream.core.export`) is made twice, a

@@ -32,7 +32,7 @@ class Timeline:
         frames: the frame dicts inside the audio, in order (index = position).
         given_shapes, given_keys: the Rhubarb shape and the key image of each frame
             inside the audio, when known without frame dicts (a whole file's
-            analysis: :meth:`lipstream.analyze_cmd.FileAnalysis.chunks`); else they
+            analysis: :meth:`lipstream.files.FileAnalysis.chunks`); else they
             are read from ``frames`` when asked for.
     """
 

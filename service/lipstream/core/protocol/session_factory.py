@@ -56,7 +56,8 @@ SessionFactory: TypeAlias = Callable[[Start], SessionLike]
 
 def default_session_factory(start: Start) -> SessionLike:
     """A core :class:`Session` for ``start``; raises InvalidInput on bad settings."""
-    from lipstream.core.session import Session, SessionConfig
+    from lipstream.core.session import Session
+    from lipstream.core.settings import SessionConfig
 
     cfg = SessionConfig(
         sample_rate=start.sample_rate,
