@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,10 +33,11 @@ from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import LipstreamError
 from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
+from lipstream.core.labial import LabialModel
 from lipstream.core.pcm import Framer, decode, frame_centre
 from lipstream.core.settings import SessionConfig as SessionConfig  # Session(SessionConfig(...))
 from lipstream.core.streaming import LimitedFilter
-from lipstream.core.visemes import VisemeStage
+from lipstream.core.visemes import VisemeModel, VisemeStage
 
 
 class SessionClosed(LipstreamError):
@@ -70,10 +73,35 @@ def frame_sample(i: int, sample_rate: int, fps: int) -> int:
     return (i * sample_rate) // fps
 
 
+@dataclass(frozen=True, slots=True)
+class Decided:
+    """A decided frame as the session made it, before it becomes a :class:`Frame` (kept in
+    :attr:`Session.trace` with ``trace=True``): the ELT frame it was decided from (its
+    cues), the key image, the lip height (rounded, as sent), the viseme class and the heard
+    mouth form (NaN: the model hears none). Training and the benchmarks read these."""
+
+    ef: lipheight.EltFrame
+    key: int
+    lip: float
+    viseme: str
+    form: float
+
+
 class Session:
     """One audio stream's analysis.  Not thread-safe; one per connection."""
 
-    def __init__(self, config: SessionConfig) -> None:
+    def __init__(
+        self,
+        config: SessionConfig,
+        *,
+        labial: LabialModel | None = None,
+        viseme_model: VisemeModel | None = None,
+        key_rules: Mapping[str, bool] | None = None,
+        trace: bool = False,
+    ) -> None:
+        """``labial``, ``viseme_model``, ``key_rules``: the lip-closure model (D11), the
+        viseme model and its key rules where not the packaged ones (training's held-out
+        folds put others in); ``trace``: keep every decided frame (:attr:`trace`)."""
         self.config = config
         p = self.params = config.params
         self.state = State.READY
@@ -84,11 +112,17 @@ class Session:
         #: Outputs computed here beyond key and lip height (viseme and the sets).
         self._derived = config.outputs - sets.FRAME_OUTPUTS
         lookahead = None if p.filter == "offline" else p.lookahead_frames
-        self.filter = LimitedFilter(p, lookahead)
+        self.filter = LimitedFilter(p, lookahead, labial=labial)
         # Visemes see no further ahead than the key images (same look-ahead).
         # (the standard sets are derived from the viseme class, so any derived output
         # needs the classifier, whether or not "viseme" itself is sent)
-        self.visemes = VisemeStage(p, lookahead) if self._derived else None
+        self.visemes = (
+            VisemeStage(p, lookahead, model=viseme_model, rules=key_rules)
+            if self._derived or trace
+            else None
+        )
+        #: Every frame decided so far, in order, with ``trace=True`` (else None).
+        self.trace: list[Decided] | None = [] if trace else None
         self._held: list[FrameFeatures] = []  # reference filter: whole utterance
 
     # ------------------------------------------------------------- latency
@@ -185,6 +219,11 @@ class Session:
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels, heard = self.visemes.label_form_many(rounded)
+        if self.trace is not None:
+            self.trace += [
+                Decided(d, key, lip, v, f)
+                for (d, key, lip), v, f in zip(rounded, labels, heard.tolist(), strict=True)
+            ]
         derived = self._derived
         # The heard mouth form of each frame (None: the model hears none, and the sets take
         # the class's form).
