@@ -1,1 +1,2 @@
-"""lipstream benchmarks: speech corpus with known phoneme timing, ground truth, metrics."""
+"""lipstream benchmarks: accuracy against the phone truth of the corpus (``training``),
+speed, memory and load; their figures, with the commands, in bench/RESULTS.md."""

@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from bench import metrics
-from bench.corpus import load_corpus
 from lipstream.core.analyze import analyze_samples
+from training.corpus import load_corpus
 
 #: (label, settings that revert one departure)
 VARIANTS: tuple[tuple[str, dict[str, Any]], ...] = (

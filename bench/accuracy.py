@@ -22,8 +22,8 @@ from typing import Any
 
 from bench import metrics
 from bench.baselines import energy_flap
-from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 from lipstream.core.params import DEFAULT_FPS
+from training.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 
 CORE_FILTERS = ("reference", "eq2", "offline", "streaming")
 BENCH_FILTERS = ("flap",)
@@ -126,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--training-families",
         default=None,
         metavar="F,F",
-        help="score the training speech of these families (bench.training_data, e.g. "
+        help="score the training speech of these families (training.speech, e.g. "
         "festival-diphone,flite-cg: voices no key-image rule was designed on) instead of the "
         "benchmark corpus; groups are then family × language × gender",
     )
@@ -149,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.training_families:
         from dataclasses import replace
 
-        from bench.training_data import load_training
+        from training.speech import load_training
 
         fams = [f.strip() for f in args.training_families.split(",") if f.strip()]
         utts = [replace(u, source=u.family) for u in load_training(families=fams)]

@@ -8,7 +8,7 @@ For each (filter, format, length) a fresh ``lipstream serve`` on a free loopback
 (``server.http_timeout_s`` raised so a 30-minute file has time; the body limit is the
 default 64 MiB, which a 30-minute 16 kHz s16le WAV, 55 MiB, fits). After one small
 warm-up request the idle RSS is read (``VmRSS``). Then the WAV (the looped natural
-recording of bench/corpus.py, 16 kHz mono s16le) is POSTed over a socket, and the
+recording of training/corpus.py, 16 kHz mono s16le) is POSTed over a socket, and the
 server's ``VmHWM`` (peak RSS, which the kernel tracks for the process) is read when the
 response has arrived. Reported: idle, peak, peak − idle (the analysis' cost), the
 body size and the response size. Goal: flat in the length, under 100 MiB
@@ -56,7 +56,7 @@ def free_port() -> int:
 
 
 def audio(minutes: float) -> bytes:
-    from bench.corpus import load_corpus
+    from training.corpus import load_corpus
 
     utt = {u.id: u for u in load_corpus("natural")}["nat-mfa-acoustic_corpus"]
     x, sr = utt.read()

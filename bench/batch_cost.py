@@ -12,10 +12,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bench.corpus import load_corpus
 from lipstream.core import kernels
 from lipstream.core.batch import push_many
 from lipstream.core.session import Session, SessionConfig
+from training.corpus import load_corpus
 
 
 def speech(seconds: float) -> bytes:

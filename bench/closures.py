@@ -1,163 +1,42 @@
-"""Lip closures heard in the audio (D11): train the packaged model, and its held-out figures.
+"""Lip closures heard in the audio (D11): the packaged model's held-out figures.
 
-    python -m bench.closures train     # rebuilds service/lipstream/data/labial_model.json
-    python -m bench.closures loso      # leave one source out: closures per phone, language
+    python -m bench.closures           # leave one source out: closures per phone, language
 
-The model (:mod:`lipstream.core.labial`) is a logistic regression over each frame's cues,
-fitted on every speech frame of the training speech (`bench.training_data.load_training`:
-espeak-ng, festival and flite voices with exact phone times, and the natural recordings;
-MBROLA never) to tell frames inside p, b, m from all other speech frames, classes
-balanced.  Its two thresholds are fixed here (:data:`ON`, :data:`REOPEN`), chosen on the
-festival/flite/espeak training voices before any held-out figure was made.
-
-``loso``: for each synthesiser family and each natural speaker fold (the folds of
-`bench.visemes`), a model trained on everything else (no voice sharing a speaker with the
-held-out group) runs inside the real engine on the held-out utterances (key images as the
-stream gives them); the same utterances without D11 beside it.  Columns: bilabial closure
-events shown closed (all, p, b, m; `bench.metrics.closure_recall`), partly-open-or-open
-speech frames shown closed, open vowels shown closed, silence closed, r of `lip_height`.
-Then the held-out figures per language (every fold's held-out utterances pooled).
+For each synthesiser family and each natural speaker fold (the folds of `bench.visemes`), a
+model trained on everything else (`training.closures.fit`; no voice sharing a speaker with
+the held-out group) runs inside the engine (`training.engine.run_engine`, the Session) on
+the held-out utterances (key images as the stream gives them); the same utterances without
+D11 beside it.  Columns: bilabial closure events shown closed (all, p, b, m;
+`bench.metrics.closure_recall`), partly-open-or-open speech frames shown closed, open
+vowels shown closed, silence closed, r of `lip_height`.  Then the held-out figures per
+language (every fold's held-out utterances pooled).  `python -m training.closures` trains
+the packaged model.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from bench import metrics
-from bench.corpus import REPO_ROOT, Utterance
-from bench.visemes import EngineFrame, held_out_groups, run_engine
-from lipstream.core import kernels, labial
-from lipstream.core.lipheight import elt_fields
-from lipstream.core.params import DEFAULT_FPS, make_params
-
-FloatArray = npt.NDArray[np.float64]
-MODEL_PATH = REPO_ROOT / "service" / "lipstream" / "data" / "labial_model.json"
-#: A run of frames at least this likely closes (on its first frame) if at least LOW_MIN of
-#: its energy is below 400 Hz; a D4 closure less likely than REOPEN stays open.  Chosen
-#: on the festival/flite/espeak families held out in turn, before the natural speakers'
-#: figures were made.
-ON = 0.6
-REOPEN = 0.3
-LOW_MIN = 0.7
-#: LogisticRegression's inverse regularisation.
-C = 0.3
-FPS = DEFAULT_FPS
+from bench.visemes import held_out_groups
+from lipstream.core import labial
+from training.closures import FPS, fit, utterance_rows
+from training.corpus import Utterance
+from training.engine import Decided, run_engine
 
 
-def frame_dicts(frames: Sequence[EngineFrame], fps: int = FPS) -> list[dict[str, Any]]:
+def frame_dicts(frames: Sequence[Decided], fps: int = FPS) -> list[dict[str, Any]]:
     """Engine frames as the metrics read them (``time``, ``key``, ``lip_height``)."""
     return [
         {"time": f.ef.index / fps, "key": f.key, "lip_height": f.lip, "viseme": f.viseme}
         for f in frames
     ]
-
-
-def utterance_rows(u: Utterance) -> dict[str, npt.NDArray[Any]]:
-    """One utterance's ELT fields and bands, its frames' silence flags, which frames are
-    inside p/b/m (``y``) and which are speech."""
-    x, sr = u.read()
-    efs = [f.ef for f in run_engine(x, sr, labial_closure=False)]
-    fields = elt_fields(efs)
-    bands = np.array([e.bands for e in efs], np.float64)
-    idx = metrics._phone_index(u.phones, np.arange(len(efs)) / FPS)
-    kind = np.array(["silence" if i < 0 else u.phones[int(i)].cls.kind for i in idx])
-    silence = fields[:, kernels.E_SILENCE] != 0.0
-    speech = (kind != "silence") & (kind != "noise") & ~silence
-    return {
-        "fields": fields,
-        "bands": bands,
-        "silence": silence,
-        "y": kind == "bilabial",
-        "speech": speech,
-    }
-
-
-def row_mean(parts: Sequence[dict[str, npt.NDArray[Any]]]) -> FloatArray:
-    """The mean per-frame cues (before normalisation) over the speech frames (not flagged
-    silence) of `parts`: where a stream's running mean starts."""
-    rows = [
-        row[: labial.N_NORM]
-        for p in parts
-        for f, b, sil in zip(p["fields"].tolist(), p["bands"].tolist(), p["silence"], strict=True)
-        if not sil and (row := labial.frame_row(f, b)) is not None
-    ]
-    arr = np.array(rows)
-    arr = arr[np.isfinite(arr).all(axis=1)]
-    out: FloatArray = arr.mean(axis=0)
-    return out
-
-
-def features(part: dict[str, npt.NDArray[Any]], mean: FloatArray) -> FloatArray:
-    """The features the engine's LabialStage computes for one utterance (default
-    look-ahead, 24 fps), its running mean starting at `mean`."""
-    reach = min(1, make_params().lookahead_frames)  # LabialStage's reach at the default
-    return labial.utterance_features(part["fields"], part["bands"], mean, reach, FPS)
-
-
-def fit(parts: Sequence[dict[str, npt.NDArray[Any]]]) -> labial.LabialModel:
-    """The logistic regression on the speech frames of `parts`, as served."""
-    from sklearn.linear_model import LogisticRegression
-
-    mean0 = row_mean(parts)
-    xs = [features(p, mean0) for p in parts]
-    x = np.concatenate([f[p["speech"]] for f, p in zip(xs, parts, strict=True)])
-    y = np.concatenate([p["y"][p["speech"]] for p in parts])
-    mean = x.mean(axis=0)
-    scale = x.std(axis=0)
-    scale = np.where(scale > 1e-6, scale, 1.0)
-    clf = LogisticRegression(C=C, max_iter=3000, class_weight="balanced")
-    clf.fit((x - mean) / scale, y)
-    model = labial.LabialModel(
-        mean,
-        scale,
-        clf.coef_[0].astype(np.float64),
-        float(clf.intercept_[0]),
-        ON,
-        REOPEN,
-        LOW_MIN,
-        mean0,
-    )
-    return labial.LabialModel.from_json(model.to_json())  # rounded as the JSON holds it
-
-
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=REPO_ROOT, capture_output=True, text=True, timeout=10, check=False,
-        )  # fmt: skip
-        return out.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
-
-
-def cmd_train() -> int:
-    from bench.training_data import load_training
-
-    t0 = time.perf_counter()
-    utts = load_training()
-    parts = [utterance_rows(u) for u in utts]
-    model = fit(parts)
-    meta = {
-        "trained_on": sorted({u.family or u.source for u in utts}),
-        "utterances": len(utts),
-        "speech_frames": int(sum(p["speech"].sum() for p in parts)),
-        "bilabial_frames": int(sum((p["y"] & p["speech"]).sum() for p in parts)),
-        "git_commit": _git_commit(),
-        "command": "python -m bench.closures train",
-    }
-    MODEL_PATH.write_text(json.dumps(model.to_json(meta), indent=1) + "\n", encoding="utf-8")
-    print(f"written {MODEL_PATH} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    return 0
 
 
 # ------------------------------------------------------------------------ held out
@@ -215,7 +94,7 @@ def _row(name: str, tag: str, s: dict[str, Any]) -> str:
 
 
 def cmd_loso() -> int:
-    from bench.training_data import SHARED_SPEAKERS, load_training
+    from training.speech import SHARED_SPEAKERS, load_training
 
     utts = load_training()
     natural = {u.family for u in utts if u.source == "natural"}
@@ -262,10 +141,10 @@ def cmd_loso() -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("what", choices=("train", "loso"))
-    args = ap.parse_args(argv)
-    return cmd_train() if args.what == "train" else cmd_loso()
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    ).parse_args(argv)
+    return cmd_loso()
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
     python -m bench.cost [--repeats 5] [--sessions 200] [--seconds 60] [--no-subprocess]
                          [--out bench/out/cost.json]
 
-Audio: 16 kHz natural corpus recordings (bench/corpus.py) concatenated in corpus order
+Audio: 16 kHz natural corpus recordings (training/corpus.py) concatenated in corpus order
 until ≥ ``--seconds`` (default 60 s), written to ``bench/out/cost_long.wav`` (s16le).
 
 1. Streaming CPU: a default :class:`~lipstream.core.session.Session` (16 kHz s16le,
@@ -56,9 +56,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy.io import wavfile
 
-from bench.corpus import REPO_ROOT, load_corpus
 from lipstream.core import kernels, sets
 from lipstream.core.session import Session, SessionConfig
+from training.corpus import REPO_ROOT, load_corpus
 
 SR = 16000
 CHUNKS_MS: tuple[int | None, ...] = (10, 20, 100, None)  # None = whole file

@@ -16,7 +16,7 @@ Frames
     read at ``t_j`` with ``Formant.get_value_at_time(n, t_j)`` / ``Pitch.get_value_at_time``
     (linear interpolation between Praat's frames; undefined next to undefined frames).
     A frame is *evaluated* when
-      1. ``t_j`` lies in a phone of kind ``vowel`` (bench/phones.py classes: espeak
+      1. ``t_j`` lies in a phone of kind ``vowel`` (training/phones.py classes: espeak
          events for synthetic speech, forced alignments for natural): start ≤ t_j < end;
       2. Praat's pitch (``Sound.to_pitch()``, defaults: 10 ms step at 75 Hz floor,
          600 Hz ceiling) is defined at t_j (voiced);
@@ -51,10 +51,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 from lipstream.core.formants import analyse
 from lipstream.core.params import Params
 from lipstream.core.pcm import Framer, frame_centre
+from training.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -28,7 +28,7 @@ gives each ramp's boundary and their median. Each step is a fresh server:
    chunk k at t0 + φ_i + k·chunk_ms: real-time pace, each client at a random phase φ_i
    uniform in [0, chunk_ms), drawn from a seed that depends on N and the repeat (the
    same for both engines). Audio: the 26.7 s natural recording ``nat-mfa-acoustic_corpus``
-   (bench/corpus.py, 16 kHz s16le) looped, each generator starting at a different
+   (training/corpus.py, 16 kHz s16le) looped, each generator starting at a different
    offset. After ``--seconds`` of audio: ``end``, wait for ``ended``. With ``--mouths`` the
    clients ask for one ``mouths`` message per chunk instead of one ``mouth`` per frame.
 3. Every generator checks itself: it measures its own event-loop lag (how late a 5 ms
@@ -100,8 +100,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.corpus import REPO_ROOT, load_corpus
 from bench.cost import QUIET, free_port, lipstream_cmd, machine, proc_cpu
+from training.corpus import REPO_ROOT, load_corpus
 
 SR = 16000
 WAV_ID = "nat-mfa-acoustic_corpus"
@@ -475,7 +475,7 @@ def _pythonpath(env: dict[str, str]) -> dict[str, str]:
 
 def helper_env() -> dict[str, str]:
     """Environment of the generators and the probe: this process's, unchanged (so that
-    e.g. ``LIPSTREAM_NATURAL_DATA`` reaches ``bench.corpus`` in a generator)."""
+    e.g. ``LIPSTREAM_NATURAL_DATA`` reaches ``training.corpus`` in a generator)."""
     return _pythonpath(dict(os.environ))
 
 

@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 
 from bench import metrics
-from bench.corpus import REPO_ROOT, load_corpus
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.session import Session, SessionConfig
+from training.corpus import REPO_ROOT, load_corpus
 
 LOOKAHEADS = (0, 1, 2, 3, 4, 6, 8)
 SHIFTS = range(-4, 5)

@@ -45,8 +45,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bench.corpus import Phone, Utterance
-from bench.phones import VISEMES
+from training.corpus import Phone, Utterance, phone_index
+from training.phones import VISEMES
 
 PAUSE_MIN_S = 0.300
 PAUSE_TRIM_S = 0.050
@@ -83,20 +83,11 @@ def _in_span(t: FloatArray, a: float, b: float) -> npt.NDArray[np.bool_]:
     return (t >= a - 1e-9) & (t < b - 1e-9)
 
 
-def _phone_index(phones: Sequence[Phone], t: FloatArray) -> npt.NDArray[np.int64]:
-    """Index of the phone containing each time, -1 outside all phones."""
-    starts = np.array([p.start for p in phones])
-    ends = np.array([p.end for p in phones])
-    idx = np.searchsorted(starts, t, side="right") - 1
-    ok = (idx >= 0) & (t < ends[np.clip(idx, 0, None)])
-    return np.where(ok, idx, -1).astype(np.int64)
-
-
 def truth_curve(phones: Sequence[Phone]) -> tuple[FloatArray, FloatArray]:
     """Smoothed openness on a 1 ms grid: (grid times, values; NaN inside noise phones)."""
     end = phones[-1].end if phones else 0.0
     grid = np.arange(0.0, end + GRID_S, GRID_S)
-    idx = _phone_index(phones, grid)
+    idx = phone_index(phones, grid)
     raw = np.array([phones[i].cls.openness if i >= 0 else 0.0 for i in idx])
     valid = np.isfinite(raw)
     sigma = TRUTH_SMOOTH_SIGMA_S / GRID_S
@@ -251,7 +242,7 @@ def open_vowel_reach(frames: Sequence[Frame], phones: Sequence[Phone]) -> tuple[
 
 def speech_mask(frames: Sequence[Frame], phones: Sequence[Phone]) -> npt.NDArray[np.bool_]:
     t, _, _ = _arrays(frames)
-    idx = _phone_index(phones, t)
+    idx = phone_index(phones, t)
     return np.array([i >= 0 and not phones[i].cls.is_silence for i in idx], dtype=bool)
 
 
@@ -299,7 +290,7 @@ def key_truth(
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
     """(truth key per frame, speech mask, open-vowel mask); see the module docstring."""
     t, _, _ = _arrays(frames)
-    idx = _phone_index(phones, t)
+    idx = phone_index(phones, t)
     truth = np.zeros(len(t), dtype=np.int64)
     speech = np.zeros(len(t), dtype=bool)
     ov = np.zeros(len(t), dtype=bool)
@@ -343,7 +334,7 @@ def key_meaning(
 def viseme_confusion(frames: Sequence[Frame], phones: Sequence[Phone]) -> dict[str, dict[str, int]]:
     conf: dict[str, dict[str, int]] = {}
     t, _, _ = _arrays(frames)
-    idx = _phone_index(phones, t)
+    idx = phone_index(phones, t)
     for f, i in zip(frames, idx, strict=True):
         pred = f.get("viseme")
         if pred is None:

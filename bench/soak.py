@@ -8,7 +8,7 @@ One ``redis-server`` (its own temporary directory, a free loopback port) and one
 killed at the end (also on error or Ctrl-C). In this process, on one event loop:
 
 * ``--publishers`` publishers, each in its own room, stream the looped natural recording
-  (bench/corpus.py, 16 kHz s16le) in 100 ms messages paced at real time, in sessions of
+  (training/corpus.py, 16 kHz s16le) in 100 ms messages paced at real time, in sessions of
   60 s, one after another, for the whole run. For every frame they get, the latency is
   its arrival minus the send time of the message that completed the audio the frame
   needs (its ``sample`` + the session's ``latency_samples``): the end-to-end delay a
@@ -70,7 +70,7 @@ def free_port() -> int:
 
 
 def corpus_pcm() -> np.ndarray:
-    from bench.corpus import load_corpus
+    from training.corpus import load_corpus
 
     x, sr = {u.id: u for u in load_corpus("natural")}["nat-mfa-acoustic_corpus"].read()
     assert sr == SR

@@ -42,11 +42,11 @@ from typing import Any
 
 import numpy as np
 
-from bench.corpus import REPO_ROOT
 from bench.cost import SR, chunks, long_audio, machine
 from lipstream.core import formants, kernels, lipheight, sets, streaming
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.session import Session, SessionConfig, output_frames
+from training.corpus import REPO_ROOT
 
 
 def base_rev() -> str:

@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from bench.corpus import load_natural
 from lipstream.core.session import Session, SessionConfig
 from lipstream.core.sets import OUTPUTS
+from training.corpus import load_natural
 
 
 def run(x16: bytes, sr: int, outputs: frozenset[str]) -> tuple[float, int]:

@@ -4,7 +4,7 @@
     python -m bench.viseme_limits closures
 
 ``within``: for each named training family, its utterances in four folds (seeded); each
-fold is scored with the packaged training recipe (``bench.train_visemes.train``) fitted
+fold is scored with the packaged training recipe (``training.visemes.train``) fitted
 (a) on that family's other utterances only (its own voices, other sentences), (b) on
 every other family (the voice never heard, as in the leave-one-source-out table).  Speech
 frames, 8 classes, mean over the first two folds.  If (a) stays under 60 %, the cues and
@@ -31,9 +31,9 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from bench.corpus import Utterance, load_corpus
-from bench.metrics import _phone_index, merge_runs
-from bench.visemes import run_engine
+from bench.metrics import merge_runs
+from training.corpus import Utterance, load_corpus, phone_index
+from training.engine import run_engine
 
 FloatArray = npt.NDArray[np.float64]
 FESTIVAL_FLITE = (
@@ -48,9 +48,9 @@ FPS = 24
 
 # ------------------------------------------------------------------------ within
 def within(families: Sequence[str]) -> None:
-    from bench.train_visemes import extract, predict, train
-    from bench.training_data import load_training
     from lipstream.core.visemes import CLASSES
+    from training.speech import load_training
+    from training.visemes import extract, predict, train
 
     feats = extract(load_training())
     sil = CLASSES.index("silent")
@@ -88,7 +88,7 @@ def _frames(utts: Sequence[Utterance]) -> dict[str, npt.NDArray[np.generic]]:
         x, sr = u.read()
         fr = run_engine(x, sr)
         t = np.arange(len(fr)) / FPS
-        idx = _phone_index(u.phones, t)
+        idx = phone_index(u.phones, t)
         ev = np.full(len(fr), -1)
         for k, (a, b) in enumerate(merge_runs(u.phones, "is_bilabial")):
             if b - a < 1 / FPS:  # as bench.metrics.closure_recall widens short events
@@ -168,7 +168,7 @@ def closures() -> None:
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import roc_auc_score
 
-    from bench.training_data import load_training
+    from training.speech import load_training
 
     sets = {
         "festival/flite": _frames(

@@ -3,14 +3,14 @@
     python -m bench.visemes [--subset synthetic|natural|all] [--lookahead MS] [--fps 24]
                             [--model PATH] [--no-key-rules] [--out bench/out/visemes.json]
 
-Runs the real engine (PCM → formants → LipHeightTracker → EltStage → LimitedFilter, as
-`Session._feed` does) with `lipstream.core.visemes.VisemeStage` beside the filter, and
-scores each frame's class against the viseme of the phone at the frame's time
-(bench/data/phones.json, Fig. 17 of the paper).  Reports, per source × language × gender:
-accuracy on speech frames (truth not silent), accuracy on all frames, per-class recall and
-the confusion matrix.  The packaged model is trained (bench/train_visemes.py) on espeak-ng
-voices and sentences that this corpus does not contain, so every figure here is on
-held-out voices (and held-out texts); the natural recordings are never trained on.
+Runs the engine's own Session (`training.engine.run_engine`: the stages the server runs,
+the viseme stage beside the filter) and scores each frame's class against the viseme of
+the phone at the frame's time (training/data/phones.json, Fig. 17 of the paper).  Reports,
+per source × language × gender: accuracy on speech frames (truth not silent), accuracy on
+all frames, per-class recall and the confusion matrix.  The packaged model is trained
+(training/visemes.py) on espeak-ng voices and sentences that this corpus does not contain,
+so every figure here is on held-out voices (and held-out texts); the natural recordings
+are never trained on.
 """
 
 from __future__ import annotations
@@ -19,124 +19,30 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from bench.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
 from bench.form import HEADER as FORM_HEADER
 from bench.form import FormScore
-from bench.form import frame_truth as form_frame_truth
 from bench.form import row as form_row
-from bench.metrics import _phone_index  # the same phone-at-time rule as viseme_confusion
+from lipstream.core.params import DEFAULT_FPS
+from lipstream.core.visemes import CLASSES, KEY_RULES, VisemeModel
+from training.corpus import REPO_ROOT, SUBSETS, Utterance, load_corpus
+from training.engine import run_engine
+from training.form import frame_truth as form_frame_truth
+from training.visemes import ABBR, SPEECH_CLASSES, Confusion, summarise, truth_labels
 
-try:
-    from lipstream.core import formants, lipheight
-except ImportError:  # running from a checkout without the package installed
-    sys.path.insert(0, str(REPO_ROOT / "service"))
-    from lipstream.core import formants, lipheight
-from lipstream.core.labial import LabialModel
-from lipstream.core.lipheight import EltFrame
-from lipstream.core.params import DEFAULT_FPS, Params, make_params
-from lipstream.core.pcm import Framer
-from lipstream.core.session import output_frames
-from lipstream.core.streaming import LimitedFilter
-from lipstream.core.visemes import CLASSES, KEY_RULES, VisemeModel, VisemeStage
-
-SPEECH_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c != "silent")
 #: The targets: 8-class frame accuracy on held-out voices (speech frames), and no class
 #: recalled less often than this.
 GOAL_ACCURACY = 0.60
 GOAL_MIN_RECALL = 0.35
 
 
-@dataclass(frozen=True)
-class EngineFrame:
-    """One decided frame: the ELT frame, key image, lip height (0..1), viseme label and
-    mouth form (−1 rounded … +1 spread; NaN when the model hears none)."""
-
-    ef: EltFrame
-    key: int
-    lip: float
-    viseme: str
-    form: float = float("nan")
-
-
-StageFactory = Callable[[Params, int | None], VisemeStage]
-
-
-def run_engine(
-    samples: npt.NDArray[np.float64],
-    sr: int,
-    *,
-    fps: int = DEFAULT_FPS,
-    gender: str = "auto",
-    lookahead_ms: float | None = None,
-    offline: bool = False,
-    make_stage: StageFactory | None = None,
-    chunk: int | None = None,
-    labial: LabialModel | None = None,
-    **tuning: Any,
-) -> list[EngineFrame]:
-    """The streaming engine of `Session._feed` with a VisemeStage beside the filter.
-
-    `samples` are floats in [-1, 1); `chunk` (samples) feeds the audio in pieces (None: at
-    once).  The stage observes every ELT frame before the filter sees it and labels each
-    frame the filter decides, immediately (so observe runs at most the look-ahead ahead).
-    `labial`: the filter's lip-closure model (default: the packaged one); `tuning`: more
-    engine settings (Params fields).
-    """
-    p = make_params(sample_rate=sr, fps=fps, gender=gender, lookahead_ms=lookahead_ms, **tuning)
-    framer = Framer(sr)
-    tracker = lipheight.LipHeightTracker(p)
-    elt = lipheight.EltStage(p)
-    lookahead = None if offline else p.lookahead_frames
-    filt = LimitedFilter(p, lookahead, labial=labial)
-    stage = (make_stage or VisemeStage)(p, lookahead)
-    out: list[EngineFrame] = []
-
-    def feed(windows: npt.NDArray[np.float64], final: bool) -> None:
-        feats = formants.analyse(windows, sr, p.lpc_cutoff_hz, p.lpc_order)
-        n_out = output_frames(framer.total, sr, fps) if final else None
-        tr = tracker.push(feats)
-        decided = []
-        for ef in elt.push(tr, feats, final_total=n_out):
-            stage.observe(ef)
-            for d_ef, key, lip in filt.push(ef):
-                out.append(labelled(d_ef, key, lip))
-        if final:
-            decided.extend(filt.flush())
-        for d_ef, key, lip in decided:
-            out.append(labelled(d_ef, key, lip))
-
-    def labelled(d_ef: EltFrame, key: int, lip: float) -> EngineFrame:
-        labels, form = stage.label_form_many([(d_ef, key, lip)])
-        return EngineFrame(d_ef, key, lip, labels[0], float(form[0]))
-
-    x = np.asarray(samples, dtype=np.float64)
-    step = x.size if chunk is None else max(1, chunk)
-    for i in range(0, x.size, max(1, step)):
-        feed(framer.push(x[i : i + step]), final=False)
-    feed(framer.flush(), final=True)
-    return out
-
-
-def truth_labels(utt: Utterance, n: int, fps: int) -> list[str | None]:
-    """Viseme of the phone at each frame time i/fps (silent outside phones, None = noise)."""
-    t = np.arange(n) / fps
-    idx = _phone_index(utt.phones, t)
-    out: list[str | None] = []
-    for i in idx:
-        out.append("silent" if i < 0 else utt.phones[int(i)].cls.viseme)
-    return out
-
-
 # ------------------------------------------------------------------------ scoring
-Confusion = dict[str, dict[str, int]]
 
 
 def add_confusion(conf: Confusion, truth: Sequence[str | None], pred: Sequence[str]) -> None:
@@ -145,31 +51,6 @@ def add_confusion(conf: Confusion, truth: Sequence[str | None], pred: Sequence[s
             continue
         row = conf.setdefault(a, {})
         row[b] = row.get(b, 0) + 1
-
-
-def summarise(conf: Confusion) -> dict[str, Any]:
-    """Speech-frame accuracy, all-frame accuracy, per-class recall, frame counts."""
-    speech_n = sum(sum(conf.get(c, {}).values()) for c in SPEECH_CLASSES)
-    speech_ok = sum(conf.get(c, {}).get(c, 0) for c in SPEECH_CLASSES)
-    all_n = sum(sum(r.values()) for r in conf.values())
-    all_ok = sum(r.get(c, 0) for c, r in conf.items())
-    recall: dict[str, float | None] = {}
-    support: dict[str, int] = {}
-    for c in CLASSES:
-        n = sum(conf.get(c, {}).values())
-        support[c] = n
-        recall[c] = conf.get(c, {}).get(c, 0) / n if n else None
-    speech_recalls = [r for c, r in recall.items() if c in SPEECH_CLASSES and r is not None]
-    return {
-        "speech_accuracy": speech_ok / speech_n if speech_n else None,
-        "all_accuracy": all_ok / all_n if all_n else None,
-        "min_recall": min(speech_recalls) if speech_recalls else None,
-        "balanced_accuracy": float(np.mean(speech_recalls)) if speech_recalls else None,
-        "speech_frames": speech_n,
-        "frames": all_n,
-        "recall": recall,
-        "support": support,
-    }
 
 
 def matrix(conf: Confusion) -> list[list[int]]:
@@ -191,15 +72,20 @@ def evaluate(
     *,
     fps: int = DEFAULT_FPS,
     lookahead_ms: float | None = None,
-    make_stage: StageFactory | None = None,
+    model: VisemeModel | None = None,
+    key_rules: bool = True,
     forms: dict[tuple[str, str, str], FormScore] | None = None,
 ) -> dict[tuple[str, str, str], Confusion]:
-    """Confusions per group (see :func:`group_keys`) over `utts`; with `forms`, the mouth
+    """Confusions per group (see :func:`group_keys`) over `utts`, with the viseme model
+    ``model`` (None: the packaged one), its key rules on or off; with `forms`, the mouth
     form's scores per group are put there."""
+    rules = None if key_rules else {k: False for k in KEY_RULES}
     groups: dict[tuple[str, str, str], Confusion] = {}
     for u in utts:
         samples, sr = u.read()
-        frames = run_engine(samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make_stage)
+        frames = run_engine(
+            samples, sr, fps=fps, lookahead_ms=lookahead_ms, viseme_model=model, key_rules=rules
+        )
         frames = [f for f in frames if f.ef.index / fps < u.duration]
         truth = truth_labels(u, len(frames), fps)
         pred = [f.viseme for f in frames]
@@ -216,19 +102,6 @@ def evaluate(
 
 
 # ------------------------------------------------------------------------ printing
-ABBR = {
-    "closed": "clo",
-    "strongly_spread": "sSp",
-    "spread": "spr",
-    "tightly_spread": "tSp",
-    "neutral": "neu",
-    "strongly_rounded": "sRo",
-    "rounded": "rou",
-    "tightly_rounded": "tRo",
-    "silent": "sil",
-}
-
-
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.0f}"
 
@@ -321,7 +194,7 @@ def held_out_groups(families: Sequence[str], natural: set[str]) -> list[tuple[st
 
 def form_score(f: Any, form: npt.NDArray[np.float64]) -> FormScore:
     """Form scores of predicted forms ``form`` against the truth of `f`'s speech frames
-    (bench.form), per utterance."""
+    (training.form; scored by bench.form), per utterance."""
     sil = CLASSES.index("silent")
     speech = (f.y >= 0) & (f.y != sil)
     truth = np.where(speech, f.form, np.nan)
@@ -342,11 +215,11 @@ def loso(
 ) -> dict[str, Confusion]:
     """Leave-one-source-out: for each family, a model trained on all others (and on no
     voice that shares a speaker with it), scored on it.  `feats` is a
-    bench.train_visemes.Features over the training speech; returns confusions by family
+    training.visemes.Features over the training speech; returns confusions by family
     plus "natural (by speaker)" pooled over the natural groups.  With `forms`, the mouth
     form's scores of each fold (and of the natural groups pooled) are put there."""
-    from bench.train_visemes import EPOCHS, predict_with_form, train
-    from bench.training_data import SHARED_SPEAKERS
+    from training.speech import SHARED_SPEAKERS
+    from training.visemes import EPOCHS, predict_with_form, train
 
     shared: dict[str, set[str]] = {}
     for group in SHARED_SPEAKERS:
@@ -404,15 +277,6 @@ def loso_rows(folds: dict[str, Confusion]) -> list[str]:
     return rows
 
 
-def stage_factory(model: VisemeModel | None, key_rules: bool) -> StageFactory:
-    rules = KEY_RULES if key_rules else {k: False for k in KEY_RULES}
-
-    def make(p: Params, lookahead: int | None) -> VisemeStage:
-        return VisemeStage(p, lookahead, model=model, rules=rules)
-
-    return make
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--subset", choices=SUBSETS, default="all")
@@ -435,8 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     loso_out: dict[str, Any] = {}
     if args.loso >= 0:
-        from bench.train_visemes import extract
-        from bench.training_data import load_training
+        from training.speech import load_training
+        from training.visemes import extract
 
         t0 = time.perf_counter()
         utts = load_training(augment=args.loso)
@@ -468,7 +332,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         utts,
         fps=args.fps,
         lookahead_ms=args.lookahead,
-        make_stage=stage_factory(model, not args.no_key_rules),
+        model=model,
+        key_rules=not args.no_key_rules,
         forms=form_groups,
     )
     print(f"[{len(utts)} utterances in {time.perf_counter() - t0:.1f} s]", file=sys.stderr)

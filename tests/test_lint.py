@@ -14,12 +14,12 @@ def run(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_ruff_lint() -> None:
-    r = run("ruff", "check", "service", "tests", "bench")
+    r = run("ruff", "check", "service", "tests", "bench", "training")
     assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_ruff_format() -> None:
-    r = run("ruff", "format", "--check", "service", "tests", "bench")
+    r = run("ruff", "format", "--check", "service", "tests", "bench", "training")
     assert r.returncode == 0, r.stdout + r.stderr
 
 

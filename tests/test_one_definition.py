@@ -8,12 +8,12 @@ import json
 import re
 from pathlib import Path
 
-from bench import phones
-from bench import visemes as bench_visemes
 from lipstream import client, config
 from lipstream.core import analyze, pcm, protocol, sets, visemes
 from lipstream.core.params import DEFAULT_FPS, PAPER_FPS, Params
 from lipstream.core.session import SessionConfig
+from training import phones
+from training import visemes as training_visemes
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "service" / "lipstream" / "data"
@@ -47,7 +47,7 @@ def test_every_file_that_lists_the_viseme_classes_agrees() -> None:
     inventory = json.loads(phones.TABLE_PATH.read_text())["inventory"]
     used = {viseme for _kind, _open, viseme in inventory.values() if viseme is not None}
     assert used == set(sets.VISEMES)
-    assert set(bench_visemes.ABBR) == set(sets.VISEMES)
+    assert set(training_visemes.ABBR) == set(sets.VISEMES)
     spec = (ROOT / "PROTOCOL.md").read_text()
     row = next(line for line in spec.splitlines() if line.startswith("| `viseme` |"))
     listed = row.split("lip-shape class:")[1].split("(")[0]

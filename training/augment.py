@@ -2,7 +2,7 @@
 
 Every transform is a small function `(samples, sr, phones, ...) -> (samples, sr, phones)` on
 float64 mono samples in [-1, 1), the sample rate in Hz and the utterance's phones
-(bench.corpus.Phone, seconds). A transform that changes the duration scales every phone time
+(training.corpus.Phone, seconds). A transform that changes the duration scales every phone time
 by the exact length ratio, so phones that covered the input cover the output.
 
 Speaker:  `vtl_warp` (formants ×factor, pitch and timing kept: the LPC envelope of each
@@ -38,7 +38,7 @@ import numpy.typing as npt
 from scipy import signal as sps
 from scipy.io import wavfile
 
-from bench.corpus import Phone
+from training.corpus import Phone
 
 FloatArray = npt.NDArray[np.float64]
 Phones = tuple[Phone, ...]

@@ -1,12 +1,15 @@
-"""Benchmark corpus: utterances with exact (synthetic) or forced-aligned (natural) phone timing.
+"""The speech corpus: utterances with exact (synthetic) or forced-aligned (natural) phone
+timing, and the truth at a time (:func:`phone_index`). The benchmarks score the engine on
+it (``python -m bench.accuracy``, ...); the training speech (:mod:`training.speech`)
+is built from its tools and its natural recordings.
 
 Synthetic: espeak-ng speech in en/cmn/ja/ms, 3 male + 3 female voice variants per language,
 phone boundaries from libespeak-ng's espeakEVENT_PHONEME sample positions (a phone runs from
-its event to the next event). Generated once into `bench/out/corpus/synthetic/` (WAV + JSON
+its event to the next event). Generated once into `training/out/corpus/synthetic/` (WAV + JSON
 phone list, keyed by a hash of text, voice and generator version) and reused.
 
-Natural: the 84 recordings in `bench/data/natural/` (each source's origin, commit and licence
-in `bench/data/natural/SOURCES.md`, its licence file beside its recordings); env
+Natural: the 84 recordings in `training/data/natural/` (each source's origin, commit and licence
+in `training/data/natural/SOURCES.md`, its licence file beside its recordings); env
 LIPSTREAM_NATURAL_DATA points elsewhere if set.
 
     utts = load_corpus("all")          # list[Utterance]
@@ -28,10 +31,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy.io import wavfile
 
-from bench.phones import PhoneClass, canonical, normalise_sequence
+from training.phones import PhoneClass, canonical, normalise_sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-CACHE_DIR = REPO_ROOT / "bench" / "out" / "corpus"
+CACHE_DIR = REPO_ROOT / "training" / "out" / "corpus"
 GENERATOR_VERSION = 2  # 2: voiceless stop closures given to the stop (espeak_closures)
 LEAD_SILENCE_S = 0.3  # zeros prepended to every synthetic utterance (a leading pause)
 COMMA_BREAK = '<break time="300ms"/>'  # added after commas: espeak's own comma pause is 150 ms
@@ -40,7 +43,7 @@ COMMA_BREAK = '<break time="300ms"/>'  # added after commas: espeak's own comma 
 CLOSURE_WINDOW_S = 0.005
 CLOSURE_DROP_DB = 20.0
 CLOSURE_MAX_S = 0.15
-#: canonical phones whose espeak event marks the release (bench/data/phones.json keys)
+#: canonical phones whose espeak event marks the release (training/data/phones.json keys)
 VOICELESS_STOPS = frozenset({"p", "t", "k", "tʃ", "ts", "tɕ", "ʈʂ"})
 SYLLABLE_BREAK = "_|"  # espeak's short pause between syllables (Mandarin: before a stop)
 
@@ -67,7 +70,7 @@ class Utterance:
     phones: tuple[Phone, ...]
     text: str = ""
     #: the hold-out unit of leave-one-source-out validation: the engine family of synthetic
-    #: speech ("espeak", "festival-diphone", ...; bench/training_data.py), the speaker group
+    #: speech ("espeak", "festival-diphone", ...; training/speech.py), the speaker group
     #: of a natural recording (its `voice`)
     family: str = ""
 
@@ -78,6 +81,15 @@ class Utterance:
     @property
     def duration(self) -> float:
         return self.phones[-1].end if self.phones else 0.0
+
+
+def phone_index(phones: Sequence[Phone], t: npt.NDArray[np.float64]) -> npt.NDArray[np.int64]:
+    """Index of the phone containing each time ``t`` (s), -1 outside all phones."""
+    starts = np.array([p.start for p in phones])
+    ends = np.array([p.end for p in phones])
+    idx = np.searchsorted(starts, t, side="right") - 1
+    ok = (idx >= 0) & (t < ends[np.clip(idx, 0, None)])
+    return np.where(ok, idx, -1).astype(np.int64)
 
 
 def read_wav(path: Path) -> tuple[npt.NDArray[np.float64], int]:
@@ -175,7 +187,7 @@ def espeak_phones(
     Returns int16 samples, the sample rate and (start_s, end_s, mnemonic) phones covering
     the whole signal: the lead is `_`, each phone runs from its event to the next one.
     """
-    from bench.espeak import synthesize
+    from training.espeak import synthesize
 
     syn = synthesize(_ssml(text), voice)
     sr = syn.sample_rate

@@ -8,7 +8,7 @@ voices set them from the selected units), so they are exact for the audio it ret
 
 Voices read text in their own encoding (Czech ISO-8859-2, Finnish/Italian/Catalan
 ISO-8859-1); the script is written in it. Phone names are the voice's phone set (English:
-`radio`; see bench/data/phones.json for each).
+`radio`; see training/data/phones.json for each).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.io import wavfile
 
-from bench.flite import Synthesis  # the same record: samples, rate, (phone, end s)
+from training.flite import Synthesis  # the same record: samples, rate, (phone, end s)
 
 FESTIVAL = "festival"
 TIMEOUT_BASE_S = 30.0

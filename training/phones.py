@@ -1,6 +1,6 @@
 """Phone-label normaliser: any label set used by the corpus -> one small `PhoneClass` record.
 
-Tables live in `bench/data/phones.json` (inventory + per-scheme aliases); this module only
+Tables live in `training/data/phones.json` (inventory + per-scheme aliases); this module only
 looks labels up and applies two context rules that no table can express:
 
 - Julius `q` (sokuon, geminate closure) takes the class of the *following* consonant: before

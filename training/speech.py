@@ -3,7 +3,7 @@ the natural recordings, and seeded augmentation. One loader for training and ben
 
     utts = load_training()                               # every family, every language
     utts = load_training(families=["flite-cg"], languages=["en"], augment=2)
-    python -m bench.training_data --list [--augment N]   # counts and seconds per family
+    python -m training.speech --list [--augment N]   # counts and seconds per family
 
 Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 
@@ -14,9 +14,9 @@ Engines (Debian packages only, installed by .ci/install; nothing is downloaded):
 - festival with Debian's festvox voices: `festival-diphone` (English kal/ked, Italian,
   Finnish, Czech, and one speaker's Hindi, Marathi and Telugu), `festival-hts` (English
   slt, Catalan ona), `festival-clunits` (Russian nsh); phone ends from the utterance's
-  Segment relation (bench/festival.py).
+  Segment relation (training/festival.py).
 - flite (libflite1): `flite-diphone` (kal 8 kHz, kal16) and `flite-cg` (clustergen awb, rms,
-  slt); phone ends from the Segment relation through the C API (bench/flite.py).
+  slt); phone ends from the Segment relation through the C API (training/flite.py).
 
 Shared recordings across families (hold them out together for a clean leave-one-out): flite's
 kal/kal16 are festival's kal_diphone database; flite's slt and festival's HTS slt are the same
@@ -27,11 +27,11 @@ MBROLA voices are reserved for independent evaluation and are never used here (n
 
 Each synthetic utterance starts with LEAD_SILENCE_S of zeros, its phones cover the whole
 signal (a trailing pause is added when the engine's audio outlasts its last segment), and
-every label is mapped by bench/data/phones.json or the utterance is refused (stderr). Files
-live in bench/out/training/<engine>/<voice>/<hash>.{wav,json}, the hash taken over the
+every label is mapped by training/data/phones.json or the utterance is refused (stderr). Files
+live in training/out/speech/<engine>/<voice>/<hash>.{wav,json}, the hash taken over the
 generator version, engine, voice and text: synthesised once, reused after. Natural
-recordings come from bench.corpus.load_natural (family = speaker group). Augmented copies
-(bench/augment.py) are cached the same way under bench/out/training/augmented/.
+recordings come from training.corpus.load_natural (family = speaker group). Augmented copies
+(training/augment.py) are cached the same way under training/out/speech/augmented/.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.io import wavfile
 
-from bench import augment as aug
-from bench.corpus import (
+from training import augment as aug
+from training.corpus import (
     ESPEAK_VOICE,
     LEAD_SILENCE_S,
     REPO_ROOT,
@@ -62,11 +62,11 @@ from bench.corpus import (
     load_natural,
     make_phones,
 )
-from bench.phones import UnknownPhoneError, canonical
+from training.phones import UnknownPhoneError, canonical
 
 GENERATOR_VERSION = 4  # 3: espeak stop closures go to the stop; 4: also a `_|` before it
 AUGMENT_VERSION = 1
-OUT_DIR = REPO_ROOT / "bench" / "out" / "training"
+OUT_DIR = REPO_ROOT / "training" / "out" / "speech"
 TEXTS_PATH = Path(__file__).resolve().parent / "data" / "training_texts.json"
 
 
@@ -77,7 +77,7 @@ class Voice:
     family: str  # hold-out unit (engine + synthesis method)
     language: str
     gender: str  # male | female
-    scheme: str  # phone scheme of bench/data/phones.json
+    scheme: str  # phone scheme of training/data/phones.json
     encoding: str = "utf-8"  # festival: the voice's text encoding
     note: str = ""
 
@@ -213,11 +213,11 @@ def _synthesise(
             res_e.append((samples, sr, espeak_closures(samples, sr, phones, voice.scheme)))
         return res_e
     if voice.engine == "flite":
-        from bench import flite
+        from training import flite
 
         made = [flite.synthesize(t, voice.name) for t in texts]
     elif voice.engine == "festival":
-        from bench import festival
+        from training import festival
 
         made = festival.synthesize_many(voice.name, texts, voice.encoding)
     else:
@@ -232,7 +232,7 @@ def _synthesise(
 
 
 def unknown_labels(phones: Iterable[Sequence[Any]], scheme: str) -> list[str]:
-    """The labels of `phones` (start, end, label) that bench/data/phones.json cannot map."""
+    """The labels of `phones` (start, end, label) that training/data/phones.json cannot map."""
     bad = []
     for _a, _b, lab in phones:
         try:
@@ -288,7 +288,7 @@ def synthesise_voice(
         if bad:
             REFUSED[voice.family] += 1
             print(
-                f"training_data: {voice.engine}:{voice.name} text={text!r}: labels"
+                f"training.speech: {voice.engine}:{voice.name} text={text!r}: labels"
                 f" {sorted(set(bad))} unknown in scheme={voice.scheme!r}; utterance refused",
                 file=sys.stderr,
             )

@@ -1,21 +1,22 @@
 """Train the packaged viseme classifier (`service/lipstream/data/viseme_model.json`).
 
-    python -m bench.train_visemes [--augment 1] [--hidden 24] [--seed 0] [--out PATH]
-    python -m bench.train_visemes --tiny --out /tmp/m.json    # seconds: the end-to-end test
+    python -m training.visemes [--augment 1] [--hidden 24] [--seed 0] [--out PATH]
+    python -m training.visemes --tiny --out /tmp/m.json    # seconds: the end-to-end test
 
 One command rebuilds the model from the repository and its packages on a fresh machine:
-the training speech is `bench.training_data.load_training` (espeak-ng, festival and flite
-voices with exact phone times, synthesised once into bench/out/training/; the natural
-recordings of bench/data/natural; `--augment N` seeded copies of each imitating other
+the training speech is `training.speech.load_training` (espeak-ng, festival and flite
+voices with exact phone times, synthesised once into training/out/speech/; the natural
+recordings of training/data/natural; `--augment N` seeded copies of each imitating other
 speakers, rooms, noise and channels).  MBROLA voices are never used (they are kept for
 independent evaluation).  Targets: the Fig. 17 class of the phone at each frame's time
-(bench/data/phones.json, per language).
+(training/data/phones.json, per language).
 
-Inputs go through the real engine and `VisemeStage` itself (a recording stand-in for the
-model), so training and serving see identical features.  They are cached per utterance in
-bench/out/viseme_features/, keyed by a hash of the audio, the phone times, the frame rate
-and look-ahead, and the source of the engine (every `lipstream/core/*.py`): a change to the
-engine re-extracts, nothing is keyed by hand.
+Inputs go through the engine's own Session and its `VisemeStage` (`training.engine`, with
+a recording stand-in for the model), so training and serving see identical features.  They
+are cached per utterance in training/out/viseme_features/, keyed by a hash of the audio,
+the phone times, the frame rate and look-ahead, and the source of the engine (every
+`lipstream/core/*.py`, and `training/engine.py`): a change to the engine re-extracts,
+nothing is keyed by hand.
 
 The model: first a product of experts on standardised inputs, each one tanh hidden layer →
 9 softmax outputs (scikit-learn's MLPClassifier, Adam, L2), with class weights ∝
@@ -29,7 +30,8 @@ are fixed here, not selected on any test group.  The JSON's `meta` records the d
 (families, voices, utterances, frames), the code version (git commit and the engine
 digest) and the settings.
 
-`bench.visemes` runs the leave-one-source-out validation with this same training function.
+`bench.visemes` runs the leave-one-source-out validation with this same training function,
+and scores with :func:`summarise` and :func:`truth_labels` as the report here does.
 """
 
 from __future__ import annotations
@@ -50,11 +52,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bench.corpus import REPO_ROOT, Utterance
-from bench.form import GRID_S as FORM_GRID_S
-from bench.form import truth_curve as form_curve
-from bench.visemes import ABBR, SPEECH_CLASSES, EngineFrame, run_engine, summarise, truth_labels
-from lipstream.core.params import DEFAULT_FPS, Params, make_params
+from lipstream.core.params import DEFAULT_FPS, make_params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
@@ -66,17 +64,21 @@ from lipstream.core.visemes import (
     N_CUES,
     CueNorm,
     VisemeModel,
-    VisemeStage,
     apply_key_rules_many,
     context,
     geometry_mask,
     model_input,
 )
+from training.corpus import REPO_ROOT, Utterance, phone_index
+from training.engine import Decided, run_engine
+from training.form import GRID_S as FORM_GRID_S
+from training.form import truth_curve as form_curve
 
 FloatArray = npt.NDArray[np.float64]
 MODEL_PATH = REPO_ROOT / "service" / "lipstream" / "data" / "viseme_model.json"
-FEATURE_CACHE = REPO_ROOT / "bench" / "out" / "viseme_features"
+FEATURE_CACHE = REPO_ROOT / "training" / "out" / "viseme_features"
 CORE_DIR = REPO_ROOT / "service" / "lipstream" / "core"
+ENGINE = Path(__file__).with_name("engine.py")
 LABIAL_MODEL = REPO_ROOT / "service" / "lipstream" / "data" / "labial_model.json"
 
 HIDDEN = 24
@@ -85,7 +87,7 @@ L2 = 1e-4
 LEARNING_RATE = 3e-3
 BATCH = 256
 EPOCHS = 20
-#: A group of the training speech (bench.train_visemes.expert_groups) gets an expert of its
+#: A group of the training speech (training.visemes.expert_groups) gets an expert of its
 #: own from this many frames with truth (festival's cluster-unit Russian voice, about
 #: 1 300, has none; festival's HTS voices, about 3 100, the smallest that has one).
 MIN_EXPERT_FRAMES = 2000
@@ -104,6 +106,59 @@ STRIDE = 2
 DROP_CUES: tuple[str, ...] = tuple(
     c for c in os.environ.get("LIPSTREAM_VISEME_DROP", "").split(",") if c
 )
+
+
+# ------------------------------------------------------------------------ truth and scores
+SPEECH_CLASSES: tuple[str, ...] = tuple(c for c in CLASSES if c != "silent")
+#: Frames of each true class (rows) by the class given (columns).
+Confusion = dict[str, dict[str, int]]
+#: Three-letter names of the classes, for the tables.
+ABBR = {
+    "closed": "clo",
+    "strongly_spread": "sSp",
+    "spread": "spr",
+    "tightly_spread": "tSp",
+    "neutral": "neu",
+    "strongly_rounded": "sRo",
+    "rounded": "rou",
+    "tightly_rounded": "tRo",
+    "silent": "sil",
+}
+
+
+def truth_labels(utt: Utterance, n: int, fps: int) -> list[str | None]:
+    """Viseme of the phone at each frame time i/fps (silent outside phones, None = noise)."""
+    t = np.arange(n) / fps
+    idx = phone_index(utt.phones, t)
+    out: list[str | None] = []
+    for i in idx:
+        out.append("silent" if i < 0 else utt.phones[int(i)].cls.viseme)
+    return out
+
+
+def summarise(conf: Confusion) -> dict[str, Any]:
+    """Speech-frame accuracy, all-frame accuracy, per-class recall, frame counts."""
+    speech_n = sum(sum(conf.get(c, {}).values()) for c in SPEECH_CLASSES)
+    speech_ok = sum(conf.get(c, {}).get(c, 0) for c in SPEECH_CLASSES)
+    all_n = sum(sum(r.values()) for r in conf.values())
+    all_ok = sum(r.get(c, 0) for c, r in conf.items())
+    recall: dict[str, float | None] = {}
+    support: dict[str, int] = {}
+    for c in CLASSES:
+        n = sum(conf.get(c, {}).values())
+        support[c] = n
+        recall[c] = conf.get(c, {}).get(c, 0) / n if n else None
+    speech_recalls = [r for c, r in recall.items() if c in SPEECH_CLASSES and r is not None]
+    return {
+        "speech_accuracy": speech_ok / speech_n if speech_n else None,
+        "all_accuracy": all_ok / all_n if all_n else None,
+        "min_recall": min(speech_recalls) if speech_recalls else None,
+        "balanced_accuracy": float(np.mean(speech_recalls)) if speech_recalls else None,
+        "speech_frames": speech_n,
+        "frames": all_n,
+        "recall": recall,
+        "support": support,
+    }
 
 
 # ------------------------------------------------------------------------ features
@@ -138,7 +193,7 @@ def engine_digest() -> str:
     """Hash of the engine's source (every lipstream/core/*.py) and of the lip-closure model
     its key images use: the feature cache's key."""
     h = hashlib.sha256()
-    for p in sorted(CORE_DIR.glob("*.py")):
+    for p in [*sorted(CORE_DIR.glob("*.py")), ENGINE]:
         h.update(p.name.encode())
         h.update(p.read_bytes())
     h.update(LABIAL_MODEL.read_bytes())  # the key images the features carry depend on it
@@ -168,7 +223,7 @@ class Features:
     family: npt.NDArray[np.str_]
     voice: npt.NDArray[np.str_]
     lang: npt.NDArray[np.str_]
-    #: (n,) the mouth-form truth at the frame (bench.form; silence 0, NaN: no truth)
+    #: (n,) the mouth-form truth at the frame (training.form; silence 0, NaN: no truth)
     form: FloatArray
     fps: int = DEFAULT_FPS
     lookahead: int | None = None  # the stage's look-ahead (frames)
@@ -200,7 +255,7 @@ def extract(
     offsets, _ = context(CONTEXT_24, fps, None)
     i0 = offsets.index(0)
     parts: list[tuple[Any, ...]] = []
-    # the look-ahead run_engine gives the stage (streaming: the filter's)
+    # the look-ahead the Session gives its viseme stage (streaming: the filter's)
     lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead_frames
     for u in utts:
         cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
@@ -209,13 +264,13 @@ def extract(
             raw, lip, y, k, c, s = (z[n] for n in ("raw", "lip", "y", "key", "closure", "silence"))
         else:
             rec = _Recorder()
-
-            def make(p: Params, la: int | None, rec: _Recorder = rec) -> VisemeStage:
-                return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
-
             samples, sr = u.read()
-            frames: list[EngineFrame] = run_engine(
-                samples, sr, fps=fps, lookahead_ms=lookahead_ms, make_stage=make
+            frames: list[Decided] = run_engine(
+                samples,
+                sr,
+                fps=fps,
+                lookahead_ms=lookahead_ms,
+                viseme_model=rec,  # type: ignore[arg-type]
             )
             n = len(frames)
             rows = np.array(rec.inputs)
@@ -238,7 +293,7 @@ def extract(
 
 
 def form_truth(u: Utterance, n: int, fps: int) -> FloatArray:
-    """The form truth the model is trained on at frames ``0 .. n-1``: bench.form's curve
+    """The form truth the model is trained on at frames ``0 .. n-1``: training.form's curve
     (silence 0), NaN in noise and past the alignment."""
     grid, curve = form_curve(u.phones)
     i = np.rint(np.arange(n) / fps / FORM_GRID_S).astype(np.int64)
@@ -268,7 +323,7 @@ def cue_statistics(f: Features) -> tuple[FloatArray, FloatArray]:
 def expert_groups(f: Features) -> npt.NDArray[np.str_]:
     """Which expert each frame trains besides the all-data one: its synthesiser family,
     or ``natural`` for every natural recording."""
-    from bench.training_data import SYNTHETIC_FAMILIES
+    from training.speech import SYNTHETIC_FAMILIES
 
     return np.where(np.isin(f.family, SYNTHETIC_FAMILIES), f.family, "natural")
 
@@ -516,7 +571,7 @@ def git_commit() -> str:
             check=True,
         )
         dirty = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--", "service", "bench"],
+            ["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--", "service", "training"],
             capture_output=True,
             text=True,
             timeout=10,
@@ -528,7 +583,7 @@ def git_commit() -> str:
 
 
 def training_utterances(augment: int, tiny: bool) -> list[Utterance]:
-    from bench.training_data import load_training
+    from training.speech import load_training
 
     if tiny:  # a few utterances of two families: the end-to-end test
         utts = load_training(families=["flite-cg", "praatio-mary"], languages=["en"])
@@ -556,7 +611,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(report("train (seen)", confusion(trn, predict(model, trn))))
     voices = sorted({(u.family or u.source, u.voice) for u in utts})
     meta = {
-        "trained_by": "python -m bench.train_visemes",
+        "trained_by": "python -m training.visemes",
         "git_commit": git_commit(),
         "engine_digest": engine_digest(),
         "settings": {
@@ -584,7 +639,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "languages": sorted({u.language for u in utts}),
             "utterances": len(utts),
             "frames": int((trn.y >= 0).sum()),
-            "sources": "bench/training_data.py (synthetic), bench/data/natural (SOURCES.md)",
+            "sources": "training/speech.py (synthetic), training/data/natural (SOURCES.md)",
         },
         "seconds": round(time.perf_counter() - t0, 1),
     }

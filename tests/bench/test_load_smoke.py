@@ -6,7 +6,7 @@ import math
 import os
 
 import pytest
-from bench.corpus import REPO_ROOT
+
 from bench.load import (
     boundary,
     generator_count,
@@ -18,6 +18,7 @@ from bench.load import (
     run_step,
     server_environ,
 )
+from training.corpus import REPO_ROOT
 
 
 @pytest.mark.soak
@@ -50,7 +51,8 @@ def test_the_null_engine_row_predicts_every_frame_too() -> None:
 
 def test_children_environments(monkeypatch: pytest.MonkeyPatch) -> None:
     """The server gets no LIPSTREAM_* of ours (it would read them as its config and
-    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA reaches bench.corpus)."""
+    refuse unknown ones); the generators keep them (LIPSTREAM_NATURAL_DATA reaches
+    training.corpus)."""
     monkeypatch.setenv("LIPSTREAM_NATURAL_DATA", "/somewhere/natural")
     monkeypatch.setenv("LIPSTREAM_AUTH_SECRET", "x" * 20)
     srv = server_environ(50, {"LIPSTREAM_SERVER_BATCH_WINDOW_MS": "5"})

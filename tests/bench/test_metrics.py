@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from bench.corpus import Utterance, make_phones
 
 from bench import metrics
+from training.corpus import Utterance, make_phones
 
 FPS = 24
 T = 1 / FPS

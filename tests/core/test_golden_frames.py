@@ -1,7 +1,7 @@
 """Golden frames: the engine's output on four natural recordings, pinned.
 
 Each file in ``tests/core/golden/`` holds, for one short recording of
-``bench/data/natural`` (English at 16 and 48 kHz, Mandarin, Japanese), the
+``training/data/natural`` (English at 16 and 48 kHz, Mandarin, Japanese), the
 ``lipstream analyze`` JSON of the streaming filter (the server's default), of the
 offline filter and of the paper's reference filter. The test analyses the recordings
 again and fails on any difference: a key image, a viseme class, a frame count, a header
@@ -31,7 +31,7 @@ from lipstream.wavfile import read_wav
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = Path(__file__).with_name("golden")
-NATURAL = "bench/data/natural"
+NATURAL = "training/data/natural"
 #: name → (recording, language). Short, one speaker each, different languages and rates.
 RECORDINGS: dict[str, tuple[str, str]] = {
     "en-mfa-michael": (f"{NATURAL}/mfa_tests/mfa_michael.wav", "en"),

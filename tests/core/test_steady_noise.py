@@ -8,7 +8,7 @@ on every frame, and natural speech that follows (the noise going on under it, th
 at −23 dBFS RMS) opens the mouth within 2 frames of its first vowel.  The noises are
 generated from fixed seeds; the speech is ``tests/data/mfa_michael.wav``, whose first
 vowel starts at 0.11 s (its Montreal Forced Aligner alignment,
-``bench/data/natural/mfa_tests/mfa_michael.TextGrid``: [m] 0–0.11 s, then [ɑ]).
+``training/data/natural/mfa_tests/mfa_michael.TextGrid``: [m] 0–0.11 s, then [ɑ]).
 """
 
 from __future__ import annotations

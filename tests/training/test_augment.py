@@ -8,16 +8,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bench import augment, corpus, training_data
 from lipstream.core.params import ALLOWED_RATES
+from training import augment, corpus, speech
 
 
 @pytest.fixture(scope="module")
 def utt(tmp_path_factory: pytest.TempPathFactory) -> corpus.Utterance:
-    (voice,) = [v for v in training_data.VOICES if v.name == "kal16"]
+    (voice,) = [v for v in speech.VOICES if v.name == "kal16"]
     root = tmp_path_factory.mktemp("aug")
     text = "Bob made a map, and mum baked a pie."
-    (u,) = training_data.synthesise_voice(voice, [text], root)
+    (u,) = speech.synthesise_voice(voice, [text], root)
     return u
 
 

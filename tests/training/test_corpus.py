@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bench import corpus, phones
+from training import corpus, phones
 
 
 def test_normaliser_core_cases() -> None:
@@ -63,7 +63,7 @@ def test_textgrid_short_and_long(tmp_path: Path) -> None:
 def test_natural_corpus_loads() -> None:
     assert corpus.natural_dir().is_dir(), (
         f"natural recordings missing at {corpus.natural_dir()} "
-        "(bench/data/natural in the repository, or set LIPSTREAM_NATURAL_DATA)"
+        "(training/data/natural in the repository, or set LIPSTREAM_NATURAL_DATA)"
     )
     utts = corpus.load_natural()
     assert len(utts) == 84

@@ -1,4 +1,4 @@
-"""The truth table (bench/data/phones.json): Fig. 17 of Loh & Shaharuddin (docs/METHOD.md)
+"""The truth table (training/data/phones.json): Fig. 17 of Loh & Shaharuddin (docs/METHOD.md)
 per language, and every label that an engine or a data set of this project emits is mapped."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import harness
-from bench import corpus, phones, training_data
+from training import corpus, phones, speech
 
 FESTIVAL_TIMEOUT_S = 120.0
 
@@ -61,7 +61,7 @@ def test_strict_schemes_take_no_inventory_key_verbatim() -> None:
 
 def _festival_phone_sets() -> dict[str, list[str]]:
     """{festival voice: its phone set's phone names}, asked from festival itself."""
-    voices = [v for v in training_data.VOICES if v.engine == "festival"]
+    voices = [v for v in speech.VOICES if v.engine == "festival"]
     lines = []
     for v in voices:
         lines += [
@@ -89,9 +89,9 @@ def _festival_phone_sets() -> dict[str, list[str]]:
 
 def test_every_festival_phone_is_mapped() -> None:
     sets = _festival_phone_sets()
-    for v in training_data.VOICES:
+    for v in speech.VOICES:
         if v.engine == "festival":
-            bad = [p for p in sets[v.name] if training_data.unknown_labels([(0, 1, p)], v.scheme)]
+            bad = [p for p in sets[v.name] if speech.unknown_labels([(0, 1, p)], v.scheme)]
             assert not bad, (v.name, v.scheme, bad)
             assert len(sets[v.name]) >= 30, v.name
 
@@ -99,21 +99,21 @@ def test_every_festival_phone_is_mapped() -> None:
 def test_every_espeak_and_flite_label_of_the_texts_is_mapped() -> None:
     """Every sentence (training and benchmark) read by one voice per engine and language:
     the labels depend on the language and text, not the variant."""
-    from bench import espeak, flite
+    from training import espeak, flite
 
-    texts = training_data.training_texts()
-    voices = {v.language: v.name.split("+")[0] for v in training_data.ESPEAK_VOICES}
-    assert set(voices) == set(training_data.ESPEAK_LANGUAGES)
+    texts = speech.training_texts()
+    voices = {v.language: v.name.split("+")[0] for v in speech.ESPEAK_VOICES}
+    assert set(voices) == set(speech.ESPEAK_LANGUAGES)
     for lang, voice in voices.items():
         sentences = texts[lang] + list(corpus.SENTENCES.get(lang, ()))
         for text in sentences:
             _, _, ph = corpus.espeak_phones(text, voice)
-            assert not training_data.unknown_labels(ph, f"espeak-{lang}"), (lang, text)
+            assert not speech.unknown_labels(ph, f"espeak-{lang}"), (lang, text)
     assert espeak.synthesize("a", "en-us").sample_rate > 0
     for text in texts["en"] + list(corpus.SENTENCES["en"]):
         for voice in ("kal16", "slt"):
             segs = flite.synthesize(text, voice).segments
-            assert not training_data.unknown_labels([(0, 1, n) for n, _ in segs], "radio")
+            assert not speech.unknown_labels([(0, 1, n) for n, _ in segs], "radio")
 
 
 def test_every_natural_label_is_mapped() -> None:

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import corpus, training_data
 from lipstream.core.params import ALLOWED_RATES
+from training import corpus, speech
 
 #: one voice of each family (and of each festival synthesis method), with a word to say
 WORDS: dict[str, tuple[str, str]] = {
@@ -24,20 +24,20 @@ WORDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _voice(family: str) -> training_data.Voice:
+def _voice(family: str) -> speech.Voice:
     name = WORDS[family][0]
-    (voice,) = [v for v in training_data.VOICES if v.family == family and v.name == name]
+    (voice,) = [v for v in speech.VOICES if v.family == family and v.name == name]
     return voice
 
 
 def test_every_family_has_a_word_test() -> None:
-    assert set(WORDS) == set(training_data.SYNTHETIC_FAMILIES)
+    assert set(WORDS) == set(speech.SYNTHETIC_FAMILIES)
 
 
 @pytest.mark.parametrize("family", sorted(WORDS))
 def test_one_word_per_engine(family: str, tmp_path: Path) -> None:
     voice = _voice(family)
-    (utt,) = training_data.synthesise_voice(voice, [WORDS[family][1]], tmp_path)
+    (utt,) = speech.synthesise_voice(voice, [WORDS[family][1]], tmp_path)
     assert utt.family == family and utt.language == voice.language
     x, sr = utt.read()
     assert sr in ALLOWED_RATES  # the engine takes it as it is
@@ -62,40 +62,40 @@ def test_unknown_label_refuses_the_utterance(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     voice = _voice("flite-cg")
-    (good,) = training_data.synthesise_voice(voice, ["map"], tmp_path)
+    (good,) = speech.synthesise_voice(voice, ["map"], tmp_path)
     meta_path = good.wav.with_suffix(".json")
     meta = json.loads(meta_path.read_text(encoding="utf-8"))
     meta["phones"][1][2] = "XX9"
     meta_path.write_text(json.dumps(meta), encoding="utf-8")
-    assert training_data.synthesise_voice(voice, ["map"], tmp_path) == []
+    assert speech.synthesise_voice(voice, ["map"], tmp_path) == []
     assert "'XX9'" in capsys.readouterr().err
 
 
 def test_cache_is_reused(tmp_path: Path) -> None:
     voice = _voice("festival-diphone")
-    (first,) = training_data.synthesise_voice(voice, ["bob"], tmp_path)
+    (first,) = speech.synthesise_voice(voice, ["bob"], tmp_path)
     stamp = first.wav.stat().st_mtime_ns
     os.utime(first.wav, ns=(stamp - 10**9, stamp - 10**9))
     before = first.wav.stat().st_mtime_ns
-    (again,) = training_data.synthesise_voice(voice, ["bob"], tmp_path)
+    (again,) = speech.synthesise_voice(voice, ["bob"], tmp_path)
     assert again.wav == first.wav and again.wav.stat().st_mtime_ns == before  # not rewritten
     assert again.phones == first.phones
-    (other,) = training_data.synthesise_voice(voice, ["pop"], tmp_path)  # a new text: new entry
+    (other,) = speech.synthesise_voice(voice, ["pop"], tmp_path)  # a new text: new entry
     assert other.wav != first.wav
 
 
 def test_augmented_copies_are_cached_and_reproducible(tmp_path: Path) -> None:
     voice = _voice("flite-diphone")
-    utts = training_data.synthesise_voice(voice, ["bob", "mama", "pop"], tmp_path)
-    a = [training_data.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
-    b = [training_data.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
+    utts = speech.synthesise_voice(voice, ["bob", "mama", "pop"], tmp_path)
+    a = [speech.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
+    b = [speech.augmented_copy(u, 0, 7, utts, tmp_path) for u in utts]
     assert [u.wav for u in a] == [u.wav for u in b]
     assert all(u.id.endswith("-aug0") and u.family == "flite-diphone" for u in a)
     for orig, copy in zip(utts, a, strict=True):
         x, sr = copy.read()
         assert len(copy.phones) == len(orig.phones)
         assert abs(copy.phones[-1].end - len(x) / sr) <= 2.0 / sr
-    c = training_data.augmented_copy(utts[0], 1, 7, utts, tmp_path)
+    c = speech.augmented_copy(utts[0], 1, 7, utts, tmp_path)
     assert c.wav != a[0].wav  # another copy, another chain
 
 
@@ -103,12 +103,12 @@ def test_texts_are_new() -> None:
     """No training sentence is a benchmark sentence or a natural recording's text."""
     bench_texts = {t for _, _, _, t, _ in corpus.synthetic_specs()}
     natural = {u.text.strip().lower() for u in corpus.load_natural() if u.text}
-    for lang, texts in training_data.training_texts().items():
+    for lang, texts in speech.training_texts().items():
         assert len(set(texts)) == len(texts), lang
         for t in texts:
             assert t not in bench_texts and t.strip().lower() not in natural, (lang, t)
-    voice_langs = {v.language for v in training_data.VOICES}
-    assert voice_langs == set(training_data.training_texts())
+    voice_langs = {v.language for v in speech.VOICES}
+    assert voice_langs == set(speech.training_texts())
 
 
 def test_natural_recordings_carry_their_speaker_group() -> None:
@@ -118,17 +118,17 @@ def test_natural_recordings_carry_their_speaker_group() -> None:
 
 
 def test_no_mbrola_voice() -> None:
-    for v in training_data.VOICES:
+    for v in speech.VOICES:
         assert "mbrola" not in v.name.lower() and not v.name.startswith("mb-"), v
     with pytest.raises(ValueError, match="MBROLA"):
-        training_data.synthesise_voice(
-            training_data.Voice("espeak", "mb-en1", "espeak", "en", "male", "espeak-en"), ["bob"]
+        speech.synthesise_voice(
+            speech.Voice("espeak", "mb-en1", "espeak", "en", "male", "espeak-en"), ["bob"]
         )
 
 
 def test_unknown_family_is_named() -> None:
     with pytest.raises(ValueError, match="festival-mbrola"):
-        training_data.load_training(families=["festival-mbrola"])
+        speech.load_training(families=["festival-mbrola"])
 
 
 def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
@@ -136,7 +136,7 @@ def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
     (zeros or a near-silent decay) is given to the stop, not left in the vowel before."""
     voice = _voice("espeak")
     text = "a papa, a tapa."
-    (utt,) = training_data.synthesise_voice(voice, [text], tmp_path)
+    (utt,) = speech.synthesise_voice(voice, [text], tmp_path)
     x, sr = utt.read()
     raw = corpus.espeak_phones(text, voice.name)[2]
     assert [lab for _, _, lab in raw] == [p.label for p in utt.phones]
@@ -162,18 +162,18 @@ def test_espeak_stop_closures_belong_to_the_stop(tmp_path: Path) -> None:
 
 
 def test_load_training_reuses_its_cache(tmp_path: Path) -> None:
-    utts = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
-    texts = training_data.training_texts()["en"]
+    utts = speech.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    texts = speech.training_texts()["en"]
     assert len(utts) == 3 * len(texts)  # awb, rms, slt
     assert {u.family for u in utts} == {"flite-cg"} and {u.gender for u in utts} == {
         "male",
         "female",
     }
     stamps = {u.wav: u.wav.stat().st_mtime_ns for u in utts}
-    again = training_data.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
+    again = speech.load_training(families=["flite-cg"], languages=["en"], root=tmp_path)
     assert [u.id for u in again] == [u.id for u in utts]
     assert {u.wav: u.wav.stat().st_mtime_ns for u in again} == stamps
-    natural = training_data.load_training(families=["natural"], languages=["ja"], root=tmp_path)
+    natural = speech.load_training(families=["natural"], languages=["ja"], root=tmp_path)
     assert natural and all(u.source == "natural" and u.language == "ja" for u in natural)
 
 
@@ -197,8 +197,8 @@ def test_closures_sit_inside_their_p(tmp_path: Path) -> None:
     between vowels lies inside the p phone (espeak's raw events put it in the vowel)."""
     utts = []
     for family in ("espeak", "festival-diphone", "flite-cg"):
-        utts += training_data.synthesise_voice(_voice(family), ["a papa, a happy puppy"], tmp_path)
-    table = training_data.closure_alignment(utts)
+        utts += speech.synthesise_voice(_voice(family), ["a papa, a happy puppy"], tmp_path)
+    table = speech.closure_alignment(utts)
     assert set(table) == {"espeak", "festival-diphone", "flite-cg"}
     for fam, (n, _dur, start, end) in table.items():
         assert n >= 2 and start >= -0.003 and end <= 0.0, (fam, table[fam])

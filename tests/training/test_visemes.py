@@ -1,4 +1,4 @@
-"""The viseme model's training, end to end on a tiny set, and its leave-one-source-out folds."""
+"""The viseme model's training, end to end on a tiny set; its inputs are the served ones."""
 
 from __future__ import annotations
 
@@ -9,13 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bench.train_visemes import Features, class_weights, cue_statistics, train, train_experts
-from tests.harness import deadline, run
 
-from bench import visemes as bv
 from lipstream.core.analyze import analyze_samples
-from lipstream.core.params import Params
-from lipstream.core.visemes import CLASSES, N_CUES, VisemeModel, VisemeStage
+from lipstream.core.visemes import CLASSES, N_CUES, VisemeModel
+from tests.harness import deadline, run
+from training.engine import run_engine
+from training.visemes import Features, class_weights, cue_statistics, train_experts
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -28,7 +27,7 @@ def test_tiny_training_run_end_to_end(
     out = tmp_path / "model.json"
     env = {**os.environ, "PYTHONPATH": str(REPO / "service") + os.pathsep + str(REPO)}
     done = run(
-        [sys.executable, "-m", "bench.train_visemes", "--tiny", "--out", str(out)],
+        [sys.executable, "-m", "training.visemes", "--tiny", "--out", str(out)],
         cwd=REPO,
         env=env,
         timeout=deadline(240),
@@ -37,7 +36,7 @@ def test_tiny_training_run_end_to_end(
     assert done.returncode == 0, done.stderr
     doc = json.loads(out.read_text())
     meta = doc["meta"]
-    assert meta["trained_by"] == "python -m bench.train_visemes"
+    assert meta["trained_by"] == "python -m training.visemes"
     assert len(meta["git_commit"]) >= 40 and len(meta["engine_digest"]) == 16
     assert meta["data"]["families"] == ["flite-cg", "praatio-mary"]
     assert meta["data"]["frames"] > 100 and meta["settings"]["hidden"] > 0
@@ -81,8 +80,8 @@ def _features(n: int, family: list[str], voice: list[str], rng: np.random.Genera
 def test_training_inputs_are_the_stage_inputs(natural_speech: tuple[np.ndarray, int]) -> None:
     """What the model is trained on is what VisemeStage gives it when serving: the cues
     of an utterance through CueNorm and the context stacking, frame for frame."""
-    from bench.corpus import load_natural
-    from bench.train_visemes import _Recorder, extract
+    from training.corpus import load_natural
+    from training.visemes import _Recorder, extract
 
     utt = next(u for u in load_natural() if u.family == "praatio-mary")
     f = extract([utt])
@@ -90,11 +89,8 @@ def test_training_inputs_are_the_stage_inputs(natural_speech: tuple[np.ndarray, 
     rec = _Recorder()
     rec.cue_mean, rec.cue_var = mean, var
 
-    def make(p: Params, la: int | None) -> VisemeStage:
-        return VisemeStage(p, la, model=rec)  # type: ignore[arg-type]
-
     x, sr = utt.read()
-    frames = bv.run_engine(x, sr, make_stage=make, chunk=1234)
+    frames = run_engine(x, sr, viseme_model=rec, chunk=1234)  # type: ignore[arg-type]
     served = np.array(rec.inputs)
     assert len(frames) == len(served) == len(f.y)
     np.testing.assert_allclose(f.inputs(mean, var), served, rtol=0, atol=1e-12)
@@ -102,36 +98,7 @@ def test_training_inputs_are_the_stage_inputs(natural_speech: tuple[np.ndarray, 
     assert not np.allclose(served[:, :N_CUES], f.raw[:, :N_CUES])
 
 
-def test_loso_holds_out_the_family_and_its_shared_speakers(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """Each fold trains without the held-out family and without any voice recorded by the
-    same speaker (flite's kal is festival's kal diphone database)."""
-    rng = np.random.default_rng(0)
-    fam = ["festival-diphone"] * 40 + ["flite-diphone"] * 40 + ["espeak"] * 40
-    voice = ["festival:kal_diphone"] * 40 + ["flite:kal"] * 40 + ["espeak:en+m2"] * 40
-    feats = _features(120, fam, voice, rng)
-    calls = []
-
-    def fake_train(f: Features, **kw: object) -> VisemeModel:
-        calls.append(len(f.y))
-        return train(f, hidden=4, epochs=2)
-
-    import bench.train_visemes as tv
-
-    monkeypatch.setattr(tv, "train", fake_train)
-    folds = bv.loso(feats, set())
-    assert set(folds) == {"festival-diphone", "flite-diphone", "espeak"}
-    # holding out either kal family leaves only espeak to train on; holding out espeak
-    # leaves both kal families
-    assert sorted(calls) == [40, 40, 80]
-    for name in folds:
-        assert sum(sum(r.values()) for r in folds[name].values()) == 40
-
-
-def test_grouped_accuracy_and_class_weights() -> None:
-    conf = {"spread": {"strongly_spread": 3, "neutral": 1}, "closed": {"silent": 2}}
-    assert bv.grouped_accuracy(conf) == 5 / 6
+def test_class_weights() -> None:
     y = np.array([0] * 90 + [1] * 10)
     w = class_weights(y, 0.5)
     assert w[1] > w[0] and abs(float(np.mean(w[y])) - 1.0) < 1e-9
@@ -144,7 +111,7 @@ def test_training_makes_one_expert_per_family_and_one_for_natural(
     natural recordings (every speaker group together) get an expert of their own; a
     family below MIN_EXPERT_FRAMES gets none.  The served scores are the mean of the
     log-probabilities of the experts that saw each class."""
-    import bench.train_visemes as tv
+    import training.visemes as tv
 
     monkeypatch.setattr(tv, "MIN_EXPERT_FRAMES", 50)
     rng = np.random.default_rng(1)
@@ -178,7 +145,7 @@ def test_the_served_model_is_one_mlp_distilled_from_the_experts(
 ) -> None:
     """train() serves one expert's worth of weights that labels the training frames as the
     product of experts does (nearly always)."""
-    import bench.train_visemes as tv
+    import training.visemes as tv
 
     monkeypatch.setattr(tv, "MIN_EXPERT_FRAMES", 50)
     rng = np.random.default_rng(2)

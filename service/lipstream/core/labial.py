@@ -22,7 +22,7 @@ a microphone is compared with itself, as the viseme cues are; the mean starts at
 training speech's, worth 0.4 s, and forgets in 8 s), kept for the 6 frames before ``t``,
 and the stacked vector (:func:`frame_features`) goes through a logistic regression whose
 weights are data (``lipstream/data/labial_model.json``, trained by ``python -m
-bench.closures train`` on the synthesiser families and natural recordings; MBROLA never).
+training.closures`` on the synthesiser families and natural recordings; MBROLA never).
 
 The key filter uses it twice (``kernels.level_keys``): a frame that starts a run of
 probability ``≥ on`` closes when most of its energy is below 400 Hz (``low_ratio ≥

@@ -82,7 +82,7 @@ import numpy.typing as npt
 from lipstream.core.errors import InvalidInput, LipstreamError
 
 #: The eight lip-shape classes of Loh & Shaharuddin (Fig. 17, columns A–H; docs/METHOD.md)
-#: and ``silent``: the one definition (visemes.CLASSES and bench/phones use it).
+#: and ``silent``: the one definition (visemes.CLASSES and training/phones use it).
 VISEMES: Final[tuple[str, ...]] = (
     "closed",
     "strongly_spread",

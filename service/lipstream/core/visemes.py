@@ -28,7 +28,7 @@ The normalised cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (off
 frame ``t`` and classified by a small product of experts (:class:`VisemeModel`: tiny
 one-hidden-layer MLPs, one per synthesiser family, one on the natural recordings, one on
 all of them, whose log-probabilities are averaged; weights in
-``lipstream/data/viseme_model.json``, trained by ``python -m bench.train_visemes``; its
+``lipstream/data/viseme_model.json``, trained by ``python -m training.visemes``; its
 JSON records what each expert was trained on).
 
 Look-ahead and chunk invariance: label(t) uses only frames with index ≤ t + R, where
