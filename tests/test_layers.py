@@ -1,12 +1,17 @@
-"""The layers show in the imports: what a client command loads, and (import-linter) what
-may import what."""
+"""The layers show in the imports: what may import what (import-linter's contracts), and
+what a client command loads."""
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 from harness import deadline
+
+ROOT = Path(__file__).resolve().parents[1]
 
 #: What ``lipstream stream``, ``subscribe``, ``token``, ``healthcheck``, ``vmc`` and the
 #: Python clients load: the parser of every command and the clients, none of the engine
@@ -32,3 +37,27 @@ def test_the_commands_and_the_clients_load_no_engine() -> None:
         check=False,
     )
     assert r.returncode == 0, r.stderr
+
+
+def test_the_import_contracts_hold() -> None:
+    """import-linter's contracts (pyproject.toml, ``[tool.importlinter]``) on this
+    checkout's code: bench → training → lipstream; inside the package the parser, the
+    commands, the file path and the clients, then the core; the core pure; no circles."""
+    path = os.pathsep.join([str(ROOT / "service"), str(ROOT), os.environ.get("PYTHONPATH", "")])
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from importlinter.cli import lint_imports_command as c; sys.exit(c())",
+            "--no-cache",  # nothing written into the checkout
+            "--no-logo",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": path},
+        capture_output=True,
+        text=True,
+        timeout=deadline(120),
+        check=False,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"Contracts: [1-9]\d* kept, 0 broken", r.stdout), r.stdout

@@ -3,28 +3,29 @@
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 import lipstream.core
 
+ROOT = Path(__file__).resolve().parents[2]
+#: What the core may not import: the libraries of import-linter's "core" contract
+#: (pyproject.toml; tests/test_layers.py checks the whole import graph), here named with
+#: the file of each import. Codecs and WebRTC are I/O-layer concerns (server/opus.py,
+#: server/whip.py): the core takes coded audio through an injected decoder and the
+#: session sees PCM.
 FORBIDDEN = {
-    "asyncio",
-    "websockets",
-    "prometheus_client",
-    "redis",
-    "socket",
-    "os",
-    "threading",
-    "jwt",
-    # codecs and WebRTC are I/O-layer concerns (server/opus.py, server/whip.py): the
-    # core takes coded audio through an injected decoder and the session sees PCM
-    "av",
-    "aiortc",
-    "aioice",
+    m
+    for c in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"][
+        "contracts"
+    ]
+    if c["id"] == "core"
+    for m in c["forbidden_modules"]
 }
 
 
 def test_core_imports_are_pure() -> None:
+    assert {"asyncio", "websockets", "os", "av"} <= FORBIDDEN
     root = Path(lipstream.core.__file__).parent
     bad = []
     for path in root.rglob("*.py"):
