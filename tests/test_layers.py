@@ -7,7 +7,10 @@ import os
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
+
+from setuptools import find_packages
 
 from harness import deadline
 
@@ -61,3 +64,12 @@ def test_the_import_contracts_hold() -> None:
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert re.search(r"Contracts: [1-9]\d* kept, 0 broken", r.stdout), r.stdout
+
+
+def test_the_package_ships_neither_training_nor_bench() -> None:
+    """What setuptools packages (pyproject.toml's packages.find) is lipstream alone."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    where = project["tool"]["setuptools"]["packages"]["find"]["where"]
+    shipped = {p for w in where for p in find_packages(str(ROOT / w))}
+    assert "lipstream.core" in shipped
+    assert {p.split(".")[0] for p in shipped} == {"lipstream"}, sorted(shipped)

@@ -439,7 +439,14 @@ def test_build_context_has_what_the_dockerfile_copies() -> None:
     # The ENTRYPOINT's program is the package's console script.
     assert df.exec_form("ENTRYPOINT")[0] in project["project"]["scripts"]
     # Local state stays out of the context.
-    for junk in (".git", "tests", "bench", ".hypothesis", "service/lipstream/__pycache__"):
+    for junk in (
+        ".git",
+        "tests",
+        "bench",
+        "training",
+        ".hypothesis",
+        "service/lipstream/__pycache__",
+    ):
         assert dockerignore_excludes(junk), junk
 
 
