@@ -8,6 +8,7 @@ It moves bytes between sockets and :mod:`lipstream.core`; it keeps no DSP state 
 * :mod:`.broker`    — in-memory and Redis pub/sub fan-out between workers and machines
 * :mod:`.auth`      — HS256 tokens and the Origin allow-list
 * :mod:`.metrics`   — Prometheus metrics on a registry passed in
+* :mod:`.process`   — one server process: its event loop, the warm-up, the app, signals
 * :mod:`.workers`   — ``--workers N`` processes sharing the port (SO_REUSEPORT)
 * :mod:`.commands`  — the ``serve``, ``stream``, ``subscribe``, ``healthcheck`` commands
 """
