@@ -288,8 +288,12 @@ def extract(
         parts.append((raw, lip, y, k, c, s, *tags, form_truth(u, n, fps)))
     if not parts:
         raise ValueError("extract: no utterances")
-    cols = list(zip(*parts, strict=True))
-    return Features(*(np.concatenate(col) for col in cols), fps=fps, lookahead=lookahead)
+    raw, lip, y, k, c, s, utt, family, voice, lang, form = (
+        np.concatenate(col) for col in zip(*parts, strict=True)
+    )
+    return Features(
+        raw, lip, y, k, c, s, utt, family, voice, lang, form, fps=fps, lookahead=lookahead
+    )
 
 
 def form_truth(u: Utterance, n: int, fps: int) -> FloatArray:
@@ -443,7 +447,7 @@ def distil(
     reg = MLPRegressor(**_mlp_settings(hidden, max(epochs, -(-MIN_DISTIL_STEPS // batches)), seed))
     with ignore_warnings(category=ConvergenceWarning):
         reg.fit(z.astype(np.float32), target)
-    seen = np.asarray(teacher.seen).any(axis=0)
+    seen = np.asarray(np.asarray(teacher.seen).any(axis=0), dtype=bool)  # (9,)
     b2 = np.where(seen, reg.intercepts_[1], -30.0)  # a class never seen stays unlikely
     student = VisemeModel(
         teacher.mean,
