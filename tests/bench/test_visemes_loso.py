@@ -7,7 +7,7 @@ import pytest
 
 from bench import visemes as bv
 from lipstream.core.visemes import VisemeModel
-from tests.training.test_visemes import _features
+from tests.training.test_train_visemes import _features
 from training.visemes import Features, train
 
 
