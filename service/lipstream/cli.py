@@ -3,8 +3,13 @@
 Sub-commands register themselves here; each one's work lives in the module named
 next to it, so this file stays a thin argument parser:
 
-* ``analyze``   — :mod:`lipstream.analyze_cmd` (file → JSON / export formats)
+* ``analyze``   — :mod:`lipstream.analyze_cmd` (file → JSON / export formats; the file
+  path itself is :mod:`lipstream.files`)
 * ``serve``, ``stream``, ``subscribe``, ``healthcheck`` — :mod:`lipstream.server.commands`
+* ``vmc`` — :mod:`lipstream.vmc`
+
+Building the parser loads no engine (each command imports what it runs when it runs), so
+the client commands do not wait for the engine's compiled stages (``tests/test_layers.py``).
 
 Exit codes: 0 success, 2 bad input or usage (one clear line on stderr), 1 other failure.
 A reader that closes the output pipe early (``lipstream analyze a.wav | head -1``) ends
@@ -16,7 +21,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 from lipstream import __version__
 
@@ -47,31 +52,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     vmc.register(sub)
     return parser
-
-
-def write_output(path: str | None, chunks: Iterable[bytes], command: str) -> int:
-    """Write ``chunks`` to the file ``path`` (``-o``), or to stdout; the exit code.
-
-    A path that cannot be opened for writing is bad input (one line naming it, 2); a
-    write that fails later (a full disk) is 1. A closed stdout pipe raises
-    BrokenPipeError, which :func:`main` ends quietly."""
-    if not path:
-        sys.stdout.flush()
-        sys.stdout.buffer.writelines(chunks)
-        sys.stdout.buffer.flush()
-        return 0
-    try:
-        fh = open(path, "wb")  # noqa: SIM115 (closed below, apart from the open's errors)
-    except OSError as exc:
-        print(f"lipstream {command}: -o {path}: cannot write ({exc.strerror})", file=sys.stderr)
-        return 2
-    try:
-        with fh:
-            fh.writelines(chunks)
-    except OSError as exc:
-        print(f"lipstream {command}: -o {path}: write failed ({exc.strerror})", file=sys.stderr)
-        return 1
-    return 0
 
 
 def _silence_stdout() -> None:
