@@ -24,13 +24,19 @@ import numpy as np
 
 from lipstream.core.frames import Frame
 from lipstream.core.params import Params
-from lipstream.core.protocol import SAMPLE_WIDTH, SessionLike, Start, default_session_factory
+from lipstream.core.protocol import (
+    SAMPLE_WIDTH,
+    SessionLike,
+    Start,
+    StreamSettings,
+    default_session_factory,
+)
 
 
 @functools.cache
 def _template(sample_rate: int, fps: int) -> tuple[int, float, tuple[tuple[str, Any], ...]]:
     """(key, lip height, extra outputs) of a real open-vowel frame at these settings."""
-    s = default_session_factory(Start(sample_rate=sample_rate, fps=fps))
+    s = default_session_factory(Start(sample_rate, settings=StreamSettings(fps=fps)))
     t = np.arange(sample_rate // 2) / sample_rate
     x = 0.4 * np.sin(2 * np.pi * 150 * t) + 0.3 * np.sin(2 * np.pi * 700 * t)
     frames = s.push((x * 20000).astype("<i2").tobytes()) + s.flush()

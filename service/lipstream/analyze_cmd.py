@@ -30,7 +30,7 @@ from lipstream.core.params import (
     TOP_LEVEL_PARAMS,
     TUNING_PARAMS,
 )
-from lipstream.core.protocol import parse_tuning_value
+from lipstream.core.settings import StreamSettings, parse_tuning_value
 
 #: ``--filter``, for ``analyze`` and ``stream``.
 FILTER_HELP = (
@@ -67,42 +67,10 @@ def register(sub: Any) -> None:
     )
     a.add_argument("audio", help="WAV file (mono or stereo, PCM or float)")
     a.add_argument("-o", "--output", help="output file (default: stdout)")
-    a.add_argument(
-        "--fps",
-        type=int,
-        default=DEFAULT_FPS,
-        help=f"frames per second, one of {ALLOWED_FPS} (default {DEFAULT_FPS})",
-    )
-    a.add_argument(
-        "--lookahead-ms",
-        type=float,
-        default=None,
-        help="look-ahead of the streaming filter in ms "
-        f"(default {DEFAULT_LOOKAHEAD_MS:g}: one frame at 24 fps)",
-    )
-    a.add_argument(
-        "--gender",
-        default="auto",
-        choices=GENDERS,
-        help="speaker's formant range: auto (from pitch, default), male or female",
-    )
-    mode = a.add_mutually_exclusive_group()
-    mode.add_argument("--offline", action="store_true", help="= --filter offline")
-    mode.add_argument("--reference", action="store_true", help="= --filter reference")
-    # The spelling of `lipstream stream` and of /v1/analyze?filter=; --offline and
-    # --reference stay (a contract). Exclusive with them, so they cannot disagree.
-    mode.add_argument(
-        "--filter",
-        choices=FILTERS,
-        default=None,
-        help=FILTER_HELP,
-    )
-    a.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="tuning parameter, e.g. --set tau1=0.02 --set smoothing=9 (repeatable)",
+    add_settings_options(
+        a,
+        set_help="tuning parameter, e.g. --set tau1=0.02 --set smoothing=9 (repeatable)",
+        outputs_help="frame fields of json and csv",
     )
     a.add_argument(
         "--format",
@@ -110,12 +78,6 @@ def register(sub: Any) -> None:
         choices=FORMATS,
         help="output format: the analyze JSON, Rhubarb TSV/JSON/XML, Moho .dat, "
         "After Effects .jsx or CSV (default: %(default)s)",
-    )
-    a.add_argument(
-        "--outputs",
-        default=",".join(sets.OUTPUTS),
-        metavar="NAME,...",
-        help=f"frame fields of json and csv, from {','.join(sets.OUTPUTS)} (default: all)",
     )
     a.add_argument(
         "--preston-blair",
@@ -159,7 +121,49 @@ def parse_setting(text: str) -> tuple[str, Any]:
     return name, parse_tuning_value(value)
 
 
-def run(args: argparse.Namespace) -> int:
+def add_settings_options(p: argparse.ArgumentParser, *, set_help: str, outputs_help: str) -> None:
+    """The options of :class:`~lipstream.core.settings.StreamSettings`, one per field
+    (``--fps``, ``--gender``, ``--filter`` with its aliases ``--offline`` and
+    ``--reference``, ``--lookahead-ms``, ``--outputs``, ``--set NAME=VALUE`` for the
+    tuning), for ``lipstream analyze`` and ``lipstream stream``; read back by
+    :func:`settings_from_args`."""
+    p.add_argument(
+        "--fps",
+        type=int,
+        default=DEFAULT_FPS,
+        help=f"frames per second, one of {ALLOWED_FPS} (default {DEFAULT_FPS})",
+    )
+    p.add_argument(
+        "--lookahead-ms",
+        type=float,
+        default=None,
+        help="look-ahead of the streaming filter in ms "
+        f"(default {DEFAULT_LOOKAHEAD_MS:g}: one frame at 24 fps)",
+    )
+    p.add_argument(
+        "--gender",
+        default="auto",
+        choices=GENDERS,
+        help="speaker's formant range: auto (from pitch, default), male or female",
+    )
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--offline", action="store_true", help="= --filter offline")
+    mode.add_argument("--reference", action="store_true", help="= --filter reference")
+    # The spelling of /v1/analyze?filter= and start.filter; --offline and --reference
+    # stay (a contract). Exclusive with them, so they cannot disagree.
+    mode.add_argument("--filter", choices=FILTERS, default=None, help=FILTER_HELP)
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=set_help)
+    p.add_argument(
+        "--outputs",
+        default=",".join(sets.OUTPUTS),
+        metavar="NAME,...",
+        help=f"{outputs_help}, from {','.join(sets.OUTPUTS)} (default: all)",
+    )
+
+
+def settings_from_args(args: argparse.Namespace) -> StreamSettings:
+    """The settings that :func:`add_settings_options`' options name; InvalidInput for a
+    bad ``--set`` or ``--outputs`` (the values are checked where the engine runs)."""
     filt = (
         args.filter
         if args.filter is not None
@@ -169,19 +173,23 @@ def run(args: argparse.Namespace) -> int:
         if args.reference
         else "streaming"
     )
+    return StreamSettings(
+        fps=args.fps,
+        gender=args.gender,
+        filter=filt,
+        lookahead_ms=args.lookahead_ms,
+        outputs=tuple(o.strip() for o in args.outputs.split(",") if o.strip()),
+        tuning=dict(parse_setting(s) for s in args.set),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
     from lipstream.files import analysis_chunks
 
     try:
-        tuning = dict(parse_setting(s) for s in args.set)
-        outputs = sets.parse_outputs(args.outputs.split(","))
         data = analysis_chunks(
             args.audio,
-            fps=args.fps,
-            gender=args.gender,
-            filter=filt,
-            lookahead_ms=args.lookahead_ms,
-            outputs=outputs,
-            tuning=tuning,
+            settings_from_args(args),
             format=args.format,
             preston_blair=args.preston_blair,
         )

@@ -45,7 +45,7 @@ from lipstream.core.protocol import (
     decode_server,
     encode_json,
 )
-from lipstream.core.settings import SessionConfig
+from lipstream.core.settings import StreamSettings
 from lipstream.wavfile import read_wav
 
 #: Default audio per message: 100 ms at 16 kHz.
@@ -133,15 +133,7 @@ class StreamResult:
 
     def analyze_json(self) -> dict[str, Any]:
         """The ``lipstream analyze`` JSON of this stream (identical for the same settings)."""
-        params = SessionConfig(
-            sample_rate=self.start.sample_rate,
-            encoding=self.start.encoding,
-            fps=self.start.fps,
-            lookahead_ms=self.start.lookahead_ms,
-            gender=self.start.gender,
-            filter=self.start.filter,
-            tuning=dict(self.start.tuning),
-        ).params
+        params = self.start.settings.params(self.start.sample_rate)
         doc = AnalysisResult([], params, self.started.latency_ms, self.n_samples).to_json()
         doc["frames"] = [m.frame_dict() for m in self.frames]
         return doc
@@ -166,6 +158,7 @@ async def stream_samples(
     url: str,
     samples: npt.NDArray[np.generic],
     sample_rate: int,
+    settings: StreamSettings | None = None,
     *,
     fps: int = DEFAULT_FPS,
     gender: str = "auto",
@@ -181,7 +174,8 @@ async def stream_samples(
     token: str | None = None,
     open_timeout: float = 10.0,
 ) -> StreamResult:
-    """Publish mono ``samples`` (see :func:`to_wire`) and collect every frame.
+    """Publish mono ``samples`` (see :func:`to_wire`) with ``settings`` (or the settings'
+    fields as keywords: ``fps=``, ``tuning=``, ...) and collect every frame.
 
     Sends and receives concurrently (a client that only reads at the end would stall
     the server's sends and thus its own). With ``realtime`` the chunks are paced at
@@ -195,18 +189,16 @@ async def stream_samples(
     if chunk_samples < 1:
         raise ValueError(f"chunk_samples={chunk_samples!r} must be >= 1")
     encoding, pcm = to_wire(samples)
-    start = Start(
-        sample_rate=sample_rate,
-        encoding=encoding,
-        fps=fps,
-        lookahead_ms=lookahead_ms,
-        gender=gender,
-        filter=filter,
-        outputs=tuple(outputs),
-        format=format,
-        tuning=dict(tuning or {}),
-        mouths=mouths,
-    )
+    if settings is None:
+        settings = StreamSettings(
+            fps=fps,
+            gender=gender,
+            filter=filter,
+            lookahead_ms=lookahead_ms,
+            outputs=tuple(outputs),
+            tuning=dict(tuning or {}),
+        )
+    start = Start(sample_rate, encoding, settings, format=format, mouths=mouths)
     width = 2 if start.encoding == "s16le" else 4
     step = chunk_samples * width
     async with await _connect(

@@ -22,7 +22,7 @@ import dataclasses
 import itertools
 import json
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from lipstream.core import sets
@@ -38,9 +38,9 @@ from lipstream.core.export import (
 from lipstream.core.export.table import csv_body, csv_columns, csv_header, flatten
 from lipstream.core.export.timeline import frames_inside, timeline
 from lipstream.core.frames import AnalysisResult, Frame, FrameTrack
-from lipstream.core.params import ALLOWED_RATES, DEFAULT_FPS
+from lipstream.core.params import ALLOWED_RATES
 from lipstream.core.session import Session
-from lipstream.core.settings import SessionConfig
+from lipstream.core.settings import SessionConfig, StreamSettings
 from lipstream.wavfile import Resampler, WavReader, nearest_rate, read_blocks
 
 #: Frames enriched and encoded at a time when the analyze JSON or the CSV is written.
@@ -81,31 +81,29 @@ class FileAnalysis:
     def __init__(
         self,
         name: str,
+        settings: StreamSettings | None = None,
         *,
-        fps: int = DEFAULT_FPS,
-        gender: str = "auto",
-        filter: str = "streaming",
-        lookahead_ms: float | None = None,
-        outputs: frozenset[str] = sets.DEFAULT_OUTPUTS,
-        tuning: Mapping[str, Any] | None = None,
         format: str = DEFAULT_FORMAT,
+        **setting_fields: Any,
     ) -> None:
+        """``settings``, or their fields as keywords (``fps=30, tuning={...}``)."""
+        if settings is None:
+            settings = StreamSettings(**setting_fields)
+        elif setting_fields:
+            raise TypeError(f"settings and {sorted(setting_fields)} both given")
         self.name = name
         self.format = check_format(format)
-        self.outputs = sets.parse_outputs(outputs)
+        self.settings = settings
+        self.outputs = settings.output_set
         wanted = self.outputs if format in TABULAR else frozenset(sets.OUTPUTS)
         # key and lip height, and what the other sets are made from: the class and the form
         kept = sets.FRAME_OUTPUTS | (
             {"viseme", "mouth_form"} if wanted - sets.FRAME_OUTPUTS else set()
         )
-        self._settings: dict[str, Any] = {
-            "fps": fps,
-            "gender": gender,
-            "filter": filter,
-            "lookahead_ms": lookahead_ms,
-            "tuning": dict(tuning or {}),
-            "outputs": frozenset(kept),
-        }
+        #: what the engine computes: the rest is derived when the output is written
+        self._engine = dataclasses.replace(
+            settings, outputs=tuple(o for o in sets.OUTPUTS if o in kept)
+        )
         self._config(16000)  # every setting but the rate, checked before the audio
         self.reader = WavReader(name)
         self.session: Session | None = None
@@ -120,7 +118,7 @@ class FileAnalysis:
         return MEDIA_TYPES[self.format]
 
     def _config(self, rate: int) -> SessionConfig:
-        return SessionConfig(sample_rate=rate, encoding="f32le", **self._settings)
+        return SessionConfig(rate, "f32le", self._engine)
 
     @property
     def samples(self) -> int:
@@ -251,12 +249,19 @@ class FileAnalysis:
         return b"".join(self.chunks(result, sound_file, preston_blair)), self.media_type
 
 
-def analysis_chunks(path: str, *, preston_blair: bool = False, **settings: Any) -> Iterator[bytes]:
-    """The export of the WAV file at ``path`` in pieces (settings: :class:`FileAnalysis`'s).
+def analysis_chunks(
+    path: str,
+    settings: StreamSettings | None = None,
+    *,
+    preston_blair: bool = False,
+    **kw: Any,
+) -> Iterator[bytes]:
+    """The export of the WAV file at ``path`` in pieces (settings, format and keywords:
+    :class:`FileAnalysis`'s).
 
     The file is analysed, and the first piece made (so settings errors raise), before
     this returns."""
-    fa = FileAnalysis(path, **settings)
+    fa = FileAnalysis(path, settings, **kw)
     for block in read_blocks(path):
         fa.push(block)
     # Rhubarb's soundFile is the absolute path
@@ -265,6 +270,12 @@ def analysis_chunks(path: str, *, preston_blair: bool = False, **settings: Any) 
     return itertools.chain([first], chunks)
 
 
-def analyze_file(path: str, *, preston_blair: bool = False, **settings: Any) -> bytes:
-    """The export of the WAV file at ``path``, whole (settings: :class:`FileAnalysis`'s)."""
-    return b"".join(analysis_chunks(path, preston_blair=preston_blair, **settings))
+def analyze_file(
+    path: str,
+    settings: StreamSettings | None = None,
+    *,
+    preston_blair: bool = False,
+    **kw: Any,
+) -> bytes:
+    """The export of the WAV file at ``path``, whole (as :func:`analysis_chunks`)."""
+    return b"".join(analysis_chunks(path, settings, preston_blair=preston_blair, **kw))

@@ -13,6 +13,7 @@ import pytest
 
 import lipstream.core.protocol as protocol
 from harness import deadline
+from lipstream.core import settings
 
 #: Every module of the package but the session factory's: none of them may load numba.
 ENGINE_FREE = (
@@ -85,6 +86,17 @@ def test_the_package_re_exports_every_public_name_of_its_modules() -> None:
     defined = {n: m for m in modules for n in _defined(m)}
     assert "PublishProtocol" in defined and "decode_client" in defined
     borrowed = {"ENCODINGS", "SAMPLE_WIDTH"}  # the engine's, from lipstream.core.pcm
-    assert sorted(defined) == sorted(set(protocol.__all__) - borrowed)
+    # the stream settings' own, from lipstream.core.settings (one type for every door)
+    from_settings = {
+        "DEFAULT_OUTPUTS",
+        "OUTPUTS",
+        "TUNING_FIELDS",
+        "StreamSettings",
+        "TuningValue",
+        "parse_tuning_value",
+    }
+    assert sorted(defined) == sorted(set(protocol.__all__) - borrowed - from_settings)
+    for name in from_settings:
+        assert getattr(protocol, name) is getattr(settings, name), name
     for name, module in defined.items():
         assert getattr(protocol, name) is getattr(importlib.import_module(module), name)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -10,34 +11,37 @@ import numpy.typing as npt
 from lipstream.core.frames import AnalysisResult
 from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.session import Session
-from lipstream.core.settings import SessionConfig
+from lipstream.core.settings import DEFAULT_OUTPUTS, SessionConfig, StreamSettings
 
 
 def analyze_samples(
     samples: npt.NDArray[np.generic],
     sample_rate: int,
+    settings: StreamSettings | None = None,
     *,
     fps: int = DEFAULT_FPS,
     gender: str = "auto",
     filter: str = "streaming",
     lookahead_ms: float | None = None,
-    outputs: frozenset[str] | None = None,
+    outputs: Iterable[str] = DEFAULT_OUTPUTS,
     **tuning: Any,
 ) -> AnalysisResult:
-    """Analyse a whole mono signal (int16, or float in [-1, 1]).
+    """Analyse a whole mono signal (int16, or float in [-1, 1]) with ``settings``, or
+    with the settings' fields given as keywords (the tuning names among them:
+    ``analyze_samples(x, sr, fps=30, tau1=0.02)``).
 
     ``outputs``: per-frame fields beyond key and lip height (default: all of
     :data:`lipstream.core.sets.OUTPUTS`)."""
-    cfg = SessionConfig(
-        sample_rate=sample_rate,
-        encoding="f32le",
-        fps=fps,
-        lookahead_ms=lookahead_ms,
-        gender=gender,
-        filter=filter,
-        tuning=tuning,
-        **({} if outputs is None else {"outputs": outputs}),
-    )
+    if settings is None:
+        settings = StreamSettings(
+            fps=fps,
+            gender=gender,
+            filter=filter,
+            lookahead_ms=lookahead_ms,
+            outputs=tuple(outputs),
+            tuning=tuning,
+        )
+    cfg = SessionConfig(sample_rate, "f32le", settings)
     s = Session(cfg)
     x = np.asarray(samples)
     frames = s.push(x) + s.flush()

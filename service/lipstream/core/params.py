@@ -59,6 +59,9 @@ EMPH_LONG = 9  # Table 2: 9 ≤ l
 EMPH_MID = 6  # Table 2: 6 ≤ l < 9
 EMPH_INSERT = 3  # Table 2: "inserting three frames"
 POISSON_SEED = 0  # the reference filter's sampling is seeded, hence deterministic
+#: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
+#: curve in bench/RESULTS.md ("Streaming vs offline").
+DEFAULT_LOOKAHEAD_MS = 42.0
 
 
 def scale_frames(n_at_24: int, fps: int) -> int:
@@ -83,8 +86,9 @@ class Params:
     fps: int = DEFAULT_FPS
     gender: str = "auto"
     filter: str = "streaming"
-    #: Look-ahead of the streaming filter in ms; ``None`` = the default (see bench).
-    lookahead_ms: float | None = None
+    #: Look-ahead of the streaming filter in ms, a number: a settings' ``None`` ("the
+    #: default") is resolved by :func:`make_params`. Unused by the whole-file filters.
+    lookahead_ms: float = DEFAULT_LOOKAHEAD_MS
 
     # analysis (D1: LPC on a band-limited spectrum at an internal rate; bench/formants)
     lpc_cutoff_hz: float = 5000.0
@@ -121,7 +125,7 @@ class Params:
         the default 42 ms is less than a frame; it is rounded up to one frame, 83 / 67 ms,
         rather than silently becoming the zero-look-ahead mode).  ``lookahead_ms = 0``
         asks for that mode explicitly."""
-        ms = DEFAULT_LOOKAHEAD_MS if self.lookahead_ms is None else self.lookahead_ms
+        ms = self.lookahead_ms
         frames = math.floor(ms * self.fps / 1000.0 + 1e-9)
         return max(1, frames) if ms > 0 else 0
 
@@ -147,10 +151,6 @@ class Params:
         return make_params(**base)
 
 
-#: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
-#: curve in bench/RESULTS.md ("Streaming vs offline").
-DEFAULT_LOOKAHEAD_MS = 42.0
-
 #: The :class:`Params` fields that are settings of their own (``start`` fields, query
 #: parameters and command-line options of their own), hence not tuning.
 TOP_LEVEL_PARAMS: tuple[str, ...] = ("sample_rate", "fps", "gender", "filter", "lookahead_ms")
@@ -163,11 +163,16 @@ TUNING_PARAMS: tuple[str, ...] = tuple(
 
 
 def make_params(**kw: Any) -> Params:
-    """Validated :class:`Params`; raises :class:`InvalidInput` naming the bad value."""
+    """Validated :class:`Params`; raises :class:`InvalidInput` naming the bad value.
+
+    ``lookahead_ms=None`` (a settings' "the default") becomes
+    :data:`DEFAULT_LOOKAHEAD_MS` here, the one place it is resolved."""
     known = {f.name for f in fields(Params)}
     unknown = sorted(set(kw) - known)
     if unknown:
         raise InvalidInput(f"unknown setting(s) {unknown!r}; known: {sorted(known)!r}")
+    if "lookahead_ms" in kw and kw["lookahead_ms"] is None:
+        kw = {**kw, "lookahead_ms": DEFAULT_LOOKAHEAD_MS}
     p = replace(Params(), **kw)
     _check(p)
     if p.lpc_cutoff_hz > p.sample_rate / 2:
@@ -195,9 +200,7 @@ def _check(p: Params) -> None:
         raise InvalidInput(f"filter={p.filter!r} not in {FILTERS}")
     if p.power not in POWER_MODES:
         raise InvalidInput(f"power={p.power!r} not in {POWER_MODES}")
-    if p.lookahead_ms is not None and (
-        not _finite(p.lookahead_ms) or not 0 <= p.lookahead_ms <= 1000
-    ):
+    if not _finite(p.lookahead_ms) or not 0 <= p.lookahead_ms <= 1000:
         raise InvalidInput(f"lookahead_ms={p.lookahead_ms!r} must be a number in 0..1000")
     if not _finite(p.lpc_cutoff_hz) or not 2000 <= p.lpc_cutoff_hz <= 8000:
         raise InvalidInput(f"lpc_cutoff_hz={p.lpc_cutoff_hz!r} must be in 2000..8000")

@@ -17,9 +17,8 @@ import urllib.request
 from typing import Any
 
 from lipstream import config as config_mod
-from lipstream.analyze_cmd import FIELDS_EPILOG, FILTER_HELP
+from lipstream.analyze_cmd import FIELDS_EPILOG, add_settings_options
 from lipstream.core.errors import InvalidInput
-from lipstream.core.params import ALLOWED_FPS, DEFAULT_FPS, DEFAULT_LOOKAHEAD_MS, FILTERS, GENDERS
 from lipstream.server.auth import Role, make_token
 
 log = logging.getLogger("lipstream")
@@ -67,7 +66,12 @@ def register(sub: Any) -> None:
     p.add_argument(
         "-o", "--output", metavar="OUT.json", help="write the JSON here (default stdout)"
     )
-    _analysis_args(p)
+    add_settings_options(
+        p,
+        set_help="tuning parameter sent as start.tuning, e.g. --set tau1=0.02 "
+        "--set smoothing=9 (repeatable; as lipstream analyze --set)",
+        outputs_help="frame fields asked of the server (start.outputs) and written",
+    )
     p.add_argument(
         "--room", help="also publish into this room (subscribers of the room see the frames)"
     )
@@ -149,36 +153,6 @@ def register(sub: Any) -> None:
         "--timeout", type=float, default=3.0, help="seconds to wait for the answer (default 3)"
     )
     p.set_defaults(func=run_healthcheck)
-
-
-def _analysis_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--fps",
-        type=int,
-        default=DEFAULT_FPS,
-        help=f"frames per second, one of {ALLOWED_FPS} (default {DEFAULT_FPS})",
-    )
-    p.add_argument(
-        "--gender",
-        default="auto",
-        choices=GENDERS,
-        help="speaker's formant range: auto (from pitch, default), male or female",
-    )
-    p.add_argument(
-        "--lookahead-ms",
-        type=float,
-        default=None,
-        help=f"look-ahead of the streaming filter in ms (default {DEFAULT_LOOKAHEAD_MS:g})",
-    )
-    p.add_argument("--filter", default="streaming", choices=FILTERS, help=FILTER_HELP)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="tuning parameter sent as start.tuning, e.g. --set tau1=0.02 --set smoothing=9 "
-        "(repeatable; as lipstream analyze --set)",
-    )
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -264,27 +238,23 @@ def run_stream(args: argparse.Namespace) -> int:
         return _fail(f"--chunk-ms={args.chunk_ms!r} must be > 0")
     if (why := _bad_url(args.url)) is not None:
         return _fail(why)
-    from lipstream.analyze_cmd import parse_setting
+    from lipstream.analyze_cmd import settings_from_args
     from lipstream.wavfile import read_wav
 
     try:
-        tuning = dict(parse_setting(s) for s in args.set)
+        settings = settings_from_args(args)
         samples, sr = read_wav(args.audio)
     except InvalidInput as exc:
         return _fail(str(exc))
     if args.whip:
-        return _stream_whip(args, samples, sr, tuning)
+        return _stream_whip(args, samples, sr, settings)
     try:
         result = asyncio.run(
             client.stream_samples(
                 args.url,
                 samples,
                 sr,
-                fps=args.fps,
-                gender=args.gender,
-                filter=args.filter,
-                lookahead_ms=args.lookahead_ms,
-                tuning=tuning,
+                settings,
                 chunk_samples=max(1, round(args.chunk_ms * sr / 1000)),
                 mouths=args.mouths,
                 realtime=args.realtime,
@@ -305,26 +275,19 @@ def run_stream(args: argparse.Namespace) -> int:
     return write_output(args.output, [text.encode("utf-8")], "stream")
 
 
-def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, tuning: dict[str, Any]) -> int:
+def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, settings: Any) -> int:
     """``stream --whip URL``: the file as Opus over WebRTC; the analyze JSON of what came back."""
     from lipstream import client, whip_client
     from lipstream.core.protocol import Start
 
     x48 = whip_client.file_samples(samples, sr)
-    settings: dict[str, str] = {
-        "fps": str(args.fps),
-        "gender": args.gender,
-        "filter": args.filter,
-        **{k: json.dumps(v) if not isinstance(v, str) else v for k, v in tuning.items()},
-    }
-    if args.lookahead_ms is not None:
-        settings["lookahead_ms"] = str(args.lookahead_ms)
+    query = settings.to_query()  # the query /v1/whip reads back as these settings
     if args.room:
-        settings["room"] = args.room
+        query["room"] = args.room
     try:
         result = asyncio.run(
             whip_client.publish(
-                args.whip, x48, bitrate=args.bitrate, settings=settings, token=args.token
+                args.whip, x48, bitrate=args.bitrate, settings=query, token=args.token
             )
         )
     except whip_client.WhipError as exc:
@@ -333,14 +296,8 @@ def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, tuning: dict[s
         return _fail(f"cannot publish to {args.whip}: {exc!r}", 1)
     started = result.started
     assert started is not None and result.ended is not None
-    start = Start(
-        sample_rate=started.sample_rate,
-        fps=started.fps,
-        lookahead_ms=started.lookahead_ms,
-        gender=started.gender,
-        filter=started.filter,
-        tuning=tuning,
-    )
+    # as asked (started.settings' tuning is every value in effect)
+    start = Start(started.sample_rate, settings=settings)
     doc = client.StreamResult(
         start, started, result.frames, result.ended, result.ended.samples
     ).analyze_json()

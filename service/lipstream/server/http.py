@@ -25,10 +25,9 @@ import http
 import json
 import logging
 import mimetypes
-from collections.abc import Awaitable, Callable, Generator, Iterator, Mapping
+from collections.abc import Awaitable, Callable, Generator, Iterator
 from pathlib import Path
 from typing import Any, Final, cast
-from urllib.parse import parse_qs
 
 from websockets.asyncio.server import ServerConnection
 from websockets.datastructures import Headers
@@ -37,16 +36,14 @@ from websockets.http11 import Request, Response, parse_headers, parse_line
 from websockets.protocol import State as WsState
 from websockets.server import ServerProtocol
 
-from lipstream.core import export, sets
+from lipstream.core import export
 from lipstream.core.errors import InvalidInput
 from lipstream.core.frames import AnalysisResult
-from lipstream.core.params import DEFAULT_FPS
-from lipstream.core.protocol import (
+from lipstream.core.settings import (
+    SETTINGS_FIELDS,
     TUNING_FIELDS,
-    ProtocolError,
-    TuningValue,
-    check_tuning,
-    parse_tuning_value,
+    StreamSettings,
+    query_values,
 )
 from lipstream.files import FileAnalysis
 from lipstream.wavfile import BadAudio
@@ -388,82 +385,42 @@ def _exporter(fmt: str) -> Exporter:
 EXPORTERS: dict[str, Exporter] = {fmt: _exporter(fmt) for fmt in export.FORMATS}
 
 
-_ANALYZE_PARAMS: Final = (
-    "fps",
-    "gender",
-    "lookahead_ms",
-    "filter",
-    "format",
-    "outputs",
-    "token",
+#: /v1/analyze's own query parameters, besides the settings'.
+_ANALYZE_OWN: Final = ("format", "token")
+#: Every query parameter /v1/analyze knows: the settings' fields (as in ``start``), its
+#: own, and the tuning names of ``start``, each a parameter of its own.
+_ANALYZE_KNOWN: Final = (
+    *(f for f in SETTINGS_FIELDS if f != "tuning"),
+    *_ANALYZE_OWN,
+    *TUNING_FIELDS,
 )
-#: Every query parameter /v1/analyze knows: its own and the tuning names of ``start``.
-_ANALYZE_KNOWN: Final = _ANALYZE_PARAMS + TUNING_FIELDS
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class AnalyzeQuery:
-    fps: int = DEFAULT_FPS
-    gender: str = "auto"
-    lookahead_ms: float | None = None
-    filter: str = "streaming"
+    #: The stream's settings (``?fps=30&outputs=key,viseme&tau1=0.03``), read as
+    #: ``/v1/whip`` reads them: :meth:`StreamSettings.from_query`.
+    settings: StreamSettings = dataclasses.field(default_factory=StreamSettings)
     format: str = "json"
-    #: Frame fields of the ``json`` and ``csv`` formats (``?outputs=key,viseme``).
-    outputs: frozenset[str] = sets.DEFAULT_OUTPUTS
-    #: Engine settings, as ``start.tuning`` (``?tau1=0.03&smoothing=9``).
-    tuning: Mapping[str, TuningValue] = dataclasses.field(default_factory=dict)
     #: Auth token (``?token=``, for browsers; others send ``Authorization: Bearer``).
     token: str | None = None
+
+    @property
+    def outputs(self) -> frozenset[str]:
+        """Frame fields of the ``json`` and ``csv`` formats (``?outputs=key,viseme``)."""
+        return self.settings.output_set
 
 
 def parse_analyze_query(query: str) -> AnalyzeQuery:
     """Query string → settings; InvalidInput naming the bad parameter or value.
 
-    Tuning values are parsed as ``--set`` values are (numbers, ``true``/``false``, else
-    strings); the engine checks their ranges when the analysis runs.
+    Values are parsed as ``--set`` values are (numbers, ``true``/``false``, else
+    strings); the engine checks them when the analysis is set up.
     """
-    try:
-        qs: Mapping[str, list[str]] = parse_qs(
-            query, keep_blank_values=True, strict_parsing=False, max_num_fields=len(_ANALYZE_KNOWN)
-        )
-    except ValueError:
-        raise InvalidInput("too many query parameters") from None
-    unknown = sorted(set(qs) - set(_ANALYZE_KNOWN))
-    if unknown:
-        raise InvalidInput(f"unknown query parameter(s) {unknown!r}; known: {list(_ANALYZE_KNOWN)}")
-    one: dict[str, str] = {}
-    for k, vs in qs.items():
-        if len(vs) != 1:
-            raise InvalidInput(f"query parameter {k!r} given {len(vs)} times")
-        one[k] = vs[0]
-    q = AnalyzeQuery()
-    if "fps" in one:
-        try:
-            q = dataclasses.replace(q, fps=int(one["fps"]))
-        except ValueError:
-            raise InvalidInput(f"fps={one['fps'][:40]!r} is not an integer") from None
-    if "lookahead_ms" in one:
-        try:
-            q = dataclasses.replace(q, lookahead_ms=float(one["lookahead_ms"]))
-        except ValueError:
-            raise InvalidInput(
-                f"lookahead_ms={one['lookahead_ms'][:40]!r} is not a number"
-            ) from None
-    if "outputs" in one:
-        q = dataclasses.replace(q, outputs=sets.parse_outputs(one["outputs"].split(",")))
-    try:
-        tuning = check_tuning(
-            {k: parse_tuning_value(v) for k, v in one.items() if k in TUNING_FIELDS},
-            what="the query",
-        )
-    except ProtocolError as exc:
-        raise InvalidInput(exc.message) from None
-    q = dataclasses.replace(
-        q,
-        gender=one.get("gender", q.gender),
-        filter=one.get("filter", q.filter),
-        format=one.get("format", q.format),
-        tuning=tuning,
+    one = query_values(query, _ANALYZE_KNOWN)
+    q = AnalyzeQuery(
+        settings=StreamSettings.from_query(one),
+        format=one.get("format", "json"),
         token=one.get("token"),
     )
     if q.format not in EXPORTERS:
@@ -547,12 +504,7 @@ class Analyzer:
         try:
             fa = FileAnalysis(
                 "request body",
-                fps=q.fps,
-                gender=q.gender,
-                filter=q.filter,
-                lookahead_ms=q.lookahead_ms,
-                outputs=q.outputs,
-                tuning=q.tuning,
+                q.settings,
                 # a format plugged in with register_format gets the analyze JSON's frames
                 format=q.format if q.format in export.FORMATS else export.DEFAULT_FORMAT,
             )

@@ -45,7 +45,6 @@ import secrets
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final, Protocol
-from urllib.parse import parse_qs
 
 import av
 from aiortc import MediaStreamTrack, RTCDataChannel, RTCPeerConnection, RTCSessionDescription
@@ -56,6 +55,7 @@ from websockets.asyncio.server import ServerConnection
 from websockets.http11 import Request, Response
 
 from lipstream import rtc
+from lipstream.core.errors import InvalidInput
 from lipstream.core.protocol import (
     OPUS_RATES,
     START_FIELDS,
@@ -72,7 +72,9 @@ from lipstream.core.protocol import (
     encode,
     encode_json,
     parse_tuning_value,
+    settings_fields,
 )
+from lipstream.core.settings import SETTINGS_FIELDS, StreamSettings, query_values
 from lipstream.server import auth, http
 from lipstream.server.interrupt import Reason, Waker
 
@@ -92,6 +94,9 @@ MAX_M_SECTIONS: Final = 3
 #: ``start`` fields a query parameter may set (besides the tuning names, as ``?tau1=``):
 #: all but the message's own, the encoding (Opus, by the offer) and the tuning object.
 START_PARAMS: Final = tuple(f for f in START_FIELDS if f not in ("type", "v", "encoding", "tuning"))
+#: Those of :data:`START_PARAMS` that are not the stream's settings
+#: (:class:`~lipstream.core.settings.StreamSettings`, read by its ``from_query``).
+TRANSPORT_PARAMS: Final = tuple(f for f in START_PARAMS if f not in SETTINGS_FIELDS)
 #: Every query parameter ``POST /v1/whip`` knows.
 QUERY_PARAMS: Final = (*START_PARAMS, "room", "token", *TUNING_FIELDS)
 #: The sample rate of a WHIP session when the query names none: Opus's own.
@@ -133,26 +138,24 @@ def parse_query(query: str) -> WhipQuery:
     strings); ``outputs`` is comma-separated. Whether the values are right is for
     :class:`PublishProtocol` to say, as for a WebSocket ``start``."""
     try:
-        qs = parse_qs(query, keep_blank_values=True, max_num_fields=len(QUERY_PARAMS))
-    except ValueError:
-        raise Refusal(400, "malformed", "too many query parameters") from None
-    unknown = sorted(set(qs) - set(QUERY_PARAMS))
-    if unknown:
-        raise Refusal(
-            400, "malformed", f"unknown query parameter(s) {unknown!r}; known: {list(QUERY_PARAMS)}"
-        )
-    one: dict[str, str] = {}
-    for k, vs in qs.items():
-        if len(vs) != 1:
-            raise Refusal(400, "malformed", f"query parameter {k!r} given {len(vs)} times")
-        one[k] = vs[0]
-    start: dict[str, Any] = {"type": "start", "v": 1, "sample_rate": DEFAULT_RATE}
-    for k in START_PARAMS:
+        one = query_values(query, QUERY_PARAMS)
+    except InvalidInput as exc:
+        raise Refusal(400, "malformed", str(exc)) from None
+    try:
+        settings = StreamSettings.from_query(one)  # as /v1/analyze reads its query
+    except InvalidInput as exc:
+        raise Refusal(400, "bad_settings", str(exc)) from None
+    start: dict[str, Any] = {
+        "type": "start",
+        "v": 1,
+        "sample_rate": DEFAULT_RATE,
+        **settings_fields(settings),
+    }
+    if settings.tuning:
+        start["tuning"] = dict(settings.tuning)
+    for k in TRANSPORT_PARAMS:
         if k in one:
-            start[k] = one[k].split(",") if k == "outputs" else parse_tuning_value(one[k])
-    tuning = {k: parse_tuning_value(v) for k, v in one.items() if k in TUNING_FIELDS}
-    if tuning:
-        start["tuning"] = tuning
+            start[k] = parse_tuning_value(one[k])
     if start["sample_rate"] not in OPUS_RATES:
         raise Refusal(
             400,

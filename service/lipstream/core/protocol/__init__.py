@@ -70,6 +70,7 @@ from lipstream.core.protocol.messages import (
     ServerMessage,
     Start,
     Started,
+    StreamSettings,
     Subscribed,
     TuningValue,
     check_audio,
@@ -78,6 +79,7 @@ from lipstream.core.protocol.messages import (
     close_code,
     parse_tuning_value,
     server_message_from_dict,
+    settings_fields,
     start_from_dict,
 )
 from lipstream.core.protocol.publisher import (
@@ -139,6 +141,7 @@ __all__ = [
     "Start",
     "Started",
     "State",
+    "StreamSettings",
     "Subscribed",
     "TuningValue",
     "WebSocketData",
@@ -156,5 +159,6 @@ __all__ = [
     "encode_msgpack",
     "parse_tuning_value",
     "server_message_from_dict",
+    "settings_fields",
     "start_from_dict",
 ]

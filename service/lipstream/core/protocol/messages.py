@@ -12,7 +12,6 @@ Time is integer samples: every :class:`Mouth` carries the sample position it des
 from __future__ import annotations
 
 import enum
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -20,9 +19,9 @@ from typing import Any, Final, TypeAlias
 
 import numpy as np
 
-from lipstream.core import sets
+from lipstream.core.errors import InvalidInput
 from lipstream.core.frames import Frame
-from lipstream.core.params import DEFAULT_FPS, TOP_LEVEL_PARAMS, TUNING_PARAMS
+from lipstream.core.params import DEFAULT_FPS, TOP_LEVEL_PARAMS
 from lipstream.core.pcm import ENCODINGS, SAMPLE_WIDTH
 from lipstream.core.protocol.errors import (
     CLOSE_CODES,
@@ -31,6 +30,15 @@ from lipstream.core.protocol.errors import (
     ProtocolError,
     echo,
 )
+
+# Re-exported: the settings' own names, spelt here as the protocol always has.
+from lipstream.core.settings import DEFAULT_OUTPUTS as DEFAULT_OUTPUTS
+from lipstream.core.settings import OUTPUTS as OUTPUTS
+from lipstream.core.settings import TUNING_FIELDS as TUNING_FIELDS
+from lipstream.core.settings import StreamSettings as StreamSettings
+from lipstream.core.settings import TuningValue as TuningValue
+from lipstream.core.settings import is_tuning_value as _scalar
+from lipstream.core.settings import parse_tuning_value as parse_tuning_value
 
 #: Protocol version spoken by this module (``v`` in ``start`` and ``started``).
 PROTOCOL_VERSION: Final = 1
@@ -41,18 +49,13 @@ SUPPORTED_VERSIONS: Final[tuple[int, ...]] = (1,)
 MOUTH_FORMATS: Final[tuple[str, ...]] = ("msgpack", "json")
 #: The old name of :data:`MOUTH_FORMATS`, kept while ``server/app.py`` imports it.
 FORMATS: Final = MOUTH_FORMATS
-#: Per-frame outputs a client may ask for; ``frame``, ``sample``, ``time`` are always sent.
-OUTPUTS: Final[tuple[str, ...]] = sets.OUTPUTS
-#: The outputs of a ``start`` that names none: :data:`lipstream.core.sets.DEFAULT_OUTPUTS`
-#: in wire order.
-DEFAULT_OUTPUTS: Final[tuple[str, ...]] = tuple(o for o in OUTPUTS if o in sets.DEFAULT_OUTPUTS)
+# OUTPUTS (per-frame outputs a client may ask for; ``frame``, ``sample``, ``time`` are
+# always sent), DEFAULT_OUTPUTS (those of a ``start`` that names none, in wire order),
+# TUNING_FIELDS, TuningValue and parse_tuning_value are the settings' own
+# (:mod:`lipstream.core.settings`), imported above and exported by the package.
 #: Fields of :class:`~lipstream.core.params.Params` that are top-level ``start`` fields,
 #: hence not tuning (:data:`lipstream.core.params.TOP_LEVEL_PARAMS`).
 _TOP_LEVEL_PARAMS: Final = TOP_LEVEL_PARAMS
-#: Names ``start.tuning`` (and ``POST /v1/analyze`` query parameters) may set
-#: (:data:`lipstream.core.params.TUNING_PARAMS`: every Params field but the top-level
-#: ones, so that a new engine setting is tunable without a protocol change; §Start).
-TUNING_FIELDS: Final[tuple[str, ...]] = TUNING_PARAMS
 #: Compressed encodings ``start.encoding`` may name besides the PCM ones (§Audio): one
 #: packet per binary message, decoded by the I/O layer (the core stays free of codecs).
 CODED_ENCODINGS: Final[tuple[str, ...]] = ("opus",)
@@ -63,8 +66,46 @@ WIRE_ENCODINGS: Final[tuple[str, ...]] = ENCODINGS + CODED_ENCODINGS
 OPUS_RATES: Final[tuple[int, ...]] = (48000, 16000)
 #: Most keys one ``tuning`` object may hold (there are fewer tunable fields than this).
 MAX_TUNING_KEYS: Final = 32
-#: A tuning value: a JSON scalar (the engine checks the type and range of each).
-TuningValue: TypeAlias = bool | int | float | str
+
+
+def settings_fields(s: StreamSettings) -> dict[str, Any]:
+    """The settings' fields of ``start`` and ``started`` but ``tuning`` (sent only when
+    set), in wire order."""
+    return {
+        "fps": s.fps,
+        "lookahead_ms": s.lookahead_ms,
+        "gender": s.gender,
+        "filter": s.filter,
+        "outputs": list(s.outputs),
+    }
+
+
+class _SettingsFields:
+    """The settings' fields read on the message itself (``start.fps`` is
+    ``start.settings.fps``), as they are spelt on the wire."""
+
+    __slots__ = ()
+    settings: StreamSettings
+
+    @property
+    def fps(self) -> int:
+        return self.settings.fps
+
+    @property
+    def lookahead_ms(self) -> float | None:
+        return self.settings.lookahead_ms
+
+    @property
+    def gender(self) -> str:
+        return self.settings.gender
+
+    @property
+    def filter(self) -> str:
+        return self.settings.filter
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        return self.settings.outputs
 
 
 # --- messages ------------------------------------------------------------------------
@@ -72,22 +113,25 @@ TuningValue: TypeAlias = bool | int | float | str
 
 
 @dataclass(frozen=True, slots=True)
-class Start:
-    """Client → server, JSON: open a session (§Start)."""
+class Start(_SettingsFields):
+    """Client → server, JSON: open a session (§Start): the transport (``sample_rate``,
+    ``encoding``), the stream's :class:`~lipstream.core.settings.StreamSettings` (whose
+    fields are ``start`` fields of their own on the wire, and readable here as
+    ``start.fps`` ...), and how frames are sent (``format``, ``mouths``)."""
 
     sample_rate: int
     encoding: str = "s16le"
-    fps: int = DEFAULT_FPS
-    lookahead_ms: float | None = None
-    gender: str = "auto"
-    filter: str = "streaming"
-    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
+    #: fps, gender, filter, lookahead_ms, outputs and ``tuning`` (further engine
+    #: settings, names from :data:`TUNING_FIELDS`), checked by the engine.
+    settings: StreamSettings = field(default_factory=StreamSettings)
     format: str = "msgpack"
-    #: Further engine settings (names from :data:`TUNING_FIELDS`), checked by the engine.
-    tuning: Mapping[str, TuningValue] = field(default_factory=dict)
     #: Send the frames decided by one audio message as one ``mouths`` message (§Mouths).
     mouths: bool = False
     v: int = PROTOCOL_VERSION
+
+    @property
+    def tuning(self) -> Mapping[str, TuningValue]:
+        return self.settings.tuning
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -95,11 +139,7 @@ class Start:
             "v": self.v,
             "sample_rate": self.sample_rate,
             "encoding": self.encoding,
-            "fps": self.fps,
-            "lookahead_ms": self.lookahead_ms,
-            "gender": self.gender,
-            "filter": self.filter,
-            "outputs": list(self.outputs),
+            **settings_fields(self.settings),
             "format": self.format,
         }
         # Only when set, so that a client without tuning speaks to any v1 server.
@@ -129,7 +169,7 @@ ClientMessage: TypeAlias = Start | End | Audio
 
 
 @dataclass(frozen=True, slots=True)
-class Started:
+class Started(_SettingsFields):
     """Server → client, JSON: the session is open; its settings and latency (§Started)."""
 
     session: str
@@ -139,16 +179,13 @@ class Started:
     latency_samples: int | None
     sample_rate: int
     encoding: str
-    fps: int
-    lookahead_ms: float | None
-    gender: str
-    filter: str
-    outputs: tuple[str, ...]
+    #: The settings of the ``start``, echoed (``lookahead_ms`` as asked: ``None`` for the
+    #: default), but for ``tuning``: the engine settings in effect, every
+    #: :data:`TUNING_FIELDS` value, defaults included (empty: not sent, as by servers
+    #: before this field was added; :attr:`tuning` is then ``None``).
+    settings: StreamSettings
     format: str
     room: str | None = None
-    #: The engine settings in effect: every :data:`TUNING_FIELDS` value, defaults included
-    #: (``None``: not sent, as by servers before this field was added).
-    tuning: Mapping[str, TuningValue] | None = None
     #: Index of the server process serving this connection (``None``: not sent).
     worker: int | None = None
     #: ``True`` when frames come as ``mouths`` messages (sent only then).
@@ -157,6 +194,11 @@ class Started:
     #: ``lookahead_ms`` rounded to whole frames, at least one when it is above 0.
     lookahead_frames: int | None = None
     v: int = PROTOCOL_VERSION
+
+    @property
+    def tuning(self) -> Mapping[str, TuningValue] | None:
+        """The engine settings in effect (``None``: not sent)."""
+        return self.settings.tuning or None
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -167,11 +209,7 @@ class Started:
             "latency_samples": self.latency_samples,
             "sample_rate": self.sample_rate,
             "encoding": self.encoding,
-            "fps": self.fps,
-            "lookahead_ms": self.lookahead_ms,
-            "gender": self.gender,
-            "filter": self.filter,
-            "outputs": list(self.outputs),
+            **settings_fields(self.settings),
             "format": self.format,
             "room": self.room,
         }
@@ -394,13 +432,6 @@ START_FIELDS: Final = (
 )
 
 
-def _scalar(v: object) -> bool:
-    """A JSON scalar a tuning value may be: bool, int, finite float or string (not null)."""
-    if isinstance(v, float):
-        return math.isfinite(v)
-    return isinstance(v, (bool, int, str))
-
-
 def check_tuning(obj: object, *, what: str = "start") -> dict[str, TuningValue]:
     """``tuning`` of a ``start`` → a dict; ProtocolError naming the bad key or value.
 
@@ -433,19 +464,6 @@ def check_tuning(obj: object, *, what: str = "start") -> dict[str, TuningValue]:
     return dict(obj)
 
 
-def parse_tuning_value(text: str) -> TuningValue:
-    """Text of a tuning value (a query parameter, ``--set NAME=VALUE``) → its value.
-
-    JSON scalars (``0.03``, ``9``, ``true``) become numbers and booleans; anything else
-    stays the string it is (``eq5``), and the engine names it if it is wrong.
-    """
-    try:
-        v = json.loads(text, parse_constant=lambda name: name)
-    except (ValueError, RecursionError):
-        return text
-    return v if _scalar(v) else text
-
-
 def start_from_dict(d: Mapping[str, Any]) -> Start:
     _check_fields(d, START_FIELDS, "start")
     v = _get(d, "v", "int", what="start")
@@ -466,16 +484,19 @@ def start_from_dict(d: Mapping[str, Any]) -> Start:
             ErrorCode.BAD_SETTINGS,
             f"sample_rate={sample_rate!r} with encoding 'opus' not in {OPUS_RATES}",
         )
-    return Start(
-        sample_rate=sample_rate,
-        encoding=encoding,
+    settings = StreamSettings(
         fps=_get(d, "fps", "int", DEFAULT_FPS, what="start"),
         lookahead_ms=None if la is None else float(la),
         gender=_get(d, "gender", "str", "auto", what="start"),
         filter=_get(d, "filter", "str", "streaming", what="start"),
         outputs=outputs,
-        format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", MOUTH_FORMATS),
         tuning=check_tuning(d["tuning"]) if "tuning" in d else {},
+    )
+    return Start(
+        sample_rate=sample_rate,
+        encoding=encoding,
+        settings=settings,
+        format=_choice(_get(d, "format", "str", "msgpack", what="start"), "format", MOUTH_FORMATS),
         mouths=_get(d, "mouths", "bool", False, what="start"),
         v=v,
     )
@@ -544,20 +565,26 @@ def server_message_from_dict(obj: Any) -> ServerMessage:
                 ErrorCode.UNSUPPORTED_VERSION, f"v={echo(v)} not in {SUPPORTED_VERSIONS}"
             )
         la = _get(obj, "lookahead_ms", "num?", None, what=w)
+        try:
+            settings = StreamSettings(
+                fps=_get(obj, "fps", "int", what=w),
+                lookahead_ms=None if la is None else float(la),
+                gender=_get(obj, "gender", "str", what=w),
+                filter=_get(obj, "filter", "str", what=w),
+                outputs=tuple(_get(obj, "outputs", "strs", what=w)),
+                tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else {},
+            )
+        except InvalidInput as exc:
+            raise ProtocolError(ErrorCode.MALFORMED, f"started {exc}") from None
         return Started(
             session=_get(obj, "session", "str", what=w),
             latency_ms=_opt_float(_get(obj, "latency_ms", "num?", what=w)),
             latency_samples=_get(obj, "latency_samples", "int?", what=w),
             sample_rate=_get(obj, "sample_rate", "int", what=w),
             encoding=_get(obj, "encoding", "str", what=w),
-            fps=_get(obj, "fps", "int", what=w),
-            lookahead_ms=None if la is None else float(la),
-            gender=_get(obj, "gender", "str", what=w),
-            filter=_get(obj, "filter", "str", what=w),
-            outputs=tuple(_get(obj, "outputs", "strs", what=w)),
+            settings=settings,
             format=_get(obj, "format", "str", what=w),
             room=_get(obj, "room", "str?", None, what=w),
-            tuning=_tuning_echo(obj["tuning"]) if "tuning" in obj else None,
             worker=_get(obj, "worker", "int?", None, what=w),
             mouths=_get(obj, "mouths", "bool", False, what=w),
             lookahead_frames=_get(obj, "lookahead_frames", "int?", None, what=w),

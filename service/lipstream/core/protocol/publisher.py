@@ -253,14 +253,12 @@ class PublishProtocol:
                     latency_samples=session.latency_samples,
                     sample_rate=msg.sample_rate,
                     encoding=msg.encoding,
-                    fps=msg.fps,
-                    lookahead_ms=msg.lookahead_ms,
-                    gender=msg.gender,
-                    filter=msg.filter,
-                    outputs=msg.outputs,
+                    # as asked, but the tuning: the one in effect, every value
+                    settings=dataclasses.replace(
+                        msg.settings, tuning=effective_tuning(session.params)
+                    ),
                     format=msg.format,
                     room=self.room,
-                    tuning=effective_tuning(session.params),
                     worker=self.worker,
                     mouths=msg.mouths,
                     lookahead_frames=(

@@ -59,15 +59,5 @@ def default_session_factory(start: Start) -> SessionLike:
     from lipstream.core.session import Session
     from lipstream.core.settings import SessionConfig
 
-    cfg = SessionConfig(
-        sample_rate=start.sample_rate,
-        encoding=start.encoding,
-        fps=start.fps,
-        lookahead_ms=start.lookahead_ms,
-        gender=start.gender,
-        filter=start.filter,
-        tuning=dict(start.tuning),
-        # Only what the client asked for is computed (visemes and the sets cost).
-        outputs=frozenset(start.outputs),
-    )
-    return Session(cfg)
+    # Only what the client asked for is computed (visemes and the sets cost).
+    return Session(SessionConfig(start.sample_rate, start.encoding, start.settings))
