@@ -42,6 +42,7 @@ from lipstream.core.protocol import (
     Started,
     decode_server,
 )
+from lipstream.core.settings import StreamSettings
 
 #: Opus's clock and the packet duration the client sends.
 RATE: Final = 48000
@@ -184,7 +185,7 @@ async def publish(
     samples: npt.NDArray[np.int16],
     *,
     bitrate: int = 32000,
-    settings: dict[str, str] | None = None,
+    settings: StreamSettings | dict[str, str] | None = None,
     token: str | None = None,
     realtime: bool = True,
     timeout: float = 20.0,
@@ -194,7 +195,9 @@ async def publish(
 
     Args:
         url: ``http://host:port/v1/whip``.
-        settings: query parameters (``start``'s names: ``fps``, ``outputs`` …, ``room``).
+        settings: the stream's :class:`~lipstream.core.settings.StreamSettings` (sent as
+            the query ``/v1/whip`` reads back as them), or query parameters themselves
+            (``start``'s names: ``fps``, ``outputs`` …, ``room``).
         timeout: bound of each wait (the answer, the channel, the last frames; the
             packets get their own duration on top).
     """
@@ -236,6 +239,8 @@ async def publish(
     headers = {"Content-Type": "application/sdp"}
     if token:
         headers["Authorization"] = f"Bearer {token}"
+    if isinstance(settings, StreamSettings):
+        settings = settings.to_query()
     target = url + ("?" + urlencode(settings) if settings else "")
     try:
         addrs = ice_addresses(url)

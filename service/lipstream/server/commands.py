@@ -19,6 +19,7 @@ from typing import Any
 from lipstream import config as config_mod
 from lipstream.analyze_cmd import FIELDS_EPILOG, add_settings_options
 from lipstream.core.errors import InvalidInput
+from lipstream.core.settings import StreamSettings
 from lipstream.server.auth import Role, make_token
 
 log = logging.getLogger("lipstream")
@@ -275,7 +276,7 @@ def run_stream(args: argparse.Namespace) -> int:
     return write_output(args.output, [text.encode("utf-8")], "stream")
 
 
-def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, settings: Any) -> int:
+def _stream_whip(args: argparse.Namespace, samples: Any, sr: int, settings: StreamSettings) -> int:
     """``stream --whip URL``: the file as Opus over WebRTC; the analyze JSON of what came back."""
     from lipstream import client, whip_client
     from lipstream.core.protocol import Start
