@@ -182,23 +182,152 @@ def start_server(n: int) -> tuple[subprocess.Popen[bytes], str]:
             time.sleep(0.1)
 
 
-async def _clients(path: str, n: int, base: str, x48: np.ndarray) -> None:
+async def _own_lag(stop: asyncio.Event, period: float = 0.005) -> list[float]:
+    """How late (ms) this process's loop woke a ``period`` timer until ``stop`` (as
+    bench/load.py's generators check themselves)."""
+    late: list[float] = []
+    while not stop.is_set():
+        t = time.monotonic()
+        await asyncio.sleep(period)
+        late.append((time.monotonic() - t - period) * 1000.0)
+    return late
+
+
+async def _clients(path: str, n: int, base: str, x48: np.ndarray) -> dict[str, Any]:
+    """N publishers at once; for WHIP each one's timeline (s from the run's start) and
+    this process's own lag (its event loop; each packet against its schedule)."""
     from lipstream import client, whip_client
 
     ws = base.replace("http://", "ws://")
     x16 = to_16k(x48)
+    results: list[Any] = [None] * n
+    errors: list[str] = []
+    # Encoded once, before the clock starts: encoding in each client blocked this
+    # process's loop for seconds at N = 20 (every client's packets late).
+    packets = whip_client.stream_packets(x48, 32000) if path != "ws-pcm" else None
 
     async def one(i: int) -> None:
         await asyncio.sleep(0.02 * i)  # spread the starts (and their phases) over 20 ms
-        if path == "ws-pcm":
-            await client.stream_samples(ws, x16, 16000, realtime=True)
-        else:
-            rate = "16000" if path == "whip-16k" else "48000"
-            await whip_client.publish(
-                base + "/v1/whip", x48, bitrate=32000, settings={"sample_rate": rate}, timeout=60
-            )
+        try:
+            if path == "ws-pcm":
+                await client.stream_samples(ws, x16, 16000, realtime=True)
+            else:
+                rate = "16000" if path == "whip-16k" else "48000"
+                results[i] = whip_client.WhipResult()
+                await whip_client.publish(
+                    base + "/v1/whip",
+                    x48,
+                    bitrate=32000,
+                    settings={"sample_rate": rate},
+                    timeout=60,
+                    result=results[i],
+                    packets=packets,
+                )
+        except Exception as e:  # reported, not raised: the timeline says where it stuck
+            errors.append(f"client {i}: {type(e).__name__}: {e}")
 
+    t0 = time.monotonic()
+    stop = asyncio.Event()
+    own = asyncio.ensure_future(_own_lag(stop))
     await asyncio.gather(*(one(i) for i in range(n)))
+    stop.set()
+    own_lag = await own
+    out: dict[str, Any] = {
+        "errors": errors,
+        "own_lag_p99_ms": _q(own_lag, 99),
+        "own_lag_max_ms": max(own_lag, default=float("nan")),
+    }
+    done = [r for r in results if r is not None]
+    if done:
+        steps = ("offer", "answer", "connected", "open", "first_packet", "last_packet")
+        steps += ("delete", "deleted", "ended")
+        tl: dict[str, list[float]] = {k: [] for k in (*steps, "last_frame")}
+        lag: list[float] = []
+        for r in done:
+            for k in steps:
+                if k in r.times:
+                    tl[k].append(r.times[k] - t0)
+            lag += [1000.0 * x for x in r.send_lag]
+            if r.arrived:
+                tl["last_frame"].append(r.arrived[-1] - t0)
+        out["timeline_s"] = {
+            k: {"min": min(v), "median": float(np.median(v)), "max": max(v), "n": len(v)}
+            for k, v in tl.items()
+            if v
+        }
+        out["send_lag_p99_ms"] = _q(lag, 99)
+        out["send_lag_max_ms"] = max(lag, default=float("nan"))
+        out["post_s"] = _spread(
+            [r.times["answer"] - r.times["offer"] for r in done if "answer" in r.times]
+        )
+        out["delete_s"] = _spread(
+            [r.times["deleted"] - r.times["delete"] for r in done if "deleted" in r.times]
+        )
+    return out
+
+
+def _q(xs: list[float], p: float) -> float:
+    return float(np.percentile(xs, p)) if xs else float("nan")
+
+
+def _spread(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {}
+    return {"median": float(np.median(xs)), "p90": _q(xs, 90), "max": max(xs)}
+
+
+class Sampler:
+    """The server's own account once a second, from a thread (not the loop's executor):
+    audio seconds analysed (WebRTC and live), WebRTC sessions active, dropped seconds,
+    and the p99 of its event-loop lag over each second."""
+
+    def __init__(self, base: str) -> None:
+        import threading
+
+        self.base = base
+        self.rows: list[dict[str, float]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Sampler:
+        self._t0 = time.monotonic()
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._t.join(15)
+
+    def _run(self) -> None:
+        from bench.load import LAG, buckets, hist_quantile
+
+        prev: dict[str, float] | None = None
+        while not self._stop.wait(1.0):
+            try:
+                m = scrape(self.base)
+            except OSError:
+                continue
+            row = {
+                "t": round(time.monotonic() - self._t0, 2),
+                "audio_s": metric(m, "lipstream_audio_seconds_total"),
+                "webrtc_active": metric(m, "lipstream_webrtc_sessions_active"),
+                "dropped_s": metric(m, "lipstream_webrtc_dropped_seconds_total"),
+            }
+            if prev is not None:
+                b0, b1 = buckets(prev, LAG), buckets(m, LAG)
+                row["loop_lag_p99_ms"] = (
+                    1000.0 * hist_quantile(b0, b1, 0.99) if b1 and b0 else float("nan")
+                )
+            prev = m
+            self.rows.append(row)
+
+
+def run_delay(pid: int) -> float:
+    """Seconds the process's main thread (its event loop) has spent runnable but
+    waiting for a CPU (``/proc/<pid>/schedstat``, field 2): time lost to the other
+    jobs on the machine rather than to its own work."""
+    with open(f"/proc/{pid}/schedstat") as f:
+        return int(f.read().split()[1]) / 1e9
 
 
 def cpu_run(path: str, n: int, x48: np.ndarray) -> dict[str, Any]:
@@ -207,9 +336,14 @@ def cpu_run(path: str, n: int, x48: np.ndarray) -> dict[str, Any]:
         asyncio.run(_clients(path, 1, base, x48[:48000]))  # warm: first session's imports
         m0, c0, t0 = scrape(base), proc_cpu(srv.pid), time.monotonic()
         r0 = resource.getrusage(resource.RUSAGE_SELF)
-        asyncio.run(_clients(path, n, base, x48))
+        load0 = os.getloadavg()[0]
+        w0 = (run_delay(srv.pid), run_delay(os.getpid()))
+        with Sampler(base) as sampler:
+            gen = asyncio.run(_clients(path, n, base, x48))
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         m1, c1, t1 = scrape(base), proc_cpu(srv.pid), time.monotonic()
+        load1 = os.getloadavg()[0]
+        w1 = (run_delay(srv.pid), run_delay(os.getpid()))
     finally:
         srv.terminate()
         srv.wait(30)
@@ -217,6 +351,7 @@ def cpu_run(path: str, n: int, x48: np.ndarray) -> dict[str, Any]:
     key = f'lipstream_audio_seconds_total{{source="{source}"}}'
     audio = metric(m1, key) - metric(m0, key)
     client_cpu = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    drop = "lipstream_webrtc_dropped_seconds_total"
     return {
         "path": path,
         "n": n,
@@ -224,8 +359,16 @@ def cpu_run(path: str, n: int, x48: np.ndarray) -> dict[str, Any]:
         "server_cpu_s": c1 - c0,
         "ms_per_session_s": 1000 * (c1 - c0) / audio if audio else float("nan"),
         "server_cores": (c1 - c0) / (t1 - t0),
+        "client_cpu_s": client_cpu,
         "client_cores": client_cpu / (t1 - t0),
         "wall_s": t1 - t0,
+        "dropped_s": metric(m1, drop) - metric(m0, drop),
+        "loadavg_1m": [load0, load1],
+        # share of the wall time each main thread waited for a CPU it was ready for
+        "server_runq_wait": (w1[0] - w0[0]) / (t1 - t0),
+        "client_runq_wait": (w1[1] - w0[1]) / (t1 - t0),
+        "generator": gen,
+        "server_samples": sampler.rows,
     }
 
 

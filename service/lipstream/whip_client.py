@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import fractions
 import math
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -149,6 +150,14 @@ class WhipResult:
     #: UDP payload bytes and datagrams this peer sent and received on its selected ICE
     #: pair (SRTP, SRTCP, DTLS/SCTP, STUN consent checks), read just before it closed
     udp: dict[str, int] = field(default_factory=dict)
+    #: wall time (time.monotonic) of each step: ``offer`` (POST sent), ``answer`` (its
+    #: response), ``connected`` (the peer connection's state), ``open`` (the channel),
+    #: ``first_packet``/``last_packet`` (handed to the sender), ``delete`` (DELETE
+    #: sent), ``deleted`` (its response), ``ended`` (the message)
+    times: dict[str, float] = field(default_factory=dict)
+    #: how late (s) each packet was handed to the sender against its real-time schedule
+    #: (the first packet's time + 20 ms a packet): the client's own lag
+    send_lag: list[float] = field(default_factory=list)
 
 
 def _http(
@@ -160,6 +169,29 @@ def _http(
             return r.status, r.read(), dict(r.headers)
     except urllib.error.HTTPError as e:
         return e.code, e.read(), dict(e.headers)
+
+
+async def _http_async(
+    url: str, method: str, body: bytes | None, headers: dict[str, str], timeout: float
+) -> tuple[int, bytes, dict[str, str]]:
+    """:func:`_http` on a thread of its own, not asyncio's default pool: that pool has
+    min(32, cores + 4) threads (6 on two cores), so N publishers in one process would
+    queue their POSTs and DELETEs (each DELETE waits for its session's end) behind each
+    other. A thread a request costs little next to a peer connection."""
+    loop = asyncio.get_running_loop()
+    fut: asyncio.Future[tuple[int, bytes, dict[str, str]]] = loop.create_future()
+
+    def run() -> None:
+        try:
+            r = _http(url, method, body, headers, timeout)
+        except BaseException as e:  # handed to the awaiting task
+            err = e
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_exception(err))
+        else:
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(r))
+
+    threading.Thread(target=run, name=f"whip-{method.lower()}", daemon=True).start()
+    return await fut
 
 
 def _refusal(status: int, body: bytes) -> WhipError:
@@ -189,6 +221,8 @@ async def publish(
     realtime: bool = True,
     timeout: float = 20.0,
     on_message: Callable[[ServerMessage], None] | None = None,
+    result: WhipResult | None = None,
+    packets: Sequence[bytes] | None = None,
 ) -> WhipResult:
     """Publish int16 mono 48 kHz ``samples`` to the WHIP endpoint ``url``.
 
@@ -197,11 +231,18 @@ async def publish(
         settings: query parameters (``start``'s names: ``fps``, ``outputs`` …, ``room``).
         timeout: bound of each wait (the answer, the channel, the last frames; the
             packets get their own duration on top).
+        result: filled in place of a new one (a caller keeps what was measured when
+            the publication fails).
+        packets: what :func:`stream_packets` gives for ``samples`` and ``bitrate``,
+            when the caller has them already (encoding blocks the event loop: many
+            publishers in one process encode once).
     """
-    packets = stream_packets(samples, bitrate)
+    if packets is None:
+        packets = stream_packets(samples, bitrate)
     track = PacketTrack(packets, realtime)
     pc = RTCPeerConnection(rtc.ice_servers(()))
-    result = WhipResult(packets=packets)
+    result = result if result is not None else WhipResult()
+    result.packets = packets
     opened = asyncio.Event()
     finished = asyncio.Event()
     failure: list[WhipError] = []
@@ -211,7 +252,13 @@ async def publish(
 
     @channel.on("open")
     def _open() -> None:
+        result.times["open"] = time.monotonic()
         opened.set()
+
+    @pc.on("connectionstatechange")
+    def _state() -> None:
+        if pc.connectionState == "connected":
+            result.times.setdefault("connected", time.monotonic())
 
     @channel.on("message")
     def _message(data: str | bytes) -> None:
@@ -228,6 +275,7 @@ async def publish(
             result.arrived.extend([time.monotonic()] * len(m.frames))
         elif isinstance(m, Ended):
             result.ended = m
+            result.times["ended"] = time.monotonic()
             finished.set()
         elif isinstance(m, Error):
             failure.append(WhipError(0, m.code.value, m.message))
@@ -244,9 +292,11 @@ async def publish(
         else:
             with rtc.host_addresses(addrs):
                 await pc.setLocalDescription(await pc.createOffer())
-        status, body, rh = await asyncio.to_thread(
-            _http, target, "POST", pc.localDescription.sdp.encode(), headers, timeout
+        result.times["offer"] = time.monotonic()
+        status, body, rh = await _http_async(
+            target, "POST", pc.localDescription.sdp.encode(), headers, timeout
         )
+        result.times["answer"] = time.monotonic()
         if status != 201:
             raise _refusal(status, body)
         location = urljoin(url, rh.get("Location", ""))
@@ -268,7 +318,9 @@ async def publish(
             while len(result.frames) < want and not finished.is_set():
                 await asyncio.sleep(0.02)
         dh = {"Authorization": f"Bearer {token}"} if token else {}
-        status, body, _ = await asyncio.to_thread(_http, location, "DELETE", None, dh, timeout)
+        result.times["delete"] = time.monotonic()
+        status, body, _ = await _http_async(location, "DELETE", None, dh, timeout)
+        result.times["deleted"] = time.monotonic()
         if status != 200:
             raise _refusal(status, body)
         async with asyncio.timeout(timeout):
@@ -278,6 +330,10 @@ async def publish(
         result.udp = _udp_stats(pc)
         return result
     finally:
+        if track.sent_at:
+            t0 = track.sent_at[0]
+            result.times["first_packet"], result.times["last_packet"] = t0, track.sent_at[-1]
+            result.send_lag = [t - t0 - i * PACKET / RATE for i, t in enumerate(track.sent_at)]
         await pc.close()
 
 
