@@ -17,7 +17,8 @@ with the SDP answer and a ``Location`` (``/v1/whip/<id>``, unguessable).
 
 One task per session (:meth:`WhipIngest._run`) then receives the decoded audio frames
 from aiortc (Opus decoded by aiortc, with PyAV's libopus), mixes them to mono ``s16le``
-at the session's rate and feeds them to the protocol as audio messages; the messages
+at the session's rate and feeds them to the protocol as audio messages (one frame, or
+every frame that queued up while the previous push ran: :func:`drain`); the messages
 that come back go to the room (exactly as a WebSocket publisher's) and, when the offer
 opened a data channel, to the publisher on it (the same bytes as on a WebSocket: JSON
 text for control messages, ``mouth`` in the session's format). The session ends with
@@ -104,6 +105,9 @@ MAX_GAP_S: Final = 2.0
 MAX_BEHIND_S: Final = 2.0
 #: Opus packet duration aiortc's decoder hands out per frame (20 ms: what clients send).
 FRAME_S: Final = 0.02
+#: Most decoded audio one engine push takes (in 20 ms frames): what has queued up in
+#: aiortc's track while the previous push ran goes in one push (see :func:`drain`).
+MAX_PUSH_FRAMES: Final = 25
 #: Messages held for a data channel that is not open yet (the oldest are dropped).
 MAX_PENDING: Final = 256
 #: How long DELETE waits for the session's last frames and ``ended`` to go out.
@@ -253,6 +257,29 @@ def shed(track: Any, keep: int) -> int:
             break
         n += 1
     return n
+
+
+def drain(track: Any, most: int) -> list[Any]:
+    """Up to ``most`` decoded frames already waiting in aiortc's track queue, taken
+    without waiting (the end-of-track marker, ``None``, stays for ``recv``).
+
+    One push per received frame holds a session to one 20 ms frame per event-loop
+    iteration (each push awaits the shared analysis step): once an iteration takes
+    longer than 20 ms (many sessions, a contended CPU) every session falls behind for
+    good. Pushing what has queued up instead adds no latency when the server keeps up
+    (the queue holds one frame) and catches up in one push when it does not; the
+    engine is chunk-invariant, so no frame changes."""
+    q = getattr(track, "_queue", None)
+    out: list[Any] = []
+    if not isinstance(q, asyncio.Queue):
+        return out
+    while len(out) < most and not q.empty():
+        item = q.get_nowait()
+        if item is None:
+            q.put_nowait(None)
+            break
+        out.append(item)
+    return out
 
 
 @dataclass(eq=False)
@@ -567,8 +594,11 @@ class WhipIngest:
                     pcm.resync()  # the sample clock skips what was dropped
                     app.metrics.webrtc_dropped_seconds.inc(dropped * FRAME_S)
                 assert isinstance(got, av.AudioFrame)
+                data = pcm.push(got)
+                for more in drain(track, MAX_PUSH_FRAMES - 1):
+                    data += pcm.push(more)
                 before = proto.samples
-                out = await app.receive(proto, pcm.push(got))
+                out = await app.receive(proto, data)
                 audio["webrtc"] += (proto.samples - before) / proto.start.sample_rate
                 self._emit(s, out)
         except TimeoutError:
