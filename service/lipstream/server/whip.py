@@ -590,11 +590,14 @@ class WhipIngest:
                 if got is None:
                     break
                 dropped = shed(track, round(MAX_BEHIND_S / FRAME_S))
-                if dropped:
-                    pcm.resync()  # the sample clock skips what was dropped
-                    app.metrics.webrtc_dropped_seconds.inc(dropped * FRAME_S)
                 assert isinstance(got, av.AudioFrame)
                 data = pcm.push(got)
+                if dropped:
+                    # The sample clock skips what was dropped: after ``got``, which came
+                    # before the dropped frames (a resync before pushing it was undone by
+                    # it, and the gap then filled with as much silence as was dropped).
+                    pcm.resync()
+                    app.metrics.webrtc_dropped_seconds.inc(dropped * FRAME_S)
                 for more in drain(track, MAX_PUSH_FRAMES - 1):
                     data += pcm.push(more)
                 before = proto.samples
