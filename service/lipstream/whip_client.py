@@ -8,8 +8,8 @@ fixed 96 kbit/s, and the bitrate is what a caller compares against.
 Order of a publication: offer (one sendonly audio track, one data channel) → ``POST``
 → answer → the channel opens (``started`` first) → the packets, then
 :data:`TAIL_PACKETS` of silence → once the frames for all but the last packet have come
-back (or a deadline), ``DELETE`` → the server flushes the last frames
-and sends ``ended`` on the channel → the peer connection is closed.
+back (or none for :data:`QUIET_S`, or a deadline), ``DELETE`` → the server flushes the
+last frames and sends ``ended`` on the channel → the peer connection is closed.
 """
 
 from __future__ import annotations
@@ -50,6 +50,9 @@ PACKET: Final = 960
 #: Packets of silence sent after the audio: they push the last real packets through the
 #: receiver's jitter buffer (it hands a packet on once it has seen the next ones).
 TAIL_PACKETS: Final = 5
+#: After the last packet, how long without a new frame ends the wait for the last
+#: frames (the frames of audio the server dropped never come).
+QUIET_S: Final = 3.0
 
 
 class WhipError(LipstreamError):
@@ -314,9 +317,17 @@ async def publish(
             # (Frames come 2000 samples apart at 48 kHz and 24 fps, so the last packet or
             # two of the silence tail may still be on their way: `ended.samples` can vary
             # by a packet from run to run; the file's own frames do not.)
+            # A server that fell behind may have dropped audio (it sheds what is over
+            # 2 s late), whose frames never come: stop once none has come for
+            # QUIET_S, rather than at the deadline.
             want = _frames_for((len(packets) - 1) * PACKET, result)
+            last = (len(result.frames), time.monotonic())
             while len(result.frames) < want and not finished.is_set():
                 await asyncio.sleep(0.02)
+                if len(result.frames) != last[0]:
+                    last = (len(result.frames), time.monotonic())
+                elif time.monotonic() - last[1] > QUIET_S:
+                    break
         dh = {"Authorization": f"Bearer {token}"} if token else {}
         result.times["delete"] = time.monotonic()
         status, body, _ = await _http_async(location, "DELETE", None, dh, timeout)
