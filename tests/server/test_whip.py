@@ -180,6 +180,35 @@ async def test_frames_on_the_data_channel_and_at_a_room_subscriber(
     assert app.registry.get_sample_value("lipstream_audio_seconds_total", {"source": "live"}) == 0
 
 
+async def test_a_session_behind_pushes_what_queued_up_and_its_frames_do_not_change(
+    app: App, speech: tuple[np.ndarray, int], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Each engine push takes 100 ms here (5 packets' worth): the frames aiortc decoded
+    # meanwhile go in the next push together (server/whip.py drain), not one per push
+    # (which would leave the session ever further behind), and the engine being
+    # chunk-invariant, the frames are those of the same bitstream analysed whole.
+    x, sr = speech
+    pushes: list[int] = []
+    receive = app.receive
+
+    async def slow(proto: Any, data: str | bytes) -> Any:
+        pushes.append(len(data))
+        await asyncio.sleep(0.1)
+        return await receive(proto, data)
+
+    monkeypatch.setattr(app, "receive", slow)
+    result = await publish(url(app), to_48k(x[: 3 * sr], sr), settings={"format": "json"})
+    assert result.ended is not None and result.ended.reason == "end"
+    packet_bytes = 2 * 960  # one 20 ms packet, mono s16le at 48 kHz
+    assert max(pushes) >= 3 * packet_bytes, pushes
+    assert len(pushes) < len(result.packets) / 2, (len(pushes), len(result.packets))
+    assert app.registry.get_sample_value("lipstream_webrtc_dropped_seconds_total") == 0.0
+    frames = [m.frame_dict() for m in result.frames]
+    assert [f["frame"] for f in frames] == list(range(len(frames)))
+    share, _ = agreement([f["key"] for f in frames], packet_keys(result.packets, 48000, tmp_path))
+    assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(frames)} frames"
+
+
 async def test_msgpack_and_16k_and_tuning_from_the_query(
     app: App, speech: tuple[np.ndarray, int]
 ) -> None:
@@ -566,6 +595,23 @@ def test_gaps_in_the_rtp_timestamps_become_silence_and_shed_audio_does_not() -> 
     assert gap - n1 == 2 * 960, (n0, n1, gap)
     pcm.resync()
     assert len(pcm.push(frame(960 * 10))) == n1  # dropped on purpose: not filled
+
+
+def test_drain_takes_what_is_queued_up_to_its_bound_and_leaves_the_end_marker() -> None:
+    from lipstream.server.whip import drain
+
+    class Track:
+        def __init__(self) -> None:
+            self._queue: asyncio.Queue[Any] = asyncio.Queue()
+
+    t = Track()
+    assert drain(t, 24) == []
+    for i in range(30):
+        t._queue.put_nowait(i)
+    assert drain(t, 24) == list(range(24)) and t._queue.qsize() == 6
+    t._queue.put_nowait(None)
+    assert drain(t, 24) == list(range(24, 30)) and t._queue.get_nowait() is None
+    assert drain(object(), 24) == []
 
 
 def test_shed_drops_the_oldest_and_keeps_the_end_marker() -> None:
