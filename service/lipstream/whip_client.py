@@ -184,14 +184,22 @@ async def _http_async(
     loop = asyncio.get_running_loop()
     fut: asyncio.Future[tuple[int, bytes, dict[str, str]]] = loop.create_future()
 
+    def settle(r: tuple[int, bytes, dict[str, str]] | None, err: BaseException | None) -> None:
+        if fut.done():
+            return
+        if err is not None:
+            fut.set_exception(err)
+        else:
+            assert r is not None
+            fut.set_result(r)
+
     def run() -> None:
         try:
             r = _http(url, method, body, headers, timeout)
         except BaseException as e:  # handed to the awaiting task
-            err = e
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_exception(err))
+            loop.call_soon_threadsafe(settle, None, e)
         else:
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(r))
+            loop.call_soon_threadsafe(settle, r, None)
 
     threading.Thread(target=run, name=f"whip-{method.lower()}", daemon=True).start()
     return await fut
@@ -245,7 +253,7 @@ async def publish(
     track = PacketTrack(packets, realtime)
     pc = RTCPeerConnection(rtc.ice_servers(()))
     result = result if result is not None else WhipResult()
-    result.packets = packets
+    result.packets = list(packets)
     opened = asyncio.Event()
     finished = asyncio.Event()
     failure: list[WhipError] = []
