@@ -21,7 +21,19 @@ browser capture → frame latency, and how much Opus itself moves the keys.
    seconds it analysed (``lipstream_audio_seconds_total``): WebSocket PCM at 16 kHz,
    WHIP at 48 kHz (its default: Opus's rate) and at 16 kHz (``?sample_rate=16000``).
    The clients' own CPU is reported too: a client process near one core falls behind
-   and the figure then measures fewer sessions than N.
+   and the figure then measures fewer sessions than N. To tell a slow generator from
+   a slow server, each run also reports: ``dropped_s`` (WHIP audio the server shed,
+   more than 2 s behind: ``lipstream_webrtc_dropped_seconds_total``); the server's
+   audio seconds, active WebRTC sessions, dropped seconds and event-loop lag p99
+   sampled once a second (``server_samples``); ``server_runq_wait`` and
+   ``client_runq_wait``, the share of the wall time each process's main thread (its
+   event loop) was runnable but waiting for a CPU (``/proc/<pid>/schedstat``: the
+   other jobs on the machine); the 1-minute load average before and after; and under
+   ``generator`` the client process's own loop lag (a 5 ms timer, as bench/load.py's
+   generators check themselves), each packet's send lag against its real-time
+   schedule, and the median/min/max over the clients of the time (s from the start)
+   of each step: POST sent and answered, connected, channel open, first and last
+   packet, last frame, DELETE sent and answered, ``ended``.
 3. **Capture → frame latency in Chromium**, by ``clients/js/test/e2e/webrtc.mjs`` (the
    browser test's driver) on each path: the page stamps each speech onset as its capture
    worklet sees it (after ≥ 0.5 s of quiet) and the first open frame after ≥ 12 closed
