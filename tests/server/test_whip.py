@@ -209,6 +209,33 @@ async def test_a_session_behind_pushes_what_queued_up_and_its_frames_do_not_chan
     assert share >= KEY_AGREEMENT, f"keys agree on {share:.1%} of {len(frames)} frames"
 
 
+async def test_audio_shed_by_a_session_behind_is_not_analysed_as_silence(
+    app: App, speech: tuple[np.ndarray, int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # One push stalls 3.5 s: over MAX_BEHIND_S (2 s) queues up and the oldest is shed.
+    # The shed audio is skipped, not filled with as much silence (the clock is resynced
+    # after the frame received before it), so what the session analysed is what it kept.
+    x, sr = speech
+    receive = app.receive
+    stalled: list[bool] = []
+
+    async def stall_once(proto: Any, data: str | bytes) -> Any:
+        if not stalled:
+            stalled.append(True)
+            await asyncio.sleep(3.5)
+        return await receive(proto, data)
+
+    monkeypatch.setattr(app, "receive", stall_once)
+    x48 = np.tile(to_48k(x, sr), 3)[: 6 * 48000]
+    result = await publish(url(app), x48, settings={"format": "json"})
+    dropped = app.registry.get_sample_value("lipstream_webrtc_dropped_seconds_total")
+    assert dropped is not None and dropped >= 1.0, dropped
+    assert result.ended is not None
+    sent = len(result.packets) * 960 / 48000
+    analysed = result.ended.samples / 48000
+    assert analysed <= sent - dropped + 0.1, (sent, dropped, analysed)
+
+
 async def test_msgpack_and_16k_and_tuning_from_the_query(
     app: App, speech: tuple[np.ndarray, int]
 ) -> None:
