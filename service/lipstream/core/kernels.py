@@ -12,7 +12,9 @@ polynomials, in place of the companion-matrix eigenvalues (``formants.levinson``
 the same analysis (F1/F2 to 1e-6 Hz, the rest to 1e-9) at every allowed rate, order and
 cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` sweeps is
 flagged, and the caller takes the eigenvalue path for it.
-``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
+``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues;
+``labial_push`` is D11's per-frame stage (``labial.LabialStage``, compiled; its state and
+model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots).
 
 The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
@@ -1355,6 +1357,180 @@ def level_keys(
     return keys[:m], lips[:m]
 
 
+# ------------------------------------------------------------ D11: lip closure heard
+#: Cues of a D11 row before the band shape (``labial.SCALARS``: the two balances, the
+#: relative power, the low ratio, voicing, log F1); then the shape, the energy above
+#: 1 kHz and the power (dB).
+LABIAL_SCALARS = 6
+
+
+@_jit
+def labial_push(
+    fields: FloatArray,
+    bands: FloatArray,
+    final: bool,
+    state: npt.NDArray[np.void],
+    model: npt.NDArray[np.void],
+) -> FloatArray:
+    """``labial.LabialStage``'s ``push`` then ``probabilities(last frame, final)``,
+    compiled, frame by frame in the same floating-point operations (the plain-Python
+    stage is the specification: ``tests/core/test_labial.py`` checks the two give the
+    same bits, for any chunking).
+
+    ``fields`` (n, ELT_FIELDS) and ``bands`` (n, B) float64: the next ``n`` ELT frames
+    (B < the model's bands: no bands, no probability).  ``state``: one record of
+    ``labial.STATE``, updated in place: ``pushed`` (frames so far), ``next`` (the next
+    frame whose probability is due), ``count`` and ``mean`` (the running mean of the
+    cues), ``rows`` (ring, N_ROW) the normalised cues of the last ``ring`` frames, frame
+    ``k`` at ``k % ring``, ``banded`` whether it had bands.  ``model``: one record of
+    ``labial.MODEL``: ``weights`` (N_FEATURES,) and ``bias`` with the standardisation
+    folded in, ``offsets``, ``history``, ``reach``, ``memory``, ``ranges`` (4, 2) the band
+    runs of the balances and the clamps of the cues.
+
+    Returns the probabilities of frames ``next ..`` whose ``t + reach`` has arrived
+    (``final``: of every frame pushed), NaN for a frame without bands.
+
+    Python's ``max(a, b)`` is ``b if b > a else a`` and ``min(a, b)`` ``b if b < a else
+    a``: written so here, for the same result on NaN and signed zeros; sums add left to
+    right as ``sum()`` does (before Python 3.12, whose ``sum`` of floats compensates);
+    ``10.0 ** v``, ``log10``, ``log`` and ``exp`` are the C library's, as Python's are.
+    """
+    s = state[0]
+    m = model[0]
+    n = fields.shape[0]
+    ring = s.rows.shape[0]
+    n_row = s.rows.shape[1]
+    n_norm = s.mean.shape[0]
+    nb = n_norm - LABIAL_SCALARS
+    reach = m.reach
+    history = m.history
+    n_off = m.offsets.shape[0]
+    hi_col, pdb_col = n_row - 2, n_row - 1
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        fields.shape[1] < ELT_FIELDS
+        or bands.shape[0] != n
+        or n_row != n_norm + 2
+        or s.banded.shape[0] != ring
+        or ring < history + reach + 1
+        or m.weights.shape[0] != n_off * n_norm + 2
+        or reach < 0
+        or history < 1
+    ):
+        raise ValueError("labial_push: inconsistent shapes")
+    for r in range(4):
+        if not 0 <= m.ranges[r, 0] < m.ranges[r, 1] <= nb:
+            raise ValueError("labial_push: a band run outside the bands")
+    out = np.empty(n + reach + 1)
+    k = 0
+    power = np.empty(nb)
+    sums = np.empty(4)
+    for j in range(n + 1):
+        if j < n:
+            slot = s.pushed % ring
+            if bands.shape[1] < nb:  # a frame without bands: no cues (zeros to its neighbours)
+                s.banded[slot] = 0
+                for c in range(n_row):
+                    s.rows[slot, c] = 0.0
+            else:
+                s.banded[slot] = 1
+                # the cue row (labial.frame_row)
+                for c in range(nb):
+                    power[c] = 10.0 ** bands[j, c]
+                for r in range(4):
+                    acc = 0.0
+                    for c in range(m.ranges[r, 0], m.ranges[r, 1]):
+                        acc += power[c]
+                    sums[r] = 10.0 * math.log10(acc) if acc > 0.0 else -math.inf
+                pdb = fields[j, E_POWER_DB]
+                rel = pdb - fields[j, E_LEVEL_DB]
+                if math.isnan(rel):
+                    rel = 0.0
+                else:
+                    rel = rel if rel > m.rel_min_db else m.rel_min_db
+                    rel = rel if rel < 0.0 else 0.0
+                f1 = fields[j, E_F1]
+                f1 = m.f1_missing if math.isnan(f1) else f1
+                f1 = f1 if f1 > m.f1_min else m.f1_min
+                f1 = f1 if f1 < m.f1_max else m.f1_max
+                lr = fields[j, E_LOW_RATIO]
+                vo = fields[j, E_VOICING]
+                top = bands[j, 0]
+                for c in range(1, nb):
+                    if bands[j, c] > top:
+                        top = bands[j, c]
+                s.rows[slot, 0] = sums[0] - sums[1]
+                s.rows[slot, 1] = sums[2] - sums[3]
+                s.rows[slot, 2] = rel
+                s.rows[slot, 3] = lr if math.isfinite(lr) else 0.0
+                s.rows[slot, 4] = vo if math.isfinite(vo) else 0.0
+                s.rows[slot, 5] = math.log(f1)
+                for c in range(nb):
+                    v = bands[j, c] - top
+                    v = v if v > m.shape_min else m.shape_min
+                    s.rows[slot, LABIAL_SCALARS + c] = v if v < 0.0 else 0.0
+                s.rows[slot, hi_col] = sums[1]
+                s.rows[slot, pdb_col] = pdb
+                # relative to the running mean (labial.normalise), which a speech frame moves
+                finite = True
+                for c in range(n_norm):
+                    if not math.isfinite(s.rows[slot, c] - s.mean[c]):
+                        finite = False
+                if finite and fields[j, E_SILENCE] == 0.0:
+                    count = s.count + 1.0
+                    s.count = m.memory if m.memory < count else count
+                    w = 1.0 / s.count
+                    for c in range(n_norm):
+                        x = s.rows[slot, c]
+                        mu = s.mean[c]
+                        s.rows[slot, c] = x - mu
+                        s.mean[c] = mu + (x - mu) * w
+                else:
+                    for c in range(n_norm):
+                        d = s.rows[slot, c] - s.mean[c]
+                        s.rows[slot, c] = d if math.isfinite(d) else 0.0
+            s.pushed += 1
+        elif not final:
+            break
+        last = s.pushed - 1
+        # every frame whose t + reach has arrived (at the end: every frame)
+        while s.next <= last - (reach if j < n else 0):
+            t = s.next
+            s.next += 1
+            if s.banded[t % ring] == 0:
+                out[k] = math.nan
+                k += 1
+                continue
+            # the logistic of the stacked features (labial.frame_features), term by term
+            acc = 0.0
+            pos = 0
+            for oi in range(n_off):
+                o = m.offsets[oi]
+                o = reach if reach < o else o
+                i = t + o
+                i = 0 if i < 0 else (last if i > last else i)
+                for c in range(n_norm):
+                    acc += s.rows[i % ring, c] * m.weights[pos]
+                    pos += 1
+            for col in (hi_col, pdb_col):
+                i = t - 1 if t - 1 > 0 else 0
+                top = s.rows[i % ring, col]
+                for back in range(2, history + 1):
+                    i = t - back if t - back > 0 else 0
+                    v = s.rows[i % ring, col]
+                    if v > top:
+                        top = v
+                d = top - s.rows[t % ring, col]
+                acc += (d if math.isfinite(d) else 0.0) * m.weights[pos]
+                pos += 1
+            logit = acc + m.bias
+            logit = logit if logit > -50.0 else -50.0
+            logit = logit if logit < 50.0 else 50.0
+            out[k] = 1.0 / (1.0 + math.exp(-logit))
+            k += 1
+    return out[:k]
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -1416,6 +1592,16 @@ def _warm_level_keys() -> None:
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
 
 
+def _warm_labial_push() -> None:
+    # (labial imports this module; its records are its own: the state and model types
+    # compiled must be the stage's)
+    from lipstream.core import formants, labial
+    from lipstream.core.params import DEFAULT_FPS
+
+    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
+    stage.push(np.zeros((1, ELT_FIELDS)), np.zeros((1, formants.N_BANDS)))
+
+
 def _warm_elt_push() -> None:
     one, yes, per = np.ones(1), np.ones(1, np.bool_), np.ones(1, np.int64)
     buf, band_buf = np.zeros((ELT_FIELDS, 1)), np.zeros((1, 1), np.float32)
@@ -1437,6 +1623,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "viseme_labels": (viseme_z, _warm_viseme_labels),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
+    "labial_push": (labial_push, _warm_labial_push),
 }
 
 

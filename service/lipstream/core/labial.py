@@ -35,6 +35,13 @@ min(1, look-ahead)`` (offline: 1); a frame past the last one stands for it only 
 of the stream.  The stage works frame by frame in plain floats (a push brings one to five
 frames, for which numpy's calls cost more than the arithmetic), so the probabilities are
 the same bits however the audio is split.
+
+Two forms: :class:`LabialStage`, the functions above in plain Python, is the
+specification (and what ``bench.closures`` trains on); :class:`CompiledLabialStage`, which
+the key filter runs, is the same loop compiled (``kernels.labial_push``: the same
+operations in the same order, about 2 µs a frame against 30; its state one record,
+:data:`STATE`, of fixed size).  ``tests/core/test_labial.py`` checks that they give the
+same bits, frame for frame, for any chunking.
 """
 
 from __future__ import annotations
@@ -85,6 +92,46 @@ N_NORM = len(SCALARS) + N_BANDS
 #: visemes.CUE_NORM_PRIOR_24 / CUE_NORM_MEMORY_24).
 NORM_PRIOR_24 = 10.0
 NORM_MEMORY_24 = 200.0
+
+#: Frames of cues the compiled stage keeps: t - HISTORY .. t + 1 (the reach is at most 1).
+RING = HISTORY + 2
+
+#: The compiled stage's state (:class:`CompiledLabialStage`, ``kernels.labial_push``),
+#: one record: frames pushed, the next frame whose probability is due, the running
+#: mean's count and cues, and the normalised cues of the last ``RING`` frames (frame
+#: ``k`` at row ``k % RING``) with whether each had bands.  float64 throughout: the
+#: cues are the plain-Python stage's bits.
+STATE = np.dtype(
+    [
+        ("pushed", np.int64),
+        ("next", np.int64),
+        ("count", np.float64),
+        ("mean", np.float64, (N_NORM,)),
+        ("rows", np.float64, (RING, N_ROW)),
+        ("banded", np.uint8, (RING,)),  # (0/1: numba has no nested bool arrays)
+    ]
+)
+#: What ``kernels.labial_push`` reads of a model and the stage's settings, one record:
+#: the logistic's weights and bias with the standardisation folded in (as
+#: :meth:`LabialModel.probability` uses them), the stacking (:data:`OFFSETS`,
+#: :data:`HISTORY`, the reach), the running mean's memory, the band runs of the balances
+#: (first, end) and the clamps of :func:`frame_row`.
+MODEL = np.dtype(
+    [
+        ("weights", np.float64, (N_FEATURES,)),
+        ("bias", np.float64),
+        ("offsets", np.int64, (len(OFFSETS),)),
+        ("history", np.int64),
+        ("reach", np.int64),
+        ("memory", np.float64),
+        ("ranges", np.int64, (4, 2)),
+        ("rel_min_db", np.float64),
+        ("f1_min", np.float64),
+        ("f1_max", np.float64),
+        ("f1_missing", np.float64),
+        ("shape_min", np.float64),
+    ]
+)
 
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "labial_model.json")
@@ -364,3 +411,69 @@ class LabialStage:
             del self._rows[:keep]
             self._first += keep
         return np.array(out, dtype=np.float64)
+
+
+_NO_FIELDS = np.zeros((0, kernels.ELT_FIELDS))
+_NO_BANDS = np.zeros((0, N_BANDS))
+
+
+class CompiledLabialStage:
+    """:class:`LabialStage` compiled (``kernels.labial_push``): the same probabilities,
+    bit for bit (``tests/core/test_labial.py``), from a fixed-size state (:data:`STATE`:
+    the cues of the last :data:`RING` frames and the running mean, one record).
+
+    One call a push: :meth:`push` is ``LabialStage.push`` then
+    ``LabialStage.probabilities`` up to the last frame pushed.
+    """
+
+    def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
+        self.model = model
+        self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
+        k = fps / PAPER_FPS
+        self._model = np.zeros(1, MODEL)
+        m = self._model[0]
+        m["weights"] = model._w  # type: ignore[attr-defined]
+        m["bias"] = model._b  # type: ignore[attr-defined]
+        m["offsets"] = OFFSETS
+        m["history"] = HISTORY
+        m["reach"] = self.reach
+        m["memory"] = NORM_MEMORY_24 * k
+        m["ranges"] = _RANGES
+        m["rel_min_db"] = REL_MIN_DB
+        m["f1_min"], m["f1_max"] = F1_RANGE_HZ
+        m["f1_missing"] = F1_MISSING_HZ
+        m["shape_min"] = SHAPE_MIN
+        self._state = np.zeros(1, STATE)
+        self._state[0]["count"] = NORM_PRIOR_24 * k
+        self._state[0]["mean"] = model.row_mean
+
+    @property
+    def next(self) -> int:
+        """The frame whose probability :meth:`push` gives first."""
+        return int(self._state[0]["next"])
+
+    def push(
+        self, fields: FloatArray, bands: npt.NDArray[np.floating[Any]], final: bool = False
+    ) -> FloatArray:
+        """Add consecutive ELT frames (their fields and bands, in order; none at the end
+        of the stream) and return the probabilities of frames :attr:`next` .. the last
+        whose ``t + reach`` has arrived (``final``: the last frame), NaN for a frame
+        without bands."""
+        n = len(fields)
+        if n:
+            f = np.ascontiguousarray(fields, dtype=np.float64)
+            b = np.ascontiguousarray(bands, dtype=np.float64).reshape(n, -1)
+        else:
+            f, b = _NO_FIELDS, _NO_BANDS
+        out: FloatArray = kernels.labial_push(
+            f,
+            b,
+            final,
+            self._state,
+            self._model,
+        )
+        return out
+
+    def flush(self) -> FloatArray:
+        """The end of the stream: the probabilities of the frames not given yet."""
+        return self.push(_NO_FIELDS, _NO_BANDS, final=True)

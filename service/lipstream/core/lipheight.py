@@ -357,8 +357,9 @@ class EltStage:
     Keeps at most ``2 · max(half, a) + 1`` frames of history (plus a push's frames), in
     one array of fields (``kernels.E_*`` rows) and one of bands; a push is one
     ``kernels.elt_push`` call (the mean in numpy's summation order, so the heights are
-    ``np.mean``'s).  :attr:`fields` holds the fields of the frames the last push
-    returned, for stages that read them as an array (``LimitedFilter.push_many``).
+    ``np.mean``'s).  :attr:`fields` and :attr:`bands` hold the fields and bands of the
+    frames the last push returned, for stages that read them as arrays
+    (``LimitedFilter.push_many``).
     """
 
     def __init__(self, p: Params) -> None:
@@ -377,6 +378,8 @@ class EltStage:
         self._band_buf: npt.NDArray[np.float32] | None = None
         #: ``(n, kernels.ELT_FIELDS)``: the fields of the frames the last push returned.
         self.fields: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
+        #: ``(n, bands)`` float32: their bands (the frames' ``bands`` are its rows).
+        self.bands: npt.NDArray[np.float32] = np.zeros((0, 0), np.float32)
 
     @property
     def next_out(self) -> int:
@@ -419,7 +422,7 @@ class EltStage:
             tr.floor_db,
             bands,
         )
-        self.fields = fields
+        self.fields, self.bands = fields, out_bands
         if not fields.shape[0]:
             return []
         return [

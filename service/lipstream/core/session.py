@@ -230,7 +230,10 @@ class Session:
             if self.visemes is not None:
                 for ef in part:
                     self.visemes.observe(ef)
-            decided.extend(self.filter.push_many(part, self.elt.fields[start : start + len(part)]))
+            end = start + len(part)
+            decided.extend(
+                self.filter.push_many(part, self.elt.fields[start:end], self.elt.bands[start:end])
+            )
             if len(decided) >= LABEL_BATCH:
                 out.extend(self._frames(decided))
                 decided = []

@@ -39,12 +39,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import kernels
-from lipstream.core.labial import LabialModel, LabialStage
+from lipstream.core.labial import CompiledLabialStage, LabialModel
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import EMPH_MID, Params, scale_frames
@@ -84,7 +85,7 @@ class LimitedFilter:
     """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline).
 
     ``labial``: the lip-closure model of D11 (``keys="levels"`` with ``labial_closure``
-    only; default: the packaged one).
+    only; default: the packaged one), run by ``labial.CompiledLabialStage``.
     """
 
     def __init__(self, p: Params, lookahead: int | None, labial: LabialModel | None = None) -> None:
@@ -122,10 +123,10 @@ class LimitedFilter:
         c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
         c[kernels.LC_OPEN_HYST] = OPEN_HYSTERESIS
         #: D11: the lip-closure probabilities of the frames in _lv (NaN: not yet known)
-        self._labial: LabialStage | None = None
+        self._labial: CompiledLabialStage | None = None
         if self.levels and p.labial_closure:
             model = labial if labial is not None else default_labial_model()
-            self._labial = LabialStage(model, lookahead, p.fps)
+            self._labial = CompiledLabialStage(model, lookahead, p.fps)
             c[kernels.LC_LABIAL_ON], c[kernels.LC_LABIAL_REOPEN] = model.on, model.reopen
             c[kernels.LC_LABIAL_LOW_MIN] = model.low_min
         self._lv_consts = c
@@ -326,13 +327,17 @@ class LimitedFilter:
         return out
 
     def push_many(
-        self, frames: Sequence[EltFrame], fields: FloatArray | None = None
+        self,
+        frames: Sequence[EltFrame],
+        fields: FloatArray | None = None,
+        bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """:meth:`push` for consecutive frames, in order (``keys="levels"``: one
-        ``kernels.level_keys`` call for all of them).  ``fields``: the frames' fields as
-        ``EltStage.fields`` holds them (else they are read from the frames)."""
+        ``kernels.level_keys`` call for all of them).  ``fields`` and ``bands``: the
+        frames' fields and bands as ``EltStage.fields`` and ``EltStage.bands`` hold them
+        (else they are read from the frames)."""
         if self.levels:
-            return self._levels_step(frames, final=False, fields=fields)
+            return self._levels_step(frames, final=False, fields=fields, bands=bands)
         return [d for f in frames for d in self.push(f)]
 
     def flush(self) -> list[tuple[EltFrame, int, float]]:
@@ -347,7 +352,11 @@ class LimitedFilter:
         return out
 
     def _levels_step(
-        self, frames: Sequence[EltFrame], final: bool, fields: FloatArray | None = None
+        self,
+        frames: Sequence[EltFrame],
+        final: bool,
+        fields: FloatArray | None = None,
+        bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """D10, key images by level (``keys="levels"``), compiled: ``kernels.level_keys``.
 
@@ -367,21 +376,27 @@ class LimitedFilter:
         if not frames and not final:
             return []
         n_before = self._n()
+        known: FloatArray | None = None
+        start = 0
         if frames:
             self.frames.extend(frames)
             if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
             if self._labial is not None:
-                self._labial.push(fields, np.array([f.bands for f in frames], np.float64))
+                # D11: the probabilities of every frame whose t + reach has arrived
+                if bands is None or len(bands) != len(frames):
+                    bands = np.array([f.bands for f in frames], np.float64)
+                start = self._labial.next
+                known = self._labial.push(fields, bands, final)
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
                 fields = fields.copy()
                 fields[:, kernels.E_CLOSURE] = 0.0
             self._lv = np.concatenate((self._lv, fields))
             self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
-        if self._labial is not None:
-            # D11: the probabilities of every frame whose t + reach has arrived
+        elif self._labial is not None:  # the end of the stream: the last frames' probabilities
             start = self._labial.next
-            known = self._labial.probabilities(self._n() - 1, final)
+            known = self._labial.flush()
+        if known is not None:
             at = start - self._lv_base
             self._lv_p[at : at + len(known)] = known
         st = self._lv_state
