@@ -26,6 +26,7 @@ from lipstream.core.visemes import (
     CUE_NAMES,
     CUE_VAR_MIN,
     FORM_DECIMALS,
+    KEY_RULES,
     OPEN_CLASSES,
     SILENT,
     SpeakerNorm,
@@ -37,6 +38,7 @@ from lipstream.core.visemes import (
     frame_cues,
     geometry_mask,
     model_input,
+    rules_record,
 )
 
 SR = 16000
@@ -358,7 +360,9 @@ class PlainStage(VisemeStage):
         else:
             self._cues, self._first = cues, run[0].index
 
-    def plain(self, decided: list[tuple[EltFrame, int, float]]) -> tuple[list[str], np.ndarray]:
+    def plain(
+        self, decided: list[tuple[EltFrame, int, float]]
+    ) -> tuple[list[str], np.ndarray, np.ndarray]:
         for ef, _, _ in decided:
             self.observe(ef)
         self._advance(decided[-1][0].index + self.reach)
@@ -379,14 +383,15 @@ class PlainStage(VisemeStage):
         self._cues, self._first = self._cues[drop:], self._first + drop
         closure = np.array([ef.closure for ef, _, _ in decided])
         silence = np.array([ef.silence for ef, _, _ in decided])
-        ruled = scores + geometry_mask(np.round(form, FORM_DECIMALS), keys)
-        return apply_key_rules_many(ruled, closure, silence, keys, self.rules), scores
+        form = np.round(form, FORM_DECIMALS)
+        ruled = scores + geometry_mask(form, keys)
+        return apply_key_rules_many(ruled, closure, silence, keys, self.rules), scores, form
 
 
 def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray, int]) -> None:
-    """Labels and scores of the fused path equal the plain numpy path's bit for bit, in
-    batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off; so do the
-    cue rows held and the speaker and cue statistics."""
+    """Labels, forms and scores of the fused path equal the plain numpy path's bit for
+    bit, in batches of 1, 2, 3, 17 and 256 frames, with every key rule on and off; so do
+    the cue rows held and the speaker and cue statistics."""
     x, sr = natural_speech
     pause = np.zeros(sr // 2)
     speech = np.concatenate([pause, x, pause, x, pause])
@@ -404,8 +409,10 @@ def test_label_many_equals_the_plain_model_step(natural_speech: tuple[np.ndarray
         i, n_labels = 0, 0
         while i < len(decided):
             batch = decided[i : i + next(sizes)]
-            want, want_scores = plain.plain(batch)
-            assert fused.label_many(batch) == want
+            want, want_scores, want_form = plain.plain(batch)
+            labels, form = fused.label_form_many(batch)
+            assert labels == want
+            assert form.tobytes() == want_form.tobytes()
             assert scored._scores_many(batch).tobytes() == want_scores.tobytes()
             i += len(batch)
             n_labels += len(set(want))
@@ -463,3 +470,51 @@ def test_geometry_mask_rules_out_the_other_side() -> None:
     assert ruled[1] == SPREAD_CLASSES | {CLOSED, SILENT}
     assert ruled[2] == set() and ruled[4] == set()
     assert ruled[3] == {CLOSED, SILENT}
+
+
+@pytest.mark.parametrize("has_form", [True, False])
+def test_the_compiled_form_geometry_and_rules_are_numpys(has_form: bool) -> None:
+    """``kernels.viseme_labels`` (the form's bias, gain, clip and ``np.round``, then
+    :func:`geometry_mask`, the prior and the key rules) against those numpy steps, on
+    random scores and raw forms: around the clip, on rounding halves, NaN; every key, flag
+    and rule switch."""
+    rng = np.random.default_rng(7)
+    model = default_model()
+    if not has_form:
+        model = dataclasses.replace(model, form_w1=None, form_b1=None, form_w2=None)
+    n, nc = 3000, len(CLASSES)
+    out = rng.normal(0.0, 3.0, (n, nc))
+    raw = rng.normal(0.0, 2.0, n)
+    # forms that land on a half of the last decimal, or exactly on ±FORM_SIDE, ±1
+    half = (rng.integers(-10000, 10000, n // 4) + 0.5) / 10.0**FORM_DECIMALS
+    raw[: n // 4] = half / model.form_gain - model.form_b2
+    raw[n // 4 : n // 4 + 4] = np.array([0.25, -0.25, 1.0, -1.0]) / model.form_gain - model.form_b2
+    raw[rng.random(n) < 0.05] = np.nan
+    meta = np.zeros((n, kernels.VISEME_META), np.int64)
+    meta[:, kernels.M_INDEX] = np.arange(n)
+    meta[:, kernels.M_KEY] = rng.integers(0, 3, n)
+    meta[:, kernels.M_CLOSURE] = rng.random(n) < 0.3
+    meta[:, kernels.M_SILENCE] = rng.random(n) < 0.3
+    keys = meta[:, kernels.M_KEY]
+    for rules in (
+        KEY_RULES,
+        {"closure_key0": True, "silence_key0": False, "open_key2": False},
+        {"closure_key0": False, "silence_key0": False, "open_key2": True},
+    ):
+        form = raw.copy()
+        if has_form:
+            form += model.form_b2
+            form *= model.form_gain
+            np.clip(form, -1.0, 1.0, out=form)
+        form = np.round(form, FORM_DECIMALS)
+        scores = out + geometry_mask(form, keys) + model.log_prior
+        want = apply_key_rules_many(
+            scores, meta[:, kernels.M_CLOSURE] != 0, meta[:, kernels.M_SILENCE] != 0, keys, rules
+        )
+        got_out = out.copy()
+        best, got_form = kernels.viseme_labels(
+            got_out, model.log_prior, meta, raw, rules_record(rules, model)
+        )
+        assert [CLASSES[i] for i in best.tolist()] == want
+        assert got_form.tobytes() == form.tobytes()
+        assert got_out.tobytes() == scores.tobytes()

@@ -1172,36 +1172,66 @@ def viseme_labels(
     out: FloatArray,
     log_prior: FloatArray,
     meta: npt.NDArray[np.int64],
-    is_open: npt.NDArray[np.bool_],
-    closed: int,
-    silent: int,
-    closure_rule: bool,
-    silence_rule: bool,
-    open_rule: bool,
-) -> npt.NDArray[np.int64]:
-    """The class indices of ``viseme_rules`` from the model's scores before its prior,
-    ``out`` (n, C) (``VisemeModel.combine``): its scores ``out + log_prior`` are written
-    into ``out``; the closure, silence and key of each frame are columns of ``meta``."""
+    raw_form: FloatArray,
+    rules: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """``visemes.VisemeStage.label_form_many`` after the model's matrix products: the
+    class index and the mouth form of each frame.
+
+    ``out`` (n, C): the model's scores before its prior (``VisemeModel.combine``);
+    ``raw_form`` (n,): its form head before the bias, the gain and the clip
+    (``VisemeModel.combine_with_raw_form``; NaN without a head); the key, closure and
+    silence of each frame are columns of ``meta``; ``rules``: one record of
+    ``visemes.RULES`` (the form head's bias, gain and decimals, the geometry's classes
+    and the key rules).  Per frame, as numpy computes it there: the form ``clip((raw +
+    bias) · gain, −1, 1)`` rounded as ``np.round`` rounds (``rint(f · 10^d) / 10^d``);
+    the scores plus the geometry's offsets (``visemes.geometry_mask``: ``ruled_out`` on
+    a rounded class where the form is at least ``form_side``, on a spread class where it
+    is at most ``−form_side``, on ``closed`` and ``silent`` with key 1 or 2), plus the
+    prior, written into ``out``; then :func:`viseme_rules`.
+    """
     n, nc = out.shape
-    if log_prior.shape[0] != nc or meta.shape[0] != n:
+    r = rules[0]
+    if (
+        log_prior.shape[0] != nc
+        or meta.shape[0] != n
+        or meta.shape[1] < VISEME_META
+        or raw_form.shape[0] != n
+        or r.is_open.shape[0] != nc
+    ):
         raise ValueError("viseme_labels: inconsistent shapes")
-    if meta.shape[1] < VISEME_META:
-        raise ValueError("viseme_labels: inconsistent shapes")
+    form = np.empty(n)
     for i in range(n):
+        f = raw_form[i]
+        if r.has_form:
+            f = (f + r.form_bias) * r.form_gain
+            f = -1.0 if f < -1.0 else (1.0 if f > 1.0 else f)  # (NaN stays NaN)
+        f = np.rint(f * r.form_scale) / r.form_scale
+        form[i] = f
+        shut = meta[i, M_KEY] != 0
         for c in range(nc):
-            out[i, c] = out[i, c] + log_prior[c]
-    return viseme_rules(
+            ruled = (
+                (f >= r.form_side and r.rounded[c] != 0)
+                or (f <= -r.form_side and r.spread[c] != 0)
+                or (shut and r.closed_only[c] != 0)
+            )
+            out[i, c] = (out[i, c] + (r.ruled_out if ruled else 0.0)) + log_prior[c]
+    is_open = np.empty(nc, np.bool_)
+    for c in range(nc):
+        is_open[c] = r.is_open[c] != 0
+    best = viseme_rules(
         out,
         meta[:, M_CLOSURE] != 0,
         meta[:, M_SILENCE] != 0,
         meta[:, M_KEY],
         is_open,
-        closed,
-        silent,
-        closure_rule,
-        silence_rule,
-        open_rule,
+        r.closed,
+        r.silent,
+        r.closure_rule != 0,
+        r.silence_rule != 0,
+        r.open_rule != 0,
     )
+    return best, form
 
 
 # ------------------------------------------------------------ key images by level
@@ -1583,8 +1613,11 @@ def _warm_viseme_labels() -> None:
     )  # fmt: skip
     meta = np.zeros((1, VISEME_META), np.int64)
     viseme_z(np.zeros((1, 1)), 0, meta, one, meta[0, :1].copy(), 0, np.zeros(5), np.ones(5))
-    two = np.ones(2)
-    viseme_labels(np.zeros((1, 2)), two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)
+    from lipstream.core import visemes  # (it imports this module; its record is its own)
+
+    nc = len(visemes.CLASSES)
+    rules = visemes.rules_record(visemes.KEY_RULES, visemes.default_model())
+    viseme_labels(np.zeros((1, nc)), np.zeros(nc), meta, one, rules)
 
 
 def _warm_level_keys() -> None:

@@ -456,6 +456,17 @@ class VisemeModel:
     def combine_with_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """:meth:`combine` and the mouth form ``(n,)`` (−1 rounded … +1 spread; NaN
         without a form head) of standardised inputs ``z``, from one hidden-layer product."""
+        scores, form = self.combine_with_raw_form(z)
+        if self.form_w2 is not None:
+            form += self.form_b2
+            form *= self.form_gain
+            np.clip(form, -1.0, 1.0, out=form)
+        return scores, form
+
+    def combine_with_raw_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`combine_with_form` but for the form head's last steps (its bias, gain
+        and clip, which ``kernels.viseme_labels`` takes in a streaming push): the form
+        head's output layer product ``(n,)`` (NaN without a head)."""
         w2, b2, avg, share = self._fold  # type: ignore[attr-defined]
         w1, b1 = self._hidden  # type: ignore[attr-defined]
         e, h, c = self.w2.shape
@@ -464,10 +475,7 @@ class VisemeModel:
         np.tanh(both, out=both)
         hidden = both[:, : e * h]
         if self.form_w2 is not None:
-            form = both[:, e * h :] @ self.form_w2
-            form += self.form_b2
-            form *= self.form_gain
-            np.clip(form, -1.0, 1.0, out=form)
+            form: FloatArray = both[:, e * h :] @ self.form_w2
         else:
             form = np.full(len(z), np.nan)
         return self._scores(hidden, e, c, w2, b2, avg, share), form
@@ -663,6 +671,47 @@ _CLOSED_ONLY = np.array([c in (CLOSED, SILENT) for c in CLASSES])
 _RULED_OUT = -1.0e6
 
 
+#: What ``kernels.viseme_labels`` reads of a model and the key rules, one record: whether
+#: the model has a form head, its bias and gain, ``10 ** FORM_DECIMALS``; the classes
+#: :func:`geometry_mask` rules out (0/1 per class of CLASSES) and what with; the open
+#: classes, ``closed`` and ``silent`` and the switches of :data:`KEY_RULES` (0/1).
+RULES = np.dtype(
+    [
+        ("has_form", np.uint8),
+        ("form_bias", np.float64),
+        ("form_gain", np.float64),
+        ("form_scale", np.float64),
+        ("form_side", np.float64),
+        ("ruled_out", np.float64),
+        ("rounded", np.uint8, (len(CLASSES),)),
+        ("spread", np.uint8, (len(CLASSES),)),
+        ("closed_only", np.uint8, (len(CLASSES),)),
+        ("is_open", np.uint8, (len(CLASSES),)),
+        ("closed", np.int64),
+        ("silent", np.int64),
+        ("closure_rule", np.uint8),
+        ("silence_rule", np.uint8),
+        ("open_rule", np.uint8),
+    ]
+)
+
+
+def rules_record(rules: Mapping[str, bool], model: VisemeModel) -> npt.NDArray[np.void]:
+    """The :data:`RULES` record of key rules ``rules`` and ``model``'s form head."""
+    out = np.zeros(1, RULES)
+    r = out[0]
+    r["has_form"] = model.form_w2 is not None
+    r["form_bias"], r["form_gain"] = model.form_b2, model.form_gain
+    # (np.round's power of ten: 10.0 · 10.0 · …, exact for these decimals)
+    r["form_scale"] = 10.0**FORM_DECIMALS
+    r["form_side"], r["ruled_out"] = FORM_SIDE, _RULED_OUT
+    r["rounded"], r["spread"], r["closed_only"] = _ROUNDED, _SPREAD, _CLOSED_ONLY
+    is_open, closed, silent, closure_rule, silence_rule, open_rule = _rule_args(rules)
+    r["is_open"], r["closed"], r["silent"] = is_open, closed, silent
+    r["closure_rule"], r["silence_rule"], r["open_rule"] = closure_rule, silence_rule, open_rule
+    return out
+
+
 def geometry_mask(form: FloatArray, keys: npt.NDArray[np.int64]) -> FloatArray:
     """``(n, 9)`` score offsets that keep each frame's class consistent with its mouth:
     no rounded class where ``form >= FORM_SIDE``, no spread class where ``form <=
@@ -697,6 +746,7 @@ class VisemeStage:
     ) -> None:
         self.model = model if model is not None else default_model()
         self.rules = dict(KEY_RULES if rules is None else rules)
+        self._rules = rules_record(self.rules, self.model)
         self.offsets, self.reach = context(self.model.context_24, p.fps, lookahead)
         self._offsets = np.array(self.offsets, dtype=np.int64)
         # (as VisemeModel.logits reads them: (x - mean) / scale in float64)
@@ -800,11 +850,9 @@ class VisemeStage:
         ``closed`` and ``silent`` only come with key 0."""
         if not decided:
             return [], np.zeros(0)
-        out, meta, form = self._output_layer(decided)
-        form = np.round(form, FORM_DECIMALS)
-        out = out + geometry_mask(form, meta[:, kernels.M_KEY])
-        m = self.model
-        best = kernels.viseme_labels(out, m.log_prior, meta, *_rule_args(self.rules))
+        out, meta, raw = self._output_layer(decided, raw_form=True)
+        # the form's last steps, np.round, geometry_mask, the prior and the key rules
+        best, form = kernels.viseme_labels(out, self.model.log_prior, meta, raw, self._rules)
         return [CLASSES[i] for i in best.tolist()], form
 
     def _scores_many(self, decided: Sequence[tuple[EltFrame, int, float]]) -> FloatArray:
@@ -816,13 +864,14 @@ class VisemeStage:
         return scores
 
     def _output_layer(
-        self, decided: Sequence[tuple[EltFrame, int, float]]
+        self, decided: Sequence[tuple[EltFrame, int, float]], raw_form: bool = False
     ) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray]:
         """:meth:`VisemeModel.logits` of consecutive decided frames (at least one) but
         for its last addition (``+ log_prior``), the same steps with fewer calls: the
         inputs standardised in one kernel (``kernels.viseme_z``), then
         :meth:`VisemeModel.combine`.  Also the frames' ``kernels.M_*`` columns, for the
-        key rules, and their mouth form (:meth:`VisemeModel.combine_with_form`)."""
+        key rules, and their mouth form (:meth:`VisemeModel.combine_with_form`; with
+        ``raw_form``, :meth:`VisemeModel.combine_with_raw_form`'s)."""
         for ef, _, _ in decided:
             self.observe(ef)
         last = decided[-1][0].index
@@ -835,7 +884,7 @@ class VisemeStage:
         z = kernels.viseme_z(
             self._cues, self._first, meta, lips, self._offsets, self.reach, self._mean, self._scale
         )
-        out, form = m.combine_with_form(z)
+        out, form = m.combine_with_raw_form(z) if raw_form else m.combine_with_form(z)
         # keep the cues a later frame (> the last decided) can still read
         drop = min(len(self._cues), max(0, last + 1 - self.past - self._first))
         if drop:
