@@ -16,8 +16,8 @@ the result; the absolute figures move with the load.
   ``push_many`` with ``EltStage.fields``, as the Session calls it), the decided frames
   out, then ``flush``.
 * sets: the output-set fields of each push's frames, and of 8 and 100 frames per call
-  (old: ``sets.frame_fields`` per frame; new: ``sets.frame_fields_many``; the Session
-  takes the second from ``session.SETS_MANY_FROM`` frames at once).
+  (old: ``sets.frame_fields`` per frame; new: ``sets.frame_fields_many``, which the
+  Session now takes for every push).
 * ``Session.push``, all outputs: a whole stream (decode to frames with every output
   set), old = today's Session with the base revision's EltStage and LimitedFilter put in
   (the sets are today's in both).

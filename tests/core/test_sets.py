@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from lipstream.core import sets
+from lipstream.core import kernels, sets
 from lipstream.core.errors import InvalidInput, LipstreamError
-from lipstream.core.session import SETS_MANY_FROM, Session, SessionConfig
+from lipstream.core.session import Session, SessionConfig
 
 HEIGHTS = (0.0, 0.1, 0.25, 0.5, 0.74, 0.75, 0.9, 1.0)
 CLASSES = (*sets.VISEMES, None)
@@ -408,15 +408,33 @@ def test_frame_fields_many_equals_frame_fields_over_forms() -> None:
         sets.frame_fields_many([("closed", 0)], outputs)  # type: ignore[list-item]
 
 
-def test_round_many_is_pythons_round() -> None:
-    """Including the values numpy's rint(x · 10⁴) / 10⁴ rounds otherwise."""
+def test_the_compiled_round_is_pythons_round() -> None:
+    """``kernels.py_round`` (the sets' kernel rounds with it) is ``round(v, 4)``, bit for
+    bit, including the values numpy's rint(x · 10⁴) / 10⁴ rounds otherwise: halves of
+    the last decimal (exact ones such as 0.03125, and the doubles either side), the
+    weights of a 4-decimal lip height, signed zeros."""
 
     rng = np.random.default_rng(3)
-    x = np.concatenate([rng.random(100_000), np.arange(20001) / 20000.0, -rng.random(1000)])
+    halves = (np.arange(-10000, 10000) + 0.5) / 1e4
+    x = np.concatenate(
+        [
+            rng.random(100_000),
+            np.arange(20001) / 20000.0,
+            -rng.random(1000),
+            halves,
+            np.nextafter(halves, 2.0),
+            np.nextafter(halves, -2.0),
+            0.03125 * np.arange(-32, 33),
+            np.outer(np.arange(10001) / 2e4, [0.15, 0.35, 0.45]).ravel(),
+            [0.0, -0.0, 1.0, -1.0],
+        ]
+    )
     want = [round(v, 4) for v in x.tolist()]
-    assert [repr(v) for v in sets._round_many(x).tolist()] == [repr(v) for v in want]
+    scale, margin = 10.0**sets.WEIGHT_DECIMALS, sets._HALF_MARGIN
+    got = [kernels.py_round(v, scale, margin) for v in x.tolist()]
+    assert [repr(v) for v in got] == [repr(v) for v in want]
     naive = (np.rint(x * 1e4) / 1e4).tolist()
-    assert naive != want  # the case the fallback is there for exists on these values
+    assert naive != want  # the case the exact branch is there for exists on these values
 
 
 # ------------------------------------------------------------ against a plain reference
@@ -589,14 +607,14 @@ def test_session_frames_are_the_same_for_any_push_size(
     natural_speech: tuple[np.ndarray, int],
 ) -> None:
     """A Session's frames, every field bit for bit, whatever the push size (one frame,
-    a few or hundreds at a time: both ways of computing the sets), cold or remembered,
-    and each frame's set fields are the plain reference's for its class, key and lip."""
+    a few or a hundred at a time), cold or remembered, and each frame's set fields are
+    the plain reference's for its class, key and lip."""
     x, sr = natural_speech
-    x = np.concatenate([x, x[::-1], x])  # frames enough for the arrays (SETS_MANY_FROM)
+    x = np.concatenate([x, x[::-1], x])
     everything = sets.DEFAULT_OUTPUTS
     sets.clear_memo()
     whole = session_frames(x, sr, None, everything)
-    assert len(whole) > SETS_MANY_FROM
+    assert len(whole) > 64
     for step in (sr // 50, sr // 10, 4097, 7):
         assert session_frames(x, sr, step, everything) == whole, step
     sets.clear_memo()

@@ -1387,6 +1387,132 @@ def level_keys(
     return keys[:m], lips[:m]
 
 
+# ------------------------------------------------------------ the standard sets
+#: Veltkamp's splitting constant for float64 (2^27 + 1): a double splits into two halves
+#: of 26 bits whose products are exact.
+_SPLIT = 134217729.0
+
+
+@_jit
+def py_round(v: float, scale: float, margin: float) -> float:
+    """``round(v, d)`` as Python rounds it (``scale`` = 10^d, exact): the double nearest
+    to ``v · 10^d`` rounded half to even, exactly, divided by ``10^d``.
+
+    ``rint(v · scale)`` is that integer unless ``v · scale`` falls within ``margin``
+    (≫ its rounding error) of a half; there the exact product ``v · scale = p + e`` (Dekker's
+    two-product, no fused multiply-add) tells on which side of the half ``v · 10^d`` lies,
+    or that it is on it.  The division of two exact values is correctly rounded, as
+    Python's conversion of the rounded decimal back to a double."""
+    p = v * scale
+    n = np.rint(p)
+    below = math.floor(p)
+    if abs(p - below - 0.5) < margin:
+        t = _SPLIT * v
+        vh = t - (t - v)
+        vl = v - vh
+        t = _SPLIT * scale
+        sh = t - (t - scale)
+        sl = scale - sh
+        e = ((vh * sh - p) + vh * sl + vl * sh) + vl * sl
+        d = (p - (below + 0.5)) + e  # (p − half: exact; the sign of d is the exact one)
+        if d > 0.0:
+            n = below + 1.0
+        elif d < 0.0:
+            n = below
+        else:  # on the half: to even
+            n = below if below % 2.0 == 0.0 else below + 1.0
+        n = math.copysign(n, p)  # (−0.5 < p < 0 rounds to −0.0, as rint)
+    return float(n / scale)
+
+
+@_jit
+def set_weights(frames: FloatArray, tables: npt.NDArray[np.void]) -> tuple[FloatArray, FloatArray]:
+    """The Oculus and ARKit weights of ``n`` frames (``sets.frame_fields_many``), each
+    float by the operations of ``sets._oculus`` and ``sets._arkit``, in their order, on
+    the whole rows of the tables (a column that is 0 in both profiles gives 0.0, as the
+    sparse forms leave it).
+
+    ``frames`` (n, 4): the table row (``sets.ROWS`` index), key image, lip height
+    (clipped) and form (checked) of each frame; ``tables``: one
+    record of ``sets.kernel_tables()``.  Returns the Oculus weights (n, 15) and the ARKit
+    weights (n, names), each rounded as Python's ``round`` (:func:`py_round`).
+    """
+    t = tables[0]
+    n = frames.shape[0]
+    n_rows, n_cons = t.oculus_low.shape
+    n_anchor, n_vowel = t.vowel_low.shape
+    n_names = t.arkit_side.shape[0]
+    if (
+        frames.shape[1] != 4
+        or t.arkit_base.shape[0] != n_rows
+        or t.arkit_base.shape[1] != n_names
+        or t.vowel_span.shape[0] != n_anchor - 1
+        or n_anchor < 2
+    ):
+        raise ValueError("set_weights: inconsistent shapes")
+    rows = np.empty(n, np.int64)
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        rows[i], keys[i] = int(frames[i, 0]), int(frames[i, 1])
+        if not (0 <= rows[i] < n_rows and 0 <= keys[i] < t.key_open.shape[0]):
+            raise ValueError("set_weights: a row or key outside the tables")
+    scale, margin = t.scale, t.half_margin
+    oc = np.empty((n, n_cons + n_vowel))
+    ar = np.empty((n, n_names))
+    for i in range(n):
+        row, f = rows[i], frames[i, 3]
+        o = t.key_open[keys[i]] + t.lip_open * frames[i, 2]
+        c = 1.0 - o
+        # Oculus: sil and the consonants, then the vowel mass shared at form f
+        for j in range(n_cons):
+            v = c * t.oculus_low[row, j] + o * t.oculus_high[row, j]
+            oc[i, j] = py_round(v, scale, margin)
+        mass = c * t.mass_low[row] + o * t.mass_high[row]
+        a = 0
+        for k in range(n_anchor):  # bisect_right
+            if t.vowel_forms[k] <= f:
+                a += 1
+        a = min(max(a - 1, 0), n_anchor - 2)
+        x = (f - t.vowel_forms[a]) / t.vowel_span[a]
+        u = 1.0 - x
+        for k in range(n_vowel):
+            here = c * t.vowel_low[a, k] + o * t.vowel_high[a, k]
+            if x == 0.0:
+                share = here
+            else:
+                share = u * here + x * (c * t.vowel_low[a + 1, k] + o * t.vowel_high[a + 1, k])
+            oc[i, n_cons + k] = py_round(mass * share, scale, margin)
+        # the rounding residue onto the (first) largest weight
+        best = 0
+        total = 0.0
+        for j in range(n_cons + n_vowel):
+            if oc[i, j] > oc[i, best]:
+                best = j
+            total += oc[i, j]
+        oc[i, best] = py_round(oc[i, best] + (1.0 - total), scale, margin)
+        # ARKit: the class's shapes at this openness, mouthClose ≤ jawOpen, the width
+        for j in range(n_names):
+            v = 0.0
+            if t.arkit_side[j] == 0:
+                v = t.arkit_base[row, j] + t.arkit_gain[row, j] * o
+                v = 0.0 if v <= 0.0 else (1.0 if v > 1.0 else v)
+            ar[i, j] = v
+        if t.close >= 0:
+            close, jaw = t.close, t.jaw
+            ar[i, close] = ar[i, jaw] if ar[i, jaw] < ar[i, close] else ar[i, close]
+        for j in range(n_names):
+            side = t.arkit_side[j]
+            if side == 0:
+                ar[i, j] = py_round(ar[i, j], scale, margin)
+            elif (side < 0 and f < 0.0) or (side > 0 and f > 0.0):
+                ramp = ((-f if f < 0.0 else f) - t.arkit_start[j]) / t.arkit_span[j]
+                if ramp > 0.0:
+                    v = ramp * (t.arkit_wbase[j] + t.arkit_wgain[j] * o)
+                    v = 0.0 if v <= 0.0 else (1.0 if v > 1.0 else v)
+                    ar[i, j] = py_round(v, scale, margin)
+    return oc, ar
+
+
 # ------------------------------------------------------------ D11: lip closure heard
 #: Cues of a D11 row before the band shape (``labial.SCALARS``: the two balances, the
 #: relative power, the low ratio, voicing, log F1); then the shape, the energy above
@@ -1625,6 +1751,12 @@ def _warm_level_keys() -> None:
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
 
 
+def _warm_set_weights() -> None:
+    from lipstream.core import sets  # (it imports this module; its record is its own)
+
+    set_weights(np.zeros((1, 4)), sets.kernel_tables())
+
+
 def _warm_labial_push() -> None:
     # (labial imports this module; its records are its own: the state and model types
     # compiled must be the stage's)
@@ -1657,6 +1789,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
     "labial_push": (labial_push, _warm_labial_push),
+    "set_weights": (set_weights, _warm_set_weights),
 }
 
 

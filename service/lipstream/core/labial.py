@@ -446,11 +446,12 @@ class CompiledLabialStage:
         self._state = np.zeros(1, STATE)
         self._state[0]["count"] = NORM_PRIOR_24 * k
         self._state[0]["mean"] = model.row_mean
+        self._next = 0  # (the state's "next", as a Python int)
 
     @property
     def next(self) -> int:
         """The frame whose probability :meth:`push` gives first."""
-        return int(self._state[0]["next"])
+        return self._next
 
     def push(
         self, fields: FloatArray, bands: npt.NDArray[np.floating[Any]], final: bool = False
@@ -465,13 +466,8 @@ class CompiledLabialStage:
             b = np.ascontiguousarray(bands, dtype=np.float64).reshape(n, -1)
         else:
             f, b = _NO_FIELDS, _NO_BANDS
-        out: FloatArray = kernels.labial_push(
-            f,
-            b,
-            final,
-            self._state,
-            self._model,
-        )
+        out: FloatArray = kernels.labial_push(f, b, final, self._state, self._model)
+        self._next += len(out)
         return out
 
     def flush(self) -> FloatArray:

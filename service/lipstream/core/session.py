@@ -109,13 +109,11 @@ class SessionConfig:
         return p
 
 
-#: Decided frames labelled per viseme step (one model evaluation).
+#: Decided frames labelled per viseme step (one model evaluation); their output sets are
+#: one ``sets.frame_fields_many`` call (compiled: about 14 µs a frame one at a time, 10 at
+#: three, 7.5 from 64, against ``sets.frame_fields``' 19 for a frame it does not remember:
+#: with the heard form, few repeat).
 LABEL_BATCH = 256
-#: From this many frames at once the output sets are computed as arrays
-#: (``sets.frame_fields_many``, the same fields); below, one ``sets.frame_fields`` a
-#: frame is cheaper (its sparse tables and memo: measured 10-13 µs a frame uncached,
-#: ~1 µs remembered, against the arrays' 11 µs at 24 frames, 7.6 at 100, 7.0 at 256).
-SETS_MANY_FROM = 64
 
 
 def _round_lip(lip: float) -> float:
@@ -254,18 +252,11 @@ class Session:
         # The heard mouth form of each frame (None: the model hears none, and the sets take
         # the class's form).
         forms: list[float | None] = [None if math.isnan(f) else f for f in heard.tolist()]
-        if len(rounded) >= SETS_MANY_FROM:
-            items = [
-                (v, key, lip, form)
-                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
-            ]
-            extras = sets.frame_fields_many(items, derived)
-        else:
-            fields = sets.frame_fields
-            extras = [
-                fields(v, key, lip, derived, form)
-                for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
-            ]
+        items = [
+            (v, key, lip, form)
+            for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
+        ]
+        extras = sets.frame_fields_many(items, derived)
         sr, fps = self.params.sample_rate, self.params.fps
         return [
             Frame(d.index, frame_sample(d.index, sr, fps), d.index / fps, key, lip, extra)

@@ -79,6 +79,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from lipstream.core import kernels
 from lipstream.core.errors import InvalidInput, LipstreamError
 
 #: The eight lip-shape classes of Loh & Shaharuddin (Fig. 17, columns A–H; docs/METHOD.md)
@@ -781,27 +782,11 @@ def frame_fields(
 
 
 # ------------------------------------------------------------------ many frames at once
-#: ``x · 10^WEIGHT_DECIMALS`` this close to a half is rounded by Python's round() (see
-#: :func:`_round_many`); far above numpy's error in ``x · 10^4`` (a few ulps).
+#: ``x · 10^WEIGHT_DECIMALS`` this close to a half is rounded exactly by
+#: ``kernels.py_round`` (elsewhere ``rint`` gives Python's round()); far above the error of
+#: ``x · 10^4`` in doubles (a few ulps).
 _HALF_MARGIN = 1e-6
 _ROW_INDEX: Final[Mapping[str, int]] = {r: i for i, r in enumerate(ROWS)}
-
-
-def _round_many(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """``round(v, WEIGHT_DECIMALS)`` for every element, exactly as Python rounds.
-
-    numpy rounds ``rint(v · 10⁴) / 10⁴``; where ``v · 10⁴`` is not near a half, rint
-    gives the integer Python's correctly rounded result is made of, and the division
-    (correctly rounded) gives the same double.  Elements near a half, where the error of
-    ``v · 10⁴`` could flip the rounding, are rounded by Python itself.
-    """
-    scaled = x * 10.0**WEIGHT_DECIMALS
-    out: npt.NDArray[np.float64] = np.rint(scaled) / 10.0**WEIGHT_DECIMALS
-    near = np.abs(scaled - np.floor(scaled) - 0.5) < _HALF_MARGIN
-    if near.any():
-        for idx in zip(*np.nonzero(near), strict=True):
-            out[idx] = round(float(x[idx]), WEIGHT_DECIMALS)
-    return out
 
 
 def _frame_item(item: Sequence[Any]) -> tuple[str, int, float, float | None]:
@@ -818,90 +803,106 @@ def _frame_item(item: Sequence[Any]) -> tuple[str, int, float, float | None]:
     return row, k, h, fq
 
 
+def kernel_tables() -> npt.NDArray[np.void]:
+    """The tables as ``kernels.set_weights`` reads them: one record of named arrays,
+    rows in :data:`ROWS` order (its dtype follows the tables' sizes); made once per
+    :func:`tables`."""
+    t = tables()
+    if not _KERNEL_TABLES or _KERNEL_TABLES[0] is not t:
+        _KERNEL_TABLES[:] = [t, _kernel_tables(t)]
+    out: npt.NDArray[np.void] = _KERNEL_TABLES[1]
+    return out
+
+
+_KERNEL_TABLES: list[Any] = []
+
+
+def _kernel_tables(t: Tables) -> npt.NDArray[np.void]:
+    n_rows, n_cons = t.oculus_low.shape
+    n_anchor, n_vowel = t.vowel_low_array.shape
+    n_names = len(t.arkit_names)
+    dtype = np.dtype(
+        [
+            ("key_open", np.float64, (len(KEYS),)),
+            ("lip_open", np.float64),
+            ("oculus_low", np.float64, (n_rows, n_cons)),
+            ("oculus_high", np.float64, (n_rows, n_cons)),
+            ("mass_low", np.float64, (n_rows,)),
+            ("mass_high", np.float64, (n_rows,)),
+            ("vowel_forms", np.float64, (n_anchor,)),
+            ("vowel_span", np.float64, (n_anchor - 1,)),
+            ("vowel_low", np.float64, (n_anchor, n_vowel)),
+            ("vowel_high", np.float64, (n_anchor, n_vowel)),
+            ("arkit_base", np.float64, (n_rows, n_names)),
+            ("arkit_gain", np.float64, (n_rows, n_names)),
+            ("arkit_side", np.int64, (n_names,)),
+            ("arkit_start", np.float64, (n_names,)),
+            ("arkit_span", np.float64, (n_names,)),
+            ("arkit_wbase", np.float64, (n_names,)),
+            ("arkit_wgain", np.float64, (n_names,)),
+            ("close", np.int64),
+            ("jaw", np.int64),
+            ("scale", np.float64),
+            ("half_margin", np.float64),
+        ]
+    )
+    out = np.zeros(1, dtype)
+    r = out[0]
+    r["key_open"], r["lip_open"] = _KEY_OPEN, _LIP_OPEN
+    r["oculus_low"], r["oculus_high"] = t.oculus_low, t.oculus_high
+    r["mass_low"], r["mass_high"] = t.vowel_mass_low, t.vowel_mass_high
+    r["vowel_forms"], r["vowel_span"] = t.vowel_forms_array, t.vowel_span_array
+    r["vowel_low"], r["vowel_high"] = t.vowel_low_array, t.vowel_high_array
+    r["arkit_base"], r["arkit_gain"] = t.arkit_base, t.arkit_gain
+    r["arkit_side"], r["arkit_start"], r["arkit_span"] = t.arkit_side, t.arkit_start, t.arkit_span
+    r["arkit_wbase"], r["arkit_wgain"] = t.arkit_wbase, t.arkit_wgain
+    r["close"], r["jaw"] = t.arkit_close_jaw if t.arkit_close_jaw is not None else (-1, -1)
+    r["scale"], r["half_margin"] = 10.0**WEIGHT_DECIMALS, _HALF_MARGIN
+    return out
+
+
 def frame_fields_many(
     frames: Sequence[tuple[str | None, int, float] | tuple[str | None, int, float, float | None]],
     outputs: frozenset[str],
 ) -> list[dict[str, Any]]:
     """:func:`frame_fields` for many ``(viseme, key, lip_height)`` or ``(viseme, key,
-    lip_height, form)`` at once: the same dicts (the same floats, bit for bit), with the
-    Oculus and ARKit weights computed as arrays over all the frames (tested against
+    lip_height, form)`` at once: the same dicts (the same floats, bit for bit), the
+    Oculus and ARKit weights of all the frames in one compiled call
+    (``kernels.set_weights``: :func:`frame_fields`' operations on whole table rows,
+    rounded exactly as Python rounds), without its memo (tested against
     :func:`frame_fields`)."""
-    unknown = sorted(outputs - DEFAULT_OUTPUTS)
-    if unknown:
-        raise InvalidInput(f"outputs {unknown} not in {OUTPUTS}")
+    if not outputs <= DEFAULT_OUTPUTS:
+        raise InvalidInput(f"outputs {sorted(outputs - DEFAULT_OUTPUTS)} not in {OUTPUTS}")
     checked = [_frame_item(item) for item in frames]
     if not checked:
         return []
     t = tables()
-    n = len(checked)
-    rows = np.array([_ROW_INDEX[r] for r, _, _, _ in checked], dtype=np.int64)
-    keys = np.array([k for _, k, _, _ in checked], dtype=np.float64)
-    hs = np.array([h for _, _, h, _ in checked], dtype=np.float64)
     forms = [t.form[r] if fq is None else fq for r, _, _, fq in checked]
-    fs = np.array(forms, dtype=np.float64)[:, None]
-    # openness(): KEY_BLEND · key / 2 + (1 − KEY_BLEND) · h, in the same order of operations
-    o = (KEY_BLEND * keys / (len(KEYS) - 1) + (1.0 - KEY_BLEND) * hs)[:, None]
-    c = 1.0 - o
-    cols: list[list[Any]] = []
-    names: list[str] = []
-    if "viseme" in outputs:
-        names.append("viseme")
-        cols.append([item[0] for item in frames])
-    if "oculus" in outputs:
-        # _oculus's vowel share: the anchor span of each form, the position in it, the blend
-        vf = t.vowel_forms_array
-        seg = np.clip(np.searchsorted(vf, fs[:, 0], side="right") - 1, 0, len(vf) - 2)
-        x = ((fs[:, 0] - vf[seg]) / t.vowel_span_array[seg])[:, None]
-        u = 1.0 - x
-        lo, hi = t.vowel_low_array, t.vowel_high_array
-        share = u * (c * lo[seg] + o * hi[seg]) + x * (c * lo[seg + 1] + o * hi[seg + 1])
-        mass = c[:, 0] * t.vowel_mass_low[rows] + o[:, 0] * t.vowel_mass_high[rows]
-        r = _round_many(
-            np.concatenate(
-                [c * t.oculus_low[rows] + o * t.oculus_high[rows], mass[:, None] * share], axis=1
-            )
-        )
-        # the residue of the (left-to-right) sum onto the first largest
-        top = np.argmax(r, axis=1)
-        at = np.arange(n)
-        r[at, top] = _round_many(r[at, top] + (1.0 - np.cumsum(r, axis=1)[:, -1]))
-        names.append("oculus")
-        cols.append([dict(zip(OCULUS_VISEMES, w, strict=True)) for w in r.tolist()])
-    if "rhubarb" in outputs:
-        names.append("rhubarb")
-        cols.append(
-            [_rhubarb(row, k, h, f) for (row, k, h, _), f in zip(checked, forms, strict=True)]
-        )
-    if "arkit" in outputs:
-        w = t.arkit_base[rows] + t.arkit_gain[rows] * o
-        w = np.where(w <= 0.0, 0.0, np.where(w > 1.0, 1.0, w))
-        if t.arkit_close_jaw is not None:
-            close, jaw = t.arkit_close_jaw
-            w[:, close] = np.where(w[:, jaw] < w[:, close], w[:, jaw], w[:, close])
-        # _arkit's width: the amount of each shape's side (0 for the other side's and
-        # the non-width shapes), ramped, times its weight at this openness, clipped
-        side = t.arkit_side
-        amount = np.where(
-            side < 0, np.where(fs < 0.0, -fs, 0.0), np.where((side > 0) & (fs > 0.0), fs, 0.0)
-        )
-        ramp = (amount - t.arkit_start) / t.arkit_span
-        ramp = np.where(ramp > 0.0, ramp, 0.0)
-        v = ramp * (t.arkit_wbase + t.arkit_wgain * o)
-        v = np.where(v <= 0.0, 0.0, np.where(v > 1.0, 1.0, v))
-        w = np.where(side != 0, v, w)
-        names.append("arkit")
-        cols.append([dict(zip(t.arkit_names, v, strict=True)) for v in _round_many(w).tolist()])
-    if "mouth_form" in outputs:
-        names.append("mouth_form")
-        cols.append(forms)
-    if "live2d" in outputs:
-        names.append("live2d")
-        cols.append(
-            [
-                {t.live2d_open: v, t.live2d_form: f}
-                for f, v in zip(forms, _round_many(hs).tolist(), strict=True)
-            ]
-        )
-    if not names:
-        return [{} for _ in frames]
-    return [dict(zip(names, vals, strict=True)) for vals in zip(*cols, strict=True)]
+    viseme, rhubarb, mouth_form, live2d = (
+        name in outputs for name in ("viseme", "rhubarb", "mouth_form", "live2d")
+    )
+    oculus, arkit = "oculus" in outputs, "arkit" in outputs
+    oc: list[list[float]] = []
+    ar: list[list[float]] = []
+    if oculus or arkit:
+        rows = [(_ROW_INDEX[r], k, h, f) for (r, k, h, _), f in zip(checked, forms, strict=True)]
+        w_oc, w_ar = kernels.set_weights(np.array(rows, dtype=np.float64), kernel_tables())
+        oc, ar = w_oc.tolist(), w_ar.tolist()
+    o, fm, names = t.live2d_open, t.live2d_form, t.arkit_names
+    out: list[dict[str, Any]] = []
+    for i, ((row, k, h, _), f) in enumerate(zip(checked, forms, strict=True)):
+        d: dict[str, Any] = {}  # (in OUTPUTS order, as frame_fields gives them)
+        if viseme:
+            d["viseme"] = frames[i][0]
+        if oculus:
+            d["oculus"] = dict(zip(OCULUS_VISEMES, oc[i], strict=True))
+        if rhubarb:
+            d["rhubarb"] = _rhubarb(row, k, h, f)
+        if arkit:
+            d["arkit"] = dict(zip(names, ar[i], strict=True))
+        if mouth_form:
+            d["mouth_form"] = f
+        if live2d:
+            d["live2d"] = {o: round(h, WEIGHT_DECIMALS), fm: f}
+        out.append(d)
+    return out

@@ -75,6 +75,12 @@ ABS_FLOOR_DBFS = -60.0
 FULL_SCALE_SINE_DB = 10.0 * math.log10(0.5 * 32768.0**2)  # power_db of a full-scale sine
 
 
+#: NaN probabilities of the frames past the last whose lip closure is known (at most the
+#: D11 stage's reach, one frame).
+_NAN = np.full(1, np.nan)
+_NAN.flags.writeable = False
+
+
 @dataclass(slots=True)
 class _Key:
     value: int  # tentative value (final for closed keys)
@@ -376,29 +382,28 @@ class LimitedFilter:
         if not frames and not final:
             return []
         n_before = self._n()
-        known: FloatArray | None = None
-        start = 0
         if frames:
             self.frames.extend(frames)
             if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
             if self._labial is not None:
-                # D11: the probabilities of every frame whose t + reach has arrived
                 if bands is None or len(bands) != len(frames):
                     bands = np.array([f.bands for f in frames], np.float64)
-                start = self._labial.next
                 known = self._labial.push(fields, bands, final)
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
                 fields = fields.copy()
                 fields[:, kernels.E_CLOSURE] = 0.0
             self._lv = np.concatenate((self._lv, fields))
-            self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
-        elif self._labial is not None:  # the end of the stream: the last frames' probabilities
-            start = self._labial.next
+            if self._labial is None:
+                self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
+        elif self._labial is not None:  # the end of the stream
             known = self._labial.flush()
-        if known is not None:
-            at = start - self._lv_base
-            self._lv_p[at : at + len(known)] = known
+        if self._labial is not None:
+            # D11: the probabilities of every frame whose t + reach has arrived, NaN after
+            # them (the reach: at most one frame)
+            have = self._labial.next - len(known) - self._lv_base
+            pad = self._n() - self._labial.next
+            self._lv_p = np.concatenate((self._lv_p[:have], known, _NAN[:pad]))
         st = self._lv_state
         keys, lips = kernels.level_keys(
             self._lv,

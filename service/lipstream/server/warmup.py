@@ -31,7 +31,7 @@ from typing import Any, TextIO
 
 #: Groups of :data:`lipstream.core.kernels.WARM_UP_STEPS` that can compile in separate
 #: processes: ``analyse_rows`` with its callees (about 5 s of CPU, cold) and the rest
-#: (about 3 s; ``labial_push``, added since, under 2 s more).
+#: (about 3 s; ``labial_push`` and ``set_weights``, added since, under 2 s each).
 PLAN: tuple[tuple[str, ...], ...] = (
     ("analyse_rows",),
     (
@@ -43,6 +43,7 @@ PLAN: tuple[tuple[str, ...], ...] = (
         "elt_push",
         "level_keys",
         "labial_push",
+        "set_weights",
     ),
 )
 
