@@ -1527,6 +1527,8 @@ def labial_push(
     final: bool,
     state: npt.NDArray[np.void],
     model: npt.NDArray[np.void],
+    dest: FloatArray,
+    dest_first: int,
 ) -> FloatArray:
     """``labial.LabialStage``'s ``push`` then ``probabilities(last frame, final)``,
     compiled, frame by frame in the same floating-point operations (the plain-Python
@@ -1535,16 +1537,20 @@ def labial_push(
 
     ``fields`` (n, ELT_FIELDS) and ``bands`` (n, B) float64: the next ``n`` ELT frames
     (B < the model's bands: no bands, no probability).  ``state``: one record of
-    ``labial.STATE``, updated in place: ``pushed`` (frames so far), ``next`` (the next
-    frame whose probability is due), ``count`` and ``mean`` (the running mean of the
-    cues), ``rows`` (ring, N_ROW) the normalised cues of the last ``ring`` frames, frame
-    ``k`` at ``k % ring``, ``banded`` whether it had bands.  ``model``: one record of
-    ``labial.MODEL``: ``weights`` (N_FEATURES,) and ``bias`` with the standardisation
-    folded in, ``offsets``, ``history``, ``reach``, ``memory``, ``ranges`` (4, 2) the band
-    runs of the balances and the clamps of the cues.
+    ``labial.STATE``, updated in place: the stage's ``reach`` and the running mean's
+    ``memory``; ``pushed`` (frames so far), ``next`` (the next frame whose probability is
+    due), ``count`` and ``mean`` (the running mean of the cues); ``cues`` the normalised
+    cues of the last frames (frame ``k`` at row ``k % len``: as far back as the stacking
+    reaches) with ``banded``, whether each had bands, and ``levels`` the energy above
+    1 kHz and the power (dB) of the last frames (as far back as the drops look).
+    ``model``: one record of ``labial.MODEL``: ``weights`` (N_FEATURES,) and ``bias``
+    with the standardisation folded in, ``offsets``, ``history``, ``ranges`` (4, 2) the
+    band runs of the balances and the clamps of the cues.
 
     Returns the probabilities of frames ``next ..`` whose ``t + reach`` has arrived
-    (``final``: of every frame pushed), NaN for a frame without bands.
+    (``final``: of every frame pushed), NaN for a frame without bands; also writes the
+    probability of frame ``k`` to ``dest[k - dest_first]`` (NaN for a frame pushed whose
+    probability is not known yet), unless ``dest`` is empty.
 
     Python's ``max(a, b)`` is ``b if b > a else a`` and ``min(a, b)`` ``b if b < a else
     a``: written so here, for the same result on NaN and signed zeros; sums add left to
@@ -1554,26 +1560,33 @@ def labial_push(
     s = state[0]
     m = model[0]
     n = fields.shape[0]
-    ring = s.rows.shape[0]
-    n_row = s.rows.shape[1]
     n_norm = s.mean.shape[0]
+    cue_ring = s.cues.shape[0]
+    level_ring = s.levels.shape[0]
     nb = n_norm - LABIAL_SCALARS
-    reach = m.reach
+    reach = s.reach
     history = m.history
     n_off = m.offsets.shape[0]
-    hi_col, pdb_col = n_row - 2, n_row - 1
+    first_off = m.offsets[0]
+    write = dest.shape[0] > 0
     # numba does not check bounds: the shapes are checked here, once.
     if (
         fields.shape[1] < ELT_FIELDS
         or bands.shape[0] != n
-        or n_row != n_norm + 2
-        or s.banded.shape[0] != ring
-        or ring < history + reach + 1
-        or m.weights.shape[0] != n_off * n_norm + 2
+        or s.cues.shape[1] != n_norm
+        or s.banded.shape[0] != cue_ring
+        or s.levels.shape[1] != 2
         or reach < 0
         or history < 1
+        or m.weights.shape[0] != n_off * n_norm + 2
+        or cue_ring < reach - first_off + 1
+        or level_ring < history + reach + 1
+        or (write and (dest_first > s.next or s.pushed + n - dest_first > dest.shape[0]))
     ):
         raise ValueError("labial_push: inconsistent shapes")
+    for r in range(n_off):
+        if m.offsets[r] < first_off:
+            raise ValueError("labial_push: offsets not in increasing order")
     for r in range(4):
         if not 0 <= m.ranges[r, 0] < m.ranges[r, 1] <= nb:
             raise ValueError("labial_push: a band run outside the bands")
@@ -1583,11 +1596,15 @@ def labial_push(
     sums = np.empty(4)
     for j in range(n + 1):
         if j < n:
-            slot = s.pushed % ring
+            slot, level = s.pushed % cue_ring, s.pushed % level_ring
+            if write:
+                dest[s.pushed - dest_first] = math.nan
             if bands.shape[1] < nb:  # a frame without bands: no cues (zeros to its neighbours)
                 s.banded[slot] = 0
-                for c in range(n_row):
-                    s.rows[slot, c] = 0.0
+                for c in range(n_norm):
+                    s.cues[slot, c] = 0.0
+                s.levels[level, 0] = 0.0
+                s.levels[level, 1] = 0.0
             else:
                 s.banded[slot] = 1
                 # the cue row (labial.frame_row)
@@ -1615,36 +1632,36 @@ def labial_push(
                 for c in range(1, nb):
                     if bands[j, c] > top:
                         top = bands[j, c]
-                s.rows[slot, 0] = sums[0] - sums[1]
-                s.rows[slot, 1] = sums[2] - sums[3]
-                s.rows[slot, 2] = rel
-                s.rows[slot, 3] = lr if math.isfinite(lr) else 0.0
-                s.rows[slot, 4] = vo if math.isfinite(vo) else 0.0
-                s.rows[slot, 5] = math.log(f1)
+                s.cues[slot, 0] = sums[0] - sums[1]
+                s.cues[slot, 1] = sums[2] - sums[3]
+                s.cues[slot, 2] = rel
+                s.cues[slot, 3] = lr if math.isfinite(lr) else 0.0
+                s.cues[slot, 4] = vo if math.isfinite(vo) else 0.0
+                s.cues[slot, 5] = math.log(f1)
                 for c in range(nb):
                     v = bands[j, c] - top
                     v = v if v > m.shape_min else m.shape_min
-                    s.rows[slot, LABIAL_SCALARS + c] = v if v < 0.0 else 0.0
-                s.rows[slot, hi_col] = sums[1]
-                s.rows[slot, pdb_col] = pdb
+                    s.cues[slot, LABIAL_SCALARS + c] = v if v < 0.0 else 0.0
+                s.levels[level, 0] = sums[1]
+                s.levels[level, 1] = pdb
                 # relative to the running mean (labial.normalise), which a speech frame moves
                 finite = True
                 for c in range(n_norm):
-                    if not math.isfinite(s.rows[slot, c] - s.mean[c]):
+                    if not math.isfinite(s.cues[slot, c] - s.mean[c]):
                         finite = False
                 if finite and fields[j, E_SILENCE] == 0.0:
                     count = s.count + 1.0
-                    s.count = m.memory if m.memory < count else count
+                    s.count = s.memory if s.memory < count else count
                     w = 1.0 / s.count
                     for c in range(n_norm):
-                        x = s.rows[slot, c]
+                        x = s.cues[slot, c]
                         mu = s.mean[c]
-                        s.rows[slot, c] = x - mu
+                        s.cues[slot, c] = x - mu
                         s.mean[c] = mu + (x - mu) * w
                 else:
                     for c in range(n_norm):
-                        d = s.rows[slot, c] - s.mean[c]
-                        s.rows[slot, c] = d if math.isfinite(d) else 0.0
+                        d = s.cues[slot, c] - s.mean[c]
+                        s.cues[slot, c] = d if math.isfinite(d) else 0.0
             s.pushed += 1
         elif not final:
             break
@@ -1653,37 +1670,38 @@ def labial_push(
         while s.next <= last - (reach if j < n else 0):
             t = s.next
             s.next += 1
-            if s.banded[t % ring] == 0:
-                out[k] = math.nan
-                k += 1
-                continue
-            # the logistic of the stacked features (labial.frame_features), term by term
-            acc = 0.0
-            pos = 0
-            for oi in range(n_off):
-                o = m.offsets[oi]
-                o = reach if reach < o else o
-                i = t + o
-                i = 0 if i < 0 else (last if i > last else i)
-                for c in range(n_norm):
-                    acc += s.rows[i % ring, c] * m.weights[pos]
+            p = math.nan
+            if s.banded[t % cue_ring] != 0:
+                # the logistic of the stacked features (labial.frame_features), term by term
+                acc = 0.0
+                pos = 0
+                for oi in range(n_off):
+                    o = m.offsets[oi]
+                    o = reach if reach < o else o
+                    i = t + o
+                    i = 0 if i < 0 else (last if i > last else i)
+                    for c in range(n_norm):
+                        acc += s.cues[i % cue_ring, c] * m.weights[pos]
+                        pos += 1
+                for col in range(2):  # the drops of the energy above 1 kHz and the power
+                    i = t - 1 if t - 1 > 0 else 0
+                    top = s.levels[i % level_ring, col]
+                    for back in range(2, history + 1):
+                        i = t - back if t - back > 0 else 0
+                        v = s.levels[i % level_ring, col]
+                        if v > top:
+                            top = v
+                    d = top - s.levels[t % level_ring, col]
+                    acc += (d if math.isfinite(d) else 0.0) * m.weights[pos]
                     pos += 1
-            for col in (hi_col, pdb_col):
-                i = t - 1 if t - 1 > 0 else 0
-                top = s.rows[i % ring, col]
-                for back in range(2, history + 1):
-                    i = t - back if t - back > 0 else 0
-                    v = s.rows[i % ring, col]
-                    if v > top:
-                        top = v
-                d = top - s.rows[t % ring, col]
-                acc += (d if math.isfinite(d) else 0.0) * m.weights[pos]
-                pos += 1
-            logit = acc + m.bias
-            logit = logit if logit > -50.0 else -50.0
-            logit = logit if logit < 50.0 else 50.0
-            out[k] = 1.0 / (1.0 + math.exp(-logit))
+                logit = acc + m.bias
+                logit = logit if logit > -50.0 else -50.0
+                logit = logit if logit < 50.0 else 50.0
+                p = 1.0 / (1.0 + math.exp(-logit))
+            out[k] = p
             k += 1
+            if write:
+                dest[t - dest_first] = p
     return out[:k]
 
 

@@ -93,37 +93,43 @@ N_NORM = len(SCALARS) + N_BANDS
 NORM_PRIOR_24 = 10.0
 NORM_MEMORY_24 = 200.0
 
-#: Frames of cues the compiled stage keeps: t - HISTORY .. t + 1 (the reach is at most 1).
-RING = HISTORY + 2
+#: Frames whose normalised cues the compiled stage keeps: those the stacking reads,
+#: t − 2 .. t + 1 (the reach is at most 1); and whose two dB levels it keeps: those the
+#: drops read, t − HISTORY .. t + 1.
+CUE_RING = max(OFFSETS) - min(OFFSETS) + 1
+LEVEL_RING = HISTORY + 2
 
-#: The compiled stage's state (:class:`CompiledLabialStage`, ``kernels.labial_push``),
-#: one record: frames pushed, the next frame whose probability is due, the running
-#: mean's count and cues, and the normalised cues of the last ``RING`` frames (frame
-#: ``k`` at row ``k % RING``) with whether each had bands.  float64 throughout: the
-#: cues are the plain-Python stage's bits.
+#: The compiled stage's settings and state (:class:`CompiledLabialStage`,
+#: ``kernels.labial_push``), one record: the reach and the running mean's memory
+#: (frames); frames pushed, the next frame whose probability is due, the running mean's
+#: count and cues; the normalised cues of the last ``CUE_RING`` frames (frame ``k`` at
+#: row ``k % CUE_RING``) with whether each had bands, and the energy above 1 kHz and the
+#: power (dB) of the last ``LEVEL_RING``.  float64 throughout: the cues are the
+#: plain-Python stage's bits.
 STATE = np.dtype(
     [
+        ("reach", np.int64),
+        ("memory", np.float64),
         ("pushed", np.int64),
         ("next", np.int64),
         ("count", np.float64),
         ("mean", np.float64, (N_NORM,)),
-        ("rows", np.float64, (RING, N_ROW)),
-        ("banded", np.uint8, (RING,)),  # (0/1: numba has no nested bool arrays)
+        ("cues", np.float64, (CUE_RING, N_NORM)),
+        ("banded", np.uint8, (CUE_RING,)),  # (0/1: numba has no nested bool arrays)
+        ("levels", np.float64, (LEVEL_RING, 2)),
     ]
 )
-#: What ``kernels.labial_push`` reads of a model and the stage's settings, one record:
-#: the logistic's weights and bias with the standardisation folded in (as
+#: What ``kernels.labial_push`` reads of a model, one record (one per model, shared by
+#: the stages): the logistic's weights and bias with the standardisation folded in (as
 #: :meth:`LabialModel.probability` uses them), the stacking (:data:`OFFSETS`,
-#: :data:`HISTORY`, the reach), the running mean's memory, the band runs of the balances
-#: (first, end) and the clamps of :func:`frame_row`.
+#: :data:`HISTORY`), the band runs of the balances (first, end) and the clamps of
+#: :func:`frame_row`.
 MODEL = np.dtype(
     [
         ("weights", np.float64, (N_FEATURES,)),
         ("bias", np.float64),
         ("offsets", np.int64, (len(OFFSETS),)),
         ("history", np.int64),
-        ("reach", np.int64),
-        ("memory", np.float64),
         ("ranges", np.int64, (4, 2)),
         ("rel_min_db", np.float64),
         ("f1_min", np.float64),
@@ -290,6 +296,22 @@ class LabialModel:
         w = self.weights / self.scale
         object.__setattr__(self, "_w", w.tolist())
         object.__setattr__(self, "_b", float(self.bias - float((self.mean * w).sum())))
+        # the same for the compiled stage (kernels.labial_push)
+        record = np.zeros(1, MODEL)
+        r = record[0]
+        r["weights"], r["bias"] = self._w, self._b  # type: ignore[attr-defined]
+        r["offsets"], r["history"], r["ranges"] = OFFSETS, HISTORY, _RANGES
+        r["rel_min_db"], r["shape_min"] = REL_MIN_DB, SHAPE_MIN
+        r["f1_min"], r["f1_max"] = F1_RANGE_HZ
+        r["f1_missing"] = F1_MISSING_HZ
+        record.flags.writeable = False
+        object.__setattr__(self, "_record", record)
+
+    @property
+    def record(self) -> npt.NDArray[np.void]:
+        """The model as ``kernels.labial_push`` reads it (:data:`MODEL`, read-only)."""
+        out: npt.NDArray[np.void] = self._record  # type: ignore[attr-defined]
+        return out
 
     def probability(self, x: Sequence[float]) -> float:
         """The probability for one frame's features ``x`` (``N_FEATURES`` floats)."""
@@ -415,12 +437,13 @@ class LabialStage:
 
 _NO_FIELDS = np.zeros((0, kernels.ELT_FIELDS))
 _NO_BANDS = np.zeros((0, N_BANDS))
+_NOWHERE = np.zeros(0)
 
 
 class CompiledLabialStage:
     """:class:`LabialStage` compiled (``kernels.labial_push``): the same probabilities,
-    bit for bit (``tests/core/test_labial.py``), from a fixed-size state (:data:`STATE`:
-    the cues of the last :data:`RING` frames and the running mean, one record).
+    bit for bit (``tests/core/test_labial.py``), from a fixed-size state (:data:`STATE`,
+    one record: the running mean and the cues of the last frames the features read).
 
     One call a push: :meth:`push` is ``LabialStage.push`` then
     ``LabialStage.probabilities`` up to the last frame pushed.
@@ -430,22 +453,10 @@ class CompiledLabialStage:
         self.model = model
         self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
         k = fps / PAPER_FPS
-        self._model = np.zeros(1, MODEL)
-        m = self._model[0]
-        m["weights"] = model._w  # type: ignore[attr-defined]
-        m["bias"] = model._b  # type: ignore[attr-defined]
-        m["offsets"] = OFFSETS
-        m["history"] = HISTORY
-        m["reach"] = self.reach
-        m["memory"] = NORM_MEMORY_24 * k
-        m["ranges"] = _RANGES
-        m["rel_min_db"] = REL_MIN_DB
-        m["f1_min"], m["f1_max"] = F1_RANGE_HZ
-        m["f1_missing"] = F1_MISSING_HZ
-        m["shape_min"] = SHAPE_MIN
         self._state = np.zeros(1, STATE)
-        self._state[0]["count"] = NORM_PRIOR_24 * k
-        self._state[0]["mean"] = model.row_mean
+        s = self._state[0]
+        s["reach"], s["memory"] = self.reach, NORM_MEMORY_24 * k
+        s["count"], s["mean"] = NORM_PRIOR_24 * k, model.row_mean
         self._next = 0  # (the state's "next", as a Python int)
 
     @property
@@ -454,22 +465,36 @@ class CompiledLabialStage:
         return self._next
 
     def push(
-        self, fields: FloatArray, bands: npt.NDArray[np.floating[Any]], final: bool = False
+        self,
+        fields: FloatArray,
+        bands: npt.NDArray[np.floating[Any]],
+        final: bool = False,
+        dest: FloatArray | None = None,
+        dest_first: int = 0,
     ) -> FloatArray:
         """Add consecutive ELT frames (their fields and bands, in order; none at the end
         of the stream) and return the probabilities of frames :attr:`next` .. the last
         whose ``t + reach`` has arrived (``final``: the last frame), NaN for a frame
-        without bands."""
+        without bands.  With ``dest``, each frame ``k`` pushed or given a probability
+        has it written to ``dest[k - dest_first]`` too (NaN until it is known)."""
         n = len(fields)
         if n:
             f = np.ascontiguousarray(fields, dtype=np.float64)
             b = np.ascontiguousarray(bands, dtype=np.float64).reshape(n, -1)
         else:
             f, b = _NO_FIELDS, _NO_BANDS
-        out: FloatArray = kernels.labial_push(f, b, final, self._state, self._model)
+        out: FloatArray = kernels.labial_push(
+            f,
+            b,
+            final,
+            self._state,
+            self.model.record,
+            _NOWHERE if dest is None else dest,
+            dest_first,
+        )
         self._next += len(out)
         return out
 
-    def flush(self) -> FloatArray:
+    def flush(self, dest: FloatArray | None = None, dest_first: int = 0) -> FloatArray:
         """The end of the stream: the probabilities of the frames not given yet."""
-        return self.push(_NO_FIELDS, _NO_BANDS, final=True)
+        return self.push(_NO_FIELDS, _NO_BANDS, True, dest, dest_first)

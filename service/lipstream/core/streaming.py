@@ -75,10 +75,9 @@ ABS_FLOOR_DBFS = -60.0
 FULL_SCALE_SINE_DB = 10.0 * math.log10(0.5 * 32768.0**2)  # power_db of a full-scale sine
 
 
-#: NaN probabilities of the frames past the last whose lip closure is known (at most the
-#: D11 stage's reach, one frame).
-_NAN = np.full(1, np.nan)
-_NAN.flags.writeable = False
+#: Rows of the buffers of the level rule's frames (it holds two before the next decision,
+#: the look-ahead and a push's frames; more for long pushes, given back after them).
+LEVEL_ROWS = 8
 
 
 @dataclass(slots=True)
@@ -114,8 +113,12 @@ class LimitedFilter:
         self.levels = p.keys == "levels"
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
         # levels (D10): the fields of frames max(0, next_t - 2) .. (rows of kernels.E_*
-        # columns, from frame _lv_base), the rule's state and constants
-        self._lv: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
+        # columns: frame _lv_base at row _lv_at of a buffer, _lv_n of them) and their D11
+        # lip-closure probabilities (NaN: not known yet), the rule's state and constants
+        self._lv_buf: FloatArray = np.zeros((LEVEL_ROWS, kernels.ELT_FIELDS))
+        self._lv_pbuf: FloatArray = np.full(LEVEL_ROWS, np.nan)
+        self._lv_at = 0
+        self._lv_n = 0
         self._lv_base = 0
         self._lv_state = np.zeros(kernels.LEVEL_STATE)
         self._lv_state[kernels.LS_LO] = PRIOR_LO
@@ -128,7 +131,7 @@ class LimitedFilter:
         c[kernels.LC_PAUSE_REL] = PAUSE_REL_DB
         c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
         c[kernels.LC_OPEN_HYST] = OPEN_HYSTERESIS
-        #: D11: the lip-closure probabilities of the frames in _lv (NaN: not yet known)
+        #: D11: the lip-closure probabilities of the frames held (_lv_pbuf)
         self._labial: CompiledLabialStage | None = None
         if self.levels and p.labial_closure:
             model = labial if labial is not None else default_labial_model()
@@ -136,7 +139,6 @@ class LimitedFilter:
             c[kernels.LC_LABIAL_ON], c[kernels.LC_LABIAL_REOPEN] = model.on, model.reopen
             c[kernels.LC_LABIAL_LOW_MIN] = model.low_min
         self._lv_consts = c
-        self._lv_p: FloatArray = np.zeros(0)
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -386,27 +388,21 @@ class LimitedFilter:
             self.frames.extend(frames)
             if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
+            at = self._lv_append(fields)
+            if not self.p.closure_detect:  # D4 off: no frame counts as flagged
+                self._lv_buf[at : at + len(frames), kernels.E_CLOSURE] = 0.0
             if self._labial is not None:
+                # D11: the probabilities of every frame whose t + reach has arrived, into
+                # the buffer beside the fields (NaN after them)
                 if bands is None or len(bands) != len(frames):
                     bands = np.array([f.bands for f in frames], np.float64)
-                known = self._labial.push(fields, bands, final)
-            if not self.p.closure_detect:  # D4 off: no frame counts as flagged
-                fields = fields.copy()
-                fields[:, kernels.E_CLOSURE] = 0.0
-            self._lv = np.concatenate((self._lv, fields))
-            if self._labial is None:
-                self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
+                self._labial.push(fields, bands, final, self._lv_pbuf, self._lv_base - self._lv_at)
         elif self._labial is not None:  # the end of the stream
-            known = self._labial.flush()
-        if self._labial is not None:
-            # D11: the probabilities of every frame whose t + reach has arrived, NaN after
-            # them (the reach: at most one frame)
-            have = self._labial.next - len(known) - self._lv_base
-            pad = self._n() - self._labial.next
-            self._lv_p = np.concatenate((self._lv_p[:have], known, _NAN[:pad]))
+            self._labial.flush(self._lv_pbuf, self._lv_base - self._lv_at)
         st = self._lv_state
+        held = slice(self._lv_at, self._lv_at + self._lv_n)
         keys, lips = kernels.level_keys(
-            self._lv,
+            self._lv_buf[held],
             self._lv_base,
             n_before,
             self.next_t,
@@ -414,7 +410,7 @@ class LimitedFilter:
             final,
             st,
             self._lv_consts,
-            self._lv_p,
+            self._lv_pbuf[held],
         )
         t0 = self.next_t
         ks: list[int] = keys.tolist()
@@ -429,10 +425,30 @@ class LimitedFilter:
         self._trim()
         keep = max(0, self.next_t - 2) - self._lv_base
         if keep > 0:
-            self._lv = self._lv[keep:]
-            self._lv_p = self._lv_p[keep:]
+            self._lv_at += keep
+            self._lv_n -= keep
             self._lv_base += keep
         return out
+
+    def _lv_append(self, fields: FloatArray) -> int:
+        """Hold the fields of ``len(fields)`` more frames (after those held, the buffers
+        compacted, grown or given back as needed); returns the row of the first."""
+        n, held = len(fields), self._lv_n
+        cap = len(self._lv_buf)
+        rows = slice(self._lv_at, self._lv_at + held)
+        if held + n > cap or (cap > 4 * LEVEL_ROWS and held + n <= LEVEL_ROWS):
+            size = max(LEVEL_ROWS, held + n, 2 * cap if held + n > cap else 0)
+            buf, pbuf = np.empty((size, kernels.ELT_FIELDS)), np.full(size, np.nan)
+            buf[:held], pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            self._lv_buf, self._lv_pbuf, self._lv_at = buf, pbuf, 0
+        elif self._lv_at + held + n > cap:  # to the front (numpy copies overlaps right)
+            self._lv_buf[:held], self._lv_pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            self._lv_pbuf[held:] = np.nan
+            self._lv_at = 0
+        at = self._lv_at + held
+        self._lv_buf[at : at + n] = fields  # (their probabilities: NaN, rows never written)
+        self._lv_n += n
+        return at
 
     def _emit(self) -> tuple[EltFrame, int, float]:
         t = self.next_t
