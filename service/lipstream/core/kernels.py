@@ -1450,18 +1450,15 @@ def set_weights(frames: FloatArray, tables: npt.NDArray[np.void]) -> tuple[Float
         or n_anchor < 2
     ):
         raise ValueError("set_weights: inconsistent shapes")
-    rows = np.empty(n, np.int64)
-    keys = np.empty(n, np.int64)
     for i in range(n):
-        rows[i], keys[i] = int(frames[i, 0]), int(frames[i, 1])
-        if not (0 <= rows[i] < n_rows and 0 <= keys[i] < t.key_open.shape[0]):
+        if not (0 <= frames[i, 0] < n_rows and 0 <= frames[i, 1] < t.key_open.shape[0]):
             raise ValueError("set_weights: a row or key outside the tables")
     scale, margin = t.scale, t.half_margin
     oc = np.empty((n, n_cons + n_vowel))
     ar = np.empty((n, n_names))
     for i in range(n):
-        row, f = rows[i], frames[i, 3]
-        o = t.key_open[keys[i]] + t.lip_open * frames[i, 2]
+        row, f = int(frames[i, 0]), frames[i, 3]
+        o = t.key_open[int(frames[i, 1])] + t.lip_open * frames[i, 2]
         c = 1.0 - o
         # Oculus: sil and the consonants, then the vowel mass shared at form f
         for j in range(n_cons):

@@ -248,15 +248,13 @@ class Session:
         if self.visemes is None:
             return [self._frame(d.index, key, lip) for d, key, lip in rounded]
         labels, heard = self.visemes.label_form_many(rounded)
-        derived = self._derived
-        # The heard mouth form of each frame (None: the model hears none, and the sets take
-        # the class's form).
-        forms: list[float | None] = [None if math.isnan(f) else f for f in heard.tolist()]
+        # with each frame's heard mouth form (None: the model hears none, and the sets take
+        # the class's form)
         items = [
-            (v, key, lip, form)
-            for (_, key, lip), v, form in zip(rounded, labels, forms, strict=True)
+            (v, key, lip, None if math.isnan(form) else form)
+            for (_, key, lip), v, form in zip(rounded, labels, heard.tolist(), strict=True)
         ]
-        extras = sets.frame_fields_many(items, derived)
+        extras = sets.frame_fields_many(items, self._derived)
         sr, fps = self.params.sample_rate, self.params.fps
         return [
             Frame(d.index, frame_sample(d.index, sr, fps), d.index / fps, key, lip, extra)

@@ -878,10 +878,8 @@ def frame_fields_many(
         return []
     t = tables()
     forms = [t.form[r] if fq is None else fq for r, _, _, fq in checked]
-    viseme, rhubarb, mouth_form, live2d = (
-        name in outputs for name in ("viseme", "rhubarb", "mouth_form", "live2d")
-    )
-    oculus, arkit = "oculus" in outputs, "arkit" in outputs
+    viseme, oculus, rhubarb = "viseme" in outputs, "oculus" in outputs, "rhubarb" in outputs
+    arkit, mouth_form, live2d = "arkit" in outputs, "mouth_form" in outputs, "live2d" in outputs
     oc: list[list[float]] = []
     ar: list[list[float]] = []
     if oculus or arkit:
