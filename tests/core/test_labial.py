@@ -63,14 +63,19 @@ def _compiled(
     model: LabialModel | None = None,
 ) -> np.ndarray:
     stage = CompiledLabialStage(model or labial.default_model(), la, fps)
+    dest = np.zeros(len(frames) + 3)  # (and each probability written there too, from 2)
     got, i = [], 0
     for n in sizes:
         part = frames[i : i + n]
         i += n
         assert stage.next == sum(map(len, got))
-        got.append(stage.push(lipheight.elt_fields(part), _bands(part)))
-    got.append(stage.flush())
-    return np.concatenate(got)
+        got.append(stage.push(lipheight.elt_fields(part), _bands(part), False, dest, -2))
+        known = sum(map(len, got))
+        assert np.isnan(dest[2 + known : 2 + i]).all()  # pushed, not known yet
+    got.append(stage.flush(dest, -2))
+    out = np.concatenate(got)
+    assert dest[2 : 2 + len(frames)].tobytes() == out.tobytes()
+    return out
 
 
 def _splits(n: int, rng: np.random.Generator, most: int) -> list[int]:

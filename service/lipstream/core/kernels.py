@@ -1275,7 +1275,7 @@ def level_keys(
     running range (if its height is finite and its power above the absolute floor), then
     every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
     until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
-    ``labial`` (h,): each frame's probability of closed lips (``labial.LabialStage``; NaN:
+    ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
     none), known for every frame decided and the one before it.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
