@@ -79,7 +79,6 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core import kernels
 from lipstream.core.errors import InvalidInput, LipstreamError
 
 #: The eight lip-shape classes of Loh & Shaharuddin (Fig. 17, columns A–H; docs/METHOD.md)
@@ -807,14 +806,29 @@ def kernel_tables() -> npt.NDArray[np.void]:
     """The tables as ``kernels.set_weights`` reads them: one record of named arrays,
     rows in :data:`ROWS` order (its dtype follows the tables' sizes); made once per
     :func:`tables`."""
-    t = tables()
-    if not _KERNEL_TABLES or _KERNEL_TABLES[0] is not t:
-        _KERNEL_TABLES[:] = [t, _kernel_tables(t)]
-    out: npt.NDArray[np.void] = _KERNEL_TABLES[1]
+    return _compiled()[1]
+
+
+def _set_weights(frames: npt.NDArray[np.float64]) -> tuple[Any, Any]:
+    """``kernels.set_weights`` of ``frames`` (n, 4) with the tables."""
+    kernel, record = _compiled()
+    out: tuple[Any, Any] = kernel(frames, record)
     return out
 
 
-_KERNEL_TABLES: list[Any] = []
+#: (tables(), their record, kernels.set_weights) once asked for: the engine's kernels
+#: are imported on first use, not with this module (the protocol imports it and stays
+#: free of numba).
+_COMPILED: list[Any] = []
+
+
+def _compiled() -> tuple[Any, npt.NDArray[np.void]]:
+    t = tables()
+    if not _COMPILED or _COMPILED[0] is not t:
+        from lipstream.core.kernels import set_weights
+
+        _COMPILED[:] = [t, _kernel_tables(t), set_weights]
+    return _COMPILED[2], _COMPILED[1]
 
 
 def _kernel_tables(t: Tables) -> npt.NDArray[np.void]:
@@ -884,7 +898,7 @@ def frame_fields_many(
     ar: list[list[float]] = []
     if oculus or arkit:
         rows = [(_ROW_INDEX[r], k, h, f) for (r, k, h, _), f in zip(checked, forms, strict=True)]
-        w_oc, w_ar = kernels.set_weights(np.array(rows, dtype=np.float64), kernel_tables())
+        w_oc, w_ar = _set_weights(np.array(rows, dtype=np.float64))
         oc, ar = w_oc.tolist(), w_ar.tolist()
     o, fm, names = t.live2d_open, t.live2d_form, t.arkit_names
     out: list[dict[str, Any]] = []
