@@ -14,7 +14,8 @@ cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` swe
 flagged, and the caller takes the eigenvalue path for it.
 ``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues;
 ``labial_push`` is D11's per-frame stage (``labial.LabialStage``, compiled; its state and
-model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots).
+model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots), which
+``level_keys_labial`` runs before the key rule in the same call.
 
 The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
@@ -1702,6 +1703,29 @@ def labial_push(
     return out[:k]
 
 
+@_jit
+def level_keys_labial(
+    fields: FloatArray,
+    first: int,
+    n_before: int,
+    next_t: int,
+    lookahead: int,
+    final: bool,
+    state: FloatArray,
+    consts: FloatArray,
+    labial: FloatArray,
+    bands: FloatArray,
+    labial_state: npt.NDArray[np.void],
+    labial_model: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """:func:`level_keys` with D11's stage first, in one call: :func:`labial_push` of the
+    frames arriving (``n_before ..``: their rows of ``fields`` and their ``bands``) with
+    ``labial_state`` and ``labial_model``, which writes the probabilities into ``labial``
+    (frame ``k`` at ``k - first``), then the level rule reading them."""
+    labial_push(fields[n_before - first :], bands, final, labial_state, labial_model, labial, first)
+    return level_keys(fields, first, n_before, next_t, lookahead, final, state, consts, labial)
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -1780,6 +1804,12 @@ def _warm_labial_push() -> None:
 
     stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
     stage.push(np.zeros((1, ELT_FIELDS)), np.zeros((1, formants.N_BANDS)))
+    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
+    fields, p = np.zeros((1, ELT_FIELDS)), np.zeros(1)
+    level_keys_labial(
+        fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), p,
+        np.zeros((1, formants.N_BANDS)), stage.state, stage.model.record,
+    )  # fmt: skip
 
 
 def _warm_elt_push() -> None:
@@ -1803,7 +1833,7 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "viseme_labels": (viseme_z, _warm_viseme_labels),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
-    "labial_push": (labial_push, _warm_labial_push),
+    "labial_push": (level_keys_labial, _warm_labial_push),
     "set_weights": (set_weights, _warm_set_weights),
 }
 

@@ -446,23 +446,25 @@ class CompiledLabialStage:
     one record: the running mean and the cues of the last frames the features read).
 
     One call a push: :meth:`push` is ``LabialStage.push`` then
-    ``LabialStage.probabilities`` up to the last frame pushed.
+    ``LabialStage.probabilities`` up to the last frame pushed.  The key filter runs the
+    same kernel on :attr:`state` inside its own call (``kernels.level_keys_labial``: one
+    compiled call a push for D10 and D11).
     """
 
     def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
         self.model = model
         self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
         k = fps / PAPER_FPS
-        self._state = np.zeros(1, STATE)
-        s = self._state[0]
+        #: the record the kernels update (``kernels.level_keys_labial`` takes it too)
+        self.state = np.zeros(1, STATE)
+        s = self.state[0]
         s["reach"], s["memory"] = self.reach, NORM_MEMORY_24 * k
         s["count"], s["mean"] = NORM_PRIOR_24 * k, model.row_mean
-        self._next = 0  # (the state's "next", as a Python int)
 
     @property
     def next(self) -> int:
         """The frame whose probability :meth:`push` gives first."""
-        return self._next
+        return int(self.state[0]["next"])
 
     def push(
         self,
@@ -487,12 +489,11 @@ class CompiledLabialStage:
             f,
             b,
             final,
-            self._state,
+            self.state,
             self.model.record,
             _NOWHERE if dest is None else dest,
             dest_first,
         )
-        self._next += len(out)
         return out
 
     def flush(self, dest: FloatArray | None = None, dest_first: int = 0) -> FloatArray:

@@ -45,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import kernels
+from lipstream.core.formants import N_BANDS
 from lipstream.core.labial import CompiledLabialStage, LabialModel
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
@@ -78,6 +79,7 @@ FULL_SCALE_SINE_DB = 10.0 * math.log10(0.5 * 32768.0**2)  # power_db of a full-s
 #: Rows of the buffers of the level rule's frames (it holds two before the next decision,
 #: the look-ahead and a push's frames; more for long pushes, given back after them).
 LEVEL_ROWS = 8
+_NO_BANDS = np.zeros((0, N_BANDS))
 
 
 @dataclass(slots=True)
@@ -391,17 +393,9 @@ class LimitedFilter:
             at = self._lv_append(fields)
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
                 self._lv_buf[at : at + len(frames), kernels.E_CLOSURE] = 0.0
-            if self._labial is not None:
-                # D11: the probabilities of every frame whose t + reach has arrived, into
-                # the buffer beside the fields (NaN after them)
-                if bands is None or len(bands) != len(frames):
-                    bands = np.array([f.bands for f in frames], np.float64)
-                self._labial.push(fields, bands, final, self._lv_pbuf, self._lv_base - self._lv_at)
-        elif self._labial is not None:  # the end of the stream
-            self._labial.flush(self._lv_pbuf, self._lv_base - self._lv_at)
         st = self._lv_state
         held = slice(self._lv_at, self._lv_at + self._lv_n)
-        keys, lips = kernels.level_keys(
+        args = (
             self._lv_buf[held],
             self._lv_base,
             n_before,
@@ -410,8 +404,21 @@ class LimitedFilter:
             final,
             st,
             self._lv_consts,
-            self._lv_pbuf[held],
+            self._lv_pbuf[held],  # (D11's probabilities, beside the fields; NaN: not known)
         )
+        if self._labial is None:
+            keys, lips = kernels.level_keys(*args)
+        else:
+            # D11 first, in the same call: the probabilities of every frame whose t + reach
+            # has arrived, from the fields and bands of the frames arriving
+            if not frames:
+                bands = _NO_BANDS
+            elif bands is None or len(bands) != len(frames):
+                bands = np.array([f.bands for f in frames], np.float64)
+            model = self._labial.model.record
+            keys, lips = kernels.level_keys_labial(
+                *args, np.ascontiguousarray(bands, np.float64), self._labial.state, model
+            )
         t0 = self.next_t
         ks: list[int] = keys.tolist()
         self.next_t += len(ks)
