@@ -21,6 +21,10 @@ the result; the absolute figures move with the load.
 * ``Session.push``, all outputs: a whole stream (decode to frames with every output
   set), old = today's Session with the base revision's EltStage and LimitedFilter put in
   (the sets are today's in both).
+* D11 (the lip closure heard): the ELT frames of each chunk in, their probabilities out;
+  old: ``labial.LabialStage``, the plain-Python specification (``push``, then
+  ``probabilities`` up to the last frame), new: ``labial.CompiledLabialStage`` (both today's
+  code: the same bits, ``tests/core/test_labial.py``).
 
 Timer: ``time.perf_counter_ns`` around the stage calls only, median over repeats.
 """
@@ -44,7 +48,7 @@ import numpy as np
 
 from bench.corpus import REPO_ROOT
 from bench.cost import SR, chunks, long_audio, machine
-from lipstream.core import formants, kernels, lipheight, sets, streaming
+from lipstream.core import formants, kernels, labial, lipheight, sets, streaming
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.session import Session, SessionConfig, output_frames
 
@@ -81,7 +85,7 @@ def old_filter_class(old_streaming: ModuleType) -> type:
 
     class Old(old_streaming.LimitedFilter):  # type: ignore[misc, name-defined]
         def push_many(
-            self, frames: Sequence[EltFrame], fields: object = None
+            self, frames: Sequence[EltFrame], fields: object = None, bands: object = None
         ) -> list[tuple[EltFrame, int, float]]:
             return [d for f in frames for d in self.push(f)]
 
@@ -89,11 +93,12 @@ def old_filter_class(old_streaming: ModuleType) -> type:
 
 
 def old_elt_class(old_lipheight: ModuleType) -> type:
-    """The base revision's EltStage, with an empty ``fields`` (today's Session passes it
-    on to the filter, which then reads the frames)."""
+    """The base revision's EltStage, with empty ``fields`` and ``bands`` (today's Session
+    passes them on to the filter, which then reads the frames)."""
 
     class Old(old_lipheight.EltStage):  # type: ignore[misc, name-defined]
         fields = np.zeros((0, kernels.ELT_FIELDS))
+        bands = np.zeros((0, 0), np.float32)
 
     return Old
 
@@ -174,6 +179,40 @@ def time_sets(
     return ns, n
 
 
+def labial_pushes(parts: Sequence[tuple[list[EltFrame], Any]]) -> list[tuple[Any, Any]]:
+    """The fields and bands (float64) of each push's ELT frames, as the D11 stage takes them."""
+    return [
+        (fields, np.array([f.bands for f in part], np.float64).reshape(len(part), -1))
+        for part, fields in parts
+        if part
+    ]
+
+
+def time_labial(compiled: bool, pushes: Sequence[tuple[Any, Any]]) -> tuple[int, int]:
+    model = labial.default_model()
+    s = Session(SessionConfig(sample_rate=SR))
+    la, fps = s.filter.L, s.params.fps
+    ns = n = 0
+    if compiled:
+        fast = labial.CompiledLabialStage(model, la, fps)
+        for fields, bands in pushes:
+            t = time.perf_counter_ns()
+            n += len(fast.push(fields, bands))
+            ns += time.perf_counter_ns() - t
+        t = time.perf_counter_ns()
+        n += len(fast.flush())
+        return ns + time.perf_counter_ns() - t, n
+    plain = labial.LabialStage(model, la, fps)
+    for fields, bands in pushes:
+        t = time.perf_counter_ns()
+        plain.push(fields, bands)
+        n += len(plain.probabilities(plain.next + len(fields), final=False))
+        ns += time.perf_counter_ns() - t
+    t = time.perf_counter_ns()
+    n += len(plain.probabilities(plain.next + 1, final=True))
+    return ns + time.perf_counter_ns() - t, n
+
+
 def compare(
     label: str, old: Callable[[], tuple[int, int]], new: Callable[[], tuple[int, int]], reps: int
 ) -> dict[str, Any]:
@@ -233,6 +272,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"Session.push all outputs, {ms} ms chunks",
                 partial(time_session, audio, old_elt, old_filter),
                 partial(time_session, audio, None, None),
+            ),
+            (
+                f"D11 labial (Python → compiled), {ms} ms chunks",
+                partial(time_labial, False, labial_pushes(parts)),
+                partial(time_labial, True, labial_pushes(parts)),
             ),
         ]
     # the sets over many frames per call (a whole file, or many sessions' frames at once)
