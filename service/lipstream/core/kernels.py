@@ -12,7 +12,10 @@ polynomials, in place of the companion-matrix eigenvalues (``formants.levinson``
 the same analysis (F1/F2 to 1e-6 Hz, the rest to 1e-9) at every allowed rate, order and
 cut-off.  A row whose root iteration has not converged in :data:`MAX_SWEEPS` sweeps is
 flagged, and the caller takes the eigenvalue path for it.
-``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues.
+``track`` and ``viseme_cues`` are the tracker's recursion and the viseme cues;
+``labial_push`` is D11's per-frame stage (``labial.LabialStage``, compiled; its state and
+model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots), which
+``level_keys_labial`` runs before the key rule in the same call.
 
 The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
@@ -1170,36 +1173,66 @@ def viseme_labels(
     out: FloatArray,
     log_prior: FloatArray,
     meta: npt.NDArray[np.int64],
-    is_open: npt.NDArray[np.bool_],
-    closed: int,
-    silent: int,
-    closure_rule: bool,
-    silence_rule: bool,
-    open_rule: bool,
-) -> npt.NDArray[np.int64]:
-    """The class indices of ``viseme_rules`` from the model's scores before its prior,
-    ``out`` (n, C) (``VisemeModel.combine``): its scores ``out + log_prior`` are written
-    into ``out``; the closure, silence and key of each frame are columns of ``meta``."""
+    raw_form: FloatArray,
+    rules: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """``visemes.VisemeStage.label_form_many`` after the model's matrix products: the
+    class index and the mouth form of each frame.
+
+    ``out`` (n, C): the model's scores before its prior (``VisemeModel.combine``);
+    ``raw_form`` (n,): its form head before the bias, the gain and the clip
+    (``VisemeModel.combine_with_raw_form``; NaN without a head); the key, closure and
+    silence of each frame are columns of ``meta``; ``rules``: one record of
+    ``visemes.RULES`` (the form head's bias, gain and decimals, the geometry's classes
+    and the key rules).  Per frame, as numpy computes it there: the form ``clip((raw +
+    bias) · gain, −1, 1)`` rounded as ``np.round`` rounds (``rint(f · 10^d) / 10^d``);
+    the scores plus the geometry's offsets (``visemes.geometry_mask``: ``ruled_out`` on
+    a rounded class where the form is at least ``form_side``, on a spread class where it
+    is at most ``−form_side``, on ``closed`` and ``silent`` with key 1 or 2), plus the
+    prior, written into ``out``; then :func:`viseme_rules`.
+    """
     n, nc = out.shape
-    if log_prior.shape[0] != nc or meta.shape[0] != n:
+    r = rules[0]
+    if (
+        log_prior.shape[0] != nc
+        or meta.shape[0] != n
+        or meta.shape[1] < VISEME_META
+        or raw_form.shape[0] != n
+        or r.is_open.shape[0] != nc
+    ):
         raise ValueError("viseme_labels: inconsistent shapes")
-    if meta.shape[1] < VISEME_META:
-        raise ValueError("viseme_labels: inconsistent shapes")
+    form = np.empty(n)
     for i in range(n):
+        f = raw_form[i]
+        if r.has_form:
+            f = (f + r.form_bias) * r.form_gain
+            f = -1.0 if f < -1.0 else (1.0 if f > 1.0 else f)  # (NaN stays NaN)
+        f = np.rint(f * r.form_scale) / r.form_scale
+        form[i] = f
+        shut = meta[i, M_KEY] != 0
         for c in range(nc):
-            out[i, c] = out[i, c] + log_prior[c]
-    return viseme_rules(
+            ruled = (
+                (f >= r.form_side and r.rounded[c] != 0)
+                or (f <= -r.form_side and r.spread[c] != 0)
+                or (shut and r.closed_only[c] != 0)
+            )
+            out[i, c] = (out[i, c] + (r.ruled_out if ruled else 0.0)) + log_prior[c]
+    is_open = np.empty(nc, np.bool_)
+    for c in range(nc):
+        is_open[c] = r.is_open[c] != 0
+    best = viseme_rules(
         out,
         meta[:, M_CLOSURE] != 0,
         meta[:, M_SILENCE] != 0,
         meta[:, M_KEY],
         is_open,
-        closed,
-        silent,
-        closure_rule,
-        silence_rule,
-        open_rule,
+        r.closed,
+        r.silent,
+        r.closure_rule != 0,
+        r.silence_rule != 0,
+        r.open_rule != 0,
     )
+    return best, form
 
 
 # ------------------------------------------------------------ key images by level
@@ -1243,7 +1276,7 @@ def level_keys(
     running range (if its height is finite and its power above the absolute floor), then
     every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
     until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
-    ``labial`` (h,): each frame's probability of closed lips (``labial.LabialStage``; NaN:
+    ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
     none), known for every frame decided and the one before it.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
@@ -1355,6 +1388,344 @@ def level_keys(
     return keys[:m], lips[:m]
 
 
+# ------------------------------------------------------------ the standard sets
+#: Veltkamp's splitting constant for float64 (2^27 + 1): a double splits into two halves
+#: of 26 bits whose products are exact.
+_SPLIT = 134217729.0
+
+
+@_jit
+def py_round(v: float, scale: float, margin: float) -> float:
+    """``round(v, d)`` as Python rounds it (``scale`` = 10^d, exact): the double nearest
+    to ``v · 10^d`` rounded half to even, exactly, divided by ``10^d``.
+
+    ``rint(v · scale)`` is that integer unless ``v · scale`` falls within ``margin``
+    (≫ its rounding error) of a half; there the exact product ``v · scale = p + e`` (Dekker's
+    two-product, no fused multiply-add) tells on which side of the half ``v · 10^d`` lies,
+    or that it is on it.  The division of two exact values is correctly rounded, as
+    Python's conversion of the rounded decimal back to a double."""
+    p = v * scale
+    n = np.rint(p)
+    below = math.floor(p)
+    if abs(p - below - 0.5) < margin:
+        t = _SPLIT * v
+        vh = t - (t - v)
+        vl = v - vh
+        t = _SPLIT * scale
+        sh = t - (t - scale)
+        sl = scale - sh
+        e = ((vh * sh - p) + vh * sl + vl * sh) + vl * sl
+        d = (p - (below + 0.5)) + e  # (p − half: exact; the sign of d is the exact one)
+        if d > 0.0:
+            n = below + 1.0
+        elif d < 0.0:
+            n = below
+        else:  # on the half: to even
+            n = below if below % 2.0 == 0.0 else below + 1.0
+        n = math.copysign(n, p)  # (−0.5 < p < 0 rounds to −0.0, as rint)
+    return float(n / scale)
+
+
+@_jit
+def set_weights(frames: FloatArray, tables: npt.NDArray[np.void]) -> tuple[FloatArray, FloatArray]:
+    """The Oculus and ARKit weights of ``n`` frames (``sets.frame_fields_many``), each
+    float by the operations of ``sets._oculus`` and ``sets._arkit``, in their order, on
+    the whole rows of the tables (a column that is 0 in both profiles gives 0.0, as the
+    sparse forms leave it).
+
+    ``frames`` (n, 4): the table row (``sets.ROWS`` index), key image, lip height
+    (clipped) and form (checked) of each frame; ``tables``: one
+    record of ``sets.kernel_tables()``.  Returns the Oculus weights (n, 15) and the ARKit
+    weights (n, names), each rounded as Python's ``round`` (:func:`py_round`).
+    """
+    t = tables[0]
+    n = frames.shape[0]
+    n_rows, n_cons = t.oculus_low.shape
+    n_anchor, n_vowel = t.vowel_low.shape
+    n_names = t.arkit_side.shape[0]
+    if (
+        frames.shape[1] != 4
+        or t.arkit_base.shape[0] != n_rows
+        or t.arkit_base.shape[1] != n_names
+        or t.vowel_span.shape[0] != n_anchor - 1
+        or n_anchor < 2
+    ):
+        raise ValueError("set_weights: inconsistent shapes")
+    for i in range(n):
+        if not (0 <= frames[i, 0] < n_rows and 0 <= frames[i, 1] < t.key_open.shape[0]):
+            raise ValueError("set_weights: a row or key outside the tables")
+    scale, margin = t.scale, t.half_margin
+    oc = np.empty((n, n_cons + n_vowel))
+    ar = np.empty((n, n_names))
+    for i in range(n):
+        row, f = int(frames[i, 0]), frames[i, 3]
+        o = t.key_open[int(frames[i, 1])] + t.lip_open * frames[i, 2]
+        c = 1.0 - o
+        # Oculus: sil and the consonants, then the vowel mass shared at form f
+        for j in range(n_cons):
+            v = c * t.oculus_low[row, j] + o * t.oculus_high[row, j]
+            oc[i, j] = py_round(v, scale, margin)
+        mass = c * t.mass_low[row] + o * t.mass_high[row]
+        a = 0
+        for k in range(n_anchor):  # bisect_right
+            if t.vowel_forms[k] <= f:
+                a += 1
+        a = min(max(a - 1, 0), n_anchor - 2)
+        x = (f - t.vowel_forms[a]) / t.vowel_span[a]
+        u = 1.0 - x
+        for k in range(n_vowel):
+            here = c * t.vowel_low[a, k] + o * t.vowel_high[a, k]
+            if x == 0.0:
+                share = here
+            else:
+                share = u * here + x * (c * t.vowel_low[a + 1, k] + o * t.vowel_high[a + 1, k])
+            oc[i, n_cons + k] = py_round(mass * share, scale, margin)
+        # the rounding residue onto the (first) largest weight
+        best = 0
+        total = 0.0
+        for j in range(n_cons + n_vowel):
+            if oc[i, j] > oc[i, best]:
+                best = j
+            total += oc[i, j]
+        oc[i, best] = py_round(oc[i, best] + (1.0 - total), scale, margin)
+        # ARKit: the class's shapes at this openness, mouthClose ≤ jawOpen, the width
+        for j in range(n_names):
+            v = 0.0
+            if t.arkit_side[j] == 0:
+                v = t.arkit_base[row, j] + t.arkit_gain[row, j] * o
+                v = 0.0 if v <= 0.0 else (1.0 if v > 1.0 else v)
+            ar[i, j] = v
+        if t.close >= 0:
+            close, jaw = t.close, t.jaw
+            ar[i, close] = ar[i, jaw] if ar[i, jaw] < ar[i, close] else ar[i, close]
+        for j in range(n_names):
+            side = t.arkit_side[j]
+            if side == 0:
+                ar[i, j] = py_round(ar[i, j], scale, margin)
+            elif (side < 0 and f < 0.0) or (side > 0 and f > 0.0):
+                ramp = ((-f if f < 0.0 else f) - t.arkit_start[j]) / t.arkit_span[j]
+                if ramp > 0.0:
+                    v = ramp * (t.arkit_wbase[j] + t.arkit_wgain[j] * o)
+                    v = 0.0 if v <= 0.0 else (1.0 if v > 1.0 else v)
+                    ar[i, j] = py_round(v, scale, margin)
+    return oc, ar
+
+
+# ------------------------------------------------------------ D11: lip closure heard
+#: Cues of a D11 row before the band shape (``labial.SCALARS``: the two balances, the
+#: relative power, the low ratio, voicing, log F1); then the shape, the energy above
+#: 1 kHz and the power (dB).
+LABIAL_SCALARS = 6
+
+
+@_jit
+def labial_push(
+    fields: FloatArray,
+    bands: FloatArray,
+    final: bool,
+    state: npt.NDArray[np.void],
+    model: npt.NDArray[np.void],
+    dest: FloatArray,
+    dest_first: int,
+) -> FloatArray:
+    """``labial.LabialStage``'s ``push`` then ``probabilities(last frame, final)``,
+    compiled, frame by frame in the same floating-point operations (the plain-Python
+    stage is the specification: ``tests/core/test_labial.py`` checks the two give the
+    same bits, for any chunking).
+
+    ``fields`` (n, ELT_FIELDS) and ``bands`` (n, B) float64: the next ``n`` ELT frames
+    (B < the model's bands: no bands, no probability).  ``state``: one record of
+    ``labial.STATE``, updated in place: the stage's ``reach`` and the running mean's
+    ``memory``; ``pushed`` (frames so far), ``next`` (the next frame whose probability is
+    due), ``count`` and ``mean`` (the running mean of the cues); ``cues`` the normalised
+    cues of the last frames (frame ``k`` at row ``k % len``: as far back as the stacking
+    reaches) with ``banded``, whether each had bands, and ``levels`` the energy above
+    1 kHz and the power (dB) of the last frames (as far back as the drops look).
+    ``model``: one record of ``labial.MODEL``: ``weights`` (N_FEATURES,) and ``bias``
+    with the standardisation folded in, ``offsets``, ``history``, ``ranges`` (4, 2) the
+    band runs of the balances and the clamps of the cues.
+
+    Returns the probabilities of frames ``next ..`` whose ``t + reach`` has arrived
+    (``final``: of every frame pushed), NaN for a frame without bands; also writes the
+    probability of frame ``k`` to ``dest[k - dest_first]`` (NaN for a frame pushed whose
+    probability is not known yet), unless ``dest`` is empty.
+
+    Python's ``max(a, b)`` is ``b if b > a else a`` and ``min(a, b)`` ``b if b < a else
+    a``: written so here, for the same result on NaN and signed zeros; sums add left to
+    right as ``sum()`` does (before Python 3.12, whose ``sum`` of floats compensates);
+    ``10.0 ** v``, ``log10``, ``log`` and ``exp`` are the C library's, as Python's are.
+    """
+    s = state[0]
+    m = model[0]
+    n = fields.shape[0]
+    n_norm = s.mean.shape[0]
+    cue_ring = s.cues.shape[0]
+    level_ring = s.levels.shape[0]
+    nb = n_norm - LABIAL_SCALARS
+    reach = s.reach
+    history = m.history
+    n_off = m.offsets.shape[0]
+    first_off = m.offsets[0]
+    write = dest.shape[0] > 0
+    # numba does not check bounds: the shapes are checked here, once.
+    if (
+        fields.shape[1] < ELT_FIELDS
+        or bands.shape[0] != n
+        or s.cues.shape[1] != n_norm
+        or s.banded.shape[0] != cue_ring
+        or s.levels.shape[1] != 2
+        or reach < 0
+        or history < 1
+        or m.weights.shape[0] != n_off * n_norm + 2
+        or cue_ring < reach - first_off + 1
+        or level_ring < history + reach + 1
+        or (write and (dest_first > s.next or s.pushed + n - dest_first > dest.shape[0]))
+    ):
+        raise ValueError("labial_push: inconsistent shapes")
+    for r in range(n_off):
+        if m.offsets[r] < first_off:
+            raise ValueError("labial_push: offsets not in increasing order")
+    for r in range(4):
+        if not 0 <= m.ranges[r, 0] < m.ranges[r, 1] <= nb:
+            raise ValueError("labial_push: a band run outside the bands")
+    out = np.empty(n + reach + 1)
+    k = 0
+    power = np.empty(nb)
+    sums = np.empty(4)
+    for j in range(n + 1):
+        if j < n:
+            slot, level = s.pushed % cue_ring, s.pushed % level_ring
+            if write:
+                dest[s.pushed - dest_first] = math.nan
+            if bands.shape[1] < nb:  # a frame without bands: no cues (zeros to its neighbours)
+                s.banded[slot] = 0
+                for c in range(n_norm):
+                    s.cues[slot, c] = 0.0
+                s.levels[level, 0] = 0.0
+                s.levels[level, 1] = 0.0
+            else:
+                s.banded[slot] = 1
+                # the cue row (labial.frame_row)
+                for c in range(nb):
+                    power[c] = 10.0 ** bands[j, c]
+                for r in range(4):
+                    acc = 0.0
+                    for c in range(m.ranges[r, 0], m.ranges[r, 1]):
+                        acc += power[c]
+                    sums[r] = 10.0 * math.log10(acc) if acc > 0.0 else -math.inf
+                pdb = fields[j, E_POWER_DB]
+                rel = pdb - fields[j, E_LEVEL_DB]
+                if math.isnan(rel):
+                    rel = 0.0
+                else:
+                    rel = rel if rel > m.rel_min_db else m.rel_min_db
+                    rel = rel if rel < 0.0 else 0.0
+                f1 = fields[j, E_F1]
+                f1 = m.f1_missing if math.isnan(f1) else f1
+                f1 = f1 if f1 > m.f1_min else m.f1_min
+                f1 = f1 if f1 < m.f1_max else m.f1_max
+                lr = fields[j, E_LOW_RATIO]
+                vo = fields[j, E_VOICING]
+                top = bands[j, 0]
+                for c in range(1, nb):
+                    if bands[j, c] > top:
+                        top = bands[j, c]
+                s.cues[slot, 0] = sums[0] - sums[1]
+                s.cues[slot, 1] = sums[2] - sums[3]
+                s.cues[slot, 2] = rel
+                s.cues[slot, 3] = lr if math.isfinite(lr) else 0.0
+                s.cues[slot, 4] = vo if math.isfinite(vo) else 0.0
+                s.cues[slot, 5] = math.log(f1)
+                for c in range(nb):
+                    v = bands[j, c] - top
+                    v = v if v > m.shape_min else m.shape_min
+                    s.cues[slot, LABIAL_SCALARS + c] = v if v < 0.0 else 0.0
+                s.levels[level, 0] = sums[1]
+                s.levels[level, 1] = pdb
+                # relative to the running mean (labial.normalise), which a speech frame moves
+                finite = True
+                for c in range(n_norm):
+                    if not math.isfinite(s.cues[slot, c] - s.mean[c]):
+                        finite = False
+                if finite and fields[j, E_SILENCE] == 0.0:
+                    count = s.count + 1.0
+                    s.count = s.memory if s.memory < count else count
+                    w = 1.0 / s.count
+                    for c in range(n_norm):
+                        x = s.cues[slot, c]
+                        mu = s.mean[c]
+                        s.cues[slot, c] = x - mu
+                        s.mean[c] = mu + (x - mu) * w
+                else:
+                    for c in range(n_norm):
+                        d = s.cues[slot, c] - s.mean[c]
+                        s.cues[slot, c] = d if math.isfinite(d) else 0.0
+            s.pushed += 1
+        elif not final:
+            break
+        last = s.pushed - 1
+        # every frame whose t + reach has arrived (at the end: every frame)
+        while s.next <= last - (reach if j < n else 0):
+            t = s.next
+            s.next += 1
+            p = math.nan
+            if s.banded[t % cue_ring] != 0:
+                # the logistic of the stacked features (labial.frame_features), term by term
+                acc = 0.0
+                pos = 0
+                for oi in range(n_off):
+                    o = m.offsets[oi]
+                    o = reach if reach < o else o
+                    i = t + o
+                    i = 0 if i < 0 else (last if i > last else i)
+                    for c in range(n_norm):
+                        acc += s.cues[i % cue_ring, c] * m.weights[pos]
+                        pos += 1
+                for col in range(2):  # the drops of the energy above 1 kHz and the power
+                    i = t - 1 if t - 1 > 0 else 0
+                    top = s.levels[i % level_ring, col]
+                    for back in range(2, history + 1):
+                        i = t - back if t - back > 0 else 0
+                        v = s.levels[i % level_ring, col]
+                        if v > top:
+                            top = v
+                    d = top - s.levels[t % level_ring, col]
+                    acc += (d if math.isfinite(d) else 0.0) * m.weights[pos]
+                    pos += 1
+                logit = acc + m.bias
+                logit = logit if logit > -50.0 else -50.0
+                logit = logit if logit < 50.0 else 50.0
+                p = 1.0 / (1.0 + math.exp(-logit))
+            out[k] = p
+            k += 1
+            if write:
+                dest[t - dest_first] = p
+    return out[:k]
+
+
+@_jit
+def level_keys_labial(
+    fields: FloatArray,
+    first: int,
+    n_before: int,
+    next_t: int,
+    lookahead: int,
+    final: bool,
+    state: FloatArray,
+    consts: FloatArray,
+    labial: FloatArray,
+    bands: FloatArray,
+    labial_state: npt.NDArray[np.void],
+    labial_model: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
+    """:func:`level_keys` with D11's stage first, in one call: :func:`labial_push` of the
+    frames arriving (``n_before ..``: their rows of ``fields`` and their ``bands``) with
+    ``labial_state`` and ``labial_model``, which writes the probabilities into ``labial``
+    (frame ``k`` at ``k - first``), then the level rule reading them."""
+    labial_push(fields[n_before - first :], bands, final, labial_state, labial_model, labial, first)
+    return level_keys(fields, first, n_before, next_t, lookahead, final, state, consts, labial)
+
+
 def _warm_analyse_rows() -> None:
     w = np.zeros((1, 9))
     edges = np.array([0, 9], np.int64)
@@ -1407,13 +1778,38 @@ def _warm_viseme_labels() -> None:
     )  # fmt: skip
     meta = np.zeros((1, VISEME_META), np.int64)
     viseme_z(np.zeros((1, 1)), 0, meta, one, meta[0, :1].copy(), 0, np.zeros(5), np.ones(5))
-    two = np.ones(2)
-    viseme_labels(np.zeros((1, 2)), two, meta, np.ones(2, np.bool_), 0, 1, True, True, True)
+    from lipstream.core import visemes  # (it imports this module; its record is its own)
+
+    nc = len(visemes.CLASSES)
+    rules = visemes.rules_record(visemes.KEY_RULES, visemes.default_model())
+    viseme_labels(np.zeros((1, nc)), np.zeros(nc), meta, one, rules)
 
 
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
     level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
+
+
+def _warm_set_weights() -> None:
+    from lipstream.core import sets  # (it imports this module; its record is its own)
+
+    set_weights(np.zeros((1, 4)), sets.kernel_tables())
+
+
+def _warm_labial_push() -> None:
+    # (labial imports this module; its records are its own: the state and model types
+    # compiled must be the stage's)
+    from lipstream.core import formants, labial
+    from lipstream.core.params import DEFAULT_FPS
+
+    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
+    stage.push(np.zeros((1, ELT_FIELDS)), np.zeros((1, formants.N_BANDS)))
+    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
+    fields, p = np.zeros((1, ELT_FIELDS)), np.zeros(1)
+    level_keys_labial(
+        fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), p,
+        np.zeros((1, formants.N_BANDS)), stage.state, stage.model.record,
+    )  # fmt: skip
 
 
 def _warm_elt_push() -> None:
@@ -1437,6 +1833,8 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "viseme_labels": (viseme_z, _warm_viseme_labels),
     "elt_push": (elt_push, _warm_elt_push),
     "level_keys": (level_keys, _warm_level_keys),
+    "labial_push": (level_keys_labial, _warm_labial_push),
+    "set_weights": (set_weights, _warm_set_weights),
 }
 
 

@@ -35,6 +35,13 @@ min(1, look-ahead)`` (offline: 1); a frame past the last one stands for it only 
 of the stream.  The stage works frame by frame in plain floats (a push brings one to five
 frames, for which numpy's calls cost more than the arithmetic), so the probabilities are
 the same bits however the audio is split.
+
+Two forms: :class:`LabialStage`, the functions above in plain Python, is the
+specification (and what ``bench.closures`` trains on); :class:`CompiledLabialStage`, which
+the key filter runs, is the same loop compiled (``kernels.labial_push``: the same
+operations in the same order, about 2 µs a frame against 30; its state one record,
+:data:`STATE`, of fixed size).  ``tests/core/test_labial.py`` checks that they give the
+same bits, frame for frame, for any chunking.
 """
 
 from __future__ import annotations
@@ -85,6 +92,52 @@ N_NORM = len(SCALARS) + N_BANDS
 #: visemes.CUE_NORM_PRIOR_24 / CUE_NORM_MEMORY_24).
 NORM_PRIOR_24 = 10.0
 NORM_MEMORY_24 = 200.0
+
+#: Frames whose normalised cues the compiled stage keeps: those the stacking reads,
+#: t − 2 .. t + 1 (the reach is at most 1); and whose two dB levels it keeps: those the
+#: drops read, t − HISTORY .. t + 1.
+CUE_RING = max(OFFSETS) - min(OFFSETS) + 1
+LEVEL_RING = HISTORY + 2
+
+#: The compiled stage's settings and state (:class:`CompiledLabialStage`,
+#: ``kernels.labial_push``), one record: the reach and the running mean's memory
+#: (frames); frames pushed, the next frame whose probability is due, the running mean's
+#: count and cues; the normalised cues of the last ``CUE_RING`` frames (frame ``k`` at
+#: row ``k % CUE_RING``) with whether each had bands, and the energy above 1 kHz and the
+#: power (dB) of the last ``LEVEL_RING``.  float64 throughout: the cues are the
+#: plain-Python stage's bits.
+STATE = np.dtype(
+    [
+        ("reach", np.int64),
+        ("memory", np.float64),
+        ("pushed", np.int64),
+        ("next", np.int64),
+        ("count", np.float64),
+        ("mean", np.float64, (N_NORM,)),
+        ("cues", np.float64, (CUE_RING, N_NORM)),
+        ("banded", np.uint8, (CUE_RING,)),  # (0/1: numba has no nested bool arrays)
+        ("levels", np.float64, (LEVEL_RING, 2)),
+    ]
+)
+#: What ``kernels.labial_push`` reads of a model, one record (one per model, shared by
+#: the stages): the logistic's weights and bias with the standardisation folded in (as
+#: :meth:`LabialModel.probability` uses them), the stacking (:data:`OFFSETS`,
+#: :data:`HISTORY`), the band runs of the balances (first, end) and the clamps of
+#: :func:`frame_row`.
+MODEL = np.dtype(
+    [
+        ("weights", np.float64, (N_FEATURES,)),
+        ("bias", np.float64),
+        ("offsets", np.int64, (len(OFFSETS),)),
+        ("history", np.int64),
+        ("ranges", np.int64, (4, 2)),
+        ("rel_min_db", np.float64),
+        ("f1_min", np.float64),
+        ("f1_max", np.float64),
+        ("f1_missing", np.float64),
+        ("shape_min", np.float64),
+    ]
+)
 
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "labial_model.json")
@@ -243,6 +296,22 @@ class LabialModel:
         w = self.weights / self.scale
         object.__setattr__(self, "_w", w.tolist())
         object.__setattr__(self, "_b", float(self.bias - float((self.mean * w).sum())))
+        # the same for the compiled stage (kernels.labial_push)
+        record = np.zeros(1, MODEL)
+        r = record[0]
+        r["weights"], r["bias"] = self._w, self._b  # type: ignore[attr-defined]
+        r["offsets"], r["history"], r["ranges"] = OFFSETS, HISTORY, _RANGES
+        r["rel_min_db"], r["shape_min"] = REL_MIN_DB, SHAPE_MIN
+        r["f1_min"], r["f1_max"] = F1_RANGE_HZ
+        r["f1_missing"] = F1_MISSING_HZ
+        record.flags.writeable = False
+        object.__setattr__(self, "_record", record)
+
+    @property
+    def record(self) -> npt.NDArray[np.void]:
+        """The model as ``kernels.labial_push`` reads it (:data:`MODEL`, read-only)."""
+        out: npt.NDArray[np.void] = self._record  # type: ignore[attr-defined]
+        return out
 
     def probability(self, x: Sequence[float]) -> float:
         """The probability for one frame's features ``x`` (``N_FEATURES`` floats)."""
@@ -364,3 +433,69 @@ class LabialStage:
             del self._rows[:keep]
             self._first += keep
         return np.array(out, dtype=np.float64)
+
+
+_NO_FIELDS = np.zeros((0, kernels.ELT_FIELDS))
+_NO_BANDS = np.zeros((0, N_BANDS))
+_NOWHERE = np.zeros(0)
+
+
+class CompiledLabialStage:
+    """:class:`LabialStage` compiled (``kernels.labial_push``): the same probabilities,
+    bit for bit (``tests/core/test_labial.py``), from a fixed-size state (:data:`STATE`,
+    one record: the running mean and the cues of the last frames the features read).
+
+    One call a push: :meth:`push` is ``LabialStage.push`` then
+    ``LabialStage.probabilities`` up to the last frame pushed.  The key filter runs the
+    same kernel on :attr:`state` inside its own call (``kernels.level_keys_labial``: one
+    compiled call a push for D10 and D11).
+    """
+
+    def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
+        self.model = model
+        self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
+        k = fps / PAPER_FPS
+        #: the record the kernels update (``kernels.level_keys_labial`` takes it too)
+        self.state = np.zeros(1, STATE)
+        s = self.state[0]
+        s["reach"], s["memory"] = self.reach, NORM_MEMORY_24 * k
+        s["count"], s["mean"] = NORM_PRIOR_24 * k, model.row_mean
+
+    @property
+    def next(self) -> int:
+        """The frame whose probability :meth:`push` gives first."""
+        return int(self.state[0]["next"])
+
+    def push(
+        self,
+        fields: FloatArray,
+        bands: npt.NDArray[np.floating[Any]],
+        final: bool = False,
+        dest: FloatArray | None = None,
+        dest_first: int = 0,
+    ) -> FloatArray:
+        """Add consecutive ELT frames (their fields and bands, in order; none at the end
+        of the stream) and return the probabilities of frames :attr:`next` .. the last
+        whose ``t + reach`` has arrived (``final``: the last frame), NaN for a frame
+        without bands.  With ``dest``, each frame ``k`` pushed or given a probability
+        has it written to ``dest[k - dest_first]`` too (NaN until it is known)."""
+        n = len(fields)
+        if n:
+            f = np.ascontiguousarray(fields, dtype=np.float64)
+            b = np.ascontiguousarray(bands, dtype=np.float64).reshape(n, -1)
+        else:
+            f, b = _NO_FIELDS, _NO_BANDS
+        out: FloatArray = kernels.labial_push(
+            f,
+            b,
+            final,
+            self.state,
+            self.model.record,
+            _NOWHERE if dest is None else dest,
+            dest_first,
+        )
+        return out
+
+    def flush(self, dest: FloatArray | None = None, dest_first: int = 0) -> FloatArray:
+        """The end of the stream: the probabilities of the frames not given yet."""
+        return self.push(_NO_FIELDS, _NO_BANDS, True, dest, dest_first)

@@ -39,12 +39,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from lipstream.core import kernels
-from lipstream.core.labial import LabialModel, LabialStage
+from lipstream.core.formants import N_BANDS
+from lipstream.core.labial import CompiledLabialStage, LabialModel
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import EMPH_MID, Params, scale_frames
@@ -74,6 +76,12 @@ ABS_FLOOR_DBFS = -60.0
 FULL_SCALE_SINE_DB = 10.0 * math.log10(0.5 * 32768.0**2)  # power_db of a full-scale sine
 
 
+#: Rows of the buffers of the level rule's frames (it holds two before the next decision,
+#: the look-ahead and a push's frames; more for long pushes, given back after them).
+LEVEL_ROWS = 8
+_NO_BANDS = np.zeros((0, N_BANDS))
+
+
 @dataclass(slots=True)
 class _Key:
     value: int  # tentative value (final for closed keys)
@@ -84,7 +92,7 @@ class LimitedFilter:
     """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline).
 
     ``labial``: the lip-closure model of D11 (``keys="levels"`` with ``labial_closure``
-    only; default: the packaged one).
+    only; default: the packaged one), run by ``labial.CompiledLabialStage``.
     """
 
     def __init__(self, p: Params, lookahead: int | None, labial: LabialModel | None = None) -> None:
@@ -107,8 +115,12 @@ class LimitedFilter:
         self.levels = p.keys == "levels"
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
         # levels (D10): the fields of frames max(0, next_t - 2) .. (rows of kernels.E_*
-        # columns, from frame _lv_base), the rule's state and constants
-        self._lv: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
+        # columns: frame _lv_base at row _lv_at of a buffer, _lv_n of them) and their D11
+        # lip-closure probabilities (NaN: not known yet), the rule's state and constants
+        self._lv_buf: FloatArray = np.zeros((LEVEL_ROWS, kernels.ELT_FIELDS))
+        self._lv_pbuf: FloatArray = np.full(LEVEL_ROWS, np.nan)
+        self._lv_at = 0
+        self._lv_n = 0
         self._lv_base = 0
         self._lv_state = np.zeros(kernels.LEVEL_STATE)
         self._lv_state[kernels.LS_LO] = PRIOR_LO
@@ -121,15 +133,14 @@ class LimitedFilter:
         c[kernels.LC_PAUSE_REL] = PAUSE_REL_DB
         c[kernels.LC_PAUSE_OVER_FLOOR] = PAUSE_OVER_FLOOR_DB
         c[kernels.LC_OPEN_HYST] = OPEN_HYSTERESIS
-        #: D11: the lip-closure probabilities of the frames in _lv (NaN: not yet known)
-        self._labial: LabialStage | None = None
+        #: D11: the lip-closure probabilities of the frames held (_lv_pbuf)
+        self._labial: CompiledLabialStage | None = None
         if self.levels and p.labial_closure:
             model = labial if labial is not None else default_labial_model()
-            self._labial = LabialStage(model, lookahead, p.fps)
+            self._labial = CompiledLabialStage(model, lookahead, p.fps)
             c[kernels.LC_LABIAL_ON], c[kernels.LC_LABIAL_REOPEN] = model.on, model.reopen
             c[kernels.LC_LABIAL_LOW_MIN] = model.low_min
         self._lv_consts = c
-        self._lv_p: FloatArray = np.zeros(0)
 
     # -------------------------------------------------------------- helpers
     def _e(self, k: int) -> float:
@@ -326,13 +337,17 @@ class LimitedFilter:
         return out
 
     def push_many(
-        self, frames: Sequence[EltFrame], fields: FloatArray | None = None
+        self,
+        frames: Sequence[EltFrame],
+        fields: FloatArray | None = None,
+        bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """:meth:`push` for consecutive frames, in order (``keys="levels"``: one
-        ``kernels.level_keys`` call for all of them).  ``fields``: the frames' fields as
-        ``EltStage.fields`` holds them (else they are read from the frames)."""
+        ``kernels.level_keys`` call for all of them).  ``fields`` and ``bands``: the
+        frames' fields and bands as ``EltStage.fields`` and ``EltStage.bands`` hold them
+        (else they are read from the frames)."""
         if self.levels:
-            return self._levels_step(frames, final=False, fields=fields)
+            return self._levels_step(frames, final=False, fields=fields, bands=bands)
         return [d for f in frames for d in self.push(f)]
 
     def flush(self) -> list[tuple[EltFrame, int, float]]:
@@ -347,7 +362,11 @@ class LimitedFilter:
         return out
 
     def _levels_step(
-        self, frames: Sequence[EltFrame], final: bool, fields: FloatArray | None = None
+        self,
+        frames: Sequence[EltFrame],
+        final: bool,
+        fields: FloatArray | None = None,
+        bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """D10, key images by level (``keys="levels"``), compiled: ``kernels.level_keys``.
 
@@ -371,22 +390,13 @@ class LimitedFilter:
             self.frames.extend(frames)
             if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
-            if self._labial is not None:
-                self._labial.push(fields, np.array([f.bands for f in frames], np.float64))
+            at = self._lv_append(fields)
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
-                fields = fields.copy()
-                fields[:, kernels.E_CLOSURE] = 0.0
-            self._lv = np.concatenate((self._lv, fields))
-            self._lv_p = np.concatenate((self._lv_p, np.full(len(frames), np.nan)))
-        if self._labial is not None:
-            # D11: the probabilities of every frame whose t + reach has arrived
-            start = self._labial.next
-            known = self._labial.probabilities(self._n() - 1, final)
-            at = start - self._lv_base
-            self._lv_p[at : at + len(known)] = known
+                self._lv_buf[at : at + len(frames), kernels.E_CLOSURE] = 0.0
         st = self._lv_state
-        keys, lips = kernels.level_keys(
-            self._lv,
+        held = slice(self._lv_at, self._lv_at + self._lv_n)
+        args = (
+            self._lv_buf[held],
             self._lv_base,
             n_before,
             self.next_t,
@@ -394,8 +404,21 @@ class LimitedFilter:
             final,
             st,
             self._lv_consts,
-            self._lv_p,
+            self._lv_pbuf[held],  # (D11's probabilities, beside the fields; NaN: not known)
         )
+        if self._labial is None:
+            keys, lips = kernels.level_keys(*args)
+        else:
+            # D11 first, in the same call: the probabilities of every frame whose t + reach
+            # has arrived, from the fields and bands of the frames arriving
+            if not frames:
+                bands = _NO_BANDS
+            elif bands is None or len(bands) != len(frames):
+                bands = np.array([f.bands for f in frames], np.float64)
+            model = self._labial.model.record
+            keys, lips = kernels.level_keys_labial(
+                *args, np.ascontiguousarray(bands, np.float64), self._labial.state, model
+            )
         t0 = self.next_t
         ks: list[int] = keys.tolist()
         self.next_t += len(ks)
@@ -409,10 +432,30 @@ class LimitedFilter:
         self._trim()
         keep = max(0, self.next_t - 2) - self._lv_base
         if keep > 0:
-            self._lv = self._lv[keep:]
-            self._lv_p = self._lv_p[keep:]
+            self._lv_at += keep
+            self._lv_n -= keep
             self._lv_base += keep
         return out
+
+    def _lv_append(self, fields: FloatArray) -> int:
+        """Hold the fields of ``len(fields)`` more frames (after those held, the buffers
+        compacted, grown or given back as needed); returns the row of the first."""
+        n, held = len(fields), self._lv_n
+        cap = len(self._lv_buf)
+        rows = slice(self._lv_at, self._lv_at + held)
+        if held + n > cap or (cap > 4 * LEVEL_ROWS and held + n <= LEVEL_ROWS):
+            size = max(LEVEL_ROWS, held + n, 2 * cap if held + n > cap else 0)
+            buf, pbuf = np.empty((size, kernels.ELT_FIELDS)), np.full(size, np.nan)
+            buf[:held], pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            self._lv_buf, self._lv_pbuf, self._lv_at = buf, pbuf, 0
+        elif self._lv_at + held + n > cap:  # to the front (numpy copies overlaps right)
+            self._lv_buf[:held], self._lv_pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            self._lv_pbuf[held:] = np.nan
+            self._lv_at = 0
+        at = self._lv_at + held
+        self._lv_buf[at : at + n] = fields  # (their probabilities: NaN, rows never written)
+        self._lv_n += n
+        return at
 
     def _emit(self) -> tuple[EltFrame, int, float]:
         t = self.next_t
