@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from lipstream.core import kernels
+from lipstream.core import warm
 from lipstream.core.batch import push_many
 from lipstream.core.session import Session, SessionConfig
 from training.corpus import load_corpus
@@ -46,7 +46,7 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    kernels.warm_up()  # steady state: the kernels compile (or load) once per process
+    warm.warm_up()  # steady state: the kernels compile (or load) once per process
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sessions", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=10.0)

@@ -56,7 +56,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.io import wavfile
 
-from lipstream.core import kernels, sets
+from lipstream.core import sets, warm
 from lipstream.core.session import Session, SessionConfig
 from training.corpus import REPO_ROOT, load_corpus
 
@@ -493,7 +493,7 @@ def markdown(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    kernels.warm_up()  # steady state: the kernels compile (or load) once per process
+    warm.warm_up()  # steady state: the kernels compile (or load) once per process
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--sessions", type=int, default=200)

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from bench.cost import SR, chunks, long_audio, machine
-from lipstream.core import formants, kernels, labial, lipheight, sets, streaming
+from lipstream.core import formants, kernels, labial, lipheight, sets, streaming, warm
 from lipstream.core.lipheight import EltFrame
 from lipstream.core.session import Session, SessionConfig, output_frames
 from training.corpus import REPO_ROOT
@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "out" / "stages.json")
     args = ap.parse_args(argv)
     rev = args.base or base_rev()
-    kernels.warm_up()
+    warm.warm_up()
     old_elt = old_elt_class(old_module(rev, "lipheight"))
     old_filter = old_filter_class(old_module(rev, "streaming"))
     pcm = long_audio(args.seconds).tobytes()

@@ -175,6 +175,9 @@ class _Recorder:
         d = len(CONTEXT_24) * N_CUES + 4
         self.mean, self.scale = np.zeros(d), np.ones(d)
         self.log_prior = np.zeros(len(CLASSES))
+        # no form head (the stage's compiled last steps read these)
+        self.form_w2: FloatArray | None = None
+        self.form_b2, self.form_gain = 0.0, 1.0
         self.inputs: list[FloatArray] = []
 
     def logits(self, x: FloatArray) -> FloatArray:
@@ -186,6 +189,9 @@ class _Recorder:
     def combine_with_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         self.inputs.extend(row.copy() for row in z)  # one row per frame, however batched
         return np.zeros((len(z), len(CLASSES))), np.full(len(z), np.nan)
+
+    def combine_with_raw_form(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return self.combine_with_form(z)
 
 
 @cache

@@ -273,7 +273,7 @@ def test_no_writable_cache_means_compiled_in_memory_not_a_crash(tmp_path: object
     import sys
 
     code = (
-        "from lipstream.core import kernels; kernels.warm_up(); "
+        "from lipstream.core import kernels, warm; warm.warm_up(); "
         "from lipstream.core.session import Session, SessionConfig; "
         "import numpy as np; s = Session(SessionConfig()); "
         "s.push(np.zeros(16000, np.int16).tobytes()); print(kernels.CACHED, len(s.flush()))"

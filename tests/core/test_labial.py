@@ -106,7 +106,7 @@ def test_probabilities_do_not_depend_on_the_chunking(
 #: Natural recordings (those of the golden frames: English at 16 and 48 kHz, Mandarin,
 #: Japanese).
 NATURAL = [
-    ROOT / "bench" / "data" / "natural" / path
+    ROOT / "training" / "data" / "natural" / path
     for path in (
         "mfa_tests/mfa_michael.wav",
         "praatio_bobby/bobby.wav",

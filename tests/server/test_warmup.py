@@ -14,13 +14,13 @@ from harness import deadline, run
 #: then where each kernel came from in this process: (cache hits, compiles).
 PROBE = """
 import json, sys
-from lipstream.core import kernels
+from lipstream.core import kernels, warm
 from lipstream.server import warmup
 if sys.argv[1] == "parallel":
     warmup._free_cores = lambda: 99.0
 warmup.prepare(sys.stdout)
 print(json.dumps({n: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values())]
-                  for n, (d, _) in kernels.WARM_UP_STEPS.items()}))
+                  for n, (d, _) in warm.WARM_UP_STEPS.items()}))
 """
 
 

@@ -29,7 +29,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, TextIO
 
-#: Groups of :data:`lipstream.core.kernels.WARM_UP_STEPS` that can compile in separate
+#: Groups of :data:`lipstream.core.warm.WARM_UP_STEPS` that can compile in separate
 #: processes: ``analyse_rows`` with its callees (about 5 s of CPU, cold) and the rest
 #: (about 3 s; ``labial_push`` and ``set_weights``, added since, under 2 s each).
 PLAN: tuple[tuple[str, ...], ...] = (
@@ -72,9 +72,9 @@ def _free_cores() -> float:
 
 
 def _compile(names: tuple[str, ...]) -> None:
-    from lipstream.core import kernels
+    from lipstream.core import warm
 
-    kernels.warm_up(names)
+    warm.warm_up(names)
 
 
 def fill_cache() -> None:
@@ -87,9 +87,9 @@ def prepare(out: TextIO = sys.stderr, *, load: bool = True) -> float:
     returns the seconds it took. ``load=False`` (``--workers N``' supervisor) only fills
     the cache, for the workers to load."""
     t0 = time.perf_counter()
-    from lipstream.core import kernels
+    from lipstream.core import kernels, warm
 
-    cold = [n for n, (d, _) in kernels.WARM_UP_STEPS.items() if _cached(d) is not True]
+    cold = [n for n, (d, _) in warm.WARM_UP_STEPS.items() if _cached(d) is not True]
     groups = [g for g in (tuple(n for n in grp if n in cold) for grp in PLAN) if g]
     where = kernels.analyse_rows.stats.cache_path if kernels.CACHED else None  # type: ignore[attr-defined]
     if not cold:
@@ -124,9 +124,9 @@ def prepare(out: TextIO = sys.stderr, *, load: bool = True) -> float:
             flush=True,
         )
         if not load:
-            kernels.warm_up()  # fills the cache
+            warm.warm_up()  # fills the cache
     if load:
-        kernels.warm_up()
+        warm.warm_up()
     dt = time.perf_counter() - t0
     print(f"lipstream: engine kernels ready in {dt:.1f} s", file=out, flush=True)
     return dt
