@@ -29,8 +29,9 @@ offset into the file (10 ms here). Three checks, from exact to loose:
    ``analyze_samples`` on this sentence at 46 capture offsets spread over two frames, over
    the speech span, correlation ≥ 0.922 (median 0.967) and key agreement ≥ 0.747 (median
    0.885). The key images are peaks and holds of the lip height, so a small change of the
-   height moves a hold by a frame. This bound is about the engine, not the client; check 2 is the client's. (Not
-   aligned, the framings differ by up to a frame and the agreement fell to 0.62 once.)
+   height moves a hold by a frame. This bound is about the engine, not the client; check 2
+   is the client's. (Not aligned, the framings differ by up to a frame and the agreement
+   fell to 0.62 once.)
 
 and every frame of the leading and trailing silence is closed.
 """
