@@ -4,7 +4,17 @@ suite's deadlines (pytest-timeout's limit scaled as every other wait, see ``harn
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
+
+# One OpenBLAS thread in every process of the suite (its workers and every child they
+# start: servers, CLI runs, the training run), set before numpy loads OpenBLAS here. The
+# suite runs its workers in parallel on every core already; OpenBLAS's own threads then
+# only compete with them, and its idle threads spin: `bench.train_visemes --tiny` (4000
+# Adam steps on 287 frames) took 30.6 CPU-seconds with the default 2 threads against
+# 6.6 s with 1, the same model; the whole suite ≈ 80 CPU-seconds less (bench/RESULTS.md,
+# "Test suite duration"). A value set by the caller is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 import pytest

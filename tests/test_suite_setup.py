@@ -28,3 +28,16 @@ def test_the_test_command_selects_every_test() -> None:
 def test_soak_is_a_registered_marker() -> None:
     markers = [str(m).split(":")[0] for m in ini()["markers"]]  # type: ignore[attr-defined]
     assert "soak" in markers
+
+
+def test_every_process_of_the_suite_runs_one_blas_thread() -> None:
+    """tests/conftest.py sets OPENBLAS_NUM_THREADS (unless the caller did) before numpy
+    loads OpenBLAS: this worker's BLAS has that many threads, and the children it starts
+    inherit the variable."""
+    import os
+
+    from threadpoolctl import threadpool_info
+
+    want = int(os.environ["OPENBLAS_NUM_THREADS"])
+    blas = [p for p in threadpool_info() if p["internal_api"] == "openblas"]
+    assert blas and all(p["num_threads"] == want for p in blas), blas
