@@ -53,14 +53,16 @@ def http(
     method: str = "GET",
     body: bytes | None = None,
     headers: dict[str, str] | None = None,
+    timeout: float = WAIT,
 ) -> tuple[int, bytes, dict[str, str]]:
-    """Blocking HTTP request (run it with asyncio.to_thread); returns status, body, headers."""
+    """Blocking HTTP request (run it with asyncio.to_thread); returns status, body, headers.
+    ``timeout`` bounds each wait on the socket (urllib's)."""
     port = app_or_port if isinstance(app_or_port, int) else app_or_port.port
     req = urllib.request.Request(
         f"http://127.0.0.1:{port}{path}", data=body, method=method, headers=headers or {}
     )
     try:
-        with urllib.request.urlopen(req, timeout=WAIT) as r:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, r.read(), dict(r.headers)
     except urllib.error.HTTPError as e:
         return e.code, e.read(), dict(e.headers)

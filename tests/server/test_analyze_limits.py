@@ -86,14 +86,16 @@ async def test_memory_of_an_analysis_does_not_follow_the_body() -> None:
     Python's allocations of this process (the App runs in it)."""
     minutes = 8
     body = wav_bytes(speechlike(seconds=60.0 * minutes), 16000)
-    # test_analyze_stream.SLOW_ANALYSIS: the request's deadline, scaled as the suite's.
-    async with running(make_config(server={"http_timeout_s": deadline(120.0)})) as app:
+    # test_analyze_stream.SLOW_ANALYSIS: the request's deadline, scaled as the suite's,
+    # and as long a wait for the answer (its head comes once the analysis is done).
+    slow = deadline(120.0)
+    async with running(make_config(server={"http_timeout_s": slow})) as app:
         # Warm up (engine kernels, first-call caches) outside the measured window.
         await ahttp(app, "/v1/analyze", method="POST", body=body[: 1 << 16])
         tracemalloc.start()
         try:
             status, text, _ = await ahttp(
-                app, "/v1/analyze?outputs=key,lip_height", method="POST", body=body
+                app, "/v1/analyze?outputs=key,lip_height", method="POST", body=body, timeout=slow
             )
             _, peak = tracemalloc.get_traced_memory()
         finally:

@@ -44,8 +44,10 @@ async def raw_post(
     return r, w
 
 
-async def read_head(r: asyncio.StreamReader) -> tuple[int, list[tuple[str, str]]]:
-    raw = await asyncio.wait_for(r.readuntil(b"\r\n\r\n"), WAIT)
+async def read_head(
+    r: asyncio.StreamReader, wait: float = WAIT
+) -> tuple[int, list[tuple[str, str]]]:
+    raw = await asyncio.wait_for(r.readuntil(b"\r\n\r\n"), wait)
     lines = raw.decode("latin-1").split("\r\n")[:-2]
     headers = [tuple(h.split(": ", 1)) for h in lines[1:]]
     return int(lines[0].split()[1]), headers  # type: ignore[misc]
@@ -181,18 +183,21 @@ async def test_the_deadline_holds_for_a_client_that_stops_reading(
 #: The server's deadline on a whole request (``http_timeout_s``, 30 s by default) is a
 #: wall-clock one: an 8-minute analysis under tracemalloc on a busy machine passed it (the
 #: response cut at 3 of 8 MiB, 41 s in, two test processes and a load average of 9 on two
-#: cores). The memory tests give it the suite's deadline instead.
+#: cores). The memory tests give it the suite's deadline instead, and wait as long for
+#: the answer: its head comes once the whole analysis is done (it has a Content-Length),
+#: 26 s into the 8-minute one under tracemalloc at a load average of 6 (WAIT is 20 s).
 SLOW_ANALYSIS = {"http_timeout_s": deadline(120.0)}
 
 
-async def post_and_count(port: int, body: bytes) -> tuple[int, int, int]:
+async def post_and_count(port: int, body: bytes, wait: float = WAIT) -> tuple[int, int, int]:
     """POST ``body``; (status, Content-Length, body bytes received), the body read and
-    dropped 64 KiB at a time (so this client holds no copy of it)."""
+    dropped 64 KiB at a time (so this client holds no copy of it); each of the head and
+    the body within ``wait`` seconds."""
     r, w = await raw_post(port, "/v1/analyze", body)
     try:
-        status, headers = await read_head(r)
+        status, headers = await read_head(r, wait)
         n = 0
-        async with asyncio.timeout(WAIT):
+        async with asyncio.timeout(wait):
             while piece := await r.read(1 << 16):
                 n += len(piece)
     finally:
@@ -208,13 +213,14 @@ async def test_memory_of_an_analysis_does_not_follow_the_length() -> None:
     body (1.8 MiB a minute). tracemalloc sees the App's allocations (it runs in this
     process, beside a client that keeps nothing)."""
     peaks, sizes = {}, {}
+    slow = SLOW_ANALYSIS["http_timeout_s"]
     async with running(make_config(server=SLOW_ANALYSIS)) as app:
         await post_and_count(app.port, wav_bytes(speechlike(seconds=5), 16000))  # warm-up
         for minutes in (1, 8):
             body = wav_bytes(speechlike(seconds=60.0 * minutes), 16000)
             tracemalloc.start()
             try:
-                status, length, got = await post_and_count(app.port, body)
+                status, length, got = await post_and_count(app.port, body, slow)
                 _, peaks[minutes] = tracemalloc.get_traced_memory()
             finally:
                 tracemalloc.stop()
