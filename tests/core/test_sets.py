@@ -501,32 +501,35 @@ SUBSETS = [
 def test_frame_fields_equal_the_plain_reference() -> None:
     """Every class (and none), key, lip height on the 4-decimal grid (every 7th step)
     and off it, every subset of the outputs: the same dicts as the reference, key order
-    and float bits included; the second time (remembered) too."""
+    and float bits included; the second time (remembered) too. (The reference is a pure
+    function: it is computed once per case, and both times are compared with it.)"""
     rng = np.random.default_rng(13)
     grid = [round(i * 1e-4, 4) for i in range(0, 10001, 7)] + [1.0, 0.5, 0.0, -0.0]
     off = [*rng.uniform(-0.3, 1.3, 300).tolist(), 1e-300, 0.99995, 0.00005, 2.0, -5.0]
     everything = sets.DEFAULT_OUTPUTS - sets.FRAME_OUTPUTS
     forms = [*FORMS, *ODD_FORMS, *rng.uniform(-1.1, 1.1, 50).tolist()]
     sets.clear_memo()
-    for _ in range(2):
+    wants: list[str] = []  # case j's reference, exact(), from the first time
+    for again in (False, True):  # the first time, then remembered
         j = 0
         for v in CLASSES:
             for k in sets.KEYS:
                 for h in grid + off:
                     fm = forms[j % len(forms)] if j % 3 else None
-                    j += 1
                     got = sets.frame_fields(v, k, h, everything, fm)
-                    want = reference_fields(v, k, h, everything, fm)
-                    assert exact(got) == exact(want), (v, k, h, fm)
+                    if not again:
+                        wants.append(exact(reference_fields(v, k, h, everything, fm)))
+                    assert exact(got) == wants[j], (v, k, h, fm)
+                    j += 1
     for chosen in SUBSETS:
         for _ in range(40):
             v, k = CLASSES[rng.integers(len(CLASSES))], int(rng.integers(3))
             h = round(float(rng.random()), 4) if rng.random() < 0.7 else float(rng.random())
             fm = None if rng.random() < 0.3 else forms[rng.integers(len(forms))]
+            want = exact(reference_fields(v, k, h, chosen, fm))
             for _ in range(2):
                 got = sets.frame_fields(v, k, h, chosen, fm)
-                want = reference_fields(v, k, h, chosen, fm)
-                assert exact(got) == exact(want), (v, k, h, fm, chosen)
+                assert exact(got) == want, (v, k, h, fm, chosen)
     assert len(sets._memo) <= sets.MEMO_SIZE
 
 
