@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import configparser
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -39,10 +40,30 @@ GD_FILES = sorted(GODOT.rglob("*.gd"))
 FUTURE_MOUTH_FIELDS = {"oculus", "arkit"}
 
 
+#: gdtoolkit caches its grammars in ``~/.cache/gdtoolkit`` (HOME's: it does not read
+#: XDG_CACHE_HOME). Its tools run here with HOME in the clone (``artifacts/``, ignored by
+#: git), so the suite leaves nothing in the user's home, and later runs load the grammars
+#: from there.
+GD_HOME = ROOT / "artifacts" / "gdtoolkit-home"
+
+
 def gdtool(name: str) -> str:
-    exe = shutil.which(name) or shutil.which(name, path=str(Path(sys.executable).parent))
+    """The tool of this interpreter's gdtoolkit (the pinned one), else the one on PATH."""
+    exe = shutil.which(name, path=str(Path(sys.executable).parent)) or shutil.which(name)
     assert exe, f"{name} is required by the Godot tests (pip install 'gdtoolkit>=4,<5')"
     return exe
+
+
+def gdrun(name: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """``name args`` (gdparse, gdlint) with its cache under :data:`GD_HOME`."""
+    GD_HOME.mkdir(parents=True, exist_ok=True)
+    return subprocess.run(
+        [gdtool(name), *args],
+        capture_output=True,
+        text=True,
+        timeout=WAIT,
+        env={**os.environ, "HOME": str(GD_HOME)},
+    )
 
 
 def golden(pattern: str) -> dict[str, dict[str, Any]]:
@@ -60,15 +81,15 @@ def test_there_is_an_addon() -> None:
 
 @pytest.mark.parametrize("path", GD_FILES, ids=lambda p: str(p.relative_to(GODOT)))
 def test_gdparse(path: Path) -> None:
-    r = subprocess.run([gdtool("gdparse"), str(path)], capture_output=True, text=True, timeout=WAIT)
+    r = gdrun("gdparse", str(path))
     assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_gdlint() -> None:
-    r = subprocess.run(
-        [gdtool("gdlint"), *map(str, GD_FILES)], capture_output=True, text=True, timeout=WAIT
-    )
+    r = gdrun("gdlint", *map(str, GD_FILES))
     assert r.returncode == 0, r.stdout + r.stderr
+    # its grammar cache is the clone's (GD_HOME), not the user's home's
+    assert list((GD_HOME / ".cache" / "gdtoolkit").glob("*/*.pickle")), list(GD_HOME.rglob("*"))
 
 
 def source() -> str:
