@@ -22,13 +22,15 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python -m venv /opt/lipstream
 WORKDIR /src
-# Only what the wheel needs (pyproject names README.md as the long description).
-COPY pyproject.toml README.md ./
+# Only what the wheel needs (pyproject names README.md as the long description), and the
+# pinned versions (constraints.txt, written by .ci/lock for Python 3.11, as .ci/install uses
+# it): the image runs the numpy, numba, websockets ... that the test suite passed with.
+COPY pyproject.toml README.md constraints.txt ./
 COPY service/ service/
 # numpy, scipy, numba, rocket-fft and uvloop install as wheels, so no compiler is needed even here.
 # The last step checks that the engine's numba kernels compile (numba caches only in a
 # writable directory, so the runtime caches them in NUMBA_CACHE_DIR under /tmp instead).
-RUN /opt/lipstream/bin/pip install '.[uvloop]' \
+RUN /opt/lipstream/bin/pip install -c constraints.txt '.[uvloop]' \
  && /opt/lipstream/bin/python -c "import lipstream.server.app" \
  && /opt/lipstream/bin/python -c "from lipstream.core import kernels; kernels.warm_up()"
 

@@ -407,6 +407,25 @@ def test_dockerfile_is_multi_stage_slim_non_root_and_signal_ready() -> None:
     assert "lipstream healthcheck" in " ".join(health)
 
 
+def test_the_image_installs_the_pinned_versions() -> None:
+    """Every ``pip install`` of the Dockerfile is constrained by constraints.txt (as
+    .ci/install is), copied into its stage before it; the image's Python is the minor
+    version the pins were written for (their header)."""
+    df = dockerfile()
+    installs = [(st, r) for st in df.stages for r in st.all("RUN") if "pip install" in r]
+    assert installs
+    for stage, run_ in installs:
+        assert re.search(r"(-c|--constraint)[ =]constraints\.txt\b", run_), run_
+        before = stage.instructions[: stage.instructions.index(("RUN", run_))]
+        copied = [v.split()[:-1] for i, v in before if i == "COPY" and not v.startswith("--")]
+        assert any("constraints.txt" in srcs for srcs in copied), stage.all("COPY")
+    text = (ROOT / "Dockerfile").read_text()
+    (python,) = re.findall(r"^ARG PYTHON_VERSION=(\S+)$", text, re.M)
+    assert all("${PYTHON_VERSION}" in st.base for st in df.stages), [s.base for s in df.stages]
+    header = re.search(r"with Python (\d+\.\d+)\.", (ROOT / "constraints.txt").read_text())
+    assert header and header.group(1) == python, (python, header)
+
+
 def test_the_image_commands_run_here_keep_the_numba_cache_inside_the_clone() -> None:
     """The image caches the kernels in /tmp/numba-cache (its writable tmpfs); the tests
     that run its commands on this machine must not leave that directory in its /tmp."""
