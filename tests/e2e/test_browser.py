@@ -347,9 +347,12 @@ def test_demo_follows_the_microphone(server: str, mic_wav: tuple[Path, float]) -
     assert lead.size >= 12 and tail.size >= 48, (lead.size, tail.size)
     assert not lead.any() and not tail.any(), (lead, tail)
 
-    # The DOM mouth moved while speech played and is closed in the silence after it.
+    # The DOM mouth moved while speech played and is closed in the silence after it. The
+    # states it took while speech played: its changes (recorded by the page as they
+    # happen) and the samples (which, on a busy machine, can miss a short closure).
     t_speech = ((s0 + lag) / 24, (s1 + lag) / 24)
-    in_speech = {d["key"] for d in res["dom"] if t_speech[0] <= d["time"] <= t_speech[1]}
+    shown = [*res["domChanges"], *res["dom"]]
+    in_speech = {d["key"] for d in shown if t_speech[0] <= d["time"] <= t_speech[1]}
     assert {1, 2} & in_speech and 0 in in_speech, in_speech
     after = [d["key"] for d in res["dom"] if d["time"] > t_speech[1] + 0.5]
     assert after and not any(after), after

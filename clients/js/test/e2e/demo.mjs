@@ -4,8 +4,11 @@
 //
 // A watcher tab subscribes to room "e2e"; the speaker tab starts the microphone (the
 // fake device plays the WAV once, then silence) and publishes into that room. While it
-// runs, the speaker's mouth image is sampled from the DOM with the latest frame's time.
-// Writes DIR/demo.json (frames received, DOM samples, watcher frames) and screenshots.
+// runs, the speaker's mouth image is sampled from the DOM with the latest frame's time,
+// and each state it takes is recorded as it changes (a MutationObserver in the page: the
+// samples, 40 ms apart and slower on a busy machine, can miss a short closure).
+// Writes DIR/demo.json (frames received, DOM samples and changes, watcher frames) and
+// screenshots.
 // Assertions are made by the pytest side, against the server's own analysis.
 import { mkdirSync, writeFileSync } from "node:fs";
 import { join } from "node:path";
@@ -32,6 +35,15 @@ try {
   watchPage(page, "speaker", log);
   // The PCM path (the demo's default is WebRTC where the browser has it: webrtc.mjs).
   await page.goto(`${a.base}/?room=e2e&record=1&path=pcm`);
+  await page.evaluate(() => {
+    const changes = (window.mouthChanges = []);
+    const img = document.getElementById("mouth");
+    new MutationObserver(() => {
+      const d = window.lipstreamDemo;
+      const last = d.frames[d.frames.length - 1];
+      if (last) changes.push({ key: Number(img.dataset.key), time: last.time });
+    }).observe(img, { attributes: true, attributeFilter: ["data-key"] });
+  });
   await page.click("#mic-start");
   await until(page, () => window.lipstreamDemo.started !== null, null, "started");
 
@@ -102,7 +114,8 @@ try {
   mkdirSync(a.out, { recursive: true }); // a fresh clone has no artifacts/ yet
   writeFileSync(join(a.out, "demo-sent.wav"), Buffer.from(encodeWav(Float32Array.from(sent), 16000)));
   const watch = await watcher.evaluate(() => ({ frames: window.lipstreamDemo.watchFrames }));
-  writeResults(a.out, "demo.json", { ...demo, dom, watchFrames: watch.frames, before, layoutWide, layoutPhone, log });
+  const domChanges = await page.evaluate(() => window.mouthChanges);
+  writeResults(a.out, "demo.json", { ...demo, dom, domChanges, watchFrames: watch.frames, before, layoutWide, layoutPhone, log });
 } finally {
   await ctx.close();
 }
