@@ -10,6 +10,7 @@ import pytest
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.errors import InvalidInput
 from lipstream.core.frames import Frame
+from lipstream.core.params import ALLOWED_FPS
 from lipstream.core.session import Session, SessionClosed, SessionConfig
 
 
@@ -163,12 +164,17 @@ def test_all_rates(speech: tuple[np.ndarray, int], sr: int) -> None:
     assert ks.count(2) > 5 and ks.count(0) > 5
 
 
-@pytest.mark.parametrize("fps", [24, 25, 30, 60])
+@pytest.mark.parametrize("fps", ALLOWED_FPS)
 def test_frame_rates(speech: tuple[np.ndarray, int], fps: int) -> None:
+    """Every allowed frame rate, with every default output (at 12 and 15 fps two of the
+    viseme model's 24 fps context offsets round to the same frame: it still gets one cue
+    vector per offset; the shapes once disagreed there and the session raised)."""
     x, sr = speech
     frames = analyze_samples(x, sr, fps=fps).frames
     assert len(frames) == -(-x.size * fps // sr)
     assert frames[10].time == pytest.approx(10 / fps)
+    assert {f.key for f in frames} == {0, 1, 2}
+    assert len({f.to_dict()["viseme"] for f in frames}) >= 3
 
 
 def test_gender_auto_does_not_depend_on_chunks(female_speech: tuple[np.ndarray, int]) -> None:

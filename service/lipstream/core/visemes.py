@@ -318,8 +318,10 @@ def context(
 ) -> tuple[tuple[int, ...], int]:
     """The model's frame offsets at ``fps`` (from its offsets at 24 fps) and its reach:
     how many frames past t a label may read (the largest offset, cut to the look-ahead)."""
-    offsets = tuple(sorted({round(o * fps / PAPER_FPS) for o in context_24}))
-    future = max(0, offsets[-1])
+    # One offset per offset of the model, in its order, even where two round to the same
+    # frame (12 and 15 fps): the model reads len(context_24) cue vectors.
+    offsets = tuple(round(o * fps / PAPER_FPS) for o in context_24)
+    future = max(0, max(offsets))
     return offsets, future if lookahead is None else min(future, max(0, lookahead))
 
 
@@ -753,7 +755,7 @@ class VisemeStage:
         self._mean = np.ascontiguousarray(self.model.mean, dtype=np.float64)
         self._scale = np.ascontiguousarray(self.model.scale, dtype=np.float64)
         #: R (``reach``): how many frames past t a label may read (≤ the look-ahead).
-        self.past = max(0, -self.offsets[0])
+        self.past = max(0, -min(self.offsets))
         self._pending: list[EltFrame] = []  # observed, cues not yet computed (in order)
         self._observed = 0  # frames observed: the next index observe() takes
         #: cue vectors of frames _first .. _first + len - 1
