@@ -36,6 +36,29 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError("pytest-timeout is required: pip install -e '.[test]'")
 
 
+def workers_for(cores: int) -> int:
+    """How many pytest-xdist workers ``-n auto`` (pyproject.toml's addopts) starts on
+    ``cores`` usable cores: two per core, from 2 to 8. About half of a worker's time in
+    this suite is waiting (Redis outages, request deadlines, audio streamed in real time,
+    servers and browsers starting), so one worker per core leaves the cores idle that
+    long; on 2 cores 4 workers ran the suite in 303–342 s against 347 s for 2, with the
+    machine shared (bench/RESULTS.md, "Test suite duration")."""
+    return max(2, min(8, 2 * cores))
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: :func:`workers_for` the cores this process may run on, unless
+    PYTEST_XDIST_AUTO_NUM_WORKERS (pytest-xdist's own setting) says how many."""
+    given = os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS")
+    if given:
+        return int(given)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return workers_for(cores)
+
+
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Compile the engine's numba kernels into their cache once, before any test (and
     before pytest-xdist starts its workers, in the main process only): on a fresh clone

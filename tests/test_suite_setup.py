@@ -3,9 +3,12 @@ test command runs every test, the marked ``soak`` ones included."""
 
 from __future__ import annotations
 
+import os
 import shlex
 import tomllib
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,10 +37,24 @@ def test_every_process_of_the_suite_runs_one_blas_thread() -> None:
     """tests/conftest.py sets OPENBLAS_NUM_THREADS (unless the caller did) before numpy
     loads OpenBLAS: this worker's BLAS has that many threads, and the children it starts
     inherit the variable."""
-    import os
-
     from threadpoolctl import threadpool_info
 
     want = int(os.environ["OPENBLAS_NUM_THREADS"])
     blas = [p for p in threadpool_info() if p["internal_api"] == "openblas"]
     assert blas and all(p["num_threads"] == want for p in blas), blas
+
+
+def test_auto_starts_two_workers_per_core_from_2_to_8(monkeypatch: pytest.MonkeyPatch) -> None:
+    """addopts asks for ``-n auto``; tests/conftest.py's hook answers it: 4 workers on
+    the 2 cores CI has, never fewer than 2 or more than 8, and
+    PYTEST_XDIST_AUTO_NUM_WORKERS still decides when set."""
+    import conftest
+
+    args = shlex.split(str(ini()["addopts"]))
+    assert args[args.index("-n") + 1] == "auto", args
+    assert [conftest.workers_for(c) for c in (1, 2, 3, 4, 16)] == [2, 4, 6, 8, 8]
+    monkeypatch.setenv("PYTEST_XDIST_AUTO_NUM_WORKERS", "3")
+    assert conftest.pytest_xdist_auto_num_workers(None) == 3  # type: ignore[arg-type]
+    monkeypatch.delenv("PYTEST_XDIST_AUTO_NUM_WORKERS")
+    cores = len(os.sched_getaffinity(0))
+    assert conftest.pytest_xdist_auto_num_workers(None) == conftest.workers_for(cores)  # type: ignore[arg-type]
