@@ -44,17 +44,20 @@ def test_every_process_of_the_suite_runs_one_blas_thread() -> None:
     assert blas and all(p["num_threads"] == want for p in blas), blas
 
 
-def test_auto_starts_two_workers_per_core_from_2_to_8(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_auto_starts_two_workers_per_core_from_2_to_8(
+    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """addopts asks for ``-n auto``; tests/conftest.py's hook answers it: 4 workers on
     the 2 cores CI has, never fewer than 2 or more than 8, and
     PYTEST_XDIST_AUTO_NUM_WORKERS still decides when set."""
-    import conftest
-
     args = shlex.split(str(ini()["addopts"]))
     assert args[args.index("-n") + 1] == "auto", args
-    assert [conftest.workers_for(c) for c in (1, 2, 3, 4, 16)] == [2, 4, 6, 8, 8]
+    hook = request.config.hook.pytest_xdist_auto_num_workers
+    monkeypatch.delenv("PYTEST_XDIST_AUTO_NUM_WORKERS", raising=False)
+    got = {}
+    for cores in (1, 2, 3, 4, 16):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda _pid, n=cores: set(range(n)))
+        got[cores] = hook(config=request.config)
+    assert got == {1: 2, 2: 4, 3: 6, 4: 8, 16: 8}, got
     monkeypatch.setenv("PYTEST_XDIST_AUTO_NUM_WORKERS", "3")
-    assert conftest.pytest_xdist_auto_num_workers(None) == 3  # type: ignore[arg-type]
-    monkeypatch.delenv("PYTEST_XDIST_AUTO_NUM_WORKERS")
-    cores = len(os.sched_getaffinity(0))
-    assert conftest.pytest_xdist_auto_num_workers(None) == conftest.workers_for(cores)  # type: ignore[arg-type]
+    assert hook(config=request.config) == 3
