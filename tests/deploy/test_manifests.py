@@ -465,6 +465,12 @@ def test_build_context_has_what_the_dockerfile_copies() -> None:
 # --- the Dockerfile's commands, run here -----------------------------------------------
 
 
+#: The tests that start the image's server share one xdist worker: on a fresh clone the
+#: first compiles the kernels into the image's cache (NUMBA_CACHE), the next loads them
+#: from it (apart, each compiled them at the same time: 35–37 s each instead of one).
+IMAGE_SERVER = pytest.mark.xdist_group("image-server")
+
+
 def start_image_server(tmp: Path, extra: dict[str, str] | None = None) -> Server:
     """ENTRYPOINT + CMD with the Dockerfile's ENV, on loopback and a free port."""
     df = dockerfile()
@@ -501,6 +507,7 @@ def get(port: int, path: str) -> tuple[int, bytes]:
         return e.code, e.read()
 
 
+@IMAGE_SERVER
 def test_entrypoint_serves_and_healthcheck_passes(tmp_path: Path) -> None:
     srv = start_image_server(tmp_path)
     try:
@@ -525,6 +532,7 @@ def test_healthcheck_fails_when_nothing_listens() -> None:
     assert "unhealthy" in r.stderr
 
 
+@IMAGE_SERVER
 def test_entrypoint_drains_a_live_session_on_sigterm_and_exits_0(tmp_path: Path) -> None:
     srv = start_image_server(tmp_path)
     try:
