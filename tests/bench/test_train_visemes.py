@@ -106,7 +106,12 @@ def test_loso_holds_out_the_family_and_its_shared_speakers(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Each fold trains without the held-out family and without any voice recorded by the
-    same speaker (flite's kal is festival's kal diphone database)."""
+    same speaker (flite's kal is festival's kal diphone database). (Which frames each fold
+    trains on is the point, not the model: its student and form head take 100 gradient
+    steps instead of the MIN_DISTIL_STEPS of a real run.)"""
+    import bench.train_visemes as tv
+
+    monkeypatch.setattr(tv, "MIN_DISTIL_STEPS", 100)
     rng = np.random.default_rng(0)
     fam = ["festival-diphone"] * 40 + ["flite-diphone"] * 40 + ["espeak"] * 40
     voice = ["festival:kal_diphone"] * 40 + ["flite:kal"] * 40 + ["espeak:en+m2"] * 40
@@ -116,8 +121,6 @@ def test_loso_holds_out_the_family_and_its_shared_speakers(
     def fake_train(f: Features, **kw: object) -> VisemeModel:
         calls.append(len(f.y))
         return train(f, hidden=4, epochs=2)
-
-    import bench.train_visemes as tv
 
     monkeypatch.setattr(tv, "train", fake_train)
     folds = bv.loso(feats, set())
