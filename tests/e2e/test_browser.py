@@ -230,12 +230,17 @@ def test_the_browser_profile_is_removed_when_the_browser_closes(
     tmp_path: Path, parent: str
 ) -> None:
     """The e2e scripts' Chromium profile (``launch`` in browser.mjs) is a fresh directory
-    that ``close()`` removes: nothing is left in the system's temporary directory or
-    where the caller put the profile. TMPDIR is a directory of this test's (so that
-    other runs on the machine do not count), short: Chromium puts a Unix socket in it."""
+    that ``close()`` removes: nothing is left in the system's temporary directory, where
+    the caller put the profile, or in the home directory (Chromium's crash reporter
+    writes ~/.config/chromium otherwise). TMPDIR and HOME are directories of this
+    test's (so that other runs on the machine do not count); TMPDIR is short: Chromium
+    puts a Unix socket in it."""
     assert Path(CHROMIUM).exists(), f"{CHROMIUM} missing: apt-get install -y chromium"
     assert (JS / "node_modules" / "playwright-core").is_dir(), "run: npm ci --prefix clients/js"
     given = tmp_path / "artifacts"
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("XDG_")}
     with tempfile.TemporaryDirectory(prefix="lipstream-t-") as tmp_dir:
         tmp = Path(tmp_dir)
         argv = [node(), "--input-type=module", "-e", LAUNCH_AND_CLOSE, str(tmp_path / "x.wav")]
@@ -244,7 +249,7 @@ def test_the_browser_profile_is_removed_when_the_browser_closes(
         proc = harness.run(
             argv,
             cwd=JS,
-            env={**os.environ, "TMPDIR": str(tmp)},
+            env={**env, "TMPDIR": str(tmp), "HOME": str(home)},
             capture_output=True,
             text=True,
             timeout=harness.deadline(SCRIPT_TIMEOUT_S),
@@ -253,6 +258,7 @@ def test_the_browser_profile_is_removed_when_the_browser_closes(
         seen = json.loads(proc.stdout.strip().splitlines()[-1])
         left = sorted(p.name for p in tmp.iterdir())
     assert not left, left  # nothing of the browser's in the temporary directory
+    assert not list(home.rglob("*")), list(home.rglob("*"))  # nor in the home directory
     where = tmp if parent == "default" else given
     assert seen["dir"] and Path(seen["dir"]).parent == where and seen["during"], seen
     assert not seen["after"], seen

@@ -17,7 +17,10 @@ export function args() {
 /**
  * Chromium with `wav` as its microphone: a persistent context whose profile is a fresh
  * directory under `profileParent` (default: the system's temporary directory; the tests
- * pass their artifacts/ directory, inside the clone), removed again by `close()`.
+ * pass their artifacts/ directory, inside the clone), removed again by `close()`. Its
+ * XDG_CONFIG_HOME and XDG_CACHE_HOME are in the profile too: whatever the profile,
+ * Chromium keeps its crash reporter's settings in $XDG_CONFIG_HOME/chromium/Crash Reports
+ * and dconf its state in $XDG_CACHE_HOME/dconf (~/.config and ~/.cache by default).
  */
 export async function launch(wav, { executablePath = "/usr/bin/chromium", profileParent = tmpdir() } = {}) {
   let chromium;
@@ -31,7 +34,9 @@ export async function launch(wav, { executablePath = "/usr/bin/chromium", profil
   const remove = () => rmSync(userDataDir, { recursive: true, force: true, maxRetries: 5 });
   let ctx;
   try {
-    ctx = await chromium.launchPersistentContext(userDataDir, options(wav, executablePath));
+    const xdg = { XDG_CONFIG_HOME: join(userDataDir, "xdg-config"), XDG_CACHE_HOME: join(userDataDir, "xdg-cache") };
+    const env = { ...process.env, ...xdg };
+    ctx = await chromium.launchPersistentContext(userDataDir, { ...options(wav, executablePath), env });
   } catch (err) {
     remove();
     throw err;
