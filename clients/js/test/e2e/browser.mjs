@@ -18,9 +18,11 @@ export function args() {
  * Chromium with `wav` as its microphone: a persistent context whose profile is a fresh
  * directory under `profileParent` (default: the system's temporary directory; the tests
  * pass their artifacts/ directory, inside the clone), removed again by `close()`. Its
- * XDG_CONFIG_HOME and XDG_CACHE_HOME are in the profile too: whatever the profile,
- * Chromium keeps its crash reporter's settings in $XDG_CONFIG_HOME/chromium/Crash Reports
- * and dconf its state in $XDG_CACHE_HOME/dconf (~/.config and ~/.cache by default).
+ * XDG_CONFIG_HOME, XDG_CACHE_HOME and XDG_RUNTIME_DIR are in the profile too: whatever
+ * the profile, Chromium keeps its crash reporter's settings in
+ * $XDG_CONFIG_HOME/chromium/Crash Reports, dconf its state in $XDG_CACHE_HOME/dconf
+ * (~/.config and ~/.cache by default), and PulseAudio's client makes its runtime
+ * directory in $XDG_RUNTIME_DIR (a new /tmp/pulse-* otherwise).
  */
 export async function launch(wav, { executablePath = "/usr/bin/chromium", profileParent = tmpdir() } = {}) {
   let chromium;
@@ -34,8 +36,12 @@ export async function launch(wav, { executablePath = "/usr/bin/chromium", profil
   const remove = () => rmSync(userDataDir, { recursive: true, force: true, maxRetries: 5 });
   let ctx;
   try {
-    const xdg = { XDG_CONFIG_HOME: join(userDataDir, "xdg-config"), XDG_CACHE_HOME: join(userDataDir, "xdg-cache") };
-    const env = { ...process.env, ...xdg };
+    const xdg = { XDG_CONFIG_HOME: "xdg-config", XDG_CACHE_HOME: "xdg-cache", XDG_RUNTIME_DIR: "xdg-run" };
+    const env = { ...process.env };
+    for (const [name, dir] of Object.entries(xdg)) {
+      env[name] = join(userDataDir, dir);
+      mkdirSync(env[name], { mode: 0o700 }); // a runtime directory must be the user's alone
+    }
     ctx = await chromium.launchPersistentContext(userDataDir, { ...options(wav, executablePath), env });
   } catch (err) {
     remove();
