@@ -303,16 +303,11 @@ class ReferenceLevelFilter:
         )
         self._prev_dip = dip
         model = self._labial.model
-        p_here, p_prev = self._p.get(t, math.nan), self._p.get(t - 1, math.nan)
+        p_here = self._p.get(t, math.nan)
         if closed and p_here < model.reopen:
             closed = False  # a closure the lips do not make
-        if (
-            p_here >= model.on
-            and not p_prev >= model.on
-            and not f.silence
-            and f.low_ratio >= model.low_min
-        ):
-            closed = True  # the first frame of a run of likely closed lips
+        if p_here >= model.on and not f.silence and f.low_ratio >= model.low_min:
+            closed = True  # likely closed lips, the energy mostly low: a murmur or voice bar
         pause = (
             f.silence
             or f.period == Period.VOICELESS

@@ -1277,7 +1277,7 @@ def level_keys(
     every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
     until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
     ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
-    none), known for every frame decided and the one before it.
+    none), known for every frame decided.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
@@ -1346,15 +1346,14 @@ def level_keys(
                 or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
             )
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
-            # D11: a closure the lips do not make stays open; a run of likely closed lips
-            # closes on its first frame (NaN compares false: no probability, no change)
+            # D11: a closure the lips do not make stays open; every frame of likely closed
+            # lips whose energy is mostly low closes (NaN compares false: no probability,
+            # no change)
             p_here = labial[t - first]
-            p_prev = labial[max(t - 1, first) - first] if t > 0 else math.nan
             if closed and p_here < consts[LC_LABIAL_REOPEN]:
                 closed = False
             if (
                 p_here >= consts[LC_LABIAL_ON]
-                and not p_prev >= consts[LC_LABIAL_ON]
                 and f[E_SILENCE] == 0.0
                 and f[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
             ):

@@ -24,9 +24,10 @@ and the stacked vector (:func:`frame_features`) goes through a logistic regressi
 weights are data (``lipstream/data/labial_model.json``, trained by ``python -m
 training.closures`` on the synthesiser families and natural recordings; MBROLA never).
 
-The key filter uses it twice (``kernels.level_keys``): a frame that starts a run of
-probability ``≥ on`` closes when most of its energy is below 400 Hz (``low_ratio ≥
-low_min``: one closed frame per murmur or voiced stop, an [m] the power rule missed), and
+The key filter uses it twice (``kernels.level_keys``): a frame of probability ``≥ on``
+closes when most of its energy is below 400 Hz (``low_ratio ≥ low_min``: a murmur or voice
+bar, an [m] the power rule missed; every such frame, not only a run's first, since the
+first frame of a murmur is often still the vowel's), and
 a D4 closure whose probability is ``< reopen`` stays partly open (a t/k/n
 closure is not shown as closed lips).  Pauses are unaffected.
 
@@ -265,8 +266,8 @@ def utterance_features(
 class LabialModel:
     """Standardise → logistic regression → probability that the lips are closed.
 
-    ``mean``, ``scale``, ``weights``: ``(N_FEATURES,)``; ``on``: a run of frames at least
-    this likely closes (its first frame) if its low-band ratio is at least ``low_min``;
+    ``mean``, ``scale``, ``weights``: ``(N_FEATURES,)``; ``on``: a frame at least this
+    likely closes if its low-band ratio is at least ``low_min``;
     ``reopen``: a D4 closure less likely than this stays open; ``row_mean``
     ``(N_NORM,)``: the training speech's mean cues, where a stream's running mean starts.
     """
