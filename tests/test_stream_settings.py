@@ -16,10 +16,14 @@ import pytest
 
 from lipstream.analyze_cmd import settings_from_args
 from lipstream.cli import build_parser
+from lipstream.core import kernels, labial
 from lipstream.core.errors import InvalidInput
-from lipstream.core.params import DEFAULT_LOOKAHEAD_MS
+from lipstream.core.labial import CompiledLabialStage
+from lipstream.core.params import DEFAULT_LOOKAHEAD_MS, OFFLINE, lookahead_reach
 from lipstream.core.protocol import START_FIELDS, TUNING_FIELDS, Start, decode_client
 from lipstream.core.settings import SETTINGS_FIELDS, StreamSettings
+from lipstream.core.streaming import LimitedFilter
+from lipstream.core.visemes import VisemeStage
 from lipstream.server import http, whip
 
 #: One value per field, none of them the default.
@@ -141,3 +145,23 @@ def test_lookahead_has_one_meaning_per_value() -> None:
     assert StreamSettings(lookahead_ms=0).params(16000).lookahead_ms == 0.0
     assert StreamSettings(filter="offline").params(16000).lookahead_ms == DEFAULT_LOOKAHEAD_MS
     assert Start(16000).to_dict()["lookahead_ms"] is None
+
+
+def test_the_engine_spells_offline_one_way() -> None:
+    """Inside the engine a look-ahead is a number of frames or ``OFFLINE``: ``Params``
+    gives the stream's, no stage takes ``None`` for either, and the compiled filter's
+    ``-1`` is a named constant."""
+    assert StreamSettings().params(16000).lookahead == 1
+    assert StreamSettings(lookahead_ms=0).params(16000).lookahead == 0
+    assert StreamSettings(filter="offline").params(16000).lookahead is OFFLINE
+    assert StreamSettings(filter="reference").params(16000).lookahead == 1
+    p = StreamSettings().params(16000)
+    for bad in (None, -1, 1.0, True):
+        with pytest.raises(ValueError, match="lookahead="):
+            LimitedFilter(p, bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="lookahead="):
+            VisemeStage(p, bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="lookahead="):
+            CompiledLabialStage(labial.default_model(), bad, 24)  # type: ignore[arg-type]
+    assert lookahead_reach(1, OFFLINE) == 1 and lookahead_reach(3, 2) == 2
+    assert kernels.LOOKAHEAD_OFFLINE == -1

@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from lipstream.core import kernels, labial
 from lipstream.core.lipheight import elt_fields
-from lipstream.core.params import DEFAULT_FPS, make_params
+from lipstream.core.params import DEFAULT_FPS, lookahead_reach, make_params
 from training.corpus import REPO_ROOT, Utterance, phone_index
 from training.engine import run_engine
 
@@ -85,7 +85,7 @@ def row_mean(parts: Sequence[dict[str, npt.NDArray[Any]]]) -> FloatArray:
 def features(part: dict[str, npt.NDArray[Any]], mean: FloatArray) -> FloatArray:
     """The features the engine's LabialStage computes for one utterance (default
     look-ahead, 24 fps), its running mean starting at `mean`."""
-    reach = min(1, make_params().lookahead_frames)  # LabialStage's reach at the default
+    reach = lookahead_reach(max(labial.OFFSETS), make_params().lookahead)  # LabialStage's
     return labial.utterance_features(part["fields"], part["bands"], mean, reach, FPS)
 
 

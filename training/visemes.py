@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core.params import DEFAULT_FPS, make_params
+from lipstream.core.params import DEFAULT_FPS, OFFLINE, Lookahead, make_params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
@@ -232,7 +232,7 @@ class Features:
     #: (n,) the mouth-form truth at the frame (training.form; silence 0, NaN: no truth)
     form: FloatArray
     fps: int = DEFAULT_FPS
-    lookahead: int | None = None  # the stage's look-ahead (frames)
+    lookahead: Lookahead = OFFLINE  # the stage's look-ahead (frames; OFFLINE: no limit)
 
     def take(self, mask: npt.NDArray[np.bool_]) -> Features:
         """The frames of ``mask``, which must select whole utterances."""
@@ -258,11 +258,11 @@ def extract(
 ) -> Features:
     """Cues, keys and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)
-    offsets, _ = context(CONTEXT_24, fps, None)
+    offsets, _ = context(CONTEXT_24, fps, OFFLINE)
     i0 = offsets.index(0)
     parts: list[tuple[Any, ...]] = []
     # the look-ahead the Session gives its viseme stage (streaming: the filter's)
-    lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead_frames
+    lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead
     for u in utts:
         cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
         if cache_file.exists():

@@ -14,7 +14,7 @@ import pytest
 
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.lipheight import EltFrame, Period
-from lipstream.core.params import make_params
+from lipstream.core.params import Lookahead, make_params
 from lipstream.core.streaming import ABS_FLOOR_DBFS, FULL_SCALE_SINE_DB, LimitedFilter
 
 LEVEL = 70.0  # speech level (dB, int16 mean square) of the hand-made frames
@@ -42,7 +42,7 @@ def ef(i: int, height: float, db: float = LEVEL, **kw: object) -> EltFrame:
     return EltFrame(**base)  # type: ignore[arg-type]
 
 
-def run(frames: list[EltFrame], lookahead: int | None = 1) -> list[int]:
+def run(frames: list[EltFrame], lookahead: Lookahead = 1) -> list[int]:
     filt = LimitedFilter(make_params(), lookahead)
     out = [k for f in frames for _, k, _ in filt.push(f)]
     out += [k for _, k, _ in filt.flush()]

@@ -11,7 +11,7 @@ import pytest
 from lipstream.core import formants, kernels, labial, lipheight
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.labial import CompiledLabialStage, LabialModel, LabialStage
-from lipstream.core.params import make_params
+from lipstream.core.params import OFFLINE, Lookahead, make_params
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import LimitedFilter
@@ -40,7 +40,7 @@ def _bands(part: list[lipheight.EltFrame]) -> np.ndarray:
 def _probabilities(
     frames: list[lipheight.EltFrame],
     sizes: list[int],
-    la: int | None,
+    la: Lookahead,
     fps: int = 24,
     model: LabialModel | None = None,
 ) -> np.ndarray:
@@ -58,7 +58,7 @@ def _probabilities(
 def _compiled(
     frames: list[lipheight.EltFrame],
     sizes: list[int],
-    la: int | None,
+    la: Lookahead,
     fps: int = 24,
     model: LabialModel | None = None,
 ) -> np.ndarray:
@@ -87,9 +87,9 @@ def _splits(n: int, rng: np.random.Generator, most: int) -> list[int]:
     return sizes
 
 
-@pytest.mark.parametrize("la", [0, 1, 3, None])
+@pytest.mark.parametrize("la", [0, 1, 3, OFFLINE])
 def test_probabilities_do_not_depend_on_the_chunking(
-    natural_speech: tuple[np.ndarray, int], la: int | None
+    natural_speech: tuple[np.ndarray, int], la: Lookahead
 ) -> None:
     x, sr = natural_speech
     frames = _elt(x, sr)
@@ -116,15 +116,17 @@ NATURAL = [
 ]
 
 
-@pytest.mark.parametrize(("la", "fps"), [(0, 24), (1, 24), (3, 24), (None, 24), (1, 60), (1, 12)])
+@pytest.mark.parametrize(
+    ("la", "fps"), [(0, 24), (1, 24), (3, 24), (OFFLINE, 24), (1, 60), (1, 12)]
+)
 def test_the_compiled_stage_gives_the_plain_python_stages_bits(
-    speech: tuple[np.ndarray, int], la: int | None, fps: int
+    speech: tuple[np.ndarray, int], la: Lookahead, fps: int
 ) -> None:
     """``CompiledLabialStage`` (``kernels.labial_push``) is ``LabialStage``, the
     specification, frame for frame and bit for bit: on natural speech and on synthetic
     speech with digital silence (non-finite cues), whole, a frame at a time and in
     random pushes (up to a whole second), at other frame rates and look-aheads."""
-    rng = np.random.default_rng(fps + (9 if la is None else la))
+    rng = np.random.default_rng(fps + (9 if la is OFFLINE else la))
     for x, sr in [read_wav(path) for path in NATURAL] + [speech]:
         frames = _elt(x, sr, fps)
         spec = _probabilities(frames, [len(frames)], la, fps)

@@ -22,7 +22,7 @@ from lipstream.core.formants import FrameFeatures
 from lipstream.core.labial import LabialStage
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, Period, TrackOut, decimate_index, power_db
-from lipstream.core.params import Params, make_params, scale_frames
+from lipstream.core.params import OFFLINE, Lookahead, Params, make_params, scale_frames
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import (
@@ -261,7 +261,7 @@ class ReferenceLevelFilter:
     """``LimitedFilter`` with ``keys="levels"`` as it was before ``kernels.level_keys``
     (one frame at a time, in Python): the reference."""
 
-    def __init__(self, p: Params, lookahead: int | None) -> None:
+    def __init__(self, p: Params, lookahead: Lookahead) -> None:
         self.p = p
         self.L = lookahead
         self.history = max(scale_frames(p.disk, p.fps) * 2, round(HISTORY_S * p.fps))
@@ -348,10 +348,10 @@ class ReferenceLevelFilter:
             self.lo = min(self.lo, f.height)
             self.hi = max(self.hi, f.height)
         out = []
-        if self.L is not None:
+        if self.L is not OFFLINE:
             while self.next_t + self.L < self._n():
                 out.append(self._emit())
-        if self.L is not None and self.next_t - self.history > self.base:
+        if self.L is not OFFLINE and self.next_t - self.history > self.base:
             keep = self.next_t - self.history
             del self.frames[: keep - self.base]
             self.base = keep
@@ -415,7 +415,7 @@ def test_level_keys_equal_python(
             (1, False),
             (p.lookahead_frames, True),
             (3, True),
-            (None, True),
+            (OFFLINE, True),
         ):
             got_f, ref_f = LimitedFilter(p, la), ReferenceLevelFilter(p, la)
             for part, cols in pushes:
@@ -455,6 +455,8 @@ def test_level_keys_checks_its_inputs() -> None:
         kernels.level_keys(fields, 0, 1, 2, 1, False, st, c, lab)  # deciding beyond arrivals
     with pytest.raises(ValueError, match="inconsistent"):
         kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab[:2])  # a probability short
+    with pytest.raises(ValueError, match="inconsistent"):  # LOOKAHEAD_OFFLINE is -1 only
+        kernels.level_keys(fields, 0, 0, 0, kernels.LOOKAHEAD_OFFLINE - 1, False, st, c, lab)
 
 
 def test_elt_stage_state_is_bounded(natural_speech: tuple[np.ndarray, int]) -> None:

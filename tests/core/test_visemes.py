@@ -15,7 +15,7 @@ from scipy.signal import butter, lfilter
 from lipstream.core import formants, kernels, lipheight
 from lipstream.core.analyze import analyze_samples
 from lipstream.core.lipheight import EltFrame
-from lipstream.core.params import Params, make_params
+from lipstream.core.params import OFFLINE, Params, make_params
 from lipstream.core.pcm import Framer
 from lipstream.core.session import output_frames
 from lipstream.core.streaming import LimitedFilter
@@ -56,7 +56,7 @@ def engine(
     """Run the core stages with a VisemeStage as Session does; also record its held size."""
     p = make_params(sample_rate=sr, lookahead_ms=lookahead_ms)
     framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
-    la = None if offline else p.lookahead_frames
+    la = OFFLINE if offline else p.lookahead_frames
     filt, stage = LimitedFilter(p, la), VisemeStage(p, la)
     out: list[tuple[EltFrame, int, float, str]] = []
     held: list[int] = []
@@ -269,11 +269,11 @@ def test_only_lookahead_frames_are_used(speech: tuple[np.ndarray, int], lookahea
 
 def test_offline_equals_streaming_beyond_model_reach(speech: tuple[np.ndarray, int]) -> None:
     """With the same keys, labels only depend on frames up to t + reach, so any look-ahead
-    at least the model's reach (or None) gives the same labels."""
+    at least the model's reach (or OFFLINE) gives the same labels."""
     x, sr = speech
     frames = _elt_frames(x, sr)
     p = Params()
-    ref = VisemeStage(p, None)
+    ref = VisemeStage(p, OFFLINE)
     far = VisemeStage(p, 10)
     assert far.reach == ref.reach
     for f in frames:

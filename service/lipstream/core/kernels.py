@@ -1256,6 +1256,12 @@ LEVEL_STATE = 4
 LEVEL_CONSTS = 10
 
 
+#: :func:`level_keys`' ``lookahead`` for the ``offline`` filter (``params.OFFLINE``, which
+#: the compiled code cannot take): no frame is decided before ``final``. The kernels'
+#: only negative look-ahead; any other is a number of frames.
+LOOKAHEAD_OFFLINE = -1
+
+
 @_jit
 def level_keys(
     fields: FloatArray,
@@ -1274,8 +1280,8 @@ def level_keys(
     as ``elt_push`` gives them), of which ``n_before ..`` arrive now, one after another;
     they must include frame ``next_t - 2`` (or 0) onwards.  As each arrives it widens the
     running range (if its height is finite and its power above the absolute floor), then
-    every frame ``t`` with ``t + lookahead`` arrived is decided (``lookahead`` < 0: none
-    until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
+    every frame ``t`` with ``t + lookahead`` arrived is decided (:data:`LOOKAHEAD_OFFLINE`:
+    none until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
     ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
     none), known for every frame decided and the one before it.
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
@@ -1294,6 +1300,7 @@ def level_keys(
         or n_before > n_total
         or next_t > n_before
         or max(0, next_t - 2) < first
+        or lookahead < LOOKAHEAD_OFFLINE
     ):
         raise ValueError("level_keys: inconsistent shapes or indices")
     open_level = consts[LC_OPEN_LEVEL]
@@ -1314,7 +1321,7 @@ def level_keys(
                 state[LS_HI] = max(state[LS_HI], fa[E_HEIGHT])
             a += 1
             n = a
-            if lookahead < 0:
+            if lookahead == LOOKAHEAD_OFFLINE:
                 continue
             last = n - 1 - lookahead  # decide t ≤ last
         elif final and not flushed:

@@ -31,10 +31,10 @@ a D4 closure whose probability is ``< reopen`` stays partly open (a t/k/n
 closure is not shown as closed lips).  Pauses are unaffected.
 
 Look-ahead and chunk invariance: ``p(t)`` reads frames ``t - 6 .. t + R`` with ``R =
-min(1, look-ahead)`` (offline: 1); a frame past the last one stands for it only at the end
-of the stream.  The stage works frame by frame in plain floats (a push brings one to five
-frames, for which numpy's calls cost more than the arithmetic), so the probabilities are
-the same bits however the audio is split.
+min(1, look-ahead)`` (``params.OFFLINE``: 1); a frame past the last one stands for it
+only at the end of the stream.  The stage works frame by frame in plain floats (a push
+brings one to five frames, for which numpy's calls cost more than the arithmetic), so the
+probabilities are the same bits however the audio is split.
 
 Two forms: :class:`LabialStage`, the functions above in plain Python, is the
 specification (and what ``bench.closures`` trains on); :class:`CompiledLabialStage`, which
@@ -60,7 +60,7 @@ import numpy.typing as npt
 
 from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS, band_edges
-from lipstream.core.params import PAPER_FPS
+from lipstream.core.params import PAPER_FPS, Lookahead, lookahead_reach
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -376,9 +376,9 @@ class LabialStage:
     mean of the cues.
     """
 
-    def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
+    def __init__(self, model: LabialModel, lookahead: Lookahead, fps: int) -> None:
         self.model = model
-        self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
+        self.reach = lookahead_reach(max(OFFSETS), lookahead)
         k = fps / PAPER_FPS
         self._mean = [float(v) for v in model.row_mean]
         self._count = NORM_PRIOR_24 * k
@@ -451,9 +451,9 @@ class CompiledLabialStage:
     compiled call a push for D10 and D11).
     """
 
-    def __init__(self, model: LabialModel, lookahead: int | None, fps: int) -> None:
+    def __init__(self, model: LabialModel, lookahead: Lookahead, fps: int) -> None:
         self.model = model
-        self.reach = 1 if lookahead is None else min(1, max(0, lookahead))
+        self.reach = lookahead_reach(max(OFFSETS), lookahead)
         k = fps / PAPER_FPS
         #: the record the kernels update (``kernels.level_keys_labial`` takes it too)
         self.state = np.zeros(1, STATE)

@@ -9,9 +9,10 @@ justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any
+from typing import Any, Final, Literal, TypeAlias
 
 from lipstream.core.errors import InvalidInput
 
@@ -62,6 +63,41 @@ POISSON_SEED = 0  # the reference filter's sampling is seeded, hence determinist
 #: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
 #: curve in bench/RESULTS.md ("Streaming vs offline").
 DEFAULT_LOOKAHEAD_MS = 42.0
+
+
+class Offline(enum.Enum):
+    """The type of :data:`OFFLINE` (an enum of one, so that type checkers tell it from
+    a number of frames)."""
+
+    OFFLINE = "offline"
+
+
+#: The look-ahead of the ``offline`` filter: no causal limit, the whole future (each
+#: frame decided at the end of the stream). The engine's one spelling of "offline"; a
+#: look-ahead that is a number is a number of frames, and "the default" is a settings'
+#: ``lookahead_ms=None``, resolved by :func:`make_params` before any stage is built.
+OFFLINE: Final = Offline.OFFLINE
+#: A stage's look-ahead ``L`` in output frames: frame ``t`` is decided once frame
+#: ``t + L`` has arrived; an int >= 0, or :data:`OFFLINE`
+#: (:attr:`Params.lookahead` gives the one a stream runs with).
+Lookahead: TypeAlias = int | Literal[Offline.OFFLINE]
+
+
+def check_lookahead(lookahead: Lookahead) -> Lookahead:
+    """``lookahead`` if it is one (:data:`Lookahead`); ValueError otherwise (a caller's
+    mistake: ``None`` is no look-ahead here, and no number of frames is negative)."""
+    if lookahead is OFFLINE or (
+        isinstance(lookahead, int) and not isinstance(lookahead, bool) and lookahead >= 0
+    ):
+        return lookahead
+    raise ValueError(f"lookahead={lookahead!r} is not a number of frames >= 0 nor OFFLINE")
+
+
+def lookahead_reach(most: int, lookahead: Lookahead) -> int:
+    """How far past frame ``t`` (frames) a stage reads that would read ``most`` frames
+    ahead: all ``most`` offline, else no further than the look-ahead."""
+    lookahead = check_lookahead(lookahead)
+    return most if lookahead is OFFLINE else min(most, lookahead)
 
 
 def scale_frames(n_at_24: int, fps: int) -> int:
@@ -128,6 +164,14 @@ class Params:
         ms = self.lookahead_ms
         frames = math.floor(ms * self.fps / 1000.0 + 1e-9)
         return max(1, frames) if ms > 0 else 0
+
+    @property
+    def lookahead(self) -> Lookahead:
+        """The look-ahead the causal stages run with (the key filter, D11's closures, the
+        visemes): :data:`OFFLINE` for ``filter="offline"`` (the same code seeing the whole
+        utterance), else :attr:`lookahead_frames` (``reference`` and ``eq2`` hold the
+        whole utterance themselves)."""
+        return OFFLINE if self.filter == "offline" else self.lookahead_frames
 
     def with_(self, **changes: Any) -> Params:
         return make_params(**{**self.as_dict(), **changes})

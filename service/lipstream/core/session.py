@@ -109,13 +109,12 @@ class Session:
         self.offline = p.filter in ("offline", "reference", "eq2")
         #: Outputs computed here beyond key and lip height (viseme and the sets).
         self._derived = config.outputs - sets.FRAME_OUTPUTS
-        lookahead = None if p.filter == "offline" else p.lookahead_frames
-        self.filter = LimitedFilter(p, lookahead, labial=labial)
+        self.filter = LimitedFilter(p, p.lookahead, labial=labial)
         # Visemes see no further ahead than the key images (same look-ahead).
         # (the standard sets are derived from the viseme class, so any derived output
         # needs the classifier, whether or not "viseme" itself is sent)
         self.visemes = (
-            VisemeStage(p, lookahead, model=viseme_model, rules=key_rules)
+            VisemeStage(p, p.lookahead, model=viseme_model, rules=key_rules)
             if self._derived or trace
             else None
         )
@@ -133,8 +132,9 @@ class Session:
         p = self.params
         win, half = self.framer.win, self.framer.half
         worst = 0
+        L = p.lookahead_frames  # (the filter's: no whole-utterance filter gets here)
         for i in range(p.fps * 4):  # the pattern of floor(100 i / fps) repeats within
-            j = lipheight.decimate_index(i + self.filter.L, p.fps) + self.elt.reach  # type: ignore[operator]
+            j = lipheight.decimate_index(i + L, p.fps) + self.elt.reach
             need = frame_centre(j, p.sample_rate) - half + win
             worst = max(worst, need - frame_sample(i, p.sample_rate, p.fps))
         return worst

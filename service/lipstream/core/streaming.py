@@ -5,8 +5,8 @@ Theory of operation
 Frames arrive one at a time (:class:`~lipstream.core.lipheight.EltFrame`, at fps).
 Frame ``t`` is decided when frame ``t + L`` has arrived (``L`` = look-ahead in frames)
 or at :meth:`LimitedFilter.flush`; it is emitted once and never revised.  The
-offline form is the same code with ``L = ∞`` (everything decided at flush), so the
-streaming form converges to it as ``L`` grows, by construction.
+offline form is the same code with ``L = params.OFFLINE`` (no limit: everything decided
+at flush), so the streaming form converges to it as ``L`` grows, by construction.
 
 What is kept from the paper: peak-wise thresholds (Eq. 3–5) over segments between
 cut points, key frames at the local maxima of the ELT plus samples that keep key
@@ -49,7 +49,14 @@ from lipstream.core.formants import N_BANDS
 from lipstream.core.labial import CompiledLabialStage, LabialModel
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
-from lipstream.core.params import EMPH_MID, Params, scale_frames
+from lipstream.core.params import (
+    EMPH_MID,
+    OFFLINE,
+    Lookahead,
+    Params,
+    check_lookahead,
+    scale_frames,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -89,15 +96,17 @@ class _Key:
 
 
 class LimitedFilter:
-    """Causal §3.2 with look-ahead ``lookahead`` frames (``None`` = offline).
+    """Causal §3.2 with look-ahead ``lookahead`` frames (``params.OFFLINE``: the whole
+    utterance, every frame decided at :meth:`flush`; :attr:`Params.lookahead` is a
+    stream's).
 
     ``labial``: the lip-closure model of D11 (``keys="levels"`` with ``labial_closure``
     only; default: the packaged one), run by ``labial.CompiledLabialStage``.
     """
 
-    def __init__(self, p: Params, lookahead: int | None, labial: LabialModel | None = None) -> None:
+    def __init__(self, p: Params, lookahead: Lookahead, labial: LabialModel | None = None) -> None:
         self.p = p
-        self.L = lookahead
+        self.L: Lookahead = check_lookahead(lookahead)
         self.disk = scale_frames(p.disk, p.fps)
         self.emph = scale_frames(EMPH_MID, p.fps)
         self.history = max(self.disk * 2, round(HISTORY_S * p.fps))
@@ -330,7 +339,7 @@ class LimitedFilter:
         if n >= 2:
             self._finalise(n - 2)
         out = []
-        if self.L is not None:
+        if self.L is not OFFLINE:
             while self.next_t + self.L < n:
                 out.append(self._emit())
         self._trim()
@@ -400,7 +409,7 @@ class LimitedFilter:
             self._lv_base,
             n_before,
             self.next_t,
-            -1 if self.L is None else self.L,
+            kernels.LOOKAHEAD_OFFLINE if self.L is OFFLINE else self.L,
             final,
             st,
             self._lv_consts,
@@ -467,7 +476,7 @@ class LimitedFilter:
         return f, key, lip
 
     def _trim(self) -> None:
-        if self.L is None:
+        if self.L is OFFLINE:
             return
         keep = self.next_t - self.history
         if keep > self.base:

@@ -63,7 +63,7 @@ import numpy.typing as npt
 from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS
 from lipstream.core.lipheight import EltFrame, Period
-from lipstream.core.params import PAPER_FPS, Params
+from lipstream.core.params import PAPER_FPS, Lookahead, Params, lookahead_reach
 from lipstream.core.sets import VISEMES
 
 FloatArray = npt.NDArray[np.float64]
@@ -314,15 +314,16 @@ _CUE_CONSTS[kernels.K_MEMORY] = SPEAKER_MEMORY_FRAMES
 
 
 def context(
-    context_24: Sequence[int], fps: int, lookahead: int | None
+    context_24: Sequence[int], fps: int, lookahead: Lookahead
 ) -> tuple[tuple[int, ...], int]:
     """The model's frame offsets at ``fps`` (from its offsets at 24 fps) and its reach:
-    how many frames past t a label may read (the largest offset, cut to the look-ahead)."""
+    how many frames past t a label may read (the largest offset, cut to the look-ahead;
+    ``OFFLINE``: the largest offset)."""
     # One offset per offset of the model, in its order, even where two round to the same
     # frame (12 and 15 fps): the model reads len(context_24) cue vectors.
     offsets = tuple(round(o * fps / PAPER_FPS) for o in context_24)
     future = max(0, max(offsets))
-    return offsets, future if lookahead is None else min(future, max(0, lookahead))
+    return offsets, lookahead_reach(future, lookahead)
 
 
 def model_input(
@@ -742,7 +743,7 @@ class VisemeStage:
     def __init__(
         self,
         p: Params,
-        lookahead: int | None,
+        lookahead: Lookahead,
         model: VisemeModel | None = None,
         rules: Mapping[str, bool] | None = None,
     ) -> None:
