@@ -15,6 +15,7 @@ import numpy as np
 from lipstream.core import warm
 from lipstream.core.batch import push_many
 from lipstream.core.session import Session, SessionConfig
+from lipstream.core.settings import StreamSettings
 from training.corpus import load_corpus
 
 
@@ -29,8 +30,8 @@ def run(
 ) -> float:
     data = speech(seconds)
     step = int(16000 * chunk_ms / 1000) * 2
-    kw = {} if outputs is None else {"outputs": outputs}
-    sessions = [Session(SessionConfig(sample_rate=16000, **kw)) for _ in range(n)]  # type: ignore[arg-type]
+    settings = StreamSettings() if outputs is None else StreamSettings(outputs=tuple(outputs))
+    sessions = [Session(SessionConfig(16000, settings=settings)) for _ in range(n)]
     t0 = time.process_time()
     for i in range(0, len(data), step):
         chunk = data[i : i + step]

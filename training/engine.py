@@ -24,7 +24,7 @@ import numpy.typing as npt
 from lipstream.core.labial import LabialModel
 from lipstream.core.params import DEFAULT_FPS
 from lipstream.core.session import Decided, Session
-from lipstream.core.settings import SessionConfig
+from lipstream.core.settings import SessionConfig, StreamSettings
 from lipstream.core.visemes import VisemeModel
 
 __all__ = ["Decided", "run_engine"]
@@ -51,15 +51,14 @@ def run_engine(
     packaged ones (:class:`~lipstream.core.session.Session`); ``tuning``: more engine
     settings (:data:`~lipstream.core.params.TUNING_PARAMS`, e.g. ``labial_closure=False``).
     """
-    config = SessionConfig(
-        sample_rate=sr,
-        encoding="f32le",
+    settings = StreamSettings(
         fps=fps,
         gender=gender,
         lookahead_ms=lookahead_ms,
+        outputs=(),  # the frames' own fields are not read: the trace is
         tuning=tuning,
-        outputs=frozenset(),  # the frames' own fields are not read: the trace is
     )
+    config = SessionConfig(sr, "f32le", settings)
     s = Session(config, labial=labial, viseme_model=viseme_model, key_rules=key_rules, trace=True)
     x = np.asarray(samples, dtype=np.float64)
     step = x.size if chunk is None else max(1, chunk)
