@@ -1,4 +1,5 @@
-"""What caps the lip-shape and closure figures: two measurements behind bench/RESULTS.md.
+"""What caps the lip-shape and closure figures: the measurements behind bench/RESULTS.md,
+"What caps these figures" and "A sharper bilabial cue".
 
     python -m bench.viseme_limits within [--families flite-cg,festival-diphone,objteach-ja]
     python -m bench.viseme_limits closures

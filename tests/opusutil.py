@@ -5,8 +5,8 @@ the same audio passed through Opus at the same bitrate, and *the same* Opus: the
 decoded (libopus through PyAV, as server/opus.py and aiortc decode) from the very packets
 the path carried, from the first one on (:func:`packet_frames`). Another encoding of the
 same audio at the same bitrate is not the same signal to the engine: the keys of opusenc
-at 24 and at 25 kbit/s differ on 17 % of frames (bench/RESULTS.md "WebRTC and Opus
-ingest"). :func:`reference_frames` is that other encoding (opusenc/opusdec), for a path
+at 24 and at 25 kbit/s differ on a sixth of the frames (bench/RESULTS.md, "Opus and the
+keys"). :func:`reference_frames` is that other encoding (opusenc/opusdec), for a path
 whose packets are not at hand. ``opusdec`` cuts the encoder's look-ahead (the Ogg
 header's pre-skip, 312 samples at 48 kHz from libopus); a stream decoder (RTP, one
 packet per message) keeps it, so that reference puts it back in front.
@@ -159,6 +159,6 @@ KEY_AGREEMENT = 0.95
 #: Keys that must agree with ``lipstream analyze`` of the same audio through *another*
 #: Opus encoding at the same bitrate (opusenc/opusdec: :func:`reference_keys`): that the
 #: packets carry the speech given, which a reference decoded from them cannot tell. The
-#: bound these tests had before; measured 0.947-0.979 (bench/RESULTS.md "WebRTC and Opus
-#: ingest": the engine's keys move that much between encodings of the same speech).
+#: bound these tests had before, below what they measure (bench/RESULTS.md, "Key agreement
+#: per ingest path": the engine's keys move that much between encodings of the same speech).
 OTHER_ENCODING_AGREEMENT = 0.90

@@ -97,7 +97,9 @@ MIN_DISTIL_STEPS = 4000
 #: The form head's output is scaled by this (a regression shrinks towards the mean on
 #: voices it never heard; chosen on the synthetic folds of bench.visemes only).
 FORM_GAIN = 1.5
-AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
+#: Augmented copies per utterance: none, since one copy did not raise the held-out accuracy
+#: on the synthetic folds (bench/RESULTS.md at 67500f5, "Visemes"; not re-measured).
+AUGMENT = 0
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
 STRIDE = 2

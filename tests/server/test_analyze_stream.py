@@ -4,7 +4,8 @@ piece, over a real socket; a client that goes away or stops reading costs nothin
 The frames are kept compactly (:class:`lipstream.core.frames.FrameTrack`) and the
 response is made a chunk of frames at a time and written as the socket takes it, with
 its Content-Length counted first, so the memory of an analysis does not follow the
-file's length (bench/RESULTS.md §Reliability shows it for 1, 10 and 30 minutes).
+file's length (bench/RESULTS.md, "Reliability: `/v1/analyze` memory and a soak", shows
+it for 1, 10 and 30 minutes).
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 Paper = Furukawa et al., *Voice Animator: Automatic Lip-Synching in Limited Animation by
 Audio*, ACE 2017 ([VA] in docs/METHOD.md, which describes the method).  §3.1 gives the
 lip-height estimate, §3.2 the limited-animation filter.  Constants that lipstream
-changes are listed as *departures* (``D1`` ...) with the benchmark figure that
-justifies them in ``bench/RESULTS.md``; each has a switch in :class:`Params`.
+changes are listed as *departures* (``D1`` ...); each has a switch in :class:`Params`, so
+that what it buys is measured by switching it off (bench/RESULTS.md, "Departures from the
+paper (each switched off in turn)").
 """
 
 from __future__ import annotations
@@ -60,8 +61,9 @@ EMPH_LONG = 9  # Table 2: 9 ≤ l
 EMPH_MID = 6  # Table 2: 6 ≤ l < 9
 EMPH_INSERT = 3  # Table 2: "inserting three frames"
 POISSON_SEED = 0  # the reference filter's sampling is seeded, hence deterministic
-#: Default look-ahead (ms) of the streaming filter, chosen from the agreement-vs-L
-#: curve in bench/RESULTS.md ("Streaming vs offline").
+#: Default look-ahead (ms) of the streaming filter: one frame at 24 fps, past which more
+#: look-ahead adds latency for little more agreement with the offline filter
+#: (bench/RESULTS.md, "Streaming vs offline (look-ahead)").
 DEFAULT_LOOKAHEAD_MS = 42.0
 
 

@@ -26,7 +26,8 @@ Where the paper needs the future, the causal rule used here:
   (6 frames at 24 fps) — a 1 inside a hold of 2, a 0 inside a hold of 1 —
   instead of at its middle, which would need the hold's end.
 
-Departures that fix the closures (docs/METHOD.md; figures in bench/RESULTS.md):
+Departures that fix the closures (docs/METHOD.md; what each buys: bench/RESULTS.md,
+"Departures from the paper (each switched off in turn)"):
 
 * D4 closure/silence frames from the acoustic detector are key frames of value 0;
 * D5 ELT valleys (the paper's cut points) are key frames too; a valley at least

@@ -19,9 +19,9 @@ core already computes (:func:`frame_cues`):
 Then the whole vector is normalised to the stream (:class:`CueNorm`): every cue becomes a
 z-score of its running mean and variance over the stream's speech frames, which start at
 the training speech's statistics worth ~0.4 s and forget in ~8 s.  A child, a deep voice, a
-hoarse one or a dull microphone is thus scored against itself within its first second
-(measured: bench/RESULTS.md "## Visemes"; the leave-one-source-out accuracy on natural
-speakers rose by 3 points with it, on English readers by 11).
+hoarse one or a dull microphone is thus scored against itself within its first second,
+which is what lets a model trained on other voices read it (bench/RESULTS.md, "Speaker
+normalisation (CueNorm)").
 
 The normalised cues of the frames ``t + o`` for ``o`` in :data:`CONTEXT_24` (offsets at
 24 fps, scaled to the stream's fps) are stacked with the key image and lip height of
@@ -43,7 +43,7 @@ the voice is at the noise floor (key 0 with the frame's ``silence`` flag) is ``c
 ``silent`` (whichever the model finds likelier); a ``closed``/``silent`` guess on a frame
 the filter shows open (key 2) takes the model's best open class instead.  The same rule
 for the D4 ``closure`` flag exists (``closure_key0``) but is off by default: see
-:data:`KEY_RULES` and bench/RESULTS.md "## Visemes".
+:data:`KEY_RULES`.
 """
 
 from __future__ import annotations
@@ -96,10 +96,11 @@ REF_F1_HZ, REF_F2_HZ, REF_F0_HZ = 500.0, 1450.0, 150.0
 SPEAKER_PRIOR_FRAMES = 20.0
 SPEAKER_MEMORY_FRAMES = 100.0  # ~4 s of vowels at 24 fps
 
-#: Key-image consistency switches (measured in bench/RESULTS.md "## Visemes").
-#: ``closure_key0`` (key 0 with the D4 closure flag → closed/silent) is off: that flag is set
-#: on about half of all frames (n, l, t, k closures and dips too), and forcing it cost 12
-#: points of held-out accuracy; ``silence_key0`` and ``open_key2`` cost nothing.
+#: Key-image consistency switches. ``closure_key0`` (key 0 with the D4 closure flag →
+#: closed/silent) is off: that flag is set on about half of all frames (n, l, t, k closures
+#: and dips too), so forcing it labels open lips closed; ``silence_key0`` and ``open_key2``
+#: cost no held-out accuracy. (Measured when the rules were made, in the history of
+#: bench/RESULTS.md at 3c2c2ef; not among its current tables.)
 KEY_RULES: dict[str, bool] = {"closure_key0": False, "silence_key0": True, "open_key2": True}
 
 # Cue normalisation (CueNorm): every cue as a z-score of the stream's running statistics
@@ -364,10 +365,11 @@ class VisemeModel:
     Each expert is a one-hidden-layer MLP trained on another part of the training speech
     (one synthesiser family, the natural recordings, or all of it); averaging their
     log-probabilities scored higher on every held-out family than the one all-data model
-    alone (bench/RESULTS.md "## Visemes").  ``mean``/``scale``: ``(d,)``, shared; ``w1``:
-    ``(d, E·h)``, the experts' hidden layers side by side; ``b1``: ``(E·h,)``; ``w2``:
-    ``(E, h, 9)``; ``b2``: ``(E, 9)``; ``seen``: ``(E, 9)`` bool; ``log_prior``: ``(9,)``
-    added to the result (0 = as trained); ``experts``: what each expert was trained on.
+    alone (bench/RESULTS.md, "A product of experts, distilled").  ``mean``/``scale``:
+    ``(d,)``, shared; ``w1``: ``(d, E·h)``, the experts' hidden layers side by side;
+    ``b1``: ``(E·h,)``; ``w2``: ``(E, h, 9)``; ``b2``: ``(E, 9)``; ``seen``: ``(E, 9)``
+    bool; ``log_prior``: ``(9,)`` added to the result (0 = as trained); ``experts``: what
+    each expert was trained on.
     """
 
     mean: FloatArray
