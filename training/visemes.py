@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core.params import DEFAULT_FPS, make_params
+from lipstream.core.params import DEFAULT_FPS, OFFLINE, Lookahead, make_params
 from lipstream.core.visemes import (
     CLASSES,
     CONTEXT_24,
@@ -97,7 +97,9 @@ MIN_DISTIL_STEPS = 4000
 #: The form head's output is scaled by this (a regression shrinks towards the mean on
 #: voices it never heard; chosen on the synthetic folds of bench.visemes only).
 FORM_GAIN = 1.5
-AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
+#: Augmented copies per utterance: none, since one copy did not raise the held-out accuracy
+#: on the synthetic folds (bench/RESULTS.md at 67500f5, "Visemes"; not re-measured).
+AUGMENT = 0
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
 STRIDE = 2
@@ -232,7 +234,7 @@ class Features:
     #: (n,) the mouth-form truth at the frame (training.form; silence 0, NaN: no truth)
     form: FloatArray
     fps: int = DEFAULT_FPS
-    lookahead: int | None = None  # the stage's look-ahead (frames)
+    lookahead: Lookahead = OFFLINE  # the stage's look-ahead (frames; OFFLINE: no limit)
 
     def take(self, mask: npt.NDArray[np.bool_]) -> Features:
         """The frames of ``mask``, which must select whole utterances."""
@@ -258,11 +260,11 @@ def extract(
 ) -> Features:
     """Cues, keys and truth for every frame of `utts` (cached per utterance)."""
     FEATURE_CACHE.mkdir(parents=True, exist_ok=True)
-    offsets, _ = context(CONTEXT_24, fps, None)
+    offsets, _ = context(CONTEXT_24, fps, OFFLINE)
     i0 = offsets.index(0)
     parts: list[tuple[Any, ...]] = []
     # the look-ahead the Session gives its viseme stage (streaming: the filter's)
-    lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead_frames
+    lookahead = make_params(fps=fps, lookahead_ms=lookahead_ms).lookahead
     for u in utts:
         cache_file = FEATURE_CACHE / f"{_cache_key(u, fps, lookahead_ms)}.npz"
         if cache_file.exists():
