@@ -306,8 +306,13 @@ class ReferenceLevelFilter:
         p_here = self._p.get(t, math.nan)
         if closed and p_here < model.reopen:
             closed = False  # a closure the lips do not make
-        if p_here >= model.on and not f.silence and f.low_ratio >= model.low_min:
-            closed = True  # likely closed lips, the energy mostly low: a murmur or voice bar
+        if (
+            p_here >= model.on
+            and not f.silence
+            and f.low_ratio >= model.low_min
+            and self._norm(t) < self.p.open_level
+        ):
+            closed = True  # likely closed lips, the energy mostly low, not open: a murmur
         pause = (
             f.silence
             or f.period == Period.VOICELESS

@@ -1353,9 +1353,9 @@ def level_keys(
                 or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
             )
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
-            # D11: a closure the lips do not make stays open; every frame of likely closed
-            # lips whose energy is mostly low closes (NaN compares false: no probability,
-            # no change)
+            # D11: a closure the lips do not make stays open; a frame of likely closed lips
+            # whose energy is mostly low and whose height is below the open level closes
+            # (NaN compares false: no probability or no height, no change)
             p_here = labial[t - first]
             if closed and p_here < consts[LC_LABIAL_REOPEN]:
                 closed = False
@@ -1363,6 +1363,7 @@ def level_keys(
                 p_here >= consts[LC_LABIAL_ON]
                 and f[E_SILENCE] == 0.0
                 and f[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
+                and (f[E_HEIGHT] - lo) / span < open_level
             ):
                 closed = True
             below = not pdb >= abs_floor  # (NaN: below)

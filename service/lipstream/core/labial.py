@@ -26,8 +26,9 @@ training.closures`` on the synthesiser families and natural recordings; MBROLA n
 
 The key filter uses it twice (``kernels.level_keys``): a frame of probability ``≥ on``
 closes when most of its energy is below 400 Hz (``low_ratio ≥ low_min``: a murmur or voice
-bar, an [m] the power rule missed; every such frame, not only a run's first, since the
-first frame of a murmur is often still the vowel's), and
+bar, an [m] the power rule missed) and its normalised height is below the open level (a
+frame the level rule would show open is a vowel, not a closure), every such frame of a
+murmur, since its first is often still the vowel's; and
 a D4 closure whose probability is ``< reopen`` stays partly open (a t/k/n
 closure is not shown as closed lips).  Pauses are unaffected.
 
@@ -267,7 +268,7 @@ class LabialModel:
     """Standardise → logistic regression → probability that the lips are closed.
 
     ``mean``, ``scale``, ``weights``: ``(N_FEATURES,)``; ``on``: a frame at least this
-    likely closes if its low-band ratio is at least ``low_min``;
+    likely closes if its low-band ratio is at least ``low_min`` and it is not open by level;
     ``reopen``: a D4 closure less likely than this stays open; ``row_mean``
     ``(N_NORM,)``: the training speech's mean cues, where a stream's running mean starts.
     """
