@@ -2,10 +2,13 @@
 
 Theory of operation
 -------------------
-One :class:`App` per process. ``start()`` opens the broker and the websockets server;
-``shutdown()`` drains it. Every connection goes through ``_process_request`` first
-(plain HTTP routes, auth, route parsing) and, if it is a WebSocket upgrade to
-``/v1/publish`` or ``/v1/subscribe``, on to ``_handler``.
+One :class:`App` per process. ``start()`` opens the broker and the websockets server,
+then imports in a thread what only some sessions use (aiortc and PyAV: WHIP and Opus;
+:func:`later_modules`), so that listening does not wait for them and a first WHIP offer
+waits at most for the rest of that import (:meth:`App.loaded`); ``shutdown()`` drains it.
+Every connection goes through ``_process_request`` first (plain HTTP routes, auth, route
+parsing) and, if it is a WebSocket upgrade to ``/v1/publish`` or ``/v1/subscribe``, on to
+``_handler``.
 
 A publisher's protocol state lives in a sans-I/O
 :class:`~lipstream.core.protocol.PublishProtocol`; the handler here only moves
@@ -35,6 +38,7 @@ import collections
 import contextlib
 import dataclasses
 import enum
+import importlib
 import logging
 import os
 import secrets
@@ -131,6 +135,24 @@ def _opus_decoder(start: Start) -> AudioDecoder:
 
 #: The coded encodings' decoders, given to every publisher's protocol.
 DECODERS: Final = {"opus": _opus_decoder}
+
+
+def later_modules(config: Config) -> tuple[str, ...]:
+    """What :meth:`App.start` imports in a thread once the server listens: the modules a
+    first session of some kind would otherwise wait for. PyAV for Opus (a WebSocket
+    ``"encoding": "opus"`` stream, and WHIP's audio), aiortc for WHIP (together about half a
+    second of imports, more on a busy machine), PyJWT for tokens."""
+    names = ["lipstream.server.opus"]
+    if config.webrtc.enabled:
+        names.append("lipstream.server.whip")
+    if config.auth.enabled:
+        names.append("jwt")
+    return tuple(names)
+
+
+def _import_all(names: tuple[str, ...]) -> None:
+    for name in names:
+        importlib.import_module(name)
 
 
 class ServerState(enum.Enum):
@@ -278,12 +300,10 @@ class App:
             if config.server.batch_analysis
             else None
         )
-        #: POST /v1/whip and its sessions (None when webrtc.enabled is false)
+        #: POST /v1/whip and its sessions: made once :data:`LATER` has been imported
+        #: (:meth:`loaded`); None until then, and always when webrtc.enabled is false
         self.whip: WhipIngest | None = None
-        if config.webrtc.enabled:
-            from lipstream.server.whip import WhipIngest
-
-            self.whip = WhipIngest(self)
+        self._later: asyncio.Future[None] | None = None
         self.port = 0
 
     # ------------------------------------------------------------------ for server/whip.py
@@ -366,6 +386,38 @@ class App:
         self.port = self._server.sockets[0].getsockname()[1]
         self.state = ServerState.SERVING
         self._lag_probe = asyncio.ensure_future(self._watch_loop_lag())
+        self._import_later()
+
+    def _import_later(self) -> asyncio.Future[None]:
+        """Start importing :func:`later_modules` in a thread (once); its future.
+
+        Listening does not wait for them; a request that needs one waits for the rest of
+        the import only (:meth:`loaded`). The thread shares the interpreter, so for that
+        half second or so the event loop runs at part speed: sessions are served, a little
+        slower, rather than refused."""
+        if self._later is None:
+            loop = asyncio.get_running_loop()
+            self._later = loop.run_in_executor(None, _import_all, later_modules(self.config))
+            self._later.add_done_callback(self._imported)
+        return self._later
+
+    def _imported(self, fut: asyncio.Future[None]) -> None:
+        if fut.cancelled():
+            return
+        if (exc := fut.exception()) is not None:
+            log.error("importing %s failed", later_modules(self.config), exc_info=exc)
+            return
+        if self.config.webrtc.enabled and self.whip is None:
+            from lipstream.server.whip import WhipIngest  # imported by now: no wait
+
+            self.whip = WhipIngest(self)
+
+    async def loaded(self) -> None:
+        """Wait until what :meth:`start` imports after listening is imported (and the WHIP
+        ingest made); raises what the import raised (aiortc not installed ...)."""
+        fut = self._import_later()
+        await asyncio.shield(fut)
+        self._imported(fut)  # (its callback has run already; this is for the types)
 
     async def _watch_loop_lag(self, period: float = LOOP_LAG_PERIOD_S) -> None:
         """Observe how late a ``period`` timer fires: the loop's queueing delay, which
@@ -435,10 +487,13 @@ class App:
                 )
             return self._check_ws(conn, request)
         if url.path == WHIP_PATH or url.path.startswith(WHIP_PATH + "/"):
-            if self.whip is None:
+            if not self.config.webrtc.enabled:
                 return http.error_response(
                     conn, 404, "not_found", "WHIP ingest is off here (webrtc.enabled = false)"
                 )
+            if self.whip is None:
+                await self.loaded()  # the first offers after the start wait for aiortc
+            assert self.whip is not None
             return await self.whip.route(conn, request, url.path, url.query)
         if url.path == "/v1/analyze":
             if method != "POST":
@@ -795,6 +850,7 @@ async def running(
     app = App(config, registry, **kw)
     await app.start()
     try:
+        await app.loaded()
         yield app
     finally:
         await app.shutdown()

@@ -27,8 +27,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
-import jwt
-
 from lipstream.config import AuthConfig
 
 
@@ -53,6 +51,8 @@ class Refusal:
 
 def make_token(secret: str, room: str, role: Role | str, ttl_s: float = 3600.0) -> str:
     """A signed token for ``room`` and ``role`` expiring in ``ttl_s`` seconds."""
+    import jwt  # (PyJWT: only where tokens are made or checked)
+
     r = Role(role).value
     return jwt.encode({"room": room, "role": r, "exp": int(time.time() + ttl_s)}, secret, "HS256")
 
@@ -73,6 +73,8 @@ def _claims(cfg: AuthConfig, token: str | None) -> dict[str, object] | Refusal:
     assert cfg.secret is not None
     if not token:
         return Refusal(401, "unauthorized", "a token is required")
+    import jwt  # (the server imports it after listening when auth is on: app.later_modules)
+
     try:
         claims: dict[str, object] = jwt.decode(
             token,

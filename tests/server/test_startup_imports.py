@@ -1,0 +1,60 @@
+"""What the default server loads before it listens: none of what only some configurations
+or sessions use (redis-py for a Redis broker, aiortc and PyAV for WHIP and Opus, PyJWT for
+tokens). Their imports cost a warm start about a second on a busy machine (``python -m
+bench.startup``). A test of which modules are imported, in a fresh child process, not a
+timing test."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from harness import deadline
+
+#: Never imported by the default server (in-memory broker, auth off).
+NEVER = ("redis", "lipstream.server.redis_broker", "jwt")
+#: Imported after the server listens (:func:`lipstream.server.app.later_modules`), not before.
+LATER = ("aiortc", "aioice", "av", "lipstream.server.whip", "lipstream.server.opus")
+
+
+def child(code: str) -> None:
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=deadline(120),
+        check=False,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr[-3000:]
+
+
+def loaded(names: tuple[str, ...]) -> str:
+    """Code for the child: the names of ``names`` in ``sys.modules``."""
+    return f"sorted(m for m in {names!r} if m in sys.modules)"
+
+
+def test_importing_the_server_imports_no_optional_part() -> None:
+    child(
+        "import sys\n"
+        "import lipstream.server.app\n"
+        f"assert not {loaded(NEVER + LATER)}, {loaded(NEVER + LATER)}\n"
+    )
+
+
+def test_the_default_server_listens_before_importing_webrtc_and_never_imports_redis() -> None:
+    child(
+        "import asyncio, sys\n"
+        "from lipstream.config import Config\n"
+        "from lipstream.server.app import App\n"
+        "async def main():\n"
+        "    app = App(Config().with_(server={'host': '127.0.0.1', 'port': 0}))\n"
+        f"    assert not {loaded(NEVER + LATER)}, {loaded(NEVER + LATER)}\n"
+        "    await app.start()\n"
+        "    assert app.port > 0\n"
+        "    await app.loaded()\n"
+        f"    assert {loaded(LATER)} == sorted({LATER!r}), {loaded(LATER)}\n"
+        "    assert app.whip is not None\n"
+        f"    assert not {loaded(NEVER)}, {loaded(NEVER)}\n"
+        "    await app.shutdown()\n"
+        "asyncio.run(main())\n"
+    )
