@@ -1,8 +1,8 @@
 """What the default server loads before it listens: none of what only some configurations
 or sessions use (redis-py for a Redis broker, aiortc and PyAV for WHIP and Opus, PyJWT for
-tokens). Their imports cost a warm start about a second on a busy machine (``python -m
-bench.startup``). A test of which modules are imported, in a fresh child process, not a
-timing test."""
+tokens), nor scipy.fft. Their imports cost a warm start about a second on a busy machine
+(``python -m bench.startup``). A test of which modules are imported, in a fresh child
+process, not a timing test."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ import sys
 
 from harness import deadline
 
-#: Never imported by the default server (in-memory broker, auth off).
-NEVER = ("redis", "lipstream.server.redis_broker", "jwt")
+#: Never imported by the default server (in-memory broker, auth off); scipy.fft is
+#: rocket-fft's, which the kernels import without it (lipstream.core.kernels).
+NEVER = ("redis", "lipstream.server.redis_broker", "jwt", "scipy.fft", "scipy.special")
 #: Imported after the server listens (:func:`lipstream.server.app.later_modules`), not before.
 LATER = ("aiortc", "aioice", "av", "lipstream.server.whip", "lipstream.server.opus")
 

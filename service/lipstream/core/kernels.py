@@ -28,13 +28,28 @@ is writable they are compiled in memory at each start (:data:`CACHED` is False).
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numba
 import numpy as np
 import numpy.typing as npt
-from rocket_fft import lowlevel  # FFTs inside numba-compiled code
+
+# rocket-fft's package also registers numba versions of scipy.fft's functions, importing
+# scipy.fft for them (and scipy.special with it: about 0.2 s of a start, more on a busy
+# machine) whenever it can. The kernels call only its ``lowlevel`` transforms, so while it
+# is imported here scipy.fft is hidden (None in sys.modules makes ``import scipy.fft``
+# fail, which rocket-fft takes for "no SciPy"). Where scipy.fft is imported already,
+# nothing changes. The compiled code is the same either way (tests/core/test_kernels.py).
+_HIDE_SCIPY_FFT = "scipy.fft" not in sys.modules
+if _HIDE_SCIPY_FFT:
+    sys.modules["scipy.fft"] = None  # type: ignore[assignment]
+try:
+    from rocket_fft import lowlevel  # FFTs inside numba-compiled code
+finally:
+    if _HIDE_SCIPY_FFT:
+        del sys.modules["scipy.fft"]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
