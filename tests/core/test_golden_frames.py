@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from harness import deadline
 from lipstream.core.analyze import analyze_samples
 from lipstream.wavfile import read_wav
 
@@ -121,6 +123,37 @@ def test_the_engine_still_gives_the_golden_frames(name: str) -> None:
         + "\nIf the change is deliberate: python tests/core/test_golden_frames.py, and say"
         " why in the commit."
     )
+
+
+#: A fresh process that loads the engine as ``lipstream serve`` does (the warm-up first,
+#: with no SciPy module imported before it: the kernels import rocket-fft without
+#: scipy.fft, and numba's own implementations load without scipy.linalg), then checks
+#: the golden frames. In the test process SciPy is usually imported already (by other
+#: test modules), so that path is not the one taken there.
+AS_THE_SERVER = f"""
+import json, sys
+from lipstream.core import warm
+warm.warm_up()
+loaded = sorted(m for m in ("scipy.fft", "scipy.linalg") if m in sys.modules)
+assert not loaded, loaded
+sys.path[:0] = [{str(Path(__file__).parent)!r}, {str(Path(__file__).parents[1])!r}]
+import test_golden_frames as g
+for name in sorted(g.RECORDINGS):
+    want = json.loads((g.GOLDEN / f"{{name}}.json").read_text(encoding="utf-8"))
+    diffs = g._differences(want, json.loads(json.dumps(g.analyse(name))), name)
+    assert not diffs, diffs[:10]
+"""
+
+
+def test_the_engine_loaded_as_the_server_loads_it_gives_the_golden_frames() -> None:
+    r = subprocess.run(
+        [sys.executable, "-c", AS_THE_SERVER],
+        capture_output=True,
+        text=True,
+        timeout=deadline(300),
+        check=False,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
 
 
 def test_the_golden_files_are_written_as_dump_writes_them() -> None:

@@ -27,29 +27,41 @@ is writable they are compiled in memory at each start (:data:`CACHED` is False).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar, cast
 
 import numba
 import numpy as np
 import numpy.typing as npt
 
+
+@contextlib.contextmanager
+def hidden(module: str) -> Iterator[None]:
+    """Within the block ``import module`` fails as if it were not installed (None in
+    ``sys.modules``); nothing changes where it is imported already. For libraries that
+    import a companion only because it is there, one the kernels do not use and whose
+    import costs a start a noticeable time (here and :func:`lipstream.core.warm.load_numba`)."""
+    if module in sys.modules:
+        yield
+        return
+    sys.modules[module] = None  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        if sys.modules.get(module, 0) is None:
+            del sys.modules[module]
+
+
 # rocket-fft's package also registers numba versions of scipy.fft's functions, importing
 # scipy.fft for them (and scipy.special with it: about 0.2 s of a start, more on a busy
-# machine) whenever it can. The kernels call only its ``lowlevel`` transforms, so while it
-# is imported here scipy.fft is hidden (None in sys.modules makes ``import scipy.fft``
-# fail, which rocket-fft takes for "no SciPy"). Where scipy.fft is imported already,
-# nothing changes. The compiled code is the same either way (tests/core/test_kernels.py).
-_HIDE_SCIPY_FFT = "scipy.fft" not in sys.modules
-if _HIDE_SCIPY_FFT:
-    sys.modules["scipy.fft"] = None  # type: ignore[assignment]
-try:
+# machine) whenever it can. The kernels call only its ``lowlevel`` transforms, so scipy.fft
+# is hidden while it is imported (rocket-fft takes that for "no SciPy"). Where scipy.fft
+# is imported already, nothing changes; the compiled code is the same either way.
+with hidden("scipy.fft"):
     from rocket_fft import lowlevel  # FFTs inside numba-compiled code
-finally:
-    if _HIDE_SCIPY_FFT:
-        del sys.modules["scipy.fft"]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

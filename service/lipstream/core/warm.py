@@ -28,6 +28,7 @@ from lipstream.core.kernels import (
     analyse_rows,
     cue_z,
     elt_push,
+    hidden,
     level_keys,
     level_keys_labial,
     set_weights,
@@ -145,8 +146,25 @@ WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
 }
 
 
+def load_numba() -> None:
+    """Load numba's own implementations (of numpy, random, typed containers ...) now,
+    without scipy.linalg; :func:`warm_up` does it first.
+
+    numba loads them at the first compile or cache load in a process. Among them,
+    ``numba.np.arraymath`` imports scipy.linalg (0.2 s of a warm start, more on a busy
+    machine) only to learn whether BLAS is there for ``np.correlate`` and ``np.convolve``,
+    which no kernel calls (numba's linear algebra imports it again where it is compiled).
+    Hidden, numba takes its plain loops for those two in this process; the kernels compile
+    and load exactly as before. Once they are loaded, a call does nothing."""
+    from numba.core.registry import cpu_target
+
+    with hidden("scipy.linalg"):
+        cpu_target.target_context.refresh()
+
+
 def warm_up(names: tuple[str, ...] | None = None) -> None:
     """Compile (or load from the cache) the kernels ``names`` (default: all) now."""
+    load_numba()
     for name, (_, step) in WARM_UP_STEPS.items():
         if names is None or name in names:
             step()
