@@ -12,6 +12,11 @@ another, and times each from the spawn to the ``lipstream: listening on`` line o
 * **import**: ``python -c "import lipstream.server.app"`` with the warm cache, the part
   of a warm start that is Python's imports alone.
 
+Before the first start the package's bytecode is compiled (``compileall`` into the
+``__pycache__`` folders beside its sources, which git ignores), as ``pip install`` does for
+an install: a checkout run with ``PYTHONDONTWRITEBYTECODE=1`` would otherwise compile every
+module of the package again at each start (about 0.3 s, more on a busy machine).
+
 Each server is stopped (SIGTERM to its process group, then SIGKILL) before the next
 starts; nothing but loopback is used.  The numba cache and the server's stderr are
 removed with the temporary directory.  Prints one table: the median, minimum and maximum
@@ -21,7 +26,9 @@ of each over the repeats, and the warm-up's own line ("kernels compiled in ...")
 from __future__ import annotations
 
 import argparse
+import compileall
 import contextlib
+import importlib.util
 import os
 import signal
 import statistics
@@ -40,6 +47,16 @@ def _env(cache: Path) -> dict[str, str]:
     env["NUMBA_CACHE_DIR"] = str(cache)
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+def compile_package() -> Path:
+    """Compile the bytecode of the ``lipstream`` that the servers will import; its folder."""
+    spec = importlib.util.find_spec("lipstream")
+    assert spec is not None and spec.submodule_search_locations, "lipstream is not importable"
+    where = Path(next(iter(spec.submodule_search_locations)))
+    if not compileall.compile_dir(where, quiet=1):
+        raise RuntimeError(f"compileall failed in {where}")
+    return where
 
 
 def _stop(proc: subprocess.Popen[str]) -> None:
@@ -107,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise TimeoutError(f"a start took longer than {args.deadline} s")
 
     signal.signal(signal.SIGALRM, watchdog)
+    where = compile_package()
     cold: list[float] = []
     warm: list[float] = []
     imports: list[float] = []
@@ -127,7 +145,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
             flush=True,
         )
-    print(f"{args.repeats} repeats, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"{args.repeats} repeats, {os.cpu_count()} cores, load average "
+        f"{os.getloadavg()[0]:.1f}; lipstream from {where} (bytecode compiled)"
+    )
     print("| start | median s | min s | max s |")
     print("|---|---|---|---|")
     for name, xs in (("cold (empty cache)", cold), ("warm (cache filled)", warm),
