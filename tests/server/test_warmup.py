@@ -50,3 +50,11 @@ def test_cold_start_compiles_in_parallel_then_every_start_loads_from_the_cache(
     lines, origin = probe(tmp_path, "default")
     assert lines[0].startswith(f"lipstream: loading the compiled engine kernels from {tmp_path}")
     assert all(hits == 1 and compiled == 0 for hits, compiled in origin.values()), origin
+
+
+def test_the_plan_compiles_every_kernel_once() -> None:
+    from lipstream.core import warm
+    from lipstream.server import warmup
+
+    planned = [name for group in warmup.PLAN for name in group]
+    assert sorted(planned) == sorted(warm.WARM_UP_STEPS), planned

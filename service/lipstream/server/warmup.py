@@ -1,18 +1,18 @@
 """The engine's numba kernels, ready before ``lipstream serve`` listens: said, parallel, timed.
 
 numba compiles the kernels of :mod:`lipstream.core.kernels` on first use and caches them
-on disk; from the cache they load in about a second. Only the first start of an install
-(an empty cache) compiles, and one process compiling them one after another takes about
-14 s. So :func:`prepare`:
+on disk; from the cache they load in under half a second. Only the first start of an
+install (an empty cache) compiles, and one process compiling them one after another takes
+about 14 s on a quiet 2-core machine (19 s of CPU at load 4). So :func:`prepare`:
 
 * says on stderr what it is doing, before (compiling or loading, and where the cache is)
   and after (how long it took);
 * when some kernels are not in the cache and the machine has a core free for each of
   :data:`PLAN`'s independent groups but the one this process runs on, compiles the
   groups in parallel processes, each writing the cache, then loads them all here from
-  the cache (about 5.4 s of CPU for the larger group against 8 s for all: the groups pay
-  their own imports and numba set-up, so on a busy machine parallel processes would only
-  slow each other down);
+  the cache (the larger group about half the CPU of all: the groups pay their own
+  imports and numba set-up, so on a busy machine parallel processes would only slow
+  each other down);
 * otherwise (busy or one core, or no cache: a read-only install, where
   :data:`kernels.CACHED` is False) compiles here, one after another.
 
@@ -30,21 +30,15 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any, TextIO
 
 #: Groups of :data:`lipstream.core.warm.WARM_UP_STEPS` that can compile in separate
-#: processes: ``analyse_rows`` with its callees (about 5 s of CPU, cold) and the rest
-#: (about 3 s; ``labial_push`` and ``set_weights``, added since, under 2 s each).
+#: processes, about equal in CPU. Each step's callees compile with it, so steps that
+#: share callees stay together (the viseme stage's; the key rule's, ``level_keys``, which
+#: ``labial_push`` calls). CPU seconds of each step compiled one after another in one
+#: process, at load 4 on 2 cores: analyse_rows 3.9, labial_push 2.2, track 1.3,
+#: set_weights 1.1, level_keys 0.9 (9.5 in all); viseme_labels 6.2, elt_push 1.5,
+#: viseme_cues 1.1, viseme_stage 0.9, cue_z 0.3 (9.9).
 PLAN: tuple[tuple[str, ...], ...] = (
-    ("analyse_rows",),
-    (
-        "track",
-        "viseme_cues",
-        "cue_z",
-        "viseme_stage",
-        "viseme_labels",
-        "elt_push",
-        "level_keys",
-        "labial_push",
-        "set_weights",
-    ),
+    ("analyse_rows", "level_keys", "labial_push", "track", "set_weights"),
+    ("viseme_cues", "cue_z", "viseme_stage", "viseme_labels", "elt_push"),
 )
 
 
