@@ -61,9 +61,6 @@ from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
-from websockets.exceptions import InvalidStatus, WebSocketException
-
-from lipstream import client
 from lipstream.core.protocol import (
     Ended,
     Error,
@@ -188,6 +185,10 @@ async def bridge(
     with exponential backoff (``backoff`` = first, cap, in seconds) when the
     connection fails or closes. The mouth is closed after each session and on exit.
     """
+    from websockets.exceptions import InvalidStatus, WebSocketException
+
+    from lipstream import client
+
     sent = 0
     pacer = Pacer(delay_s=delay_s)
     wait = backoff[0]
@@ -237,6 +238,8 @@ async def _subscribe(url: str, room: str, token: str | None) -> AsyncIterator[Se
     """Like :func:`lipstream.client.subscribe`, but yields ``subscribed`` too (to log it)."""
     from websockets.asyncio.client import connect
     from websockets.exceptions import ConnectionClosed
+
+    from lipstream import client
 
     query = {"room": room, "format": "json", "token": token}
     async with connect(
@@ -298,6 +301,10 @@ def parse_target(text: str) -> tuple[str, int]:
 
 
 def run_vmc(args: argparse.Namespace) -> int:
+    from lipstream import (
+        client,
+    )  # (not when the parser is built: `lipstream serve` loads none of it)
+
     def err(message: str) -> None:
         print(f"lipstream vmc: {message}", file=sys.stderr, flush=True)
 

@@ -12,8 +12,10 @@ import sys
 from harness import deadline
 
 #: Never imported by the default server (in-memory broker, auth off); scipy.fft is
-#: rocket-fft's, which the kernels import without it (lipstream.core.kernels).
-NEVER = ("redis", "lipstream.server.redis_broker", "jwt", "scipy.fft", "scipy.special")
+#: rocket-fft's, which the kernels import without it (lipstream.core.kernels); the client
+#: is for the client commands (``vmc``'s options are in the parser, its client is not).
+NEVER = ("redis", "lipstream.server.redis_broker", "jwt", "scipy.fft", "scipy.special",
+         "lipstream.client")  # fmt: skip
 #: Imported after the server listens (:func:`lipstream.server.app.later_modules`), not before.
 LATER = ("aiortc", "aioice", "av", "lipstream.server.whip", "lipstream.server.opus")
 
@@ -34,9 +36,13 @@ def loaded(names: tuple[str, ...]) -> str:
     return f"sorted(m for m in {names!r} if m in sys.modules)"
 
 
-def test_importing_the_server_imports_no_optional_part() -> None:
+def test_the_parser_and_the_server_import_no_optional_part() -> None:
+    """What ``lipstream serve`` imports before it starts the server: the command line's
+    parser (every command's options: none of the clients) and the server."""
     child(
         "import sys\n"
+        "import lipstream.cli\n"
+        "lipstream.cli.build_parser()\n"
         "import lipstream.server.app\n"
         f"assert not {loaded(NEVER + LATER)}, {loaded(NEVER + LATER)}\n"
     )
