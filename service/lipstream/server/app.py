@@ -405,7 +405,12 @@ class App:
         if fut.cancelled():
             return
         if (exc := fut.exception()) is not None:
-            log.error("importing %s failed", later_modules(self.config), exc_info=exc)
+            log.error(
+                "importing %s failed (%s): the sessions that need it (WHIP, Opus) will fail",
+                ", ".join(later_modules(self.config)),
+                exc,
+                exc_info=exc,
+            )
             return
         if self.config.webrtc.enabled and self.whip is None:
             from lipstream.server.whip import WhipIngest  # imported by now: no wait
