@@ -32,7 +32,7 @@ COPY service/ service/
 # writable directory, so the runtime caches them in NUMBA_CACHE_DIR under /tmp instead).
 RUN /opt/lipstream/bin/pip install -c constraints.txt '.[uvloop]' \
  && /opt/lipstream/bin/python -c "import lipstream.server.app" \
- && /opt/lipstream/bin/python -c "from lipstream.core import kernels; kernels.warm_up()"
+ && /opt/lipstream/bin/python -c "from lipstream.core import warm; warm.warm_up()"
 
 # --- runtime: the interpreter, the virtualenv, a non-root user; no pip cache, no sources
 FROM python:${PYTHON_VERSION}-slim-bookworm AS runtime
@@ -48,8 +48,9 @@ ENV PATH=/opt/lipstream/bin:$PATH \
     LIPSTREAM_SERVER_DRAIN_TIMEOUT_S=10 \
     LIPSTREAM_SERVER_LOG_LEVEL=info \
     NUMBA_CACHE_DIR=/tmp/numba-cache
-# `lipstream serve` compiles the kernels (≈ 6 s) into NUMBA_CACHE_DIR before it listens, at
-# the first start of a container; a restart of the same container loads them in < 1 s.
+# `lipstream serve` compiles the kernels (≈ 14 s on 2 quiet cores) into NUMBA_CACHE_DIR before
+# it listens, at the first start of a container; a restart of the same container loads them in
+# < 1 s (bench/RESULTS.md, "Start-up").
 # Numeric, so Kubernetes' runAsNonRoot can check it without reading /etc/passwd.
 USER 10001:10001
 WORKDIR /tmp

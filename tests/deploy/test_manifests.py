@@ -407,6 +407,25 @@ def test_dockerfile_is_multi_stage_slim_non_root_and_signal_ready() -> None:
     assert "lipstream healthcheck" in " ".join(health)
 
 
+def test_the_build_stage_checks_run_as_written() -> None:
+    """The build stage's ``python -c`` checks (the server imports, the kernels compile) run
+    here as the Dockerfile writes them, so that a renamed function fails here and not in a
+    ``docker build`` (the kernels load from the suite's cache)."""
+    df = dockerfile()
+    runs = [r for st in df.stages for r in st.all("RUN")]
+    checks = [c for r in runs for c in re.findall(r'python -c "([^"]+)"', r)]
+    assert len(checks) >= 2, checks
+    for code in checks:
+        r = subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            timeout=deadline(300),
+            check=False,
+        )
+        assert r.returncode == 0, (code, r.stderr[-2000:])
+
+
 def test_the_image_installs_the_pinned_versions() -> None:
     """Every ``pip install`` of the Dockerfile is constrained by constraints.txt (as
     .ci/install is), copied into its stage before it; the image's Python is the minor

@@ -17,12 +17,13 @@ flagged, and the caller takes the eigenvalue path for it.
 model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots), which
 ``level_keys_labial`` runs before the key rule in the same call.
 
-The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
+The functions are compiled on first use (about 20 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
 is writable they are compiled in memory at each start (:data:`CACHED` is False).
-:func:`warm_up` compiles them up front, so that a server does not stall its first session.
+:func:`lipstream.core.warm.warm_up` compiles them up front, so that a server does not stall
+its first session.
 """
 
 from __future__ import annotations
