@@ -44,7 +44,9 @@ def hidden(module: str) -> Iterator[None]:
     """Within the block ``import module`` fails as if it were not installed (None in
     ``sys.modules``); nothing changes where it is imported already. For libraries that
     import a companion only because it is there, one the kernels do not use and whose
-    import costs a start a noticeable time (here and :func:`lipstream.core.warm.load_numba`)."""
+    import costs a start a noticeable time (here and :func:`lipstream.core.warm.load_numba`).
+    ``sys.modules`` is the process's: only where no other thread imports (the server's
+    warm-up runs before it starts any)."""
     if module in sys.modules:
         yield
         return

@@ -300,7 +300,7 @@ class App:
             if config.server.batch_analysis
             else None
         )
-        #: POST /v1/whip and its sessions: made once :data:`LATER` has been imported
+        #: POST /v1/whip and its sessions: made once :func:`later_modules` are imported
         #: (:meth:`loaded`); None until then, and always when webrtc.enabled is false
         self.whip: WhipIngest | None = None
         self._later: asyncio.Future[None] | None = None
@@ -422,7 +422,7 @@ class App:
         ingest made); raises what the import raised (aiortc not installed ...)."""
         fut = self._import_later()
         await asyncio.shield(fut)
-        self._imported(fut)  # (its callback has run already; this is for the types)
+        self._imported(fut)  # (its done callback ran before this task resumed: a no-op)
 
     async def _watch_loop_lag(self, period: float = LOOP_LAG_PERIOD_S) -> None:
         """Observe how late a ``period`` timer fires: the loop's queueing delay, which
@@ -851,7 +851,8 @@ class App:
 async def running(
     config: Config, registry: CollectorRegistry | None = None, **kw: Any
 ) -> AsyncIterator[App]:
-    """An :class:`App` serving for the ``async with`` block, shut down after (tests, embedding)."""
+    """An :class:`App` serving for the ``async with`` block, shut down after (tests,
+    embedding); what it imports after listening is imported before the block runs."""
     app = App(config, registry, **kw)
     await app.start()
     try:
