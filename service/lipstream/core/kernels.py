@@ -17,24 +17,54 @@ flagged, and the caller takes the eigenvalue path for it.
 model are named records, ``labial.STATE`` and ``labial.MODEL``, not slots), which
 ``level_keys_labial`` runs before the key rule in the same call.
 
-The functions are compiled on first use (about 8 s of CPU for all of them, one after another;
+The functions are compiled on first use (about 20 s of CPU for all of them, one after another;
 ``lipstream.server.warmup`` compiles them in parallel where it can) and cached on disk
 (numba ``cache=True``: ``NUMBA_CACHE_DIR`` if set, else a writable ``__pycache__`` next to
 this file, else ``~/.cache/numba``; loading the cache takes under a second).  Where none
 is writable they are compiled in memory at each start (:data:`CACHED` is False).
-:func:`warm_up` compiles them up front, so that a server does not stall its first session.
+:func:`lipstream.core.warm.warm_up` compiles them up front, so that a server does not stall
+its first session.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar, cast
 
 import numba
 import numpy as np
 import numpy.typing as npt
-from rocket_fft import lowlevel  # FFTs inside numba-compiled code
+
+
+@contextlib.contextmanager
+def hidden(module: str) -> Iterator[None]:
+    """Within the block ``import module`` fails as if it were not installed (None in
+    ``sys.modules``); nothing changes where it is imported already. For libraries that
+    import a companion only because it is there, one the kernels do not use and whose
+    import costs a start a noticeable time (here and :func:`lipstream.core.warm.load_numba`).
+    ``sys.modules`` is the process's: only where no other thread imports (the server's
+    warm-up runs before it starts any)."""
+    if module in sys.modules:
+        yield
+        return
+    sys.modules[module] = None  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        if sys.modules.get(module, 0) is None:
+            del sys.modules[module]
+
+
+# rocket-fft's package also registers numba versions of scipy.fft's functions, importing
+# scipy.fft for them (and scipy.special with it: about 0.2 s of a start, more on a busy
+# machine) whenever it can. The kernels call only its ``lowlevel`` transforms, so scipy.fft
+# is hidden while it is imported (rocket-fft takes that for "no SciPy"). Where scipy.fft
+# is imported already, nothing changes; the compiled code is the same either way.
+with hidden("scipy.fft"):
+    from rocket_fft import lowlevel  # FFTs inside numba-compiled code
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
