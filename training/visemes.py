@@ -97,6 +97,11 @@ MIN_DISTIL_STEPS = 4000
 #: The form head's output is scaled by this (a regression shrinks towards the mean on
 #: voices it never heard; chosen on the synthetic folds of bench.visemes only).
 FORM_GAIN = 1.5
+#: The form head's L2 penalty (scikit-learn's alpha), 3 000 times the classifiers': a
+#: head that fits the training voices less closely hears unheard ones better (chosen on
+#: the synthetic folds of bench.visemes only, from 1e-4, 0.3, 1 and 10; bench/RESULTS.md
+#: "Mouth form heard (D12)").
+FORM_L2 = 0.3
 AUGMENT = 0  # augmented copies did not help on the synthetic families (RESULTS.md)
 #: Every STRIDE-th frame is trained on: neighbouring frames (41.7 ms apart, 5-frame
 #: context) are near copies, and half the frames train as well in half the time.
@@ -408,7 +413,7 @@ def with_form(
     """``model`` with a mouth-form head (D12): one tanh layer of ``hidden`` units on the
     model's standardised inputs, regressed on the form truth of the training frames of `f`
     (scikit-learn's MLPRegressor, the experts' settings, at least MIN_DISTIL_STEPS steps),
-    its output times FORM_GAIN; as loaded from its JSON."""
+    its output times FORM_GAIN, with the L2 penalty FORM_L2; as loaded from its JSON."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPRegressor
     from sklearn.utils._testing import ignore_warnings
@@ -418,6 +423,7 @@ def with_form(
     z = (f.inputs(model.cue_mean, model.cue_var)[ok] - model.mean) / model.scale
     batches = -(-len(ok) // BATCH)
     settings = _mlp_settings(hidden, max(epochs, -(-MIN_DISTIL_STEPS // batches)), seed)
+    settings["alpha"] = FORM_L2
     reg = MLPRegressor(**settings)
     with ignore_warnings(category=ConvergenceWarning):
         reg.fit(z.astype(np.float32), f.form[ok])
@@ -636,6 +642,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "min_expert_frames": MIN_EXPERT_FRAMES,
             "min_distil_steps": MIN_DISTIL_STEPS,
             "form_gain": FORM_GAIN,
+            "form_l2": FORM_L2,
             "served": list(model.experts),
             "dropped_cues": list(DROP_CUES),
             "augment": 0 if args.tiny else args.augment,
