@@ -27,6 +27,9 @@ from typing import Any
 
 import pytest
 
+if __name__ == "__main__":  # run as the regeneration script: tests/ holds harness.py
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from harness import deadline
 from lipstream.core.analyze import analyze_samples
 from lipstream.wavfile import read_wav
