@@ -35,11 +35,11 @@ from training.engine import run_engine
 
 FloatArray = npt.NDArray[np.float64]
 MODEL_PATH = REPO_ROOT / "service" / "lipstream" / "data" / "labial_model.json"
-#: A frame at least this likely closes if at least LOW_MIN of its energy is below 400 Hz
-#: (and its height is below the open level: kernels.level_keys);
+#: In a run of frames at least this likely, the first with at least LOW_MIN of its energy
+#: below 400 Hz (and its height below the open level: kernels.level_keys) closes;
 #: a D4 closure less likely than REOPEN stays open.  Chosen on the festival/flite/espeak
 #: families held out in turn, before the natural speakers' figures were made (and kept when
-#: the rule went from a run's first frame to every frame of it not open by level).
+#: the rule went from a run's first frame to its first frame low in energy and not open).
 ON = 0.6
 REOPEN = 0.3
 LOW_MIN = 0.7

@@ -273,6 +273,7 @@ class ReferenceLevelFilter:
         self.out: list[int] = []
         self._floor_db = FULL_SCALE_SINE_DB + ABS_FLOOR_DBFS
         self._prev_dip = False
+        self._labial_run = False
         # D11: the lip-closure probability of each frame, by index
         self._labial = LabialStage(default_labial_model(), lookahead, p.fps)
         self._p: dict[int, float] = {}
@@ -306,13 +307,16 @@ class ReferenceLevelFilter:
         p_here = self._p.get(t, math.nan)
         if closed and p_here < model.reopen:
             closed = False  # a closure the lips do not make
-        if (
-            p_here >= model.on
+        if not p_here >= model.on:
+            self._labial_run = False  # the run of likely closed lips is over
+        elif (
+            not self._labial_run
             and not f.silence
             and f.low_ratio >= model.low_min
             and self._norm(t) < self.p.open_level
         ):
-            closed = True  # likely closed lips, the energy mostly low, not open: a murmur
+            closed = True  # a murmur: the run's first frame low in energy and not open
+            self._labial_run = True
         pause = (
             f.silence
             or f.period == Period.VOICELESS

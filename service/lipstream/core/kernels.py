@@ -1267,9 +1267,10 @@ def viseme_labels(
 
 # ------------------------------------------------------------ key images by level
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
-#: (0 before the first) and whether the previous frame was a closing dip (0/1).
-LS_LO, LS_HI, LS_PREV, LS_PREV_DIP = range(4)
-LEVEL_STATE = 4
+#: (0 before the first), whether the previous frame was a closing dip (0/1) and whether
+#: the current run of likely closed lips (D11) has closed a frame yet (0/1).
+LS_LO, LS_HI, LS_PREV, LS_PREV_DIP, LS_LABIAL_RUN = range(5)
+LEVEL_STATE = 5
 #: Slots of its constants (streaming.py's D10 constants and the Params).
 (
     LC_OPEN_LEVEL,
@@ -1383,19 +1384,23 @@ def level_keys(
                 or (closure and state[LS_PREV_DIP] != 0.0 and pdb - db1 <= consts[LC_DIP_SPREAD])
             )
             state[LS_PREV_DIP] = 1.0 if dip else 0.0
-            # D11: a closure the lips do not make stays open; a frame of likely closed lips
-            # whose energy is mostly low and whose height is below the open level closes
-            # (NaN compares false: no probability or no height, no change)
+            # D11: a closure the lips do not make stays open; in a run of likely closed
+            # lips, the first frame whose energy is mostly low and whose height is below
+            # the open level closes, once a run (NaN compares false: no probability or no
+            # height, no change; a NaN probability ends the run)
             p_here = labial[t - first]
             if closed and p_here < consts[LC_LABIAL_REOPEN]:
                 closed = False
-            if (
-                p_here >= consts[LC_LABIAL_ON]
+            if not p_here >= consts[LC_LABIAL_ON]:
+                state[LS_LABIAL_RUN] = 0.0
+            elif (
+                state[LS_LABIAL_RUN] == 0.0
                 and f[E_SILENCE] == 0.0
                 and f[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
                 and (f[E_HEIGHT] - lo) / span < open_level
             ):
                 closed = True
+                state[LS_LABIAL_RUN] = 1.0
             below = not pdb >= abs_floor  # (NaN: below)
             pause = (
                 f[E_SILENCE] != 0.0

@@ -24,11 +24,12 @@ and the stacked vector (:func:`frame_features`) goes through a logistic regressi
 weights are data (``lipstream/data/labial_model.json``, trained by ``python -m
 training.closures`` on the synthesiser families and natural recordings; MBROLA never).
 
-The key filter uses it twice (``kernels.level_keys``): a frame of probability ``≥ on``
-closes when most of its energy is below 400 Hz (``low_ratio ≥ low_min``: a murmur or voice
-bar, an [m] the power rule missed) and its normalised height is below the open level (a
-frame the level rule would show open is a vowel, not a closure), every such frame of a
-murmur, since its first is often still the vowel's; and
+The key filter uses it twice (``kernels.level_keys``): in a run of frames of probability
+``≥ on``, the first frame whose energy is mostly below 400 Hz (``low_ratio ≥ low_min``: a
+murmur or voice bar, an [m] the power rule missed) and whose normalised height is below
+the open level (a frame the level rule would show open is a vowel, not a closure) closes,
+once a run (the run's first frame is often still the vowel's; closing every such frame
+closed the fading tails of rounded vowels); and
 a D4 closure whose probability is ``< reopen`` stays partly open (a t/k/n
 closure is not shown as closed lips).  Pauses are unaffected.
 
@@ -268,7 +269,8 @@ class LabialModel:
     """Standardise → logistic regression → probability that the lips are closed.
 
     ``mean``, ``scale``, ``weights``: ``(N_FEATURES,)``; ``on``: a frame at least this
-    likely closes if its low-band ratio is at least ``low_min`` and it is not open by level;
+    likely closes (the first of a run to qualify) if its low-band ratio is at least
+    ``low_min`` and it is not open by level;
     ``reopen``: a D4 closure less likely than this stays open; ``row_mean``
     ``(N_NORM,)``: the training speech's mean cues, where a stream's running mean starts.
     """
