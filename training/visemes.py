@@ -100,7 +100,7 @@ FORM_GAIN = 1.5
 #: The form head's L2 penalty (scikit-learn's alpha), 3 000 times the classifiers': a
 #: head that fits the training voices less closely hears unheard ones better (chosen on
 #: the synthetic folds of bench.visemes only, from 1e-4, 0.3, 1 and 10; bench/RESULTS.md
-#: "Mouth form heard (D12)").
+#: "Mouth form heard (D12), voices held out").
 FORM_L2 = 0.3
 #: Augmented copies per utterance: none, since one copy did not raise the held-out accuracy
 #: on the synthetic folds (bench/RESULTS.md at 67500f5, "Visemes"; not re-measured).
