@@ -58,6 +58,22 @@ def deadline(seconds: float) -> float:
 
 #: Upper bound for any single wait in the tests (a hang guard, not a timing assertion).
 WAIT = deadline(20.0)
+
+
+def tracked_files(root: Path, suffixes: set[str], exclude: str) -> list[str]:
+    """The files git tracks under ``root`` whose suffix is in ``suffixes``, as paths
+    relative to it, without ``exclude`` (the asking test file itself)."""
+    out = subprocess.run(
+        ["git", "ls-files"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=deadline(60),
+    ).stdout.splitlines()
+    return [p for p in out if Path(p).suffix in suffixes and p != exclude]
+
+
 #: Bound for a ``lipstream serve`` to print "listening on": imports, and the numba kernels
 #: loaded from the cache, or compiled on a fresh clone.
 START = deadline(90.0)

@@ -6,10 +6,9 @@ or merging a section cannot leave a docstring pointing at nothing."""
 from __future__ import annotations
 
 import re
-import subprocess
 from pathlib import Path
 
-from harness import deadline
+from harness import tracked_files
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "RESULTS.md"
@@ -42,15 +41,7 @@ def _anchor(name: str) -> str:
 
 
 def _tracked() -> list[str]:
-    out = subprocess.run(
-        ["git", "ls-files"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=deadline(60),
-    ).stdout.splitlines()
-    return [p for p in out if Path(p).suffix in SUFFIXES and p != THIS]
+    return tracked_files(ROOT, SUFFIXES, THIS)
 
 
 def test_the_contents_list_every_section_in_order() -> None:

@@ -5,10 +5,9 @@ sources and its departures are described in docs/METHOD.md, which is what to cit
 from __future__ import annotations
 
 import re
-import subprocess
 from pathlib import Path
 
-from harness import deadline
+from harness import tracked_files
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTSIDE = re.compile(
@@ -21,15 +20,7 @@ THIS = Path(__file__).relative_to(ROOT).as_posix()
 
 
 def _tracked() -> list[str]:
-    out = subprocess.run(
-        ["git", "ls-files"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=deadline(60),
-    ).stdout.splitlines()
-    return [p for p in out if Path(p).suffix in SUFFIXES and p != THIS]
+    return tracked_files(ROOT, SUFFIXES, THIS)
 
 
 def test_nothing_points_outside_the_repository() -> None:
