@@ -19,7 +19,7 @@ import pytest
 
 from lipstream.core import formants, kernels, lipheight
 from lipstream.core.formants import FrameFeatures
-from lipstream.core.labial import LabialStage
+from lipstream.core.labial import SUBFRAMES, LabialStage, subframes
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, Period, TrackOut, decimate_index, power_db
 from lipstream.core.params import OFFLINE, Lookahead, Params, make_params, scale_frames
@@ -41,13 +41,17 @@ from lipstream.core.streaming import (
 
 
 class ReferenceEltStage:
-    """Smoothing (centred, ``smoothing`` frames) and decimation to ``fps``, causal."""
+    """Smoothing (centred, ``smoothing`` frames) and decimation to ``fps``, causal; each
+    output frame also read ``d`` = 1 .. ``subframes`` 100 Hz frames earlier
+    (:attr:`sub`: the sub-frames of the frames the last push returned)."""
 
-    def __init__(self, p: Params) -> None:
+    def __init__(self, p: Params, subframes: int = 0) -> None:
         self.p = p
         self.half = p.smoothing // 2
         self.a = 100 // (2 * p.fps)
         self.reach = max(self.half, self.a)
+        self.subframes = subframes
+        self.sub: list[list[EltFrame]] = []
         self.next_out = 0
         self._base = 0
         self._cols: dict[str, list[Any]] = {name: [] for name in _COLUMNS}
@@ -77,6 +81,7 @@ class ReferenceEltStage:
         self._bands.extend(f.bands)
         self._n += len(tr.height)
         out: list[EltFrame] = []
+        self.sub = []
         while True:
             i = self.next_out
             j = decimate_index(i, self.p.fps)
@@ -87,6 +92,7 @@ class ReferenceEltStage:
                 break
             j = min(j, self._n - 1)
             out.append(self._frame(i, j))
+            self.sub.append([self._frame(i, max(0, j - d)) for d in range(1, self.subframes + 1)])
             self.next_out += 1
         self._trim()
         return out
@@ -121,7 +127,7 @@ class ReferenceEltStage:
 
     def _trim(self) -> None:
         j_next = decimate_index(self.next_out, self.p.fps)
-        keep_from = max(0, j_next - self.reach)
+        keep_from = max(0, j_next - self.subframes - self.reach)
         drop = keep_from - self._base
         if drop > 0:
             for col in self._cols.values():
@@ -157,15 +163,33 @@ def chunk_sizes(n: int, how: str, rng: np.random.Generator) -> list[int]:
     return [step] * (n // step + 1)
 
 
-def run_elt(stage_cls: Any, x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[EltFrame]:
-    """Framer → analysis → tracker → ``stage_cls(p)``, fed in chunks of ``sizes``."""
-    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), stage_cls(p)
+def run_elt(
+    stage_cls: Any,
+    x: np.ndarray,
+    sr: int,
+    p: Params,
+    sizes: list[int],
+    subframes: int = 0,
+    subs: list[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> list[EltFrame]:
+    """Framer → analysis → tracker → ``stage_cls(p, subframes)``, fed in chunks of
+    ``sizes``; each frame's sub-frames' fields and bands appended to ``subs``."""
+    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), stage_cls(p, subframes)
     out: list[EltFrame] = []
 
     def feed(w: np.ndarray, final: bool) -> None:
         feats = formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
         n_out = output_frames(framer.total, sr, p.fps) if final else None
-        out.extend(elt.push(tracker.push(feats), feats, final_total=n_out))
+        frames = elt.push(tracker.push(feats), feats, final_total=n_out)
+        out.extend(frames)
+        if subs is None:
+            return
+        if isinstance(elt, ReferenceEltStage):
+            for fs in elt.sub:
+                subs.append((lipheight.elt_fields(fs), np.array([f.bands for f in fs], np.float32)))
+        else:
+            assert elt.sub_fields.shape == (len(frames), subframes, kernels.ELT_FIELDS)
+            subs.extend(zip(elt.sub_fields, elt.sub_bands, strict=True))
 
     pos = 0
     for s in sizes:
@@ -193,6 +217,33 @@ def test_elt_stage_equals_python(
         bad = [i for i, (a, b) in enumerate(zip(got, ref, strict=True)) if not same_frame(a, b)]
         assert not bad, f"frames differ from the Python stage at {bad[:5]} (fps {fps}, {how})"
         assert any(f.closure for f in got) and any(f.silence for f in got)
+
+
+@pytest.mark.parametrize("fps", [12, 24, 60])
+@pytest.mark.parametrize("how", ["whole", "10ms", "random"])
+def test_elt_sub_frames_equal_python(
+    natural_speech: tuple[np.ndarray, int], fps: int, how: str
+) -> None:
+    """Each frame's sub-frames (D11's, 10 .. 30 ms earlier) are the Python stage's, bit for
+    bit, and the main frames are unchanged by them."""
+    x, sr = natural_speech
+    p = make_params(sample_rate=sr, fps=fps)
+    sizes = chunk_sizes(x.size, how, np.random.default_rng(fps))
+    got_sub: list[tuple[np.ndarray, np.ndarray]] = []
+    ref_sub: list[tuple[np.ndarray, np.ndarray]] = []
+    got = run_elt(lipheight.EltStage, x, sr, p, sizes, SUBFRAMES, got_sub)
+    ref = run_elt(ReferenceEltStage, x, sr, p, sizes, SUBFRAMES, ref_sub)
+    plain = run_elt(lipheight.EltStage, x, sr, p, sizes)
+    assert all(same_frame(a, b) for a, b in zip(got, plain, strict=True))
+    assert all(same_frame(a, b) for a, b in zip(got, ref, strict=True))
+    assert len(got_sub) == len(ref_sub) == len(got)
+    for i, ((gf, gb), (rf, rb)) in enumerate(zip(got_sub, ref_sub, strict=True)):
+        assert gf.tobytes() == rf.tobytes() and gb.tobytes() == rb.tobytes(), (i, fps, how)
+    # the sub-frames are other frames: frame i's first is not frame i itself
+    assert any(
+        gf[0].tobytes() != lipheight.elt_fields([f]).tobytes()
+        for (gf, _), f in zip(got_sub, got, strict=True)
+    )
 
 
 @pytest.mark.parametrize("smoothing", [1, 3, 9, 15])
@@ -259,7 +310,8 @@ def test_elt_push_checks_its_inputs() -> None:
 
 class ReferenceLevelFilter:
     """``LimitedFilter`` with ``keys="levels"`` as it was before ``kernels.level_keys``
-    (one frame at a time, in Python): the reference."""
+    (one frame at a time, in Python): the reference; with D11's sub-frames (each phase
+    a ``LabialStage`` and a run of its own)."""
 
     def __init__(self, p: Params, lookahead: Lookahead) -> None:
         self.p = p
@@ -277,6 +329,13 @@ class ReferenceLevelFilter:
         # D11: the lip-closure probability of each frame, by index
         self._labial = LabialStage(default_labial_model(), lookahead, p.fps)
         self._p: dict[int, float] = {}
+        n_sub = subframes(p)
+        self._sub_stages = [
+            LabialStage(default_labial_model(), lookahead, p.fps) for _ in range(n_sub)
+        ]
+        self._sub_p: list[dict[int, float]] = [{} for _ in range(n_sub)]
+        self._sub_run = [False] * n_sub
+        self._sub: dict[int, list[EltFrame]] = {}
 
     def _n(self) -> int:
         return self.base + len(self.frames)
@@ -317,6 +376,19 @@ class ReferenceLevelFilter:
         ):
             closed = True  # a murmur: the run's first frame low in energy and not open
             self._labial_run = True
+        for d, sf in enumerate(self._sub.get(t, [])):  # the same on each sub-frame
+            p_sub = self._sub_p[d].get(t, math.nan)
+            if not p_sub >= model.on:
+                self._sub_run[d] = False
+            elif (
+                not self._sub_run[d]
+                and not sf.silence
+                and sf.low_ratio >= model.low_min
+                and (sf.height - self.lo) / max(self.hi - self.lo, 1e-9) < self.p.open_level
+                and self._norm(t) < self.p.open_level
+            ):
+                closed = True
+                self._sub_run[d] = True
         pause = (
             f.silence
             or f.period == Period.VOICELESS
@@ -340,13 +412,28 @@ class ReferenceLevelFilter:
         return v
 
     def _probabilities(self, final: bool) -> None:
-        start = self._labial.next
-        for k, v in enumerate(self._labial.probabilities(self._n() - 1, final).tolist()):
-            self._p[start + k] = v
+        for stage, probs in (
+            (self._labial, self._p),
+            *zip(self._sub_stages, self._sub_p, strict=True),
+        ):
+            start = stage.next
+            for k, v in enumerate(stage.probabilities(self._n() - 1, final).tolist()):
+                probs[start + k] = v
 
-    def push(self, f: EltFrame) -> list[tuple[EltFrame, int, float]]:
+    def push(
+        self, f: EltFrame, sub: list[EltFrame] | None = None
+    ) -> list[tuple[EltFrame, int, float]]:
         self.frames.append(f)
         self._labial.push(lipheight.elt_fields([f]), np.asarray(f.bands, np.float64)[None, :])
+        for d, stage in enumerate(self._sub_stages):
+            if sub is None:  # none given: a frame without bands, no probability
+                stage.push(np.full((1, kernels.ELT_FIELDS), np.nan), np.zeros((1, 0)))
+            else:
+                stage.push(
+                    lipheight.elt_fields([sub[d]]), np.asarray(sub[d].bands, np.float64)[None, :]
+                )
+        if sub:
+            self._sub[f.index] = sub
         self._probabilities(final=False)
         if math.isfinite(f.height) and not self._below_floor(f):
             self.lo = min(self.lo, f.height)
@@ -380,25 +467,41 @@ class ReferenceLevelFilter:
         return f, key, lip
 
 
-def elt_pushes(
-    x: np.ndarray, sr: int, p: Params, sizes: list[int]
-) -> list[tuple[list[EltFrame], np.ndarray]]:
-    """The ELT frames and their fields of each push (the last: the flush), as a Session
-    makes them."""
-    framer, tracker, elt = Framer(sr), lipheight.LipHeightTracker(p), lipheight.EltStage(p)
+Push = tuple[list[EltFrame], np.ndarray, np.ndarray, np.ndarray]
+
+
+def elt_pushes(x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[Push]:
+    """The ELT frames, their fields and their sub-frames' fields and bands of each push
+    (the last: the flush), as a Session makes them."""
+    framer, tracker = Framer(sr), lipheight.LipHeightTracker(p)
+    elt = lipheight.EltStage(p, subframes(p))
     pushes = []
     pos = 0
+
+    def push(w: np.ndarray, n_out: int | None) -> None:
+        feats = formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
+        frames = elt.push(tracker.push(feats), feats, final_total=n_out)
+        pushes.append((frames, elt.fields, elt.sub_fields, elt.sub_bands))
+
     for s in sizes:
         if pos >= x.size:
             break
-        feats = formants.analyse(framer.push(x[pos : pos + s]), sr, p.lpc_cutoff_hz, p.lpc_order)
-        pushes.append((elt.push(tracker.push(feats), feats), elt.fields))
+        push(framer.push(x[pos : pos + s]), None)
         pos += s
-    feats = formants.analyse(framer.flush(), sr, p.lpc_cutoff_hz, p.lpc_order)
-    n_out = output_frames(framer.total, sr, p.fps)
-    pushes.append((elt.push(tracker.push(feats), feats, final_total=n_out), elt.fields))
-    assert all(lipheight.elt_fields(f).tobytes() == a.tobytes() for f, a in pushes)
+    push(framer.flush(), output_frames(framer.total, sr, p.fps))
+    assert all(lipheight.elt_fields(f).tobytes() == a.tobytes() for f, a, _, _ in pushes)
     return pushes
+
+
+def sub_frames(i: int, fields: np.ndarray, bands: np.ndarray) -> list[EltFrame]:
+    """Frame ``i``'s sub-frames as EltFrames, from the ELT stage's rows."""
+    out = []
+    for row, b in zip(fields.tolist(), bands, strict=True):
+        h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl = row
+        out.append(
+            EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
+        )
+    return out
 
 
 @pytest.mark.parametrize("fps", [12, 24, 60])
@@ -408,39 +511,61 @@ def test_level_keys_equal_python(
 ) -> None:
     """Same keys and lip heights, decided at the same pushes, for any look-ahead."""
     rng = np.random.default_rng(fps + 7)
+    heard_between = False  # some sub-frame closed a frame the frames alone left open
     for x, sr in (natural_speech, speech):
         # quiet, faint (below the absolute floor) and digital-silence stretches too
         x = np.concatenate([x, np.zeros(sr // 3, x.dtype), (x * 0.0005).astype(x.dtype), x])
         p = make_params(sample_rate=sr, fps=fps)
         assert p.keys == "levels"
         pushes = elt_pushes(x, sr, p, chunk_sizes(x.size, how, rng))
-        for la, with_fields in (
-            (0, True),
-            (1, False),
-            (p.lookahead_frames, True),
-            (3, True),
-            (OFFLINE, True),
+        keys: dict[bool, list[int]] = {}
+        for la, with_fields, with_sub in (
+            (0, True, True),
+            (1, False, True),
+            (p.lookahead_frames, True, True),
+            (p.lookahead_frames, True, False),
+            (3, True, True),
+            (OFFLINE, True, True),
         ):
             got_f, ref_f = LimitedFilter(p, la), ReferenceLevelFilter(p, la)
-            for part, cols in pushes:
-                got = got_f.push_many(part, cols if with_fields else None)
-                ref = [d for f in part for d in ref_f.push(f)]
+            decided: list[int] = []
+            for part, cols, sub, sub_b in pushes:
+                if with_sub:
+                    got = got_f.push_many(
+                        part, cols if with_fields else None, sub_fields=sub, sub_bands=sub_b
+                    )
+                    ref = [
+                        d
+                        for f, sf, sb in zip(part, sub, sub_b, strict=True)
+                        for d in ref_f.push(f, sub_frames(f.index, sf, sb))
+                    ]
+                else:
+                    got = got_f.push_many(part, cols)
+                    ref = [d for f in part for d in ref_f.push(f)]
                 assert [(f.index, k, repr(v)) for f, k, v in got] == [
                     (f.index, k, repr(v)) for f, k, v in ref
                 ], (fps, how, la)
                 assert all(type(k) is int and type(v) is float for _, k, v in got)
+                decided += [k for _, k, _ in got]
             got, ref = got_f.flush(), ref_f.flush()
+            decided += [k for _, k, _ in got]
             assert [(f.index, k, v) for f, k, v in got] == [(f.index, k, v) for f, k, v in ref]
-            assert got_f.next_t == ref_f.next_t == sum(len(part) for part, _ in pushes)
+            assert got_f.next_t == ref_f.next_t == sum(len(part) for part, *_ in pushes)
             assert (got_f.lo, got_f.hi) == (ref_f.lo, ref_f.hi)
             assert set(ref_f.out) == {0, 1, 2}  # every drawing occurs
+            if la == p.lookahead_frames:
+                keys[with_sub] = decided
+        heard_between |= any(
+            a == 0 and b != 0 for a, b in zip(keys[True], keys[False], strict=True)
+        )
+    assert heard_between
 
 
 def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) -> None:
     """``push`` frame by frame gives what ``push_many`` gives."""
     x, sr = natural_speech
     p = make_params(sample_rate=sr)
-    frames = [f for part, _ in elt_pushes(x, sr, p, [x.size]) for f in part]
+    frames = [f for part, *_ in elt_pushes(x, sr, p, [x.size]) for f in part]
     a, b = LimitedFilter(p, 1), LimitedFilter(p, 1)
     one = [d for f in frames for d in a.push(f)] + a.flush()
     many = b.push_many(frames[:100]) + b.push_many(frames[100:]) + b.flush()
@@ -451,16 +576,32 @@ def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) 
 def test_level_keys_checks_its_inputs() -> None:
     fields, st, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(4), np.zeros(kernels.LEVEL_CONSTS)
     lab = np.full(3, np.nan)
+    st = np.zeros(kernels.LEVEL_STATE)
+    sub, sub_p = np.zeros((3, 2, kernels.ELT_FIELDS)), np.full((3, 2), np.nan)
+    kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub, sub_p)  # consistent
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c, lab)
+        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c, lab, sub, sub_p)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c, lab)  # frame 3 not held
-    with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c, lab)  # deciding beyond arrivals
-    with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab[:2])  # a probability short
+        kernels.level_keys(fields, 0, 0, 0, 1, False, st[:4], c, lab, sub, sub_p)
+    with pytest.raises(ValueError, match="inconsistent"):  # frame 3 not held
+        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c, lab, sub, sub_p)
+    with pytest.raises(ValueError, match="inconsistent"):  # deciding beyond arrivals
+        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c, lab, sub, sub_p)
+    with pytest.raises(ValueError, match="inconsistent"):  # a probability short
+        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab[:2], sub, sub_p)
+    with pytest.raises(ValueError, match="inconsistent"):  # a sub-frame short
+        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub[:2], sub_p)
+    with pytest.raises(ValueError, match="inconsistent"):  # phases that disagree
+        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub, sub_p[:, :1])
+    with pytest.raises(ValueError, match="inconsistent"):  # more phases than state slots
+        many = np.zeros((3, kernels.MAX_SUBFRAMES + 1, kernels.ELT_FIELDS))
+        kernels.level_keys(
+            fields, 0, 0, 0, 1, False, st, c, lab, many, np.zeros((3, kernels.MAX_SUBFRAMES + 1))
+        )
     with pytest.raises(ValueError, match="inconsistent"):  # LOOKAHEAD_OFFLINE is -1 only
-        kernels.level_keys(fields, 0, 0, 0, kernels.LOOKAHEAD_OFFLINE - 1, False, st, c, lab)
+        kernels.level_keys(
+            fields, 0, 0, 0, kernels.LOOKAHEAD_OFFLINE - 1, False, st, c, lab, sub, sub_p
+        )
 
 
 def test_elt_stage_state_is_bounded(natural_speech: tuple[np.ndarray, int]) -> None:

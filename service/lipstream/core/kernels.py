@@ -886,7 +886,7 @@ def elt_push(
     level_db: FloatArray,
     floor_db: FloatArray,
     bands: FloatArray,
-) -> tuple[FloatArray, npt.NDArray[np.float32]]:
+) -> tuple[FloatArray, npt.NDArray[np.float32], FloatArray, npt.NDArray[np.float32]]:
     """``lipheight.EltStage.push``: add ``m`` 100 Hz frames, return the output frames due.
 
     ``buf`` (ELT_FIELDS, cap) and ``band_buf`` (cap, B, float32: the bands are stored
@@ -901,12 +901,16 @@ def elt_push(
     ``j + reach`` is held; with it, every ``i < final_total``, ``j`` and the
     neighbourhoods clipped to the frames there are.  Frames no later output reads are
     then dropped.  Returns the fields (n, ELT_FIELDS) and the bands (n, B, float32) of
-    the ``n`` output frames.
+    the ``n`` output frames, then those of their sub-frames (n, P, ELT_FIELDS) and (n, P,
+    B): with ``params[5]`` = P phases (absent: none), output frame ``i``'s sub-frame
+    ``d`` (1 .. P) is the frame it would be if it read 100 Hz frame ``max(0, j - d)``
+    (D11 listens for a closure between two output frames: ``labial.SUBFRAMES``).
     """
     m = height.shape[0]
     nb = bands.shape[1]
     held, base, next_out = state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT]
     fps, rate, half, cue, reach = params[0], params[1], params[2], params[3], params[4]
+    phases = params[5] if params.shape[0] > 5 else 0
     # numba does not check bounds: the shapes are checked here, once.
     if (
         buf.shape[0] != ELT_FIELDS
@@ -930,6 +934,7 @@ def elt_push(
         or level_db.shape[0] != m
         or floor_db.shape[0] != m
         or params.shape[0] < 5
+        or phases < 0
         or fps <= 0
         or half < 0
         or cue < 0
@@ -968,33 +973,42 @@ def elt_push(
         n_out += 1
     out = np.empty((n_out, ELT_FIELDS))
     out_bands = np.empty((n_out, nb), np.float32)
+    sub = np.empty((n_out, phases, ELT_FIELDS))
+    sub_bands = np.empty((n_out, phases, nb), np.float32)
     hs = buf[E_HEIGHT]
     for q in range(n_out):
-        j = min(rate * (next_out + q) // fps, n - 1)
-        lo = max(0, j - half) - base
-        hi = min(n, j + half + 1) - base
-        clo = max(0, j - cue) - base
-        chi = min(n, j + cue + 1) - base
-        if j < base or lo < 0 or clo < 0:
-            raise ValueError("elt_push: a frame it needs is no longer held")
-        k = j - base
-        for col in range(ELT_FIELDS):
-            out[q, col] = buf[col, k]
-        out[q, E_HEIGHT] = _numpy_sum(hs, lo, hi) / (hi - lo)
-        closed = 0.0
-        silent = 1.0
-        for c in range(clo, chi):
-            if buf[E_CLOSURE, c] != 0.0:
-                closed = 1.0
-            if buf[E_SILENCE, c] == 0.0:
-                silent = 0.0
-        out[q, E_CLOSURE] = closed
-        out[q, E_SILENCE] = silent
-        for b in range(nb):
-            out_bands[q, b] = band_buf[k, b]
+        j_out = min(rate * (next_out + q) // fps, n - 1)
+        for d in range(phases + 1):
+            j = max(0, j_out - d)
+            lo = max(0, j - half) - base
+            hi = min(n, j + half + 1) - base
+            clo = max(0, j - cue) - base
+            chi = min(n, j + cue + 1) - base
+            if j < base or lo < 0 or clo < 0:
+                raise ValueError("elt_push: a frame it needs is no longer held")
+            k = j - base
+            row = out[q] if d == 0 else sub[q, d - 1]
+            for col in range(ELT_FIELDS):
+                row[col] = buf[col, k]
+            row[E_HEIGHT] = _numpy_sum(hs, lo, hi) / (hi - lo)
+            closed = 0.0
+            silent = 1.0
+            for c in range(clo, chi):
+                if buf[E_CLOSURE, c] != 0.0:
+                    closed = 1.0
+                if buf[E_SILENCE, c] == 0.0:
+                    silent = 0.0
+            row[E_CLOSURE] = closed
+            row[E_SILENCE] = silent
+            if d == 0:
+                for b in range(nb):
+                    out_bands[q, b] = band_buf[k, b]
+            else:
+                for b in range(nb):
+                    sub_bands[q, d - 1, b] = band_buf[k, b]
     next_out += n_out
-    # drop what no later output frame reads: before floor(rate · next_out / fps) − reach
-    drop = max(0, rate * next_out // fps - reach) - base
+    # drop what no later output frame reads: before floor(rate · next_out / fps) − P − reach
+    drop = max(0, rate * next_out // fps - phases - reach) - base
     if drop > 0:
         drop = min(drop, held)
         for c in range(held - drop):
@@ -1005,7 +1019,7 @@ def elt_push(
         held -= drop
         base += drop
     state[ES_HELD], state[ES_BASE], state[ES_NEXT_OUT] = held, base, next_out
-    return out, out_bands
+    return out, out_bands, sub, sub_bands
 
 
 #: Slots of ``cue_z``'s constants: the memory (frames).
@@ -1268,9 +1282,11 @@ def viseme_labels(
 # ------------------------------------------------------------ key images by level
 #: Slots of ``level_keys``'s state: the running range (lo, hi), the previous output
 #: (0 before the first), whether the previous frame was a closing dip (0/1) and whether
-#: the current run of likely closed lips (D11) has closed a frame yet (0/1).
-LS_LO, LS_HI, LS_PREV, LS_PREV_DIP, LS_LABIAL_RUN = range(5)
-LEVEL_STATE = 5
+#: the current run of likely closed lips (D11) has closed a frame yet (0/1); then the same
+#: for each sub-frame phase (``LS_LABIAL_SUB + d - 1``, d = 1 .. MAX_SUBFRAMES).
+LS_LO, LS_HI, LS_PREV, LS_PREV_DIP, LS_LABIAL_RUN, LS_LABIAL_SUB = range(6)
+MAX_SUBFRAMES = 3
+LEVEL_STATE = LS_LABIAL_SUB + MAX_SUBFRAMES
 #: Slots of its constants (streaming.py's D10 constants and the Params).
 (
     LC_OPEN_LEVEL,
@@ -1304,6 +1320,8 @@ def level_keys(
     state: FloatArray,
     consts: FloatArray,
     labial: FloatArray,
+    sub: FloatArray,
+    sub_p: FloatArray,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10, with D11) over one push.
 
@@ -1314,16 +1332,24 @@ def level_keys(
     every frame ``t`` with ``t + lookahead`` arrived is decided (:data:`LOOKAHEAD_OFFLINE`:
     none until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
     ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
-    none), known for every frame decided.
+    none), known for every frame decided.  ``sub`` (h, P, ELT_FIELDS) and ``sub_p`` (h, P):
+    the frames' sub-frames (``elt_push``) and their probabilities, each phase a run rule
+    of its own (P = 0: none).
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
     h = fields.shape[0]
     n_total = first + h
+    phases = sub.shape[1]
     # numba does not check bounds: the shapes are checked here, once.
     if (
         fields.shape[1] < ELT_FIELDS
         or labial.shape[0] != h
+        or sub.shape[0] != h
+        or sub.shape[2] < ELT_FIELDS
+        or sub_p.shape[0] != h
+        or sub_p.shape[1] != phases
+        or phases > MAX_SUBFRAMES
         or state.shape[0] < LEVEL_STATE
         or consts.shape[0] < LEVEL_CONSTS
         or first < 0
@@ -1401,6 +1427,23 @@ def level_keys(
             ):
                 closed = True
                 state[LS_LABIAL_RUN] = 1.0
+            # the same rule on each sub-frame (the frame read 10, 20, 30 ms earlier: a
+            # murmur shorter than a frame's period falls between two frames), this frame's
+            # height below the open level too
+            for d in range(phases):
+                slot = LS_LABIAL_SUB + d
+                sf = sub[t - first, d]
+                if not sub_p[t - first, d] >= consts[LC_LABIAL_ON]:
+                    state[slot] = 0.0
+                elif (
+                    state[slot] == 0.0
+                    and sf[E_SILENCE] == 0.0
+                    and sf[E_LOW_RATIO] >= consts[LC_LABIAL_LOW_MIN]
+                    and (sf[E_HEIGHT] - lo) / span < open_level
+                    and (f[E_HEIGHT] - lo) / span < open_level
+                ):
+                    closed = True
+                    state[slot] = 1.0
             below = not pdb >= abs_floor  # (NaN: below)
             pause = (
                 f[E_SILENCE] != 0.0
@@ -1759,10 +1802,30 @@ def level_keys_labial(
     bands: FloatArray,
     labial_state: npt.NDArray[np.void],
     labial_model: npt.NDArray[np.void],
+    sub: FloatArray,
+    sub_p: FloatArray,
+    sub_bands: FloatArray,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """:func:`level_keys` with D11's stage first, in one call: :func:`labial_push` of the
     frames arriving (``n_before ..``: their rows of ``fields`` and their ``bands``) with
-    ``labial_state`` and ``labial_model``, which writes the probabilities into ``labial``
-    (frame ``k`` at ``k - first``), then the level rule reading them."""
-    labial_push(fields[n_before - first :], bands, final, labial_state, labial_model, labial, first)
-    return level_keys(fields, first, n_before, next_t, lookahead, final, state, consts, labial)
+    ``labial_state[0]`` and ``labial_model``, which writes the probabilities into
+    ``labial`` (frame ``k`` at ``k - first``), the same for each sub-frame phase ``d``
+    (``sub``, ``sub_bands`` (n arriving, P, B), ``labial_state[d]``, into ``sub_p``), then
+    the level rule reading them."""
+    if labial_state.shape[0] < sub.shape[1] + 1 or sub_bands.shape[1] != sub.shape[1]:
+        raise ValueError("level_keys_labial: a sub-frame phase without its state or bands")
+    new = n_before - first
+    labial_push(fields[new:], bands, final, labial_state[0:1], labial_model, labial, first)
+    for d in range(sub.shape[1]):
+        labial_push(
+            sub[new:, d],
+            sub_bands[:, d],
+            final,
+            labial_state[d + 1 : d + 2],
+            labial_model,
+            sub_p[:, d],
+            first,
+        )
+    return level_keys(
+        fields, first, n_before, next_t, lookahead, final, state, consts, labial, sub, sub_p
+    )

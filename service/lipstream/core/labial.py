@@ -63,12 +63,18 @@ import numpy.typing as npt
 
 from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS, band_edges
-from lipstream.core.params import PAPER_FPS, Lookahead, lookahead_reach
+from lipstream.core.params import PAPER_FPS, Lookahead, Params, lookahead_reach
 
 FloatArray = npt.NDArray[np.float64]
 
 #: Frames before t whose maxima the drop cues compare against.
 HISTORY = 6
+#: Sub-frames: the rule also runs on each frame as it would be read 10, 20 and 30 ms
+#: earlier (the 100 Hz frames between two output frames; ``lipheight.EltStage``), each
+#: phase a stage and a run of its own, and closes the frame when any of them closes (a
+#: murmur shorter than a frame's period often falls between two frames: bench/RESULTS.md,
+#: "Closures heard (D11), voices held out").  Earlier only, so no more look-ahead.
+SUBFRAMES = 3
 #: The offsets (frames) whose cues are stacked, before the future is cut to the reach.
 OFFSETS: tuple[int, ...] = (-2, -1, 0, 1)
 #: Band-shape floor (log10 units below the loudest band), as visemes.BAND_SHAPE_MIN.
@@ -145,6 +151,11 @@ MODEL = np.dtype(
 MODEL_PACKAGE = "lipstream"
 MODEL_RESOURCE = ("data", "labial_model.json")
 MODEL_VERSION = 1
+
+
+def subframes(p: Params) -> int:
+    """The sub-frame phases a stream's D11 runs (:data:`SUBFRAMES`; 0 without D11)."""
+    return SUBFRAMES if p.keys == "levels" and p.labial_closure else 0
 
 
 def _band_ranges() -> tuple[tuple[int, int], ...]:
@@ -455,15 +466,18 @@ class CompiledLabialStage:
     compiled call a push for D10 and D11).
     """
 
-    def __init__(self, model: LabialModel, lookahead: Lookahead, fps: int) -> None:
+    def __init__(
+        self, model: LabialModel, lookahead: Lookahead, fps: int, subframes: int = 0
+    ) -> None:
         self.model = model
         self.reach = lookahead_reach(max(OFFSETS), lookahead)
         k = fps / PAPER_FPS
-        #: the record the kernels update (``kernels.level_keys_labial`` takes it too)
-        self.state = np.zeros(1, STATE)
-        s = self.state[0]
-        s["reach"], s["memory"] = self.reach, NORM_MEMORY_24 * k
-        s["count"], s["mean"] = NORM_PRIOR_24 * k, model.row_mean
+        #: the records the kernels update (``kernels.level_keys_labial`` takes them too):
+        #: the frames', then one per sub-frame phase (:data:`SUBFRAMES`)
+        self.state = np.zeros(1 + subframes, STATE)
+        for s in self.state:
+            s["reach"], s["memory"] = self.reach, NORM_MEMORY_24 * k
+            s["count"], s["mean"] = NORM_PRIOR_24 * k, model.row_mean
 
     @property
     def next(self) -> int:
@@ -493,7 +507,7 @@ class CompiledLabialStage:
             f,
             b,
             final,
-            self.state,
+            self.state[:1],
             self.model.record,
             _NOWHERE if dest is None else dest,
             dest_first,

@@ -360,19 +360,25 @@ class EltStage:
     ``np.mean``'s).  :attr:`fields` and :attr:`bands` hold the fields and bands of the
     frames the last push returned, for stages that read them as arrays
     (``LimitedFilter.push_many``).
+
+    ``subframes`` (P): each output frame also comes as it would read 100 Hz frame
+    ``j - d`` for ``d`` = 1 .. P (:attr:`sub_fields`, :attr:`sub_bands`; D11 listens
+    for a closure between two output frames there: ``labial.SUBFRAMES``), for P more
+    frames of history.
     """
 
-    def __init__(self, p: Params) -> None:
+    def __init__(self, p: Params, subframes: int = 0) -> None:
         self.p = p
         self.half = p.smoothing // 2
         self.a = ANALYSIS_RATE_HZ // (2 * p.fps)
         self.reach = max(self.half, self.a)
+        self.subframes = subframes
         self._params = np.array(
-            [p.fps, ANALYSIS_RATE_HZ, self.half, self.a, self.reach], dtype=np.int64
+            [p.fps, ANALYSIS_RATE_HZ, self.half, self.a, self.reach, subframes], dtype=np.int64
         )
         self._state = np.zeros(kernels.ELT_STATE, dtype=np.int64)
         #: the buffers' usual size (frames): the history and a push of up to 120 ms
-        self._capacity = 2 * self.reach + 1 + 12
+        self._capacity = 2 * self.reach + 1 + subframes + 12
         self._buf: FloatArray = np.zeros((kernels.ELT_FIELDS, 0))
         # (capacity, bands) float32, as EltFrame.bands (from the first push)
         self._band_buf: npt.NDArray[np.float32] | None = None
@@ -380,6 +386,9 @@ class EltStage:
         self.fields: FloatArray = np.zeros((0, kernels.ELT_FIELDS))
         #: ``(n, bands)`` float32: their bands (the frames' ``bands`` are its rows).
         self.bands: npt.NDArray[np.float32] = np.zeros((0, 0), np.float32)
+        #: ``(n, P, kernels.ELT_FIELDS)`` and ``(n, P, bands)``: their sub-frames'.
+        self.sub_fields: FloatArray = np.zeros((0, subframes, kernels.ELT_FIELDS))
+        self.sub_bands: npt.NDArray[np.float32] = np.zeros((0, subframes, 0), np.float32)
 
     @property
     def next_out(self) -> int:
@@ -401,7 +410,7 @@ class EltStage:
             self._grow(self._capacity, bands.shape[1])  # after a long push: give it back
         assert self._band_buf is not None
         first = self.next_out
-        fields, out_bands = kernels.elt_push(
+        fields, out_bands, sub, sub_bands = kernels.elt_push(
             self._buf,
             self._band_buf,
             self._state,
@@ -423,6 +432,7 @@ class EltStage:
             bands,
         )
         self.fields, self.bands = fields, out_bands
+        self.sub_fields, self.sub_bands = sub, sub_bands
         if not fields.shape[0]:
             return []
         return [

@@ -33,7 +33,7 @@ from lipstream.core import formants, lipheight, reference, sets
 from lipstream.core.errors import LipstreamError
 from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
-from lipstream.core.labial import LabialModel
+from lipstream.core.labial import LabialModel, subframes
 from lipstream.core.pcm import Framer, decode, frame_centre
 from lipstream.core.settings import SessionConfig as SessionConfig  # Session(SessionConfig(...))
 from lipstream.core.streaming import LimitedFilter
@@ -105,7 +105,7 @@ class Session:
         self.state = State.READY
         self.framer = Framer(p.sample_rate)
         self.tracker = lipheight.LipHeightTracker(p)
-        self.elt = lipheight.EltStage(p)
+        self.elt = lipheight.EltStage(p, subframes(p))
         self.offline = p.filter in ("offline", "reference", "eq2")
         #: Outputs computed here beyond key and lip height (viseme and the sets).
         self._derived = config.outputs - sets.FRAME_OUTPUTS
@@ -202,7 +202,13 @@ class Session:
                     self.visemes.observe(ef)
             end = start + len(part)
             decided.extend(
-                self.filter.push_many(part, self.elt.fields[start:end], self.elt.bands[start:end])
+                self.filter.push_many(
+                    part,
+                    self.elt.fields[start:end],
+                    self.elt.bands[start:end],
+                    self.elt.sub_fields[start:end],
+                    self.elt.sub_bands[start:end],
+                )
             )
             if len(decided) >= LABEL_BATCH:
                 out.extend(self._frames(decided))

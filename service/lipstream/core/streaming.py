@@ -47,7 +47,7 @@ import numpy.typing as npt
 
 from lipstream.core import kernels
 from lipstream.core.formants import N_BANDS
-from lipstream.core.labial import CompiledLabialStage, LabialModel
+from lipstream.core.labial import CompiledLabialStage, LabialModel, subframes
 from lipstream.core.labial import default_model as default_labial_model
 from lipstream.core.lipheight import EltFrame, elt_fields
 from lipstream.core.params import (
@@ -135,6 +135,11 @@ class LimitedFilter:
         self._lv_state = np.zeros(kernels.LEVEL_STATE)
         self._lv_state[kernels.LS_LO] = PRIOR_LO
         self._lv_state[kernels.LS_HI] = PRIOR_HI
+        #: D11's sub-frames (the ELT stage's, ``labial.SUBFRAMES`` phases) of the frames
+        #: held, and their probabilities, beside _lv_buf and _lv_pbuf
+        self.subframes = subframes(p)
+        self._lv_sub: FloatArray = np.full((LEVEL_ROWS, self.subframes, kernels.ELT_FIELDS), np.nan)
+        self._lv_subp: FloatArray = np.full((LEVEL_ROWS, self.subframes), np.nan)
         c = np.zeros(kernels.LEVEL_CONSTS)
         c[kernels.LC_OPEN_LEVEL] = p.open_level
         c[kernels.LC_ABS_FLOOR_DB] = self._floor_db
@@ -147,7 +152,7 @@ class LimitedFilter:
         self._labial: CompiledLabialStage | None = None
         if self.levels and p.labial_closure:
             model = labial if labial is not None else default_labial_model()
-            self._labial = CompiledLabialStage(model, lookahead, p.fps)
+            self._labial = CompiledLabialStage(model, lookahead, p.fps, self.subframes)
             c[kernels.LC_LABIAL_ON], c[kernels.LC_LABIAL_REOPEN] = model.on, model.reopen
             c[kernels.LC_LABIAL_LOW_MIN] = model.low_min
         self._lv_consts = c
@@ -351,13 +356,17 @@ class LimitedFilter:
         frames: Sequence[EltFrame],
         fields: FloatArray | None = None,
         bands: npt.NDArray[np.floating[Any]] | None = None,
+        sub_fields: FloatArray | None = None,
+        sub_bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """:meth:`push` for consecutive frames, in order (``keys="levels"``: one
         ``kernels.level_keys`` call for all of them).  ``fields`` and ``bands``: the
         frames' fields and bands as ``EltStage.fields`` and ``EltStage.bands`` hold them
-        (else they are read from the frames)."""
+        (else they are read from the frames); ``sub_fields`` and ``sub_bands``: their
+        sub-frames, as ``EltStage.sub_fields`` and ``EltStage.sub_bands`` (without them,
+        D11 hears no sub-frame)."""
         if self.levels:
-            return self._levels_step(frames, final=False, fields=fields, bands=bands)
+            return self._levels_step(frames, False, fields, bands, sub_fields, sub_bands)
         return [d for f in frames for d in self.push(f)]
 
     def flush(self) -> list[tuple[EltFrame, int, float]]:
@@ -377,6 +386,8 @@ class LimitedFilter:
         final: bool,
         fields: FloatArray | None = None,
         bands: npt.NDArray[np.floating[Any]] | None = None,
+        sub_fields: FloatArray | None = None,
+        sub_bands: npt.NDArray[np.floating[Any]] | None = None,
     ) -> list[tuple[EltFrame, int, float]]:
         """D10, key images by level (``keys="levels"``), compiled: ``kernels.level_keys``.
 
@@ -396,13 +407,15 @@ class LimitedFilter:
         if not frames and not final:
             return []
         n_before = self._n()
+        nf, ns = len(frames), self.subframes
+        given = sub_fields is not None and sub_fields.shape == (nf, ns, kernels.ELT_FIELDS)
         if frames:
             self.frames.extend(frames)
-            if fields is None or fields.shape != (len(frames), kernels.ELT_FIELDS):
+            if fields is None or fields.shape != (nf, kernels.ELT_FIELDS):
                 fields = elt_fields(frames)
-            at = self._lv_append(fields)
+            at = self._lv_append(fields, sub_fields if given else None)
             if not self.p.closure_detect:  # D4 off: no frame counts as flagged
-                self._lv_buf[at : at + len(frames), kernels.E_CLOSURE] = 0.0
+                self._lv_buf[at : at + nf, kernels.E_CLOSURE] = 0.0
         st = self._lv_state
         held = slice(self._lv_at, self._lv_at + self._lv_n)
         args = (
@@ -415,6 +428,8 @@ class LimitedFilter:
             st,
             self._lv_consts,
             self._lv_pbuf[held],  # (D11's probabilities, beside the fields; NaN: not known)
+            self._lv_sub[held],
+            self._lv_subp[held],
         )
         if self._labial is None:
             keys, lips = kernels.level_keys(*args)
@@ -426,8 +441,19 @@ class LimitedFilter:
             elif bands is None or len(bands) != len(frames):
                 bands = np.array([f.bands for f in frames], np.float64)
             model = self._labial.model.record
+            # (sub-frames not given: no bands, so no probability)
+            sb = (
+                np.ascontiguousarray(sub_bands, np.float64).reshape(nf, ns, -1)
+                if given and sub_bands is not None and len(sub_bands) == nf
+                else np.zeros((nf, ns, 0))
+            )
             keys, lips = kernels.level_keys_labial(
-                *args, np.ascontiguousarray(bands, np.float64), self._labial.state, model
+                *args[:9],
+                np.ascontiguousarray(bands, np.float64),
+                self._labial.state,
+                model,
+                *args[9:],
+                sb,
             )
         t0 = self.next_t
         ks: list[int] = keys.tolist()
@@ -447,23 +473,31 @@ class LimitedFilter:
             self._lv_base += keep
         return out
 
-    def _lv_append(self, fields: FloatArray) -> int:
-        """Hold the fields of ``len(fields)`` more frames (after those held, the buffers
-        compacted, grown or given back as needed); returns the row of the first."""
-        n, held = len(fields), self._lv_n
+    def _lv_append(self, fields: FloatArray, sub: FloatArray | None = None) -> int:
+        """Hold the fields of ``len(fields)`` more frames and of their sub-frames (None:
+        unknown, NaN) after those held, the buffers compacted, grown or given back as
+        needed; returns the row of the first."""
+        n, held, ns = len(fields), self._lv_n, self.subframes
         cap = len(self._lv_buf)
         rows = slice(self._lv_at, self._lv_at + held)
         if held + n > cap or (cap > 4 * LEVEL_ROWS and held + n <= LEVEL_ROWS):
             size = max(LEVEL_ROWS, held + n, 2 * cap if held + n > cap else 0)
             buf, pbuf = np.empty((size, kernels.ELT_FIELDS)), np.full(size, np.nan)
+            sbuf = np.full((size, ns, kernels.ELT_FIELDS), np.nan)
+            spbuf = np.full((size, ns), np.nan)
             buf[:held], pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            sbuf[:held], spbuf[:held] = self._lv_sub[rows], self._lv_subp[rows]
             self._lv_buf, self._lv_pbuf, self._lv_at = buf, pbuf, 0
+            self._lv_sub, self._lv_subp = sbuf, spbuf
         elif self._lv_at + held + n > cap:  # to the front (numpy copies overlaps right)
             self._lv_buf[:held], self._lv_pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
+            self._lv_sub[:held], self._lv_subp[:held] = self._lv_sub[rows], self._lv_subp[rows]
             self._lv_pbuf[held:] = np.nan
+            self._lv_subp[held:] = np.nan
             self._lv_at = 0
         at = self._lv_at + held
         self._lv_buf[at : at + n] = fields  # (their probabilities: NaN, rows never written)
+        self._lv_sub[at : at + n] = np.nan if sub is None else sub
         self._lv_n += n
         return at
 

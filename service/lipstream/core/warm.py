@@ -102,7 +102,10 @@ def _warm_viseme_labels() -> None:
 
 def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
-    level_keys(fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1))
+    level_keys(
+        fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1),
+        np.zeros((1, 0, ELT_FIELDS)), np.zeros((1, 0)),
+    )  # fmt: skip
 
 
 def _warm_set_weights() -> None:
@@ -112,11 +115,13 @@ def _warm_set_weights() -> None:
 def _warm_labial_push() -> None:
     stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
     stage.push(np.zeros((1, ELT_FIELDS)), np.zeros((1, formants.N_BANDS)))
-    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS)
+    ns = labial.SUBFRAMES
+    stage = labial.CompiledLabialStage(labial.default_model(), 1, DEFAULT_FPS, ns)
     fields, p = np.zeros((1, ELT_FIELDS)), np.zeros(1)
     level_keys_labial(
         fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), p,
         np.zeros((1, formants.N_BANDS)), stage.state, stage.model.record,
+        np.zeros((1, ns, ELT_FIELDS)), np.zeros((1, ns)), np.zeros((1, ns, formants.N_BANDS)),
     )  # fmt: skip
 
 
