@@ -31,7 +31,10 @@ the open level (a frame the level rule would show open is a vowel, not a closure
 once a run (the run's first frame is often still the vowel's; closing every such frame
 closed the fading tails of rounded vowels); and
 a D4 closure whose probability is ``< reopen`` stays partly open (a t/k/n
-closure is not shown as closed lips).  Pauses are unaffected.
+closure is not shown as closed lips).  Pauses are unaffected.  The first rule also runs
+on each frame's sub-frames (:data:`SUBFRAMES`: the frame as it would be read 10, 20 and
+30 ms earlier, each phase a stage of its own on the same model), and the frame closes when
+any of them does: a murmur shorter than a frame's period often falls between two frames.
 
 Look-ahead and chunk invariance: ``p(t)`` reads frames ``t - 6 .. t + R`` with ``R =
 min(1, look-ahead)`` (``params.OFFLINE``: 1); a frame past the last one stands for it
