@@ -181,21 +181,6 @@ def test_kernels_refuse_inconsistent_shapes() -> None:
             np.ones(kernels.VISEME_CONSTS),
             54,
         )
-    one = np.ones(3)
-    with pytest.raises(ValueError, match="inconsistent shapes"):
-        kernels.track(
-            one,
-            one[:2],  # one power value short
-            one,
-            one,
-            one,
-            one,
-            np.zeros(kernels.TRACK_STATE),
-            np.zeros(25),
-            np.zeros(200),
-            np.zeros(kernels.TRACK_CONSTS),
-            np.zeros(4, np.int64),
-        )
     windows = np.zeros((2, 513))
     args = _kernel_args(windows, 16000, 5000.0, 12)
     with pytest.raises(ValueError, match="inconsistent shapes"):
@@ -240,8 +225,9 @@ def test_cue_z_equals_a_plain_running_mean_and_variance() -> None:
 
 
 def test_viseme_cues_equal_the_python_cues(natural_speech: tuple[np.ndarray, int]) -> None:
-    from lipstream.core.lipheight import EltStage, LipHeightTracker
+    from lipstream.core.lipheight import EltStage
     from lipstream.core.params import make_params
+    from lipstream.core.tracker import LipHeightTracker
     from lipstream.core.visemes import SpeakerNorm, VisemeStage, frame_cues
 
     x, sr = natural_speech

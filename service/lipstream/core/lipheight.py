@@ -5,8 +5,8 @@ Two forms share the per-frame formulas:
 * :func:`paper_elt` — offline, as printed: Table 1 with the fixed power threshold
   and whole-run lengths, whole-utterance normalisation to 0..1, 9-frame smoothing,
   downsampling by ``floor(100 · i / fps)``.  Used by the ``reference`` filter.
-* :class:`LipHeightTracker` + :class:`EltStage` — causal, 100 Hz in, ``fps`` out,
-  used by lipstream's filters.  Departures:
+* the tracker (:mod:`lipstream.core.tracker`, many sessions a call) + :class:`EltStage`
+  — causal, 100 Hz in, ``fps`` out, used by lipstream's filters.  Departures:
 
   D2  the power threshold follows the noise floor and the speech level (dB), so the
       same speech at −20 dB or in 20 dB SNR noise is classified alike; frames at the
@@ -30,7 +30,6 @@ minimum and maximum over the frames it can see (:mod:`lipstream.core.streaming`)
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -44,59 +43,21 @@ from lipstream.core.params import (
     ANALYSIS_RATE_HZ,
     CENTRE_FORMANTS,
     HEIGHT_SCALE,
-    HOP_S,
     ROTATION_DEG,
-    VOICELESS_S,
-    WINDOW_S,
     Params,
 )
+from lipstream.core.tracker import GENDER_F0_SPLIT_HZ, VOICELESS_FRAMES, VOWEL_F1_HZ, VOWEL_F2_HZ
+
+# The causal tracker is a stage of its own (lipstream.core.tracker); what callers of this
+# module use of it stays reachable here.
+from lipstream.core.tracker import LipHeightTracker as LipHeightTracker
+from lipstream.core.tracker import Period as Period
+from lipstream.core.tracker import TrackOut as TrackOut
 
 FloatArray = npt.NDArray[np.float64]
 
 _COS = math.cos(math.radians(ROTATION_DEG))
 _SIN = math.sin(math.radians(ROTATION_DEG))
-VOICELESS_FRAMES = round(VOICELESS_S * ANALYSIS_RATE_HZ)  # 20 frames at 100 Hz
-
-#: gender=auto: median pitch at or above this is taken as a female voice.
-GENDER_F0_SPLIT_HZ = 165.0
-
-# D2, adaptive power classification (dB of the paper's int16 mean square).
-FLOOR_WINDOW = 200  # frames (2 s) of minimum statistics for the noise floor
-#: A frame whose mean square (int16²) is at most this is digital silence (exact zeros:
-#: one ±1 LSB sample in a window is already 0.002).  It is no evidence of the
-#: background, so a steady noise that follows it is the floor from its first frame
-#: instead of reading 40–60 dB above a floor of nothing.
-DIGITAL_SILENCE_POWER = 1e-4
-#: Frames after a digitally silent one (or the stream start) whose 32 ms window still
-#: holds some of it (floor(WINDOW_S / HOP_S)): weaker than the sound that follows, they
-#: are no evidence of the floor either.
-PARTIAL_FRAMES = int(WINDOW_S / HOP_S)
-#: After digital silence, an unvoiced sound heard for this many frames (0.2 s) before
-#: any voice is a background (a noise, not the fricative or aspiration a word may start
-#: with); until then, and once a voice has come first, digital silence stays the floor.
-CONFIRM_FRAMES = 20
-LEVEL_DECAY_DB = 0.05  # per frame: the speech-level peak tracker falls 5 dB/s
-VOWEL_OVER_FLOOR_DB = 10.0
-VOWEL_UNDER_LEVEL_DB = 20.0
-SILENCE_OVER_FLOOR_DB = 6.0
-SILENCE_UNDER_LEVEL_DB = 45.0
-# D4, closure detector.
-CLOSURE_DIP_DB = 8.0  # below the recent vowel peak
-CLOSURE_LOW_RATIO = 0.80  # share of energy below 400 Hz (voice bar / nasal murmur)
-CLOSURE_MAX_F1 = 400.0
-RECENT_PEAK_FRAMES = 25  # 250 ms of history for "the neighbouring vowel"
-# Ishi et al.'s "restrictions to distinguish between vowels and consonants" (§3.1):
-# a loud frame counts as a vowel only if its formants lie in the vowel space.
-VOWEL_F1_HZ = (200.0, 1200.0)
-VOWEL_F2_HZ = (550.0, 3200.0)
-
-
-class Period(enum.IntEnum):
-    """Table 1 of the paper: what a 10 ms frame is, by its power."""
-
-    VOWEL = 0
-    CONSONANT = 1
-    VOICELESS = 2
 
 
 def height_from_formants(f1: FloatArray, f2: FloatArray, gender: str) -> FloatArray:
@@ -220,111 +181,6 @@ def adaptive_periods_offline(f: FrameFeatures) -> npt.NDArray[np.int64]:
 
 
 # ------------------------------------------------------------------------ causal
-@dataclass(frozen=True, slots=True)
-class TrackOut:
-    """What :meth:`LipHeightTracker.push` gives per 100 Hz frame (arrays of length m)."""
-
-    height: FloatArray
-    closure: npt.NDArray[np.bool_]
-    silence: npt.NDArray[np.bool_]
-    period: npt.NDArray[np.int64]
-    level_db: FloatArray
-    floor_db: FloatArray
-
-
-class LipHeightTracker:
-    """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
-
-    State (all O(1) or bounded): the last 2 s of frame power for the noise floor
-    (+inf where a frame is no evidence of it), the frames since digital silence and
-    whether a voice or a background came first after it,
-    the speech-level tracker, the last vowel height, the previous height, the length
-    of the current low-power run, pitch votes for gender=auto.
-    """
-
-    def __init__(self, p: Params) -> None:
-        self.p = p
-        # The recursion's state (kernels.track): level, low run, last vowel height,
-        # previous height, pitch votes (female, male), the dB of recent vowel frames, and
-        # a ring of the last FLOOR_WINDOW frames' dB for the noise floor.
-        self._state = np.zeros(kernels.TRACK_STATE)
-        self._state[kernels.ST_LEVEL] = -math.inf
-        self._recent = np.zeros(RECENT_PEAK_FRAMES)
-        self._hist = np.zeros(FLOOR_WINDOW)
-        self._state[kernels.ST_SINCE_ZERO] = FLOOR_WINDOW  # no digital silence yet
-        c = np.zeros(kernels.TRACK_CONSTS)
-        c[kernels.C_LEVEL_DECAY] = LEVEL_DECAY_DB
-        c[kernels.C_VOWEL_OVER_FLOOR] = VOWEL_OVER_FLOOR_DB
-        c[kernels.C_VOWEL_UNDER_LEVEL] = VOWEL_UNDER_LEVEL_DB
-        c[kernels.C_SILENCE_OVER_FLOOR] = SILENCE_OVER_FLOOR_DB
-        c[kernels.C_SILENCE_UNDER_LEVEL] = SILENCE_UNDER_LEVEL_DB
-        c[kernels.C_CLOSURE_DIP] = CLOSURE_DIP_DB
-        c[kernels.C_CLOSURE_LOW_RATIO] = CLOSURE_LOW_RATIO
-        c[kernels.C_CLOSURE_MAX_F1] = CLOSURE_MAX_F1
-        c[kernels.C_FIXED_THRESHOLD] = p.power_threshold
-        c[kernels.C_ALPHA] = p.alpha
-        c[kernels.C_DECAY] = p.decay
-        c[kernels.C_GENDER_SPLIT] = GENDER_F0_SPLIT_HZ
-        c[kernels.C_F1_LO], c[kernels.C_F1_HI] = VOWEL_F1_HZ
-        c[kernels.C_F2_LO], c[kernels.C_F2_HI] = VOWEL_F2_HZ
-        c[kernels.C_LOG_C1_MALE], c[kernels.C_LOG_C2_MALE] = map(math.log, CENTRE_FORMANTS["male"])
-        c[kernels.C_LOG_C1_FEMALE], c[kernels.C_LOG_C2_FEMALE] = map(
-            math.log, CENTRE_FORMANTS["female"]
-        )
-        c[kernels.C_HEIGHT_SCALE] = HEIGHT_SCALE
-        c[kernels.C_SIN], c[kernels.C_COS] = _SIN, _COS
-        c[kernels.C_DIGITAL_SILENCE] = DIGITAL_SILENCE_POWER
-        c[kernels.C_PARTIAL_FRAMES] = PARTIAL_FRAMES
-        c[kernels.C_CONFIRM_FRAMES] = CONFIRM_FRAMES
-        self._consts = c
-        self._flags = np.array(
-            [
-                p.power == "fixed",
-                bool(p.closure_detect),
-                {"auto": 0, "male": 1, "female": 2}[p.gender],
-                VOICELESS_FRAMES,
-            ],
-            dtype=np.int64,
-        )
-
-    @property
-    def gender(self) -> str:
-        if self.p.gender != "auto":
-            return self.p.gender
-        st = self._state
-        return "female" if st[kernels.ST_VOTES_F] > st[kernels.ST_VOTES_M] else "male"
-
-    def push(self, f: FrameFeatures) -> TrackOut:
-        """Raw heights, closure/silence flags, periods, level and floor of these frames.
-
-        The recursion over frames is ``kernels.track``: the noise floor is the minimum
-        of the last FLOOR_WINDOW frames that are background (unvoiced, not digital
-        silence nor within PARTIAL_FRAMES after it; with none, an unvoiced frame is its
-        own floor), or 0 dB while digital silence is in the window and no background
-        was confirmed after it (CONFIRM_FRAMES before a voice; for an unvoiced frame,
-        once a voice has been heard since the silence); a frame is a vowel when its
-        band power is above both the floor + 10 dB and the speech level − 20 dB (D2);
-        low frames at the floor or in a run of 0.2 s are voiceless; D4 flags power dips
-        with a voice bar or nasal murmur; gender=auto uses the pitch votes up to each
-        frame (so the result does not depend on how the audio was split into chunks).
-        """
-        c = np.ascontiguousarray
-        heights, closure, silence, per, levels, floors = kernels.track(
-            c(f.band_power),
-            c(f.power),
-            c(f.low_ratio),
-            c(f.f1),
-            c(f.f2),
-            c(f.f0),
-            self._state,
-            self._recent,
-            self._hist,
-            self._consts,
-            self._flags,
-        )
-        return TrackOut(heights, closure, silence, per, levels, floors)
-
-
 @dataclass(frozen=True, slots=True)
 class EltFrame:
     """One output-rate frame of the ELT with the cues the filter and visemes use."""

@@ -1,5 +1,6 @@
-"""Every compiled kernel of :mod:`lipstream.core.kernels` by name, with how to compile it
-(or load it from numba's cache) now: the warm-up the server runs before it listens.
+"""Every compiled kernel of :mod:`lipstream.core.kernels` (and the tracker stage's loop,
+``tracker.track_loop``) by name, with how to compile it (or load it from numba's cache)
+now: the warm-up the server runs before it listens.
 
 Its own module, above the kernels and the stages whose named records (D11's state and
 model, the viseme rules, the set tables) the kernels are compiled for: the kernels import
@@ -13,14 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from lipstream.core import formants, labial, sets, visemes
+from lipstream.core import formants, labial, sets, tracker, visemes
 from lipstream.core.kernels import (
     ELT_FIELDS,
     ELT_STATE,
     LEVEL_CONSTS,
     LEVEL_STATE,
-    TRACK_CONSTS,
-    TRACK_STATE,
     VISEME_CONSTS,
     VISEME_FIELDS,
     VISEME_META,
@@ -32,7 +31,6 @@ from lipstream.core.kernels import (
     level_keys,
     level_keys_labial,
     set_weights,
-    track,
     viseme_cues,
     viseme_cues_z,
     viseme_inputs,
@@ -40,7 +38,7 @@ from lipstream.core.kernels import (
     viseme_rules,
     viseme_z,
 )
-from lipstream.core.params import DEFAULT_FPS
+from lipstream.core.params import DEFAULT_FPS, Params
 
 
 def _warm_analyse_rows() -> None:
@@ -64,9 +62,7 @@ def _warm_analyse_rows() -> None:
 
 def _warm_track() -> None:
     one = np.ones(1)
-    st = np.zeros(TRACK_STATE)
-    consts, flags = np.zeros(TRACK_CONSTS), np.zeros(4, np.int64)
-    track(one, one, one, one, one, one, st, np.zeros(25), np.zeros(200), consts, flags)
+    tracker.track_loop(tracker.new_state(Params()), one.astype(np.int64), *[one] * 6)
 
 
 def _warm_viseme_cues() -> None:
@@ -134,7 +130,7 @@ def _warm_elt_push() -> None:
 #: tiny inputs (its callees, ``_levinson_row`` and the rest, compile with it).
 WARM_UP_STEPS: dict[str, tuple[Any, Callable[[], object]]] = {
     "analyse_rows": (analyse_rows, _warm_analyse_rows),
-    "track": (track, _warm_track),
+    "track": (tracker.track_loop, _warm_track),
     "viseme_cues": (viseme_cues, _warm_viseme_cues),
     "cue_z": (cue_z, _warm_cue_z),
     "viseme_stage": (viseme_inputs, _warm_viseme_stage),

@@ -1,4 +1,6 @@
-"""The compiled tracker recursion equals the plain Python one it replaced."""
+"""The tracker stage (``core/tracker.py``): its compiled loop and its numpy form give the
+same bits, for many sessions batched in one call, and equal the plain Python tracker the
+compiled recursion first replaced; a batch gives each session what it gets alone."""
 
 from __future__ import annotations
 
@@ -8,9 +10,12 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from lipstream.core import formants
+from lipstream.core import formants, tracker
 from lipstream.core.formants import FrameFeatures
-from lipstream.core.lipheight import (
+from lipstream.core.lipheight import height_from_formants, power_db, vowel_like
+from lipstream.core.params import Params, make_params
+from lipstream.core.pcm import Framer
+from lipstream.core.tracker import (
     CLOSURE_DIP_DB,
     CLOSURE_LOW_RATIO,
     CLOSURE_MAX_F1,
@@ -29,17 +34,12 @@ from lipstream.core.lipheight import (
     LipHeightTracker,
     Period,
     TrackOut,
-    height_from_formants,
-    power_db,
-    vowel_like,
 )
-from lipstream.core.params import Params, make_params
-from lipstream.core.pcm import Framer
 
 FloatArray = npt.NDArray[np.float64]
 
 
-# The tracker as it was before kernels.track (session 1), kept as the reference; its
+# The tracker as it was before its recursion was compiled, kept as the reference; its
 # noise floor (D2: measured on the background only).
 class ReferenceTracker:
     """Causal §3.1 at 100 Hz with D2 and D4.  ``push(features)`` → per-frame arrays.
@@ -201,6 +201,47 @@ class ReferenceTracker:
         return TrackOut(out, closure, silence, per, levels, floors)
 
 
+#: numpy's log and log10 here are the C library's, as the compiled loop's ``math.log`` and
+#: ``math.log10`` are: then the two forms agree to the bit. (numpy's own SIMD logarithms,
+#: on AVX-512 machines, may differ in the last bit: there to 1e-12.)
+_X = np.geomspace(1e-3, 1e9, 4001)
+EXACT = bool(
+    (np.log(_X) == np.array([math.log(v) for v in _X.tolist()])).all()
+    and (np.log10(_X) == np.array([math.log10(v) for v in _X.tolist()])).all()
+)
+
+
+def _assert_same(got: TrackOut, want: TrackOut, exact: bool, what: str) -> None:
+    for name in TrackOut.__slots__:
+        a, b = getattr(got, name), getattr(want, name)
+        assert a.dtype == b.dtype and a.shape == b.shape, (what, name)
+        if a.dtype.kind == "f" and not exact:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=f"{what}: {name}")
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=f"{what}: {name}")
+
+
+def _concat(parts: list[TrackOut]) -> TrackOut:
+    return TrackOut(*(np.concatenate([getattr(p, n) for p in parts]) for n in TrackOut.__slots__))
+
+
+def _features(x: np.ndarray, sr: int) -> FrameFeatures:
+    p = make_params(sample_rate=sr)
+    fr = Framer(sr)
+    w = np.concatenate([fr.push(x), fr.flush()])
+    return formants.analyse(w, sr, p.lpc_cutoff_hz, p.lpc_order)
+
+
+def _mixed(x0: np.ndarray, sr0: int) -> np.ndarray:
+    """Digital silence, noise after it and speech after that, and speech right after
+    digital silence (the floor's cases)."""
+    noise = np.random.default_rng(5).normal(size=sr0 // 2) * 0.003
+    silent = np.zeros(sr0 // 4)
+    return np.concatenate(
+        [silent, noise, silent[:800], noise, x0[: sr0 // 2], silent, x0, silent[:800], x0]
+    )
+
+
 @pytest.mark.parametrize(
     "settings",
     [
@@ -211,22 +252,11 @@ class ReferenceTracker:
         {"alpha": 0.3, "decay": 0.8},
     ],
 )
-def test_compiled_tracker_equals_the_python_one(
+def test_the_tracker_equals_the_python_one(
     natural_speech: tuple[np.ndarray, int], speech: tuple[np.ndarray, int], settings: dict
 ) -> None:
-    parts = []
-    # and digital silence, noise after it and speech after that, and speech right after
-    # digital silence (the floor's cases)
     x0, sr0 = natural_speech
-    noise = np.random.default_rng(5).normal(size=sr0 // 2) * 0.003
-    silent = np.zeros(sr0 // 4)
-    mixed = np.concatenate(
-        [silent, noise, silent[:800], noise, x0[: sr0 // 2], silent, x0, silent[:800], x0]
-    )
-    for x, sr in (natural_speech, speech, (mixed, sr0)):
-        fr = Framer(sr)
-        w = np.concatenate([fr.push(x), fr.flush()])
-        parts.append(formants.analyse(w, sr, 5000.0, 12))
+    parts = [_features(*natural_speech), _features(*speech), _features(_mixed(x0, sr0), sr0)]
     feats = FrameFeatures.concat(parts)
     p = make_params(sample_rate=16000, **settings)
     new, ref = LipHeightTracker(p), ReferenceTracker(p)
@@ -235,14 +265,93 @@ def test_compiled_tracker_equals_the_python_one(
     while start < len(feats):
         n = int(rng.integers(0, 40))
         part = feats.rows(start, start + n)
-        a, b = new.push(part), ref.push(part)
-        for name in TrackOut.__slots__:
-            got, want = getattr(a, name), getattr(b, name)
-            if got.dtype.kind == "f":
-                # The compiled math.log and numpy's SIMD log may differ in the last bit.
-                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)
-            else:
-                np.testing.assert_array_equal(got, want, err_msg=name)
+        _assert_same(new.push(part), ref.push(part), False, f"frames {start}..")
         assert new.gender == ref.gender
         start += n
     assert len(feats) > 400
+    assert np.isfinite(feats.f1[::3]).any()
+
+
+@pytest.fixture(scope="module")
+def sessions(
+    natural_speech: tuple[np.ndarray, int],
+    speech: tuple[np.ndarray, int],
+    female_speech: tuple[np.ndarray, int],
+) -> list[tuple[FrameFeatures, Params]]:
+    """Streams of different audio, rates and settings: (features, params) each."""
+    from scipy.signal import resample_poly
+
+    x0, sr0 = natural_speech
+    xs, srs = speech
+    xf, srf = female_speech
+    return [
+        (_features(x0, sr0), make_params(sample_rate=sr0)),
+        (_features(xs, srs), make_params(sample_rate=srs, gender="male")),
+        (_features(xf, srf), make_params(sample_rate=srf)),  # auto: votes female
+        (_features(xf, srf), make_params(sample_rate=srf, gender="female", alpha=0.3)),
+        (_features(_mixed(x0, sr0), sr0), make_params(sample_rate=sr0)),
+        (_features(_mixed(x0, sr0), sr0), make_params(sample_rate=sr0, power="fixed")),
+        (_features(resample_poly(x0, 1, 2), 8000), make_params(sample_rate=8000)),
+        (
+            _features(resample_poly(xs[::-1], 48000, srs), 48000),
+            make_params(sample_rate=48000, closure_detect=False, decay=0.8),
+        ),
+        (_features(np.zeros(0), sr0), make_params(sample_rate=sr0)),  # no frames at all
+    ]
+
+
+def test_one_call_for_many_sessions_equals_each_alone(
+    sessions: list[tuple[FrameFeatures, Params]],
+) -> None:
+    """Many sessions through one call a tick, each with its own chunking (none new in
+    some ticks): every session's outputs are those it gets alone, whole, and those of the
+    plain Python tracker; the numpy form gives the compiled loop's bits and records."""
+    n = len(sessions)
+    states = np.concatenate([tracker.new_state(p) for _, p in sessions])
+    spec_states = states.copy()
+    done = np.zeros(n, np.int64)
+    got: list[list[TrackOut]] = [[] for _ in sessions]
+    rng = np.random.default_rng(7)
+    ticks = 0
+    while any(done[k] < len(f) for k, (f, _) in enumerate(sessions)):
+        left = np.array([len(f) for f, _ in sessions]) - done
+        # 0 frames for a third of the sessions in a tick, else up to 30 (a 300 ms chunk)
+        want = np.where(rng.random(n) < 0.33, 0, rng.integers(1, 31, n))
+        counts = np.minimum(want, left).astype(np.int64)
+        parts = [
+            f.rows(int(done[k]), int(done[k] + counts[k])) for k, (f, _) in enumerate(sessions)
+        ]
+        stacked = FrameFeatures.concat(parts)
+        out = tracker.track(states, stacked, counts)
+        out_spec = tracker.track_numpy(spec_states, stacked, counts)
+        assert len(out) == len(out_spec) == int(counts.sum())
+        _assert_same(out_spec, out, EXACT, f"tick {ticks}")
+        if EXACT:
+            assert spec_states.tobytes() == states.tobytes(), f"tick {ticks}"
+        start = 0
+        for k in range(n):
+            got[k].append(out.rows(start, start + int(counts[k])))
+            start += int(counts[k])
+        done += counts
+        ticks += 1
+    assert ticks > 50
+    for k, (f, p) in enumerate(sessions):
+        alone = LipHeightTracker(p)
+        whole = alone.push(f)
+        _assert_same(_concat(got[k]), whole, True, f"session {k}")
+        assert tracker.gender_of(states[k]) == alone.gender
+        assert states[k].tobytes() == alone.state[0].tobytes()
+        _assert_same(_concat(got[k]), ReferenceTracker(p).push(f), False, f"reference {k}")
+    genders = [tracker.gender_of(s) for s in states]
+    assert genders[:4] == ["male", "male", "female", "female"], genders
+    assert sum(len(f) for f, _ in sessions) > 2000
+
+
+def test_track_refuses_inconsistent_inputs(sessions: list[tuple[FrameFeatures, Params]]) -> None:
+    f, p = sessions[0]
+    states = np.concatenate([tracker.new_state(p), tracker.new_state(p)])
+    for counts in ([5, 4], [5], [-1, 11], [10, 1]):
+        with pytest.raises(ValueError, match="counts="):
+            tracker.track(states, f.rows(0, 10), np.array(counts, np.int64))
+    with pytest.raises(ValueError, match="STATE"):
+        tracker.track(np.zeros(2), f.rows(0, 10), np.array([5, 5], np.int64))
