@@ -59,3 +59,75 @@ def test_a_bad_chunk_touches_only_its_session(speech: tuple[np.ndarray, int]) ->
     assert isinstance(res[1], InvalidInput) and "3 bytes" in str(res[1])
     ref = Session(SessionConfig(sample_rate=sr))
     assert res[0] == ref.push(pcm(x[:8000]))
+
+
+def test_one_tracker_call_a_tick_gives_each_session_its_frames(
+    speech: tuple[np.ndarray, int],
+    natural_speech: tuple[np.ndarray, int],
+    female_speech: tuple[np.ndarray, int],
+) -> None:
+    """push_many runs the tracker once a tick for every session (``batch.track_many``):
+    sessions of different audio, rates, genders and chunk sizes, some with nothing new
+    in a tick (an empty chunk, or too few samples for a window), and a whole-utterance
+    session that tracks nothing, each get the frames they get alone."""
+    from lipstream.core import batch, tracker
+
+    x, sr = speech
+    y, sr2 = natural_speech
+    z, sr3 = female_speech
+    streams = [  # (audio, rate, settings, bytes per push: many windows to none)
+        (pcm(y), sr2, {}, 3200),
+        (pcm(x), sr, {"gender": "male"}, 882),
+        (pcm(z), sr3, {}, 8820),
+        (pcm(z[::-1].copy()), sr3, {"gender": "female", "tuning": {"power": "fixed"}}, 90),
+        (pcm(y[::-1].copy()), sr2, {"filter": "reference"}, 6400),
+    ]
+
+    def config(rate: int, settings: dict[str, object]) -> SessionConfig:
+        return SessionConfig(sample_rate=rate, **settings)
+
+    alone: list[list[Frame]] = []
+    for data, rate, settings, step in streams:
+        s = Session(config(rate, settings))
+        frames: list[Frame] = []
+        for i in range(0, len(data), step):
+            frames += s.push(data[i : i + step])
+        alone.append(frames + s.flush())
+    sessions = [Session(config(rate, settings)) for _, rate, settings, _ in streams]
+    assert sessions[-1].track_state() is None and sessions[0].track_state() is not None
+    calls: list[np.ndarray] = []
+    track = tracker.track
+
+    def counted(states: np.ndarray, f: object, counts: np.ndarray) -> tracker.TrackOut:
+        calls.append(counts.copy())
+        return track(states, f, counts)  # type: ignore[arg-type]
+
+    batched: list[list[Frame]] = [[] for _ in streams]
+    offsets = [0] * len(streams)
+    tick = 0
+    rng = np.random.default_rng(2)
+    try:
+        tracker.track = counted  # type: ignore[assignment]
+        while any(o < len(d) for o, (d, *_) in zip(offsets, streams, strict=True)):
+            items = []
+            for k, (data, _, _, step) in enumerate(streams):
+                if offsets[k] >= len(data):
+                    continue
+                if rng.random() < 0.25:  # nothing new this tick
+                    items.append((sessions[k], b""))
+                    continue
+                items.append((sessions[k], data[offsets[k] : offsets[k] + step]))
+                offsets[k] += step
+            for (s, _), res in zip(items, batch.push_many(items), strict=True):
+                assert not isinstance(res, Exception)
+                batched[sessions.index(s)] += res
+            tick += 1
+    finally:
+        tracker.track = track  # type: ignore[assignment]
+    for k, s in enumerate(sessions):
+        batched[k] += s.flush()
+    assert batched == alone
+    assert all(len(f) > 20 for f in alone), [len(f) for f in alone]
+    assert len(calls) == tick  # one tracker call a tick, for every session that tracks
+    assert max(len(c) for c in calls) == len(streams) - 1
+    assert sum((c == 0).sum() for c in calls) > 10  # sessions without new frames took part

@@ -347,6 +347,30 @@ def test_one_call_for_many_sessions_equals_each_alone(
     assert sum(len(f) for f, _ in sessions) > 2000
 
 
+def test_track_many_lends_each_session_its_record(
+    sessions: list[tuple[FrameFeatures, Params]],
+) -> None:
+    """``batch.track_many`` advances the sessions' own records in one call: a record may
+    have no new frames, and a session without a record (None) gets None."""
+    from lipstream.core.batch import track_many
+
+    trackers = [LipHeightTracker(p) for _, p in sessions]
+    alone = [LipHeightTracker(p) for _, p in sessions]
+    for lo, hi in ((0, 7), (7, 7), (7, 60), (60, 61), (61, 10**6)):
+        items: list[tuple[np.ndarray | None, FrameFeatures]] = []
+        for k, (f, _) in enumerate(sessions):
+            part = f.rows(lo, hi) if k % 3 else f.rows(lo, lo)  # every third: nothing new
+            items.append((trackers[k].state, part))
+        items.append((None, sessions[0][0].rows(lo, hi)))
+        outs = track_many(items)
+        assert outs[-1] is None
+        for k, ((_, part), out) in enumerate(zip(items[:-1], outs[:-1], strict=True)):
+            assert out is not None
+            _assert_same(out, alone[k].push(part), True, f"session {k}, frames {lo}..{hi}")
+    for t, a in zip(trackers, alone, strict=True):
+        assert t.state.tobytes() == a.state.tobytes()
+
+
 def test_track_refuses_inconsistent_inputs(sessions: list[tuple[FrameFeatures, Params]]) -> None:
     f, p = sessions[0]
     states = np.concatenate([tracker.new_state(p), tracker.new_state(p)])

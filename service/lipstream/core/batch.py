@@ -1,13 +1,15 @@
-"""One analysis step for many sessions: the batched path of the engine.
+"""One analysis and tracker step for many sessions: the batched path of the engine.
 
 ``formants.analyse`` treats every window row on its own, so the windows of all
 sessions that share an analysis plan (rate, window, cut-off, LPC order) can go through
 one call — one set of FFTs, one Levinson recursion, one batched eigenvalue solve —
 and each session gets exactly the features it would have computed alone (tested:
-``tests/core/test_batch.py``).  A server collects the chunks that arrived in one tick
-and calls :func:`push_many` once (or, with its own I/O between the halves,
-``Session.frame_audio`` → :func:`analyse_many` → ``Session.features_in``, as the server
-does: ``lipstream.server.batching``).
+``tests/core/test_batch.py``).  The tracker then advances every session's record in one
+``tracker.track`` call (:func:`track_many`; sessions are independent rows of it).  A
+server collects the chunks that arrived in one tick and calls :func:`push_many` once
+(or, with its own I/O between the halves, ``Session.frame_audio`` → :func:`analyse_many`
+→ :func:`track_many` → ``Session.features_in``, as the server does:
+``lipstream.server.batching``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import cast
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core import formants
+from lipstream.core import formants, tracker
 from lipstream.core.errors import LipstreamError
 from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
@@ -54,8 +56,36 @@ def analyse_many(
     return cast(list[FrameFeatures], results)  # every index is in exactly one group
 
 
+def track_many(
+    items: Sequence[tuple[npt.NDArray[np.void] | None, FrameFeatures]],
+) -> list[tracker.TrackOut | None]:
+    """Each ``(Session.track_state(), features)`` pair's tracker outputs, in order, from
+    one :func:`tracker.track` call; each record is advanced in place over its features.
+
+    A pair without a record (None) gets None (its session tracks nothing); one without
+    features takes part with a count of 0 and is left as it was.  A record should appear
+    at most once per call.
+    """
+    members = [i for i, (st, _) in enumerate(items) if st is not None]
+    results: list[tracker.TrackOut | None] = [None] * len(items)
+    if not members:
+        return results
+    records = [cast(npt.NDArray[np.void], items[i][0]) for i in members]
+    parts = [items[i][1] for i in members]
+    states = records[0] if len(records) == 1 else np.concatenate(records)
+    counts = np.array([len(f) for f in parts], np.int64)
+    feats = parts[0] if len(parts) == 1 else FrameFeatures.concat(parts)
+    out = tracker.track(states, feats, counts)
+    start = 0
+    for k, (i, record) in enumerate(zip(members, records, strict=True)):
+        record[0] = states[k]
+        results[i] = out.rows(start, start + int(counts[k]))
+        start += int(counts[k])
+    return results
+
+
 def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | LipstreamError]:
-    """``session.push(chunk)`` for every pair, with the analysis batched.
+    """``session.push(chunk)`` for every pair, with the analysis and the tracker batched.
 
     Returns, per pair and in order, the frames or the error that session's chunk
     raised (a bad chunk is refused whole and touches no other session).  A session
@@ -71,6 +101,8 @@ def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | Lips
             continue
         staged.append((i, (session.analysis_key(), windows)))
     feats = analyse_many([kw for _, kw in staged])
-    for (i, _), f in zip(staged, feats, strict=True):
-        results[i] = items[i][0].features_in(f)
+    states = [items[i][0].track_state() for i, _ in staged]
+    tracked = track_many(list(zip(states, feats, strict=True)))
+    for (i, _), f, tr in zip(staged, feats, tracked, strict=True):
+        results[i] = items[i][0].features_in(f, tr)
     return results

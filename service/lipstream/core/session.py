@@ -5,13 +5,18 @@ Theory of operation
 A session owns every piece of per-stream state, stage by stage::
 
     push(bytes) ─► pcm.decode ─► Framer (window buffer) ─► formants.analyse
-        ─► LipHeightTracker (noise floor, last vowel, run length, gender votes)
+        ─► tracker.track (noise floor, last vowel, run length, gender votes: one record)
         ─► EltStage (smoothing + decimation queue) ─► LimitedFilter (look-ahead queue)
         ─► Frame(index, sample, time, key, lip_height)
 
 Chunk sizes never matter: each stage emits exactly what its input determines, so
 the same audio split any way gives the same frames.  ``filter="offline"`` and
 ``"reference"`` hold everything until :meth:`Session.flush`.
+
+A server runs the first stages for many sessions at once (``lipstream.core.batch``):
+:meth:`Session.frame_audio`, then one analysis and one :func:`tracker.track` call for all
+the sessions of a tick (on the records :meth:`Session.track_state` lends it), then
+:meth:`Session.features_in` with each session's features and tracker outputs.
 
 States: ``READY`` (no audio yet) → ``STREAMING`` → ``FLUSHED``.  Bad audio raises
 :class:`InvalidInput` *before* any state changes, so the session can carry on;
@@ -29,7 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from lipstream.core import formants, lipheight, reference, sets
+from lipstream.core import formants, lipheight, reference, sets, tracker
 from lipstream.core.errors import LipstreamError
 from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
@@ -104,7 +109,7 @@ class Session:
         p = self.params = config.params
         self.state = State.READY
         self.framer = Framer(p.sample_rate)
-        self.tracker = lipheight.LipHeightTracker(p)
+        self.tracker = tracker.LipHeightTracker(p)
         self.elt = lipheight.EltStage(p)
         self.offline = p.filter in ("offline", "reference", "eq2")
         #: Outputs computed here beyond key and lip height (viseme and the sets).
@@ -151,8 +156,9 @@ class Session:
             raise SessionClosed("push() after flush()")
         return self.features_in(self.frame_audio(data))
 
-    # The two halves of push(), for callers that analyse many sessions' windows in one
-    # batch (lipstream.core.batch): frame_audio() → formants.analyse → features_in().
+    # The two halves of push(), for callers that analyse and track many sessions' windows
+    # in one batch (lipstream.core.batch): frame_audio() → formants.analyse and
+    # tracker.track → features_in().
     def frame_audio(
         self, data: bytes | bytearray | memoryview | npt.NDArray[np.generic]
     ) -> npt.NDArray[np.float64]:
@@ -168,9 +174,21 @@ class Session:
         p = self.params
         return (p.sample_rate, self.framer.win, p.lpc_cutoff_hz, p.lpc_order)
 
-    def features_in(self, windows_or_feats: npt.NDArray[np.float64] | FrameFeatures) -> list[Frame]:
-        """Feed the windows of :meth:`frame_audio` (or their features) downstream."""
-        return self._feed(windows_or_feats, final=False)
+    def track_state(self) -> npt.NDArray[np.void] | None:
+        """The tracker's record (``(1,)`` of ``tracker.STATE``), for a batch to advance
+        with other sessions' (then :meth:`features_in` with its outputs), or None where
+        the features do not go through the tracker (the whole-utterance filters)."""
+        return None if self.params.filter in ("reference", "eq2") else self.tracker.state
+
+    def features_in(
+        self,
+        windows_or_feats: npt.NDArray[np.float64] | FrameFeatures,
+        tracked: tracker.TrackOut | None = None,
+    ) -> list[Frame]:
+        """Feed the windows of :meth:`frame_audio` (or their features) downstream;
+        ``tracked``: the features' tracker outputs where a batch has advanced
+        :meth:`track_state` over them already (None: the session tracks them)."""
+        return self._feed(windows_or_feats, final=False, tracked=tracked)
 
     def flush(self) -> list[Frame]:
         """End of stream: every remaining frame.  The session is then closed."""
@@ -180,7 +198,12 @@ class Session:
         self.state = State.FLUSHED
         return frames
 
-    def _feed(self, windows: npt.NDArray[np.float64] | FrameFeatures, final: bool) -> list[Frame]:
+    def _feed(
+        self,
+        windows: npt.NDArray[np.float64] | FrameFeatures,
+        final: bool,
+        tracked: tracker.TrackOut | None = None,
+    ) -> list[Frame]:
         p = self.params
         feats = (
             windows
@@ -191,7 +214,12 @@ class Session:
         if p.filter in ("reference", "eq2"):
             self._held.append(feats)
             return self._reference(n_out) if final else []
-        tr = self.tracker.push(feats)
+        if tracked is None:
+            tr = self.tracker.push(feats)
+        elif len(tracked) == len(feats):
+            tr = tracked
+        else:  # our bug (a batch's split), not the client's
+            raise ValueError(f"{len(tracked)} tracker outputs for {len(feats)} frames")
         out: list[Frame] = []
         decided: list[tuple[lipheight.EltFrame, int, float]] = []
         elt = self.elt.push(tr, feats, final_total=n_out)

@@ -751,13 +751,14 @@ class App:
             log.debug("session %s closed (%s, open=%s)", sid, proto.state.value, client_open)
 
     async def _receive(self, proto: PublishProtocol, data: str | bytes) -> list[ServerMessage]:
-        """``proto.receive(data)``, with the analysis in the shared per-iteration step."""
+        """``proto.receive(data)``, with the analysis and the tracker in the shared
+        per-iteration step."""
         if self._batcher is None:
             return proto.receive(data)
         staged = proto.stage(data)
         if not isinstance(staged, Staged):
             return staged
-        return proto.complete(staged, await self._batcher.analyse(staged))
+        return proto.complete(staged, *await self._batcher.analyse(staged))
 
     def _relay(self, room: str | None, out: list[ServerMessage]) -> None:
         """Room messages of a publisher: everything but errors; a ``mouths`` as its frames."""

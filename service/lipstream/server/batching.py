@@ -1,14 +1,19 @@
-"""One analysis step per event-loop iteration for every session with audio waiting.
+"""One analysis and tracker step per event-loop iteration for every session with audio
+waiting.
 
 Theory of operation
 -------------------
 A publisher's handler frames its audio message (``PublishProtocol.stage``), hands the
-windows to :meth:`AnalysisBatcher.analyse` and awaits their features.  The first request
-of an iteration schedules :meth:`AnalysisBatcher._run` with ``call_soon``, so it runs
-after every handler that became ready in the same iteration (the sockets one
-``epoll`` call reported) has queued its windows: one ``formants.analyse`` call per
-analysis plan for all of them (``lipstream.core.batch.analyse_many``; each row's
-features are what it would get alone, so batching changes no frame).
+windows to :meth:`AnalysisBatcher.analyse` and awaits their features and tracker
+outputs.  The first request of an iteration schedules :meth:`AnalysisBatcher._run` with
+``call_soon``, so it runs after every handler that became ready in the same iteration
+(the sockets one ``epoll`` call reported) has queued its windows: one
+``formants.analyse`` call per analysis plan for all of them
+(``lipstream.core.batch.analyse_many``), then one ``tracker.track`` call for all of
+their sessions' tracker records (``lipstream.core.batch.track_many``, which advances
+each :attr:`Staged.track_state` in place).  Each row's features and each session's
+tracker outputs are what it would get alone, so batching changes no frame.  The handler
+then runs the rest of its session's stages (``PublishProtocol.complete``).
 
 By default nothing waits for a batch to fill: a quiet server analyses each message at
 once, a busy one (messages arriving while the previous step ran) gathers more per step,
@@ -24,13 +29,23 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
+from typing import NamedTuple
 
-from lipstream.core.batch import analyse_many
+from lipstream.core.batch import analyse_many, track_many
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.protocol import Staged
+from lipstream.core.tracker import TrackOut
 
 #: Rows (10 ms analysis frames) per step: 10 ms of CPU or so.
 MAX_ROWS = 256
+
+
+class Analysed(NamedTuple):
+    """A staged message's features and, if it had a tracker record, its tracker outputs
+    (the record advanced over them): ``PublishProtocol.complete(staged, *analysed)``."""
+
+    features: FrameFeatures
+    tracked: TrackOut | None
 
 
 class AnalysisBatcher:
@@ -44,14 +59,14 @@ class AnalysisBatcher:
     ) -> None:
         #: how long the first message of a step waits for others (0: the same iteration)
         self.window_s = window_s
-        self._pending: list[tuple[Staged, asyncio.Future[FrameFeatures]]] = []
+        self._pending: list[tuple[Staged, asyncio.Future[Analysed]]] = []
         self._scheduled = False
         self._on_step = on_step
 
-    def analyse(self, staged: Staged) -> asyncio.Future[FrameFeatures]:
-        """The features of ``staged.windows``, from the next step."""
+    def analyse(self, staged: Staged) -> asyncio.Future[Analysed]:
+        """The features of ``staged.windows`` and their tracker outputs, from the next step."""
         loop = asyncio.get_running_loop()
-        fut: asyncio.Future[FrameFeatures] = loop.create_future()
+        fut: asyncio.Future[Analysed] = loop.create_future()
         self._pending.append((staged, fut))
         if not self._scheduled:
             self._scheduled = True
@@ -76,13 +91,15 @@ class AnalysisBatcher:
         live = [(s, f) for s, f in batch if not f.done()]  # a handler may have been cancelled
         try:
             feats = analyse_many([(s.key, s.windows) for s, _ in live])
+            states = [s.track_state for s, _ in live]
+            tracked = track_many(list(zip(states, feats, strict=True)))
         except Exception as exc:  # our bug: fail these sessions, not the server
             for _, f in live:
                 if not f.done():
                     f.set_exception(exc)
             return
-        for (_, f), ft in zip(live, feats, strict=True):
+        for (_, f), ft, tr in zip(live, feats, tracked, strict=True):
             if not f.done():
-                f.set_result(ft)
+                f.set_result(Analysed(ft, tr))
         if self._on_step is not None:
             self._on_step(len(live), rows)

@@ -21,6 +21,7 @@ from lipstream.core.protocol.messages import Start
 if TYPE_CHECKING:
     # formants imports the kernels (numba): for annotations only.
     from lipstream.core.formants import AnalysisKey, FrameFeatures
+    from lipstream.core.tracker import TrackOut
 
 
 class SessionLike(Protocol):
@@ -48,7 +49,11 @@ class BatchableSession(SessionLike, Protocol):
 
     def analysis_key(self) -> AnalysisKey: ...
 
-    def features_in(self, features: FrameFeatures) -> list[Frame]: ...
+    def track_state(self) -> npt.NDArray[np.void] | None: ...
+
+    def features_in(
+        self, features: FrameFeatures, tracked: TrackOut | None = None
+    ) -> list[Frame]: ...
 
 
 SessionFactory: TypeAlias = Callable[[Start], SessionLike]
