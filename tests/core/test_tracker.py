@@ -374,8 +374,11 @@ def test_track_many_lends_each_session_its_record(
 def test_track_refuses_inconsistent_inputs(sessions: list[tuple[FrameFeatures, Params]]) -> None:
     f, p = sessions[0]
     states = np.concatenate([tracker.new_state(p), tracker.new_state(p)])
-    for counts in ([5, 4], [5], [-1, 11], [10, 1]):
-        with pytest.raises(ValueError, match="counts="):
-            tracker.track(states, f.rows(0, 10), np.array(counts, np.int64))
+    for counts in ([5, 4], [5], [-1, 11], [10, 1], [5, 5, 0]):
+        for fn in (tracker.track, tracker.track_numpy):
+            with pytest.raises(ValueError, match="counts"):
+                fn(states, f.rows(0, 10), np.array(counts, np.int64))
+    with pytest.raises(ValueError, match="counts"):  # one F0 short
+        tracker.track_loop(states, np.array([5, 5]), *[np.ones(10)] * 5, np.ones(9))
     with pytest.raises(ValueError, match="STATE"):
         tracker.track(np.zeros(2), f.rows(0, 10), np.array([5, 5], np.int64))

@@ -212,7 +212,15 @@ class TrackOut:
 
     def rows(self, start: int, stop: int) -> TrackOut:
         """Frames ``start:stop`` (views, no copy)."""
-        return TrackOut(*(getattr(self, n)[start:stop] for n in TrackOut.__slots__))
+        a, b = start, stop
+        return TrackOut(
+            self.height[a:b],
+            self.closure[a:b],
+            self.silence[a:b],
+            self.period[a:b],
+            self.level_db[a:b],
+            self.floor_db[a:b],
+        )
 
 
 def _check(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> None:
@@ -232,8 +240,8 @@ def track(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> T
     int64 (0: a session without new frames, left as it was).  Returns the outputs of
     every row of ``f``, in its order (session ``s``'s are rows ``counts[:s].sum()`` on).
     """
-    counts = np.asarray(counts, np.int64)
-    _check(states, f, counts)
+    if states.dtype != STATE:  # (the counts are checked in the loop, at no cost)
+        raise ValueError(f"track: states must be an array of STATE, not {states.dtype}")
     c = np.ascontiguousarray
     return TrackOut(
         *track_loop(
@@ -262,9 +270,25 @@ def track_loop(
 ) -> tuple[FloatArray, BoolArray, BoolArray, IntArray, FloatArray, FloatArray]:
     """:func:`track_numpy`'s steps, compiled: session by session, frame by frame, in the
     same floating-point operations (``math.log10`` and ``math.log`` are the C library's,
-    as numpy's are here: ``tests/core/test_tracker.py``).  Shapes are checked by
-    :func:`track` (numba does not check bounds)."""
+    as numpy's are here: ``tests/core/test_tracker.py``).  Call :func:`track`."""
     m = band_power.shape[0]
+    # numba does not check bounds: the shapes are checked here, once.
+    total = 0
+    for s in range(counts.shape[0]):
+        if counts[s] < 0:
+            total = -1
+            break
+        total += counts[s]
+    if (
+        counts.shape[0] != states.shape[0]
+        or total != m
+        or power.shape[0] != m
+        or low_ratio.shape[0] != m
+        or f1.shape[0] != m
+        or f2.shape[0] != m
+        or f0.shape[0] != m
+    ):
+        raise ValueError("track: counts inconsistent with the states or the frames")
     height = np.empty(m)
     closure = np.zeros(m, dtype=np.bool_)
     silence = np.zeros(m, dtype=np.bool_)
