@@ -1,0 +1,183 @@
+"""The tracker stage for many sessions a tick: one call for all of them against one call
+per session, compiled against numpy; µs per session-frame.
+
+    python -m bench.tracker_cost [--sessions 1 10 100 1000] [--frames 2 10]
+                                 [--seconds 5] [--repeats 5] [--base REV]
+
+Inputs: the features of 16 kHz natural corpus recordings (``bench.cost.long_audio``),
+each session reading them from its own offset, ``--seconds`` of 100 Hz frames each;
+every tick gives every session ``--frames`` new frames (2: 20 ms chunks, 10: 100 ms).
+Paths, interleaved (one run of each, then the next round), median over ``--repeats``:
+
+* ``per session, base``: the base revision's ``LipHeightTracker.push`` (its
+  ``kernels.track``, positional slots) once per session a tick, loaded from git;
+* ``per session``: today's ``LipHeightTracker.push`` once per session a tick (one record
+  each, what ``Session.push`` runs);
+* ``one call, compiled``: ``tracker.track`` once a tick on one array of all the records;
+* ``one call, track_many``: ``batch.track_many`` once a tick on the sessions' own
+  records (gathered and given back, the features concatenated: the server's tick);
+* ``one call, numpy``: ``tracker.track_numpy`` once a tick (the stage over arrays,
+  vectorised over sessions).
+
+Timer: ``time.perf_counter_ns`` around the tick calls only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from types import ModuleType
+
+import numpy as np
+
+from bench.cost import SR, code_state, long_audio
+from lipstream.core import formants, tracker, warm
+from lipstream.core.batch import track_many
+from lipstream.core.formants import FrameFeatures
+from lipstream.core.params import make_params
+from lipstream.core.pcm import Framer
+from training.corpus import REPO_ROOT
+
+
+def base_rev() -> str:
+    out = subprocess.run(
+        ["git", "-C", str(REPO_ROOT), "merge-base", "HEAD", "main"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return out.stdout.strip()
+
+
+def _git_module(rev: str, name: str, env: dict[str, object]) -> ModuleType:
+    """``lipstream/core/<name>.py`` at ``rev`` as a module of its own, its imports of the
+    names in ``env`` (``from lipstream.core import <name>``) taken from ``env``."""
+    src = subprocess.run(
+        ["git", "-C", str(REPO_ROOT), "show", f"{rev}:service/lipstream/core/{name}.py"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    for dep in env:
+        src = src.replace(f"from lipstream.core import {dep}\n", "")
+    mod = ModuleType(f"base_{name}")
+    mod.__dict__.update(env)
+    sys.modules[mod.__name__] = mod  # (dataclasses look their module up)
+    exec(compile(src, f"{rev[:8]}:{name}.py", "exec"), mod.__dict__)
+    return mod
+
+
+def base_tracker(rev: str) -> type:
+    """The base revision's ``LipHeightTracker`` with its own ``kernels.track``."""
+    kernels = _git_module(rev, "kernels", {})
+    return _git_module(rev, "lipheight", {"kernels": kernels}).LipHeightTracker  # type: ignore[no-any-return]
+
+
+def features(seconds: float) -> FrameFeatures:
+    x = long_audio(seconds).astype(np.float64) / 32768.0
+    p = make_params(sample_rate=SR)
+    fr = Framer(SR)
+    w = np.concatenate([fr.push(x), fr.flush()])
+    return formants.analyse(w, SR, p.lpc_cutoff_hz, p.lpc_order)
+
+
+def session_frames(f: FrameFeatures, n: int, frames: int) -> list[FrameFeatures]:
+    """``frames`` frames for each of ``n`` sessions, from offsets spread over ``f``."""
+    out = []
+    for s in range(n):
+        start = (s * 7919) % max(1, len(f) - frames)
+        out.append(f.rows(start, start + frames))
+    return out
+
+
+Run = Callable[[list[FrameFeatures], int], int]
+
+
+def per_session(cls: type) -> Run:
+    def run(parts: list[FrameFeatures], k: int) -> int:
+        p = make_params(sample_rate=SR)
+        trackers = [cls(p) for _ in parts]
+        ns = 0
+        for j in range(0, len(parts[0]), k):
+            ticks = [f.rows(j, j + k) for f in parts]
+            t = time.perf_counter_ns()
+            for tr, part in zip(trackers, ticks, strict=True):
+                tr.push(part)
+            ns += time.perf_counter_ns() - t
+        return ns
+
+    return run
+
+
+def one_call(fn: Callable[..., object]) -> Run:
+    def run(parts: list[FrameFeatures], k: int) -> int:
+        p = make_params(sample_rate=SR)
+        states = np.concatenate([tracker.new_state(p) for _ in parts])
+        counts = np.array([min(k, len(parts[0]))] * len(parts), np.int64)
+        ns = 0
+        for j in range(0, len(parts[0]), k):
+            stacked = FrameFeatures.concat([f.rows(j, j + k) for f in parts])
+            counts[:] = [min(k, len(parts[0]) - j)] * len(parts)
+            t = time.perf_counter_ns()
+            fn(states, stacked, counts)
+            ns += time.perf_counter_ns() - t
+        return ns
+
+    return run
+
+
+def via_track_many(parts: list[FrameFeatures], k: int) -> int:
+    p = make_params(sample_rate=SR)
+    records = [tracker.new_state(p) for _ in parts]
+    ns = 0
+    for j in range(0, len(parts[0]), k):
+        ticks = [f.rows(j, j + k) for f in parts]
+        t = time.perf_counter_ns()
+        track_many(list(zip(records, ticks, strict=True)))
+        ns += time.perf_counter_ns() - t
+    return ns
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sessions", type=int, nargs="+", default=[1, 10, 100, 1000])
+    ap.add_argument("--frames", type=int, nargs="+", default=[2, 10])
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--base", default=None, help="revision of the base (default: merge-base)")
+    a = ap.parse_args(argv)
+    warm.warm_up(("track",))
+    rev = a.base or base_rev()
+    paths: dict[str, Run] = {
+        "per session, base": per_session(base_tracker(rev)),
+        "per session": per_session(tracker.LipHeightTracker),
+        "one call, compiled": one_call(tracker.track),
+        "one call, track_many": via_track_many,
+        "one call, numpy": one_call(tracker.track_numpy),
+    }
+    f = features(max(60.0, a.seconds))
+    frames_each = round(a.seconds * 100)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"{code_state()} against base {rev[:8]}; {frames_each} frames a session; load {load}")
+    print("| sessions | frames a tick | " + " | ".join(paths) + " |")
+    print("|---|---|" + "---|" * len(paths))
+    for n in a.sessions:
+        parts = session_frames(f, n, frames_each)
+        for k in a.frames:
+            for run in paths.values():  # compile, first touches
+                run([p.rows(0, 2 * k) for p in parts], k)
+            times: dict[str, list[float]] = {name: [] for name in paths}
+            for _ in range(a.repeats):
+                for name, run in paths.items():
+                    times[name].append(run(parts, k) / 1000.0 / (n * frames_each))
+            row = " | ".join(f"{statistics.median(v):.3f}" for v in times.values())
+            print(f"| {n} | {k} | {row} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
