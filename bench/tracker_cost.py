@@ -117,7 +117,8 @@ def per_session(cls: type) -> Run:
 def one_call(fn: Callable[..., object]) -> Run:
     def run(parts: list[FrameFeatures], k: int) -> int:
         p = make_params(sample_rate=SR)
-        states = np.concatenate([tracker.new_state(p) for _ in parts])
+        states = np.empty(len(parts), tracker.STATE)  # (as batch.track_many makes it)
+        states[:] = tracker.new_state(p)[0]
         counts = np.array([min(k, len(parts[0]))] * len(parts), np.int64)
         ns = 0
         for j in range(0, len(parts[0]), k):

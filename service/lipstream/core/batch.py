@@ -77,19 +77,20 @@ def track_many(
             parts.append(f)
     if not members:
         return results
-    if len(records) == 1:  # the record itself
-        states, feats = records[0], parts[0]
-    else:  # (one record at a time: np.concatenate of records is 30 times slower)
-        states = np.empty(len(records), tracker.STATE)
-        for k, record in enumerate(records):
-            states[k] = record[0]
-        feats = FrameFeatures.concat(parts)
+    if len(records) == 1:  # the record itself, and its outputs whole
+        results[members[0]] = tracker.track(records[0], parts[0], np.array([len(parts[0])]))
+        return results
+    # Copied in one record at a time (np.concatenate of records costs 30 times as much,
+    # and makes a copy of the dtype: bench/RESULTS.md, "The tracker stage, batched across
+    # sessions"), and back after the call.
+    states = np.empty(len(records), tracker.STATE)
+    for k, record in enumerate(records):
+        states[k] = record[0]
     sizes = [len(f) for f in parts]
-    out = tracker.track(states, feats, np.array(sizes, np.int64))
+    out = tracker.track(states, FrameFeatures.concat(parts), np.array(sizes, np.int64))
     start = 0
     for k, (i, record, n) in enumerate(zip(members, records, sizes, strict=True)):
-        if states is not record:
-            record[0] = states[k]
+        record[0] = states[k]
         results[i] = out.rows(start, start + n)
         start += n
     return results

@@ -239,8 +239,12 @@ def track(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> T
     new frames stacked in session order (``counts.sum()`` rows); ``counts`` ``(n,)``
     int64 (0: a session without new frames, left as it was).  Returns the outputs of
     every row of ``f``, in its order (session ``s``'s are rows ``counts[:s].sum()`` on).
+
+    ``states`` is best made with :data:`STATE` itself (:func:`new_state`, ``np.empty(n,
+    STATE)``): ``np.concatenate`` of records makes an equal copy of the dtype, and numba
+    then works out the record type again at every call (about 3 µs).
     """
-    if states.dtype != STATE:  # (the counts are checked in the loop, at no cost)
+    if states.dtype is not STATE and states.dtype != STATE:  # (counts: checked in the loop)
         raise ValueError(f"track: states must be an array of STATE, not {states.dtype}")
     c = np.ascontiguousarray
     return TrackOut(
