@@ -87,7 +87,16 @@ def track_many(
     for k, record in enumerate(records):
         states[k] = record[0]
     sizes = [len(f) for f in parts]
-    out = tracker.track(states, FrameFeatures.concat(parts), np.array(sizes, np.int64))
+    # tracker.track on the stacked features, with only the columns it reads stacked
+    stacked = (
+        np.concatenate([f.band_power for f in parts]),
+        np.concatenate([f.power for f in parts]),
+        np.concatenate([f.low_ratio for f in parts]),
+        np.concatenate([f.f1 for f in parts]),
+        np.concatenate([f.f2 for f in parts]),
+        np.concatenate([f.f0 for f in parts]),
+    )
+    out = tracker.TrackOut(*tracker.track_loop(states, np.array(sizes, np.int64), *stacked))
     start = 0
     for k, (i, record, n) in enumerate(zip(members, records, sizes, strict=True)):
         record[0] = states[k]
