@@ -96,18 +96,18 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
     sessions = [Session(config(rate, settings)) for _, rate, settings, _ in streams]
     assert sessions[-1].track_state() is None and sessions[0].track_state() is not None
     calls: list[np.ndarray] = []
-    track = tracker.track
+    track_loop = tracker.track_loop  # (what tracker.track runs, and batch.track_many)
 
-    def counted(states: np.ndarray, f: object, counts: np.ndarray) -> tracker.TrackOut:
+    def counted(states: np.ndarray, counts: np.ndarray, *frames: np.ndarray) -> object:
         calls.append(counts.copy())
-        return track(states, f, counts)  # type: ignore[arg-type]
+        return track_loop(states, counts, *frames)
 
     batched: list[list[Frame]] = [[] for _ in streams]
     offsets = [0] * len(streams)
     tick = 0
     rng = np.random.default_rng(2)
     try:
-        tracker.track = counted  # type: ignore[assignment]
+        tracker.track_loop = counted
         while any(o < len(d) for o, (d, *_) in zip(offsets, streams, strict=True)):
             items = []
             for k, (data, _, _, step) in enumerate(streams):
@@ -123,7 +123,7 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
                 batched[sessions.index(s)] += res
             tick += 1
     finally:
-        tracker.track = track  # type: ignore[assignment]
+        tracker.track_loop = track_loop
     for k, s in enumerate(sessions):
         batched[k] += s.flush()
     assert batched == alone
