@@ -274,7 +274,9 @@ def track_loop(
 ) -> tuple[FloatArray, BoolArray, BoolArray, IntArray, FloatArray, FloatArray]:
     """:func:`track_numpy`'s steps, compiled: session by session, frame by frame, in the
     same floating-point operations (``math.log10`` and ``math.log`` are the C library's,
-    as numpy's are here: ``tests/core/test_tracker.py``).  Call :func:`track`."""
+    as numpy's are here: ``tests/core/test_tracker.py``).  :func:`track` calls it with the
+    six feature columns it reads, contiguous, and ``batch.track_many`` with them stacked
+    for many sessions; ``counts`` int64, ``states`` made with STATE itself."""
     m = band_power.shape[0]
     # numba does not check bounds: the shapes are checked here, once.
     total = 0
