@@ -464,7 +464,9 @@ def track_numpy(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray
         at_floor = ~fixed & quiet
         st["low_run"] = np.where(is_low, st["low_run"] + 1, 0)
         voiceless = is_low & (at_floor | (st["low_run"] >= st["voiceless_run"]))
-        per = np.where(voiceless, Period.VOICELESS, np.where(is_low, Period.CONSONANT, 0))
+        per = np.where(
+            voiceless, Period.VOICELESS, np.where(is_low, Period.CONSONANT, Period.VOWEL)
+        )
         out.period[r] = per
         out.silence[r] = at_floor
         # 4. D4, against the recent vowel peak
