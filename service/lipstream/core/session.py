@@ -109,7 +109,7 @@ class Session:
         p = self.params = config.params
         self.state = State.READY
         self.framer = Framer(p.sample_rate)
-        self.tracker = tracker.LipHeightTracker(p)
+        self.tracker = lipheight.LipHeightTracker(p)
         self.elt = lipheight.EltStage(p)
         self.offline = p.filter in ("offline", "reference", "eq2")
         #: Outputs computed here beyond key and lip height (viseme and the sets).
