@@ -46,7 +46,7 @@ Two forms: :class:`LabialStage`, the functions above in plain Python, is the
 specification (and what ``bench.closures`` trains on); :class:`CompiledLabialStage`, which
 the key filter runs, is the same loop compiled (``kernels.labial_push``: the same
 operations in the same order, about 2 µs a frame against 30; its state one record,
-:data:`STATE`, of fixed size).  ``tests/core/test_labial.py`` checks that they give the
+:data:`STATE`, of fixed size, and one more per sub-frame phase).  ``tests/core/test_labial.py`` checks that they give the
 same bits, frame for frame, for any chunking.
 """
 
@@ -466,7 +466,8 @@ class CompiledLabialStage:
     One call a push: :meth:`push` is ``LabialStage.push`` then
     ``LabialStage.probabilities`` up to the last frame pushed.  The key filter runs the
     same kernel on :attr:`state` inside its own call (``kernels.level_keys_labial``: one
-    compiled call a push for D10 and D11).
+    compiled call a push for D10 and D11), on record 0 for the frames and on record ``d``
+    for sub-frame phase ``d`` (``subframes`` of them; :meth:`push` reads record 0 only).
     """
 
     def __init__(
