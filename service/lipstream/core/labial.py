@@ -46,8 +46,9 @@ Two forms: :class:`LabialStage`, the functions above in plain Python, is the
 specification (and what ``bench.closures`` trains on); :class:`CompiledLabialStage`, which
 the key filter runs, is the same loop compiled (``kernels.labial_push``: the same
 operations in the same order, about 2 µs a frame against 30; its state one record,
-:data:`STATE`, of fixed size, and one more per sub-frame phase).  ``tests/core/test_labial.py`` checks that they give the
-same bits, frame for frame, for any chunking.
+:data:`STATE`, of fixed size, and one more per sub-frame phase).
+``tests/core/test_labial.py`` checks that they give the same bits, frame for frame, for
+any chunking.
 """
 
 from __future__ import annotations
