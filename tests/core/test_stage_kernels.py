@@ -574,34 +574,39 @@ def test_level_keys_one_frame_at_a_time(natural_speech: tuple[np.ndarray, int]) 
 
 
 def test_level_keys_checks_its_inputs() -> None:
-    fields, st, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(4), np.zeros(kernels.LEVEL_CONSTS)
+    fields, c = np.zeros((3, kernels.ELT_FIELDS)), np.zeros(kernels.LEVEL_CONSTS)
     lab = np.full(3, np.nan)
     st = np.zeros(kernels.LEVEL_STATE)
-    sub, sub_p = np.zeros((3, 2, kernels.ELT_FIELDS)), np.full((3, 2), np.nan)
-    kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub, sub_p)  # consistent
+    sub, sub_p = np.zeros((3, 2, kernels.ELT_FIELDS)), np.full((2, 3), np.nan)
+
+    def keys(*args: Any, sub: Any = sub, sub_p: Any = sub_p, at: int = 0) -> None:
+        kernels.level_keys(*args, sub, sub_p, at)
+
+    keys(fields, 0, 0, 0, 1, False, st, c, lab)  # consistent
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields[:, :12], 0, 0, 0, 1, False, st, c, lab, sub, sub_p)
+        keys(fields[:, :12], 0, 0, 0, 1, False, st, c, lab)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernels.level_keys(fields, 0, 0, 0, 1, False, st[:4], c, lab, sub, sub_p)
+        keys(fields, 0, 0, 0, 1, False, st[:4], c, lab)
     with pytest.raises(ValueError, match="inconsistent"):  # frame 3 not held
-        kernels.level_keys(fields, 5, 5, 5, 1, False, st, c, lab, sub, sub_p)
+        keys(fields, 5, 5, 5, 1, False, st, c, lab)
     with pytest.raises(ValueError, match="inconsistent"):  # deciding beyond arrivals
-        kernels.level_keys(fields, 0, 1, 2, 1, False, st, c, lab, sub, sub_p)
+        keys(fields, 0, 1, 2, 1, False, st, c, lab)
     with pytest.raises(ValueError, match="inconsistent"):  # a probability short
-        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab[:2], sub, sub_p)
+        keys(fields, 0, 0, 0, 1, False, st, c, lab[:2])
     with pytest.raises(ValueError, match="inconsistent"):  # a sub-frame short
-        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub[:2], sub_p)
+        keys(fields, 0, 0, 0, 1, False, st, c, lab, sub=sub[:2])
     with pytest.raises(ValueError, match="inconsistent"):  # phases that disagree
-        kernels.level_keys(fields, 0, 0, 0, 1, False, st, c, lab, sub, sub_p[:, :1])
+        keys(fields, 0, 0, 0, 1, False, st, c, lab, sub_p=sub_p[:1])
+    with pytest.raises(ValueError, match="inconsistent"):  # probabilities past their buffer
+        keys(fields, 0, 0, 0, 1, False, st, c, lab, at=1)
     with pytest.raises(ValueError, match="inconsistent"):  # more phases than state slots
-        many = np.zeros((3, kernels.MAX_SUBFRAMES + 1, kernels.ELT_FIELDS))
-        kernels.level_keys(
-            fields, 0, 0, 0, 1, False, st, c, lab, many, np.zeros((3, kernels.MAX_SUBFRAMES + 1))
-        )
+        many = kernels.MAX_SUBFRAMES + 1
+        keys(
+            fields, 0, 0, 0, 1, False, st, c, lab,
+            sub=np.zeros((3, many, kernels.ELT_FIELDS)), sub_p=np.zeros((many, 3)),
+        )  # fmt: skip
     with pytest.raises(ValueError, match="inconsistent"):  # LOOKAHEAD_OFFLINE is -1 only
-        kernels.level_keys(
-            fields, 0, 0, 0, kernels.LOOKAHEAD_OFFLINE - 1, False, st, c, lab, sub, sub_p
-        )
+        keys(fields, 0, 0, 0, kernels.LOOKAHEAD_OFFLINE - 1, False, st, c, lab)
 
 
 def test_elt_stage_state_is_bounded(natural_speech: tuple[np.ndarray, int]) -> None:

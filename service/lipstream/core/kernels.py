@@ -1074,6 +1074,7 @@ def level_keys(
     labial: FloatArray,
     sub: FloatArray,
     sub_p: FloatArray,
+    sub_at: int,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """``streaming.LimitedFilter``'s ``keys="levels"`` rule (D10, with D11) over one push.
 
@@ -1084,9 +1085,10 @@ def level_keys(
     every frame ``t`` with ``t + lookahead`` arrived is decided (:data:`LOOKAHEAD_OFFLINE`:
     none until ``final``, which decides the rest).  ``state`` (LEVEL_STATE,) is updated in place.
     ``labial`` (h,): each frame's probability of closed lips (``labial.CompiledLabialStage``; NaN:
-    none), known for every frame decided.  ``sub`` (h, P, ELT_FIELDS) and ``sub_p`` (h, P):
-    the frames' sub-frames (``elt_push``) and their probabilities, each phase a run rule
-    of its own (P = 0: none).
+    none), known for every frame decided.  ``sub`` (h, P, ELT_FIELDS): the frames'
+    sub-frames (``elt_push``), each phase a run rule of its own (P = 0: none); ``sub_p``
+    (P, rows): their probabilities, frame ``k`` in column ``sub_at + k - first`` (one row a
+    phase, so that each is a contiguous buffer for ``labial_push``).
     Returns the key image (0, 1, 2) and the lip height (0..1) of each frame decided,
     from ``next_t`` on.
     """
@@ -1099,8 +1101,9 @@ def level_keys(
         or labial.shape[0] != h
         or sub.shape[0] != h
         or sub.shape[2] < ELT_FIELDS
-        or sub_p.shape[0] != h
-        or sub_p.shape[1] != phases
+        or sub_p.shape[0] != phases
+        or sub_at < 0
+        or sub_at + h > sub_p.shape[1]
         or phases > MAX_SUBFRAMES
         or state.shape[0] < LEVEL_STATE
         or consts.shape[0] < LEVEL_CONSTS
@@ -1185,7 +1188,7 @@ def level_keys(
             for d in range(phases):
                 slot = LS_LABIAL_SUB + d
                 sf = sub[t - first, d]
-                if not sub_p[t - first, d] >= consts[LC_LABIAL_ON]:
+                if not sub_p[d, sub_at + t - first] >= consts[LC_LABIAL_ON]:
                     state[slot] = 0.0
                 elif (
                     state[slot] == 0.0
@@ -1556,28 +1559,40 @@ def level_keys_labial(
     labial_model: npt.NDArray[np.void],
     sub: FloatArray,
     sub_p: FloatArray,
+    sub_at: int,
+    sub_new: FloatArray,
     sub_bands: FloatArray,
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """:func:`level_keys` with D11's stage first, in one call: :func:`labial_push` of the
     frames arriving (``n_before ..``: their rows of ``fields`` and their ``bands``) with
     ``labial_state[0]`` and ``labial_model``, which writes the probabilities into
     ``labial`` (frame ``k`` at ``k - first``), the same for each sub-frame phase ``d``
-    (``sub``, ``sub_bands`` (n arriving, P, B), ``labial_state[d]``, into ``sub_p``), then
-    the level rule reading them."""
-    if labial_state.shape[0] < sub.shape[1] + 1 or sub_bands.shape[1] != sub.shape[1]:
-        raise ValueError("level_keys_labial: a sub-frame phase without its state or bands")
+    (``sub_new`` (P, n arriving, ELT_FIELDS) and ``sub_bands`` (P, n, B): the arriving
+    frames' sub-frames, ``labial_state[d]``, into row ``d`` of ``sub_p``), then the level
+    rule reading them.  (Each phase's call takes arrays of the layouts the frames' call
+    takes, so ``labial_push`` compiles once.)"""
+    phases = sub.shape[1]
     new = n_before - first
+    if (
+        labial_state.shape[0] < phases + 1
+        or sub_new.shape[0] != phases
+        or sub_bands.shape[0] != phases
+        or sub_p.shape[0] != phases
+        or sub_new.shape[1] != fields.shape[0] - new
+    ):
+        raise ValueError("level_keys_labial: a sub-frame phase without its state or rows")
     labial_push(fields[new:], bands, final, labial_state[0:1], labial_model, labial, first)
-    for d in range(sub.shape[1]):
+    for d in range(phases):
         labial_push(
-            sub[new:, d],
-            sub_bands[:, d],
+            sub_new[d][0:],
+            sub_bands[d],
             final,
             labial_state[d + 1 : d + 2],
             labial_model,
-            sub_p[:, d],
-            first,
+            sub_p[d],
+            first - sub_at,
         )
     return level_keys(
-        fields, first, n_before, next_t, lookahead, final, state, consts, labial, sub, sub_p
-    )
+        fields, first, n_before, next_t, lookahead, final, state, consts, labial, sub, sub_p,
+        sub_at,
+    )  # fmt: skip

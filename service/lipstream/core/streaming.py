@@ -139,7 +139,8 @@ class LimitedFilter:
         #: held, and their probabilities, beside _lv_buf and _lv_pbuf
         self.subframes = subframes(p)
         self._lv_sub: FloatArray = np.full((LEVEL_ROWS, self.subframes, kernels.ELT_FIELDS), np.nan)
-        self._lv_subp: FloatArray = np.full((LEVEL_ROWS, self.subframes), np.nan)
+        # (one row a phase: each phase's probabilities one contiguous buffer)
+        self._lv_subp: FloatArray = np.full((self.subframes, LEVEL_ROWS), np.nan)
         c = np.zeros(kernels.LEVEL_CONSTS)
         c[kernels.LC_OPEN_LEVEL] = p.open_level
         c[kernels.LC_ABS_FLOOR_DB] = self._floor_db
@@ -429,7 +430,8 @@ class LimitedFilter:
             self._lv_consts,
             self._lv_pbuf[held],  # (D11's probabilities, beside the fields; NaN: not known)
             self._lv_sub[held],
-            self._lv_subp[held],
+            self._lv_subp,
+            self._lv_at,
         )
         if self._labial is None:
             keys, lips = kernels.level_keys(*args)
@@ -441,18 +443,22 @@ class LimitedFilter:
             elif bands is None or len(bands) != len(frames):
                 bands = np.array([f.bands for f in frames], np.float64)
             model = self._labial.model.record
-            # (sub-frames not given: no bands, so no probability)
-            sb = (
-                np.ascontiguousarray(sub_bands, np.float64).reshape(nf, ns, -1)
-                if given and sub_bands is not None and len(sub_bands) == nf
-                else np.zeros((nf, ns, 0))
-            )
+            # the arriving frames' sub-frames, phase by phase (not given: no bands, so no
+            # probability)
+            if given and sub_bands is not None and len(sub_bands) == nf:
+                assert sub_fields is not None
+                sf = np.ascontiguousarray(sub_fields.transpose(1, 0, 2))
+                sb = np.ascontiguousarray(np.asarray(sub_bands, np.float64).transpose(1, 0, 2))
+            else:
+                sf = np.full((ns, nf, kernels.ELT_FIELDS), np.nan)
+                sb = np.zeros((ns, nf, 0))
             keys, lips = kernels.level_keys_labial(
                 *args[:9],
                 np.ascontiguousarray(bands, np.float64),
                 self._labial.state,
                 model,
                 *args[9:],
+                sf,
                 sb,
             )
         t0 = self.next_t
@@ -484,16 +490,19 @@ class LimitedFilter:
             size = max(LEVEL_ROWS, held + n, 2 * cap if held + n > cap else 0)
             buf, pbuf = np.empty((size, kernels.ELT_FIELDS)), np.full(size, np.nan)
             sbuf = np.full((size, ns, kernels.ELT_FIELDS), np.nan)
-            spbuf = np.full((size, ns), np.nan)
+            spbuf = np.full((ns, size), np.nan)
             buf[:held], pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
-            sbuf[:held], spbuf[:held] = self._lv_sub[rows], self._lv_subp[rows]
+            sbuf[:held], spbuf[:, :held] = self._lv_sub[rows], self._lv_subp[:, rows]
             self._lv_buf, self._lv_pbuf, self._lv_at = buf, pbuf, 0
             self._lv_sub, self._lv_subp = sbuf, spbuf
         elif self._lv_at + held + n > cap:  # to the front (numpy copies overlaps right)
             self._lv_buf[:held], self._lv_pbuf[:held] = self._lv_buf[rows], self._lv_pbuf[rows]
-            self._lv_sub[:held], self._lv_subp[:held] = self._lv_sub[rows], self._lv_subp[rows]
+            self._lv_sub[:held], self._lv_subp[:, :held] = (
+                self._lv_sub[rows],
+                self._lv_subp[:, rows],
+            )
             self._lv_pbuf[held:] = np.nan
-            self._lv_subp[held:] = np.nan
+            self._lv_subp[:, held:] = np.nan
             self._lv_at = 0
         at = self._lv_at + held
         self._lv_buf[at : at + n] = fields  # (their probabilities: NaN, rows never written)

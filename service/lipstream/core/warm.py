@@ -100,7 +100,7 @@ def _warm_level_keys() -> None:
     fields = np.zeros((1, ELT_FIELDS))
     level_keys(
         fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), np.zeros(1),
-        np.zeros((1, 0, ELT_FIELDS)), np.zeros((1, 0)),
+        np.zeros((1, 0, ELT_FIELDS)), np.zeros((0, 1)), 0,
     )  # fmt: skip
 
 
@@ -117,7 +117,8 @@ def _warm_labial_push() -> None:
     level_keys_labial(
         fields, 0, 0, 0, 1, True, np.zeros(LEVEL_STATE), np.zeros(LEVEL_CONSTS), p,
         np.zeros((1, formants.N_BANDS)), stage.state, stage.model.record,
-        np.zeros((1, ns, ELT_FIELDS)), np.zeros((1, ns)), np.zeros((1, ns, formants.N_BANDS)),
+        np.zeros((1, ns, ELT_FIELDS)), np.zeros((ns, 1)), 0, np.zeros((ns, 1, ELT_FIELDS)),
+        np.zeros((ns, 1, formants.N_BANDS)),
     )  # fmt: skip
 
 
