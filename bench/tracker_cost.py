@@ -14,8 +14,10 @@ Paths, interleaved (one run of each, then the next round), median over ``--repea
 * ``per session``: today's ``LipHeightTracker.push`` once per session a tick (one record
   each, what ``Session.push`` runs);
 * ``one call, compiled``: ``tracker.track`` once a tick on one array of all the records;
-* ``one call, track_many``: ``batch.track_many`` once a tick on the sessions' own
-  records (gathered and given back, the features concatenated: the server's tick);
+* ``one call, track_many``: the server's tick, ``batch.track_many`` once a tick on the
+  sessions' trackers, their records in one ``tracker.Table`` kept across ticks, the
+  features stacked as the analysis makes them (a ``batch.Stack``, made outside the
+  timer: the analysis's), and each session's outputs split off (``TrackOut.rows``);
 * ``one call, numpy``: ``tracker.track_numpy`` once a tick (the stage over arrays,
   vectorised over sessions).
 
@@ -37,7 +39,7 @@ import numpy as np
 
 from bench.cost import SR, code_state, long_audio
 from lipstream.core import formants, tracker, warm
-from lipstream.core.batch import track_many
+from lipstream.core.batch import Stack, track_many
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.params import make_params
 from lipstream.core.pcm import Framer
@@ -134,12 +136,19 @@ def one_call(fn: Callable[..., object]) -> Run:
 
 def via_track_many(parts: list[FrameFeatures], k: int) -> int:
     p = make_params(sample_rate=SR)
-    records = [tracker.new_state(p) for _ in parts]
+    table = tracker.Table()
+    trackers = [tracker.LipHeightTracker(p, table) for _ in parts]
     ns = 0
     for j in range(0, len(parts[0]), k):
         ticks = [f.rows(j, j + k) for f in parts]
+        counts = [len(f) for f in ticks]
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int).tolist()
+        stack = Stack(FrameFeatures.concat(ticks), starts, counts)  # (as analysed)
         t = time.perf_counter_ns()
-        track_many(list(zip(records, ticks, strict=True)))
+        out = track_many(table, trackers, stack)
+        assert out is not None
+        for a, n in zip(starts, counts, strict=True):
+            out.rows(a, a + n)
         ns += time.perf_counter_ns() - t
     return ns
 

@@ -94,13 +94,15 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
             frames += s.push(data[i : i + step])
         alone.append(frames + s.flush())
     sessions = [Session(config(rate, settings)) for _, rate, settings, _ in streams]
-    assert sessions[-1].track_state() is None and sessions[0].track_state() is not None
+    assert sessions[-1].batch_tracker() is None and sessions[0].batch_tracker() is not None
     calls: list[np.ndarray] = []
     track_loop = tracker.track_loop  # (what tracker.track runs, and batch.track_many)
+    table = tracker.Table()
 
-    def counted(states: np.ndarray, counts: np.ndarray, *frames: np.ndarray) -> object:
-        calls.append(counts.copy())
-        return track_loop(states, counts, *frames)
+    def counted(records: np.ndarray, slots: np.ndarray, *rest: np.ndarray) -> object:
+        assert records is table.records
+        calls.append(rest[1].copy())  # the counts
+        return track_loop(records, slots, *rest)
 
     batched: list[list[Frame]] = [[] for _ in streams]
     offsets = [0] * len(streams)
@@ -118,7 +120,7 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
                     continue
                 items.append((sessions[k], data[offsets[k] : offsets[k] + step]))
                 offsets[k] += step
-            for (s, _), res in zip(items, batch.push_many(items), strict=True):
+            for (s, _), res in zip(items, batch.push_many(items, table), strict=True):
                 assert not isinstance(res, Exception)
                 batched[sessions.index(s)] += res
             tick += 1
@@ -131,3 +133,4 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
     assert len(calls) == tick  # one tracker call a tick, for every session that tracks
     assert max(len(c) for c in calls) == len(streams) - 1
     assert sum((c == 0).sum() for c in calls) > 10  # sessions without new frames took part
+    assert len(table) == 0  # every session's slot freed by its flush

@@ -347,28 +347,91 @@ def test_one_call_for_many_sessions_equals_each_alone(
     assert sum(len(f) for f, _ in sessions) > 2000
 
 
-def test_track_many_lends_each_session_its_record(
+def test_track_many_advances_each_session_in_the_table(
     sessions: list[tuple[FrameFeatures, Params]],
 ) -> None:
-    """``batch.track_many`` advances the sessions' own records in one call: a record may
-    have no new frames, and a session without a record (None) gets None."""
-    from lipstream.core.batch import track_many
+    """``batch.track_many`` advances the sessions' records in one table in one call, on
+    the features stacked as the analysis made them: a session may have no new frames, a
+    session without a tracker (None) gets no rows, and a tracker whose record is in a
+    table of its own moves into the batch's table on its first tick, once."""
+    from lipstream.core.batch import Stack, track_many
 
-    trackers = [LipHeightTracker(p) for _, p in sessions]
+    table = tracker.Table()
+    trackers = [LipHeightTracker(p, table if k % 2 else None) for k, (_, p) in enumerate(sessions)]
     alone = [LipHeightTracker(p) for _, p in sessions]
     for lo, hi in ((0, 7), (7, 7), (7, 60), (60, 61), (61, 10**6)):
-        items: list[tuple[np.ndarray | None, FrameFeatures]] = []
-        for k, (f, _) in enumerate(sessions):
-            part = f.rows(lo, hi) if k % 3 else f.rows(lo, lo)  # every third: nothing new
-            items.append((trackers[k].state, part))
-        items.append((None, sessions[0][0].rows(lo, hi)))
-        outs = track_many(items)
-        assert outs[-1] is None
-        for k, ((_, part), out) in enumerate(zip(items[:-1], outs[:-1], strict=True)):
-            assert out is not None
-            _assert_same(out, alone[k].push(part), True, f"session {k}, frames {lo}..{hi}")
+        parts = [f.rows(lo, hi) if k % 3 else f.rows(lo, lo) for k, (f, _) in enumerate(sessions)]
+        parts.append(sessions[0][0].rows(lo, hi))  # a session that tracks nothing
+        # stacked in another order than the sessions': the rows of each are its offsets
+        order = list(range(len(parts)))[::-1]
+        starts, counts, base = [0] * len(parts), [len(f) for f in parts], 0
+        for k in order:
+            starts[k], base = base, base + counts[k]
+        stack = Stack(FrameFeatures.concat([parts[k] for k in order]), starts, counts)
+        out = track_many(table, [*trackers, None], stack)
+        assert out is not None and len(out) == len(stack.features)
+        assert all(t.table is table for t in trackers)
+        for k, part in enumerate(parts[:-1]):
+            got = out.rows(starts[k], starts[k] + counts[k])
+            _assert_same(got, alone[k].push(part), True, f"session {k}, frames {lo}..{hi}")
+    assert len(table) == len(trackers) and len({t.slot for t in trackers}) == len(trackers)
     for t, a in zip(trackers, alone, strict=True):
+        assert t.state.tobytes() == a.state.tobytes() and t.gender == a.gender
+    assert track_many(table, [None], Stack(sessions[0][0].rows(0, 3), [0], [3])) is None
+
+
+def test_table_reuses_freed_slots_and_grows_under_live_sessions(
+    sessions: list[tuple[FrameFeatures, Params]],
+) -> None:
+    """Slots come back when their sessions close (or are dropped) and are handed out
+    again with a fresh record; a full table grows without disturbing the sessions in it
+    (they hold slots, not views); a closed session's slot is never touched by later
+    ticks until it is handed out again, and its tracker refuses to push."""
+    import gc
+
+    from lipstream.core.batch import Stack, track_many
+
+    f, p = sessions[0]
+    table = tracker.Table(2)
+    live = [LipHeightTracker(p, table), LipHeightTracker(p, table)]
+    alone = [LipHeightTracker(p), LipHeightTracker(p)]
+    for t, a in zip(live, alone, strict=True):
+        t.push(f.rows(0, 40))
+        a.push(f.rows(0, 40))
+    first = table.records
+    grow = [LipHeightTracker(q, table) for _, q in sessions]  # 2 → 16 slots, copied
+    assert table.records is not first and table.records.shape[0] >= len(live) + len(grow)
+    for t, a in zip(live, alone, strict=True):
         assert t.state.tobytes() == a.state.tobytes()
+    closed = grow.pop(0)
+    slot = closed.slot
+    closed.close()
+    closed.close()  # once
+    assert closed.closed and closed.slot == -1 and len(table) == len(live) + len(grow)
+    with pytest.raises(ValueError, match="slots"):
+        closed.push(f.rows(40, 50))
+    before = table.records[slot].tobytes()
+    everyone = live + grow
+    assert len(f) >= 120
+    for tick, lo in enumerate(range(40, len(f) - 20, 20)):
+        n = [20 if (k + tick) % 3 else 0 for k in range(len(everyone))]  # some idle
+        stack = Stack(FrameFeatures.concat([f.rows(lo, lo + m) for m in n]), [0] * len(n), n)
+        stack.starts[:] = np.concatenate([[0], np.cumsum(n)[:-1]]).tolist()
+        track_many(table, everyone, stack)
+        for k, (t, a) in enumerate(zip(live, alone, strict=True)):
+            if n[k]:
+                a.push(f.rows(lo, lo + 20))
+            assert t.state.tobytes() == a.state.tobytes()
+        assert table.records[slot].tobytes() == before
+    again = LipHeightTracker(p, table)
+    assert again.slot == slot  # reused, with a fresh record
+    assert again.state.tobytes() == tracker.new_state(p).tobytes()
+    dropped = grow.pop().slot
+    everyone.pop()
+    gc.collect()  # a tracker dropped without close() frees its slot too
+    assert LipHeightTracker(p, table).slot == dropped
+    with pytest.raises(ValueError, match="not in use"):
+        table.free(slot + 10**6)
 
 
 def test_track_refuses_inconsistent_inputs(sessions: list[tuple[FrameFeatures, Params]]) -> None:
@@ -378,7 +441,14 @@ def test_track_refuses_inconsistent_inputs(sessions: list[tuple[FrameFeatures, P
         for fn in (tracker.track, tracker.track_numpy):
             with pytest.raises(ValueError, match="counts"):
                 fn(states, f.rows(0, 10), np.array(counts, np.int64))
+    i = np.arange(2, dtype=np.int64)
     with pytest.raises(ValueError, match="counts"):  # one F0 short
-        tracker.track_loop(states, np.array([5, 5]), *[np.ones(10)] * 5, np.ones(9))
+        tracker.track_loop(states, i, i * 5, i * 0 + 5, *[np.ones(10)] * 5, np.ones(9))
+    for slots, starts, counts in (([0, 2], [0, 5], [5, 5]), ([0, 1], [0, 6], [5, 5])):
+        with pytest.raises(ValueError, match="slots"):  # no such slot; past the frames
+            tracker.track_loop(
+                states, *(np.array(v, np.int64) for v in (slots, starts, counts)),
+                *[np.ones(10)] * 6,
+            )  # fmt: skip
     with pytest.raises(ValueError, match="STATE"):
         tracker.track(np.zeros(2), f.rows(0, 10), np.array([5, 5], np.int64))

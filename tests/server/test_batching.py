@@ -76,16 +76,21 @@ async def test_requests_of_one_iteration_share_one_step() -> None:
         staged.append(s)
     feats = await asyncio.gather(*(batcher.analyse(s) for s in staged))
     assert steps == [(5, sum(s.windows.shape[0] for s in staged))]
-    # the step tracked them too, each session's record advanced in place over its frames
-    assert all(s.track_state is not None for s in staged)
+    # the step tracked them too, each session's record advanced in place over its frames,
+    # in the batcher's table (moved there from the session's own on its first step)
     assert all(a.tracked is not None and len(a.tracked) == len(a.features) for a in feats)
     for s, a in zip(staged, feats, strict=True):
-        assert s.track_state is not None and s.track_state[0]["n_hist"] == len(a.features)
+        assert s.tracker is not None and s.tracker.table is batcher.table
+        assert s.tracker.state[0]["n_hist"] == len(a.features)
+    assert len(batcher.table) == 5
     alone = PublishProtocol("a", Limits())
     alone.receive(_start())
     ref = [m for m in alone.receive(x) if isinstance(m, Mouth)]
     got = [m for m in protos[3].complete(staged[3], *feats[3]) if isinstance(m, Mouth)]
     assert [m.fields for m in got] == [m.fields for m in ref] and len(ref) > 5
+    for p in protos:
+        p.finish()  # flushed: the slots are free again
+    assert len(batcher.table) == 0
 
 
 async def test_a_big_step_is_split_so_sockets_are_served() -> None:

@@ -4,18 +4,21 @@
 sessions that share an analysis plan (rate, window, cut-off, LPC order) can go through
 one call — one set of FFTs, one Levinson recursion, one batched eigenvalue solve —
 and each session gets exactly the features it would have computed alone (tested:
-``tests/core/test_batch.py``).  The tracker then advances every session's record in one
-``tracker.track`` call (:func:`track_many`; sessions are independent rows of it).  A
-server collects the chunks that arrived in one tick and calls :func:`push_many` once
-(or, with its own I/O between the halves, ``Session.frame_audio`` → :func:`analyse_many`
-→ :func:`track_many` → ``Session.features_in``, as the server does:
-``lipstream.server.batching``).
+``tests/core/test_batch.py``).  The features stay stacked as that call made them
+(:class:`Stack`), and the tracker advances every session's record in one
+``tracker.track_loop`` call on them (:func:`track_many`): the records live in one
+``tracker.Table`` kept across ticks, each session at its slot, so nothing is copied in
+or out, and each session's outputs are the rows of its features (sessions are
+independent rows of the call).  A server collects the chunks that arrived in one tick
+and calls :func:`push_many` once (or, with its own I/O between the halves,
+``Session.frame_audio`` → :func:`analyse_stacked` → :func:`track_many` →
+``Session.features_in``, as the server does: ``lipstream.server.batching``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import cast
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -29,101 +32,140 @@ from lipstream.core.session import Session
 Chunk = bytes | bytearray | memoryview | npt.NDArray[np.generic]
 
 
-def analyse_many(
-    items: Sequence[tuple[AnalysisKey, npt.NDArray[np.float64]]],
-) -> list[FrameFeatures]:
-    """The features of each ``(Session.analysis_key(), windows)`` pair, in order.
+@dataclass(frozen=True, slots=True)
+class Stack:
+    """The features of a tick's items, stacked as the analysis made them: item ``i``'s
+    are rows ``starts[i] : starts[i] + counts[i]`` of :attr:`features` (the items of one
+    analysis plan in order, the plans one after the other)."""
 
-    Windows with equal keys go through one :func:`formants.analyse` call; each pair gets
-    exactly the rows it would have got alone.
+    features: FrameFeatures
+    starts: list[int]
+    counts: list[int]
+
+    def rows(self, i: int) -> FrameFeatures:
+        """Item ``i``'s features (views)."""
+        a = self.starts[i]
+        return self.features.rows(a, a + self.counts[i])
+
+
+def analyse_stacked(items: Sequence[tuple[AnalysisKey, npt.NDArray[np.float64]]]) -> Stack:
+    """The features of every ``(Session.analysis_key(), windows)`` pair, stacked.
+
+    Windows with equal keys go through one :func:`formants.analyse` call; each pair's rows
+    are exactly those it would have got alone.  With more than one plan in the tick, the
+    plans' features are concatenated (one copy of each row; none with one plan).
     """
-    results: list[FrameFeatures | None] = [None] * len(items)
+    counts = [w.shape[0] for _, w in items]
+    starts = [0] * len(items)
     groups: dict[AnalysisKey, list[int]] = {}
     for i, (key, _) in enumerate(items):
         groups.setdefault(key, []).append(i)
+    parts: list[FrameFeatures] = []
+    base = 0
     for (rate, _win, cutoff, order), members in groups.items():
         stacked = (
             items[members[0]][1]
             if len(members) == 1
             else np.concatenate([items[i][1] for i in members])
         )
-        feats = formants.analyse(stacked, rate, cutoff, order)
-        start = 0
+        parts.append(formants.analyse(stacked, rate, cutoff, order))
         for i in members:
-            n = items[i][1].shape[0]
-            results[i] = feats.rows(start, start + n)
-            start += n
-    return cast(list[FrameFeatures], results)  # every index is in exactly one group
+            starts[i] = base
+            base += counts[i]
+    if len(parts) == 1:
+        features = parts[0]
+    elif parts:
+        features = FrameFeatures.concat(parts)
+    else:
+        features = formants.analyse(np.zeros((0, 2)), 16000, 5000.0, 12)  # (no items)
+    return Stack(features, starts, counts)
+
+
+def analyse_many(
+    items: Sequence[tuple[AnalysisKey, npt.NDArray[np.float64]]],
+) -> list[FrameFeatures]:
+    """The features of each ``(Session.analysis_key(), windows)`` pair, in order (views
+    of :func:`analyse_stacked`'s)."""
+    stack = analyse_stacked(items)
+    return [stack.rows(i) for i in range(len(items))]
 
 
 def track_many(
-    items: Sequence[tuple[npt.NDArray[np.void] | None, FrameFeatures]],
-) -> list[tracker.TrackOut | None]:
-    """Each ``(Session.track_state(), features)`` pair's tracker outputs, in order, from
-    one :func:`tracker.track` call; each record is advanced in place over its features.
+    table: tracker.Table,
+    trackers: Sequence[tracker.LipHeightTracker | None],
+    stack: Stack,
+) -> tracker.TrackOut | None:
+    """Advance each item's tracker over its rows of ``stack`` in one
+    :func:`tracker.track_loop` call on ``table``; returns the outputs of every row of
+    ``stack.features`` (item ``i``'s: ``out.rows(a, a + n)``, ``a, n = stack.starts[i],
+    stack.counts[i]``), or None when no item has a tracker.
 
-    A pair without a record (None) gets None (its session tracks nothing); one without
-    features takes part with a count of 0 and is left as it was.  A record should appear
-    at most once per call.
+    ``trackers[i]``: item ``i``'s (``Session.batch_tracker()``; None: it tracks nothing).
+    A tracker whose record is in another table (a session's own, before its first tick)
+    is moved into ``table`` first, once.  A tracker should appear at most once per call.
     """
-    results: list[tracker.TrackOut | None] = [None] * len(items)
-    members: list[int] = []
-    records: list[npt.NDArray[np.void]] = []
-    parts: list[FrameFeatures] = []
-    for i, (record, f) in enumerate(items):
-        if record is not None:
-            members.append(i)
-            records.append(record)
-            parts.append(f)
-    if not members:
-        return results
-    if len(records) == 1:  # the record itself, and its outputs whole
-        results[members[0]] = tracker.track(records[0], parts[0], np.array([len(parts[0])]))
-        return results
-    # Copied in one record at a time (np.concatenate of records costs 30 times as much,
-    # and makes a copy of the dtype: bench/RESULTS.md, "The tracker stage, batched across
-    # sessions"), and back after the call.
-    states = np.empty(len(records), tracker.STATE)
-    for k, record in enumerate(records):
-        states[k] = record[0]
-    sizes = [len(f) for f in parts]
-    # tracker.track on the stacked features, with only the columns it reads stacked
-    stacked = (
-        np.concatenate([f.band_power for f in parts]),
-        np.concatenate([f.power for f in parts]),
-        np.concatenate([f.low_ratio for f in parts]),
-        np.concatenate([f.f1 for f in parts]),
-        np.concatenate([f.f2 for f in parts]),
-        np.concatenate([f.f0 for f in parts]),
+    slots: list[int] = []
+    starts: list[int] = []
+    counts: list[int] = []
+    for tr, a, n in zip(trackers, stack.starts, stack.counts, strict=True):
+        if tr is None:
+            continue
+        if tr.table is not table:
+            tr.move_to(table)
+        slots.append(tr.slot)
+        starts.append(a)
+        counts.append(n)
+    if not slots:
+        return None
+    f = stack.features
+    c = np.ascontiguousarray
+    return tracker.TrackOut(
+        *tracker.track_loop(
+            table.records,
+            np.array(slots, np.int64),
+            np.array(starts, np.int64),
+            np.array(counts, np.int64),
+            c(f.band_power),
+            c(f.power),
+            c(f.low_ratio),
+            c(f.f1),
+            c(f.f2),
+            c(f.f0),
+        )
     )
-    out = tracker.TrackOut(*tracker.track_loop(states, np.array(sizes, np.int64), *stacked))
-    start = 0
-    for k, (i, record, n) in enumerate(zip(members, records, sizes, strict=True)):
-        record[0] = states[k]
-        results[i] = out.rows(start, start + n)
-        start += n
-    return results
 
 
-def push_many(items: Sequence[tuple[Session, Chunk]]) -> list[list[Frame] | LipstreamError]:
-    """``session.push(chunk)`` for every pair, with the analysis and the tracker batched.
+#: The table of :func:`push_many` calls that pass none (sessions free their slots when
+#: they are flushed or dropped).
+SHARED_TABLE = tracker.Table()
+
+
+def push_many(
+    items: Sequence[tuple[Session, Chunk]], table: tracker.Table | None = None
+) -> list[list[Frame] | LipstreamError]:
+    """``session.push(chunk)`` for every pair, with the analysis and the tracker batched
+    (the trackers' records in ``table``, kept across calls; None: :data:`SHARED_TABLE`).
 
     Returns, per pair and in order, the frames or the error that session's chunk
     raised (a bad chunk is refused whole and touches no other session).  A session
     should appear at most once per call.
     """
     results: list[list[Frame] | LipstreamError] = [[] for _ in items]
-    staged: list[tuple[int, tuple[AnalysisKey, npt.NDArray[np.float64]]]] = []
+    staged: list[int] = []
+    keyed: list[tuple[AnalysisKey, npt.NDArray[np.float64]]] = []
     for i, (session, chunk) in enumerate(items):
         try:
             windows = session.frame_audio(chunk)
         except LipstreamError as exc:
             results[i] = exc
             continue
-        staged.append((i, (session.analysis_key(), windows)))
-    feats = analyse_many([kw for _, kw in staged])
-    states = [items[i][0].track_state() for i, _ in staged]
-    tracked = track_many(list(zip(states, feats, strict=True)))
-    for (i, _), f, tr in zip(staged, feats, tracked, strict=True):
-        results[i] = items[i][0].features_in(f, tr)
+        staged.append(i)
+        keyed.append((session.analysis_key(), windows))
+    stack = analyse_stacked(keyed)
+    trackers = [items[i][0].batch_tracker() for i in staged]
+    out = track_many(SHARED_TABLE if table is None else table, trackers, stack)
+    for k, (i, tr) in enumerate(zip(staged, trackers, strict=True)):
+        a, n = stack.starts[k], stack.counts[k]
+        tracked = None if tr is None or out is None else out.rows(a, a + n)
+        results[i] = items[i][0].features_in(stack.features.rows(a, a + n), tracked)
     return results

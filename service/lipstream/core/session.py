@@ -14,9 +14,11 @@ the same audio split any way gives the same frames.  ``filter="offline"`` and
 ``"reference"`` hold everything until :meth:`Session.flush`.
 
 A server runs the first stages for many sessions at once (``lipstream.core.batch``):
-:meth:`Session.frame_audio`, then one analysis and one :func:`tracker.track` call for all
-the sessions of a tick (on the records :meth:`Session.track_state` lends it), then
-:meth:`Session.features_in` with each session's features and tracker outputs.
+:meth:`Session.frame_audio`, then one analysis and one ``tracker.track_loop`` call for
+all the sessions of a tick (their trackers' records in one ``tracker.Table`` kept across
+ticks: :meth:`Session.batch_tracker`), then :meth:`Session.features_in` with each
+session's features and tracker outputs.  Alone, a session's record is in a table of its
+own; :meth:`Session.flush` frees its slot.
 
 States: ``READY`` (no audio yet) → ``STREAMING`` → ``FLUSHED``.  Bad audio raises
 :class:`InvalidInput` *before* any state changes, so the session can carry on;
@@ -101,15 +103,18 @@ class Session:
         viseme_model: VisemeModel | None = None,
         key_rules: Mapping[str, bool] | None = None,
         trace: bool = False,
+        table: tracker.Table | None = None,
     ) -> None:
         """``labial``, ``viseme_model``, ``key_rules``: the lip-closure model (D11), the
         viseme model and its key rules where not the packaged ones (training's held-out
-        folds put others in); ``trace``: keep every decided frame (:attr:`trace`)."""
+        folds put others in); ``trace``: keep every decided frame (:attr:`trace`);
+        ``table``: where the tracker's record lives (None: a table of its own; a batch
+        moves it into its table on the first tick)."""
         self.config = config
         p = self.params = config.params
         self.state = State.READY
         self.framer = Framer(p.sample_rate)
-        self.tracker = lipheight.LipHeightTracker(p)
+        self.tracker = lipheight.LipHeightTracker(p, table)
         self.elt = lipheight.EltStage(p, subframes(p))
         self.offline = p.filter in ("offline", "reference", "eq2")
         #: Outputs computed here beyond key and lip height (viseme and the sets).
@@ -174,11 +179,11 @@ class Session:
         p = self.params
         return (p.sample_rate, self.framer.win, p.lpc_cutoff_hz, p.lpc_order)
 
-    def track_state(self) -> npt.NDArray[np.void] | None:
-        """The tracker's record (``(1,)`` of ``tracker.STATE``), for a batch to advance
-        with other sessions' (then :meth:`features_in` with its outputs), or None where
-        the features do not go through the tracker (the whole-utterance filters)."""
-        return None if self.params.filter in ("reference", "eq2") else self.tracker.state
+    def batch_tracker(self) -> tracker.LipHeightTracker | None:
+        """The tracker, whose record a batch advances with other sessions' in their
+        table (``batch.track_many``; then :meth:`features_in` with its outputs), or None
+        where the features do not go through the tracker (the whole-utterance filters)."""
+        return None if self.params.filter in ("reference", "eq2") else self.tracker
 
     def features_in(
         self,
@@ -187,7 +192,7 @@ class Session:
     ) -> list[Frame]:
         """Feed the windows of :meth:`frame_audio` (or their features) downstream;
         ``tracked``: the features' tracker outputs where a batch has advanced
-        :meth:`track_state` over them already (None: the session tracks them)."""
+        :meth:`batch_tracker` over them already (None: the session tracks them)."""
         return self._feed(windows_or_feats, final=False, tracked=tracked)
 
     def flush(self) -> list[Frame]:
@@ -196,6 +201,7 @@ class Session:
             raise SessionClosed("flush() called twice")
         frames = self._feed(self.framer.flush(), final=True)
         self.state = State.FLUSHED
+        self.tracker.close()  # its slot goes back to the table
         return frames
 
     def _feed(

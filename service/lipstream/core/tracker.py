@@ -31,11 +31,14 @@ its period (Table 1: vowel, consonant, voiceless), and the speech level and nois
    other is ``alpha`` times the last vowel's.
 
 The state of a session is one record of :data:`STATE` (its settings from the ``Params``
-too), of fixed size; an array of records holds many sessions.  :func:`track` takes the
-records of the sessions that have new frames, their frames stacked in session order and
-the count of each, and advances every record: one call per server tick for all of them
-(``lipstream.core.batch.track_many``), and a single session is the same call with one
-record (:class:`LipHeightTracker`, which ``Session`` runs for its own pushes).
+too), of fixed size; a :class:`Table` holds many sessions' records, one slot each, kept
+across ticks.  :func:`track_loop` takes the records, the slots of the sessions that have
+new frames, and where each one's frames are in the stacked feature columns (a start and
+a count), and advances every record in place: one call per server tick for all of them,
+on the features as the batched analysis stacked them (``lipstream.core.batch.track_many``);
+a single session is the same call on its one slot (:class:`LipHeightTracker`, which
+``Session`` runs for its own pushes, in a table of its own until a server moves it).
+:func:`track` is the call for an array of records with their frames in order.
 
 Two forms of the one recursion: :func:`track_numpy` is written over arrays, one step per
 frame for all sessions at once (vectorised over sessions); :func:`track`, which runs, is
@@ -50,6 +53,7 @@ from __future__ import annotations
 
 import enum
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,17 +243,28 @@ def track(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> T
     new frames stacked in session order (``counts.sum()`` rows); ``counts`` ``(n,)``
     int64 (0: a session without new frames, left as it was).  Returns the outputs of
     every row of ``f``, in its order (session ``s``'s are rows ``counts[:s].sum()`` on).
+    (The server's tick calls :func:`track_loop` itself, on a :class:`Table` and the
+    slots of the sessions in it: ``batch.track_many``.)
 
     ``states`` is best made with :data:`STATE` itself (:func:`new_state`, ``np.empty(n,
     STATE)``): ``np.concatenate`` of records makes an equal copy of the dtype, and numba
     then works out the record type again at every call (about 3 µs).
     """
-    if states.dtype is not STATE and states.dtype != STATE:  # (counts: checked in the loop)
+    if states.dtype is not STATE and states.dtype != STATE:
         raise ValueError(f"track: states must be an array of STATE, not {states.dtype}")
+    counts = np.asarray(counts, np.int64)
+    if counts.ndim != 1 or counts.shape != states.shape or int(counts.sum()) != len(f):
+        raise ValueError(
+            f"track: counts={counts.tolist()!r} for {states.shape[0]} sessions and {len(f)} frames"
+        )
+    starts = np.zeros_like(counts)
+    np.cumsum(counts[:-1], out=starts[1:])
     c = np.ascontiguousarray
     return TrackOut(
         *track_loop(
             states,
+            np.arange(states.shape[0], dtype=np.int64),
+            starts,
             counts,
             c(f.band_power),
             c(f.power),
@@ -263,7 +278,9 @@ def track(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> T
 
 @_jit
 def track_loop(
-    states: npt.NDArray[np.void],
+    records: npt.NDArray[np.void],
+    slots: IntArray,
+    starts: IntArray,
     counts: IntArray,
     band_power: FloatArray,
     power: FloatArray,
@@ -274,41 +291,49 @@ def track_loop(
 ) -> tuple[FloatArray, BoolArray, BoolArray, IntArray, FloatArray, FloatArray]:
     """:func:`track_numpy`'s steps, compiled: session by session, frame by frame, in the
     same floating-point operations (``math.log10`` and ``math.log`` are the C library's,
-    as numpy's are here: ``tests/core/test_tracker.py``).  :func:`track` calls it with the
-    six feature columns it reads, contiguous, and ``batch.track_many`` with them stacked
-    for many sessions; ``counts`` int64, ``states`` made with STATE itself."""
+    as numpy's are here: ``tests/core/test_tracker.py``).
+
+    Session ``s`` is the record ``records[slots[s]]``, advanced in place over the frames
+    ``starts[s] : starts[s] + counts[s]`` of the six feature columns it reads (``m``
+    rows, contiguous); its outputs are the same rows of the six ``(m,)`` arrays returned
+    (rows of no session are left unset).  ``records`` is a :class:`Table`'s (the server's
+    tick: ``batch.track_many``, the features stacked as the analysis made them) or a
+    session's own; made with STATE itself; ``slots``, ``starts``, ``counts`` int64, no
+    slot twice."""
     m = band_power.shape[0]
-    # numba does not check bounds: the shapes are checked here, once.
-    total = 0
-    for s in range(counts.shape[0]):
-        if counts[s] < 0:
-            total = -1
-            break
-        total += counts[s]
-    if (
-        counts.shape[0] != states.shape[0]
-        or total != m
+    n = slots.shape[0]
+    # numba does not check bounds: the indices and shapes are checked here, once.
+    bad = (
+        starts.shape[0] != n
+        or counts.shape[0] != n
         or power.shape[0] != m
         or low_ratio.shape[0] != m
         or f1.shape[0] != m
         or f2.shape[0] != m
         or f0.shape[0] != m
-    ):
-        raise ValueError("track: counts inconsistent with the states or the frames")
+    )
+    for s in range(n if not bad else 0):
+        if (
+            counts[s] < 0
+            or starts[s] < 0
+            or starts[s] + counts[s] > m
+            or slots[s] < 0
+            or slots[s] >= records.shape[0]
+        ):
+            bad = True
+    if bad:
+        raise ValueError("track: slots, starts or counts inconsistent with the records or frames")
     height = np.empty(m)
     closure = np.zeros(m, dtype=np.bool_)
     silence = np.zeros(m, dtype=np.bool_)
     period = np.empty(m, dtype=np.int64)
     level_db = np.empty(m)
     floor_db = np.empty(m)
-    row = 0
-    for s in range(states.shape[0]):
-        st = states[s]
+    for s in range(n):
+        st = records[slots[s]]
         width = st.hist.shape[0]
         cap = st.recent.shape[0]
-        for _ in range(counts[s]):
-            j = row
-            row += 1
+        for j in range(starts[s], starts[s] + counts[s]):
             x = 10.0 * math.log10(band_power[j] + 1.0)
             voiced = math.isfinite(f0[j])
             # 1. digital silence, and whether this frame is evidence of the background
@@ -519,8 +544,50 @@ def track_numpy(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray
     return out
 
 
+class Table:
+    """The tracker records of many sessions, kept across ticks: one array of
+    :data:`STATE`, a slot per session.
+
+    :meth:`add` gives a session a slot (a freed one first) with its fresh record;
+    :meth:`free` gives it back (the record is then left as it was: no tick touches it
+    until :meth:`add` hands the slot out again).  A full table grows to twice its size,
+    its records copied into a new :attr:`records`: so hold slot indices, never views of
+    :attr:`records` across an :meth:`add`.  The server's tick advances the records of
+    every session with new frames in one :func:`track_loop` call (``batch.track_many``);
+    a session alone has a table of its own with one slot (:class:`LipHeightTracker`).
+    """
+
+    def __init__(self, capacity: int = 1) -> None:
+        #: ``(capacity,)`` of :data:`STATE`; the slots in use are the sessions' records
+        self.records: npt.NDArray[np.void] = np.zeros(max(1, capacity), STATE)
+        self._free = list(range(self.records.shape[0] - 1, -1, -1))  # popped lowest first
+
+    def __len__(self) -> int:
+        """Slots in use."""
+        return int(self.records.shape[0]) - len(self._free)
+
+    def add(self, p: Params) -> int:
+        """A slot holding a fresh record for ``p``."""
+        if not self._free:
+            n = self.records.shape[0]
+            grown = np.zeros(2 * n, STATE)
+            grown[:n] = self.records
+            self.records = grown
+            self._free = list(range(2 * n - 1, n - 1, -1))
+        slot = self._free.pop()
+        self.records[slot] = new_state(p)[0]
+        return slot
+
+    def free(self, slot: int) -> None:
+        """Give ``slot`` back (its session is closed); it may be handed out again."""
+        if not 0 <= slot < self.records.shape[0] or slot in self._free:
+            raise ValueError(f"slot={slot!r} is not in use")
+        self._free.append(slot)
+
+
 class LipHeightTracker:
-    """One session's tracker: its record (:attr:`state`) and :func:`track` with it alone.
+    """One session's tracker: its record (slot :attr:`slot` of :attr:`table`) and
+    :func:`track_loop` on it alone.
 
     ``push(features)`` → :class:`TrackOut` of those frames.  State (all O(1) or bounded,
     one record of :data:`STATE`): the last 2 s of frame power for the noise floor (+inf
@@ -528,19 +595,70 @@ class LipHeightTracker:
     voice or a background came first after it, the speech-level tracker, the last vowel
     height, the previous height, the length of the current low-power run, pitch votes
     for gender=auto.
+
+    ``table``: where the record lives (None: a table of its own, one slot).  A server
+    moves it into the table its ticks advance (:meth:`move_to`, once); :meth:`close`
+    (``Session.flush``), or the tracker being dropped, frees the slot.
     """
 
-    def __init__(self, p: Params) -> None:
+    def __init__(self, p: Params, table: Table | None = None) -> None:
         self.p = p
-        #: ``(1,)`` of :data:`STATE`: what a batch (``batch.track_many``) advances in place
-        self.state = new_state(p)
+        self.table = Table(1) if table is None else table
+        self.slot = self.table.add(p)
+        self._close = weakref.finalize(self, self.table.free, self.slot)
+        self._close.atexit = False
+        self._slots = np.array([self.slot], np.int64)
+        self._start = np.zeros(1, np.int64)
         self._count = np.zeros(1, np.int64)
 
     @property
+    def state(self) -> npt.NDArray[np.void]:
+        """``(1,)`` of :data:`STATE`: the record (a view, until its table grows)."""
+        return self.table.records[self.slot : self.slot + 1]
+
+    @property
+    def closed(self) -> bool:
+        return not self._close.alive
+
+    @property
     def gender(self) -> str:
-        return gender_of(self.state[0])
+        if self.closed:
+            raise ValueError("gender after close()")
+        return gender_of(self.table.records[self.slot])
+
+    def move_to(self, table: Table) -> None:
+        """Carry the record over to a slot of ``table`` (the old slot is freed)."""
+        if self.closed:
+            raise ValueError("move_to() after close()")
+        slot = table.add(self.p)
+        table.records[slot] = self.table.records[self.slot]
+        self._close()
+        self.table, self.slot = table, slot
+        self._close = weakref.finalize(self, table.free, slot)
+        self._close.atexit = False
+        self._slots[0] = slot
+
+    def close(self) -> None:
+        """Free the slot (once; the tracker can push no more)."""
+        self._close()
+        self.slot = -1  # (track_loop refuses it)
+        self._slots[0] = -1
 
     def push(self, f: FrameFeatures) -> TrackOut:
         """Raw heights, closure/silence flags, periods, level and floor of these frames."""
         self._count[0] = len(f)
-        return track(self.state, f, self._count)
+        c = np.ascontiguousarray
+        return TrackOut(
+            *track_loop(
+                self.table.records,
+                self._slots,
+                self._start,
+                self._count,
+                c(f.band_power),
+                c(f.power),
+                c(f.low_ratio),
+                c(f.f1),
+                c(f.f2),
+                c(f.f0),
+            )
+        )

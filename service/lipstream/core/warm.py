@@ -61,8 +61,8 @@ def _warm_analyse_rows() -> None:
 
 
 def _warm_track() -> None:
-    one = np.ones(1)
-    tracker.track_loop(tracker.new_state(Params()), one.astype(np.int64), *[one] * 6)
+    one, i = np.ones(1), np.zeros(1, np.int64)
+    tracker.track_loop(tracker.new_state(Params()), i, i, i + 1, *[one] * 6)
 
 
 def _warm_viseme_cues() -> None:

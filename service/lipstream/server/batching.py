@@ -8,12 +8,14 @@ windows to :meth:`AnalysisBatcher.analyse` and awaits their features and tracker
 outputs.  The first request of an iteration schedules :meth:`AnalysisBatcher._run` with
 ``call_soon``, so it runs after every handler that became ready in the same iteration
 (the sockets one ``epoll`` call reported) has queued its windows: one
-``formants.analyse`` call per analysis plan for all of them
-(``lipstream.core.batch.analyse_many``), then one ``tracker.track`` call for all of
-their sessions' tracker records (``lipstream.core.batch.track_many``, which advances
-each :attr:`Staged.track_state` in place).  Each row's features and each session's
-tracker outputs are what it would get alone, so batching changes no frame.  The handler
-then runs the rest of its session's stages (``PublishProtocol.complete``).
+``formants.analyse`` call per analysis plan for all of them, the features left stacked
+(``lipstream.core.batch.analyse_stacked``), then one ``tracker.track_loop`` call on them
+for all of their sessions' trackers (``lipstream.core.batch.track_many``).  The records
+live in the batcher's :attr:`AnalysisBatcher.table`, kept across steps: a session's
+tracker moves in on its first step and frees its slot when the session is flushed or
+dropped.  Each row's features and each session's tracker outputs are what it would get
+alone, so batching changes no frame.  The handler then runs the rest of its session's
+stages (``PublishProtocol.complete``) on its rows.
 
 By default nothing waits for a batch to fill: a quiet server analyses each message at
 once, a busy one (messages arriving while the previous step ran) gathers more per step,
@@ -31,7 +33,8 @@ import asyncio
 from collections.abc import Callable
 from typing import NamedTuple
 
-from lipstream.core.batch import analyse_many, track_many
+from lipstream.core import tracker
+from lipstream.core.batch import analyse_stacked, track_many
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.protocol import Staged
 from lipstream.core.tracker import TrackOut
@@ -62,6 +65,9 @@ class AnalysisBatcher:
         self._pending: list[tuple[Staged, asyncio.Future[Analysed]]] = []
         self._scheduled = False
         self._on_step = on_step
+        #: the tracker records of the sessions this batcher has tracked (slots freed as
+        #: they close)
+        self.table = tracker.Table()
 
     def analyse(self, staged: Staged) -> asyncio.Future[Analysed]:
         """The features of ``staged.windows`` and their tracker outputs, from the next step."""
@@ -90,16 +96,17 @@ class AnalysisBatcher:
             asyncio.get_running_loop().call_soon(self._run)
         live = [(s, f) for s, f in batch if not f.done()]  # a handler may have been cancelled
         try:
-            feats = analyse_many([(s.key, s.windows) for s, _ in live])
-            states = [s.track_state for s, _ in live]
-            tracked = track_many(list(zip(states, feats, strict=True)))
+            stack = analyse_stacked([(s.key, s.windows) for s, _ in live])
+            out = track_many(self.table, [s.tracker for s, _ in live], stack)
         except Exception as exc:  # our bug: fail these sessions, not the server
             for _, f in live:
                 if not f.done():
                     f.set_exception(exc)
             return
-        for (_, f), ft, tr in zip(live, feats, tracked, strict=True):
+        feats = stack.features
+        for (s, f), a, n in zip(live, stack.starts, stack.counts, strict=True):
             if not f.done():
-                f.set_result(Analysed(ft, tr))
+                tr = None if s.tracker is None or out is None else out.rows(a, a + n)
+                f.set_result(Analysed(feats.rows(a, a + n), tr))
         if self._on_step is not None:
             self._on_step(len(live), rows)

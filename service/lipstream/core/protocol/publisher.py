@@ -71,7 +71,7 @@ from lipstream.core.protocol.session_factory import (
 if TYPE_CHECKING:
     # formants imports the kernels (numba): for annotations only.
     from lipstream.core.formants import AnalysisKey, FrameFeatures
-    from lipstream.core.tracker import TrackOut
+    from lipstream.core.tracker import LipHeightTracker, TrackOut
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,12 +79,12 @@ class Staged:
     """An audio message framed and waiting for its analysis: ``windows`` ``(m, win + 1)``
     are to go through ``formants.analyse`` with the plan ``key`` (rate, win, cut-off,
     order), alone or stacked with other sessions' windows of the same key; then their
-    features through the tracker with the session's record ``track_state``
+    features through the session's ``tracker`` with other sessions' in one table
     (``lipstream.core.batch.track_many``; None: the session tracks nothing)."""
 
     key: AnalysisKey
     windows: npt.NDArray[np.float64]
-    track_state: npt.NDArray[np.void] | None = None
+    tracker: LipHeightTracker | None = None
 
 
 class AudioDecoder(Protocol):
@@ -319,8 +319,8 @@ class PublishProtocol:
     def stage(self, data: WebSocketData) -> list[ServerMessage] | Staged:
         """Like :meth:`receive`, but an audio message for a batching session stops after
         framing: the caller analyses :attr:`Staged.windows` (with other sessions', by
-        :attr:`Staged.key`: ``lipstream.core.batch.analyse_many``), may track the
-        features with :attr:`Staged.track_state` (``batch.track_many``) and passes the
+        :attr:`Staged.key`: ``lipstream.core.batch.analyse_stacked``), may track the
+        features with :attr:`Staged.tracker` (``batch.track_many``) and passes the
         features (and tracker outputs) to :meth:`complete`, before feeding this protocol
         anything else.
 
@@ -347,13 +347,13 @@ class PublishProtocol:
         except ProtocolError as exc:
             return [self.fail(exc.code, exc.message)]
         self.samples += n
-        return Staged(session.analysis_key(), windows, session.track_state())
+        return Staged(session.analysis_key(), windows, session.batch_tracker())
 
     def complete(
         self, staged: Staged, features: FrameFeatures, tracked: TrackOut | None = None
     ) -> list[ServerMessage]:
         """The messages of an audio message that :meth:`stage` framed, given its features
-        and, where the caller advanced :attr:`Staged.track_state` over them
+        and, where the caller advanced :attr:`Staged.tracker` over them
         (``batch.track_many``), their tracker outputs (None: the session tracks them)."""
         session = self._batchable
         assert session is not None and self._state is State.STREAMING

@@ -21,7 +21,7 @@ from lipstream.core.protocol.messages import Start
 if TYPE_CHECKING:
     # formants imports the kernels (numba): for annotations only.
     from lipstream.core.formants import AnalysisKey, FrameFeatures
-    from lipstream.core.tracker import TrackOut
+    from lipstream.core.tracker import LipHeightTracker, TrackOut
 
 
 class SessionLike(Protocol):
@@ -49,7 +49,7 @@ class BatchableSession(SessionLike, Protocol):
 
     def analysis_key(self) -> AnalysisKey: ...
 
-    def track_state(self) -> npt.NDArray[np.void] | None: ...
+    def batch_tracker(self) -> LipHeightTracker | None: ...
 
     def features_in(
         self, features: FrameFeatures, tracked: TrackOut | None = None
