@@ -200,9 +200,12 @@ def gender_of(state: np.void) -> str:
     return "female" if state["votes_female"] > state["votes_male"] else "male"
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class TrackOut:
-    """What the tracker gives per 100 Hz frame (arrays of length m)."""
+    """What the tracker gives per 100 Hz frame (arrays of length m).
+
+    (Not frozen: a server's tick splits one per session off the tick's outputs
+    (:meth:`rows`), and a frozen dataclass's ``__init__`` costs 1 µs of the 1.9.)"""
 
     height: FloatArray
     closure: BoolArray
