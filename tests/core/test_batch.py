@@ -134,3 +134,65 @@ def test_one_tracker_call_a_tick_gives_each_session_its_frames(
     assert max(len(c) for c in calls) == len(streams) - 1
     assert sum((c == 0).sum() for c in calls) > 10  # sessions without new frames took part
     assert len(table) == 0  # every session's slot freed by its flush
+
+
+def test_sessions_come_and_go_between_ticks(
+    speech: tuple[np.ndarray, int], natural_speech: tuple[np.ndarray, int]
+) -> None:
+    """Sessions that start late, end early (their slots freed by flush and handed to
+    sessions that start after) and skip ticks share one table across ticks: each gets the
+    frames it gets alone, and a slot is only ever tracked for its session of the time."""
+    from lipstream.core import tracker
+
+    x, sr = speech
+    y, sr2 = natural_speech
+    # (audio, rate, bytes per push, first tick, pushes before its flush; None: all)
+    plan = [
+        (pcm(y), sr2, 3200, 0, 12),  # never idle: gone after tick 11
+        (pcm(x), sr, 1764, 0, None),
+        (pcm(y[::-1].copy()), sr2, 3200, 2, 18),
+        (pcm(x[::-1].copy()), sr, 882, 13, None),  # after the first has gone: its slot
+        (pcm(y), sr2, 320, 21, None),
+        (pcm(x), sr, 4410, 22, 8),
+    ]
+
+    def chunks(k: int) -> list[bytes]:
+        data, _, step, _, pushes = plan[k]
+        out = [data[i : i + step] for i in range(0, len(data), step)]
+        return out if pushes is None else out[:pushes]
+
+    alone = []
+    for k, (_, rate, *_) in enumerate(plan):
+        s = Session(SessionConfig(sample_rate=rate))
+        alone.append([f for c in chunks(k) for f in s.push(c)] + s.flush())
+    table = tracker.Table()
+    live: dict[int, tuple[Session, list[bytes]]] = {}
+    got: list[list[Frame]] = [[] for _ in plan]
+    slots: dict[int, int] = {}
+    rng = np.random.default_rng(5)
+    for tick in range(1000):
+        for k, (_, rate, _, first, _) in enumerate(plan):
+            if tick == first:
+                live[k] = (Session(SessionConfig(sample_rate=rate), table=table), chunks(k))
+        items, who = [], []
+        for k, (s, todo) in live.items():
+            if k and rng.random() < 0.2:  # idle this tick
+                items.append((s, b""))
+            else:
+                items.append((s, todo.pop(0)))
+            who.append(k)
+        for k, res in zip(who, push_many(items, table), strict=True):
+            assert not isinstance(res, Exception)
+            got[k] += res
+            tr = live[k][0].batch_tracker()
+            assert tr is not None and tr.table is table
+            slots[k] = tr.slot
+        for k in [k for k, (_, todo) in live.items() if not todo]:
+            got[k] += live.pop(k)[0].flush()
+        if not live and tick > 22:
+            break
+    assert not live and len(table) == 0
+    assert slots[3] == slots[0]  # a freed slot handed out again
+    for k in range(len(plan)):
+        assert got[k] == alone[k], k
+    assert all(len(g) > 15 for g in alone), [len(g) for g in alone]
