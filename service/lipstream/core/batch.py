@@ -27,6 +27,7 @@ from lipstream.core import formants, tracker
 from lipstream.core.errors import LipstreamError
 from lipstream.core.formants import AnalysisKey, FrameFeatures
 from lipstream.core.frames import Frame
+from lipstream.core.params import Params
 from lipstream.core.session import Session
 
 Chunk = bytes | bytearray | memoryview | npt.NDArray[np.generic]
@@ -76,8 +77,9 @@ def analyse_stacked(items: Sequence[tuple[AnalysisKey, npt.NDArray[np.float64]]]
         features = parts[0]
     elif parts:
         features = FrameFeatures.concat(parts)
-    else:
-        features = formants.analyse(np.zeros((0, 2)), 16000, 5000.0, 12)  # (no items)
+    else:  # no items: no rows (of the default plan)
+        p = Params()
+        features = formants.analyse(np.zeros((0, 2)), p.sample_rate, p.lpc_cutoff_hz, p.lpc_order)
     return Stack(features, starts, counts)
 
 
