@@ -13,7 +13,9 @@ Paths, interleaved (one run of each, then the next round), median over ``--repea
   ``kernels.track``, positional slots) once per session a tick, loaded from git;
 * ``per session``: today's ``LipHeightTracker.push`` once per session a tick (one record
   each, what ``Session.push`` runs);
-* ``one call, compiled``: ``tracker.track`` once a tick on one array of all the records;
+* ``one call, compiled``: ``tracker.track_loop`` once a tick on one array of all the
+  records, its slots, starts and counts made outside the timer (the compiled call
+  alone; ``tracker.track``, which works them out, adds about 6 µs a call);
 * ``one call, track_many``: the server's tick, ``batch.track_many`` once a tick on the
   sessions' trackers, their records in one ``tracker.Table`` kept across ticks, the
   features stacked as the analysis makes them (a ``batch.Stack``, made outside the
@@ -116,6 +118,24 @@ def per_session(cls: type) -> Run:
     return run
 
 
+def one_loop(parts: list[FrameFeatures], k: int) -> int:
+    p = make_params(sample_rate=SR)
+    states = np.empty(len(parts), tracker.STATE)
+    states[:] = tracker.new_state(p)[0]
+    slots = np.arange(len(parts), dtype=np.int64)
+    ns = 0
+    for j in range(0, len(parts[0]), k):
+        f = FrameFeatures.concat([f.rows(j, j + k) for f in parts])
+        counts = np.full(len(parts), min(k, len(parts[0]) - j), np.int64)
+        starts = slots * counts[0]
+        t = time.perf_counter_ns()
+        tracker.track_loop(
+            states, slots, starts, counts, f.band_power, f.power, f.low_ratio, f.f1, f.f2, f.f0
+        )
+        ns += time.perf_counter_ns() - t
+    return ns
+
+
 def one_call(fn: Callable[..., object]) -> Run:
     def run(parts: list[FrameFeatures], k: int) -> int:
         p = make_params(sample_rate=SR)
@@ -166,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     paths: dict[str, Run] = {
         "per session, base": per_session(base_tracker(rev)),
         "per session": per_session(tracker.LipHeightTracker),
-        "one call, compiled": one_call(tracker.track),
+        "one call, compiled": one_loop,
         "one call, track_many": via_track_many,
         "one call, numpy": one_call(tracker.track_numpy),
     }
