@@ -63,17 +63,21 @@ def base_rev() -> str:
     return out.stdout.strip()
 
 
-def old_module(rev: str, name: str) -> ModuleType:
-    """``lipstream/core/<name>.py`` at ``rev``, as a module of its own."""
+def old_module(rev: str, name: str, env: dict[str, object] | None = None) -> ModuleType:
+    """``lipstream/core/<name>.py`` at ``rev``, as a module of its own; its imports of the
+    names in ``env`` (``from lipstream.core import <name>``) taken from ``env``."""
     src = subprocess.run(
         ["git", "-C", str(REPO_ROOT), "show", f"{rev}:service/lipstream/core/{name}.py"],
         capture_output=True,
         text=True,
         check=True,
     ).stdout
+    for dep in env or {}:
+        src = src.replace(f"from lipstream.core import {dep}\n", "")
     spec = importlib.util.spec_from_loader(f"old_{name}", loader=None)
     assert spec is not None
     mod = importlib.util.module_from_spec(spec)
+    mod.__dict__.update(env or {})
     sys.modules[spec.name] = mod  # (dataclasses look their module up)
     exec(compile(src, f"{rev[:8]}:{name}.py", "exec"), mod.__dict__)
     return mod

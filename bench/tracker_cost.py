@@ -31,55 +31,24 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
-from types import ModuleType
 
 import numpy as np
 
 from bench.cost import SR, code_state, long_audio
+from bench.stages import base_rev, old_module
 from lipstream.core import formants, tracker, warm
 from lipstream.core.batch import Stack, track_many
 from lipstream.core.formants import FrameFeatures
 from lipstream.core.params import make_params
 from lipstream.core.pcm import Framer
-from training.corpus import REPO_ROOT
-
-
-def base_rev() -> str:
-    out = subprocess.run(
-        ["git", "-C", str(REPO_ROOT), "merge-base", "HEAD", "main"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return out.stdout.strip()
-
-
-def _git_module(rev: str, name: str, env: dict[str, object]) -> ModuleType:
-    """``lipstream/core/<name>.py`` at ``rev`` as a module of its own, its imports of the
-    names in ``env`` (``from lipstream.core import <name>``) taken from ``env``."""
-    src = subprocess.run(
-        ["git", "-C", str(REPO_ROOT), "show", f"{rev}:service/lipstream/core/{name}.py"],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    for dep in env:
-        src = src.replace(f"from lipstream.core import {dep}\n", "")
-    mod = ModuleType(f"base_{name}")
-    mod.__dict__.update(env)
-    sys.modules[mod.__name__] = mod  # (dataclasses look their module up)
-    exec(compile(src, f"{rev[:8]}:{name}.py", "exec"), mod.__dict__)
-    return mod
 
 
 def base_tracker(rev: str) -> type:
     """The base revision's ``LipHeightTracker`` with its own ``kernels.track``."""
-    kernels = _git_module(rev, "kernels", {})
-    return _git_module(rev, "lipheight", {"kernels": kernels}).LipHeightTracker  # type: ignore[no-any-return]
+    kernels = old_module(rev, "kernels")
+    return old_module(rev, "lipheight", {"kernels": kernels}).LipHeightTracker  # type: ignore[no-any-return]
 
 
 def features(seconds: float) -> FrameFeatures:

@@ -495,13 +495,7 @@ def elt_pushes(x: np.ndarray, sr: int, p: Params, sizes: list[int]) -> list[Push
 
 def sub_frames(i: int, fields: np.ndarray, bands: np.ndarray) -> list[EltFrame]:
     """Frame ``i``'s sub-frames as EltFrames, from the ELT stage's rows."""
-    out = []
-    for row, b in zip(fields.tolist(), bands, strict=True):
-        h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl = row
-        out.append(
-            EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
-        )
-    return out
+    return lipheight.elt_frames([i] * len(fields), fields, bands)
 
 
 @pytest.mark.parametrize("fps", [12, 24, 60])

@@ -119,21 +119,12 @@ def track_many(
         counts.append(n)
     if not slots:
         return None
-    f = stack.features
-    c = np.ascontiguousarray
-    return tracker.TrackOut(
-        *tracker.track_loop(
-            table.records,
-            np.array(slots, np.int64),
-            np.array(starts, np.int64),
-            np.array(counts, np.int64),
-            c(f.band_power),
-            c(f.power),
-            c(f.low_ratio),
-            c(f.f1),
-            c(f.f2),
-            c(f.f0),
-        )
+    return tracker.loop_rows(
+        table.records,
+        np.array(slots, np.int64),
+        np.array(starts, np.int64),
+        np.array(counts, np.int64),
+        stack.features,
     )
 
 

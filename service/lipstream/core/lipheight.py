@@ -291,12 +291,7 @@ class EltStage:
         self.sub_fields, self.sub_bands = sub, sub_bands
         if not fields.shape[0]:
             return []
-        return [
-            EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
-            for i, (h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl), b in zip(
-                range(first, first + fields.shape[0]), fields.tolist(), out_bands, strict=True
-            )
-        ]
+        return elt_frames(range(first, first + fields.shape[0]), fields, out_bands)
 
     def _grow(self, capacity: int, n_bands: int) -> None:
         """Room for ``capacity`` frames (the held ones kept)."""
@@ -307,6 +302,19 @@ class EltStage:
         if self._band_buf is not None:
             band_buf[:held] = self._band_buf[:held]
         self._buf, self._band_buf = buf, band_buf
+
+
+def elt_frames(
+    indices: Sequence[int], fields: FloatArray, bands: npt.NDArray[np.float32]
+) -> list[EltFrame]:
+    """ELT frames from rows of fields and bands as ``EltStage`` holds them (the inverse of
+    :func:`elt_fields`), frame ``k`` given the index ``indices[k]``."""
+    return [
+        EltFrame(i, h, cl != 0.0, si != 0.0, int(pe), a1, a2, d, lr, hr, p0, v, le, fl, b)
+        for i, (h, cl, si, pe, a1, a2, d, lr, hr, p0, v, le, fl), b in zip(
+            indices, fields.tolist(), bands, strict=True
+        )
+    ]
 
 
 def elt_fields(frames: Sequence[EltFrame]) -> FloatArray:

@@ -262,11 +262,23 @@ def track(states: npt.NDArray[np.void], f: FrameFeatures, counts: IntArray) -> T
         )
     starts = np.zeros_like(counts)
     np.cumsum(counts[:-1], out=starts[1:])
+    return loop_rows(states, np.arange(states.shape[0], dtype=np.int64), starts, counts, f)
+
+
+def loop_rows(
+    records: npt.NDArray[np.void],
+    slots: IntArray,
+    starts: IntArray,
+    counts: IntArray,
+    f: FrameFeatures,
+) -> TrackOut:
+    """:func:`track_loop` on the six columns of ``f`` it reads: session ``s`` (record
+    ``records[slots[s]]``) advances over rows ``starts[s] .. starts[s] + counts[s] - 1``."""
     c = np.ascontiguousarray
     return TrackOut(
         *track_loop(
-            states,
-            np.arange(states.shape[0], dtype=np.int64),
+            records,
+            slots,
             starts,
             counts,
             c(f.band_power),
@@ -650,18 +662,4 @@ class LipHeightTracker:
     def push(self, f: FrameFeatures) -> TrackOut:
         """Raw heights, closure/silence flags, periods, level and floor of these frames."""
         self._count[0] = len(f)
-        c = np.ascontiguousarray
-        return TrackOut(
-            *track_loop(
-                self.table.records,
-                self._slots,
-                self._start,
-                self._count,
-                c(f.band_power),
-                c(f.power),
-                c(f.low_ratio),
-                c(f.f1),
-                c(f.f2),
-                c(f.f0),
-            )
-        )
+        return loop_rows(self.table.records, self._slots, self._start, self._count, f)
